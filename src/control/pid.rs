@@ -1,0 +1,179 @@
+//! A discrete PID for the prescan, in the form used on hardware-timed loops.
+//!
+//! `drive = Kp·e + I + D`, with `e = reference − measurement`;
+//! - the integral `I` accumulates `Ki·e·dt` (backward rectangle), and stops
+//!   accumulating while the output is saturated in the direction `e` would push it
+//!   (conditional integration, the anti-windup);
+//! - the derivative acts on the measurement only (no kick when the reference turns
+//!   around), through a first-order filter of time constant `Tf` (backward Euler):
+//!   `D_k = Tf/(Tf+dt)·D_{k−1} − Kd/(Tf+dt)·(y_k − y_{k−1})`;
+//! - the output is clamped to the drive limits.
+//!
+//! Units: error in µm, drive in V.
+
+use serde::{Deserialize, Serialize};
+
+/// PID gains and filter.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PidGains {
+    /// Proportional gain, V/µm.
+    pub kp_v_per_um: f64,
+    /// Integral gain, V/(µm·s).
+    pub ki_v_per_um_s: f64,
+    /// Derivative gain, V·s/µm (on the measurement).
+    pub kd_v_s_per_um: f64,
+    /// Time constant of the derivative's filter, s.
+    pub derivative_filter_s: f64,
+}
+
+impl PidGains {
+    /// The high-gain tuning of DESIGN §4, used for the prescan.
+    pub const HIGH: Self = Self {
+        kp_v_per_um: 0.05,
+        ki_v_per_um_s: 5.0e4,
+        kd_v_s_per_um: 3.5e-4,
+        derivative_filter_s: 20e-6,
+    };
+
+    /// The low-gain tuning of DESIGN §4, for comparison (the paper's Fig. 4a).
+    pub const LOW: Self = Self {
+        kp_v_per_um: 0.05,
+        ki_v_per_um_s: 2.0e3,
+        kd_v_s_per_um: 0.0,
+        derivative_filter_s: 20e-6,
+    };
+}
+
+impl Default for PidGains {
+    fn default() -> Self {
+        Self::HIGH
+    }
+}
+
+/// A PID controller in operation.
+#[derive(Debug, Clone)]
+pub struct Pid {
+    /// The gains.
+    gains: PidGains,
+    /// Sample period, s.
+    dt_s: f64,
+    /// Output limits, V.
+    min_v: f64,
+    /// Output limits, V.
+    max_v: f64,
+    /// Integral term, V.
+    integral_v: f64,
+    /// Filtered derivative term, V.
+    derivative_v: f64,
+    /// The previous measurement, µm.
+    last_measurement_um: f64,
+}
+
+impl Pid {
+    /// A controller with output limits `[min_v, max_v]`, at rest.
+    pub fn new(gains: PidGains, dt_s: f64, min_v: f64, max_v: f64) -> Self {
+        Self {
+            gains,
+            dt_s,
+            min_v,
+            max_v,
+            integral_v: 0.0,
+            derivative_v: 0.0,
+            last_measurement_um: 0.0,
+        }
+    }
+
+    /// Starts bumplessly: the output is `drive_v` while the error is zero, and the
+    /// derivative sees no step from `measurement_um`.
+    pub fn reset(&mut self, drive_v: f64, measurement_um: f64) {
+        self.integral_v = drive_v.clamp(self.min_v, self.max_v);
+        self.derivative_v = 0.0;
+        self.last_measurement_um = measurement_um;
+    }
+
+    /// One controller update: returns the drive for the coming sample, V.
+    #[inline]
+    pub fn update(&mut self, reference_um: f64, measurement_um: f64) -> f64 {
+        let g = &self.gains;
+        let e = reference_um - measurement_um;
+        let tf = g.derivative_filter_s;
+        self.derivative_v = tf / (tf + self.dt_s) * self.derivative_v
+            - g.kd_v_s_per_um / (tf + self.dt_s) * (measurement_um - self.last_measurement_um);
+        self.last_measurement_um = measurement_um;
+        let p = g.kp_v_per_um * e;
+        let candidate = self.integral_v + g.ki_v_per_um_s * e * self.dt_s;
+        let unclamped = p + candidate + self.derivative_v;
+        // Conditional integration: keep the new integral unless the output saturates
+        // and the error pushes it further into saturation.
+        let winding_up = (unclamped > self.max_v && e > 0.0) || (unclamped < self.min_v && e < 0.0);
+        if !winding_up {
+            self.integral_v = candidate;
+        }
+        (p + self.integral_v + self.derivative_v).clamp(self.min_v, self.max_v)
+    }
+
+    /// The integral term, V (the controller's memory of the drive).
+    pub fn integral_v(&self) -> f64 {
+        self.integral_v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::physics::{Plant, PlantParams};
+
+    #[test]
+    fn high_gain_pid_closes_a_stable_loop_on_the_plant() {
+        // Noise-free sensor (the plant's position itself): a step of the reference is
+        // followed, settles, and stays settled.
+        let dt = 1e-5;
+        let p = PlantParams {
+            amplifier_noise_v: 0.0,
+            ..PlantParams::default()
+        };
+        let mut plant = Plant::new(&p, dt, 0).unwrap();
+        let mut pid = Pid::new(PidGains::HIGH, dt, 0.0, 150.0);
+        pid.reset(0.0, 0.0);
+        let mut x = 0.0;
+        let mut worst_late = 0.0f64;
+        for k in 0..20_000 {
+            let v = pid.update(10.0, x);
+            x = plant.step(v);
+            if k > 10_000 {
+                worst_late = worst_late.max((x - 10.0).abs());
+            }
+        }
+        // Integral action removes the steady error down to the DAC step (27 pm).
+        assert!(worst_late < 1e-4, "error after settling: {worst_late} µm");
+    }
+
+    #[test]
+    fn integral_does_not_wind_up_against_the_limit() {
+        let mut pid = Pid::new(PidGains::HIGH, 1e-5, 0.0, 150.0);
+        pid.reset(0.0, 0.0);
+        // An unreachable reference for a long time...
+        for _ in 0..100_000 {
+            pid.update(1e3, 0.0);
+        }
+        assert!(pid.integral_v() <= 150.0 + 1e-9);
+        // ...then a reachable one: the output leaves the limit at once.
+        let v = pid.update(0.0, 10.0);
+        assert!(v < 150.0);
+    }
+
+    #[test]
+    fn derivative_acts_on_the_measurement_only() {
+        let g = PidGains {
+            kp_v_per_um: 0.0,
+            ki_v_per_um_s: 0.0,
+            ..PidGains::HIGH
+        };
+        let mut pid = Pid::new(g, 1e-5, -1e3, 1e3);
+        pid.reset(0.0, 0.0);
+        assert_eq!(pid.update(5.0, 0.0), 0.0); // a reference step: no kick
+        let v = pid.update(5.0, 1.0); // a measurement step: a kick against it
+        assert!((v - (-3.5e-4 / 3e-5)).abs() < 1e-9, "{v}");
+    }
+}

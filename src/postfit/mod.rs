@@ -1,0 +1,18 @@
+//! The postfitting scheme as plain functions (DESIGN §1): average the prescan's
+//! controller output phase by phase, fit one polynomial per half line, evaluate the
+//! fit into the open-loop drive, refine it with sensor-on learning cycles, and — in
+//! simulation — measure the truth.
+//!
+//! Nothing here touches hardware, threads or clocks; the caller feeds samples in.
+
+pub mod fit;
+pub mod metrics;
+pub mod prescan;
+pub mod refine;
+
+pub use fit::{
+    Fit, FitBasis, FitError, FitOptions, FitReport, OrderChoice, OrderResidual, Polynomial,
+};
+pub use metrics::TruthMetrics;
+pub use prescan::{AveragedCycle, PrescanError, PrescanRecorder, PrescanSettings};
+pub use refine::{RefineSettings, refine};

@@ -1,0 +1,211 @@
+//! Recording a prescan: `cycles` line periods of the controller's output, the first
+//! `discard_cycles` dropped (start-up transient), the rest averaged phase by phase.
+
+use serde::{Deserialize, Serialize};
+
+use crate::control::{Half, ScanLine};
+
+/// How a prescan is recorded.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PrescanSettings {
+    /// Line periods recorded, the dropped ones included (paper: 5).
+    pub cycles: usize,
+    /// Leading periods dropped before averaging (paper: 1).
+    pub discard_cycles: usize,
+}
+
+impl Default for PrescanSettings {
+    fn default() -> Self {
+        Self {
+            cycles: 5,
+            discard_cycles: 1,
+        }
+    }
+}
+
+/// A prescan that cannot be recorded or averaged.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PrescanError {
+    /// Nothing would be left to average.
+    #[error(
+        "prescan of {cycles} cycles dropping {discard} leaves nothing to average; record more cycles than are dropped"
+    )]
+    NothingToAverage {
+        /// Cycles recorded.
+        cycles: usize,
+        /// Cycles dropped.
+        discard: usize,
+    },
+    /// The recording was finished before all cycles were pushed.
+    #[error("prescan incomplete: {got} of {want} samples recorded")]
+    Incomplete {
+        /// Samples pushed.
+        got: usize,
+        /// Samples needed.
+        want: usize,
+    },
+    /// A recorded value was NaN or infinite.
+    #[error("prescan sample {index} is not a finite number")]
+    NotFinite {
+        /// Index of the sample since the start of the recording.
+        index: usize,
+    },
+}
+
+/// A signal averaged over the kept cycles, split into its two halves.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AveragedCycle {
+    /// The forward (trace) half, sample by sample.
+    pub forward: Vec<f64>,
+    /// The backward (retrace) half, sample by sample.
+    pub backward: Vec<f64>,
+    /// Cycles that went into the average.
+    pub cycles_used: usize,
+}
+
+impl AveragedCycle {
+    /// The half asked for.
+    pub fn half(&self, half: Half) -> &[f64] {
+        match half {
+            Half::Forward => &self.forward,
+            Half::Backward => &self.backward,
+        }
+    }
+}
+
+/// Accumulates a signal sample by sample over whole lines.
+#[derive(Debug, Clone)]
+pub struct PrescanRecorder {
+    /// Samples per line.
+    samples_per_line: usize,
+    /// Samples per half line.
+    half: usize,
+    /// The recording plan.
+    settings: PrescanSettings,
+    /// Per-phase sums over the kept cycles.
+    sums: Vec<f64>,
+    /// Samples pushed so far.
+    pushed: usize,
+    /// First non-finite sample seen, if any.
+    bad: Option<usize>,
+}
+
+impl PrescanRecorder {
+    /// A recorder for `settings.cycles` lines of `line`.
+    ///
+    /// # Errors
+    /// [`PrescanError::NothingToAverage`] when every cycle would be dropped.
+    pub fn new(line: &ScanLine, settings: PrescanSettings) -> Result<Self, PrescanError> {
+        if settings.cycles <= settings.discard_cycles {
+            return Err(PrescanError::NothingToAverage {
+                cycles: settings.cycles,
+                discard: settings.discard_cycles,
+            });
+        }
+        Ok(Self {
+            samples_per_line: line.samples(),
+            half: line.half_samples(),
+            settings,
+            sums: vec![0.0; line.samples()],
+            pushed: 0,
+            bad: None,
+        })
+    }
+
+    /// Samples the whole recording takes.
+    pub fn total_samples(&self) -> usize {
+        self.settings.cycles * self.samples_per_line
+    }
+
+    /// Whether every sample has been pushed.
+    pub fn is_complete(&self) -> bool {
+        self.pushed >= self.total_samples()
+    }
+
+    /// Records the next sample (samples past the end are ignored).
+    #[inline]
+    pub fn push(&mut self, value: f64) {
+        if self.is_complete() {
+            return;
+        }
+        if !value.is_finite() && self.bad.is_none() {
+            self.bad = Some(self.pushed);
+        }
+        let cycle = self.pushed / self.samples_per_line;
+        if cycle >= self.settings.discard_cycles {
+            self.sums[self.pushed % self.samples_per_line] += value;
+        }
+        self.pushed += 1;
+    }
+
+    /// The phase-by-phase average of the kept cycles.
+    ///
+    /// # Errors
+    /// [`PrescanError::Incomplete`] before the last sample, [`PrescanError::NotFinite`]
+    /// when a sample was NaN or infinite.
+    pub fn finish(&self) -> Result<AveragedCycle, PrescanError> {
+        if !self.is_complete() {
+            return Err(PrescanError::Incomplete {
+                got: self.pushed,
+                want: self.total_samples(),
+            });
+        }
+        if let Some(index) = self.bad {
+            return Err(PrescanError::NotFinite { index });
+        }
+        let kept = self.settings.cycles - self.settings.discard_cycles;
+        let scale = 1.0 / kept as f64;
+        let mean: Vec<f64> = self.sums.iter().map(|s| s * scale).collect();
+        Ok(AveragedCycle {
+            forward: mean[..self.half].to_vec(),
+            backward: mean[self.half..].to_vec(),
+            cycles_used: kept,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn averaging_drops_exactly_the_first_cycle() {
+        let line = ScanLine::new(100_000.0, 1_000.0, 0.0, 1.0).unwrap(); // 100 samples
+        let mut rec = PrescanRecorder::new(&line, PrescanSettings::default()).unwrap();
+        // Cycle c holds the constant 10^c plus the phase index: only cycles 1..=4 count.
+        for c in 0..5 {
+            for j in 0..line.samples() {
+                rec.push(10f64.powi(c) + j as f64);
+            }
+        }
+        let avg = rec.finish().unwrap();
+        let want = (10.0 + 100.0 + 1000.0 + 10000.0) / 4.0;
+        assert_eq!(avg.cycles_used, 4);
+        assert_eq!(avg.forward[0], want);
+        assert_eq!(avg.forward[3], want + 3.0);
+        assert_eq!(avg.backward[0], want + 50.0);
+        assert_eq!(avg.backward.len(), 50);
+    }
+
+    #[test]
+    fn incomplete_and_non_finite_recordings_are_refused() {
+        let line = ScanLine::new(100_000.0, 1_000.0, 0.0, 1.0).unwrap();
+        let mut rec = PrescanRecorder::new(&line, PrescanSettings::default()).unwrap();
+        rec.push(1.0);
+        assert!(matches!(
+            rec.finish(),
+            Err(PrescanError::Incomplete { got: 1, want: 500 })
+        ));
+        rec.push(f64::NAN);
+        for _ in 2..500 {
+            rec.push(1.0);
+        }
+        assert_eq!(rec.finish(), Err(PrescanError::NotFinite { index: 1 }));
+        let none = PrescanSettings {
+            cycles: 1,
+            discard_cycles: 1,
+        };
+        assert!(PrescanRecorder::new(&line, none).is_err());
+    }
+}
