@@ -56,8 +56,6 @@ impl Default for PidGains {
 pub struct Pid {
     /// The gains.
     gains: PidGains,
-    /// Sample period, s.
-    dt_s: f64,
     /// Output limits, V.
     min_v: f64,
     /// Output limits, V.
@@ -66,6 +64,12 @@ pub struct Pid {
     integral_v: f64,
     /// Filtered derivative term, V.
     derivative_v: f64,
+    /// `Tf/(Tf+dt)`: the derivative filter's memory per sample.
+    derivative_decay: f64,
+    /// `Kd/(Tf+dt)`, V/µm: the derivative's gain per measured step.
+    derivative_gain: f64,
+    /// `Ki·dt`, V/µm: what one sample of error adds to the integral.
+    integral_gain: f64,
     /// The previous measurement, µm.
     last_measurement_um: f64,
 }
@@ -73,13 +77,16 @@ pub struct Pid {
 impl Pid {
     /// A controller with output limits `[min_v, max_v]`, at rest.
     pub fn new(gains: PidGains, dt_s: f64, min_v: f64, max_v: f64) -> Self {
+        let tf = gains.derivative_filter_s;
         Self {
             gains,
-            dt_s,
             min_v,
             max_v,
             integral_v: 0.0,
             derivative_v: 0.0,
+            derivative_decay: tf / (tf + dt_s),
+            derivative_gain: gains.kd_v_s_per_um / (tf + dt_s),
+            integral_gain: gains.ki_v_per_um_s * dt_s,
             last_measurement_um: 0.0,
         }
     }
@@ -93,24 +100,24 @@ impl Pid {
     }
 
     /// One controller update: returns the drive for the coming sample, V.
-    #[inline]
+    #[inline(always)]
     pub fn update(&mut self, reference_um: f64, measurement_um: f64) -> f64 {
-        let g = &self.gains;
         let e = reference_um - measurement_um;
-        let tf = g.derivative_filter_s;
-        self.derivative_v = tf / (tf + self.dt_s) * self.derivative_v
-            - g.kd_v_s_per_um / (tf + self.dt_s) * (measurement_um - self.last_measurement_um);
+        self.derivative_v = self.derivative_decay * self.derivative_v
+            - self.derivative_gain * (measurement_um - self.last_measurement_um);
         self.last_measurement_um = measurement_um;
-        let p = g.kp_v_per_um * e;
-        let candidate = self.integral_v + g.ki_v_per_um_s * e * self.dt_s;
-        let unclamped = p + candidate + self.derivative_v;
+        let p_and_d = self.gains.kp_v_per_um * e + self.derivative_v;
+        let candidate = self.integral_v + self.integral_gain * e;
+        let unclamped = p_and_d + candidate;
         // Conditional integration: keep the new integral unless the output saturates
         // and the error pushes it further into saturation.
         let winding_up = (unclamped > self.max_v && e > 0.0) || (unclamped < self.min_v && e < 0.0);
-        if !winding_up {
+        if winding_up {
+            (p_and_d + self.integral_v).clamp(self.min_v, self.max_v)
+        } else {
             self.integral_v = candidate;
+            unclamped.clamp(self.min_v, self.max_v)
         }
-        (p + self.integral_v + self.derivative_v).clamp(self.min_v, self.max_v)
     }
 
     /// The integral term, V (the controller's memory of the drive).

@@ -34,7 +34,7 @@ impl BoucWen {
     }
 
     /// `dh/dv = a − β h − γ|h|` for a rising input (`dv ≥ 0`).
-    #[inline]
+    #[inline(always)]
     fn advance_rising(&self, h0: f64, dv: f64) -> f64 {
         let a = self.alpha_d_um_per_v;
         let mut h = h0;
@@ -43,8 +43,10 @@ impl BoucWen {
             // Below zero, |h| = −h: dh/dv = a − (β − γ) h, which pulls h up towards 0.
             let lambda = self.beta_per_v - self.gamma_per_v;
             let rate = a - lambda * h;
-            if rate <= 0.0 {
-                return h + rate * relaxation(lambda, rest);
+            let end = h + rate * relaxation(lambda, rest);
+            // The solution moves monotonically; if it ends below zero it never crossed.
+            if end <= 0.0 || rate <= 0.0 {
+                return end;
             }
             // The input span after which h reaches 0: rate · relaxation(λ, s) = −h.
             let target = -h / rate;
@@ -54,7 +56,8 @@ impl BoucWen {
                 -(-lambda * target).ln_1p() / lambda
             };
             if to_zero >= rest {
-                return h + rate * relaxation(lambda, rest);
+                // Rounding: the crossing lies at the very end of the step.
+                return end.min(0.0);
             }
             h = 0.0;
             rest -= to_zero;
@@ -73,12 +76,21 @@ impl BoucWen {
 
 /// `(1 − e^{−λs}) / λ`: how far a linear relaxation `y' = r − λ y` moves per unit
 /// initial rate `r` over an input span `s` (equals `s` when `λ = 0`).
-#[inline]
+#[inline(always)]
 fn relaxation(lambda: f64, s: f64) -> f64 {
     let x = lambda * s;
     if x.abs() < 1e-3 {
-        // Taylor series; the first omitted term is below 1e-18 relative.
-        s * (1.0 - x / 2.0 * (1.0 - x / 3.0 * (1.0 - x / 4.0 * (1.0 - x / 5.0))))
+        // Taylor series s·(1 − x/2 + x²/6 − x³/24 + x⁴/120); the first omitted term is
+        // below 1e-18 relative. Evaluated by Estrin's scheme (pairs in parallel) rather
+        // than Horner's: this is on the simulator's per-sample critical path.
+        const C2: f64 = -1.0 / 2.0;
+        const C3: f64 = 1.0 / 6.0;
+        const C4: f64 = -1.0 / 24.0;
+        const C5: f64 = 1.0 / 120.0;
+        let x2 = x * x;
+        let low = 1.0 + C2 * x;
+        let high = C3 + C4 * x;
+        s * (low + x2 * (high + x2 * C5))
     } else {
         -(-x).exp_m1() / lambda
     }

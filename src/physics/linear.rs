@@ -54,9 +54,14 @@ impl SecondOrder {
     }
 
     /// Advances `state` by one sample while the input moves linearly from `w0` to `w1`.
-    #[inline]
+    #[inline(always)]
     pub fn step(&self, state: &mut SecondOrderState, w0: f64, w1: f64) {
-        let dw = w1 - w0;
+        self.step_by(state, w0, w1 - w0);
+    }
+
+    /// As [`Self::step`], with the input's change over the sample given as `dw`.
+    #[inline(always)]
+    pub fn step_by(&self, state: &mut SecondOrderState, w0: f64, dw: f64) {
         let x = self.phi[0][0] * state.x
             + self.phi[0][1] * state.v
             + self.hold[0] * w0

@@ -147,6 +147,10 @@ impl PlantParams {
 pub struct Plant {
     /// The validated parameters, kept for limits and the DAC step.
     params: PlantParams,
+    /// The DAC's least significant bit, V (cached: it is used every sample).
+    lsb_v: f64,
+    /// Its reciprocal, 1/V.
+    per_lsb: f64,
     /// Eq. (1) discretised at the sample period.
     mechanics: SecondOrder,
     /// Position (µm) and velocity of the mechanics.
@@ -204,6 +208,8 @@ impl Plant {
             applied_v: 0.0,
             noise,
             rng: Pcg64Mcg::seed_from_u64(seed),
+            lsb_v: params.dac_lsb_v(),
+            per_lsb: 1.0 / params.dac_lsb_v(),
             params: params.clone(),
         })
     }
@@ -218,7 +224,7 @@ impl Plant {
     ///
     /// The command is clamped to the drive limits (a NaN command parks at the lower
     /// limit), quantised by the DAC, and the amplifier's noise is added.
-    #[inline]
+    #[inline(always)]
     pub fn step(&mut self, command_v: f64) -> f64 {
         let v = self.dac(command_v) + self.amplifier_noise();
         self.applied_v = v;
@@ -239,9 +245,9 @@ impl Plant {
                 (self.h_um, self.h_um)
             }
         };
-        let dv = self.d_um_per_v * v;
+        let w0 = self.d_um_per_v * v - h_start;
         self.mechanics
-            .step(&mut self.motion, dv - h_start, dv - h_end);
+            .step_by(&mut self.motion, w0, h_start - h_end);
         self.motion.x
     }
 
@@ -254,14 +260,8 @@ impl Plant {
         } else {
             command_v.clamp(p.drive_min_v, p.drive_max_v)
         };
-        let lsb = self.dac_lsb();
-        p.drive_min_v + ((clamped - p.drive_min_v) / lsb).round() * lsb
-    }
-
-    /// The DAC's least significant bit, V.
-    #[inline]
-    fn dac_lsb(&self) -> f64 {
-        self.params.dac_lsb_v()
+        let steps = super::sensor::round_fast((clamped - p.drive_min_v) * self.per_lsb);
+        p.drive_min_v + steps * self.lsb_v
     }
 
     #[inline]

@@ -125,7 +125,7 @@ impl ScannerModel {
     }
 
     /// Applies `drive_v` for one sample.
-    #[inline]
+    #[inline(always)]
     pub fn step(&mut self, drive_v: f64) -> StepOutput {
         let from = self.true_um;
         self.true_um = self.plant.step(drive_v) + self.drift_state.offset_um;

@@ -48,12 +48,17 @@ impl SensorParams {
 pub struct Sensor {
     /// Per-sample decay of the first-order response, `e^{−dt/τ}`.
     decay: f64,
-    /// `τ/dt`, for the exact response to a position that moves linearly in a sample.
-    tau_over_dt: f64,
+    /// `1 − e^{−dt/τ}`: the weight of the position at the start of a sample.
+    from_weight: f64,
+    /// `1 − (τ/dt)(1 − e^{−dt/τ})`: the weight of the position's change over it, for
+    /// the exact response to a position that moves linearly in a sample.
+    slope_weight: f64,
     /// Filtered (noise-free) reading, µm.
     filtered_um: f64,
     /// Quantisation step, µm.
     resolution_um: f64,
+    /// Its reciprocal (0 when not quantised), 1/µm.
+    per_step: f64,
     /// Noise on each reading, absent when σ = 0.
     noise: Option<Normal<f64>>,
     /// The noise's generator.
@@ -70,9 +75,15 @@ impl Sensor {
         let tau = 1.0 / (2.0 * std::f64::consts::PI * params.bandwidth_hz);
         Ok(Self {
             decay: (-dt_s / tau).exp(),
-            tau_over_dt: tau / dt_s,
+            from_weight: 1.0 - (-dt_s / tau).exp(),
+            slope_weight: 1.0 - tau / dt_s * (1.0 - (-dt_s / tau).exp()),
             filtered_um: 0.0,
             resolution_um: params.resolution_um,
+            per_step: if params.resolution_um > 0.0 {
+                1.0 / params.resolution_um
+            } else {
+                0.0
+            },
             noise: (params.noise_um > 0.0)
                 .then(|| Normal::new(0.0, params.noise_um).expect("validated σ")),
             rng: Pcg64Mcg::seed_from_u64(seed),
@@ -81,19 +92,18 @@ impl Sensor {
 
     /// Follows the true position from `from_um` to `to_um` over one sample (linearly,
     /// which is exact for the filter) and returns the noisy, quantised reading.
-    #[inline]
+    #[inline(always)]
     pub fn read(&mut self, from_um: f64, to_um: f64) -> f64 {
-        let a = self.decay;
-        self.filtered_um = a * self.filtered_um
-            + (1.0 - a) * from_um
-            + (to_um - from_um) * (1.0 - self.tau_over_dt * (1.0 - a));
+        self.filtered_um = self.decay * self.filtered_um
+            + self.from_weight * from_um
+            + self.slope_weight * (to_um - from_um);
         let noisy = self.filtered_um
             + match &self.noise {
                 Some(n) => n.sample(&mut self.rng),
                 None => 0.0,
             };
-        if self.resolution_um > 0.0 {
-            (noisy / self.resolution_um).round() * self.resolution_um
+        if self.per_step > 0.0 {
+            round_fast(noisy * self.per_step) * self.resolution_um
         } else {
             noisy
         }
@@ -102,6 +112,20 @@ impl Sensor {
     /// Sets the filter's state to `position_um` (the sensor was off and is switched on).
     pub fn settle_at(&mut self, position_um: f64) {
         self.filtered_um = position_um;
+    }
+}
+
+/// `y` rounded to a whole number, without the libm call that baseline x86-64 makes of
+/// `f64::round`: adding and subtracting 1.5·2^52 leaves the nearest integer (ties to
+/// even) for `|y| < 2^51`; larger values are returned as they are (already whole).
+#[inline(always)]
+pub(crate) fn round_fast(y: f64) -> f64 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 · 2^52
+    if y.abs() < 2_251_799_813_685_248.0 {
+        // IEEE arithmetic forbids the optimiser to fold (y + M) − M into y.
+        (y + MAGIC) - MAGIC
+    } else {
+        y
     }
 }
 
@@ -126,6 +150,26 @@ mod tests {
         let tau = 1.0 / (2.0 * std::f64::consts::PI * 20_000.0);
         let want = slope * (2000.0 * dt - tau);
         assert!((y - want).abs() < 1e-12, "{y} vs {want}");
+    }
+
+    #[test]
+    fn fast_rounding_equals_round_ties_even() {
+        for y in [
+            0.0,
+            0.49,
+            0.5,
+            1.5,
+            2.5,
+            -0.5,
+            -1.49,
+            -2.5,
+            1234.5,
+            1e15 + 0.5,
+            -1e17,
+            f64::MAX,
+        ] {
+            assert_eq!(round_fast(y), y.round_ties_even(), "{y}");
+        }
     }
 
     #[test]

@@ -3,8 +3,11 @@
 //! From `M` whole line periods of true position `x` (only a simulator knows it):
 //! - *position error* `x − ref`, RMS and max over every sample of every period, and
 //!   over the inner 90 % of each half (`|u| ≤ 0.9`, away from the turnarounds);
-//! - *noise*: the random part of the motion, the RMS deviation of each period from
-//!   the phase-averaged period (with the `M/(M−1)` correction), what blurs an image;
+//! - *noise*: the random part of the motion, what blurs an image: the RMS deviation
+//!   of each period from the phase-averaged period, after removing at each phase a
+//!   linear trend across the periods (slow drift distorts an image, it does not blur
+//!   it, and it is measured on its own), corrected for the two degrees of freedom per
+//!   phase (`M/(M−2)`, so `M ≥ 3`);
 //! - *ringing*: the deterministic high-frequency remainder, the RMS of the averaged
 //!   period's error minus its moving average over one resonance period (a window that
 //!   nulls the resonance and passes what is slower than about half of it).
@@ -41,12 +44,12 @@ impl TruthMetrics {
     /// `ringing_window` is one resonance period in samples.
     ///
     /// # Panics
-    /// When `positions` is not a whole number (≥ 2) of periods.
+    /// When `positions` is not a whole number (≥ 3) of periods.
     pub fn measure(line: &ScanLine, positions: &[f64], ringing_window: usize) -> Self {
         let n = line.samples();
         assert!(
-            positions.len() % n == 0 && positions.len() >= 2 * n,
-            "need ≥ 2 whole periods"
+            positions.len() % n == 0 && positions.len() >= 3 * n,
+            "need ≥ 3 whole periods"
         );
         let cycles = positions.len() / n;
         let reference = line.reference_line();
@@ -56,10 +59,21 @@ impl TruthMetrics {
                 *m += x / cycles as f64;
             }
         }
+        // Per phase, the slope across periods c = 0..M of a least-squares line.
+        let centre = (cycles - 1) as f64 / 2.0;
+        let scc: f64 = (0..cycles).map(|c| (c as f64 - centre).powi(2)).sum();
+        let mut slope = vec![0.0; n];
+        for (c, period) in positions.chunks_exact(n).enumerate() {
+            let w = (c as f64 - centre) / scc;
+            for (s, x) in slope.iter_mut().zip(period) {
+                *s += w * x;
+            }
+        }
         let inner = |k: usize| line.phase(line.locate(k).1).abs() <= 0.9;
         let (mut ss, mut max, mut ss_in, mut max_in, mut count_in, mut ss_noise) =
             (0.0, 0.0f64, 0.0, 0.0f64, 0usize, 0.0);
-        for period in positions.chunks_exact(n) {
+        for (c, period) in positions.chunks_exact(n).enumerate() {
+            let dc = c as f64 - centre;
             for k in 0..n {
                 let e = period[k] - reference[k];
                 ss += e * e;
@@ -69,7 +83,7 @@ impl TruthMetrics {
                     max_in = max_in.max(e.abs());
                     count_in += 1;
                 }
-                ss_noise += (period[k] - mean[k]).powi(2);
+                ss_noise += (period[k] - mean[k] - slope[k] * dc).powi(2);
             }
         }
         let total = positions.len() as f64;
@@ -79,7 +93,7 @@ impl TruthMetrics {
             max_error_um: max,
             rms_error_inner_um: (ss_in / count_in as f64).sqrt(),
             max_error_inner_um: max_in,
-            noise_rms_um: (ss_noise / (total * (cycles - 1) as f64 / cycles as f64)).sqrt(),
+            noise_rms_um: (ss_noise / (total * (cycles - 2) as f64 / cycles as f64)).sqrt(),
             ringing_rms_um: high_pass_rms(&mean_error, ringing_window.max(1)),
             range_um: line.range_um(),
             cycles,
@@ -129,19 +143,58 @@ mod tests {
     fn a_known_offset_and_known_noise_are_measured() {
         let line = ScanLine::new(100_000.0, 100.0, 10.0, 18.0).unwrap(); // 1000 samples
         let reference = line.reference_line();
-        // 0.1 µm offset, plus ±0.05 µm alternating between two periods (pure noise).
-        let mut x = Vec::new();
-        for c in 0..2 {
-            let s = if c == 0 { 0.05 } else { -0.05 };
-            x.extend(reference.iter().map(|r| r + 0.1 + s));
-        }
+        // 0.1 µm offset, plus ±0.05 µm in the pattern +,−,−,+ over four periods: pure
+        // noise with no linear trend, whose deviations from the mean are all 0.05 µm.
+        let signs = [1.0, -1.0, -1.0, 1.0];
+        let x: Vec<f64> = signs
+            .iter()
+            .flat_map(|s| reference.iter().map(move |r| r + 0.1 + 0.05 * s))
+            .collect();
         let m = TruthMetrics::measure(&line, &x, 50);
         assert!((m.rms_error_um - (0.1f64.powi(2) + 0.05f64.powi(2)).sqrt()).abs() < 1e-12);
         assert!((m.max_error_um - 0.15).abs() < 1e-12);
-        // Two periods: deviation ±0.05 from the mean, corrected by M/(M−1) = 2.
-        assert!((m.noise_rms_um - 0.05 * 2f64.sqrt()).abs() < 1e-12);
+        // Four periods, two degrees of freedom per phase: 0.05 µm · √(4/2).
+        assert!(
+            (m.noise_rms_um - 0.05 * 2f64.sqrt()).abs() < 1e-12,
+            "{}",
+            m.noise_rms_um
+        );
         assert!(m.ringing_rms_um < 1e-12, "a constant error has no ringing");
         assert!((m.rms_error_pct() - 100.0 * m.rms_error_um / 18.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn slow_drift_is_error_but_not_noise() {
+        let line = ScanLine::new(100_000.0, 100.0, 10.0, 18.0).unwrap();
+        let reference = line.reference_line();
+        // The whole motion creeps by 10 nm per line: no random part at all.
+        let x: Vec<f64> = (0..5)
+            .flat_map(|c| reference.iter().map(move |r| r + 0.01 * c as f64))
+            .collect();
+        let m = TruthMetrics::measure(&line, &x, 50);
+        assert!(m.noise_rms_um < 1e-12, "{}", m.noise_rms_um);
+        assert!(m.rms_error_um > 0.01);
+    }
+
+    #[test]
+    fn white_noise_is_measured_at_its_rms() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let line = ScanLine::new(100_000.0, 10.0, 10.0, 18.0).unwrap();
+        let reference = line.reference_line();
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(5);
+        let noise = Normal::new(0.0, 0.02).unwrap();
+        let x: Vec<f64> = (0..4)
+            .flat_map(|_| reference.clone())
+            .map(|r| r + noise.sample(&mut rng))
+            .collect();
+        let m = TruthMetrics::measure(&line, &x, 50);
+        // 40 000 samples, 20 000 degrees of freedom: the estimate is within 1.5 %.
+        assert!(
+            (m.noise_rms_um / 0.02 - 1.0).abs() < 0.015,
+            "{}",
+            m.noise_rms_um
+        );
     }
 
     #[test]

@@ -9,10 +9,12 @@ pub mod fit;
 pub mod metrics;
 pub mod prescan;
 pub mod refine;
+pub mod sequence;
 
 pub use fit::{
     Fit, FitBasis, FitError, FitOptions, FitReport, OrderChoice, OrderResidual, Polynomial,
 };
 pub use metrics::TruthMetrics;
 pub use prescan::{AveragedCycle, PrescanError, PrescanRecorder, PrescanSettings};
-pub use refine::{RefineSettings, refine};
+pub use refine::{RefineSettings, refine, sensitivity_um_per_v};
+pub use sequence::{LearningSequence, OpenLoopSequence, PrescanSequence};

@@ -87,6 +87,10 @@ pub struct PrescanRecorder {
     sums: Vec<f64>,
     /// Samples pushed so far.
     pushed: usize,
+    /// Phase index of the next sample within its line (kept to avoid a division).
+    phase: usize,
+    /// Line of the next sample.
+    cycle: usize,
     /// First non-finite sample seen, if any.
     bad: Option<usize>,
 }
@@ -109,6 +113,8 @@ impl PrescanRecorder {
             settings,
             sums: vec![0.0; line.samples()],
             pushed: 0,
+            phase: 0,
+            cycle: 0,
             bad: None,
         })
     }
@@ -132,11 +138,15 @@ impl PrescanRecorder {
         if !value.is_finite() && self.bad.is_none() {
             self.bad = Some(self.pushed);
         }
-        let cycle = self.pushed / self.samples_per_line;
-        if cycle >= self.settings.discard_cycles {
-            self.sums[self.pushed % self.samples_per_line] += value;
+        if self.cycle >= self.settings.discard_cycles {
+            self.sums[self.phase] += value;
         }
         self.pushed += 1;
+        self.phase += 1;
+        if self.phase == self.samples_per_line {
+            self.phase = 0;
+            self.cycle += 1;
+        }
     }
 
     /// The phase-by-phase average of the kept cycles.
