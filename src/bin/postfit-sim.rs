@@ -31,6 +31,25 @@ enum Command {
     Compare(CompareArgs),
     /// Play a drive waveform (CSV `t_s,drive_v`) on the simulated plant, sensor off.
     Plant(PlantArgs),
+    /// Measure postfit accuracy against the number of learning iterations K, for
+    /// continuous fits of order 4 and 5 (how the default K was chosen).
+    RefineSweep(SweepArgs),
+}
+
+#[derive(Args)]
+struct SweepArgs {
+    /// Scan line rate, lines per second; repeat for several (default: 4 and 10).
+    #[arg(long = "line-rate", value_name = "HZ")]
+    line_rates: Vec<f64>,
+    /// Largest K measured.
+    #[arg(long, default_value_t = 5)]
+    max_k: usize,
+    /// Seed of every noise source and of the drift.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// One JSON object a line instead of a table.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -96,7 +115,46 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Compare(args) => compare(args),
         Command::Plant(args) => plant(args),
+        Command::RefineSweep(args) => refine_sweep(args),
     }
+}
+
+fn refine_sweep(args: SweepArgs) -> Result<()> {
+    let rates = if args.line_rates.is_empty() {
+        vec![4.0, 10.0]
+    } else {
+        args.line_rates.clone()
+    };
+    if !args.json {
+        println!("RMS position error (% of range) after K learning iterations, continuous fits");
+    }
+    for rate in rates {
+        let scenario = Scenario {
+            line_rate_hz: rate,
+            seed: args.seed,
+            ..Scenario::default()
+        };
+        for order in [4, 5] {
+            let sweep = scenario.refinement_sweep(order, args.max_k)?;
+            if args.json {
+                for (k, m) in sweep.iter().enumerate() {
+                    let row = serde_json::json!({
+                        "table": "refine_sweep", "line_rate_hz": rate, "order": order, "iterations": k,
+                        "rms_error_pct": m.rms_error_pct(), "max_error_pct": m.max_error_pct(),
+                    });
+                    println!("{row}");
+                }
+            } else {
+                let cells: Vec<String> = sweep
+                    .iter()
+                    .enumerate()
+                    .map(|(k, m)| format!("K={k}: {:.3}", m.rms_error_pct()))
+                    .collect();
+                println!("{rate:>6.2} lines/s, order {order}:  {}", cells.join("  "));
+            }
+        }
+    }
+    Ok(())
 }
 
 fn load_params(path: Option<&Path>) -> Result<ScannerParams> {

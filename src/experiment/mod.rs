@@ -11,7 +11,7 @@
 //! - `pid_low`, `pid_high`: the PID tracks the triangle with the sensor on;
 //! - `postfit_order{k}`: prescan with the high-gain PID, fit of order k, open-loop
 //!   imaging with the sensor off; `_continuous`: value-continuous at the turnarounds;
-//! - `postfit_refined`: order 4, continuous, then `refine.iterations` learning steps.
+//! - `postfit_refined`: order 5, continuous, then `refine.iterations` learning steps.
 //!
 //! Everything is deterministic from the scenario's seed: every method of one line
 //! rate starts from the same scanner, and the postfit variants share one prescan.
@@ -243,8 +243,10 @@ impl Method {
             continuous: true,
             refinements: 0,
         });
+        // Refinement measures position itself, so it can use the fifth order that
+        // the prescan fit alone gains little from (BENCHMARKS.md: refinement sweep).
         m.push(Method::Postfit {
-            order: 4,
+            order: 5,
             continuous: true,
             refinements,
         });
@@ -496,6 +498,37 @@ impl Scenario {
             fit: None,
             prescan: None,
         })
+    }
+
+    /// Truth metrics of a continuous fit of `order` after 0, 1, …, `max_k` learning
+    /// iterations (one prescan; each K imaged from a copy of the scanner).
+    ///
+    /// # Errors
+    /// A prescan, fit or refinement that fails.
+    pub fn refinement_sweep(
+        &self,
+        order: usize,
+        max_k: usize,
+    ) -> Result<Vec<TruthMetrics>, ExperimentError> {
+        let line = self.line()?;
+        let basis = FitBasis::for_line(&line);
+        let mut rig = self.rig()?;
+        let average = rig.prescan(&line, self.prescan_gains, self.prescan)?;
+        let options = FitOptions {
+            order: OrderChoice::Fixed(order),
+            continuous: true,
+            ..FitOptions::default()
+        };
+        let mut fit = basis.fit(&average, &options)?.fit;
+        let mut out = Vec::new();
+        for k in 0..=max_k {
+            let (metrics, _) = self.image_with(&mut rig.clone(), &fit, &line)?;
+            out.push(metrics);
+            if k < max_k {
+                fit = rig.learn(&basis, &fit, &line, &self.refine)?;
+            }
+        }
+        Ok(out)
     }
 
     /// A fit made at t ≈ 0, used `minutes` later, against a fresh prescan then

@@ -52,13 +52,6 @@ impl Polynomial {
     pub fn order(&self) -> usize {
         self.coefficients.len().saturating_sub(1)
     }
-
-    /// The coefficients padded with zeros to `n`.
-    fn padded(&self, n: usize) -> Vec<f64> {
-        let mut c = self.coefficients.clone();
-        c.resize(n.max(c.len()), 0.0);
-        c
-    }
 }
 
 /// How the order is chosen.
@@ -409,43 +402,52 @@ impl FitBasis {
     /// to the unconstrained `cf`, `cb` of one order.
     fn make_continuous(&self, cf: &[f64], cb: &[f64]) -> (Vec<f64>, Vec<f64>) {
         let n = cf.len();
-        // G = R⁻¹ R⁻ᵀ for one half; both halves share it.
         let r = self.r.view((0, 0), (n, n)).into_owned();
-        let r_inv = r
-            .solve_upper_triangular(&DMatrix::identity(n, n))
-            .expect("the Vandermonde basis has full rank");
-        let g = &r_inv * r_inv.transpose();
-        let ones = DVector::from_element(n, 1.0);
-        let alt = DVector::from_fn(n, |k, _| if k % 2 == 0 { 1.0 } else { -1.0 });
-        // Constraints C·[cf; cb] = 0, rows: f(1) − b(−1), b(1) − f(−1).
-        let mut c = DMatrix::zeros(2, 2 * n);
-        for k in 0..n {
-            c[(0, k)] = ones[k];
-            c[(0, n + k)] = -alt[k];
-            c[(1, k)] = -alt[k];
-            c[(1, n + k)] = ones[k];
-        }
-        let mut g_big = DMatrix::zeros(2 * n, 2 * n);
-        g_big.view_mut((0, 0), (n, n)).copy_from(&g);
-        g_big.view_mut((n, n), (n, n)).copy_from(&g);
-        let x = DVector::from_iterator(2 * n, cf.iter().chain(cb).copied());
-        let gct = &g_big * c.transpose();
-        let s = &c * &gct;
-        let lambda = s
-            .lu()
-            .solve(&(&c * &x))
-            .expect("two independent constraints");
-        let y = x - gct * lambda;
-        (
-            y.rows(0, n).iter().copied().collect(),
-            y.rows(n, n).iter().copied().collect(),
-        )
+        continuous_projection(cf, cb, &r, &r)
     }
 }
 
-/// The drive of `fit` padded to the highest order, for comparisons.
-pub fn padded_coefficients(p: &Polynomial) -> Vec<f64> {
-    p.padded(COLS)
+/// The coefficients nearest to `cf`, `cb` in the metrics `‖R_f·δ‖`, `‖R_b·δ‖` (the
+/// least-squares metrics of each half's basis) that satisfy the turnaround
+/// continuity `f(1) = b(−1)`, `b(1) = f(−1)`: `c = c_u − G Cᵀ (C G Cᵀ)⁻¹ C c_u` with
+/// `G = blockdiag(R_f⁻¹R_f⁻ᵀ, R_b⁻¹R_b⁻ᵀ)`.
+pub(crate) fn continuous_projection(
+    cf: &[f64],
+    cb: &[f64],
+    rf: &DMatrix<f64>,
+    rb: &DMatrix<f64>,
+) -> (Vec<f64>, Vec<f64>) {
+    let n = cf.len();
+    let gram_inverse = |r: &DMatrix<f64>| {
+        let r_inv = r
+            .solve_upper_triangular(&DMatrix::identity(n, n))
+            .expect("the basis has full rank");
+        &r_inv * r_inv.transpose()
+    };
+    let alt = |k: usize| if k % 2 == 0 { 1.0 } else { -1.0 };
+    // Constraints C·[cf; cb] = 0, rows: f(1) − b(−1), b(1) − f(−1).
+    let mut c = DMatrix::zeros(2, 2 * n);
+    for k in 0..n {
+        c[(0, k)] = 1.0;
+        c[(0, n + k)] = -alt(k);
+        c[(1, k)] = -alt(k);
+        c[(1, n + k)] = 1.0;
+    }
+    let mut g = DMatrix::zeros(2 * n, 2 * n);
+    g.view_mut((0, 0), (n, n)).copy_from(&gram_inverse(rf));
+    g.view_mut((n, n), (n, n)).copy_from(&gram_inverse(rb));
+    let x = DVector::from_iterator(2 * n, cf.iter().chain(cb).copied());
+    let gct = &g * c.transpose();
+    let s = &c * &gct;
+    let lambda = s
+        .lu()
+        .solve(&(&c * &x))
+        .expect("two independent constraints");
+    let y = x - gct * lambda;
+    (
+        y.rows(0, n).iter().copied().collect(),
+        y.rows(n, n).iter().copied().collect(),
+    )
 }
 
 #[cfg(test)]

@@ -87,6 +87,8 @@ pub struct PrescanRecorder {
     sums: Vec<f64>,
     /// Samples pushed so far.
     pushed: usize,
+    /// Samples the whole recording takes.
+    total: usize,
     /// Phase index of the next sample within its line (kept to avoid a division).
     phase: usize,
     /// Line of the next sample.
@@ -113,6 +115,7 @@ impl PrescanRecorder {
             settings,
             sums: vec![0.0; line.samples()],
             pushed: 0,
+            total: settings.cycles * line.samples(),
             phase: 0,
             cycle: 0,
             bad: None,
@@ -121,16 +124,17 @@ impl PrescanRecorder {
 
     /// Samples the whole recording takes.
     pub fn total_samples(&self) -> usize {
-        self.settings.cycles * self.samples_per_line
+        self.total
     }
 
     /// Whether every sample has been pushed.
+    #[inline(always)]
     pub fn is_complete(&self) -> bool {
-        self.pushed >= self.total_samples()
+        self.pushed >= self.total
     }
 
     /// Records the next sample (samples past the end are ignored).
-    #[inline]
+    #[inline(always)]
     pub fn push(&mut self, value: f64) {
         if self.is_complete() {
             return;

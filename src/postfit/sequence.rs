@@ -24,6 +24,8 @@ pub struct PrescanSequence {
     phase: usize,
     /// The high-gain controller.
     pid: Pid,
+    /// The drive computed during the previous sample, applied in this one, V.
+    pending_v: f64,
     /// Where its output is averaged.
     recorder: PrescanRecorder,
     /// Samples done.
@@ -50,6 +52,7 @@ impl PrescanSequence {
             reference: line.reference_line(),
             phase: 0,
             pid,
+            pending_v: start_v.clamp(min_v, max_v),
             recorder: PrescanRecorder::new(line, settings)?,
             k: 0,
         })
@@ -57,20 +60,26 @@ impl PrescanSequence {
 
     /// The drive for the next sample given the reading at its start, or `None` when
     /// the prescan is complete.
-    #[inline]
+    ///
+    /// Like a hardware-timed loop, the controller computes during a sample what the DAC
+    /// outputs at the next tick: the drive returned now was computed from the previous
+    /// reading, and this reading sets the drive of the next sample (aimed at the
+    /// reference there). The drive recorded for phase `k` is the one applied at `k`.
+    #[inline(always)]
     pub fn step(&mut self, measured_um: f64) -> Option<f64> {
         if self.recorder.is_complete() {
             return None;
         }
-        let drive = self.pid.update(self.reference[self.phase], measured_um);
-        self.recorder.push(drive);
+        let applied = self.pending_v;
+        self.recorder.push(applied);
         self.k += 1;
         self.phase = if self.phase + 1 == self.reference.len() {
             0
         } else {
             self.phase + 1
         };
-        Some(drive)
+        self.pending_v = self.pid.update(self.reference[self.phase], measured_um);
+        Some(applied)
     }
 
     /// Samples done and samples in all.
