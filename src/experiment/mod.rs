@@ -595,3 +595,97 @@ pub fn decaying_triangles(
     }
     Ok(trace)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn short() -> Scenario {
+        // 50 lines/s keeps the runs short; the physics is the default.
+        Scenario {
+            line_rate_hz: 50.0,
+            lead_in_cycles: 1,
+            measure_cycles: 3,
+            ..Scenario::default()
+        }
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_comparison() {
+        let methods = [
+            Method::PidHigh,
+            Method::Postfit {
+                order: 4,
+                continuous: true,
+                refinements: 1,
+            },
+        ];
+        let a = short().run(&methods).unwrap();
+        let b = short().run(&methods).unwrap();
+        // Bit for bit (the sensor column is NaN while it is off, and NaN ≠ NaN).
+        let bits = |t: &Trace| -> Vec<u64> {
+            t.drive_v
+                .iter()
+                .chain(&t.true_um)
+                .chain(&t.sensor_um)
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.metrics, y.metrics);
+            assert!(
+                bits(&x.trace) == bits(&y.trace),
+                "{} differs between runs",
+                x.method.name()
+            );
+        }
+        let c = Scenario { seed: 2, ..short() }.run(&methods).unwrap();
+        assert!(
+            bits(&a[0].trace) != bits(&c[0].trace),
+            "another seed, another noise"
+        );
+    }
+
+    #[test]
+    fn postfit_methods_share_one_prescan_and_use_the_order_asked_for() {
+        let methods = [
+            Method::Postfit {
+                order: 2,
+                continuous: false,
+                refinements: 0,
+            },
+            Method::Postfit {
+                order: 5,
+                continuous: true,
+                refinements: 0,
+            },
+        ];
+        let r = short().run(&methods).unwrap();
+        assert_eq!(r[0].prescan, r[1].prescan);
+        assert_eq!(r[0].fit.as_ref().unwrap().order, 2);
+        let fit = &r[1].fit.as_ref().unwrap().fit;
+        assert_eq!(fit.order(), 5);
+        assert!((fit.forward.eval(1.0) - fit.backward.eval(-1.0)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn open_loop_calibration_centres_the_motion_on_the_reference() {
+        let r = short().run(&[Method::OpenLoop]).unwrap();
+        let line = short().line().unwrap();
+        // The calibrated line through the motion is the reference: the mean error is
+        // small next to the hysteresis error itself.
+        let reference = line.reference_line();
+        let mean_error: f64 = r[0]
+            .trace
+            .true_um
+            .iter()
+            .enumerate()
+            .map(|(k, x)| x - reference[k % line.samples()])
+            .sum::<f64>()
+            / r[0].trace.true_um.len() as f64;
+        assert!(
+            mean_error.abs() < 0.05 * r[0].metrics.rms_error_um,
+            "mean {mean_error} µm"
+        );
+    }
+}
