@@ -215,3 +215,13 @@ fn params_with_an_unknown_key_are_refused_by_name() {
     assert!(err.contains("resonanse_hz"), "{err}");
     std::fs::remove_dir_all(dir).ok();
 }
+
+#[test]
+fn printed_default_params_read_back_as_the_defaults() {
+    let out = postfit_sim().arg("params").output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).unwrap();
+    let parsed: postfit::physics::ScannerParams = toml::from_str(&text).unwrap();
+    assert_eq!(parsed, postfit::physics::ScannerParams::default());
+    assert!(text.contains("resonance_hz = 2000.0"), "{text}");
+}

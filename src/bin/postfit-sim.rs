@@ -31,6 +31,8 @@ enum Command {
     Compare(CompareArgs),
     /// Play a drive waveform (CSV `t_s,drive_v`) on the simulated plant, sensor off.
     Plant(PlantArgs),
+    /// Print the simulator's default parameters as TOML, a starting point for `--params`.
+    Params,
     /// Measure postfit accuracy against the number of learning iterations K, for
     /// continuous fits of order 4 and 5 (how the default K was chosen).
     RefineSweep(SweepArgs),
@@ -66,7 +68,7 @@ struct CompareArgs {
     /// Learning iterations of the `postfit_refined` method.
     #[arg(long, value_name = "K")]
     refinements: Option<usize>,
-    /// Simulator parameters (TOML; see `postfit-sim plant --help`), else the defaults.
+    /// Simulator parameters (TOML; `postfit-sim params` prints the defaults to start from).
     #[arg(long, value_name = "FILE")]
     params: Option<PathBuf>,
     /// One JSON object a line instead of a table.
@@ -86,8 +88,9 @@ struct PlantArgs {
     /// as a DAC would, each value held until the next row's time.
     #[arg(long, value_name = "FILE.csv")]
     drive: PathBuf,
-    /// Simulator parameters as TOML, e.g. `sample_rate_hz = 100000` and sections
-    /// `[plant]`, `[sensor]`, `[drift]`, `[grating]`; unknown keys are refused.
+    /// Simulator parameters as TOML (`postfit-sim params` prints the defaults, with
+    /// sections `[plant]`, `[sensor]`, `[drift]`, `[grating]`); keys left out keep
+    /// their defaults, unknown keys are refused.
     #[arg(long, value_name = "FILE.toml")]
     params: Option<PathBuf>,
     /// Where to write `t_s,drive_v,x_um,h_um`, one row per DAC sample (default: stdout).
@@ -116,6 +119,10 @@ fn run(cli: Cli) -> Result<()> {
         Command::Compare(args) => compare(args),
         Command::Plant(args) => plant(args),
         Command::RefineSweep(args) => refine_sweep(args),
+        Command::Params => {
+            print!("{}", toml::to_string_pretty(&ScannerParams::default())?);
+            Ok(())
+        }
     }
 }
 

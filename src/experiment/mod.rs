@@ -85,7 +85,7 @@ impl Rig {
     /// The trace pairs the drive of sample `k` with the true position and reading at
     /// the *start* of that sample, the instant `t_k` at which the reference is `ref(k)`
     /// and the controller read the sensor.
-    #[inline]
+    #[inline(always)]
     pub fn step(&mut self, drive_v: f64, trace: Option<&mut Trace>) {
         if let Some(t) = trace {
             t.drive_v.push(drive_v);
