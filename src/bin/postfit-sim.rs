@@ -107,11 +107,27 @@ struct PlantArgs {
 fn main() -> std::process::ExitCode {
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        // The reader went away (`postfit-sim compare | head`): not an error.
+        Err(e) if is_broken_pipe(&e) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("postfit-sim: {e:#}");
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain()
+        .filter_map(|c| c.downcast_ref::<std::io::Error>())
+        .any(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+}
+
+/// Writes `text` to stdout, returning (not panicking on) a closed pipe.
+fn out(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut stdout = std::io::stdout().lock();
+    stdout.write_all(text.as_bytes())?;
+    Ok(())
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -120,8 +136,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Plant(args) => plant(args),
         Command::RefineSweep(args) => refine_sweep(args),
         Command::Params => {
-            print!("{}", toml::to_string_pretty(&ScannerParams::default())?);
-            Ok(())
+            out(&toml::to_string_pretty(&ScannerParams::default())?)
         }
     }
 }
@@ -133,7 +148,7 @@ fn refine_sweep(args: SweepArgs) -> Result<()> {
         args.line_rates.clone()
     };
     if !args.json {
-        println!("RMS position error (% of range) after K learning iterations, continuous fits");
+        out("RMS position error (% of range) after K learning iterations, continuous fits\n")?;
     }
     for rate in rates {
         let scenario = Scenario {
@@ -149,7 +164,7 @@ fn refine_sweep(args: SweepArgs) -> Result<()> {
                         "table": "refine_sweep", "line_rate_hz": rate, "order": order, "iterations": k,
                         "rms_error_pct": m.rms_error_pct(), "max_error_pct": m.max_error_pct(),
                     });
-                    println!("{row}");
+                    out(&format!("{row}\n"))?;
                 }
             } else {
                 let cells: Vec<String> = sweep
@@ -157,7 +172,7 @@ fn refine_sweep(args: SweepArgs) -> Result<()> {
                     .enumerate()
                     .map(|(k, m)| format!("K={k}: {:.3}", m.rms_error_pct()))
                     .collect();
-                println!("{rate:>6.2} lines/s, order {order}:  {}", cells.join("  "));
+                out(&format!("{rate:>6.2} lines/s, order {order}:  {}\n", cells.join("  ")))?;
             }
         }
     }
@@ -203,11 +218,10 @@ fn compare(args: CompareArgs) -> Result<()> {
     let emit = |rows: &[Row]| -> Result<()> {
         if args.json {
             for row in rows {
-                println!("{}", serde_json::to_string(row)?);
+                out(&format!("{}\n", serde_json::to_string(row)?))?;
             }
         } else {
-            print!("{}", report::render_text(rows));
-            println!();
+            out(&format!("{}\n", report::render_text(rows)))?;
         }
         Ok(())
     };

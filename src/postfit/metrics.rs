@@ -46,58 +46,12 @@ impl TruthMetrics {
     /// # Panics
     /// When `positions` is not a whole number (≥ 3) of periods.
     pub fn measure(line: &ScanLine, positions: &[f64], ringing_window: usize) -> Self {
-        let n = line.samples();
-        assert!(
-            positions.len() % n == 0 && positions.len() >= 3 * n,
-            "need ≥ 3 whole periods"
-        );
-        let cycles = positions.len() / n;
-        let reference = line.reference_line();
-        let mut mean = vec![0.0; n];
-        for period in positions.chunks_exact(n) {
-            for (m, x) in mean.iter_mut().zip(period) {
-                *m += x / cycles as f64;
-            }
+        let mut acc = TruthAccumulator::new(line, ringing_window);
+        for &x in positions {
+            acc.push(x);
         }
-        // Per phase, the slope across periods c = 0..M of a least-squares line.
-        let centre = (cycles - 1) as f64 / 2.0;
-        let scc: f64 = (0..cycles).map(|c| (c as f64 - centre).powi(2)).sum();
-        let mut slope = vec![0.0; n];
-        for (c, period) in positions.chunks_exact(n).enumerate() {
-            let w = (c as f64 - centre) / scc;
-            for (s, x) in slope.iter_mut().zip(period) {
-                *s += w * x;
-            }
-        }
-        let inner = |k: usize| line.phase(line.locate(k).1).abs() <= 0.9;
-        let (mut ss, mut max, mut ss_in, mut max_in, mut count_in, mut ss_noise) =
-            (0.0, 0.0f64, 0.0, 0.0f64, 0usize, 0.0);
-        for (c, period) in positions.chunks_exact(n).enumerate() {
-            let dc = c as f64 - centre;
-            for k in 0..n {
-                let e = period[k] - reference[k];
-                ss += e * e;
-                max = max.max(e.abs());
-                if inner(k) {
-                    ss_in += e * e;
-                    max_in = max_in.max(e.abs());
-                    count_in += 1;
-                }
-                ss_noise += (period[k] - mean[k] - slope[k] * dc).powi(2);
-            }
-        }
-        let total = positions.len() as f64;
-        let mean_error: Vec<f64> = mean.iter().zip(&reference).map(|(m, r)| m - r).collect();
-        Self {
-            rms_error_um: (ss / total).sqrt(),
-            max_error_um: max,
-            rms_error_inner_um: (ss_in / count_in as f64).sqrt(),
-            max_error_inner_um: max_in,
-            noise_rms_um: (ss_noise / (total * (cycles - 2) as f64 / cycles as f64)).sqrt(),
-            ringing_rms_um: high_pass_rms(&mean_error, ringing_window.max(1)),
-            range_um: line.range_um(),
-            cycles,
-        }
+        assert!(acc.phase == 0, "need whole periods");
+        acc.finish().expect("need ≥ 3 whole periods")
     }
 
     /// RMS error, % of range.
@@ -118,6 +72,108 @@ impl TruthMetrics {
     /// Max error over the inner 90 %, % of range.
     pub fn max_error_inner_pct(&self) -> f64 {
         100.0 * self.max_error_inner_um / self.range_um
+    }
+}
+
+/// Truth metrics accumulated sample by sample, for runs too long to keep (a frame is
+/// millions of samples): per phase the sums `Σe`, `Σe²` and `Σc·e` over periods `c`.
+/// The per-phase linear trend of the noise is removed in closed form:
+/// `SS = Σe² − (Σe)²/M − (Σc·e − c̄·Σe)²/Σ(c − c̄)²`.
+#[derive(Debug, Clone)]
+pub struct TruthAccumulator {
+    /// The reference over one line, µm.
+    reference: Vec<f64>,
+    /// Whether each phase is in the inner 90 % of its half.
+    inner: Vec<bool>,
+    /// Per phase: Σe.
+    sum: Vec<f64>,
+    /// Per phase: Σe².
+    sum_sq: Vec<f64>,
+    /// Per phase: Σc·e.
+    sum_ce: Vec<f64>,
+    /// Index of the next sample within its line.
+    phase: usize,
+    /// Whole periods pushed.
+    cycles: usize,
+    /// Largest |e|.
+    max: f64,
+    /// Largest |e| in the inner 90 %.
+    max_inner: f64,
+    /// The ringing window, samples.
+    ringing_window: usize,
+    /// The scan range, µm.
+    range_um: f64,
+}
+
+impl TruthAccumulator {
+    /// An empty accumulator for periods of `line`.
+    pub fn new(line: &ScanLine, ringing_window: usize) -> Self {
+        let n = line.samples();
+        Self {
+            reference: line.reference_line(),
+            inner: (0..n).map(|k| line.phase(line.locate(k).1).abs() <= 0.9).collect(),
+            sum: vec![0.0; n],
+            sum_sq: vec![0.0; n],
+            sum_ce: vec![0.0; n],
+            phase: 0,
+            cycles: 0,
+            max: 0.0,
+            max_inner: 0.0,
+            ringing_window: ringing_window.max(1),
+            range_um: line.range_um(),
+        }
+    }
+
+    /// Adds the true position of the next sample (periods start at sample 0 of a line).
+    #[inline]
+    pub fn push(&mut self, x_um: f64) {
+        let k = self.phase;
+        let e = x_um - self.reference[k];
+        self.sum[k] += e;
+        self.sum_sq[k] += e * e;
+        self.sum_ce[k] += self.cycles as f64 * e;
+        self.max = self.max.max(e.abs());
+        if self.inner[k] {
+            self.max_inner = self.max_inner.max(e.abs());
+        }
+        self.phase += 1;
+        if self.phase == self.reference.len() {
+            self.phase = 0;
+            self.cycles += 1;
+        }
+    }
+
+    /// The metrics of the whole periods pushed, or `None` with fewer than 3.
+    pub fn finish(&self) -> Option<TruthMetrics> {
+        let m = self.cycles;
+        if m < 3 {
+            return None;
+        }
+        let mf = m as f64;
+        let centre = (mf - 1.0) / 2.0;
+        let scc: f64 = (0..m).map(|c| (c as f64 - centre).powi(2)).sum();
+        let (mut ss, mut ss_in, mut count_in, mut ss_noise) = (0.0, 0.0, 0usize, 0.0);
+        for k in 0..self.reference.len() {
+            ss += self.sum_sq[k];
+            if self.inner[k] {
+                ss_in += self.sum_sq[k];
+                count_in += m;
+            }
+            let trend = self.sum_ce[k] - centre * self.sum[k];
+            ss_noise += (self.sum_sq[k] - self.sum[k] * self.sum[k] / mf - trend * trend / scc).max(0.0);
+        }
+        let total = (m * self.reference.len()) as f64;
+        let mean_error: Vec<f64> = self.sum.iter().map(|s| s / mf).collect();
+        Some(TruthMetrics {
+            rms_error_um: (ss / total).sqrt(),
+            max_error_um: self.max,
+            rms_error_inner_um: (ss_in / count_in as f64).sqrt(),
+            max_error_inner_um: self.max_inner,
+            noise_rms_um: (ss_noise / (total * (mf - 2.0) / mf)).sqrt(),
+            ringing_rms_um: high_pass_rms(&mean_error, self.ringing_window),
+            range_um: self.range_um,
+            cycles: m,
+        })
     }
 }
 
@@ -172,7 +228,8 @@ mod tests {
             .flat_map(|c| reference.iter().map(move |r| r + 0.01 * c as f64))
             .collect();
         let m = TruthMetrics::measure(&line, &x, 50);
-        assert!(m.noise_rms_um < 1e-12, "{}", m.noise_rms_um);
+        // Zero up to the rounding of the closed-form sums (1 fm).
+        assert!(m.noise_rms_um < 1e-9, "{}", m.noise_rms_um);
         assert!(m.rms_error_um > 0.01);
     }
 
