@@ -7,7 +7,9 @@
 //! - the derivative acts on the measurement only (no kick when the reference turns
 //!   around), through a first-order filter of time constant `Tf` (backward Euler):
 //!   `D_k = Tf/(Tf+dt)·D_{k−1} − Kd/(Tf+dt)·(y_k − y_{k−1})`;
-//! - the output is clamped to the drive limits.
+//! - the output is clamped to the drive limits;
+//! - a measurement that is not a number (a sensor dropout) holds the last output and
+//!   leaves the controller's state untouched.
 //!
 //! Units: error in µm, drive in V.
 
@@ -56,10 +58,12 @@ impl Default for PidGains {
 pub struct Pid {
     /// The gains.
     gains: PidGains,
-    /// Output limits, V.
+    /// Lower output limit, V.
     min_v: f64,
-    /// Output limits, V.
+    /// Upper output limit, V.
     max_v: f64,
+    /// The last output, V: held when a measurement is not a number.
+    last_output_v: f64,
     /// Integral term, V.
     integral_v: f64,
     /// Filtered derivative term, V.
@@ -88,6 +92,7 @@ impl Pid {
             derivative_gain: gains.kd_v_s_per_um / (tf + dt_s),
             integral_gain: gains.ki_v_per_um_s * dt_s,
             last_measurement_um: 0.0,
+            last_output_v: min_v,
         }
     }
 
@@ -97,11 +102,17 @@ impl Pid {
         self.integral_v = drive_v.clamp(self.min_v, self.max_v);
         self.derivative_v = 0.0;
         self.last_measurement_um = measurement_um;
+        self.last_output_v = self.integral_v;
     }
 
     /// One controller update: returns the drive for the coming sample, V.
     #[inline(always)]
     pub fn update(&mut self, reference_um: f64, measurement_um: f64) -> f64 {
+        if !measurement_um.is_finite() {
+            // A missing reading must not poison the integral: hold the output, and let
+            // the caller (who sees the reading too) decide whether that is a fault.
+            return self.last_output_v;
+        }
         let e = reference_um - measurement_um;
         self.derivative_v = self.derivative_decay * self.derivative_v
             - self.derivative_gain * (measurement_um - self.last_measurement_um);
@@ -112,12 +123,14 @@ impl Pid {
         // Conditional integration: keep the new integral unless the output saturates
         // and the error pushes it further into saturation.
         let winding_up = (unclamped > self.max_v && e > 0.0) || (unclamped < self.min_v && e < 0.0);
-        if winding_up {
+        let out = if winding_up {
             (p_and_d + self.integral_v).clamp(self.min_v, self.max_v)
         } else {
             self.integral_v = candidate;
             unclamped.clamp(self.min_v, self.max_v)
-        }
+        };
+        self.last_output_v = out;
+        out
     }
 
     /// The integral term, V (the controller's memory of the drive).
@@ -158,16 +171,37 @@ mod tests {
 
     #[test]
     fn integral_does_not_wind_up_against_the_limit() {
-        let mut pid = Pid::new(PidGains::HIGH, 1e-5, 0.0, 150.0);
+        // No derivative: the release below must come from the integral alone.
+        let gains = PidGains {
+            kd_v_s_per_um: 0.0,
+            ..PidGains::HIGH
+        };
+        let mut pid = Pid::new(gains, 1e-5, 0.0, 150.0);
         pid.reset(0.0, 0.0);
         // An unreachable reference for a long time...
         for _ in 0..100_000 {
             pid.update(1e3, 0.0);
         }
         assert!(pid.integral_v() <= 150.0 + 1e-9);
-        // ...then a reachable one: the output leaves the limit at once.
+        // ...then a reachable one: the output leaves the limit at once. Had the
+        // integral wound up over 1 s at Ki = 5e4, it would hold ~5e7 V and the output
+        // would stay at the limit for seconds.
         let v = pid.update(0.0, 10.0);
-        assert!(v < 150.0);
+        assert!(v < 150.0, "{v}");
+    }
+
+    #[test]
+    fn a_missing_reading_holds_the_output_and_does_not_poison_the_state() {
+        let mut pid = Pid::new(PidGains::HIGH, 1e-5, 0.0, 150.0);
+        pid.reset(40.0, 5.0);
+        let before = pid.update(5.5, 5.0);
+        assert_eq!(pid.update(5.5, f64::NAN), before);
+        assert_eq!(pid.update(5.5, f64::INFINITY), before);
+        let after = pid.update(5.5, 5.0);
+        assert!(
+            after.is_finite() && after > before,
+            "{after} after {before}"
+        );
     }
 
     #[test]

@@ -226,7 +226,9 @@ impl Plant {
     /// limit), quantised by the DAC, and the amplifier's noise is added.
     #[inline(always)]
     pub fn step(&mut self, command_v: f64) -> f64 {
-        let v = self.dac(command_v) + self.amplifier_noise();
+        // The amplifier's noise rides on the DAC output, and its rails bound the sum.
+        let noisy = self.dac(command_v) + self.amplifier_noise();
+        let v = noisy.clamp(self.params.drive_min_v, self.params.drive_max_v);
         self.applied_v = v;
         let (h_start, h_end) = match &self.band_limit {
             Some(filter) => {

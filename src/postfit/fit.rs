@@ -118,6 +118,9 @@ pub enum FitError {
         /// Upper limit, V.
         max_v: f64,
     },
+    /// A drive that refinement cannot work from.
+    #[error("{0}")]
+    Degenerate(String),
     /// A coefficient is NaN or infinite.
     #[error("{half:?} coefficient c{index} is not a finite number")]
     NotFinite {
@@ -174,7 +177,8 @@ impl Fit {
             .collect()
     }
 
-    /// Checks that every coefficient is finite and that the drive stays within
+    /// Checks that each half has 1 to 6 coefficients, every one finite, and that the
+    /// drive stays within
     /// `[min_v, max_v]` at every sample of `line` and at `u = 1` of both halves.
     ///
     /// # Errors
@@ -182,6 +186,9 @@ impl Fit {
     pub fn check(&self, line: &ScanLine, min_v: f64, max_v: f64) -> Result<(), FitError> {
         for half in [Half::Forward, Half::Backward] {
             let p = self.half(half);
+            if p.coefficients.is_empty() || p.coefficients.len() > COLS {
+                return Err(FitError::BadOrder(p.coefficients.len().saturating_sub(1)));
+            }
             if let Some(index) = p.coefficients.iter().position(|c| !c.is_finite()) {
                 return Err(FitError::NotFinite { half, index });
             }

@@ -10,7 +10,9 @@
 //!   phase (`M/(M−2)`, so `M ≥ 3`);
 //! - *ringing*: the deterministic high-frequency remainder, the RMS of the averaged
 //!   period's error minus its moving average over one resonance period (a window that
-//!   nulls the resonance and passes what is slower than about half of it).
+//!   nulls the resonance and passes what is slower than about half of it). The average
+//!   of `M` periods still carries the noise's high-frequency part divided by `√M`;
+//!   for a noisy drive (the high-gain PID) that residue, not ringing, dominates.
 //!
 //! Errors are in µm; the `_pct` accessors give percent of the scan range.
 
@@ -111,7 +113,9 @@ impl TruthAccumulator {
         let n = line.samples();
         Self {
             reference: line.reference_line(),
-            inner: (0..n).map(|k| line.phase(line.locate(k).1).abs() <= 0.9).collect(),
+            inner: (0..n)
+                .map(|k| line.phase(line.locate(k).1).abs() <= 0.9)
+                .collect(),
             sum: vec![0.0; n],
             sum_sq: vec![0.0; n],
             sum_ce: vec![0.0; n],
@@ -160,7 +164,8 @@ impl TruthAccumulator {
                 count_in += m;
             }
             let trend = self.sum_ce[k] - centre * self.sum[k];
-            ss_noise += (self.sum_sq[k] - self.sum[k] * self.sum[k] / mf - trend * trend / scc).max(0.0);
+            ss_noise +=
+                (self.sum_sq[k] - self.sum[k] * self.sum[k] / mf - trend * trend / scc).max(0.0);
         }
         let total = (m * self.reference.len()) as f64;
         let mean_error: Vec<f64> = self.sum.iter().map(|s| s / mf).collect();

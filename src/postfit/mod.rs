@@ -14,7 +14,7 @@ pub mod sequence;
 pub use fit::{
     Fit, FitBasis, FitError, FitOptions, FitReport, OrderChoice, OrderResidual, Polynomial,
 };
-pub use metrics::TruthMetrics;
+pub use metrics::{TruthAccumulator, TruthMetrics};
 pub use prescan::{AveragedCycle, PrescanError, PrescanRecorder, PrescanSettings};
 pub use refine::{RefineSettings, refine, sensitivity_um_per_v};
 pub use sequence::{LearningSequence, OpenLoopSequence, PrescanSequence};

@@ -55,7 +55,8 @@ pub fn sensitivity_um_per_v(fit: &Fit, range_um: f64) -> f64 {
 /// over both halves, µm) with gain `learning_gain / sensitivity`.
 ///
 /// # Errors
-/// [`FitError::Length`] when the error's halves do not match the basis.
+/// [`FitError::Length`] when the error's halves do not match the basis,
+/// [`FitError::Degenerate`] when the fit's forward drive does not rise.
 pub fn refine(
     basis: &FitBasis,
     fit: &Fit,
@@ -63,7 +64,15 @@ pub fn refine(
     range_um: f64,
     learning_gain: f64,
 ) -> Result<Fit, FitError> {
-    let gain = learning_gain / sensitivity_um_per_v(fit, range_um);
+    let sensitivity = sensitivity_um_per_v(fit, range_um);
+    if !(sensitivity.is_finite() && sensitivity > 0.0) {
+        // A flat or reversed forward drive: no gain can be derived from it.
+        return Err(FitError::Degenerate(format!(
+            "the forward drive spans {:.3} V; refinement needs a drive that rises over the forward half",
+            fit.forward.eval(1.0) - fit.forward.eval(-1.0)
+        )));
+    }
+    let gain = learning_gain / sensitivity;
     let scaled = AveragedCycle {
         forward: error_um.forward.iter().map(|e| gain * e).collect(),
         backward: error_um.backward.iter().map(|e| gain * e).collect(),

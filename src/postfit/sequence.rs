@@ -26,6 +26,8 @@ pub struct PrescanSequence {
     pid: Pid,
     /// The drive computed during the previous sample, applied in this one, V.
     pending_v: f64,
+    /// The first sample whose reading was not a number, if any.
+    missing_reading: Option<usize>,
     /// Where its output is averaged.
     recorder: PrescanRecorder,
     /// Samples done.
@@ -53,6 +55,7 @@ impl PrescanSequence {
             phase: 0,
             pid,
             pending_v: start_v.clamp(min_v, max_v),
+            missing_reading: None,
             recorder: PrescanRecorder::new(line, settings)?,
             k: 0,
         })
@@ -69,6 +72,9 @@ impl PrescanSequence {
     pub fn step(&mut self, measured_um: f64) -> Option<f64> {
         if self.recorder.is_complete() {
             return None;
+        }
+        if !measured_um.is_finite() && self.missing_reading.is_none() {
+            self.missing_reading = Some(self.k);
         }
         let applied = self.pending_v;
         self.recorder.push(applied);
@@ -87,12 +93,22 @@ impl PrescanSequence {
         (self.k, self.recorder.total_samples())
     }
 
+    /// The first sample whose reading was missing (not a number), if any: the
+    /// controller held its drive there, and the prescan cannot be trusted.
+    pub fn missing_reading(&self) -> Option<usize> {
+        self.missing_reading
+    }
+
     /// The averaged controller output.
     ///
     /// # Errors
     /// [`PrescanError::Incomplete`] before the last sample, [`PrescanError::NotFinite`]
-    /// for a non-finite reading that reached the drive.
+    /// when a reading was missing (the index of the first), since the controller then
+    /// held its drive and the average is not of a tracking loop.
     pub fn finish(&self) -> Result<AveragedCycle, PrescanError> {
+        if let Some(index) = self.missing_reading {
+            return Err(PrescanError::NotFinite { index });
+        }
         self.recorder.finish()
     }
 }
@@ -207,5 +223,139 @@ impl LearningSequence {
     /// As [`PrescanRecorder::finish`].
     pub fn finish(&self) -> Result<AveragedCycle, PrescanError> {
         self.recorder.finish()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::physics::{ScannerModel, ScannerParams};
+    use crate::postfit::fit::Polynomial;
+
+    fn line() -> ScanLine {
+        ScanLine::new(100_000.0, 50.0, 14.1, 18.0).unwrap() // 2000 samples
+    }
+
+    /// The shipped loop: PrescanSequence (one-sample computation delay) on the full
+    /// scanner model with its 20 kHz sensor, noise-free: it must track and stay stable.
+    #[test]
+    fn the_prescan_loop_tracks_the_triangle_on_the_scanner_model() {
+        let mut params = ScannerParams::default();
+        params.sensor.noise_um = 0.0;
+        params.plant.amplifier_noise_v = 0.0;
+        params.drift.enabled = false;
+        let mut model = ScannerModel::new(&params, 1).unwrap();
+        let line = ScanLine::new(100_000.0, 10.0, 14.1, 18.0).unwrap();
+        let settings = PrescanSettings {
+            cycles: 6,
+            discard_cycles: 1,
+        };
+        let mut seq = PrescanSequence::new(
+            &line,
+            PidGains::HIGH,
+            settings,
+            (0.0, 150.0),
+            0.0,
+            model.true_um(),
+        )
+        .unwrap();
+        let mut reading = model.true_um();
+        let mut errors = Vec::new();
+        let mut k = 0;
+        while let Some(v) = seq.step(reading) {
+            if k >= 4 * line.samples() {
+                errors.push((line.reference(k) - model.true_um()).abs());
+            }
+            reading = model.step(v).sensor_um.unwrap();
+            k += 1;
+        }
+        // In the last two lines, the loop follows the 360 µm/s triangle: a stable loop
+        // stays within tens of nm of it, an unstable one runs to the limits.
+        let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+        assert!(rms < 0.1, "RMS tracking error {rms} µm");
+        assert!(seq.finish().is_ok());
+    }
+
+    #[test]
+    fn the_drive_recorded_at_phase_k_is_the_drive_applied_at_k() {
+        // A loop whose drive we can predict: Kp only, no I, no D, on a reading that is
+        // the sample index. The drive applied at k was computed from reading k − 1.
+        let gains = PidGains {
+            kp_v_per_um: 1.0,
+            ki_v_per_um_s: 0.0,
+            kd_v_s_per_um: 0.0,
+            derivative_filter_s: 1e-5,
+        };
+        let line = line();
+        let settings = PrescanSettings {
+            cycles: 2,
+            discard_cycles: 1,
+        };
+        let mut seq = PrescanSequence::new(&line, gains, settings, (-1e6, 1e6), 7.0, 0.0).unwrap();
+        let mut applied = Vec::new();
+        let mut k = 0usize;
+        while let Some(v) = seq.step(k as f64) {
+            applied.push(v);
+            k += 1;
+        }
+        assert_eq!(applied[0], 7.0, "the first sample plays the start drive");
+        for (k, &v) in applied.iter().enumerate().skip(1) {
+            // Bumpless start: the integral holds the start drive (7 V, Ki = 0), plus
+            // e = ref(k) − reading(k − 1), aimed at the sample it is applied in.
+            let want = 7.0 + line.reference(k) - (k - 1) as f64;
+            assert!((v - want).abs() < 1e-12, "k = {k}: {v} vs {want}");
+        }
+        let avg = seq.finish().unwrap();
+        let n = line.samples();
+        assert!(
+            (avg.forward[3] - applied[n + 3]).abs() < 1e-12,
+            "the average keeps the second line"
+        );
+    }
+
+    #[test]
+    fn a_missing_reading_fails_the_prescan_at_its_index() {
+        let line = line();
+        let settings = PrescanSettings {
+            cycles: 2,
+            discard_cycles: 1,
+        };
+        let mut seq =
+            PrescanSequence::new(&line, PidGains::HIGH, settings, (0.0, 150.0), 10.0, 1.0).unwrap();
+        let mut k = 0usize;
+        while let Some(v) = seq.step(if k == 1234 { f64::NAN } else { 1.0 }) {
+            assert!(v.is_finite(), "a missing reading never reaches the drive");
+            k += 1;
+        }
+        assert_eq!(seq.finish(), Err(PrescanError::NotFinite { index: 1234 }));
+    }
+
+    #[test]
+    fn learning_pairs_the_reference_at_k_with_the_reading_at_k() {
+        let line = line();
+        let fit = Fit {
+            forward: Polynomial {
+                coefficients: vec![50.0, 40.0],
+            },
+            backward: Polynomial {
+                coefficients: vec![50.0, -40.0],
+            },
+            continuous: false,
+        };
+        let mut seq = LearningSequence::new(&fit, &line, 2, 1).unwrap();
+        let mut k = 0usize;
+        // Read exactly the reference plus 0.25 µm: the error must be −0.25 everywhere.
+        while let Some(v) = seq.step(line.reference(k) + 0.25) {
+            let (half, j) = line.locate(k);
+            assert!((v - fit.half(half).eval(line.phase(j))).abs() < 1e-12);
+            k += 1;
+        }
+        let e = seq.finish().unwrap();
+        assert!(
+            e.forward
+                .iter()
+                .chain(&e.backward)
+                .all(|x| (x + 0.25).abs() < 1e-12)
+        );
     }
 }
