@@ -38,17 +38,26 @@ enum Command {
     RefineSweep(SweepArgs),
 }
 
+// Numeric arguments accept a leading `-` (`allow_negative_numbers`), so that a
+// negative value reaches the validation below and is refused with a message that says
+// what is allowed, instead of clap taking `-4` for an unknown flag.
+
 #[derive(Args)]
 struct SweepArgs {
-    /// Scan line rate, lines per second; repeat for several (default: 4 and 10).
-    #[arg(long = "line-rate", value_name = "HZ")]
+    /// Scan line rate, lines per second (> 0); repeat for several (default: 4 and 10).
+    #[arg(long = "line-rate", value_name = "HZ", allow_negative_numbers = true)]
     line_rates: Vec<f64>,
     /// Largest K measured.
     #[arg(long, default_value_t = 5)]
     max_k: usize,
-    /// Seed of every noise source and of the drift.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
+    /// Seed of every noise source and of the drift (0 ..= 2^64 − 1).
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_negative_numbers = true
+    )]
+    seed: i128,
     /// One JSON object a line instead of a table.
     #[arg(long)]
     json: bool,
@@ -56,16 +65,23 @@ struct SweepArgs {
 
 #[derive(Args)]
 struct CompareArgs {
-    /// Scan line rate, lines per second; repeat for several (default: 4 and 10).
-    #[arg(long = "line-rate", value_name = "HZ")]
+    /// Scan line rate, lines per second (> 0); repeat for several (default: 4 and 10).
+    #[arg(long = "line-rate", value_name = "HZ", allow_negative_numbers = true)]
     line_rates: Vec<f64>,
-    /// Displacement sensor noise σ, nm RMS.
-    #[arg(long, value_name = "N", default_value_t = 100.0)]
-    sigma_nm: f64,
-    /// Seed of every noise source and of the drift.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Learning iterations of the `postfit_refined` method.
+    /// Displacement sensor noise σ, nm RMS (≥ 0) [default: the params' `sensor.noise_um`,
+    /// 100 nm by default].
+    #[arg(long, value_name = "N", allow_negative_numbers = true)]
+    sigma_nm: Option<f64>,
+    /// Seed of every noise source and of the drift (0 ..= 2^64 − 1).
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_negative_numbers = true
+    )]
+    seed: i128,
+    /// Learning iterations of the `postfit_refined` method (with 0 that row is the
+    /// unrefined order-5 continuous fit, `postfit_order5_continuous`).
     #[arg(long, value_name = "K")]
     refinements: Option<usize>,
     /// Simulator parameters (TOML; `postfit-sim params` prints the defaults to start from).
@@ -74,7 +90,8 @@ struct CompareArgs {
     /// One JSON object a line instead of a table.
     #[arg(long)]
     json: bool,
-    /// Write the paper's figures (Fig. 3, 4, 6) as PNGs into this directory.
+    /// Write the paper's figures (Fig. 3, 4, 6) as PNGs into this directory (created
+    /// if missing; checked before the comparison runs).
     #[arg(long, value_name = "DIR")]
     plots: Option<PathBuf>,
     /// Leave out the timing rows (they depend on the machine).
@@ -84,8 +101,12 @@ struct CompareArgs {
 
 #[derive(Args)]
 struct PlantArgs {
-    /// The drive waveform: CSV with a header and columns `t_s,drive_v`; it is played
-    /// as a DAC would, each value held until the next row's time.
+    /// The drive waveform: CSV with a header and columns `t_s,drive_v`, times
+    /// increasing. Played as a DAC would: row i starts at DAC sample
+    /// s_i = round((t_i − t_0)/dt) and is held until the next row's sample (rows on the
+    /// same sample: the later wins); output runs from sample 0 to s_last inclusive, so
+    /// the last row plays for one sample. At most 100 000 000 samples (1000 s at
+    /// 100 kHz).
     #[arg(long, value_name = "FILE.csv")]
     drive: PathBuf,
     /// Simulator parameters as TOML (`postfit-sim params` prints the defaults, with
@@ -93,12 +114,21 @@ struct PlantArgs {
     /// their defaults, unknown keys are refused.
     #[arg(long, value_name = "FILE.toml")]
     params: Option<PathBuf>,
-    /// Where to write `t_s,drive_v,x_um,h_um`, one row per DAC sample (default: stdout).
+    /// Where to write `t_s,drive_v,x_um,h_um,drive_cmd_v`, one row per DAC sample
+    /// (default: stdout): the sample's start time, the voltage applied at the piezo
+    /// during it (clamped to the drive limits, DAC-quantised, with amplifier noise),
+    /// the true position and the hysteresis state at its start, and the commanded
+    /// value from the waveform.
     #[arg(long, value_name = "FILE.csv")]
     out: Option<PathBuf>,
-    /// Seed of the amplifier noise and the drift.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
+    /// Seed of the amplifier noise and the drift (0 ..= 2^64 − 1).
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_negative_numbers = true
+    )]
+    seed: i128,
     /// Switch the drift off (warm-up, creep, wander).
     #[arg(long)]
     no_drift: bool,
@@ -135,25 +165,45 @@ fn run(cli: Cli) -> Result<()> {
         Command::Compare(args) => compare(args),
         Command::Plant(args) => plant(args),
         Command::RefineSweep(args) => refine_sweep(args),
-        Command::Params => {
-            out(&toml::to_string_pretty(&ScannerParams::default())?)
-        }
+        Command::Params => out(&toml::to_string_pretty(&ScannerParams::default())?),
     }
 }
 
+/// The seed as the simulator takes it.
+fn seed(seed: i128) -> Result<u64> {
+    u64::try_from(seed).map_err(|_| {
+        anyhow::anyhow!("--seed must be a whole number from 0 to 18446744073709551615, got {seed}")
+    })
+}
+
+/// The line rates to run: the default pair when none is given; each must be finite and
+/// > 0; a repeated value is run once, at its first place.
+fn line_rates(given: &[f64]) -> Result<Vec<f64>> {
+    if given.is_empty() {
+        return Ok(vec![4.0, 10.0]);
+    }
+    let mut rates: Vec<f64> = Vec::with_capacity(given.len());
+    for &rate in given {
+        if !(rate.is_finite() && rate > 0.0) {
+            bail!("--line-rate must be a number > 0, got {rate}");
+        }
+        if !rates.contains(&rate) {
+            rates.push(rate);
+        }
+    }
+    Ok(rates)
+}
+
 fn refine_sweep(args: SweepArgs) -> Result<()> {
-    let rates = if args.line_rates.is_empty() {
-        vec![4.0, 10.0]
-    } else {
-        args.line_rates.clone()
-    };
+    let rates = line_rates(&args.line_rates)?;
+    let seed = seed(args.seed)?;
     if !args.json {
         out("RMS position error (% of range) after K learning iterations, continuous fits\n")?;
     }
     for rate in rates {
         let scenario = Scenario {
             line_rate_hz: rate,
-            seed: args.seed,
+            seed,
             ..Scenario::default()
         };
         for order in [4, 5] {
@@ -172,7 +222,10 @@ fn refine_sweep(args: SweepArgs) -> Result<()> {
                     .enumerate()
                     .map(|(k, m)| format!("K={k}: {:.3}", m.rms_error_pct()))
                     .collect();
-                out(&format!("{rate:>6.2} lines/s, order {order}:  {}\n", cells.join("  ")))?;
+                out(&format!(
+                    "{rate:>6.2} lines/s, order {order}:  {}\n",
+                    cells.join("  ")
+                ))?;
             }
         }
     }
@@ -192,28 +245,47 @@ fn load_params(path: Option<&Path>) -> Result<ScannerParams> {
     Ok(params)
 }
 
-fn compare(args: CompareArgs) -> Result<()> {
-    let mut scanner = load_params(args.params.as_deref())?;
-    if !(args.sigma_nm.is_finite() && args.sigma_nm >= 0.0) {
+/// Above this RMS error, % of range, the high-gain PID does not track, and the postfit
+/// rows, all fitted to its output, say nothing (it is 0.2–0.4 % at the defaults).
+const PID_HIGH_TRACKING_LIMIT_PCT: f64 = 2.0;
+
+/// Makes `dir` a directory to write figures into, before any time is spent on the
+/// comparison.
+fn prepare_plot_dir(dir: &Path) -> Result<()> {
+    if dir.exists() && !dir.is_dir() {
         bail!(
-            "--sigma-nm must be a finite number ≥ 0, got {}",
-            args.sigma_nm
+            "--plots {}: exists and is not a directory (give a directory to write the PNGs into)",
+            dir.display()
         );
     }
-    scanner.sensor.noise_um = args.sigma_nm * 1e-3;
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("--plots {}: cannot create the directory", dir.display()))
+}
+
+fn compare(args: CompareArgs) -> Result<()> {
+    // Everything the user typed is checked before the first simulation.
+    let rates = line_rates(&args.line_rates)?;
+    let seed = seed(args.seed)?;
+    if let Some(sigma_nm) = args.sigma_nm {
+        if !(sigma_nm.is_finite() && sigma_nm >= 0.0) {
+            bail!("--sigma-nm must be a number ≥ 0, got {sigma_nm}");
+        }
+    }
+    let mut scanner = load_params(args.params.as_deref())?;
+    if let Some(sigma_nm) = args.sigma_nm {
+        scanner.sensor.noise_um = sigma_nm * 1e-3;
+    }
+    if let Some(dir) = &args.plots {
+        prepare_plot_dir(dir)?;
+    }
     let mut base = Scenario {
         scanner,
-        seed: args.seed,
+        seed,
         ..Scenario::default()
     };
     if let Some(k) = args.refinements {
         base.refine.iterations = k;
     }
-    let rates = if args.line_rates.is_empty() {
-        vec![4.0, 10.0]
-    } else {
-        args.line_rates.clone()
-    };
     let methods = Method::all(base.refine.iterations);
     let emit = |rows: &[Row]| -> Result<()> {
         if args.json {
@@ -226,6 +298,7 @@ fn compare(args: CompareArgs) -> Result<()> {
         Ok(())
     };
     let mut runs = Vec::new();
+    let mut untracked = Vec::new();
     for &rate in &rates {
         let scenario = Scenario {
             line_rate_hz: rate,
@@ -238,7 +311,21 @@ fn compare(args: CompareArgs) -> Result<()> {
             scenario.line()?.line_rate_hz(),
             &results,
         ))?;
+        let pid_high = results
+            .iter()
+            .find(|r| r.method == Method::PidHigh)
+            .map(|r| r.metrics.rms_error_pct());
+        if let Some(rms) = pid_high.filter(|&rms| rms > PID_HIGH_TRACKING_LIMIT_PCT || rms.is_nan())
+        {
+            untracked.push(format!("{rms:.1} % at {rate} lines/s"));
+        }
         runs.push((scenario, results));
+    }
+    if !untracked.is_empty() {
+        eprintln!(
+            "postfit-sim: warning: pid_high does not track (RMS error {}; limit {PID_HIGH_TRACKING_LIMIT_PCT} %), and every postfit row is fitted to its output, so those rows are meaningless; with --params, check that the default high-gain tuning suits the plant (e.g. its resonance)",
+            untracked.join(", ")
+        );
     }
     // DESIGN §6: drift at 10 lines/s.
     let drift_scenario = Scenario {
@@ -270,56 +357,122 @@ fn compare(args: CompareArgs) -> Result<()> {
     Ok(())
 }
 
-fn plant(args: PlantArgs) -> Result<()> {
-    let mut params = load_params(args.params.as_deref())?;
-    if args.no_drift {
-        params.drift.enabled = false;
-    }
+/// The most DAC samples `plant` plays (1000 s at the default 100 kHz): a waveform
+/// longer than that is more likely a typo in `t_s` than a wish to wait for hours.
+const MAX_PLANT_SAMPLES: u64 = 100_000_000;
+
+/// A drive waveform read from CSV: `(t_s, drive_v)` rows, times strictly increasing.
+fn read_waveform(path: &Path) -> Result<Vec<(f64, f64)>> {
+    let name = path.display();
     let mut reader = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
-        .from_path(&args.drive)
-        .with_context(|| format!("opening {}", args.drive.display()))?;
-    let headers = reader.headers()?.clone();
-    let col = |name: &str| {
-        headers.iter().position(|h| h == name).with_context(|| {
-            format!(
-                "{}: no column `{name}` (the header must name t_s and drive_v)",
-                args.drive.display()
-            )
+        .from_path(path)
+        .with_context(|| format!("opening {name}"))?;
+    let headers = reader
+        .headers()
+        .with_context(|| format!("{name} line 1 (the header)"))?
+        .clone();
+    if headers.iter().all(str::is_empty) {
+        bail!("{name} is empty: expected a header `t_s,drive_v` and rows");
+    }
+    let col = |column: &str| {
+        headers.iter().position(|h| h == column).with_context(|| {
+            format!("{name}: no column `{column}` (the header must name t_s and drive_v)")
         })
     };
     let (ti, vi) = (col("t_s")?, col("drive_v")?);
     let mut waveform: Vec<(f64, f64)> = Vec::new();
-    for (i, record) in reader.records().enumerate() {
-        let line = i + 2;
-        let record = record.with_context(|| format!("{} line {line}", args.drive.display()))?;
-        let field = |idx: usize, name: &str| -> Result<f64> {
+    for record in reader.records() {
+        let record = record.map_err(|e| csv_error(&name, e))?;
+        let line = record.position().map_or(0, csv::Position::line);
+        let field = |idx: usize, column: &str| -> Result<f64> {
             let text = record.get(idx).unwrap_or("");
-            let v: f64 = text
-                .parse()
-                .with_context(|| format!("line {line}: {name} `{text}` is not a number"))?;
+            let v: f64 = text.parse().with_context(|| {
+                format!("{name} line {line}: {column} `{text}` is not a number")
+            })?;
             if !v.is_finite() {
-                bail!("line {line}: {name} is not finite");
+                bail!("{name} line {line}: {column} `{text}` is not finite");
             }
             Ok(v)
         };
         let (t, v) = (field(ti, "t_s")?, field(vi, "drive_v")?);
         if let Some(&(prev, _)) = waveform.last() {
             if t <= prev {
-                bail!("line {line}: t_s {t} does not increase (previous {prev})");
+                bail!("{name} line {line}: t_s {t} does not increase (previous {prev})");
             }
         }
         waveform.push((t, v));
     }
     if waveform.is_empty() {
-        bail!("{}: no rows", args.drive.display());
+        bail!("{name} has a header but no rows: expected rows `t_s,drive_v`");
     }
-    let mut rig = Rig::new(&params, args.seed)?;
+    Ok(waveform)
+}
+
+/// A CSV reading error as `FILE line N: what`, where csv knows the line.
+fn csv_error(name: &impl std::fmt::Display, e: csv::Error) -> anyhow::Error {
+    match e.kind() {
+        csv::ErrorKind::UnequalLengths {
+            pos: Some(pos),
+            expected_len,
+            len,
+        } => anyhow::anyhow!(
+            "{name} line {}: {len} fields, but the header has {expected_len}",
+            pos.line()
+        ),
+        csv::ErrorKind::Utf8 {
+            pos: Some(pos),
+            err,
+        } => {
+            anyhow::anyhow!("{name} line {}: not UTF-8 text ({err})", pos.line())
+        }
+        _ => anyhow::Error::new(e).context(format!("reading {name}")),
+    }
+}
+
+/// The DAC sample at which each row of `waveform` starts: `round((t_i − t_0)/dt)`.
+/// A row holds until the next row's start (of rows that start at the same sample the
+/// later wins), and the last row plays for exactly one sample, so the output has
+/// `starts.last() + 1` samples.
+///
+/// Rounding, not flooring: `0.3 / 1e-5` is 29 999.999…, and the row at 0.3 s belongs to
+/// sample 30 000, not to nothing.
+///
+/// # Errors
+/// More than [`MAX_PLANT_SAMPLES`] samples.
+fn dac_starts(waveform: &[(f64, f64)], dt_s: f64, sample_rate_hz: f64) -> Result<Vec<u64>> {
+    let t0 = waveform[0].0;
+    let duration_s = waveform[waveform.len() - 1].0 - t0;
+    let last = (duration_s / dt_s).round();
+    // Compared as a float first: a huge (or infinite) `last` never becomes an integer.
+    if last >= MAX_PLANT_SAMPLES as f64 || last.is_nan() {
+        bail!(
+            "the waveform lasts {duration_s} s, {} DAC samples at {sample_rate_hz} Hz; plant plays at most {MAX_PLANT_SAMPLES} samples ({} s at this rate)",
+            last + 1.0,
+            MAX_PLANT_SAMPLES as f64 / sample_rate_hz
+        );
+    }
+    Ok(waveform
+        .iter()
+        .map(|&(t, _)| ((t - t0) / dt_s).round() as u64)
+        .collect())
+}
+
+fn plant(args: PlantArgs) -> Result<()> {
+    let seed = seed(args.seed)?;
+    let mut params = load_params(args.params.as_deref())?;
+    if args.no_drift {
+        params.drift.enabled = false;
+    }
+    let waveform = read_waveform(&args.drive)?;
+    let dt = params.dt_s();
+    let starts = dac_starts(&waveform, dt, params.sample_rate_hz)
+        .with_context(|| args.drive.display().to_string())?;
+    let samples = starts[starts.len() - 1] + 1;
+    let mut rig = Rig::new(&params, seed)?;
     rig.set_sensor(false);
     let (min_v, max_v) = rig.model.drive_limits_v();
-    let dt = params.dt_s();
-    let (t0, t_end) = (waveform[0].0, waveform[waveform.len() - 1].0);
-    let samples = ((t_end - t0) / dt).floor() as usize + 1;
+    let t0 = waveform[0].0;
     let out: Box<dyn std::io::Write> = match &args.out {
         Some(p) => {
             Box::new(std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?)
@@ -327,26 +480,30 @@ fn plant(args: PlantArgs) -> Result<()> {
         None => Box::new(std::io::stdout().lock()),
     };
     let mut writer = csv::Writer::from_writer(std::io::BufWriter::new(out));
-    writer.write_record(["t_s", "drive_v", "x_um", "h_um"])?;
-    let (mut row, mut clamped) = (0usize, 0usize);
+    writer.write_record(["t_s", "drive_v", "x_um", "h_um", "drive_cmd_v"])?;
+    let (mut row, mut clamped) = (0usize, 0u64);
     for k in 0..samples {
-        let t = t0 + k as f64 * dt;
-        while row + 1 < waveform.len() && waveform[row + 1].0 <= t + 1e-12 * dt.max(t.abs()) {
+        while row + 1 < starts.len() && starts[row + 1] <= k {
             row += 1;
         }
-        let v = waveform[row].1;
-        if !(min_v..=max_v).contains(&v) {
+        let command_v = waveform[row].1;
+        if !(min_v..=max_v).contains(&command_v) {
             clamped += 1;
         }
+        // The row of sample k: the state at its start, and the voltage applied during
+        // it, which the plant knows only once it has stepped.
+        let t = t0 + k as f64 * dt;
         let x = rig.model.true_um();
         let h = rig.model.plant().h_um();
+        rig.step(command_v, None);
+        let applied_v = rig.model.applied_v();
         writer.write_record(&[
             format!("{t:.9}"),
-            format!("{v}"),
+            format!("{applied_v}"),
             format!("{x:.6}"),
             format!("{h:.6}"),
+            format!("{command_v}"),
         ])?;
-        rig.step(v, None);
     }
     writer.flush()?;
     if clamped > 0 {

@@ -15,14 +15,66 @@
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
 use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
-use crate::experiment::{MethodResult, Scenario, decaying_triangles};
+use crate::experiment::{ExperimentError, MethodResult, Scenario, decaying_triangles};
+use crate::physics::ParamError;
 use crate::postfit::fit::{MAX_ORDER, MIN_ORDER};
-use crate::postfit::{AveragedCycle, FitBasis, FitOptions, OrderChoice, Polynomial};
+use crate::postfit::{AveragedCycle, FitBasis, FitError, FitOptions, OrderChoice, Polynomial};
+
+/// A figure that could not be written: which file or directory, and why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}: {message}", path.display())]
+pub struct PlotError {
+    /// The directory that could not be created or the figure that could not be drawn.
+    pub path: PathBuf,
+    /// What went wrong there, for a person to read.
+    pub message: String,
+}
+
+impl PlotError {
+    /// Ties a drawing failure to the figure it stopped.
+    fn drawing(path: &Path, e: DrawError) -> Self {
+        Self {
+            path: path.to_path_buf(),
+            message: format!("drawing: {}", e.0),
+        }
+    }
+}
+
+/// Why a figure could not be drawn, before it is tied to its file by [`PlotError`].
+///
+/// `plotters` reports errors generic over its backend, and a figure also needs the
+/// simulator and the fit; this collects them all as text, which is all a caller of
+/// [`write_all`] can do with them.
+#[derive(Debug)]
+struct DrawError(String);
+
+impl<E: std::error::Error + Send + Sync> From<DrawingAreaErrorKind<E>> for DrawError {
+    fn from(e: DrawingAreaErrorKind<E>) -> Self {
+        Self(e.to_string())
+    }
+}
+
+impl From<ExperimentError> for DrawError {
+    fn from(e: ExperimentError) -> Self {
+        Self(e.to_string())
+    }
+}
+
+impl From<ParamError> for DrawError {
+    fn from(e: ParamError) -> Self {
+        Self(e.to_string())
+    }
+}
+
+impl From<FitError> for DrawError {
+    fn from(e: FitError) -> Self {
+        Self(e.to_string())
+    }
+}
 
 /// A PNG being drawn.
 type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
@@ -84,18 +136,22 @@ struct Axes<'s> {
 /// missing from `runs` (no run, no postfit method) is left out.
 ///
 /// # Errors
-/// The directory or a file that cannot be written, a font that cannot be loaded, or
-/// a scenario that cannot be simulated or fitted.
+/// A [`PlotError`] naming the directory that cannot be created, or the figure that
+/// cannot be written (a font that cannot be loaded, a file that cannot be written, a
+/// scenario that cannot be simulated or fitted). Figures before it are written.
 pub fn write_all(
     dir: &Path,
     base: &Scenario,
     runs: &[(Scenario, Vec<MethodResult>)],
-) -> anyhow::Result<Vec<PathBuf>> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+) -> Result<Vec<PathBuf>, PlotError> {
+    std::fs::create_dir_all(dir).map_err(|e| PlotError {
+        path: dir.to_path_buf(),
+        message: format!("creating the directory: {e}"),
+    })?;
     let mut written = Vec::new();
 
     let path = dir.join("fig3_hysteresis.png");
-    fig3_hysteresis(&path, base).with_context(|| format!("drawing {}", path.display()))?;
+    fig3_hysteresis(&path, base).map_err(|e| PlotError::drawing(&path, e))?;
     written.push(path);
 
     let tracking_run = runs
@@ -107,9 +163,7 @@ pub fn write_all(
         });
     if let Some((scenario, results)) = tracking_run {
         let path = dir.join("fig4_tracking.png");
-        if fig4_tracking(&path, scenario, results)
-            .with_context(|| format!("drawing {}", path.display()))?
-        {
+        if fig4_tracking(&path, scenario, results).map_err(|e| PlotError::drawing(&path, e))? {
             written.push(path);
         }
     }
@@ -125,22 +179,23 @@ pub fn write_all(
             .map(|p| (s, p))
     });
     if let Some((scenario, average)) = prescan {
-        let fits = fits_by_order(average)?;
-        let rate = scenario.line()?.line_rate_hz();
         let path = dir.join("fig6_fits.png");
-        fig6_fits(&path, rate, average, &fits, false)
-            .with_context(|| format!("drawing {}", path.display()))?;
+        let fits = fits_by_order(average).map_err(|e| PlotError::drawing(&path, e))?;
+        let rate = scenario
+            .line()
+            .map_err(|e| PlotError::drawing(&path, e.into()))?
+            .line_rate_hz();
+        fig6_fits(&path, rate, average, &fits, false).map_err(|e| PlotError::drawing(&path, e))?;
         written.push(path);
         let path = dir.join("fig6_residuals.png");
-        fig6_fits(&path, rate, average, &fits, true)
-            .with_context(|| format!("drawing {}", path.display()))?;
+        fig6_fits(&path, rate, average, &fits, true).map_err(|e| PlotError::drawing(&path, e))?;
         written.push(path);
     }
     Ok(written)
 }
 
 /// Sets up one panel: caption, ranges, mesh, axis descriptions, fonts.
-fn chart<'a, 'b>(area: &'a Area<'b>, axes: &Axes) -> anyhow::Result<Chart<'a, 'b>> {
+fn chart<'a, 'b>(area: &'a Area<'b>, axes: &Axes) -> Result<Chart<'a, 'b>, DrawError> {
     let mut chart = ChartBuilder::on(area)
         .caption(axes.caption, (FONT, CAPTION_PX))
         .margin(12)
@@ -182,7 +237,7 @@ fn curve(
     color: RGBColor,
     width: u32,
     label: Option<&str>,
-) -> anyhow::Result<()> {
+) -> Result<(), DrawError> {
     let style = color.stroke_width(width);
     let series = chart.draw_series(LineSeries::new(points, style))?;
     if let Some(label) = label {
@@ -197,7 +252,7 @@ fn curve(
 fn legend<'a, 'b: 'a>(
     chart: &mut Chart<'a, 'b>,
     position: SeriesLabelPosition,
-) -> anyhow::Result<()> {
+) -> Result<(), DrawError> {
     chart
         .configure_series_labels()
         .position(position)
@@ -225,14 +280,14 @@ fn span(values: impl IntoIterator<Item = f64>, pad: f64) -> Range<f64> {
 
 /// A new white canvas of `size` px at `path`, with `title` on top; returns the area
 /// under the title.
-fn canvas<'a>(path: &'a Path, size: (u32, u32), title: &str) -> anyhow::Result<Area<'a>> {
+fn canvas<'a>(path: &'a Path, size: (u32, u32), title: &str) -> Result<Area<'a>, DrawError> {
     let root = BitMapBackend::new(path, size).into_drawing_area();
     root.fill(&WHITE)?;
     Ok(root.titled(title, (FONT, TITLE_PX))?)
 }
 
 /// Paper Fig. 3: (a) the decaying triangles, (b) the hysteresis loops.
-fn fig3_hysteresis(path: &Path, base: &Scenario) -> anyhow::Result<()> {
+fn fig3_hysteresis(path: &Path, base: &Scenario) -> Result<(), DrawError> {
     let peak_v = base.scanner.plant.drive_max_v;
     let trace = decaying_triangles(&base.scanner, base.seed, peak_v, FIG3_CYCLES, FIG3_PERIOD_S)?;
     let ms_per_sample = 1e3 / base.scanner.sample_rate_hz;
@@ -325,7 +380,7 @@ fn fig4_tracking(
     path: &Path,
     scenario: &Scenario,
     results: &[MethodResult],
-) -> anyhow::Result<bool> {
+) -> Result<bool, DrawError> {
     const PANELS: [(&str, &str); 4] = [
         ("pid_low", "low-gain PID"),
         ("pid_high", "high-gain PID"),
@@ -454,7 +509,7 @@ fn phase(j: usize, len: usize) -> f64 {
 }
 
 /// Fits `average` with every order 2..=5 (not value-continuous, as the paper).
-fn fits_by_order(average: &AveragedCycle) -> anyhow::Result<Vec<OrderFit>> {
+fn fits_by_order(average: &AveragedCycle) -> Result<Vec<OrderFit>, DrawError> {
     let basis = FitBasis::new(average.forward.len());
     (MIN_ORDER..=MAX_ORDER)
         .map(|order| {
@@ -506,7 +561,7 @@ fn fig6_fits(
     average: &AveragedCycle,
     fits: &[OrderFit],
     residuals: bool,
-) -> anyhow::Result<()> {
+) -> Result<(), DrawError> {
     let title = if residuals {
         format!(
             "Fig. 6 residuals — prescan average − fit at {line_rate_hz:.0} lines/s: raw (grey), \
