@@ -14,13 +14,20 @@
 //! | [`postfit`] | prescan averaging, polynomial fit, refinement, truth metrics |
 //! | [`experiment`] | the methods of the paper run on the simulator, for comparison |
 //! | [`report`] | the comparison as table rows and PNG figures (writes files) |
+//! | [`acquisition`] | frames on disk: GSF images, JSON metadata, crash-safe store |
 //!
 //! Conventions, stated once: positions in µm, voltages in V, time in s, rates in Hz;
 //! a scan line is a triangle period of trace (forward) then retrace (backward); the
 //! drive of a half line is a polynomial in `u = 2τ/(T/2) − 1 ∈ [−1, 1]`.
 
+pub mod acquisition;
+pub mod api;
+pub mod config;
 pub mod control;
+pub mod daemon;
+pub mod device;
 pub mod experiment;
 pub mod physics;
 pub mod postfit;
 pub mod report;
+pub mod scan;

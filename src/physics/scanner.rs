@@ -87,6 +87,8 @@ pub struct ScannerModel {
     drift: Drift,
     /// The drift's effect in force.
     drift_state: DriftState,
+    /// Whether drift acts (switchable at run time by a simulator client).
+    drift_enabled: bool,
     /// Samples stepped since power-on.
     samples: u64,
     /// Device time spent idle (not stepped), s.
@@ -118,6 +120,7 @@ impl ScannerModel {
             sensor_on: true,
             drift,
             drift_state,
+            drift_enabled: true,
             samples: 0,
             idle_s: 0.0,
             true_um: drift_state.offset_um,
@@ -152,9 +155,26 @@ impl ScannerModel {
     }
 
     fn refresh_drift(&mut self) {
-        self.drift_state = self.drift.at(self.time_s());
+        let state = self.drift.at(self.time_s());
+        self.drift_state = if self.drift_enabled {
+            state
+        } else {
+            DriftState::NONE
+        };
         self.plant
             .set_scales(self.drift_state.d_scale, self.drift_state.alpha_scale);
+    }
+
+    /// Switches the drift on or off from now on (its state is kept: switched back on,
+    /// it continues where it was).
+    pub fn set_drift_enabled(&mut self, enabled: bool) {
+        self.drift_enabled = enabled;
+        self.refresh_drift();
+    }
+
+    /// Whether the scanner drifts.
+    pub fn drift_enabled(&self) -> bool {
+        self.drift_enabled
     }
 
     /// Switches the sensor on (it starts from the current position) or off.

@@ -1,0 +1,586 @@
+//! Gwyddion Simple Field (`.gsf`): one channel of an image, written and read back.
+//!
+//! The format, as Gwyddion defines it:
+//!
+//! 1. the line `Gwyddion Simple Field 1.0`, then `Key = Value` lines, each ending in
+//!    `\n`. `XRes` and `YRes` (pixels, integers > 0) are required; `XReal`, `YReal`
+//!    (physical size), `XOffset`, `YOffset`, `XYUnits`, `ZUnits`, `Title` and any
+//!    other key (free metadata) are optional;
+//! 2. NUL bytes, at least one and at most four, so that the header including them is
+//!    a multiple of 4 bytes long;
+//! 3. `XRes·YRes` little-endian IEEE-754 32-bit floats, row by row. The first row is
+//!    the top of the image as Gwyddion shows it; row index = scan line, column =
+//!    pixel along the line.
+//!
+//! Conventions here: lengths are in metres (`XYUnits = m`), heights in the unit
+//! named by `ZUnits` (`m` for topography). The writer validates everything before it
+//! writes a byte, so a failed call leaves the writer untouched.
+
+use std::fmt::Write as _;
+use std::io::Write;
+
+/// The first line of every GSF file, without its `\n`.
+pub const MAGIC: &str = "Gwyddion Simple Field 1.0";
+
+/// Keys the writer sets itself; [`GsfImage::extra`] may not use them.
+const RESERVED_KEYS: [&str; 9] = [
+    "XRes", "YRes", "XReal", "YReal", "XOffset", "YOffset", "XYUnits", "ZUnits", "Title",
+];
+
+/// One channel of an image, borrowed, ready to be written by [`write_gsf`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GsfImage<'a> {
+    /// Pixels per line (columns), > 0.
+    pub x_res: usize,
+    /// Lines (rows), > 0.
+    pub y_res: usize,
+    /// Width of the image, m; finite and > 0 (Gwyddion needs a positive size).
+    pub x_real_m: f64,
+    /// Height of the image, m; finite and > 0.
+    pub y_real_m: f64,
+    /// Position of the left edge, m; finite.
+    pub x_offset_m: f64,
+    /// Position of the top edge, m; finite.
+    pub y_offset_m: f64,
+    /// Unit of the pixel values (`m` for topography); omitted from the file when empty.
+    pub z_units: &'a str,
+    /// Channel title shown by Gwyddion; omitted from the file when empty.
+    pub title: &'a str,
+    /// Free metadata, written as `key = value` lines after the standard keys, in order.
+    pub extra: &'a [(String, String)],
+    /// Pixel values, row-major (`data_m[row * x_res + column]`), `x_res·y_res` of them,
+    /// in `z_units`; each must be finite as a 32-bit float.
+    pub data_m: &'a [f64],
+}
+
+/// A GSF file read back by [`read_gsf`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct GsfData {
+    /// Pixels per line (columns).
+    pub x_res: usize,
+    /// Lines (rows).
+    pub y_res: usize,
+    /// Every `key = value` line of the header, in file order, both sides trimmed
+    /// (`XRes` and `YRes` included).
+    pub header: Vec<(String, String)>,
+    /// Pixel values, row-major, `x_res·y_res` of them.
+    pub data: Vec<f32>,
+}
+
+impl GsfData {
+    /// Returns the value of the first header line with key `key`, if there is one.
+    pub fn value(&self, key: &str) -> Option<&str> {
+        self.header
+            .iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, v)| v.as_str())
+    }
+}
+
+/// An image that cannot be written, or bytes that are not a GSF file.
+#[derive(Debug, thiserror::Error)]
+pub enum GsfError {
+    /// `data_m` does not hold `x_res·y_res` values.
+    #[error("image is {x_res}×{y_res} pixels but {got} values were given")]
+    DataLength {
+        /// Pixels per line.
+        x_res: usize,
+        /// Lines.
+        y_res: usize,
+        /// Values given.
+        got: usize,
+    },
+    /// A pixel is NaN, infinite, or too large for a 32-bit float.
+    #[error("pixel at row {row}, column {column} is {value}, not a finite 32-bit float")]
+    NonFinite {
+        /// Row (line) of the pixel.
+        row: usize,
+        /// Column of the pixel.
+        column: usize,
+        /// The offending value.
+        value: f64,
+    },
+    /// A header key or value cannot be written (or, when reading, makes no sense).
+    #[error("GSF header `{key}`: {reason}")]
+    BadHeader {
+        /// The key concerned.
+        key: String,
+        /// What is wrong with it.
+        reason: &'static str,
+    },
+    /// The bytes do not start with the GSF magic line.
+    #[error("not a Gwyddion Simple Field file: it does not start with `{MAGIC}`")]
+    NotGsf,
+    /// The header is not terminated or padded as the format requires.
+    #[error("malformed GSF header: {0}")]
+    Malformed(&'static str),
+    /// The pixel block is not `4·XRes·YRes` bytes long.
+    #[error(
+        "GSF pixel block is {got} bytes, XRes·YRes needs {expected}: the file is truncated or corrupt"
+    )]
+    PixelBytes {
+        /// Bytes that `XRes·YRes` floats take.
+        expected: usize,
+        /// Bytes found after the header.
+        got: usize,
+    },
+    /// The writer failed.
+    #[error("cannot write GSF data: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// Writes `image` as a GSF file to `w`, with `XYUnits = m`.
+///
+/// Everything is validated and encoded in memory first, then written with one
+/// `write_all`; the caller flushes and syncs.
+///
+/// # Errors
+///
+/// [`GsfError::DataLength`] if `data_m` is not `x_res·y_res` long,
+/// [`GsfError::NonFinite`] for a pixel that is not a finite `f32`,
+/// [`GsfError::BadHeader`] for a zero resolution, a non-finite or non-positive size, a
+/// non-finite offset, a value holding a newline, CR or NUL, or an extra key that is
+/// empty, reserved, padded with spaces or holds `=`; [`GsfError::Io`] if `w` fails.
+/// Nothing is written when validation fails.
+pub fn write_gsf(w: &mut impl Write, image: &GsfImage) -> Result<(), GsfError> {
+    let bytes = encode(image)?;
+    w.write_all(&bytes)?;
+    Ok(())
+}
+
+/// Encodes `image` as the bytes of a GSF file (see [`write_gsf`]).
+///
+/// # Errors
+///
+/// As [`write_gsf`], without [`GsfError::Io`].
+pub fn encode(image: &GsfImage) -> Result<Vec<u8>, GsfError> {
+    let header = header_text(image)?;
+    let pixels = image
+        .x_res
+        .checked_mul(image.y_res)
+        .filter(|&n| n == image.data_m.len())
+        .ok_or(GsfError::DataLength {
+            x_res: image.x_res,
+            y_res: image.y_res,
+            got: image.data_m.len(),
+        })?;
+
+    let padding = padding_len(header.len());
+    let mut bytes = Vec::with_capacity(header.len() + padding + 4 * pixels);
+    bytes.extend_from_slice(header.as_bytes());
+    bytes.resize(header.len() + padding, 0);
+    for (index, &value) in image.data_m.iter().enumerate() {
+        // Narrowing to f32 is the format's precision; values beyond f32 range become
+        // infinite, which the check below refuses.
+        let narrow = value as f32;
+        if !narrow.is_finite() {
+            return Err(GsfError::NonFinite {
+                row: index / image.x_res,
+                column: index % image.x_res,
+                value,
+            });
+        }
+        bytes.extend_from_slice(&narrow.to_le_bytes());
+    }
+    Ok(bytes)
+}
+
+/// Number of NULs after a header of `header_len` bytes: 1..=4, making the total a
+/// multiple of 4.
+fn padding_len(header_len: usize) -> usize {
+    4 - header_len % 4
+}
+
+/// The header text of `image`, magic line included, every line ending in `\n`.
+fn header_text(image: &GsfImage) -> Result<String, GsfError> {
+    for (key, res) in [("XRes", image.x_res), ("YRes", image.y_res)] {
+        if res == 0 {
+            return Err(bad(key, "resolution must be at least 1 pixel"));
+        }
+    }
+    for (key, size) in [("XReal", image.x_real_m), ("YReal", image.y_real_m)] {
+        if !(size.is_finite() && size > 0.0) {
+            return Err(bad(key, "physical size must be a finite number > 0 m"));
+        }
+    }
+    for (key, offset) in [("XOffset", image.x_offset_m), ("YOffset", image.y_offset_m)] {
+        if !offset.is_finite() {
+            return Err(bad(key, "offset must be a finite number of metres"));
+        }
+    }
+
+    let mut text = format!("{MAGIC}\n");
+    let mut line = |key: &str, value: &dyn std::fmt::Display| {
+        // Writing into a String cannot fail.
+        let _ = writeln!(text, "{key} = {value}");
+    };
+    line("XRes", &image.x_res);
+    line("YRes", &image.y_res);
+    // `Display` for f64 is the shortest text that parses back to the same value.
+    line("XReal", &image.x_real_m);
+    line("YReal", &image.y_real_m);
+    line("XOffset", &image.x_offset_m);
+    line("YOffset", &image.y_offset_m);
+    line("XYUnits", &"m");
+    if !image.z_units.is_empty() {
+        check_value("ZUnits", image.z_units)?;
+        line("ZUnits", &image.z_units);
+    }
+    if !image.title.is_empty() {
+        check_value("Title", image.title)?;
+        line("Title", &image.title);
+    }
+    for (key, value) in image.extra {
+        check_key(key)?;
+        check_value(key, value)?;
+        line(key, value);
+    }
+    Ok(text)
+}
+
+/// A [`GsfError::BadHeader`] for `key`.
+fn bad(key: &str, reason: &'static str) -> GsfError {
+    GsfError::BadHeader {
+        key: key.to_owned(),
+        reason,
+    }
+}
+
+/// Refuses an extra key Gwyddion would misread.
+fn check_key(key: &str) -> Result<(), GsfError> {
+    if key.is_empty() {
+        return Err(bad(key, "key is empty"));
+    }
+    if key.contains(['\n', '\r', '\0', '=']) {
+        return Err(bad(key, "key holds a newline, CR, NUL or `=`"));
+    }
+    if key.trim() != key {
+        return Err(bad(key, "key starts or ends with whitespace"));
+    }
+    if RESERVED_KEYS.contains(&key) {
+        return Err(bad(key, "key is set by the writer itself"));
+    }
+    Ok(())
+}
+
+/// Refuses a value that would break the line structure of the header.
+fn check_value(key: &str, value: &str) -> Result<(), GsfError> {
+    if value.contains(['\n', '\r', '\0']) {
+        return Err(bad(key, "value holds a newline, CR or NUL"));
+    }
+    Ok(())
+}
+
+/// Reads a GSF file from its bytes.
+///
+/// Lenient where Gwyddion is (blank header lines, spaces around `=`), strict where a
+/// truncated or corrupt file would otherwise pass: the padding must be 1..=4 NULs to
+/// a multiple of 4, and the pixel block exactly `4·XRes·YRes` bytes of finite floats.
+///
+/// # Errors
+///
+/// [`GsfError::NotGsf`] without the magic line, [`GsfError::Malformed`] for a header
+/// that is not terminated, not padded, not UTF-8 or has a line without `=`,
+/// [`GsfError::BadHeader`] for a missing or invalid `XRes`/`YRes`,
+/// [`GsfError::PixelBytes`] for a pixel block of the wrong size, and
+/// [`GsfError::NonFinite`] for a NaN or infinite pixel.
+pub fn read_gsf(bytes: &[u8]) -> Result<GsfData, GsfError> {
+    let magic_line = format!("{MAGIC}\n");
+    if !bytes.starts_with(magic_line.as_bytes()) {
+        return Err(GsfError::NotGsf);
+    }
+    let header_len = bytes
+        .iter()
+        .position(|&b| b == 0)
+        .ok_or(GsfError::Malformed("no NUL byte ends the header"))?;
+    let data_start = header_len + padding_len(header_len);
+    let padding = bytes
+        .get(header_len..data_start)
+        .ok_or(GsfError::Malformed("file ends inside the header padding"))?;
+    if padding.iter().any(|&b| b != 0) {
+        return Err(GsfError::Malformed(
+            "header is not padded with NULs to a multiple of 4 bytes",
+        ));
+    }
+    let text = std::str::from_utf8(&bytes[magic_line.len()..header_len])
+        .map_err(|_| GsfError::Malformed("header is not UTF-8 text"))?;
+    if !text.is_empty() && !text.ends_with('\n') {
+        return Err(GsfError::Malformed(
+            "last header line does not end in a newline",
+        ));
+    }
+
+    let mut header = Vec::new();
+    for raw in text.lines() {
+        if raw.trim().is_empty() {
+            continue;
+        }
+        let (key, value) = raw
+            .split_once('=')
+            .ok_or(GsfError::Malformed("a header line has no `=`"))?;
+        header.push((key.trim().to_owned(), value.trim().to_owned()));
+    }
+    let resolution = |key: &str| -> Result<usize, GsfError> {
+        let value = header
+            .iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, v)| v)
+            .ok_or_else(|| bad(key, "required key is missing"))?;
+        match value.parse::<usize>() {
+            Ok(n) if n > 0 => Ok(n),
+            _ => Err(bad(key, "resolution is not an integer >= 1")),
+        }
+    };
+    let x_res = resolution("XRes")?;
+    let y_res = resolution("YRes")?;
+
+    let block = &bytes[data_start..];
+    let expected = x_res
+        .checked_mul(y_res)
+        .and_then(|n| n.checked_mul(4))
+        .ok_or_else(|| bad("XRes", "XRes·YRes overflows"))?;
+    if block.len() != expected {
+        return Err(GsfError::PixelBytes {
+            expected,
+            got: block.len(),
+        });
+    }
+    let mut data = Vec::with_capacity(expected / 4);
+    for (index, chunk) in block.chunks_exact(4).enumerate() {
+        let value = f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]);
+        if !value.is_finite() {
+            return Err(GsfError::NonFinite {
+                row: index / x_res,
+                column: index % x_res,
+                value: f64::from(value),
+            });
+        }
+        data.push(value);
+    }
+    Ok(GsfData {
+        x_res,
+        y_res,
+        header,
+        data,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn image<'a>(data: &'a [f64], extra: &'a [(String, String)], title: &'a str) -> GsfImage<'a> {
+        GsfImage {
+            x_res: 3,
+            y_res: 2,
+            x_real_m: 1e-5,
+            y_real_m: 5e-6,
+            x_offset_m: 0.0,
+            y_offset_m: -2.5e-7,
+            z_units: "m",
+            title,
+            extra,
+            data_m: data,
+        }
+    }
+
+    const DATA: [f64; 6] = [0.0, 1e-9, -2e-9, 3.5e-9, 1.0, -0.25];
+
+    /// Splits encoded bytes into (header text length, NUL count), independently of
+    /// the reader.
+    fn header_and_padding(bytes: &[u8]) -> (usize, usize) {
+        let header = bytes.iter().position(|&b| b == 0).expect("a NUL");
+        let nuls = bytes[header..].iter().take_while(|&&b| b == 0).count();
+        (header, nuls)
+    }
+
+    #[test]
+    fn padding_rule_holds_for_every_header_length_mod_4() {
+        // Titles of growing length shift the header length through all residues
+        // mod 4; the pixel block starts with a non-zero byte so the NUL count is exact.
+        let data = [1.1; 6];
+        assert_ne!((1.1f32).to_le_bytes()[0], 0);
+        let mut residues = std::collections::BTreeSet::new();
+        for n in 0..12 {
+            let title = "t".repeat(n + 1);
+            let bytes = encode(&image(&data, &[], &title)).expect("valid image");
+            let (header, nuls) = header_and_padding(&bytes);
+            assert!((1..=4).contains(&nuls), "{nuls} NULs after {header} bytes");
+            assert_eq!((header + nuls) % 4, 0);
+            assert_eq!(bytes.len(), header + nuls + 4 * 6);
+            residues.insert(header % 4);
+        }
+        assert_eq!(residues.len(), 4, "all four residues were exercised");
+    }
+
+    #[test]
+    fn padding_len_is_one_to_four() {
+        assert_eq!(padding_len(0), 4);
+        assert_eq!(padding_len(1), 3);
+        assert_eq!(padding_len(2), 2);
+        assert_eq!(padding_len(3), 1);
+        assert_eq!(padding_len(4), 4);
+        assert_eq!(padding_len(103), 1);
+    }
+
+    #[test]
+    fn header_starts_with_magic_and_lists_the_keys() {
+        let extra = [("Prescan".to_owned(), "frame-000001".to_owned())];
+        let bytes = encode(&image(&DATA, &extra, "Trace")).expect("valid image");
+        let (header, _) = header_and_padding(&bytes);
+        let text = std::str::from_utf8(&bytes[..header]).expect("ASCII");
+        assert_eq!(
+            text,
+            "Gwyddion Simple Field 1.0\nXRes = 3\nYRes = 2\nXReal = 0.00001\n\
+             YReal = 0.000005\nXOffset = 0\nYOffset = -0.00000025\nXYUnits = m\n\
+             ZUnits = m\nTitle = Trace\nPrescan = frame-000001\n"
+        );
+    }
+
+    #[test]
+    fn round_trip_through_the_reader() {
+        let extra = [("Line rate".to_owned(), "10 Hz".to_owned())];
+        let bytes = encode(&image(&DATA, &extra, "")).expect("valid image");
+        let read = read_gsf(&bytes).expect("readable");
+        assert_eq!((read.x_res, read.y_res), (3, 2));
+        let want: Vec<f32> = DATA.iter().map(|&v| v as f32).collect();
+        assert_eq!(read.data, want);
+        assert_eq!(read.value("XReal"), Some("0.00001"));
+        assert_eq!(read.value("Line rate"), Some("10 Hz"));
+        assert_eq!(read.value("Title"), None, "an empty title is omitted");
+    }
+
+    #[test]
+    fn write_gsf_writes_exactly_the_encoding() {
+        let mut out = Vec::new();
+        write_gsf(&mut out, &image(&DATA, &[], "x")).expect("valid image");
+        assert_eq!(out, encode(&image(&DATA, &[], "x")).expect("valid image"));
+    }
+
+    #[test]
+    fn wrong_data_length_is_refused() {
+        let err = encode(&image(&DATA[..5], &[], "")).expect_err("5 of 6 values");
+        assert!(matches!(
+            err,
+            GsfError::DataLength {
+                x_res: 3,
+                y_res: 2,
+                got: 5
+            }
+        ));
+    }
+
+    #[test]
+    fn non_finite_pixels_are_refused_with_their_position() {
+        for bad_value in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e300] {
+            let mut data = DATA;
+            data[4] = bad_value;
+            let mut out = Vec::new();
+            let err = write_gsf(&mut out, &image(&data, &[], "")).expect_err("non-finite");
+            assert!(
+                matches!(
+                    err,
+                    GsfError::NonFinite {
+                        row: 1,
+                        column: 1,
+                        ..
+                    }
+                ),
+                "{err}"
+            );
+            assert!(out.is_empty(), "nothing is written on error");
+        }
+    }
+
+    #[test]
+    fn bad_header_values_are_refused() {
+        let cases: Vec<(Vec<(String, String)>, &str)> = vec![
+            (vec![("Note".into(), "two\nlines".into())], "Note"),
+            (vec![("Note".into(), "nul\0".into())], "Note"),
+            (vec![("Note".into(), "cr\r".into())], "Note"),
+            (vec![("".into(), "v".into())], ""),
+            (vec![("a=b".into(), "v".into())], "a=b"),
+            (vec![(" pad".into(), "v".into())], " pad"),
+            (vec![("XRes".into(), "7".into())], "XRes"),
+        ];
+        for (extra, key) in &cases {
+            let err = encode(&image(&DATA, extra, "")).expect_err("bad header");
+            assert!(
+                matches!(&err, GsfError::BadHeader { key: k, .. } if k == key),
+                "{extra:?}: {err}"
+            );
+        }
+        let err = encode(&image(&DATA, &[], "a\nb")).expect_err("bad title");
+        assert!(matches!(err, GsfError::BadHeader { key, .. } if key == "Title"));
+
+        let mut zero = image(&[], &[], "");
+        zero.x_res = 0;
+        assert!(matches!(encode(&zero), Err(GsfError::BadHeader { key, .. }) if key == "XRes"));
+        let mut size = image(&DATA, &[], "");
+        size.y_real_m = f64::NAN;
+        assert!(matches!(encode(&size), Err(GsfError::BadHeader { key, .. }) if key == "YReal"));
+        size.y_real_m = 0.0;
+        assert!(matches!(encode(&size), Err(GsfError::BadHeader { key, .. }) if key == "YReal"));
+        let mut offset = image(&DATA, &[], "");
+        offset.x_offset_m = f64::INFINITY;
+        assert!(
+            matches!(encode(&offset), Err(GsfError::BadHeader { key, .. }) if key == "XOffset")
+        );
+    }
+
+    #[test]
+    fn io_errors_are_reported() {
+        struct Broken;
+        impl Write for Broken {
+            fn write(&mut self, _: &[u8]) -> std::io::Result<usize> {
+                Err(std::io::Error::other("disk on fire"))
+            }
+            fn flush(&mut self) -> std::io::Result<()> {
+                Ok(())
+            }
+        }
+        let err = write_gsf(&mut Broken, &image(&DATA, &[], "")).expect_err("broken writer");
+        assert!(matches!(err, GsfError::Io(_)));
+        assert!(err.to_string().contains("disk on fire"));
+    }
+
+    #[test]
+    fn reader_refuses_damaged_files() {
+        let good = encode(&image(&DATA, &[], "")).expect("valid image");
+        assert!(matches!(read_gsf(b"P5\n3 2\n"), Err(GsfError::NotGsf)));
+        assert!(matches!(
+            read_gsf(&good[..good.len() - 1]),
+            Err(GsfError::PixelBytes {
+                expected: 24,
+                got: 23
+            })
+        ));
+        let mut longer = good.clone();
+        longer.push(0);
+        assert!(matches!(
+            read_gsf(&longer),
+            Err(GsfError::PixelBytes { .. })
+        ));
+        let (header, _) = header_and_padding(&good);
+        assert!(matches!(
+            read_gsf(&good[..header]),
+            Err(GsfError::Malformed(_))
+        ));
+        let no_yres = b"Gwyddion Simple Field 1.0\nXRes = 1\n\0\0\0\0\0\0\0\0";
+        assert!(matches!(
+            read_gsf(no_yres),
+            Err(GsfError::BadHeader { key, .. }) if key == "YRes"
+        ));
+        let mut nan = good.clone();
+        let last = nan.len() - 4;
+        nan[last..].copy_from_slice(&f32::NAN.to_le_bytes());
+        assert!(matches!(
+            read_gsf(&nan),
+            Err(GsfError::NonFinite {
+                row: 1,
+                column: 2,
+                ..
+            })
+        ));
+    }
+}

@@ -1,0 +1,18 @@
+//! Acquisition output: frames on disk (DESIGN §5).
+//!
+//! A frame is one image: a Gwyddion Simple Field file per channel (trace and retrace
+//! topography, lengths and heights in metres) and a JSON metadata file (settings, fit
+//! used, prescan id, timings, metrics), stored crash-safely by [`FrameStore`]. The
+//! same store keeps small state that must survive a restart, such as the last good
+//! fit.
+//!
+//! | module | owns |
+//! |---|---|
+//! | [`gsf`] | the GSF format: writer and reader, no file system |
+//! | [`store`] | the frame directory layout, atomic writes, listing, state files |
+
+pub mod gsf;
+pub mod store;
+
+pub use gsf::{GsfData, GsfError, GsfImage, read_gsf, write_gsf};
+pub use store::{FrameFiles, FrameStore, StoreError};

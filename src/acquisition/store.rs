@@ -1,0 +1,718 @@
+//! The frame store: every frame as a directory of files under `data_dir/frames/`, and
+//! small state files (the last good fit) directly in `data_dir/` (DESIGN §5).
+//!
+//! ```text
+//! data_dir/
+//!   fit.json                          state, see FrameStore::save_state
+//!   frames/
+//!     frame-000001/
+//!       frame-000001.json             metadata: settings, fit, prescan id, timings …
+//!       frame-000001-trace.gsf        one GSF file per channel
+//!       frame-000001-retrace.gsf
+//!       frame-000001-truth.json       extras
+//!     .tmp-frame-000002/              a frame being written (or left by a crash)
+//! ```
+//!
+//! Crash safety comes from renames, which POSIX makes atomic: a frame is written in
+//! full into `frames/.tmp-<id>/`, every file synced, then the directory is renamed to
+//! `frames/<id>/` and `frames/` itself synced. A crash therefore leaves either the
+//! complete frame or a `.tmp-` directory, which [`FrameStore::open`] removes; no file
+//! is ever half written under its final name. State files go the same way through a
+//! temporary file in `data_dir/`.
+
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use serde_json::Value;
+
+use super::gsf::{self, GsfError, GsfImage};
+
+/// Prefix of everything written but not yet renamed into place.
+const TMP_PREFIX: &str = ".tmp-";
+/// Prefix of a frame id; the number follows, zero-padded to [`ID_DIGITS`].
+const ID_PREFIX: &str = "frame-";
+/// Digits of the frame number in an id (more once the number outgrows them).
+const ID_DIGITS: usize = 6;
+/// Longest channel, extra or state name accepted.
+const MAX_NAME_LEN: usize = 64;
+
+/// Distinguishes the temporary files of concurrent [`FrameStore::save_state`] calls.
+static STATE_TMP_SEQ: AtomicU64 = AtomicU64::new(0);
+
+/// One frame to be saved by [`FrameStore::save`], borrowed from the caller.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameFiles<'a> {
+    /// The frame id, from [`FrameStore::next_id`] (`frame-NNNNNN`).
+    pub id: &'a str,
+    /// The metadata (settings, fit used, prescan id, timings, metrics); `<id>.json`,
+    /// and what [`FrameStore::list`] and [`FrameStore::get`] return.
+    pub meta: &'a Value,
+    /// The image channels, e.g. trace and retrace topography; one GSF file each.
+    pub channels: &'a [GsfImage<'a>],
+    /// File stems of the channels, one per channel and distinct, e.g.
+    /// `["trace", "retrace"]`: `<id>-trace.gsf`, `<id>-retrace.gsf`.
+    pub channel_names: &'a [&'a str],
+    /// Further JSON documents, e.g. `("truth", value)` → `<id>-truth.json`.
+    pub extra_json: &'a [(&'a str, &'a Value)],
+}
+
+/// Why the store cannot do what was asked. Every message names the path and says
+/// what to do; it includes the underlying error's text so it stands on one line.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// A file-system operation failed.
+    #[error("cannot {action} {}: {error}; check storage.data_dir", .path.display())]
+    Io {
+        /// What was being done, e.g. `write frame frame-000001 to`.
+        action: String,
+        /// The path it was done to.
+        path: PathBuf,
+        /// What the operating system said.
+        error: io::Error,
+    },
+    /// The id is not of the form `frame-NNNNNN` (this also refuses path traversal).
+    #[error(
+        "`{id}` is not a frame id: expected `frame-` and six digits, e.g. frame-000001; take one from next_id()"
+    )]
+    BadId {
+        /// The id given.
+        id: String,
+    },
+    /// A channel, extra or state name would not make a plain file name.
+    #[error(
+        "{what} name `{name}` is not allowed: use 1 to {MAX_NAME_LEN} ASCII letters, digits, `_` or `-`"
+    )]
+    BadName {
+        /// `channel`, `extra` or `state`.
+        what: &'static str,
+        /// The name given.
+        name: String,
+    },
+    /// The channels and their names do not pair up.
+    #[error(
+        "frame {id} has {channels} channels but {names} channel names; give one name per channel"
+    )]
+    ChannelNames {
+        /// The frame id.
+        id: String,
+        /// Channels given.
+        channels: usize,
+        /// Names given.
+        names: usize,
+    },
+    /// Two channels, or two extras, share a name.
+    #[error("frame {id} has two {what}s named `{name}`; give each a distinct name")]
+    Duplicate {
+        /// The frame id.
+        id: String,
+        /// `channel` or `extra`.
+        what: &'static str,
+        /// The repeated name.
+        name: String,
+    },
+    /// A frame with this id exists already, or is being written right now.
+    #[error("frame {id} already exists or is being written ({}); take a fresh id from next_id()", .path.display())]
+    Exists {
+        /// The frame id.
+        id: String,
+        /// The directory in the way.
+        path: PathBuf,
+    },
+    /// A channel cannot be encoded as GSF; nothing was written.
+    #[error("cannot save channel `{channel}` of frame {id}: {error}")]
+    Encode {
+        /// The frame id.
+        id: String,
+        /// The channel name.
+        channel: String,
+        /// What is wrong with the image.
+        error: GsfError,
+    },
+    /// A stored GSF file cannot be read back.
+    #[error("{} is not a readable GSF file: {error}; move the frame directory out of storage.data_dir", .path.display())]
+    BadGsf {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        error: GsfError,
+    },
+    /// A stored JSON file (frame metadata, extra or state) is corrupt.
+    #[error("{} is not valid JSON ({error}); move it away or delete it, then retry", .path.display())]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// Where parsing failed.
+        error: serde_json::Error,
+    },
+}
+
+/// Frames and state on disk under one data directory. Shareable between threads:
+/// every method takes `&self`.
+#[derive(Debug)]
+pub struct FrameStore {
+    /// The data directory, for state files.
+    data_dir: PathBuf,
+    /// `data_dir/frames`, one directory per frame.
+    frames_dir: PathBuf,
+    /// Number of the next id [`FrameStore::next_id`] hands out; above every frame on
+    /// disk so a number is never reused, atomic so threads never get the same one.
+    next_number: AtomicU64,
+}
+
+impl FrameStore {
+    /// Opens the store in `data_dir`, creating `data_dir/frames/` if needed.
+    ///
+    /// Removes what a crash left behind (`.tmp-*` directories in `frames/`, `.tmp-*`
+    /// state files in `data_dir/`), with a warning naming them, and continues the
+    /// frame numbering after the highest frame on disk.
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::Io`] if the directory cannot be created or listed, or a leftover
+    /// cannot be removed.
+    pub fn open(data_dir: &Path) -> Result<FrameStore, StoreError> {
+        let frames_dir = data_dir.join("frames");
+        fs::create_dir_all(&frames_dir)
+            .map_err(|e| io_error("create the frames directory", &frames_dir, e))?;
+
+        let mut highest = 0;
+        let mut removed = Vec::new();
+        for (name, path, is_dir) in entries(&frames_dir)? {
+            if name.starts_with(TMP_PREFIX) {
+                remove_leftover(&path, is_dir)?;
+                removed.push(path);
+            } else if let Some(number) = parse_id(&name).filter(|_| is_dir) {
+                highest = highest.max(number);
+            }
+        }
+        for (name, path, is_dir) in entries(data_dir)? {
+            if name.starts_with(TMP_PREFIX) && !is_dir {
+                remove_leftover(&path, false)?;
+                removed.push(path);
+            }
+        }
+        if !removed.is_empty() {
+            let names: Vec<String> = removed.iter().map(|p| p.display().to_string()).collect();
+            tracing::warn!(
+                count = removed.len(),
+                removed = ?names,
+                "removed files left by an interrupted write (a crash or kill); \
+                 the frames they belonged to were never completed"
+            );
+        }
+        Ok(FrameStore {
+            data_dir: data_dir.to_owned(),
+            frames_dir,
+            next_number: AtomicU64::new(highest + 1),
+        })
+    }
+
+    /// The directory holding one directory per frame (`data_dir/frames`).
+    pub fn frames_dir(&self) -> &Path {
+        &self.frames_dir
+    }
+
+    /// The data directory the store was opened on.
+    pub fn data_dir(&self) -> &Path {
+        &self.data_dir
+    }
+
+    /// Returns a fresh frame id: `frame-000001`, `frame-000002`, … strictly
+    /// increasing across calls from any thread, and above every frame on disk when
+    /// the store was opened or saved since.
+    pub fn next_id(&self) -> String {
+        format_id(self.next_number.fetch_add(1, Ordering::Relaxed))
+    }
+
+    /// Saves one frame, crash-safely, and returns the paths of its files in their
+    /// final place: the metadata first, then the channels, then the extras, in the
+    /// order given.
+    ///
+    /// Everything is validated and encoded in memory first, so an invalid frame writes
+    /// nothing. The files are then written and synced in `frames/.tmp-<id>/`, which is
+    /// renamed to `frames/<id>/`; `frames/` is synced last.
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::BadId`] for an id not of the form `frame-NNNNNN`,
+    /// [`StoreError::ChannelNames`], [`StoreError::BadName`] or
+    /// [`StoreError::Duplicate`] for names that do not make distinct plain file names,
+    /// [`StoreError::Encode`] for a channel GSF refuses, [`StoreError::Exists`] if the
+    /// frame exists or is being written, and [`StoreError::Io`] if writing fails (the
+    /// temporary directory is then removed).
+    pub fn save(&self, frame: &FrameFiles) -> Result<Vec<PathBuf>, StoreError> {
+        let id = frame.id;
+        let number = parse_id(id).ok_or_else(|| StoreError::BadId { id: id.to_owned() })?;
+        let files = encode_frame(frame)?;
+
+        let final_dir = self.frames_dir.join(id);
+        if fs::symlink_metadata(&final_dir).is_ok() {
+            return Err(StoreError::Exists {
+                id: id.to_owned(),
+                path: final_dir,
+            });
+        }
+        let tmp_dir = self.frames_dir.join(format!("{TMP_PREFIX}{id}"));
+        match fs::create_dir(&tmp_dir) {
+            Ok(()) => {}
+            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {
+                return Err(StoreError::Exists {
+                    id: id.to_owned(),
+                    path: tmp_dir,
+                });
+            }
+            Err(e) => {
+                return Err(io_error(
+                    &format!("write frame {id} to"),
+                    &self.frames_dir,
+                    e,
+                ));
+            }
+        }
+
+        if let Err(e) = self.fill_and_rename(id, &files, &tmp_dir, &final_dir) {
+            if let Err(cleanup) = fs::remove_dir_all(&tmp_dir) {
+                if cleanup.kind() != io::ErrorKind::NotFound {
+                    tracing::warn!(
+                        path = %tmp_dir.display(),
+                        error = %cleanup,
+                        "cannot remove the temporary directory of a failed save; \
+                         it will be removed when the store is next opened"
+                    );
+                }
+            }
+            return Err(e);
+        }
+        // An id given by the caller rather than by next_id must not be handed out again.
+        self.next_number.fetch_max(number + 1, Ordering::Relaxed);
+        Ok(files
+            .into_iter()
+            .map(|(name, _)| final_dir.join(name))
+            .collect())
+    }
+
+    /// Writes `files` into `tmp_dir`, syncs them, renames `tmp_dir` to `final_dir` and
+    /// syncs `frames/`.
+    fn fill_and_rename(
+        &self,
+        id: &str,
+        files: &[(String, Vec<u8>)],
+        tmp_dir: &Path,
+        final_dir: &Path,
+    ) -> Result<(), StoreError> {
+        let action = format!("write frame {id} to");
+        for (name, bytes) in files {
+            let path = tmp_dir.join(name);
+            write_synced(&path, bytes).map_err(|e| io_error(&action, &path, e))?;
+        }
+        sync_dir(tmp_dir).map_err(|e| io_error(&action, tmp_dir, e))?;
+        match fs::rename(tmp_dir, final_dir) {
+            Ok(()) => {}
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::AlreadyExists | io::ErrorKind::DirectoryNotEmpty
+                ) =>
+            {
+                return Err(StoreError::Exists {
+                    id: id.to_owned(),
+                    path: final_dir.to_owned(),
+                });
+            }
+            Err(e) => return Err(io_error(&action, final_dir, e)),
+        }
+        sync_dir(&self.frames_dir).map_err(|e| io_error(&action, &self.frames_dir, e))
+    }
+
+    /// Returns the metadata of every complete frame, newest (highest number) first.
+    ///
+    /// A frame whose metadata is missing, unreadable or not valid JSON is skipped
+    /// with a warning naming it; one bad frame never hides the others.
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::Io`] if `frames/` itself cannot be listed.
+    pub fn list(&self) -> Result<Vec<Value>, StoreError> {
+        let mut ids: Vec<(u64, String)> = entries(&self.frames_dir)?
+            .into_iter()
+            .filter(|(_, _, is_dir)| *is_dir)
+            .filter_map(|(name, _, _)| parse_id(&name).map(|n| (n, name)))
+            .collect();
+        ids.sort_unstable_by_key(|&(number, _)| std::cmp::Reverse(number));
+
+        let mut frames = Vec::with_capacity(ids.len());
+        for (_, id) in ids {
+            match self.get(&id) {
+                Ok(Some(meta)) => frames.push(meta),
+                Ok(None) => tracing::warn!(
+                    frame = %id,
+                    path = %self.meta_path(&id).display(),
+                    "skipping frame {id}: its metadata file is missing"
+                ),
+                Err(error) => tracing::warn!(
+                    frame = %id,
+                    %error,
+                    "skipping frame {id}: its metadata cannot be read"
+                ),
+            }
+        }
+        Ok(frames)
+    }
+
+    /// Returns the metadata of frame `id`, or `None` if there is no such frame (or
+    /// `id` is not a frame id at all).
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::Corrupt`] if the metadata is not valid JSON, [`StoreError::Io`]
+    /// if it cannot be read.
+    pub fn get(&self, id: &str) -> Result<Option<Value>, StoreError> {
+        if parse_id(id).is_none() {
+            return Ok(None);
+        }
+        read_json(&self.meta_path(id))
+    }
+
+    /// Returns the pixels of channel `channel` of frame `id` (row-major, as saved,
+    /// narrowed to `f32` precision by the format), or `None` if the frame or the
+    /// channel does not exist (or either name is invalid).
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::BadGsf`] if the file is not a valid GSF file, [`StoreError::Io`]
+    /// if it cannot be read.
+    pub fn read_channel(&self, id: &str, channel: &str) -> Result<Option<Vec<f64>>, StoreError> {
+        if parse_id(id).is_none() || !valid_name(channel) {
+            return Ok(None);
+        }
+        let path = self.frames_dir.join(id).join(format!("{id}-{channel}.gsf"));
+        let Some(bytes) = read_optional(&path)? else {
+            return Ok(None);
+        };
+        let data = gsf::read_gsf(&bytes).map_err(|error| StoreError::BadGsf {
+            path: path.clone(),
+            error,
+        })?;
+        Ok(Some(data.data.into_iter().map(f64::from).collect()))
+    }
+
+    /// Returns the extra JSON document `name` of frame `id`, or `None` if the frame
+    /// or the extra does not exist (or either name is invalid).
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::Corrupt`] if the file is not valid JSON, [`StoreError::Io`] if it
+    /// cannot be read.
+    pub fn read_extra(&self, id: &str, name: &str) -> Result<Option<Value>, StoreError> {
+        if parse_id(id).is_none() || !valid_name(name) {
+            return Ok(None);
+        }
+        read_json(&self.frames_dir.join(id).join(format!("{id}-{name}.json")))
+    }
+
+    /// Saves a small state document as `data_dir/<name>.json`, atomically: it is
+    /// written and synced under a temporary name in `data_dir/`, renamed over the old
+    /// file, and `data_dir/` synced. A reader sees the old or the new document, never
+    /// a mix. `name` may be given with or without `.json` (`fit` and `fit.json` are the
+    /// same file).
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::BadName`] for a name that is not a plain file stem,
+    /// [`StoreError::Io`] if writing fails.
+    pub fn save_state(&self, name: &str, value: &Value) -> Result<(), StoreError> {
+        let (stem, path) = self.state_path(name)?;
+        let tmp = self.data_dir.join(format!(
+            "{TMP_PREFIX}{stem}.json.{}-{}",
+            std::process::id(),
+            STATE_TMP_SEQ.fetch_add(1, Ordering::Relaxed)
+        ));
+        let action = "save state file";
+        let result = write_synced(&tmp, &json_bytes(value))
+            .map_err(|e| io_error(action, &tmp, e))
+            .and_then(|()| fs::rename(&tmp, &path).map_err(|e| io_error(action, &path, e)));
+        if let Err(e) = result {
+            // Best effort: a leftover is removed by the next open anyway.
+            let _ = fs::remove_file(&tmp);
+            return Err(e);
+        }
+        sync_dir(&self.data_dir).map_err(|e| io_error(action, &self.data_dir, e))
+    }
+
+    /// Loads the state document `name` saved by [`FrameStore::save_state`], or `None`
+    /// if it was never saved.
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::BadName`] for a name that is not a plain file stem,
+    /// [`StoreError::Corrupt`] (naming the file) if it is not valid JSON,
+    /// [`StoreError::Io`] if it cannot be read.
+    pub fn load_state(&self, name: &str) -> Result<Option<Value>, StoreError> {
+        read_json(&self.state_path(name)?.1)
+    }
+
+    /// `frames/<id>/<id>.json`.
+    fn meta_path(&self, id: &str) -> PathBuf {
+        self.frames_dir.join(id).join(format!("{id}.json"))
+    }
+
+    /// The stem and `data_dir/<stem>.json` of a state name given as `stem` or
+    /// `stem.json`.
+    fn state_path<'n>(&self, name: &'n str) -> Result<(&'n str, PathBuf), StoreError> {
+        let stem = name.strip_suffix(".json").unwrap_or(name);
+        if !valid_name(stem) {
+            return Err(StoreError::BadName {
+                what: "state",
+                name: name.to_owned(),
+            });
+        }
+        Ok((stem, self.data_dir.join(format!("{stem}.json"))))
+    }
+}
+
+/// Validates the names of `frame` and encodes all its files in memory:
+/// `(file name, bytes)`, metadata first, then channels, then extras.
+fn encode_frame(frame: &FrameFiles) -> Result<Vec<(String, Vec<u8>)>, StoreError> {
+    let id = frame.id;
+    if frame.channels.len() != frame.channel_names.len() {
+        return Err(StoreError::ChannelNames {
+            id: id.to_owned(),
+            channels: frame.channels.len(),
+            names: frame.channel_names.len(),
+        });
+    }
+    let mut files = vec![(format!("{id}.json"), json_bytes(frame.meta))];
+
+    let mut seen: Vec<&str> = Vec::new();
+    for (image, &name) in frame.channels.iter().zip(frame.channel_names) {
+        check_new_name(id, "channel", name, &mut seen)?;
+        let bytes = gsf::encode(image).map_err(|error| StoreError::Encode {
+            id: id.to_owned(),
+            channel: name.to_owned(),
+            error,
+        })?;
+        files.push((format!("{id}-{name}.gsf"), bytes));
+    }
+    seen.clear();
+    for &(name, value) in frame.extra_json {
+        check_new_name(id, "extra", name, &mut seen)?;
+        files.push((format!("{id}-{name}.json"), json_bytes(value)));
+    }
+    Ok(files)
+}
+
+/// Refuses `name` if it is not a plain file stem or is already in `seen`; else adds it.
+fn check_new_name<'n>(
+    id: &str,
+    what: &'static str,
+    name: &'n str,
+    seen: &mut Vec<&'n str>,
+) -> Result<(), StoreError> {
+    if !valid_name(name) {
+        return Err(StoreError::BadName {
+            what,
+            name: name.to_owned(),
+        });
+    }
+    if seen.contains(&name) {
+        return Err(StoreError::Duplicate {
+            id: id.to_owned(),
+            what,
+            name: name.to_owned(),
+        });
+    }
+    seen.push(name);
+    Ok(())
+}
+
+/// True if and only if `name` is 1..=64 ASCII letters, digits, `_` or `-`: a file
+/// stem that cannot climb out of its directory or hide as a dot file.
+fn valid_name(name: &str) -> bool {
+    (1..=MAX_NAME_LEN).contains(&name.len())
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+/// `frame-` and the number, zero-padded to six digits.
+fn format_id(number: u64) -> String {
+    format!("{ID_PREFIX}{number:0ID_DIGITS$}")
+}
+
+/// The number of a frame id, if and only if `id` is exactly what [`format_id`] makes
+/// of it (so `frame-01`, `frame-+00001` or `frame-000001/..` are not ids).
+fn parse_id(id: &str) -> Option<u64> {
+    let digits = id.strip_prefix(ID_PREFIX)?;
+    if digits.len() < ID_DIGITS || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    let number: u64 = digits.parse().ok()?;
+    (format_id(number) == id).then_some(number)
+}
+
+/// Pretty JSON with a final newline; formatting a `Value` cannot fail.
+fn json_bytes(value: &Value) -> Vec<u8> {
+    format!("{value:#}\n").into_bytes()
+}
+
+/// `(file name, path, is a directory)` of every entry of `dir` whose name is UTF-8.
+fn entries(dir: &Path) -> Result<Vec<(String, PathBuf, bool)>, StoreError> {
+    let action = "list";
+    let mut out = Vec::new();
+    for entry in fs::read_dir(dir).map_err(|e| io_error(action, dir, e))? {
+        let entry = entry.map_err(|e| io_error(action, dir, e))?;
+        let Ok(name) = entry.file_name().into_string() else {
+            continue;
+        };
+        let is_dir = entry
+            .file_type()
+            .map_err(|e| io_error(action, &entry.path(), e))?
+            .is_dir();
+        out.push((name, entry.path(), is_dir));
+    }
+    Ok(out)
+}
+
+/// Removes a `.tmp-` file or directory left by an interrupted write.
+fn remove_leftover(path: &Path, is_dir: bool) -> Result<(), StoreError> {
+    let result = if is_dir {
+        fs::remove_dir_all(path)
+    } else {
+        fs::remove_file(path)
+    };
+    result.map_err(|e| io_error("remove the leftover of an interrupted write", path, e))
+}
+
+/// Creates `path` (which must not exist), writes `bytes`, flushes and syncs it.
+fn write_synced(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    let mut file = OpenOptions::new().write(true).create_new(true).open(path)?;
+    file.write_all(bytes)?;
+    file.flush()?;
+    file.sync_all()
+}
+
+/// Syncs a directory, making the entries created or renamed in it durable.
+#[cfg(unix)]
+fn sync_dir(dir: &Path) -> io::Result<()> {
+    File::open(dir)?.sync_all()
+}
+
+/// Directories cannot be opened for syncing here; renames are as durable as the
+/// file system makes them.
+#[cfg(not(unix))]
+fn sync_dir(_dir: &Path) -> io::Result<()> {
+    Ok(())
+}
+
+/// The bytes of `path`, or `None` if it does not exist.
+fn read_optional(path: &Path) -> Result<Option<Vec<u8>>, StoreError> {
+    match fs::read(path) {
+        Ok(bytes) => Ok(Some(bytes)),
+        Err(e)
+            if matches!(
+                e.kind(),
+                io::ErrorKind::NotFound | io::ErrorKind::NotADirectory
+            ) =>
+        {
+            Ok(None)
+        }
+        Err(e) => Err(io_error("read", path, e)),
+    }
+}
+
+/// The JSON document in `path`, or `None` if it does not exist.
+fn read_json(path: &Path) -> Result<Option<Value>, StoreError> {
+    let Some(bytes) = read_optional(path)? else {
+        return Ok(None);
+    };
+    serde_json::from_slice(&bytes)
+        .map(Some)
+        .map_err(|error| StoreError::Corrupt {
+            path: path.to_owned(),
+            error,
+        })
+}
+
+/// A [`StoreError::Io`].
+fn io_error(action: &str, path: &Path, error: io::Error) -> StoreError {
+    StoreError::Io {
+        action: action.to_owned(),
+        path: path.to_owned(),
+        error,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ids_are_zero_padded_and_parse_back() {
+        assert_eq!(format_id(1), "frame-000001");
+        assert_eq!(format_id(1_234_567), "frame-1234567");
+        for n in [0, 1, 42, 999_999, 1_000_000, u64::MAX] {
+            assert_eq!(parse_id(&format_id(n)), Some(n));
+        }
+    }
+
+    #[test]
+    fn non_canonical_and_traversing_ids_are_refused() {
+        for id in [
+            "",
+            "frame-",
+            "frame-1",
+            "frame-00001",
+            "frame-0000001",
+            "frame-+00001",
+            "frame-00000a",
+            "frame-000001/",
+            "frame-000001/../x",
+            "../frame-000001",
+            ".tmp-frame-000001",
+            "Frame-000001",
+            "frame-99999999999999999999999",
+        ] {
+            assert_eq!(parse_id(id), None, "{id:?}");
+        }
+    }
+
+    #[test]
+    fn names_must_be_plain_stems() {
+        for good in ["trace", "retrace", "truth", "fit", "a-b_9"] {
+            assert!(valid_name(good), "{good}");
+        }
+        let long = "x".repeat(MAX_NAME_LEN + 1);
+        for bad in [
+            "",
+            ".",
+            "..",
+            "a/b",
+            "a.b",
+            ".hidden",
+            "é",
+            " x",
+            long.as_str(),
+        ] {
+            assert!(!valid_name(bad), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn errors_tell_the_user_what_to_do() {
+        let io = io_error(
+            "write frame frame-000001 to",
+            Path::new("/x/frames"),
+            io::Error::from(io::ErrorKind::PermissionDenied),
+        );
+        let text = io.to_string();
+        assert!(
+            text.starts_with("cannot write frame frame-000001 to /x/frames: "),
+            "{text}"
+        );
+        assert!(text.ends_with("; check storage.data_dir"), "{text}");
+        let bad_id = StoreError::BadId { id: "x".into() };
+        assert!(bad_id.to_string().contains("frame-000001"));
+    }
+}

@@ -1,0 +1,354 @@
+//! Domain ⇄ proto. Outgoing conversions are `From`; incoming ones validate once
+//! (`TryFrom … Error = Status`), naming the field and what is allowed.
+
+use std::time::SystemTime;
+
+use tonic::Status;
+
+use super::pb;
+use crate::device::{
+    ClockKind, DeviceEvent, EventKind, FitRecord, FitSource, FrameLine, FrameMeta, JobInfo,
+    JobKind, JobState, PrescanRecord, ScannerState, SimFault, StatusSnapshot, TelemetryBatch,
+};
+use crate::postfit::{OrderResidual, TruthMetrics};
+use crate::scan::{FitOrderMode, RefitPolicy, ScanSettings, ScanSettingsPatch};
+
+/// A wall-clock time as a protobuf timestamp.
+pub fn timestamp(t: SystemTime) -> prost_types::Timestamp {
+    let d = t.duration_since(SystemTime::UNIX_EPOCH).unwrap_or_default();
+    prost_types::Timestamp {
+        seconds: d.as_secs() as i64,
+        nanos: d.subsec_nanos() as i32,
+    }
+}
+
+impl From<ScannerState> for pb::ScannerState {
+    fn from(s: ScannerState) -> Self {
+        match s {
+            ScannerState::Idle => Self::Idle,
+            ScannerState::Prescanning => Self::Prescanning,
+            ScannerState::Fitting => Self::Fitting,
+            ScannerState::Scanning => Self::Scanning,
+            ScannerState::Parking => Self::Parking,
+            ScannerState::Fault => Self::Fault,
+        }
+    }
+}
+
+impl From<ClockKind> for pb::ClockKind {
+    fn from(c: ClockKind) -> Self {
+        match c {
+            ClockKind::Realtime => Self::Realtime,
+            ClockKind::Virtual => Self::Virtual,
+        }
+    }
+}
+
+impl From<JobKind> for pb::JobKind {
+    fn from(k: JobKind) -> Self {
+        match k {
+            JobKind::Prescan => Self::Prescan,
+            JobKind::Frame => Self::Frame,
+        }
+    }
+}
+
+impl From<JobState> for pb::JobState {
+    fn from(s: JobState) -> Self {
+        match s {
+            JobState::Queued => Self::Queued,
+            JobState::Running => Self::Running,
+            JobState::Done => Self::Done,
+            JobState::Failed => Self::Failed,
+            JobState::Cancelled => Self::Cancelled,
+        }
+    }
+}
+
+impl From<EventKind> for pb::EventKind {
+    fn from(k: EventKind) -> Self {
+        match k {
+            EventKind::StateChanged => Self::StateChanged,
+            EventKind::JobProgress => Self::JobProgress,
+            EventKind::FitUpdated => Self::FitUpdated,
+            EventKind::FrameCompleted => Self::FrameCompleted,
+            EventKind::Fault => Self::Fault,
+            EventKind::JobEnded => Self::JobEnded,
+            EventKind::SettingsChanged => Self::SettingsChanged,
+        }
+    }
+}
+
+impl From<&JobInfo> for pb::Job {
+    fn from(j: &JobInfo) -> Self {
+        Self {
+            id: j.id.clone(),
+            kind: pb::JobKind::from(j.kind) as i32,
+            state: pb::JobState::from(j.state) as i32,
+            progress: j.progress,
+            phase: j.phase.clone(),
+            error: j.error.clone().unwrap_or_default(),
+            frame_id: j.frame_id.clone().unwrap_or_default(),
+            prescan_id: j.prescan_id.clone().unwrap_or_default(),
+            started_device_s: j.started_device_s,
+            ended_device_s: j.ended_device_s.unwrap_or(0.0),
+            created_at: Some(timestamp(j.created_at)),
+        }
+    }
+}
+
+impl From<&ScanSettings> for pb::ScanSettings {
+    fn from(s: &ScanSettings) -> Self {
+        Self {
+            range_um: Some(s.range_um),
+            offset_um: Some(s.offset_um),
+            pixels: Some(s.pixels),
+            lines: Some(s.lines),
+            line_rate_hz: Some(s.line_rate_hz),
+            prescan_cycles: Some(s.prescan_cycles),
+            fit_order: Some(s.fit_order),
+            fit_order_mode: match s.fit_order_mode {
+                FitOrderMode::Fixed => pb::FitOrderMode::Fixed,
+                FitOrderMode::Auto => pb::FitOrderMode::Auto,
+            } as i32,
+            fit_continuous: Some(s.fit_continuous),
+            refine_iterations: Some(s.refine_iterations),
+            refit_policy: match s.refit_policy {
+                RefitPolicy::BeforeEveryFrame => pb::RefitPolicy::BeforeEveryFrame,
+                RefitPolicy::Never => pb::RefitPolicy::Never,
+                RefitPolicy::IfOlderThan => pb::RefitPolicy::IfOlderThan,
+            } as i32,
+            refit_max_age_s: Some(s.refit_max_age_s),
+            lead_in_cycles: Some(s.lead_in_cycles),
+        }
+    }
+}
+
+impl TryFrom<pb::ScanSettings> for ScanSettingsPatch {
+    type Error = Status;
+
+    fn try_from(s: pb::ScanSettings) -> Result<Self, Status> {
+        let fit_order_mode = match pb::FitOrderMode::try_from(s.fit_order_mode) {
+            Ok(pb::FitOrderMode::Unspecified) => None,
+            Ok(pb::FitOrderMode::Fixed) => Some(FitOrderMode::Fixed),
+            Ok(pb::FitOrderMode::Auto) => Some(FitOrderMode::Auto),
+            Err(_) => {
+                return Err(Status::invalid_argument(format!(
+                    "settings.fit_order_mode = {} is not a FitOrderMode (1 = FIXED, 2 = AUTO)",
+                    s.fit_order_mode
+                )));
+            }
+        };
+        let refit_policy = match pb::RefitPolicy::try_from(s.refit_policy) {
+            Ok(pb::RefitPolicy::Unspecified) => None,
+            Ok(pb::RefitPolicy::BeforeEveryFrame) => Some(RefitPolicy::BeforeEveryFrame),
+            Ok(pb::RefitPolicy::Never) => Some(RefitPolicy::Never),
+            Ok(pb::RefitPolicy::IfOlderThan) => Some(RefitPolicy::IfOlderThan),
+            Err(_) => {
+                return Err(Status::invalid_argument(format!(
+                    "settings.refit_policy = {} is not a RefitPolicy (1 = BEFORE_EVERY_FRAME, 2 = NEVER, 3 = IF_OLDER_THAN)",
+                    s.refit_policy
+                )));
+            }
+        };
+        Ok(Self {
+            range_um: s.range_um,
+            offset_um: s.offset_um,
+            pixels: s.pixels,
+            lines: s.lines,
+            line_rate_hz: s.line_rate_hz,
+            prescan_cycles: s.prescan_cycles,
+            fit_order: s.fit_order,
+            fit_order_mode,
+            fit_continuous: s.fit_continuous,
+            refine_iterations: s.refine_iterations,
+            refit_policy,
+            refit_max_age_s: s.refit_max_age_s,
+            lead_in_cycles: s.lead_in_cycles,
+        })
+    }
+}
+
+impl From<&OrderResidual> for pb::OrderResidual {
+    fn from(r: &OrderResidual) -> Self {
+        Self {
+            order: r.order as u32,
+            forward_rms_v: r.forward_rms_v,
+            backward_rms_v: r.backward_rms_v,
+        }
+    }
+}
+
+impl From<&FitRecord> for pb::Fit {
+    fn from(f: &FitRecord) -> Self {
+        Self {
+            forward: Some(pb::Polynomial {
+                coefficients: f.fit.forward.coefficients.clone(),
+            }),
+            backward: Some(pb::Polynomial {
+                coefficients: f.fit.backward.coefficients.clone(),
+            }),
+            order: f.fit.order() as u32,
+            source: match f.source {
+                FitSource::Prescan => pb::FitSource::Prescan,
+                FitSource::Override => pb::FitSource::Override,
+            } as i32,
+            created_at: Some(timestamp(f.created_at)),
+            prescan_id: f.prescan_id.clone().unwrap_or_default(),
+            settings: Some((&f.settings).into()),
+            residual: Some((&f.residual).into()),
+            locked: f.locked,
+            continuous: f.fit.continuous,
+            refinements: f.refinements as u32,
+            created_device_s: f.created_device_s,
+        }
+    }
+}
+
+/// The status message, with the lease holder (the API's, not the device's, state).
+pub fn status(s: &StatusSnapshot, control_holder: Option<String>) -> pb::Status {
+    pb::Status {
+        state: pb::ScannerState::from(s.state) as i32,
+        job: s.job.as_ref().map(Into::into),
+        fit: s.fit.as_ref().map(Into::into),
+        device: Some(pb::DeviceInfo {
+            kind: s.device.kind.clone(),
+            sample_rate_hz: s.device.sample_rate_hz,
+            drive_min_v: s.device.drive_min_v,
+            drive_max_v: s.device.drive_max_v,
+            clock: pb::ClockKind::from(s.clock) as i32,
+        }),
+        fault: s.fault.as_ref().map(|f| pb::Fault {
+            reason: f.reason.clone(),
+            at_device_s: f.at_device_s,
+            job_id: f.job_id.clone().unwrap_or_default(),
+        }),
+        device_time_s: s.device_time_s,
+        max_lateness_s: s.max_lateness_s,
+        frames_completed: s.frames_completed,
+        control_holder,
+    }
+}
+
+/// One WatchStatus message.
+pub fn status_event(
+    e: &DeviceEvent,
+    lagged: u64,
+    control_holder: Option<String>,
+) -> pb::StatusEvent {
+    pb::StatusEvent {
+        status: Some(status(&e.status, control_holder)),
+        kind: pb::EventKind::from(e.kind) as i32,
+        lagged,
+        frame_id: e.frame_id.clone().unwrap_or_default(),
+    }
+}
+
+impl From<&PrescanRecord> for pb::Prescan {
+    fn from(p: &PrescanRecord) -> Self {
+        let m = p.average.forward.len();
+        Self {
+            id: p.id.clone(),
+            forward_v: p.average.forward.clone(),
+            backward_v: p.average.backward.clone(),
+            phase_u: (0..m).map(|j| 2.0 * j as f64 / m as f64 - 1.0).collect(),
+            residuals: p.sweep.iter().map(Into::into).collect(),
+            cycles_used: p.average.cycles_used as u32,
+            cycles_dropped: p.cycles_dropped as u32,
+            duration_s: p.duration_s,
+            started_device_s: p.started_device_s,
+            settings: Some((&p.settings).into()),
+            tracking_rms_um: p.tracking_rms_um,
+        }
+    }
+}
+
+impl From<&TruthMetrics> for pb::TruthMetrics {
+    fn from(m: &TruthMetrics) -> Self {
+        Self {
+            rms_error_pct: m.rms_error_pct(),
+            max_error_pct: m.max_error_pct(),
+            rms_error_nm: m.rms_error_um * 1e3,
+            noise_rms_nm: m.noise_rms_um * 1e3,
+            ringing_rms_nm: m.ringing_rms_um * 1e3,
+        }
+    }
+}
+
+impl From<&FrameMeta> for pb::Frame {
+    fn from(f: &FrameMeta) -> Self {
+        Self {
+            id: f.id.clone(),
+            created_at: Some(timestamp(f.created_at)),
+            settings: Some((&f.settings).into()),
+            fit: Some((&f.fit).into()),
+            prescan_id: f.prescan_id.clone().unwrap_or_default(),
+            started_device_s: f.started_device_s,
+            duration_s: f.duration_s,
+            prescan_duration_s: f.prescan_duration_s,
+            truth: f.truth.as_ref().map(Into::into),
+            drift_since_previous_fit_v: f.drift_since_previous_fit_v,
+            files: f.files.clone(),
+            pixels: f.pixels,
+            lines: f.lines,
+            trace_um: Vec::new(),
+            retrace_um: Vec::new(),
+            warnings: f.warnings.clone(),
+        }
+    }
+}
+
+impl From<&FrameLine> for pb::FrameLine {
+    fn from(l: &FrameLine) -> Self {
+        Self {
+            frame_id: l.frame_id.clone(),
+            line: l.line,
+            lines: l.lines,
+            trace_um: l.trace_um.clone(),
+            retrace_um: l.retrace_um.clone(),
+        }
+    }
+}
+
+/// A telemetry batch keeping every `every`-th sample.
+pub fn telemetry(b: &TelemetryBatch, every: usize, lagged: u64) -> pb::TelemetryBatch {
+    let pick = |v: &[f64]| v.iter().step_by(every.max(1)).copied().collect();
+    pb::TelemetryBatch {
+        device_time_s: pick(&b.device_time_s),
+        reference_um: pick(&b.reference_um),
+        measured_um: pick(&b.measured_um),
+        drive_v: pick(&b.drive_v),
+        lagged,
+    }
+}
+
+impl TryFrom<i32> for SimFaultArg {
+    type Error = Status;
+
+    fn try_from(v: i32) -> Result<Self, Status> {
+        match pb::SimFault::try_from(v) {
+            Ok(pb::SimFault::None) => Ok(Self(SimFault::None)),
+            Ok(pb::SimFault::SensorDropout) => Ok(Self(SimFault::SensorDropout)),
+            Ok(pb::SimFault::SensorSaturation) => Ok(Self(SimFault::SensorSaturation)),
+            Ok(pb::SimFault::StuckDrive) => Ok(Self(SimFault::StuckDrive)),
+            Ok(pb::SimFault::Unspecified) | Err(_) => Err(Status::invalid_argument(format!(
+                "fault = {v} is not a SimFault (1 = NONE, 2 = SENSOR_DROPOUT, 3 = SENSOR_SATURATION, 4 = STUCK_DRIVE)"
+            ))),
+        }
+    }
+}
+
+/// A validated simulator fault from the wire.
+#[derive(Debug, Clone, Copy)]
+pub struct SimFaultArg(pub SimFault);
+
+impl From<SimFault> for pb::SimFault {
+    fn from(f: SimFault) -> Self {
+        match f {
+            SimFault::None => Self::None,
+            SimFault::SensorDropout => Self::SensorDropout,
+            SimFault::SensorSaturation => Self::SensorSaturation,
+            SimFault::StuckDrive => Self::StuckDrive,
+        }
+    }
+}

@@ -1,0 +1,159 @@
+//! The control lease (DESIGN §3): one client at a time may command the scanner while
+//! it holds an expiring lease; with no lease held, anyone may. Expiry runs on tokio's
+//! clock, so tests can pause time.
+
+use std::sync::Mutex;
+use std::time::{Duration, SystemTime};
+
+use tokio::time::Instant;
+use tonic::Status;
+
+/// A lease as granted.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LeaseInfo {
+    /// The id to pass as `lease_id`.
+    pub id: String,
+    /// Who holds it.
+    pub holder: String,
+    /// When it expires (wall clock).
+    pub expires_at: SystemTime,
+}
+
+/// The lease in force, if any.
+#[derive(Debug)]
+struct Held {
+    info: LeaseInfo,
+    expires: Instant,
+}
+
+/// The lease registry.
+#[derive(Debug)]
+pub struct Leases {
+    /// The lease in force (expired ones are cleared when looked at).
+    held: Mutex<Option<Held>>,
+    /// Duration of a lease when the client asks for none.
+    default: Duration,
+    /// Longest lease granted.
+    max: Duration,
+}
+
+impl Leases {
+    /// A registry granting `default` leases, at most `max`.
+    pub fn new(default: Duration, max: Duration) -> Self {
+        Self {
+            held: Mutex::new(None),
+            default,
+            max,
+        }
+    }
+
+    fn duration(&self, seconds: f64) -> Result<Duration, Status> {
+        if seconds == 0.0 {
+            return Ok(self.default);
+        }
+        if !(seconds.is_finite() && seconds > 0.0 && seconds <= self.max.as_secs_f64()) {
+            return Err(Status::invalid_argument(format!(
+                "duration_s = {seconds}: give 0 for the default ({} s) or a number of seconds in (0, {}]",
+                self.default.as_secs_f64(),
+                self.max.as_secs_f64()
+            )));
+        }
+        Ok(Duration::from_secs_f64(seconds))
+    }
+
+    fn current(&self) -> std::sync::MutexGuard<'_, Option<Held>> {
+        let mut held = self.held.lock().unwrap_or_else(|e| e.into_inner());
+        if held.as_ref().is_some_and(|h| h.expires <= Instant::now()) {
+            *held = None;
+        }
+        held
+    }
+
+    /// Grants the lease to `holder`.
+    ///
+    /// # Errors
+    /// FAILED_PRECONDITION naming the holder while someone else holds it;
+    /// INVALID_ARGUMENT for a bad holder or duration.
+    pub fn acquire(&self, holder: &str, seconds: f64) -> Result<LeaseInfo, Status> {
+        let holder = holder.trim();
+        if holder.is_empty() || holder.len() > 128 {
+            return Err(Status::invalid_argument(
+                "holder: give who you are (1 to 128 characters)",
+            ));
+        }
+        let duration = self.duration(seconds)?;
+        let mut held = self.current();
+        if let Some(h) = held.as_ref() {
+            return Err(Status::failed_precondition(format!(
+                "control is held by {} until it is released or expires; wait or ask them",
+                h.info.holder
+            )));
+        }
+        let info = LeaseInfo {
+            id: format!("lease-{:032x}", rand::random::<u128>()),
+            holder: holder.to_string(),
+            expires_at: SystemTime::now() + duration,
+        };
+        *held = Some(Held {
+            info: info.clone(),
+            expires: Instant::now() + duration,
+        });
+        Ok(info)
+    }
+
+    /// Extends the lease `id`.
+    ///
+    /// # Errors
+    /// NOT_FOUND when `id` is not the lease in force (expired or released).
+    pub fn renew(&self, id: &str, seconds: f64) -> Result<LeaseInfo, Status> {
+        let duration = self.duration(seconds)?;
+        let mut held = self.current();
+        match held.as_mut() {
+            Some(h) if h.info.id == id => {
+                h.expires = Instant::now() + duration;
+                h.info.expires_at = SystemTime::now() + duration;
+                Ok(h.info.clone())
+            }
+            _ => Err(Status::not_found(format!(
+                "no lease {id} in force (expired or released); acquire a new one"
+            ))),
+        }
+    }
+
+    /// Gives the lease `id` back.
+    ///
+    /// # Errors
+    /// NOT_FOUND when `id` is not the lease in force.
+    pub fn release(&self, id: &str) -> Result<(), Status> {
+        let mut held = self.current();
+        match held.as_ref() {
+            Some(h) if h.info.id == id => {
+                *held = None;
+                Ok(())
+            }
+            _ => Err(Status::not_found(format!(
+                "no lease {id} in force (expired or released)"
+            ))),
+        }
+    }
+
+    /// Whether a mutating call carrying `lease_id` may proceed.
+    ///
+    /// # Errors
+    /// FAILED_PRECONDITION naming the holder when someone holds the lease and
+    /// `lease_id` is not theirs.
+    pub fn check(&self, lease_id: &str) -> Result<(), Status> {
+        match self.current().as_ref() {
+            Some(h) if h.info.id != lease_id => Err(Status::failed_precondition(format!(
+                "control is held by {}; pass its lease_id, or wait until it is released or expires",
+                h.info.holder
+            ))),
+            _ => Ok(()),
+        }
+    }
+
+    /// Who holds the lease now.
+    pub fn holder(&self) -> Option<String> {
+        self.current().as_ref().map(|h| h.info.holder.clone())
+    }
+}

@@ -1,0 +1,506 @@
+//! `postfit.v1.ScannerService`: every call validated here, answered from the device's
+//! published state or by a command to the device thread.
+
+use std::pin::Pin;
+use std::sync::Arc;
+
+use tokio::sync::{broadcast, mpsc};
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
+use tonic::{Request, Response, Status};
+
+use super::convert::{self, timestamp};
+use super::lease::{LeaseInfo, Leases};
+use super::pb;
+use super::pb::scanner_service_server::ScannerService;
+use crate::device::{Command, DeviceHandle, EventKind, FrameMeta, JobState};
+use crate::scan::ScanSettingsPatch;
+
+/// A server stream of `T`.
+type ServerStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+/// Messages buffered per streaming client before it lags (the device never waits).
+const CLIENT_BUFFER: usize = 64;
+
+/// The scanner service.
+#[derive(Debug, Clone)]
+pub struct ScannerApi {
+    /// The device.
+    device: DeviceHandle,
+    /// The control lease.
+    leases: Arc<Leases>,
+    /// Daemon shutdown: ends every stream.
+    shutdown: CancellationToken,
+    /// Telemetry rate of the device, samples/s (streams decimate from it).
+    telemetry_rate_hz: f64,
+}
+
+impl ScannerApi {
+    /// The service over `device`.
+    pub fn new(
+        device: DeviceHandle,
+        leases: Arc<Leases>,
+        shutdown: CancellationToken,
+        telemetry_rate_hz: f64,
+    ) -> Self {
+        Self {
+            device,
+            leases,
+            shutdown,
+            telemetry_rate_hz,
+        }
+    }
+
+    fn frame_meta(&self, id: &str) -> Result<FrameMeta, Status> {
+        let value = self
+            .device
+            .store()
+            .get(id)?
+            .ok_or_else(|| Status::not_found(format!("no frame {id}")))?;
+        serde_json::from_value(value)
+            .map_err(|e| Status::internal(format!("frame {id}: unreadable metadata: {e}")))
+    }
+
+    /// Spawns `forward` as the body of a stream; it gets the sender and stops when the
+    /// client goes away or the daemon shuts down.
+    fn stream<T, F, Fut>(&self, forward: F) -> ServerStream<T>
+    where
+        T: Send + 'static,
+        F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
+        Fut: std::future::Future<Output = ()> + Send + 'static,
+    {
+        let (tx, rx) = mpsc::channel(CLIENT_BUFFER);
+        let closed = tx.clone();
+        let shutdown = self.shutdown.clone();
+        let body = forward(tx);
+        tokio::spawn(async move {
+            tokio::select! {
+                () = body => {}
+                () = closed.closed() => {}
+                () = shutdown.cancelled() => {}
+            }
+        });
+        Box::pin(ReceiverStream::new(rx))
+    }
+}
+
+fn lease_message(l: LeaseInfo) -> pb::ControlLease {
+    pb::ControlLease {
+        lease_id: l.id,
+        holder: l.holder,
+        expires_at: Some(timestamp(l.expires_at)),
+    }
+}
+
+#[tonic::async_trait]
+impl ScannerService for ScannerApi {
+    async fn get_status(
+        &self,
+        _: Request<pb::GetStatusRequest>,
+    ) -> Result<Response<pb::Status>, Status> {
+        Ok(Response::new(convert::status(
+            &self.device.status(),
+            self.leases.holder(),
+        )))
+    }
+
+    type WatchStatusStream = ServerStream<pb::StatusEvent>;
+
+    async fn watch_status(
+        &self,
+        _: Request<pb::WatchStatusRequest>,
+    ) -> Result<Response<Self::WatchStatusStream>, Status> {
+        // Subscribe before taking the snapshot, so nothing falls between them.
+        let mut events = self.device.events();
+        let first = pb::StatusEvent {
+            status: Some(convert::status(&self.device.status(), self.leases.holder())),
+            kind: pb::EventKind::Snapshot as i32,
+            lagged: 0,
+            frame_id: String::new(),
+        };
+        let leases = self.leases.clone();
+        Ok(Response::new(self.stream(move |tx| async move {
+            if tx.send(Ok(first)).await.is_err() {
+                return;
+            }
+            let mut lagged = 0u64;
+            loop {
+                match events.recv().await {
+                    Ok(event) => {
+                        let msg = convert::status_event(&event, lagged, leases.holder());
+                        lagged = 0;
+                        if tx.send(Ok(msg)).await.is_err() {
+                            return;
+                        }
+                    }
+                    Err(broadcast::error::RecvError::Lagged(n)) => lagged += n,
+                    Err(broadcast::error::RecvError::Closed) => return,
+                }
+            }
+        })))
+    }
+
+    type WatchTelemetryStream = ServerStream<pb::TelemetryBatch>;
+
+    async fn watch_telemetry(
+        &self,
+        request: Request<pb::WatchTelemetryRequest>,
+    ) -> Result<Response<Self::WatchTelemetryStream>, Status> {
+        let rate = request.into_inner().rate_hz;
+        if !(rate.is_finite() && rate >= 0.0) {
+            return Err(Status::invalid_argument(format!(
+                "rate_hz = {rate}: give 0 (the default) or a rate > 0"
+            )));
+        }
+        let every = if rate == 0.0 || rate >= self.telemetry_rate_hz {
+            1
+        } else {
+            (self.telemetry_rate_hz / rate).round() as usize
+        };
+        let mut batches = self.device.telemetry();
+        Ok(Response::new(self.stream(move |tx| async move {
+            let mut lagged = 0u64;
+            loop {
+                match batches.recv().await {
+                    Ok(batch) => {
+                        let msg = convert::telemetry(&batch, every, lagged);
+                        lagged = 0;
+                        if tx.send(Ok(msg)).await.is_err() {
+                            return;
+                        }
+                    }
+                    Err(broadcast::error::RecvError::Lagged(n)) => lagged += n,
+                    Err(broadcast::error::RecvError::Closed) => return,
+                }
+            }
+        })))
+    }
+
+    async fn get_scan_settings(
+        &self,
+        _: Request<pb::GetScanSettingsRequest>,
+    ) -> Result<Response<pb::ScanSettings>, Status> {
+        Ok(Response::new((&self.device.status().settings).into()))
+    }
+
+    async fn update_scan_settings(
+        &self,
+        request: Request<pb::UpdateScanSettingsRequest>,
+    ) -> Result<Response<pb::ScanSettings>, Status> {
+        let r = request.into_inner();
+        self.leases.check(&r.lease_id)?;
+        let patch = ScanSettingsPatch::try_from(r.settings.unwrap_or_default())?;
+        let settings = self
+            .device
+            .request(|reply| Command::UpdateSettings(patch, reply))
+            .await?;
+        Ok(Response::new((&settings).into()))
+    }
+
+    async fn start_prescan(
+        &self,
+        request: Request<pb::StartPrescanRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        self.leases.check(&request.into_inner().lease_id)?;
+        let job = self.device.request(Command::StartPrescan).await?;
+        Ok(Response::new((&job).into()))
+    }
+
+    async fn get_prescan(
+        &self,
+        request: Request<pb::GetPrescanRequest>,
+    ) -> Result<Response<pb::Prescan>, Status> {
+        let id = request.into_inner().id;
+        let prescan = self
+            .device
+            .prescan((!id.is_empty()).then_some(id.as_str()))
+            .ok_or_else(|| {
+                if id.is_empty() {
+                    Status::not_found("no prescan has run yet; call StartPrescan or StartFrame")
+                } else {
+                    Status::not_found(format!("no prescan {id} (only the most recent are kept)"))
+                }
+            })?;
+        Ok(Response::new(prescan.as_ref().into()))
+    }
+
+    async fn get_fit(&self, _: Request<pb::GetFitRequest>) -> Result<Response<pb::Fit>, Status> {
+        let status = self.device.status();
+        let fit = status
+            .fit
+            .as_ref()
+            .ok_or_else(|| Status::not_found("no fit in force yet; run StartPrescan"))?;
+        Ok(Response::new(fit.into()))
+    }
+
+    async fn set_fit(
+        &self,
+        request: Request<pb::SetFitRequest>,
+    ) -> Result<Response<pb::Fit>, Status> {
+        let r = request.into_inner();
+        self.leases.check(&r.lease_id)?;
+        let forward = r
+            .forward
+            .ok_or_else(|| Status::invalid_argument("forward: required (3 to 6 coefficients)"))?;
+        let backward = r
+            .backward
+            .ok_or_else(|| Status::invalid_argument("backward: required (3 to 6 coefficients)"))?;
+        let record = self
+            .device
+            .request(|reply| Command::SetFit {
+                forward: forward.coefficients,
+                backward: backward.coefficients,
+                lock: r.lock,
+                reply,
+            })
+            .await?;
+        Ok(Response::new((&record).into()))
+    }
+
+    async fn start_frame(
+        &self,
+        request: Request<pb::StartFrameRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        self.leases.check(&request.into_inner().lease_id)?;
+        let job = self.device.request(Command::StartFrame).await?;
+        Ok(Response::new((&job).into()))
+    }
+
+    type WatchFrameStream = ServerStream<pb::FrameLine>;
+
+    async fn watch_frame(
+        &self,
+        request: Request<pb::WatchFrameRequest>,
+    ) -> Result<Response<Self::WatchFrameStream>, Status> {
+        let id = request.into_inner().id;
+        // A stored frame: every line at once.
+        if id.starts_with("frame-") {
+            let in_progress = self.device.frame_lines().1.is_some_and(|current| {
+                current.frame_id == id && current.lines.last().is_none_or(|l| l.line + 1 < l.lines)
+            });
+            if !in_progress {
+                return self.stored_frame_lines(&id).await;
+            }
+        }
+        // A job (or "the frame now"): follow it live.
+        let job_id = if id.is_empty() || id.starts_with("frame-") {
+            None
+        } else {
+            let job = self
+                .device
+                .job(&id)
+                .ok_or_else(|| Status::not_found(format!("no frame or job {id}")))?;
+            if job.state.is_final() {
+                return match job.frame_id {
+                    Some(frame) if job.state == JobState::Done => {
+                        self.stored_frame_lines(&frame).await
+                    }
+                    _ => Err(Status::failed_precondition(format!(
+                        "job {id} ended without a frame: {}",
+                        job.error.unwrap_or_default()
+                    ))),
+                };
+            }
+            Some(id.clone())
+        };
+        let frame_id = id.starts_with("frame-").then(|| id.clone());
+        if job_id.is_none() && frame_id.is_none() {
+            let status = self.device.status();
+            match &status.job {
+                Some(j) if j.kind == crate::device::JobKind::Frame => {}
+                _ => {
+                    return Err(Status::failed_precondition(
+                        "no frame is being acquired; give a frame or job id",
+                    ));
+                }
+            }
+        }
+        let running_job = self.device.status().job.as_ref().map(|j| j.id.clone());
+        let target_job = job_id.or(running_job);
+        let (mut lines, current) = self.device.frame_lines();
+        let mut events = self.device.events();
+        Ok(Response::new(self.stream(move |tx| async move {
+            let matches = |frame: &str, job: &str| frame_id.as_deref().map_or_else(|| target_job.as_deref() == Some(job), |f| f == frame);
+            let mut next = 0u32;
+            let mut following: Option<String> = None;
+            if let Some(current) = current {
+                if matches(&current.frame_id, &current.job_id) {
+                    following = Some(current.frame_id.clone());
+                    for line in &current.lines {
+                        if tx.send(Ok(line.as_ref().into())).await.is_err() {
+                            return;
+                        }
+                        next = line.line + 1;
+                        if next == line.lines {
+                            return;
+                        }
+                    }
+                }
+            }
+            loop {
+                tokio::select! {
+                    line = lines.recv() => match line {
+                        Ok(line) => {
+                            if following.is_none() && frame_id.as_deref().is_none_or(|f| f == line.frame_id) && line.line == 0 {
+                                following = Some(line.frame_id.clone());
+                            }
+                            if following.as_deref() == Some(line.frame_id.as_str()) && line.line == next {
+                                if tx.send(Ok(line.as_ref().into())).await.is_err() {
+                                    return;
+                                }
+                                next += 1;
+                                if next == line.lines {
+                                    return;
+                                }
+                            }
+                        }
+                        Err(broadcast::error::RecvError::Lagged(n)) => {
+                            let _ = tx.send(Err(Status::data_loss(format!("this reader fell {n} lines behind; read the frame with GetFrame")))).await;
+                            return;
+                        }
+                        Err(broadcast::error::RecvError::Closed) => return,
+                    },
+                    event = events.recv() => match event {
+                        Ok(e) if e.kind == EventKind::JobEnded => {
+                            let ended = e.status.job.as_ref();
+                            let ours = ended.is_some_and(|j| target_job.as_deref() == Some(j.id.as_str()));
+                            if ours && ended.is_some_and(|j| j.state != JobState::Done) {
+                                let why = ended.and_then(|j| j.error.clone()).unwrap_or_default();
+                                let _ = tx.send(Err(Status::aborted(format!("the frame job ended before the frame was complete: {why}")))).await;
+                                return;
+                            }
+                        }
+                        Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => {}
+                        Err(broadcast::error::RecvError::Closed) => return,
+                    },
+                }
+            }
+        })))
+    }
+
+    async fn get_frame(
+        &self,
+        request: Request<pb::GetFrameRequest>,
+    ) -> Result<Response<pb::Frame>, Status> {
+        let r = request.into_inner();
+        let meta = self.frame_meta(&r.id)?;
+        let mut frame = pb::Frame::from(&meta);
+        if r.include_pixels {
+            let store = self.device.store();
+            let read = |channel: &str| -> Result<Vec<f64>, Status> {
+                let data = store.read_channel(&r.id, channel)?.ok_or_else(|| {
+                    Status::data_loss(format!("frame {}: the {channel} file is missing", r.id))
+                })?;
+                Ok(data.into_iter().map(|m| m * 1e6).collect())
+            };
+            frame.trace_um = read("trace")?;
+            frame.retrace_um = read("retrace")?;
+        }
+        Ok(Response::new(frame))
+    }
+
+    async fn list_frames(
+        &self,
+        request: Request<pb::ListFramesRequest>,
+    ) -> Result<Response<pb::ListFramesResponse>, Status> {
+        let limit = request.into_inner().limit as usize;
+        let mut frames = Vec::new();
+        for value in self.device.store().list()? {
+            match serde_json::from_value::<FrameMeta>(value) {
+                Ok(meta) => frames.push(pb::Frame::from(&meta)),
+                Err(e) => tracing::warn!(error = %e, "skipping a frame with unreadable metadata"),
+            }
+            if limit > 0 && frames.len() >= limit {
+                break;
+            }
+        }
+        Ok(Response::new(pb::ListFramesResponse { frames }))
+    }
+
+    async fn get_job(
+        &self,
+        request: Request<pb::GetJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        let id = request.into_inner().id;
+        let job = self.device.job(&id).ok_or_else(|| {
+            Status::not_found(format!("no job {id} (only the most recent are kept)"))
+        })?;
+        Ok(Response::new((&job).into()))
+    }
+
+    async fn cancel_job(
+        &self,
+        request: Request<pb::CancelJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        let r = request.into_inner();
+        self.leases.check(&r.lease_id)?;
+        let job = self
+            .device
+            .request(|reply| Command::CancelJob(r.id, reply))
+            .await?;
+        Ok(Response::new((&job).into()))
+    }
+
+    async fn acquire_control(
+        &self,
+        request: Request<pb::AcquireControlRequest>,
+    ) -> Result<Response<pb::ControlLease>, Status> {
+        let r = request.into_inner();
+        Ok(Response::new(lease_message(
+            self.leases.acquire(&r.holder, r.duration_s)?,
+        )))
+    }
+
+    async fn renew_control(
+        &self,
+        request: Request<pb::RenewControlRequest>,
+    ) -> Result<Response<pb::ControlLease>, Status> {
+        let r = request.into_inner();
+        Ok(Response::new(lease_message(
+            self.leases.renew(&r.lease_id, r.duration_s)?,
+        )))
+    }
+
+    async fn release_control(
+        &self,
+        request: Request<pb::ReleaseControlRequest>,
+    ) -> Result<Response<pb::ReleaseControlResponse>, Status> {
+        self.leases.release(&request.into_inner().lease_id)?;
+        Ok(Response::new(pb::ReleaseControlResponse {}))
+    }
+}
+
+impl ScannerApi {
+    /// Every line of a stored frame, from its files.
+    async fn stored_frame_lines(
+        &self,
+        id: &str,
+    ) -> Result<Response<ServerStream<pb::FrameLine>>, Status> {
+        let meta = self.frame_meta(id)?;
+        let store = self.device.store();
+        let read = |channel: &str| -> Result<Vec<f64>, Status> {
+            let data = store.read_channel(id, channel)?.ok_or_else(|| {
+                Status::data_loss(format!("frame {id}: the {channel} file is missing"))
+            })?;
+            Ok(data.into_iter().map(|m| m * 1e6).collect())
+        };
+        let (trace, retrace) = (read("trace")?, read("retrace")?);
+        let (pixels, lines) = (meta.pixels as usize, meta.lines);
+        let id = id.to_string();
+        Ok(Response::new(self.stream(move |tx| async move {
+            for l in 0..lines as usize {
+                let line = pb::FrameLine {
+                    frame_id: id.clone(),
+                    line: l as u32,
+                    lines,
+                    trace_um: trace[l * pixels..(l + 1) * pixels].to_vec(),
+                    retrace_um: retrace[l * pixels..(l + 1) * pixels].to_vec(),
+                };
+                if tx.send(Ok(line)).await.is_err() {
+                    return;
+                }
+            }
+        })))
+    }
+}

@@ -1,0 +1,114 @@
+//! `postfit.v1.SimulatorService`: faults, drift, simulated time and ground truth.
+//! Served only when the device is the simulator.
+
+use tonic::{Request, Response, Status};
+
+use super::convert::SimFaultArg;
+use super::pb;
+use super::pb::simulator_service_server::SimulatorService;
+use crate::device::SimReply;
+use crate::device::{Command, DeviceHandle, SimCommand};
+
+/// The simulator service.
+#[derive(Debug, Clone)]
+pub struct SimulatorApi {
+    /// The device (a simulator).
+    device: DeviceHandle,
+}
+
+impl SimulatorApi {
+    /// The service over a simulator `device`.
+    pub fn new(device: DeviceHandle) -> Self {
+        Self { device }
+    }
+}
+
+#[tonic::async_trait]
+impl SimulatorService for SimulatorApi {
+    async fn inject_fault(
+        &self,
+        request: Request<pb::InjectFaultRequest>,
+    ) -> Result<Response<pb::InjectFaultResponse>, Status> {
+        let SimFaultArg(fault) = SimFaultArg::try_from(request.into_inner().fault)?;
+        match self
+            .device
+            .request(|reply| Command::Sim(SimCommand::InjectFault(fault), reply))
+            .await?
+        {
+            SimReply::Fault(f) => Ok(Response::new(pb::InjectFaultResponse {
+                fault: pb::SimFault::from(f) as i32,
+            })),
+            other => Err(Status::internal(format!(
+                "unexpected simulator reply {other:?}"
+            ))),
+        }
+    }
+
+    async fn set_drift(
+        &self,
+        request: Request<pb::SetDriftRequest>,
+    ) -> Result<Response<pb::SetDriftResponse>, Status> {
+        let enabled = request.into_inner().enabled;
+        match self
+            .device
+            .request(|reply| Command::Sim(SimCommand::SetDrift(enabled), reply))
+            .await?
+        {
+            SimReply::Drift(enabled) => Ok(Response::new(pb::SetDriftResponse { enabled })),
+            other => Err(Status::internal(format!(
+                "unexpected simulator reply {other:?}"
+            ))),
+        }
+    }
+
+    async fn advance_clock(
+        &self,
+        request: Request<pb::AdvanceClockRequest>,
+    ) -> Result<Response<pb::AdvanceClockResponse>, Status> {
+        let seconds = request.into_inner().seconds;
+        match self
+            .device
+            .request(|reply| Command::Sim(SimCommand::AdvanceClock(seconds), reply))
+            .await?
+        {
+            SimReply::Time(device_time_s) => {
+                Ok(Response::new(pb::AdvanceClockResponse { device_time_s }))
+            }
+            other => Err(Status::internal(format!(
+                "unexpected simulator reply {other:?}"
+            ))),
+        }
+    }
+
+    async fn get_frame_truth(
+        &self,
+        request: Request<pb::GetFrameTruthRequest>,
+    ) -> Result<Response<pb::FrameTruth>, Status> {
+        let id = request.into_inner().id;
+        let store = self.device.store();
+        let meta = store
+            .get(&id)?
+            .ok_or_else(|| Status::not_found(format!("no frame {id}")))?;
+        let truth = store.read_extra(&id, "truth")?.ok_or_else(|| {
+            Status::not_found(format!(
+                "frame {id} has no ground truth (not taken by the simulator)"
+            ))
+        })?;
+        let numbers = |key: &str| -> Vec<f64> {
+            truth[key]
+                .as_array()
+                .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
+                .unwrap_or_default()
+        };
+        let metrics: Option<crate::postfit::TruthMetrics> =
+            serde_json::from_value(truth["metrics"].clone()).ok();
+        Ok(Response::new(pb::FrameTruth {
+            frame_id: id,
+            metrics: metrics.as_ref().map(Into::into),
+            trace_x_um: numbers("trace_x_um"),
+            retrace_x_um: numbers("retrace_x_um"),
+            pixels: meta["pixels"].as_u64().unwrap_or(0) as u32,
+            lines: meta["lines"].as_u64().unwrap_or(0) as u32,
+        }))
+    }
+}

@@ -1,0 +1,126 @@
+//! The daemon as a whole: open the data directory, restore the last good fit, start
+//! the device thread, serve the API until shutdown, then stop in order — streams end,
+//! the running job is cancelled, the scanner parked, the device thread joined.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+
+use crate::acquisition::FrameStore;
+use crate::config::Settings;
+use crate::device::{self, DeviceConfig, FitRecord, SimulatedScanner};
+
+/// Something that stops the daemon from starting or running.
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    /// The data directory cannot be used.
+    #[error(transparent)]
+    Store(#[from] crate::acquisition::StoreError),
+    /// The simulator's parameters are invalid.
+    #[error(transparent)]
+    Param(#[from] crate::physics::ParamError),
+    /// An OS resource (thread, socket) failed.
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    /// The server failed.
+    #[error("server: {0}")]
+    Server(String),
+    /// The device thread did not stop cleanly.
+    #[error("device thread: {0}")]
+    Device(String),
+}
+
+/// How the daemon stopped.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StopReport {
+    /// The drive the scanner was left at (parked: the rest drive), V.
+    pub final_drive_v: f64,
+}
+
+/// Runs the daemon on `listener` until `shutdown` is cancelled. `ready` is called once
+/// the device is up and the listener bound (for systemd's notify and for tests).
+///
+/// # Errors
+/// A data directory, simulator or server that fails.
+pub async fn run(
+    settings: Settings,
+    listener: TcpListener,
+    shutdown: CancellationToken,
+    ready: impl FnOnce(),
+) -> Result<StopReport, DaemonError> {
+    let store = Arc::new(FrameStore::open(&settings.raw.storage.data_dir)?);
+    let fit = match store.load_state("fit") {
+        Ok(Some(value)) => match serde_json::from_value::<FitRecord>(value) {
+            Ok(fit) => {
+                tracing::info!(order = fit.fit.order(), source = ?fit.source, "restored the last good fit");
+                Some(fit)
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "the saved fit is unreadable; starting without a fit");
+                None
+            }
+        },
+        Ok(None) => None,
+        Err(e) => {
+            tracing::warn!(error = %e, "the saved fit cannot be read; starting without a fit");
+            None
+        }
+    };
+    let raw = &settings.raw;
+    let scanner = SimulatedScanner::new(&raw.simulator, raw.device.seed)?;
+    let config = DeviceConfig {
+        clock: raw.device.clock,
+        block_samples: settings.block_samples(),
+        park_slew_v_per_s: raw.device.park_slew_v_per_s,
+        rest_v: raw.device.rest_v,
+        telemetry_rate_hz: raw.device.telemetry_rate_hz,
+        event_capacity: raw.device.event_capacity,
+        settings: raw.scan.clone(),
+        fit,
+        history: 64,
+    };
+    // Shutdown reaches the device at once: the running job is cancelled and the
+    // scanner parked while the server drains.
+    let device_shutdown = shutdown.child_token();
+    let (handle, thread) =
+        device::spawn(Box::new(scanner), config, store, device_shutdown.clone())?;
+    let addr = listener.local_addr()?;
+    tracing::info!(%addr, clock = ?raw.device.clock, data_dir = %raw.storage.data_dir.display(), "postfitd serving");
+    if !addr.ip().is_loopback() {
+        tracing::warn!(%addr, "listening beyond loopback: anyone who can reach this port can drive the scanner");
+    }
+    ready();
+    let server = crate::api::serve(
+        listener,
+        handle.clone(),
+        raw.device.telemetry_rate_hz,
+        shutdown.clone(),
+    );
+    let grace = Duration::from_secs_f64(raw.server.shutdown_grace_s);
+    let result = tokio::select! {
+        result = server => result.map_err(|e| DaemonError::Server(e.to_string())),
+        () = async { shutdown.cancelled().await; tokio::time::sleep(grace).await } => {
+            tracing::warn!(grace_s = grace.as_secs_f64(), "clients did not disconnect within the grace period; stopping anyway");
+            Ok(())
+        }
+    };
+    // The server has stopped accepting and drained; stop the device.
+    tracing::info!("shutting down: cancelling the running job and parking the scanner");
+    device_shutdown.cancel();
+    drop(handle);
+    let joined = tokio::time::timeout(
+        grace + Duration::from_secs(30),
+        tokio::task::spawn_blocking(move || thread.join()),
+    )
+    .await;
+    let final_drive_v = match joined {
+        Ok(Ok(Ok(drive))) => drive,
+        Ok(Ok(Err(panic))) => return Err(DaemonError::Device(panic)),
+        Ok(Err(e)) => return Err(DaemonError::Device(e.to_string())),
+        Err(_) => return Err(DaemonError::Device("did not stop in time".into())),
+    };
+    tracing::info!("postfitd stopped");
+    result.map(|()| StopReport { final_drive_v })
+}

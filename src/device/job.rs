@@ -1,0 +1,561 @@
+//! The jobs the device thread runs: prescan + fit (+ refinement), frame, and the fit
+//! override. Each runs sample by sample through [`Device::sample`], so pacing,
+//! commands and cancellation are served between blocks.
+
+use std::sync::Arc;
+use std::time::SystemTime;
+
+use super::thread::{Device, Stop};
+use super::{
+    DeviceError, EventKind, FitRecord, FitSource, FrameLine, FrameMeta, PrescanRecord, ScannerState,
+};
+use crate::acquisition::{FrameFiles, GsfImage};
+use crate::control::{Half, Pid, PidGains, ScanLine};
+use crate::postfit::metrics::TruthAccumulator;
+use crate::postfit::{Fit, LearningSequence, OrderResidual, Polynomial, PrescanSequence, refine};
+use crate::scan::RefitPolicy;
+
+impl Device {
+    /// A prescan job: prescan, fit, refine; a success clears a fault.
+    pub(super) fn prescan_job(&mut self) -> Result<(), Stop> {
+        let line = self.line()?;
+        self.progress.1 = self.prescan_samples(&line);
+        self.prescan_and_fit(&line)?;
+        if self.fault.take().is_some() {
+            tracing::info!("fault cleared by a successful prescan");
+        }
+        Ok(())
+    }
+
+    fn line(&self) -> Result<ScanLine, Stop> {
+        self.settings
+            .validate(self.info.sample_rate_hz)
+            .map_err(|e| Stop::Failed(format!("invalid setting {e}")))
+    }
+
+    /// Samples a prescan + refinement takes (for progress).
+    fn prescan_samples(&self, line: &ScanLine) -> usize {
+        let refine = self.settings.refine();
+        line.samples() * (self.settings.prescan_cycles as usize + refine.iterations * refine.cycles)
+    }
+
+    /// Steps 1 and 2: approach the line start closed-loop, prescan, fit, refine; the
+    /// new fit goes into force (and to disk as the last good fit).
+    pub(super) fn prescan_and_fit(&mut self, line: &ScanLine) -> Result<String, Stop> {
+        let started = self.scanner.time_s();
+        self.set_state(ScannerState::Prescanning);
+        self.set_phase("prescan");
+        self.scanner.set_sensor(true);
+        // The first reading after switching on.
+        let r = self.sample(self.drive_v, f64::NAN, 0.0)?;
+        self.reading_um = r.sensor_um.unwrap_or(f64::NAN);
+        self.approach_closed_loop(line)?;
+        let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
+        let settings = self.settings.prescan();
+        let mut seq = PrescanSequence::new(
+            line,
+            PidGains::HIGH,
+            settings,
+            (min_v, max_v),
+            self.drive_v,
+            self.reading_um,
+        )
+        .map_err(|e| Stop::Failed(e.to_string()))?;
+        let reference = line.reference_line();
+        let (mut k, mut tracking_ss, mut tracking_n) = (0usize, 0.0, 0usize);
+        let record_from = settings.discard_cycles * line.samples();
+        while let Some(v) = {
+            let reading = self.reading_um;
+            if !reading.is_finite() {
+                return Err(Stop::Fault("the displacement sensor gave no reading during the prescan (dropout); check the sensor".into()));
+            }
+            if k >= record_from {
+                let e = reference[k % reference.len()] - reading;
+                tracking_ss += e * e;
+                tracking_n += 1;
+            }
+            seq.step(reading)
+        } {
+            self.sample(v, reference[k % reference.len()], 0.0)?;
+            k += 1;
+        }
+        let average = seq
+            .finish()
+            .map_err(|e| Stop::Fault(format!("prescan failed: {e}")))?;
+        let duration_s = self.scanner.time_s() - started;
+        self.set_state(ScannerState::Fitting);
+        self.set_phase("fit");
+        let options = self.settings.fit_options();
+        let report = self
+            .basis(line.half_samples())
+            .fit(&average, &options)
+            .map_err(|e| Stop::Failed(format!("fit failed: {e}")))?;
+        let mut fit = report.fit.clone();
+        fit.check(line, min_v, max_v).map_err(|e| {
+            Stop::Failed(format!("the fitted drive leaves the amplifier's range ({e}); reduce range_um or move offset_um"))
+        })?;
+        let prescan_id = self.next_prescan_id();
+        let refine_settings = self.settings.refine();
+        for i in 0..refine_settings.iterations {
+            self.set_phase(format!("refine {}/{}", i + 1, refine_settings.iterations));
+            let mut seq = LearningSequence::new(
+                &fit,
+                line,
+                refine_settings.cycles,
+                refine_settings.settle_cycles,
+            )
+            .map_err(|e| Stop::Failed(e.to_string()))?;
+            let mut k = 0usize;
+            while let Some(v) = {
+                let reading = self.reading_um;
+                if !reading.is_finite() {
+                    return Err(Stop::Fault(
+                        "the displacement sensor gave no reading during refinement (dropout)"
+                            .into(),
+                    ));
+                }
+                seq.step(reading)
+            } {
+                self.sample(v, reference[k % reference.len()], 0.0)?;
+                k += 1;
+            }
+            let error = seq
+                .finish()
+                .map_err(|e| Stop::Fault(format!("refinement failed: {e}")))?;
+            let basis = self.basis(line.half_samples()).clone();
+            let better = refine(
+                &basis,
+                &fit,
+                &error,
+                line.range_um(),
+                refine_settings.learning_gain,
+            )
+            .map_err(|e| Stop::Failed(format!("refinement failed: {e}")))?;
+            better.check(line, min_v, max_v).map_err(|e| {
+                Stop::Failed(format!(
+                    "the refined drive leaves the amplifier's range ({e})"
+                ))
+            })?;
+            fit = better;
+        }
+        let record = PrescanRecord {
+            id: prescan_id.clone(),
+            average,
+            sweep: report.sweep.clone(),
+            cycles_dropped: settings.discard_cycles,
+            duration_s,
+            started_device_s: started,
+            settings: self.settings.clone(),
+            tracking_rms_um: if tracking_n > 0 {
+                (tracking_ss / tracking_n as f64).sqrt()
+            } else {
+                f64::NAN
+            },
+        };
+        {
+            let mut prescans = self
+                .publisher
+                .shared
+                .prescans
+                .lock()
+                .unwrap_or_else(|e| e.into_inner());
+            prescans.push_back(Arc::new(record));
+            while prescans.len() > self.config.history {
+                prescans.pop_front();
+            }
+        }
+        if let Some(job) = &mut self.job {
+            job.prescan_id = Some(prescan_id.clone());
+        }
+        self.install_fit(FitRecord {
+            fit,
+            source: FitSource::Prescan,
+            created_at: SystemTime::now(),
+            created_device_s: self.scanner.time_s(),
+            prescan_id: Some(prescan_id.clone()),
+            settings: self.settings.clone(),
+            residual: report.residual,
+            locked: false,
+            refinements: refine_settings.iterations,
+        });
+        Ok(prescan_id)
+    }
+
+    /// Moves the reference from where the scanner is to the line's start at the scan
+    /// speed, with the high-gain PID closed: the prescan then starts on the line.
+    fn approach_closed_loop(&mut self, line: &ScanLine) -> Result<(), Stop> {
+        let from = self.reading_um;
+        if !from.is_finite() {
+            return Err(Stop::Fault("the displacement sensor gave no reading when switched on (dropout); check the sensor".into()));
+        }
+        let to = line.reference(0);
+        let speed_um_per_s = 2.0 * line.range_um() * line.line_rate_hz();
+        let dt = 1.0 / self.info.sample_rate_hz;
+        let steps = (((to - from).abs() / speed_um_per_s / dt).ceil() as usize).max(1);
+        let mut pid = Pid::new(
+            PidGains::HIGH,
+            dt,
+            self.info.drive_min_v,
+            self.info.drive_max_v,
+        );
+        pid.reset(self.drive_v, from);
+        for k in 1..=steps {
+            let reading = self.reading_um;
+            if !reading.is_finite() {
+                return Err(Stop::Fault(
+                    "the displacement sensor gave no reading (dropout); check the sensor".into(),
+                ));
+            }
+            let reference = from + (to - from) * k as f64 / steps as f64;
+            let v = pid.update(reference, reading);
+            self.sample(v, reference, 0.0)?;
+        }
+        Ok(())
+    }
+
+    /// Puts `record` in force, persists it, tells everyone.
+    fn install_fit(&mut self, record: FitRecord) {
+        match serde_json::to_value(&record) {
+            Ok(value) => {
+                if let Err(e) = self.store.save_state("fit", &value) {
+                    tracing::error!(error = %e, "could not save the fit as the last good fit");
+                }
+            }
+            Err(e) => tracing::error!(error = %e, "could not serialise the fit"),
+        }
+        self.fit = Some(record);
+        self.publish(EventKind::FitUpdated, None);
+    }
+
+    /// The fit override of SetFit.
+    pub(super) fn set_fit(
+        &mut self,
+        forward: Vec<f64>,
+        backward: Vec<f64>,
+        lock: bool,
+    ) -> Result<FitRecord, DeviceError> {
+        let line = self.settings.validate(self.info.sample_rate_hz)?;
+        for (name, c) in [("forward", &forward), ("backward", &backward)] {
+            if !(3..=6).contains(&c.len()) {
+                return Err(DeviceError::InvalidFit(format!(
+                    "{name} has {} coefficients; give 3 to 6 (orders 2 to 5), c0 first",
+                    c.len()
+                )));
+            }
+            if let Some(i) = c.iter().position(|x| !x.is_finite()) {
+                return Err(DeviceError::InvalidFit(format!(
+                    "{name}.coefficients[{i}] is not a finite number"
+                )));
+            }
+        }
+        if forward.len() != backward.len() {
+            return Err(DeviceError::InvalidFit(format!(
+                "forward has {} coefficients and backward {}; give both the same order",
+                forward.len(),
+                backward.len()
+            )));
+        }
+        let fit = Fit {
+            forward: Polynomial {
+                coefficients: forward,
+            },
+            backward: Polynomial {
+                coefficients: backward,
+            },
+            continuous: false,
+        };
+        fit.check(&line, self.info.drive_min_v, self.info.drive_max_v)
+            .map_err(|e| DeviceError::FitOutOfRange(e.to_string()))?;
+        let order = fit.order();
+        let record = FitRecord {
+            fit,
+            source: FitSource::Override,
+            created_at: SystemTime::now(),
+            created_device_s: self.scanner.time_s(),
+            prescan_id: None,
+            settings: self.settings.clone(),
+            residual: OrderResidual {
+                order,
+                forward_rms_v: 0.0,
+                backward_rms_v: 0.0,
+            },
+            locked: lock,
+            refinements: 0,
+        };
+        self.install_fit(record.clone());
+        Ok(record)
+    }
+
+    /// Whether a frame must first refit, by policy and lock.
+    fn needs_refit(&self) -> bool {
+        let Some(fit) = &self.fit else {
+            return self.settings.refit_policy != RefitPolicy::Never;
+        };
+        if fit.locked {
+            return false;
+        }
+        if !fit.settings.same_line_as(&self.settings) {
+            return self.settings.refit_policy != RefitPolicy::Never;
+        }
+        match self.settings.refit_policy {
+            RefitPolicy::BeforeEveryFrame => true,
+            RefitPolicy::Never => false,
+            RefitPolicy::IfOlderThan => {
+                self.scanner.time_s() - fit.created_device_s > self.settings.refit_max_age_s
+            }
+        }
+    }
+
+    /// A frame job: refit by policy, lead in, acquire the lines, store the frame.
+    pub(super) fn frame_job(&mut self) -> Result<(), Stop> {
+        let line = self.line()?;
+        let settings = self.settings.clone();
+        let started = self.scanner.time_s();
+        let (pixels, lines) = (settings.pixels as usize, settings.lines as usize);
+        let refit = self.needs_refit();
+        let frame_samples = line.samples() * (settings.lead_in_cycles as usize + lines);
+        self.progress.1 = frame_samples
+            + if refit {
+                self.prescan_samples(&line)
+            } else {
+                0
+            };
+        let previous_fit = self.fit.as_ref().map(|f| f.fit.clone());
+        let prescan_id = if refit {
+            Some(self.prescan_and_fit(&line)?)
+        } else {
+            None
+        };
+        let prescan_duration_s = if refit {
+            self.scanner.time_s() - started
+        } else {
+            0.0
+        };
+        let record = match &self.fit {
+            Some(f) if f.settings.same_line_as(&settings) => f.clone(),
+            Some(_) => {
+                return Err(Stop::Failed(
+                    "the fit in force was made for other scan settings (range, offset or line rate); run a prescan".into(),
+                ));
+            }
+            None => {
+                return Err(Stop::Failed(
+                    "no fit in force; run a prescan first (refit policy is never)".into(),
+                ));
+            }
+        };
+        record
+            .fit
+            .check(&line, self.info.drive_min_v, self.info.drive_max_v)
+            .map_err(|e| {
+                Stop::Failed(format!(
+                    "the fit in force leaves the amplifier's range: {e}"
+                ))
+            })?;
+        let frame_id = self.store.next_id();
+        if let Some(job) = &mut self.job {
+            job.frame_id = Some(frame_id.clone());
+        }
+        // Step 3: the sensor off, the fitted drive.
+        self.scanner.set_sensor(false);
+        self.reading_um = f64::NAN;
+        self.set_state(ScannerState::Scanning);
+        self.set_phase("lead-in");
+        let table = record.fit.drive_line(&line);
+        let reference = line.reference_line();
+        let y_of = |l: usize| {
+            settings.offset_um - settings.range_um / 2.0
+                + settings.range_um * (l as f64 + 0.5) / lines as f64
+        };
+        self.ramp_to(table[0], true)?;
+        for _ in 0..settings.lead_in_cycles {
+            for k in 0..table.len() {
+                self.sample(table[k], reference[k], y_of(0))?;
+            }
+        }
+        {
+            let mut frame = self
+                .publisher
+                .shared
+                .frame
+                .lock()
+                .unwrap_or_else(|e| e.into_inner());
+            let job_id = self.job.as_ref().map(|j| j.id.clone()).unwrap_or_default();
+            *frame = Some(super::FrameInProgress {
+                frame_id: frame_id.clone(),
+                job_id,
+                lines: Vec::new(),
+            });
+        }
+        let half = line.half_samples();
+        let pixel_of: Vec<usize> = (0..half).map(|j| j * pixels / half).collect();
+        let mut trace = vec![0.0; pixels * lines];
+        let mut retrace = vec![0.0; pixels * lines];
+        let mut trace_x = vec![0.0; pixels * lines];
+        let mut retrace_x = vec![0.0; pixels * lines];
+        let mut counts = vec![0usize; pixels];
+        let ringing_window = (self.info.sample_rate_hz / 2000.0).round() as usize;
+        let mut truth = TruthAccumulator::new(&line, ringing_window);
+        let mut has_truth = true;
+        let first_line_s = self.scanner.time_s();
+        for l in 0..lines {
+            self.set_phase_quiet(format!("line {}/{}", l + 1, lines));
+            let y = y_of(l);
+            counts.iter_mut().for_each(|c| *c = 0);
+            let row = l * pixels;
+            for (k, (&v, &r)) in table.iter().zip(&reference).enumerate() {
+                let reading = self.sample(v, r, y)?;
+                let (half_kind, j) = line.locate(k);
+                let p = match half_kind {
+                    Half::Forward => pixel_of[j],
+                    Half::Backward => pixels - 1 - pixel_of[j],
+                };
+                let x = reading.true_x_um.unwrap_or(f64::NAN);
+                has_truth &= reading.true_x_um.is_some();
+                truth.push(x);
+                let (image, xs) = match half_kind {
+                    Half::Forward => (&mut trace, &mut trace_x),
+                    Half::Backward => (&mut retrace, &mut retrace_x),
+                };
+                image[row + p] += reading.height_um;
+                xs[row + p] += x;
+                if half_kind == Half::Forward {
+                    counts[p] += 1;
+                }
+            }
+            // Both halves have the same bins (mirrored), so one count serves both.
+            for p in 0..pixels {
+                let n = counts[p].max(1) as f64;
+                trace[row + p] /= n;
+                trace_x[row + p] /= n;
+            }
+            for p in 0..pixels {
+                let n = counts[pixels - 1 - p].max(1) as f64;
+                retrace[row + p] /= n;
+                retrace_x[row + p] /= n;
+            }
+            let msg = Arc::new(FrameLine {
+                frame_id: frame_id.clone(),
+                line: l as u32,
+                lines: lines as u32,
+                trace_um: trace[row..row + pixels].to_vec(),
+                retrace_um: retrace[row..row + pixels].to_vec(),
+            });
+            {
+                let mut frame = self
+                    .publisher
+                    .shared
+                    .frame
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner());
+                if let Some(current) = frame.as_mut() {
+                    current.lines.push(msg.clone());
+                }
+                let _ = self.publisher.lines.send(msg);
+            }
+        }
+        let metrics = if has_truth { truth.finish() } else { None };
+        let drift_v = previous_fit
+            .filter(|_| prescan_id.is_some())
+            .map(|prev| prev.rms_difference_v(&record.fit, &line));
+        let rel = |name: &str| format!("frames/{frame_id}/{frame_id}{name}");
+        let mut files = vec![rel("-trace.gsf"), rel("-retrace.gsf"), rel(".json")];
+        if has_truth {
+            files.push(rel("-truth.json"));
+        }
+        let meta = FrameMeta {
+            id: frame_id.clone(),
+            created_at: SystemTime::now(),
+            settings: settings.clone(),
+            fit: record,
+            prescan_id,
+            started_device_s: first_line_s,
+            duration_s: self.scanner.time_s() - started,
+            prescan_duration_s,
+            truth: metrics,
+            drift_since_previous_fit_v: drift_v,
+            files,
+            pixels: pixels as u32,
+            lines: lines as u32,
+            warnings: Vec::new(),
+        };
+        self.set_phase("saving");
+        self.save_frame(
+            &meta,
+            &trace,
+            &retrace,
+            has_truth.then_some((&trace_x, &retrace_x)),
+        )?;
+        self.frames_completed += 1;
+        self.publish(EventKind::FrameCompleted, Some(frame_id));
+        Ok(())
+    }
+
+    /// Sets the phase without publishing an event (progress events carry it).
+    fn set_phase_quiet(&mut self, phase: String) {
+        if let Some(job) = &mut self.job {
+            job.phase = phase;
+        }
+    }
+
+    fn save_frame(
+        &mut self,
+        meta: &FrameMeta,
+        trace: &[f64],
+        retrace: &[f64],
+        truth: Option<(&Vec<f64>, &Vec<f64>)>,
+    ) -> Result<(), Stop> {
+        let to_m = |v: &[f64]| v.iter().map(|h| h * 1e-6).collect::<Vec<f64>>();
+        let (trace_m, retrace_m) = (to_m(trace), to_m(retrace));
+        let s = &meta.settings;
+        let extra = vec![
+            ("FrameId".to_string(), meta.id.clone()),
+            ("LineRateHz".to_string(), s.line_rate_hz.to_string()),
+            ("FitOrder".to_string(), meta.fit.fit.order().to_string()),
+        ];
+        let channels = [
+            gsf_channel(s, "Topography (trace)", &extra, &trace_m),
+            gsf_channel(s, "Topography (retrace)", &extra, &retrace_m),
+        ];
+        let meta_json =
+            serde_json::to_value(meta).map_err(|e| Stop::Failed(format!("frame metadata: {e}")))?;
+        let truth_json = truth.map(|(tx, rx)| {
+            serde_json::json!({ "trace_x_um": tx, "retrace_x_um": rx, "metrics": meta.truth })
+        });
+        let extra_json: Vec<(&str, &serde_json::Value)> =
+            truth_json.iter().map(|v| ("truth", v)).collect();
+        let files = FrameFiles {
+            id: &meta.id,
+            meta: &meta_json,
+            channels: &channels,
+            channel_names: &["trace", "retrace"],
+            extra_json: &extra_json,
+        };
+        self.store
+            .save(&files)
+            .map_err(|e| Stop::Failed(format!("could not save frame {}: {e}", meta.id)))?;
+        Ok(())
+    }
+}
+
+/// One channel of a frame as a GSF image: XReal/YReal the scan range, offsets its
+/// lower-left corner, heights in metres.
+fn gsf_channel<'a>(
+    s: &crate::scan::ScanSettings,
+    title: &'a str,
+    extra: &'a [(String, String)],
+    data_m: &'a [f64],
+) -> GsfImage<'a> {
+    GsfImage {
+        x_res: s.pixels as usize,
+        y_res: s.lines as usize,
+        x_real_m: s.range_um * 1e-6,
+        y_real_m: s.range_um * 1e-6,
+        x_offset_m: (s.offset_um - s.range_um / 2.0) * 1e-6,
+        y_offset_m: (s.offset_um - s.range_um / 2.0) * 1e-6,
+        z_units: "m",
+        title,
+        extra,
+        data_m,
+    }
+}

@@ -1,0 +1,347 @@
+//! The device: the one thread that owns the scanner, runs jobs on it and paces the
+//! clock, and what it tells the rest of the daemon.
+//!
+//! Handlers never touch the hardware: they send a [`Command`] with a oneshot for the
+//! reply through a [`DeviceHandle`]; the thread answers, runs jobs sample by sample
+//! (the sequences of [`crate::postfit::sequence`]), and publishes the latest status on
+//! a `watch` and events on bounded `broadcast` channels, which never block it.
+
+mod job;
+pub mod scanner;
+mod thread;
+
+use std::sync::Arc;
+use std::time::SystemTime;
+
+use serde::{Deserialize, Serialize};
+
+pub use scanner::{DeviceInfo, Reading, Scanner, SimFault, SimulatedScanner, SimulatorControl};
+pub use thread::{
+    Command, DeviceConfig, DeviceHandle, DeviceThread, FrameInProgress, SimCommand, SimReply, spawn,
+};
+
+use crate::postfit::{AveragedCycle, Fit, OrderResidual, TruthMetrics};
+use crate::scan::{ScanSettings, SettingError};
+
+/// What the scanner is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScannerState {
+    /// At rest, drive held.
+    Idle,
+    /// The PID prescan runs.
+    Prescanning,
+    /// Fitting or refining.
+    Fitting,
+    /// Imaging open-loop.
+    Scanning,
+    /// Ramping the drive to rest.
+    Parking,
+    /// Stopped by a fault.
+    Fault,
+}
+
+/// How device time advances.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClockKind {
+    /// Paced to the wall clock in short blocks.
+    Realtime,
+    /// As fast as the CPU allows.
+    Virtual,
+}
+
+/// What a job does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobKind {
+    /// Prescan + fit (+ refinement).
+    Prescan,
+    /// One image.
+    Frame,
+}
+
+/// Where a job is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    /// Accepted.
+    Queued,
+    /// Running.
+    Running,
+    /// Finished.
+    Done,
+    /// Stopped by an error.
+    Failed,
+    /// Cancelled; the scanner was parked.
+    Cancelled,
+}
+
+impl JobState {
+    /// Whether the job has ended.
+    pub fn is_final(self) -> bool {
+        matches!(
+            self,
+            JobState::Done | JobState::Failed | JobState::Cancelled
+        )
+    }
+}
+
+/// A job and its progress.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobInfo {
+    /// `job-…`.
+    pub id: String,
+    /// What it does.
+    pub kind: JobKind,
+    /// Where it is.
+    pub state: JobState,
+    /// Fraction done, 0..1.
+    pub progress: f64,
+    /// What it is doing now.
+    pub phase: String,
+    /// Why it failed.
+    pub error: Option<String>,
+    /// The frame it made.
+    pub frame_id: Option<String>,
+    /// The prescan it made.
+    pub prescan_id: Option<String>,
+    /// Device time it started, s.
+    pub started_device_s: f64,
+    /// Device time it ended, s.
+    pub ended_device_s: Option<f64>,
+    /// Wall-clock time it was accepted.
+    pub created_at: SystemTime,
+}
+
+/// A fault that stopped the scanner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Fault {
+    /// What went wrong, for the user.
+    pub reason: String,
+    /// Device time, s.
+    pub at_device_s: f64,
+    /// The job it stopped.
+    pub job_id: Option<String>,
+}
+
+/// Where a fit came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FitSource {
+    /// Fitted to a prescan.
+    Prescan,
+    /// Set by a client.
+    Override,
+}
+
+/// The fit in force, with where it came from (persisted as the last good fit).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FitRecord {
+    /// The polynomials.
+    pub fit: Fit,
+    /// Where it came from.
+    pub source: FitSource,
+    /// Wall-clock time it was made.
+    pub created_at: SystemTime,
+    /// Device time it was made, s.
+    pub created_device_s: f64,
+    /// The prescan it was fitted to.
+    pub prescan_id: Option<String>,
+    /// The scan settings it belongs to.
+    pub settings: ScanSettings,
+    /// RMS residual against its prescan (zero for an override).
+    pub residual: OrderResidual,
+    /// Whether later frames keep it.
+    pub locked: bool,
+    /// Learning iterations it was refined by.
+    pub refinements: usize,
+}
+
+/// A prescan and how it was fitted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PrescanRecord {
+    /// `prescan-…`.
+    pub id: String,
+    /// The averaged controller output.
+    pub average: AveragedCycle,
+    /// RMS residual of orders 2..=5.
+    pub sweep: Vec<OrderResidual>,
+    /// Cycles dropped before averaging.
+    pub cycles_dropped: usize,
+    /// Device time it took (recording only), s.
+    pub duration_s: f64,
+    /// Device time it started, s.
+    pub started_device_s: f64,
+    /// The settings it was made with.
+    pub settings: ScanSettings,
+    /// RMS of `reference − measured` over the averaged cycles, µm.
+    pub tracking_rms_um: f64,
+}
+
+/// The daemon's and scanner's state, as published after every change.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StatusSnapshot {
+    /// What the scanner is doing.
+    pub state: ScannerState,
+    /// The running job.
+    pub job: Option<JobInfo>,
+    /// The fit in force.
+    pub fit: Option<FitRecord>,
+    /// The hardware.
+    pub device: DeviceInfo,
+    /// How device time advances.
+    pub clock: ClockKind,
+    /// Set in `Fault`.
+    pub fault: Option<Fault>,
+    /// Device time, s.
+    pub device_time_s: f64,
+    /// Worst lateness of the real-time schedule, s.
+    pub max_lateness_s: f64,
+    /// Frames completed since start.
+    pub frames_completed: u64,
+    /// The scan settings in force.
+    pub settings: ScanSettings,
+}
+
+/// What an event reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EventKind {
+    /// The scanner changed state.
+    StateChanged,
+    /// A job progressed.
+    JobProgress,
+    /// A new fit is in force.
+    FitUpdated,
+    /// A frame was stored.
+    FrameCompleted,
+    /// A fault occurred.
+    Fault,
+    /// A job ended.
+    JobEnded,
+    /// The scan settings changed.
+    SettingsChanged,
+}
+
+/// One event with the status after it.
+#[derive(Debug, Clone)]
+pub struct DeviceEvent {
+    /// What happened.
+    pub kind: EventKind,
+    /// The status after it.
+    pub status: Arc<StatusSnapshot>,
+    /// For `FrameCompleted`: the frame.
+    pub frame_id: Option<String>,
+}
+
+/// Decimated live samples.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TelemetryBatch {
+    /// Device time of each sample, s.
+    pub device_time_s: Vec<f64>,
+    /// Reference, µm (NaN outside a scan line).
+    pub reference_um: Vec<f64>,
+    /// Sensor reading, µm (NaN when off).
+    pub measured_um: Vec<f64>,
+    /// Drive, V.
+    pub drive_v: Vec<f64>,
+}
+
+/// One acquired line of a frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameLine {
+    /// The frame.
+    pub frame_id: String,
+    /// Line index.
+    pub line: u32,
+    /// Lines in the frame.
+    pub lines: u32,
+    /// Trace heights, µm, pixel 0 at the left.
+    pub trace_um: Vec<f64>,
+    /// Retrace heights, µm, pixel 0 at the left.
+    pub retrace_um: Vec<f64>,
+}
+
+/// A stored frame's metadata (the frame's JSON file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameMeta {
+    /// `frame-NNNNNN`.
+    pub id: String,
+    /// Wall-clock time it was completed.
+    pub created_at: SystemTime,
+    /// The scan settings.
+    pub settings: ScanSettings,
+    /// The fit that drove it.
+    pub fit: FitRecord,
+    /// The prescan run for it, if one was.
+    pub prescan_id: Option<String>,
+    /// Device time its first line started, s.
+    pub started_device_s: f64,
+    /// Device time it took, prescan included, s.
+    pub duration_s: f64,
+    /// Device time of its prescan + fit (+ refinement), s.
+    pub prescan_duration_s: f64,
+    /// Truth metrics (simulator only).
+    pub truth: Option<TruthMetrics>,
+    /// RMS drive change between this frame's fit and the previous one, V.
+    pub drift_since_previous_fit_v: Option<f64>,
+    /// The frame's files.
+    pub files: Vec<String>,
+    /// Pixels per line.
+    pub pixels: u32,
+    /// Lines.
+    pub lines: u32,
+    /// Warnings.
+    pub warnings: Vec<String>,
+}
+
+/// Why the device refused or could not do something.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DeviceError {
+    /// Another job runs.
+    #[error("job {job_id} is running; wait for it to end or cancel it")]
+    Busy {
+        /// The running job.
+        job_id: String,
+    },
+    /// A setting is out of range.
+    #[error("invalid setting {0}")]
+    Setting(#[from] SettingError),
+    /// A fit override is not acceptable.
+    #[error("invalid fit: {0}")]
+    InvalidFit(String),
+    /// A fit override would drive the scanner outside its limits.
+    #[error("fit out of range: {0}")]
+    FitOutOfRange(String),
+    /// No fit is in force and the policy does not allow making one.
+    #[error(
+        "no fit in force for these scan settings; run StartPrescan or set the refit policy to before_every_frame"
+    )]
+    NoFit,
+    /// The scanner is in a fault.
+    #[error("scanner in fault: {0}; clear it with a successful prescan")]
+    Faulted(String),
+    /// No such job.
+    #[error("no job {0}")]
+    UnknownJob(String),
+    /// No such prescan.
+    #[error("no prescan {0}")]
+    UnknownPrescan(String),
+    /// Only the simulator can do this.
+    #[error("the device is not a simulator")]
+    NotSimulator,
+    /// Only on the virtual clock.
+    #[error("only on the virtual clock (device.clock = \"virtual\")")]
+    NotVirtualClock,
+    /// A request argument is out of range.
+    #[error("{field}: {message}")]
+    Argument {
+        /// The field.
+        field: &'static str,
+        /// What is wrong and what is allowed.
+        message: String,
+    },
+    /// The device thread is gone.
+    #[error("the device thread is not running")]
+    Unavailable,
+}

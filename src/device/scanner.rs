@@ -1,0 +1,182 @@
+//! The hardware boundary: the [`Scanner`] trait, and [`SimulatedScanner`] over
+//! [`crate::physics`].
+//!
+//! The trait is narrow on purpose: a sample in (the x drive and the y position), the
+//! readings out, the sensor switched, the limits reported. A real DAQ implements it
+//! without touching `api/` or `postfit/`; the device thread is the only caller.
+
+use crate::physics::{Grating, ParamError, ScannerModel, ScannerParams};
+
+/// What the hardware is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviceInfo {
+    /// "simulator" or the DAQ's name.
+    pub kind: String,
+    /// Controller, DAC and ADC rate, Hz.
+    pub sample_rate_hz: f64,
+    /// Lowest drive, V.
+    pub drive_min_v: f64,
+    /// Highest drive, V.
+    pub drive_max_v: f64,
+}
+
+/// The readings of one sample, taken at its end.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reading {
+    /// The displacement sensor, µm, when it is on (NaN when it gives no reading).
+    pub sensor_um: Option<f64>,
+    /// The sample's height under the tip (the AFM's topography channel), µm.
+    pub height_um: f64,
+    /// The true x position, µm: only a simulator knows it.
+    pub true_x_um: Option<f64>,
+}
+
+/// A fault a simulator can be told to have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SimFault {
+    /// No fault.
+    None,
+    /// The sensor gives no reading (NaN).
+    SensorDropout,
+    /// The sensor reads its full-scale value.
+    SensorSaturation,
+    /// The drive stays at its last value whatever is commanded.
+    StuckDrive,
+}
+
+/// The scanner hardware, driven sample by sample by the device thread.
+pub trait Scanner: Send {
+    /// What the hardware is.
+    fn info(&self) -> DeviceInfo;
+    /// Switches the displacement sensor on or off.
+    fn set_sensor(&mut self, on: bool);
+    /// Applies `drive_v` to x for one sample with y at `y_um`; returns the readings at
+    /// the end of the sample.
+    fn step(&mut self, drive_v: f64, y_um: f64) -> Reading;
+    /// Device time, s since the device started.
+    fn time_s(&self) -> f64;
+    /// Lets `seconds` pass with the drive held and nothing sampled (idle time).
+    fn idle(&mut self, seconds: f64);
+    /// The simulator's controls, when this is a simulator.
+    fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
+        None
+    }
+}
+
+/// What only a simulator can do.
+pub trait SimulatorControl {
+    /// Injects a fault (or clears it with [`SimFault::None`]).
+    fn inject_fault(&mut self, fault: SimFault);
+    /// The fault in force.
+    fn fault(&self) -> SimFault;
+    /// Switches the drift on or off.
+    fn set_drift(&mut self, enabled: bool);
+    /// Whether it drifts.
+    fn drift_enabled(&self) -> bool;
+}
+
+/// The simulated scanner and the grating under its tip.
+#[derive(Debug, Clone)]
+pub struct SimulatedScanner {
+    /// The physics.
+    model: ScannerModel,
+    /// The sample.
+    grating: Grating,
+    /// The parameters, for rebuilding the model when drift is switched.
+    params: ScannerParams,
+    /// The injected fault.
+    fault: SimFault,
+    /// The drive of the last sample (for a stuck drive), V.
+    last_drive_v: f64,
+    /// Sensor full scale, µm (what a saturated sensor reads).
+    sensor_full_scale_um: f64,
+}
+
+impl SimulatedScanner {
+    /// A simulated scanner at rest, its noise and drift from `seed`.
+    ///
+    /// # Errors
+    /// An invalid parameter.
+    pub fn new(params: &ScannerParams, seed: u64) -> Result<Self, ParamError> {
+        Ok(Self {
+            model: ScannerModel::new(params, seed)?,
+            grating: Grating::new(&params.grating)?,
+            params: params.clone(),
+            fault: SimFault::None,
+            last_drive_v: 0.0,
+            sensor_full_scale_um: 30.0,
+        })
+    }
+
+    /// The physics (for tests).
+    pub fn model(&self) -> &ScannerModel {
+        &self.model
+    }
+}
+
+impl Scanner for SimulatedScanner {
+    fn info(&self) -> DeviceInfo {
+        let (drive_min_v, drive_max_v) = self.model.drive_limits_v();
+        DeviceInfo {
+            kind: "simulator".into(),
+            sample_rate_hz: self.params.sample_rate_hz,
+            drive_min_v,
+            drive_max_v,
+        }
+    }
+
+    fn set_sensor(&mut self, on: bool) {
+        self.model.set_sensor(on);
+    }
+
+    #[inline]
+    fn step(&mut self, drive_v: f64, y_um: f64) -> Reading {
+        let drive = if self.fault == SimFault::StuckDrive {
+            self.last_drive_v
+        } else {
+            drive_v
+        };
+        self.last_drive_v = drive;
+        let out = self.model.step(drive);
+        let sensor_um = out.sensor_um.map(|s| match self.fault {
+            SimFault::SensorDropout => f64::NAN,
+            SimFault::SensorSaturation => self.sensor_full_scale_um,
+            _ => s,
+        });
+        Reading {
+            sensor_um,
+            height_um: self.grating.height_um(out.true_um, y_um),
+            true_x_um: Some(out.true_um),
+        }
+    }
+
+    fn time_s(&self) -> f64 {
+        self.model.time_s()
+    }
+
+    fn idle(&mut self, seconds: f64) {
+        self.model.idle(seconds);
+    }
+
+    fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
+        Some(self)
+    }
+}
+
+impl SimulatorControl for SimulatedScanner {
+    fn inject_fault(&mut self, fault: SimFault) {
+        self.fault = fault;
+    }
+
+    fn fault(&self) -> SimFault {
+        self.fault
+    }
+
+    fn set_drift(&mut self, enabled: bool) {
+        self.model.set_drift_enabled(enabled);
+    }
+
+    fn drift_enabled(&self) -> bool {
+        self.model.drift_enabled()
+    }
+}

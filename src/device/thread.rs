@@ -1,0 +1,879 @@
+//! The device thread: command loop, pacing, publication.
+
+use std::collections::VecDeque;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
+
+use tokio::sync::{broadcast, oneshot, watch};
+use tokio_util::sync::CancellationToken;
+
+use super::{
+    ClockKind, DeviceError, DeviceEvent, DeviceInfo, EventKind, FitRecord, FrameLine, JobInfo,
+    JobKind, JobState, PrescanRecord, ScannerState, SimFault, StatusSnapshot, TelemetryBatch,
+};
+use crate::acquisition::FrameStore;
+use crate::device::Scanner;
+use crate::postfit::FitBasis;
+use crate::scan::{ScanSettings, ScanSettingsPatch};
+
+/// How the device thread runs.
+#[derive(Debug, Clone)]
+pub struct DeviceConfig {
+    /// How device time advances.
+    pub clock: ClockKind,
+    /// Samples per block: the unit of pacing, command handling and telemetry.
+    pub block_samples: usize,
+    /// Slew rate of every drive transition that is not a scan line, V/s.
+    pub park_slew_v_per_s: f64,
+    /// The drive at rest, V.
+    pub rest_v: f64,
+    /// Most telemetry samples per second.
+    pub telemetry_rate_hz: f64,
+    /// Capacity of the event and telemetry broadcasts (a slower reader lags).
+    pub event_capacity: usize,
+    /// The scan settings at start.
+    pub settings: ScanSettings,
+    /// The last good fit, restored from the data directory.
+    pub fit: Option<FitRecord>,
+    /// Jobs and prescans kept in memory for GetJob / GetPrescan.
+    pub history: usize,
+}
+
+impl Default for DeviceConfig {
+    fn default() -> Self {
+        Self {
+            clock: ClockKind::Realtime,
+            block_samples: 1000,
+            park_slew_v_per_s: 300.0,
+            rest_v: 0.0,
+            telemetry_rate_hz: 1000.0,
+            event_capacity: 1024,
+            settings: ScanSettings::default(),
+            fit: None,
+            history: 64,
+        }
+    }
+}
+
+/// What only a simulator does.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SimCommand {
+    /// Inject (or clear) a fault.
+    InjectFault(SimFault),
+    /// Switch drift.
+    SetDrift(bool),
+    /// Let simulated time pass (virtual clock only).
+    AdvanceClock(f64),
+}
+
+/// A simulator command's answer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SimReply {
+    /// The fault in force.
+    Fault(SimFault),
+    /// Whether drift acts.
+    Drift(bool),
+    /// Device time now, s.
+    Time(f64),
+}
+
+/// A request to the device thread; each carries a oneshot for the answer.
+#[derive(Debug)]
+pub enum Command {
+    /// Start a prescan job.
+    StartPrescan(oneshot::Sender<Result<JobInfo, DeviceError>>),
+    /// Start a frame job.
+    StartFrame(oneshot::Sender<Result<JobInfo, DeviceError>>),
+    /// Cancel a job.
+    CancelJob(String, oneshot::Sender<Result<JobInfo, DeviceError>>),
+    /// Override the fit.
+    SetFit {
+        /// Forward coefficients, V.
+        forward: Vec<f64>,
+        /// Backward coefficients, V.
+        backward: Vec<f64>,
+        /// Keep it through later frames.
+        lock: bool,
+        /// The answer.
+        reply: oneshot::Sender<Result<FitRecord, DeviceError>>,
+    },
+    /// Change scan settings.
+    UpdateSettings(
+        ScanSettingsPatch,
+        oneshot::Sender<Result<ScanSettings, DeviceError>>,
+    ),
+    /// A simulator command.
+    Sim(SimCommand, oneshot::Sender<Result<SimReply, DeviceError>>),
+}
+
+/// The frame being (or last) acquired, with its lines so far (for late joiners).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameInProgress {
+    /// The frame.
+    pub frame_id: String,
+    /// The job acquiring it.
+    pub job_id: String,
+    /// Its lines so far, in order.
+    pub lines: Vec<Arc<FrameLine>>,
+}
+
+/// What handlers read without asking the device thread.
+#[derive(Debug, Default)]
+pub(crate) struct Shared {
+    /// Recent jobs, oldest first.
+    pub jobs: Mutex<VecDeque<JobInfo>>,
+    /// Recent prescans, oldest first.
+    pub prescans: Mutex<VecDeque<Arc<PrescanRecord>>>,
+    /// The frame being (or last) acquired.
+    pub frame: Mutex<Option<FrameInProgress>>,
+}
+
+/// The daemon's side of the device: send commands, read state, subscribe.
+#[derive(Debug, Clone)]
+pub struct DeviceHandle {
+    /// Commands to the thread (bounded; never blocks a handler).
+    commands: SyncSender<Command>,
+    /// The latest status.
+    status: watch::Receiver<Arc<StatusSnapshot>>,
+    /// Status events.
+    events: broadcast::Sender<DeviceEvent>,
+    /// Telemetry batches.
+    telemetry: broadcast::Sender<Arc<TelemetryBatch>>,
+    /// Lines of the frame being acquired.
+    lines: broadcast::Sender<Arc<FrameLine>>,
+    /// Jobs, prescans, the current frame.
+    shared: Arc<Shared>,
+    /// The frame store.
+    store: Arc<FrameStore>,
+    /// Whether the device is a simulator.
+    simulator: bool,
+}
+
+impl DeviceHandle {
+    /// Sends a command built around a fresh oneshot and awaits the answer.
+    ///
+    /// # Errors
+    /// [`DeviceError::Unavailable`] when the thread is gone or its queue is full;
+    /// otherwise the device's answer.
+    pub async fn request<T>(
+        &self,
+        make: impl FnOnce(oneshot::Sender<Result<T, DeviceError>>) -> Command,
+    ) -> Result<T, DeviceError> {
+        let (tx, rx) = oneshot::channel();
+        match self.commands.try_send(make(tx)) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
+                return Err(DeviceError::Unavailable);
+            }
+        }
+        rx.await.map_err(|_| DeviceError::Unavailable)?
+    }
+
+    /// The latest status.
+    pub fn status(&self) -> Arc<StatusSnapshot> {
+        self.status.borrow().clone()
+    }
+
+    /// A receiver of the latest status.
+    pub fn watch_status(&self) -> watch::Receiver<Arc<StatusSnapshot>> {
+        self.status.clone()
+    }
+
+    /// Subscribes to status events.
+    pub fn events(&self) -> broadcast::Receiver<DeviceEvent> {
+        self.events.subscribe()
+    }
+
+    /// Subscribes to telemetry.
+    pub fn telemetry(&self) -> broadcast::Receiver<Arc<TelemetryBatch>> {
+        self.telemetry.subscribe()
+    }
+
+    /// Subscribes to frame lines, and returns the frame in progress (or last acquired)
+    /// with its lines so far, taken atomically with the subscription so that no line is
+    /// missed or repeated.
+    pub fn frame_lines(&self) -> (broadcast::Receiver<Arc<FrameLine>>, Option<FrameInProgress>) {
+        let guard = self.shared.frame.lock().unwrap_or_else(|e| e.into_inner());
+        (self.lines.subscribe(), guard.clone())
+    }
+
+    /// A recent job.
+    pub fn job(&self, id: &str) -> Option<JobInfo> {
+        let jobs = self.shared.jobs.lock().unwrap_or_else(|e| e.into_inner());
+        jobs.iter().rev().find(|j| j.id == id).cloned()
+    }
+
+    /// A recent prescan, or the last one.
+    pub fn prescan(&self, id: Option<&str>) -> Option<Arc<PrescanRecord>> {
+        let prescans = self
+            .shared
+            .prescans
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        match id {
+            Some(id) => prescans.iter().rev().find(|p| p.id == id).cloned(),
+            None => prescans.back().cloned(),
+        }
+    }
+
+    /// The frame store.
+    pub fn store(&self) -> &Arc<FrameStore> {
+        &self.store
+    }
+
+    /// Whether the device is a simulator.
+    pub fn is_simulator(&self) -> bool {
+        self.simulator
+    }
+}
+
+/// The running device thread; join it after the daemon has dropped its handles.
+#[derive(Debug)]
+pub struct DeviceThread {
+    /// The OS thread; it returns the drive it left the scanner at.
+    join: std::thread::JoinHandle<f64>,
+}
+
+impl DeviceThread {
+    /// Waits for the thread to end (it parks the scanner first) and returns the drive
+    /// it left the scanner at, V.
+    ///
+    /// # Errors
+    /// When the thread panicked.
+    pub fn join(self) -> Result<f64, String> {
+        self.join.join().map_err(|p| {
+            p.downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "device thread panicked".into())
+        })
+    }
+}
+
+/// Starts the device thread on `scanner`. It runs until `shutdown` is cancelled (or
+/// every handle is dropped), then cancels any job, parks the scanner and returns.
+///
+/// # Errors
+/// When the OS cannot start the thread.
+pub fn spawn(
+    mut scanner: Box<dyn Scanner>,
+    config: DeviceConfig,
+    store: Arc<FrameStore>,
+    shutdown: CancellationToken,
+) -> std::io::Result<(DeviceHandle, DeviceThread)> {
+    let (tx, rx) = std::sync::mpsc::sync_channel(256);
+    let info = scanner.info();
+    let simulator = scanner.simulator().is_some();
+    let initial = Arc::new(StatusSnapshot {
+        state: ScannerState::Idle,
+        job: None,
+        fit: config.fit.clone(),
+        device: info.clone(),
+        clock: config.clock,
+        fault: None,
+        device_time_s: scanner.time_s(),
+        max_lateness_s: 0.0,
+        frames_completed: 0,
+        settings: config.settings.clone(),
+    });
+    let (status_tx, status_rx) = watch::channel(initial);
+    let (events, _) = broadcast::channel(config.event_capacity.max(1));
+    let (telemetry, _) = broadcast::channel(config.event_capacity.max(1));
+    let (lines, _) = broadcast::channel(config.event_capacity.max(1));
+    let shared = Arc::new(Shared::default());
+    let handle = DeviceHandle {
+        commands: tx,
+        status: status_rx,
+        events: events.clone(),
+        telemetry: telemetry.clone(),
+        lines: lines.clone(),
+        shared: shared.clone(),
+        store: store.clone(),
+        simulator,
+    };
+    let publisher = Publisher {
+        status: status_tx,
+        events,
+        telemetry,
+        lines,
+        shared,
+    };
+    let device = Device::new(scanner, info, config, store, rx, shutdown, publisher);
+    let join = std::thread::Builder::new()
+        .name("postfit-device".into())
+        .spawn(move || device.run())?;
+    Ok((handle, DeviceThread { join }))
+}
+
+/// The device thread's outlets.
+pub(super) struct Publisher {
+    /// Latest status.
+    pub status: watch::Sender<Arc<StatusSnapshot>>,
+    /// Status events.
+    pub events: broadcast::Sender<DeviceEvent>,
+    /// Telemetry.
+    pub telemetry: broadcast::Sender<Arc<TelemetryBatch>>,
+    /// Frame lines.
+    pub lines: broadcast::Sender<Arc<FrameLine>>,
+    /// Shared state.
+    pub shared: Arc<Shared>,
+}
+
+/// Why a job stopped before its end.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) enum Stop {
+    /// A client cancelled it.
+    Cancelled,
+    /// The daemon is shutting down.
+    Shutdown,
+    /// It failed; the scanner is fine.
+    Failed(String),
+    /// It failed and the scanner is in fault.
+    Fault(String),
+}
+
+/// The device thread's state. Only this thread touches the scanner.
+pub(super) struct Device {
+    /// The hardware.
+    pub scanner: Box<dyn Scanner>,
+    /// What the hardware is.
+    pub info: DeviceInfo,
+    /// How the thread runs.
+    pub config: DeviceConfig,
+    /// Frames on disk.
+    pub store: Arc<FrameStore>,
+    /// Incoming commands.
+    commands: Receiver<Command>,
+    /// Daemon shutdown.
+    shutdown: CancellationToken,
+    /// Outlets.
+    pub publisher: Publisher,
+    /// What the scanner does.
+    pub state: ScannerState,
+    /// The running job.
+    pub job: Option<JobInfo>,
+    /// The fit in force.
+    pub fit: Option<FitRecord>,
+    /// The fault in force.
+    pub fault: Option<super::Fault>,
+    /// Scan settings in force.
+    pub settings: ScanSettings,
+    /// The drive of the last sample, V.
+    pub drive_v: f64,
+    /// The sensor's last reading (NaN when off or absent), µm.
+    pub reading_um: f64,
+    /// The fit basis, cached per half-line length.
+    pub basis: Option<FitBasis>,
+    /// Samples left in the current block.
+    block_left: usize,
+    /// Wall and device time at the start of the paced run.
+    pace_origin: (Instant, f64),
+    /// Worst lateness, s.
+    pub max_lateness_s: f64,
+    /// Telemetry being collected.
+    telemetry: TelemetryBatch,
+    /// Samples between telemetry samples.
+    telemetry_every: usize,
+    /// Samples since the last telemetry sample.
+    telemetry_count: usize,
+    /// Cancellation requested for the running job.
+    cancel: bool,
+    /// Frames completed since start.
+    pub frames_completed: u64,
+    /// Progress: samples done and planned for the running job.
+    pub progress: (usize, usize),
+    /// Progress last published.
+    progress_published: f64,
+    /// Id counters: jobs, prescans.
+    counters: (u64, u64),
+    /// Boot stamp in ids (hex Unix seconds).
+    boot: String,
+    /// Wall time of the last idle accounting (real-time clock).
+    idle_mark: Instant,
+}
+
+impl Device {
+    fn new(
+        scanner: Box<dyn Scanner>,
+        info: DeviceInfo,
+        config: DeviceConfig,
+        store: Arc<FrameStore>,
+        commands: Receiver<Command>,
+        shutdown: CancellationToken,
+        publisher: Publisher,
+    ) -> Self {
+        let telemetry_every = (info.sample_rate_hz / config.telemetry_rate_hz.max(1.0))
+            .round()
+            .max(1.0) as usize;
+        let boot = SystemTime::now()
+            .duration_since(SystemTime::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        Self {
+            scanner,
+            store,
+            commands,
+            shutdown,
+            publisher,
+            state: ScannerState::Idle,
+            job: None,
+            fit: config.fit.clone(),
+            fault: None,
+            settings: config.settings.clone(),
+            drive_v: config.rest_v,
+            reading_um: f64::NAN,
+            basis: None,
+            block_left: config.block_samples.max(1),
+            pace_origin: (Instant::now(), 0.0),
+            max_lateness_s: 0.0,
+            telemetry: TelemetryBatch::default(),
+            telemetry_every,
+            telemetry_count: 0,
+            cancel: false,
+            frames_completed: 0,
+            progress: (0, 0),
+            progress_published: -1.0,
+            counters: (0, 0),
+            boot: format!("{boot:x}"),
+            idle_mark: Instant::now(),
+            info,
+            config,
+        }
+    }
+
+    /// The command loop: idle until a command, run jobs, park at the end; returns the
+    /// final drive.
+    fn run(mut self) -> f64 {
+        tracing::info!(kind = %self.info.kind, sample_rate_hz = self.info.sample_rate_hz, clock = ?self.config.clock, "device thread started");
+        self.scanner.set_sensor(false);
+        loop {
+            if self.shutdown.is_cancelled() {
+                break;
+            }
+            match self.commands.recv_timeout(Duration::from_millis(50)) {
+                Ok(command) => {
+                    self.account_idle();
+                    self.handle_idle(command);
+                }
+                Err(RecvTimeoutError::Timeout) => self.account_idle(),
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        self.park_at_exit();
+        tracing::info!(
+            drive_v = self.drive_v,
+            "device thread stopped, scanner parked"
+        );
+        self.drive_v
+    }
+
+    /// Real-time clock: idle wall time is device time too (the scanner sits at its
+    /// drive while it passes; drift goes on).
+    fn account_idle(&mut self) {
+        let now = Instant::now();
+        if self.config.clock == ClockKind::Realtime {
+            let elapsed = now.duration_since(self.idle_mark).as_secs_f64();
+            self.scanner.idle(elapsed);
+            self.publish_quiet();
+        }
+        self.idle_mark = now;
+    }
+
+    fn park_at_exit(&mut self) {
+        // Ramp to rest; commands are no longer served, and shutdown does not stop it.
+        self.state = ScannerState::Parking;
+        self.publish(EventKind::StateChanged, None);
+        let _ = self.ramp_to(self.config.rest_v, false);
+        self.state = ScannerState::Idle;
+        self.publish(EventKind::StateChanged, None);
+    }
+
+    /// Answers a command while no job runs; starts jobs.
+    fn handle_idle(&mut self, command: Command) {
+        match command {
+            Command::StartPrescan(reply) => self.start_job(JobKind::Prescan, reply),
+            Command::StartFrame(reply) => self.start_job(JobKind::Frame, reply),
+            Command::CancelJob(id, reply) => {
+                let _ = reply.send(self.finished_job(&id));
+            }
+            Command::SetFit {
+                forward,
+                backward,
+                lock,
+                reply,
+            } => {
+                let _ = reply.send(self.set_fit(forward, backward, lock));
+            }
+            Command::UpdateSettings(patch, reply) => {
+                let _ = reply.send(self.update_settings(&patch));
+            }
+            Command::Sim(command, reply) => {
+                let _ = reply.send(self.sim(command, true));
+            }
+        }
+    }
+
+    /// Answers a command while a job runs (from between blocks).
+    fn handle_busy(&mut self, command: Command) {
+        let busy = || DeviceError::Busy {
+            job_id: self.job.as_ref().map(|j| j.id.clone()).unwrap_or_default(),
+        };
+        match command {
+            Command::StartPrescan(reply) | Command::StartFrame(reply) => {
+                let _ = reply.send(Err(busy()));
+            }
+            Command::CancelJob(id, reply) => {
+                let running = self.job.as_ref().is_some_and(|j| j.id == id);
+                if running {
+                    self.cancel = true;
+                    let mut info = self.job.clone().expect("running");
+                    info.phase = "cancelling".into();
+                    let _ = reply.send(Ok(info));
+                } else {
+                    let _ = reply.send(self.finished_job(&id));
+                }
+            }
+            Command::SetFit { reply, .. } => {
+                let _ = reply.send(Err(busy()));
+            }
+            Command::UpdateSettings(_, reply) => {
+                let _ = reply.send(Err(busy()));
+            }
+            Command::Sim(command, reply) => {
+                let _ = reply.send(self.sim(command, false));
+            }
+        }
+    }
+
+    fn finished_job(&self, id: &str) -> Result<JobInfo, DeviceError> {
+        let jobs = self
+            .publisher
+            .shared
+            .jobs
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        jobs.iter()
+            .rev()
+            .find(|j| j.id == id)
+            .cloned()
+            .ok_or_else(|| DeviceError::UnknownJob(id.into()))
+    }
+
+    fn update_settings(&mut self, patch: &ScanSettingsPatch) -> Result<ScanSettings, DeviceError> {
+        let next = patch.apply(&self.settings);
+        next.validate(self.info.sample_rate_hz)?;
+        if next != self.settings {
+            self.settings = next;
+            self.publish(EventKind::SettingsChanged, None);
+        }
+        Ok(self.settings.clone())
+    }
+
+    fn sim(&mut self, command: SimCommand, idle: bool) -> Result<SimReply, DeviceError> {
+        let clock = self.config.clock;
+        if let SimCommand::AdvanceClock(seconds) = command {
+            if clock != ClockKind::Virtual {
+                return Err(DeviceError::NotVirtualClock);
+            }
+            if !idle {
+                return Err(DeviceError::Busy {
+                    job_id: self.job.as_ref().map(|j| j.id.clone()).unwrap_or_default(),
+                });
+            }
+            if !(seconds.is_finite() && seconds > 0.0 && seconds <= 86_400.0) {
+                return Err(DeviceError::Argument {
+                    field: "seconds",
+                    message: format!("{seconds} is not in (0, 86400]"),
+                });
+            }
+        }
+        let sim = self.scanner.simulator().ok_or(DeviceError::NotSimulator)?;
+        let reply = match command {
+            SimCommand::InjectFault(fault) => {
+                sim.inject_fault(fault);
+                tracing::warn!(?fault, "simulator fault injected");
+                SimReply::Fault(sim.fault())
+            }
+            SimCommand::SetDrift(on) => {
+                sim.set_drift(on);
+                SimReply::Drift(sim.drift_enabled())
+            }
+            SimCommand::AdvanceClock(seconds) => {
+                self.scanner.idle(seconds);
+                self.publish_quiet();
+                SimReply::Time(self.scanner.time_s())
+            }
+        };
+        Ok(reply)
+    }
+
+    /// Creates the job record, answers the client, runs the job to its end.
+    fn start_job(&mut self, kind: JobKind, reply: oneshot::Sender<Result<JobInfo, DeviceError>>) {
+        if let Some(fault) = &self.fault {
+            // A frame needs a healthy scanner; a prescan is how a fault is cleared.
+            if kind == JobKind::Frame {
+                let _ = reply.send(Err(DeviceError::Faulted(fault.reason.clone())));
+                return;
+            }
+        }
+        self.counters.0 += 1;
+        let info = JobInfo {
+            id: format!("job-{}-{:04}", self.boot, self.counters.0),
+            kind,
+            state: JobState::Running,
+            progress: 0.0,
+            phase: "starting".into(),
+            error: None,
+            frame_id: None,
+            prescan_id: None,
+            started_device_s: self.scanner.time_s(),
+            ended_device_s: None,
+            created_at: SystemTime::now(),
+        };
+        self.job = Some(info.clone());
+        self.remember_job();
+        let _ = reply.send(Ok(info.clone()));
+        let span = tracing::info_span!("job", id = %info.id, kind = ?kind);
+        let _entered = span.enter();
+        tracing::info!("job started");
+        self.cancel = false;
+        self.progress = (0, 0);
+        self.progress_published = -1.0;
+        self.pace_origin = (Instant::now(), self.scanner.time_s());
+        let result = match kind {
+            JobKind::Prescan => self.prescan_job(),
+            JobKind::Frame => self.frame_job(),
+        };
+        self.end_job(result);
+    }
+
+    fn end_job(&mut self, result: Result<(), Stop>) {
+        let (state, error) = match &result {
+            Ok(()) => (JobState::Done, None),
+            Err(Stop::Cancelled) => (
+                JobState::Cancelled,
+                Some("cancelled by a client".to_string()),
+            ),
+            Err(Stop::Shutdown) => (
+                JobState::Cancelled,
+                Some("cancelled: the daemon is shutting down".to_string()),
+            ),
+            Err(Stop::Failed(m) | Stop::Fault(m)) => (JobState::Failed, Some(m.clone())),
+        };
+        if result.is_err() {
+            // Whatever stopped the job, the scanner is parked safely.
+            self.state = ScannerState::Parking;
+            if let Some(job) = &mut self.job {
+                job.phase = "parking".into();
+            }
+            self.publish(EventKind::StateChanged, None);
+            let _ = self.ramp_to(self.config.rest_v, false);
+        }
+        if let Err(Stop::Fault(reason)) = &result {
+            tracing::error!(%reason, "scanner fault");
+            self.fault = Some(super::Fault {
+                reason: reason.clone(),
+                at_device_s: self.scanner.time_s(),
+                job_id: self.job.as_ref().map(|j| j.id.clone()),
+            });
+            self.state = ScannerState::Fault;
+        } else {
+            self.state = ScannerState::Idle;
+        }
+        if let Some(job) = &mut self.job {
+            job.state = state;
+            job.error = error.clone();
+            job.ended_device_s = Some(self.scanner.time_s());
+            if state == JobState::Done {
+                job.progress = 1.0;
+                job.phase = "done".into();
+            }
+        }
+        match &error {
+            Some(e) => tracing::warn!(error = %e, ?state, "job ended"),
+            None => tracing::info!("job done"),
+        }
+        self.remember_job();
+        if self.fault.is_some() && self.state == ScannerState::Fault {
+            self.publish(EventKind::Fault, None);
+        }
+        self.publish(EventKind::JobEnded, None);
+        self.job = None;
+        self.publish(EventKind::StateChanged, None);
+        self.scanner.set_sensor(false);
+        self.reading_um = f64::NAN;
+    }
+
+    /// Stores the running job's record where handlers find it.
+    pub(super) fn remember_job(&self) {
+        if let Some(job) = &self.job {
+            let mut jobs = self
+                .publisher
+                .shared
+                .jobs
+                .lock()
+                .unwrap_or_else(|e| e.into_inner());
+            if let Some(slot) = jobs.iter_mut().rev().find(|j| j.id == job.id) {
+                *slot = job.clone();
+            } else {
+                jobs.push_back(job.clone());
+                while jobs.len() > self.config.history {
+                    jobs.pop_front();
+                }
+            }
+        }
+    }
+
+    /// A new prescan id.
+    pub(super) fn next_prescan_id(&mut self) -> String {
+        self.counters.1 += 1;
+        format!("prescan-{}-{:04}", self.boot, self.counters.1)
+    }
+
+    /// The status as it is.
+    pub(super) fn snapshot(&self) -> Arc<StatusSnapshot> {
+        Arc::new(StatusSnapshot {
+            state: self.state,
+            job: self.job.clone(),
+            fit: self.fit.clone(),
+            device: self.info.clone(),
+            clock: self.config.clock,
+            fault: self.fault.clone(),
+            device_time_s: self.scanner.time_s(),
+            max_lateness_s: self.max_lateness_s,
+            frames_completed: self.frames_completed,
+            settings: self.settings.clone(),
+        })
+    }
+
+    /// Publishes the status and an event.
+    pub(super) fn publish(&self, kind: EventKind, frame_id: Option<String>) {
+        let status = self.snapshot();
+        self.publisher.status.send_replace(status.clone());
+        // No subscriber is not an error.
+        let _ = self.publisher.events.send(DeviceEvent {
+            kind,
+            status,
+            frame_id,
+        });
+    }
+
+    /// Publishes the status without an event (time passed).
+    fn publish_quiet(&self) {
+        self.publisher.status.send_replace(self.snapshot());
+    }
+
+    /// Sets the phase of the running job and publishes it.
+    pub(super) fn set_phase(&mut self, phase: impl Into<String>) {
+        if let Some(job) = &mut self.job {
+            job.phase = phase.into();
+        }
+        self.remember_job();
+        self.publish(EventKind::JobProgress, None);
+    }
+
+    /// Changes the scanner's state and publishes it.
+    pub(super) fn set_state(&mut self, state: ScannerState) {
+        if self.state != state {
+            self.state = state;
+            self.publish(EventKind::StateChanged, None);
+        }
+    }
+
+    /// One sample: `drive_v` on x, `y_um` on y; `reference_um` is for telemetry.
+    /// Every `block_samples` samples: pacing, telemetry, commands, cancellation.
+    #[inline]
+    pub(super) fn sample(
+        &mut self,
+        drive_v: f64,
+        reference_um: f64,
+        y_um: f64,
+    ) -> Result<super::Reading, Stop> {
+        let reading = self.scanner.step(drive_v, y_um);
+        self.drive_v = drive_v;
+        self.reading_um = reading.sensor_um.unwrap_or(f64::NAN);
+        self.telemetry_count += 1;
+        if self.telemetry_count >= self.telemetry_every {
+            self.telemetry_count = 0;
+            let t = &mut self.telemetry;
+            t.device_time_s.push(self.scanner.time_s());
+            t.reference_um.push(reference_um);
+            t.measured_um.push(self.reading_um);
+            t.drive_v.push(drive_v);
+        }
+        self.progress.0 += 1;
+        self.block_left -= 1;
+        if self.block_left == 0 {
+            self.end_block()?;
+        }
+        Ok(reading)
+    }
+
+    fn end_block(&mut self) -> Result<(), Stop> {
+        self.block_left = self.config.block_samples.max(1);
+        if self.config.clock == ClockKind::Realtime {
+            let (wall0, dev0) = self.pace_origin;
+            let due = wall0 + Duration::from_secs_f64((self.scanner.time_s() - dev0).max(0.0));
+            let now = Instant::now();
+            if now < due {
+                std::thread::sleep(due - now);
+            } else {
+                self.max_lateness_s = self.max_lateness_s.max((now - due).as_secs_f64());
+            }
+            self.idle_mark = Instant::now();
+        }
+        if !self.telemetry.drive_v.is_empty() {
+            let batch = std::mem::take(&mut self.telemetry);
+            let _ = self.publisher.telemetry.send(Arc::new(batch));
+        }
+        while let Ok(command) = self.commands.try_recv() {
+            self.handle_busy(command);
+        }
+        let (done, total) = self.progress;
+        if total > 0 {
+            let fraction = (done as f64 / total as f64).min(1.0);
+            if fraction - self.progress_published >= 0.01 {
+                self.progress_published = fraction;
+                if let Some(job) = &mut self.job {
+                    job.progress = fraction;
+                }
+                self.remember_job();
+                self.publish(EventKind::JobProgress, None);
+            }
+        }
+        if self.shutdown.is_cancelled() {
+            return Err(Stop::Shutdown);
+        }
+        if self.cancel {
+            return Err(Stop::Cancelled);
+        }
+        Ok(())
+    }
+
+    /// Ramps the drive to `target_v` at the park slew rate, sensor as it is.
+    /// `interruptible`: whether cancellation may stop it (parking is not).
+    pub(super) fn ramp_to(&mut self, target_v: f64, interruptible: bool) -> Result<(), Stop> {
+        let dt = 1.0 / self.info.sample_rate_hz;
+        let start = self.drive_v;
+        let steps =
+            ((target_v - start).abs() / (self.config.park_slew_v_per_s * dt)).ceil() as usize;
+        for k in 1..=steps {
+            let v = start + (target_v - start) * k as f64 / steps as f64;
+            match self.sample(v, f64::NAN, 0.0) {
+                Ok(_) => {}
+                Err(stop) if interruptible => return Err(stop),
+                Err(_) => {}
+            }
+        }
+        Ok(())
+    }
+
+    /// The fit basis for `half` samples, computed once per length.
+    pub(super) fn basis(&mut self, half: usize) -> &FitBasis {
+        if self.basis.as_ref().is_none_or(|b| b.samples() != half) {
+            self.basis = Some(FitBasis::new(half));
+        }
+        self.basis.as_ref().expect("just set")
+    }
+}

@@ -1,0 +1,408 @@
+//! Scan settings: what a frame is asked to be (range, pixels, lines, line rate) and
+//! how its drive is made (prescan cycles, fit order, refinement, refit policy).
+//!
+//! Parsed raw (serde, from the config file or a client), validated once into a
+//! [`ScanSettings`] whose every field is in range; a [`ScanSettingsPatch`] changes
+//! some fields of a valid settings and is validated as a whole.
+
+use serde::{Deserialize, Serialize};
+
+use crate::control::ScanLine;
+use crate::postfit::{FitOptions, OrderChoice, PrescanSettings, RefineSettings};
+
+/// How the fit order is chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FitOrderMode {
+    /// Always `fit_order`.
+    Fixed,
+    /// The lowest order within a tolerance of the order-5 drive.
+    Auto,
+}
+
+/// When a frame first re-runs prescan + fit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefitPolicy {
+    /// Before every frame (the paper's scheme).
+    BeforeEveryFrame,
+    /// Never: frames use the fit in force.
+    Never,
+    /// When the fit in force is older than `refit_max_age_s` of device time.
+    IfOlderThan,
+}
+
+/// Valid scan settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScanSettings {
+    /// Peak-to-peak length of the x scan (and y), µm.
+    pub range_um: f64,
+    /// Centre of the x scan, µm.
+    pub offset_um: f64,
+    /// Pixels per line.
+    pub pixels: u32,
+    /// Lines per frame.
+    pub lines: u32,
+    /// Lines per second (trace + retrace per line).
+    pub line_rate_hz: f64,
+    /// Line periods of a prescan, the first dropped.
+    pub prescan_cycles: u32,
+    /// Fit order in fixed mode.
+    pub fit_order: u32,
+    /// Fixed or automatic order.
+    pub fit_order_mode: FitOrderMode,
+    /// Value continuity at the turnarounds.
+    pub fit_continuous: bool,
+    /// Learning iterations after the fit.
+    pub refine_iterations: u32,
+    /// When frames refit.
+    pub refit_policy: RefitPolicy,
+    /// For `if_older_than`: the oldest fit a frame may use, device seconds.
+    pub refit_max_age_s: f64,
+    /// Line periods before the first line of a frame.
+    pub lead_in_cycles: u32,
+}
+
+impl Default for ScanSettings {
+    fn default() -> Self {
+        Self {
+            range_um: 18.0,
+            offset_um: 14.1,
+            pixels: 256,
+            lines: 256,
+            line_rate_hz: 4.0,
+            prescan_cycles: 5,
+            // With refinement, order 5 beats the paper's 4 (BENCHMARKS.md, refine-sweep).
+            fit_order: 5,
+            fit_order_mode: FitOrderMode::Fixed,
+            fit_continuous: true,
+            refine_iterations: 2,
+            refit_policy: RefitPolicy::BeforeEveryFrame,
+            refit_max_age_s: 600.0,
+            lead_in_cycles: 2,
+        }
+    }
+}
+
+/// A setting out of its range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field} = {value}: {expected}")]
+pub struct SettingError {
+    /// The setting's name, as in the config file and the API.
+    pub field: &'static str,
+    /// The value given, as text.
+    pub value: String,
+    /// What is allowed.
+    pub expected: String,
+}
+
+/// Most pixels per line or lines per frame.
+pub const MAX_PIXELS: u32 = 4096;
+/// Most learning iterations.
+pub const MAX_REFINE_ITERATIONS: u32 = 10;
+/// Most prescan or lead-in cycles.
+pub const MAX_CYCLES: u32 = 100;
+
+impl ScanSettings {
+    /// Checks every field and the geometry at `sample_rate_hz`, returning the line.
+    ///
+    /// # Errors
+    /// The first field out of range, by name, with what is allowed.
+    pub fn validate(&self, sample_rate_hz: f64) -> Result<ScanLine, SettingError> {
+        let bad = |field: &'static str, value: String, expected: String| {
+            Err(SettingError {
+                field,
+                value,
+                expected,
+            })
+        };
+        if !(self.range_um.is_finite() && self.range_um > 0.0 && self.range_um <= 1000.0) {
+            return bad(
+                "range_um",
+                self.range_um.to_string(),
+                "a number > 0 and ≤ 1000 µm".into(),
+            );
+        }
+        if !self.offset_um.is_finite() || self.offset_um.abs() > 1000.0 {
+            return bad(
+                "offset_um",
+                self.offset_um.to_string(),
+                "a finite number within ±1000 µm".into(),
+            );
+        }
+        if !(2..=MAX_PIXELS).contains(&self.pixels) {
+            return bad(
+                "pixels",
+                self.pixels.to_string(),
+                format!("2 to {MAX_PIXELS}"),
+            );
+        }
+        if !(1..=MAX_PIXELS).contains(&self.lines) {
+            return bad(
+                "lines",
+                self.lines.to_string(),
+                format!("1 to {MAX_PIXELS}"),
+            );
+        }
+        let line = ScanLine::new(
+            sample_rate_hz,
+            self.line_rate_hz,
+            self.offset_um,
+            self.range_um,
+        )
+        .map_err(|e| SettingError {
+            field: "line_rate_hz",
+            value: self.line_rate_hz.to_string(),
+            expected: e.to_string(),
+        })?;
+        if self.pixels as usize > line.half_samples() {
+            return bad(
+                "pixels",
+                self.pixels.to_string(),
+                format!(
+                    "at most {} at {} lines/s (one sample per pixel)",
+                    line.half_samples(),
+                    self.line_rate_hz
+                ),
+            );
+        }
+        if !(2..=MAX_CYCLES).contains(&self.prescan_cycles) {
+            return bad(
+                "prescan_cycles",
+                self.prescan_cycles.to_string(),
+                format!("2 to {MAX_CYCLES} (the first is dropped)"),
+            );
+        }
+        if !(2..=5).contains(&self.fit_order) {
+            return bad("fit_order", self.fit_order.to_string(), "2 to 5".into());
+        }
+        if self.refine_iterations > MAX_REFINE_ITERATIONS {
+            return bad(
+                "refine_iterations",
+                self.refine_iterations.to_string(),
+                format!("0 to {MAX_REFINE_ITERATIONS}"),
+            );
+        }
+        if !(self.refit_max_age_s.is_finite() && self.refit_max_age_s > 0.0) {
+            return bad(
+                "refit_max_age_s",
+                self.refit_max_age_s.to_string(),
+                "a number of seconds > 0".into(),
+            );
+        }
+        if self.lead_in_cycles > MAX_CYCLES {
+            return bad(
+                "lead_in_cycles",
+                self.lead_in_cycles.to_string(),
+                format!("0 to {MAX_CYCLES}"),
+            );
+        }
+        Ok(line)
+    }
+
+    /// The prescan recording these settings ask for.
+    pub fn prescan(&self) -> PrescanSettings {
+        PrescanSettings {
+            cycles: self.prescan_cycles as usize,
+            discard_cycles: 1,
+        }
+    }
+
+    /// The fit these settings ask for.
+    pub fn fit_options(&self) -> FitOptions {
+        FitOptions {
+            order: match self.fit_order_mode {
+                FitOrderMode::Fixed => OrderChoice::Fixed(self.fit_order as usize),
+                FitOrderMode::Auto => OrderChoice::Auto,
+            },
+            continuous: self.fit_continuous,
+            ..FitOptions::default()
+        }
+    }
+
+    /// The refinement these settings ask for.
+    pub fn refine(&self) -> RefineSettings {
+        RefineSettings {
+            iterations: self.refine_iterations as usize,
+            ..RefineSettings::default()
+        }
+    }
+
+    /// Whether a fit made for `other` drives this scan (same line geometry).
+    pub fn same_line_as(&self, other: &ScanSettings) -> bool {
+        self.range_um == other.range_um
+            && self.offset_um == other.offset_um
+            && self.line_rate_hz == other.line_rate_hz
+    }
+}
+
+/// Some fields of [`ScanSettings`] to change; `None` keeps the value.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ScanSettingsPatch {
+    /// New `range_um`.
+    pub range_um: Option<f64>,
+    /// New `offset_um`.
+    pub offset_um: Option<f64>,
+    /// New `pixels`.
+    pub pixels: Option<u32>,
+    /// New `lines`.
+    pub lines: Option<u32>,
+    /// New `line_rate_hz`.
+    pub line_rate_hz: Option<f64>,
+    /// New `prescan_cycles`.
+    pub prescan_cycles: Option<u32>,
+    /// New `fit_order`.
+    pub fit_order: Option<u32>,
+    /// New `fit_order_mode`.
+    pub fit_order_mode: Option<FitOrderMode>,
+    /// New `fit_continuous`.
+    pub fit_continuous: Option<bool>,
+    /// New `refine_iterations`.
+    pub refine_iterations: Option<u32>,
+    /// New `refit_policy`.
+    pub refit_policy: Option<RefitPolicy>,
+    /// New `refit_max_age_s`.
+    pub refit_max_age_s: Option<f64>,
+    /// New `lead_in_cycles`.
+    pub lead_in_cycles: Option<u32>,
+}
+
+impl ScanSettingsPatch {
+    /// `base` with this patch applied (not yet validated).
+    pub fn apply(&self, base: &ScanSettings) -> ScanSettings {
+        ScanSettings {
+            range_um: self.range_um.unwrap_or(base.range_um),
+            offset_um: self.offset_um.unwrap_or(base.offset_um),
+            pixels: self.pixels.unwrap_or(base.pixels),
+            lines: self.lines.unwrap_or(base.lines),
+            line_rate_hz: self.line_rate_hz.unwrap_or(base.line_rate_hz),
+            prescan_cycles: self.prescan_cycles.unwrap_or(base.prescan_cycles),
+            fit_order: self.fit_order.unwrap_or(base.fit_order),
+            fit_order_mode: self.fit_order_mode.unwrap_or(base.fit_order_mode),
+            fit_continuous: self.fit_continuous.unwrap_or(base.fit_continuous),
+            refine_iterations: self.refine_iterations.unwrap_or(base.refine_iterations),
+            refit_policy: self.refit_policy.unwrap_or(base.refit_policy),
+            refit_max_age_s: self.refit_max_age_s.unwrap_or(base.refit_max_age_s),
+            lead_in_cycles: self.lead_in_cycles.unwrap_or(base.lead_in_cycles),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_serve_4_lines_per_second() {
+        let line = ScanSettings::default().validate(100_000.0).unwrap();
+        assert_eq!(line.samples(), 25_000);
+    }
+
+    #[test]
+    fn each_bad_field_is_named() {
+        let cases: Vec<(ScanSettingsPatch, &str)> = vec![
+            (
+                ScanSettingsPatch {
+                    range_um: Some(f64::NAN),
+                    ..Default::default()
+                },
+                "range_um",
+            ),
+            (
+                ScanSettingsPatch {
+                    range_um: Some(-1.0),
+                    ..Default::default()
+                },
+                "range_um",
+            ),
+            (
+                ScanSettingsPatch {
+                    offset_um: Some(f64::INFINITY),
+                    ..Default::default()
+                },
+                "offset_um",
+            ),
+            (
+                ScanSettingsPatch {
+                    pixels: Some(1_000_000_000),
+                    ..Default::default()
+                },
+                "pixels",
+            ),
+            (
+                ScanSettingsPatch {
+                    lines: Some(0),
+                    ..Default::default()
+                },
+                "lines",
+            ),
+            (
+                ScanSettingsPatch {
+                    line_rate_hz: Some(0.0),
+                    ..Default::default()
+                },
+                "line_rate_hz",
+            ),
+            (
+                ScanSettingsPatch {
+                    line_rate_hz: Some(5000.0),
+                    ..Default::default()
+                },
+                "line_rate_hz",
+            ),
+            (
+                ScanSettingsPatch {
+                    prescan_cycles: Some(1),
+                    ..Default::default()
+                },
+                "prescan_cycles",
+            ),
+            (
+                ScanSettingsPatch {
+                    fit_order: Some(6),
+                    ..Default::default()
+                },
+                "fit_order",
+            ),
+            (
+                ScanSettingsPatch {
+                    refine_iterations: Some(11),
+                    ..Default::default()
+                },
+                "refine_iterations",
+            ),
+            (
+                ScanSettingsPatch {
+                    refit_max_age_s: Some(0.0),
+                    ..Default::default()
+                },
+                "refit_max_age_s",
+            ),
+            (
+                ScanSettingsPatch {
+                    line_rate_hz: Some(1000.0),
+                    pixels: Some(256),
+                    ..Default::default()
+                },
+                "pixels",
+            ),
+        ];
+        for (patch, field) in cases {
+            let err = patch
+                .apply(&ScanSettings::default())
+                .validate(100_000.0)
+                .unwrap_err();
+            assert_eq!(err.field, field, "{patch:?}");
+        }
+    }
+
+    #[test]
+    fn an_empty_patch_changes_nothing() {
+        let base = ScanSettings {
+            pixels: 64,
+            ..ScanSettings::default()
+        };
+        assert_eq!(ScanSettingsPatch::default().apply(&base), base);
+    }
+}

@@ -1,0 +1,159 @@
+//! One helper for every integration test: the real daemon on `127.0.0.1:0` with the
+//! virtual clock and a temporary data directory, and clients for it.
+#![allow(dead_code)]
+
+pub mod gsf;
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+use tonic::transport::Channel;
+
+use postfit::api::pb;
+use postfit::api::pb::scanner_service_client::ScannerServiceClient;
+use postfit::api::pb::simulator_service_client::SimulatorServiceClient;
+use postfit::config::{RawSettings, Settings};
+use postfit::daemon::{DaemonError, StopReport};
+
+/// A running daemon.
+pub struct TestDaemon {
+    /// Where it listens.
+    pub addr: SocketAddr,
+    /// Its data directory.
+    pub data_dir: PathBuf,
+    /// Keeps a temporary data directory alive.
+    _temp: Option<tempfile::TempDir>,
+    shutdown: CancellationToken,
+    task: JoinHandle<Result<StopReport, DaemonError>>,
+}
+
+/// Small, fast scan settings: 32 × 8 pixels at 10 lines/s.
+pub fn small(raw: &mut RawSettings) {
+    raw.scan.pixels = 32;
+    raw.scan.lines = 8;
+    raw.scan.line_rate_hz = 10.0;
+}
+
+impl TestDaemon {
+    /// Starts a daemon in a fresh temporary data directory; `tweak` edits the settings.
+    pub async fn start(tweak: impl FnOnce(&mut RawSettings)) -> Self {
+        let temp = tempfile::tempdir().expect("temp dir");
+        let dir = temp.path().to_path_buf();
+        let mut d = Self::start_in(&dir, tweak).await;
+        d._temp = Some(temp);
+        d
+    }
+
+    /// Starts a daemon on `data_dir` (kept after stop, for restart tests).
+    pub async fn start_in(data_dir: &Path, tweak: impl FnOnce(&mut RawSettings)) -> Self {
+        let mut raw = RawSettings::default();
+        raw.server.listen = "127.0.0.1:0".into();
+        raw.device.clock = postfit::device::ClockKind::Virtual;
+        raw.storage.data_dir = data_dir.to_path_buf();
+        raw.logging.filter = "warn".into();
+        tweak(&mut raw);
+        let settings = Settings::validate(raw).expect("valid test settings");
+        // Bind first: the port is known and the server is ready when `run` starts.
+        let listener = tokio::net::TcpListener::bind(settings.listen)
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let shutdown = CancellationToken::new();
+        let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+        let task = tokio::spawn(postfit::daemon::run(
+            settings,
+            listener,
+            shutdown.clone(),
+            move || {
+                let _ = ready_tx.send(());
+            },
+        ));
+        ready_rx.await.expect("daemon ready");
+        Self {
+            addr,
+            data_dir: data_dir.to_path_buf(),
+            _temp: None,
+            shutdown,
+            task,
+        }
+    }
+
+    /// A channel to the daemon.
+    pub async fn channel(&self) -> Channel {
+        Channel::from_shared(format!("http://{}", self.addr))
+            .expect("uri")
+            .connect()
+            .await
+            .expect("connect")
+    }
+
+    /// A ScannerService client.
+    pub async fn scanner(&self) -> ScannerServiceClient<Channel> {
+        ScannerServiceClient::new(self.channel().await)
+    }
+
+    /// A SimulatorService client.
+    pub async fn simulator(&self) -> SimulatorServiceClient<Channel> {
+        SimulatorServiceClient::new(self.channel().await)
+    }
+
+    /// Shuts the daemon down and waits for it; returns how it stopped.
+    pub async fn stop(self) -> StopReport {
+        self.shutdown.cancel();
+        self.task
+            .await
+            .expect("daemon task")
+            .expect("daemon stopped cleanly")
+    }
+
+    /// Shuts down, keeping the data directory (returned) for a restart.
+    pub async fn stop_keep(mut self) -> (StopReport, Option<tempfile::TempDir>) {
+        let temp = self._temp.take();
+        (self.stop().await, temp)
+    }
+}
+
+/// Runs a frame to its end (following WatchStatus, no sleeps) and returns the frame.
+pub async fn frame(client: &mut ScannerServiceClient<Channel>) -> pb::Frame {
+    let mut events = client
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .expect("watch")
+        .into_inner();
+    let job = client
+        .start_frame(pb::StartFrameRequest::default())
+        .await
+        .expect("start frame")
+        .into_inner();
+    let job = wait_job(&mut events, &job.id).await;
+    assert_eq!(
+        job.state,
+        pb::JobState::Done as i32,
+        "frame job failed: {}",
+        job.error
+    );
+    client
+        .get_frame(pb::GetFrameRequest {
+            id: job.frame_id,
+            include_pixels: false,
+        })
+        .await
+        .expect("get frame")
+        .into_inner()
+}
+
+/// Reads status events until job `id` ends; returns its final record.
+pub async fn wait_job(events: &mut tonic::Streaming<pb::StatusEvent>, id: &str) -> pb::Job {
+    while let Some(event) = events.message().await.expect("status stream") {
+        if event.kind == pb::EventKind::JobEnded as i32 {
+            if let Some(job) = event.status.and_then(|s| s.job) {
+                if job.id == id {
+                    return job;
+                }
+            }
+        }
+    }
+    panic!("status stream ended before job {id} did");
+}
