@@ -740,3 +740,28 @@ async fn a_sensor_dropout_faults_the_scanner_until_a_good_prescan() {
     drop(health_watch);
     d.stop().await;
 }
+
+#[tokio::test]
+async fn browsers_reach_the_api_over_grpc_web_with_cors() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let d = TestDaemon::start(small).await;
+    let mut tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
+    // GetStatus with an empty request: one uncompressed frame of length 0.
+    let body = [0u8, 0, 0, 0, 0];
+    let request = format!(
+        "POST /postfit.v1.ScannerService/GetStatus HTTP/1.1\r\nhost: {}\r\ncontent-type: application/grpc-web+proto\r\nx-grpc-web: 1\r\norigin: http://dashboard.lab\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+        d.addr,
+        body.len()
+    );
+    tcp.write_all(request.as_bytes()).await.unwrap();
+    tcp.write_all(&body).await.unwrap();
+    let mut response = Vec::new();
+    tcp.read_to_end(&mut response).await.unwrap();
+    let text = String::from_utf8_lossy(&response).to_lowercase();
+    assert!(text.starts_with("http/1.1 200"), "{text}");
+    assert!(text.contains("content-type: application/grpc-web+proto"), "{text}");
+    assert!(text.contains("access-control-allow-origin: *"), "{text}");
+    assert!(text.contains("grpc-status:0"), "the trailer frame reports OK: {text}");
+    assert!(text.contains("simulator"), "the Status message names the device: {text}");
+    d.stop().await;
+}
