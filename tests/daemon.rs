@@ -759,9 +759,18 @@ async fn browsers_reach_the_api_over_grpc_web_with_cors() {
     tcp.read_to_end(&mut response).await.unwrap();
     let text = String::from_utf8_lossy(&response).to_lowercase();
     assert!(text.starts_with("http/1.1 200"), "{text}");
-    assert!(text.contains("content-type: application/grpc-web+proto"), "{text}");
+    assert!(
+        text.contains("content-type: application/grpc-web+proto"),
+        "{text}"
+    );
     assert!(text.contains("access-control-allow-origin: *"), "{text}");
-    assert!(text.contains("grpc-status:0"), "the trailer frame reports OK: {text}");
-    assert!(text.contains("simulator"), "the Status message names the device: {text}");
+    assert!(
+        text.contains("grpc-status:0"),
+        "the trailer frame reports OK: {text}"
+    );
+    assert!(
+        text.contains("simulator"),
+        "the Status message names the device: {text}"
+    );
     d.stop().await;
 }

@@ -91,12 +91,12 @@ impl Grating {
     /// The height at `(x_um, y_um)`, µm.
     pub fn height_um(&self, x_um: f64, y_um: f64) -> f64 {
         let p = &self.params;
-        let fx = ((x_um - p.origin_x_um) / p.pitch_um).rem_euclid(1.0);
-        let fy = ((y_um - p.origin_y_um) / p.pitch_um).rem_euclid(1.0);
+        let fx = frac((x_um - p.origin_x_um) / p.pitch_um);
+        let fy = frac((y_um - p.origin_y_um) / p.pitch_um);
         if fx >= p.duty || fy >= p.duty {
             return 0.0;
         }
-        let along = (fx * p.pitch_um / p.fine_pitch_um).rem_euclid(1.0) * p.fine_pitch_um;
+        let along = frac(fx * p.pitch_um / p.fine_pitch_um) * p.fine_pitch_um;
         let ridge = if along < p.fine_width_um {
             p.fine_height_um
         } else {
@@ -111,9 +111,43 @@ impl Grating {
     }
 }
 
+/// `x − ⌊x⌋ ∈ [0, 1)`, without the libm `fmod` that `rem_euclid` costs (this runs
+/// every sample of a frame). Exact for |x| < 2^52; a NaN gives NaN (no square).
+#[inline]
+fn frac(x: f64) -> f64 {
+    if !(x.abs() < 4_503_599_627_370_496.0) {
+        return if x.is_nan() { f64::NAN } else { 0.0 };
+    }
+    let t = x as i64 as f64;
+    let f = x - t;
+    if f < 0.0 { f + 1.0 } else { f }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn frac_equals_rem_euclid() {
+        for x in [
+            0.0,
+            0.25,
+            1.0,
+            2.75,
+            -0.25,
+            -1.0,
+            -3.5,
+            1e10 + 0.5,
+            -7.0 / 3.0,
+        ] {
+            assert!(
+                (frac(x) - x.rem_euclid(1.0)).abs() < 1e-12,
+                "{x}: {} vs {}",
+                frac(x),
+                x.rem_euclid(1.0)
+            );
+        }
+    }
 
     #[test]
     fn squares_ridges_and_floor_are_where_the_parameters_put_them() {
