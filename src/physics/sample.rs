@@ -115,8 +115,11 @@ impl Grating {
 /// every sample of a frame). Exact for |x| < 2^52; a NaN gives NaN (no square).
 #[inline]
 fn frac(x: f64) -> f64 {
-    if !(x.abs() < 4_503_599_627_370_496.0) {
-        return if x.is_nan() { f64::NAN } else { 0.0 };
+    if x.is_nan() {
+        return f64::NAN;
+    }
+    if x.abs() >= 4_503_599_627_370_496.0 {
+        return 0.0;
     }
     let t = x as i64 as f64;
     let f = x - t;
