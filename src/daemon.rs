@@ -106,7 +106,8 @@ pub async fn run(
             Ok(())
         }
     };
-    // The server has stopped accepting and drained; stop the device.
+    // The device saw the shutdown at once (child token): its job is cancelled and the
+    // scanner parked or parking; the server has drained. Wait for the thread.
     tracing::info!("shutting down: cancelling the running job and parking the scanner");
     device_shutdown.cancel();
     drop(handle);

@@ -38,7 +38,7 @@ pub enum RefitPolicy {
 pub struct ScanSettings {
     /// Peak-to-peak length of the x scan (and y), µm.
     pub range_um: f64,
-    /// Centre of the x scan, µm.
+    /// Centre of the scan in x, and of the image in y, µm.
     pub offset_um: f64,
     /// Pixels per line.
     pub pixels: u32,

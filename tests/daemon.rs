@@ -774,3 +774,237 @@ async fn browsers_reach_the_api_over_grpc_web_with_cors() {
     );
     d.stop().await;
 }
+
+#[tokio::test]
+async fn a_saturated_sensor_or_a_stuck_drive_faults_the_prescan_and_keeps_the_good_fit() {
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    let mut sim = d.simulator().await;
+    let mut events = c
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let job = c
+        .start_prescan(pb::StartPrescanRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        wait_job(&mut events, &job.id).await.state,
+        pb::JobState::Done as i32
+    );
+    let good = c.get_fit(pb::GetFitRequest {}).await.unwrap().into_inner();
+    for fault in [pb::SimFault::SensorSaturation, pb::SimFault::StuckDrive] {
+        sim.inject_fault(pb::InjectFaultRequest {
+            fault: fault as i32,
+        })
+        .await
+        .unwrap();
+        let job = c
+            .start_prescan(pb::StartPrescanRequest::default())
+            .await
+            .unwrap()
+            .into_inner();
+        let ended = wait_job(&mut events, &job.id).await;
+        assert_eq!(ended.state, pb::JobState::Failed as i32, "{fault:?}");
+        assert!(
+            ended.error.contains("did not track"),
+            "{fault:?}: {}",
+            ended.error
+        );
+        let status = c
+            .get_status(pb::GetStatusRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(status.state, pb::ScannerState::Fault as i32, "{fault:?}");
+        assert_eq!(
+            c.get_fit(pb::GetFitRequest {}).await.unwrap().into_inner(),
+            good,
+            "the last good fit stays in force"
+        );
+        sim.inject_fault(pb::InjectFaultRequest {
+            fault: pb::SimFault::None as i32,
+        })
+        .await
+        .unwrap();
+    }
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn settings_change_field_by_field_and_bad_ones_change_nothing() {
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    let before = c
+        .get_scan_settings(pb::GetScanSettingsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let update = |s: pb::ScanSettings| pb::UpdateScanSettingsRequest {
+        settings: Some(s),
+        lease_id: String::new(),
+    };
+    let after = c
+        .update_scan_settings(update(pb::ScanSettings {
+            lines: Some(12),
+            ..Default::default()
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(after.lines, Some(12));
+    assert_eq!(
+        pb::ScanSettings {
+            lines: before.lines,
+            ..after
+        },
+        before,
+        "unset fields keep their values"
+    );
+    for (bad, field) in [
+        (
+            pb::ScanSettings {
+                pixels: Some(0),
+                ..Default::default()
+            },
+            "settings.pixels",
+        ),
+        (
+            pb::ScanSettings {
+                range_um: Some(f64::NAN),
+                ..Default::default()
+            },
+            "settings.range_um",
+        ),
+        (
+            pb::ScanSettings {
+                line_rate_hz: Some(1e6),
+                ..Default::default()
+            },
+            "settings.line_rate_hz",
+        ),
+        (
+            pb::ScanSettings {
+                fit_order: Some(9),
+                ..Default::default()
+            },
+            "settings.fit_order",
+        ),
+        (
+            pb::ScanSettings {
+                refit_policy: 42,
+                ..Default::default()
+            },
+            "settings.refit_policy",
+        ),
+    ] {
+        let err = c.update_scan_settings(update(bad)).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument);
+        assert!(
+            err.message().starts_with(field),
+            "{field}: {}",
+            err.message()
+        );
+        assert_eq!(
+            c.get_scan_settings(pb::GetScanSettingsRequest {})
+                .await
+                .unwrap()
+                .into_inner(),
+            after,
+            "nothing changed"
+        );
+    }
+    // A fit override that drives beyond 150 V is refused, naming the coefficients.
+    let poly = |c: Vec<f64>| Some(pb::Polynomial { coefficients: c });
+    let err = c
+        .set_fit(pb::SetFitRequest {
+            forward: poly(vec![140.0, 30.0, 0.0]),
+            backward: poly(vec![100.0, -20.0, 0.0]),
+            lock: false,
+            lease_id: String::new(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::OutOfRange);
+    assert!(
+        err.message().contains("forward.coefficients"),
+        "{}",
+        err.message()
+    );
+    let err = c
+        .set_fit(pb::SetFitRequest {
+            forward: poly(vec![1.0, 2.0]),
+            backward: poly(vec![1.0, 2.0]),
+            lock: false,
+            lease_id: String::new(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert_eq!(
+        c.get_fit(pb::GetFitRequest {}).await.unwrap_err().code(),
+        Code::NotFound,
+        "no fit was installed"
+    );
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn a_held_lease_refuses_other_clients_naming_its_holder() {
+    let d = TestDaemon::start(small).await;
+    let mut a = d.scanner().await;
+    let mut b = d.scanner().await;
+    let lease = a
+        .acquire_control(pb::AcquireControlRequest {
+            holder: "acquisition-pc".into(),
+            duration_s: 0.0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let err = b
+        .start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition);
+    assert!(
+        err.message().contains("acquisition-pc"),
+        "{}",
+        err.message()
+    );
+    let err = b
+        .acquire_control(pb::AcquireControlRequest {
+            holder: "dashboard".into(),
+            duration_s: 0.0,
+        })
+        .await
+        .unwrap_err();
+    assert!(
+        err.message().contains("acquisition-pc"),
+        "{}",
+        err.message()
+    );
+    // Observers are not affected; the holder commands.
+    assert_eq!(
+        b.get_status(pb::GetStatusRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .control_holder
+            .as_deref(),
+        Some("acquisition-pc")
+    );
+    a.start_prescan(pb::StartPrescanRequest {
+        lease_id: lease.lease_id.clone(),
+    })
+    .await
+    .unwrap();
+    a.release_control(pb::ReleaseControlRequest {
+        lease_id: lease.lease_id,
+    })
+    .await
+    .unwrap();
+    d.stop().await;
+}

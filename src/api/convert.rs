@@ -294,6 +294,7 @@ impl From<&FrameMeta> for pb::Frame {
             trace_um: Vec::new(),
             retrace_um: Vec::new(),
             warnings: f.warnings.clone(),
+            served_line_rate_hz: f.served_line_rate_hz,
         }
     }
 }

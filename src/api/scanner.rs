@@ -14,7 +14,9 @@ use super::convert::{self, timestamp};
 use super::lease::{LeaseInfo, Leases};
 use super::pb;
 use super::pb::scanner_service_server::ScannerService;
-use crate::device::{Command, DeviceHandle, EventKind, FrameMeta, JobState};
+use crate::device::{
+    Command, DeviceEvent, DeviceHandle, EventKind, FrameLine, FrameMeta, JobKind, JobState,
+};
 use crate::scan::ScanSettingsPatch;
 
 /// A server stream of `T`.
@@ -52,6 +54,18 @@ impl ScannerApi {
         }
     }
 
+    /// One channel of a stored frame, µm.
+    fn channel_um(&self, id: &str, channel: &str) -> Result<Vec<f64>, Status> {
+        let data = self
+            .device
+            .store()
+            .read_channel(id, channel)?
+            .ok_or_else(|| {
+                Status::data_loss(format!("frame {id}: the {channel} file is missing"))
+            })?;
+        Ok(data.into_iter().map(|m| m * 1e6).collect())
+    }
+
     fn frame_meta(&self, id: &str) -> Result<FrameMeta, Status> {
         let value = self
             .device
@@ -78,7 +92,10 @@ impl ScannerApi {
             tokio::select! {
                 () = body => {}
                 () = closed.closed() => {}
-                () = shutdown.cancelled() => {}
+                () = shutdown.cancelled() => {
+                    // Tell the client why the stream ends (it was not complete).
+                    let _ = closed.try_send(Err(Status::unavailable("the daemon is shutting down")));
+                }
             }
         });
         Box::pin(ReceiverStream::new(rx))
@@ -194,7 +211,14 @@ impl ScannerService for ScannerApi {
         let settings = self
             .device
             .request(|reply| Command::UpdateSettings(patch, reply))
-            .await?;
+            .await
+            .map_err(|e| match e {
+                // Name the field as the client sent it.
+                crate::device::DeviceError::Setting(e) => {
+                    Status::invalid_argument(format!("settings.{e}"))
+                }
+                other => Status::from(other),
+            })?;
         Ok(Response::new((&settings).into()))
     }
 
@@ -274,108 +298,59 @@ impl ScannerService for ScannerApi {
         request: Request<pb::WatchFrameRequest>,
     ) -> Result<Response<Self::WatchFrameStream>, Status> {
         let id = request.into_inner().id;
-        // A stored frame: every line at once.
-        if id.starts_with("frame-") {
-            let in_progress = self.device.frame_lines().1.is_some_and(|current| {
-                current.frame_id == id && current.lines.last().is_none_or(|l| l.line + 1 < l.lines)
-            });
-            if !in_progress {
-                return self.stored_frame_lines(&id).await;
-            }
-        }
-        // A job (or "the frame now"): follow it live.
-        let job_id = if id.is_empty() || id.starts_with("frame-") {
-            None
-        } else {
-            let job = self
-                .device
-                .job(&id)
-                .ok_or_else(|| Status::not_found(format!("no frame or job {id}")))?;
-            if job.state.is_final() {
-                return match job.frame_id {
-                    Some(frame) if job.state == JobState::Done => {
-                        self.stored_frame_lines(&frame).await
-                    }
-                    _ => Err(Status::failed_precondition(format!(
-                        "job {id} ended without a frame: {}",
-                        job.error.unwrap_or_default()
-                    ))),
-                };
-            }
-            Some(id.clone())
+        // Subscribe first, then decide: nothing that happens from here on is missed.
+        let (lines, current) = self.device.frame_lines();
+        let events = self.device.events();
+        let live_job = |frame: &str| {
+            current
+                .as_ref()
+                .filter(|c| {
+                    c.frame_id == frame && c.lines.last().is_none_or(|l| l.line + 1 < l.lines)
+                })
+                .map(|c| c.job_id.clone())
         };
-        let frame_id = id.starts_with("frame-").then(|| id.clone());
-        if job_id.is_none() && frame_id.is_none() {
-            let status = self.device.status();
-            match &status.job {
-                Some(j) if j.kind == crate::device::JobKind::Frame => {}
+        let job_id = if id.is_empty() {
+            match &self.device.status().job {
+                Some(j) if j.kind == JobKind::Frame => j.id.clone(),
                 _ => {
                     return Err(Status::failed_precondition(
                         "no frame is being acquired; give a frame or job id",
                     ));
                 }
             }
-        }
-        let running_job = self.device.status().job.as_ref().map(|j| j.id.clone());
-        let target_job = job_id.or(running_job);
-        let (mut lines, current) = self.device.frame_lines();
-        let mut events = self.device.events();
-        Ok(Response::new(self.stream(move |tx| async move {
-            let matches = |frame: &str, job: &str| frame_id.as_deref().map_or_else(|| target_job.as_deref() == Some(job), |f| f == frame);
-            let mut next = 0u32;
-            let mut following: Option<String> = None;
-            if let Some(current) = current {
-                if matches(&current.frame_id, &current.job_id) {
-                    following = Some(current.frame_id.clone());
-                    for line in &current.lines {
-                        if tx.send(Ok(line.as_ref().into())).await.is_err() {
-                            return;
-                        }
-                        next = line.line + 1;
-                        if next == line.lines {
-                            return;
-                        }
-                    }
-                }
+        } else if id.starts_with("frame-") {
+            match live_job(&id) {
+                Some(job) => job,
+                None => return self.stored_frame_lines(&id),
             }
-            loop {
-                tokio::select! {
-                    line = lines.recv() => match line {
-                        Ok(line) => {
-                            if following.is_none() && frame_id.as_deref().is_none_or(|f| f == line.frame_id) && line.line == 0 {
-                                following = Some(line.frame_id.clone());
-                            }
-                            if following.as_deref() == Some(line.frame_id.as_str()) && line.line == next {
-                                if tx.send(Ok(line.as_ref().into())).await.is_err() {
-                                    return;
-                                }
-                                next += 1;
-                                if next == line.lines {
-                                    return;
-                                }
-                            }
-                        }
-                        Err(broadcast::error::RecvError::Lagged(n)) => {
-                            let _ = tx.send(Err(Status::data_loss(format!("this reader fell {n} lines behind; read the frame with GetFrame")))).await;
-                            return;
-                        }
-                        Err(broadcast::error::RecvError::Closed) => return,
-                    },
-                    event = events.recv() => match event {
-                        Ok(e) if e.kind == EventKind::JobEnded => {
-                            let ended = e.status.job.as_ref();
-                            let ours = ended.is_some_and(|j| target_job.as_deref() == Some(j.id.as_str()));
-                            if ours && ended.is_some_and(|j| j.state != JobState::Done) {
-                                let why = ended.and_then(|j| j.error.clone()).unwrap_or_default();
-                                let _ = tx.send(Err(Status::aborted(format!("the frame job ended before the frame was complete: {why}")))).await;
-                                return;
-                            }
-                        }
-                        Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => {}
-                        Err(broadcast::error::RecvError::Closed) => return,
-                    },
-                }
+        } else {
+            let job = self
+                .device
+                .job(&id)
+                .ok_or_else(|| Status::not_found(format!("no frame or job {id}")))?;
+            if job.kind != JobKind::Frame {
+                return Err(Status::failed_precondition(format!(
+                    "job {id} is a prescan; it makes no frame"
+                )));
             }
+            if job.state.is_final() {
+                return match job.frame_id {
+                    Some(frame) if job.state == JobState::Done => self.stored_frame_lines(&frame),
+                    _ => Err(Status::failed_precondition(format!(
+                        "job {id} ended without a frame: {}",
+                        job.error.unwrap_or_default()
+                    ))),
+                };
+            }
+            id
+        };
+        let so_far = current
+            .filter(|c| c.job_id == job_id)
+            .map(|c| c.lines)
+            .unwrap_or_default();
+        let device = self.device.clone();
+        Ok(Response::new(self.stream(move |tx| {
+            follow_frame(tx, device, job_id, so_far, lines, events)
         })))
     }
 
@@ -387,15 +362,8 @@ impl ScannerService for ScannerApi {
         let meta = self.frame_meta(&r.id)?;
         let mut frame = pb::Frame::from(&meta);
         if r.include_pixels {
-            let store = self.device.store();
-            let read = |channel: &str| -> Result<Vec<f64>, Status> {
-                let data = store.read_channel(&r.id, channel)?.ok_or_else(|| {
-                    Status::data_loss(format!("frame {}: the {channel} file is missing", r.id))
-                })?;
-                Ok(data.into_iter().map(|m| m * 1e6).collect())
-            };
-            frame.trace_um = read("trace")?;
-            frame.retrace_um = read("retrace")?;
+            frame.trace_um = self.channel_um(&r.id, "trace")?;
+            frame.retrace_um = self.channel_um(&r.id, "retrace")?;
         }
         Ok(Response::new(frame))
     }
@@ -473,19 +441,15 @@ impl ScannerService for ScannerApi {
 
 impl ScannerApi {
     /// Every line of a stored frame, from its files.
-    async fn stored_frame_lines(
+    fn stored_frame_lines(
         &self,
         id: &str,
     ) -> Result<Response<ServerStream<pb::FrameLine>>, Status> {
         let meta = self.frame_meta(id)?;
-        let store = self.device.store();
-        let read = |channel: &str| -> Result<Vec<f64>, Status> {
-            let data = store.read_channel(id, channel)?.ok_or_else(|| {
-                Status::data_loss(format!("frame {id}: the {channel} file is missing"))
-            })?;
-            Ok(data.into_iter().map(|m| m * 1e6).collect())
-        };
-        let (trace, retrace) = (read("trace")?, read("retrace")?);
+        let (trace, retrace) = (
+            self.channel_um(id, "trace")?,
+            self.channel_um(id, "retrace")?,
+        );
         let (pixels, lines) = (meta.pixels as usize, meta.lines);
         let id = id.to_string();
         Ok(Response::new(self.stream(move |tx| async move {
@@ -502,5 +466,68 @@ impl ScannerApi {
                 }
             }
         })))
+    }
+}
+
+/// Sends the lines of frame job `job_id`: `so_far` first, then live ones in order,
+/// until the last line; an error when the job ends without completing its frame.
+async fn follow_frame(
+    tx: mpsc::Sender<Result<pb::FrameLine, Status>>,
+    device: DeviceHandle,
+    job_id: String,
+    so_far: Vec<Arc<FrameLine>>,
+    mut lines: broadcast::Receiver<Arc<FrameLine>>,
+    mut events: broadcast::Receiver<DeviceEvent>,
+) {
+    let mut next = 0u32;
+    for line in &so_far {
+        if tx.send(Ok(line.as_ref().into())).await.is_err() {
+            return;
+        }
+        next = line.line + 1;
+        if next == line.lines {
+            return;
+        }
+    }
+    // Set once the job ended well: its lines are all in the buffer, drain them.
+    let mut draining = false;
+    loop {
+        tokio::select! {
+            line = lines.recv() => match line {
+                Ok(line) if line.job_id == job_id && line.line == next => {
+                    if tx.send(Ok(line.as_ref().into())).await.is_err() {
+                        return;
+                    }
+                    next += 1;
+                    if next == line.lines {
+                        return;
+                    }
+                }
+                Ok(_) => {}
+                Err(broadcast::error::RecvError::Lagged(n)) => {
+                    let _ = tx.send(Err(Status::data_loss(format!("this reader fell {n} lines behind; read the frame with GetFrame")))).await;
+                    return;
+                }
+                Err(broadcast::error::RecvError::Closed) => return,
+            },
+            event = events.recv(), if !draining => {
+                // On a lag the JobEnded may be among the missed: ask for the job itself.
+                let ended = match event {
+                    Ok(e) if e.kind == EventKind::JobEnded => e.status.job.clone().filter(|j| j.id == job_id),
+                    Ok(_) => None,
+                    Err(broadcast::error::RecvError::Lagged(_)) => device.job(&job_id).filter(|j| j.state.is_final()),
+                    Err(broadcast::error::RecvError::Closed) => return,
+                };
+                if let Some(job) = ended {
+                    if job.state == JobState::Done {
+                        draining = true;
+                    } else {
+                        let why = job.error.unwrap_or_default();
+                        let _ = tx.send(Err(Status::aborted(format!("the frame job ended before the frame was complete: {why}")))).await;
+                        return;
+                    }
+                }
+            },
+        }
     }
 }

@@ -11,9 +11,16 @@ use super::{
 };
 use crate::acquisition::{FrameFiles, GsfImage};
 use crate::control::{Half, Pid, PidGains, ScanLine};
+use crate::postfit::FitError;
 use crate::postfit::metrics::TruthAccumulator;
 use crate::postfit::{Fit, LearningSequence, OrderResidual, Polynomial, PrescanSequence, refine};
 use crate::scan::RefitPolicy;
+
+/// Largest RMS tracking error of a prescan (and of a refinement iteration), as a
+/// fraction of the scan range, before the prescan is judged a fault. A working
+/// high-gain loop tracks to ≈ 0.3 %; 5 % is far outside that and far below the
+/// tens of percent of a saturated sensor or a stuck drive.
+const MAX_TRACKING_FRACTION: f64 = 0.05;
 
 impl Device {
     /// A prescan job: prescan, fit, refine; a success clears a fault.
@@ -47,7 +54,7 @@ impl Device {
         self.set_phase("prescan");
         self.scanner.set_sensor(true);
         // The first reading after switching on.
-        let r = self.sample(self.drive_v, f64::NAN, 0.0)?;
+        let r = self.sample(self.drive_v, f64::NAN, self.y_um)?;
         self.reading_um = r.sensor_um.unwrap_or(f64::NAN);
         self.approach_closed_loop(line)?;
         let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
@@ -76,13 +83,27 @@ impl Device {
             }
             seq.step(reading)
         } {
-            self.sample(v, reference[k % reference.len()], 0.0)?;
+            self.sample(v, reference[k % reference.len()], self.y_um)?;
             k += 1;
         }
         let average = seq
             .finish()
             .map_err(|e| Stop::Fault(format!("prescan failed: {e}")))?;
         let duration_s = self.scanner.time_s() - started;
+        let tracking_rms_um = if tracking_n > 0 {
+            (tracking_ss / tracking_n as f64).sqrt()
+        } else {
+            f64::NAN
+        };
+        // A loop that did not track (saturated sensor, stuck drive, unstable loop, a scan
+        // beyond the stroke) gives an average that is no drive: never fit it.
+        if tracking_rms_um.is_nan() || tracking_rms_um > MAX_TRACKING_FRACTION * line.range_um() {
+            return Err(Stop::Fault(format!(
+                "the prescan did not track the scan line: RMS tracking error {tracking_rms_um:.3} µm ({:.1} % of the range, at most {:.0} % allowed); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke",
+                100.0 * tracking_rms_um / line.range_um(),
+                100.0 * MAX_TRACKING_FRACTION
+            )));
+        }
         self.set_state(ScannerState::Fitting);
         self.set_phase("fit");
         let options = self.settings.fit_options();
@@ -116,12 +137,26 @@ impl Device {
                 }
                 seq.step(reading)
             } {
-                self.sample(v, reference[k % reference.len()], 0.0)?;
+                self.sample(v, reference[k % reference.len()], self.y_um)?;
                 k += 1;
             }
             let error = seq
                 .finish()
                 .map_err(|e| Stop::Fault(format!("refinement failed: {e}")))?;
+            let n = (error.forward.len() + error.backward.len()) as f64;
+            let error_rms_um = (error
+                .forward
+                .iter()
+                .chain(&error.backward)
+                .map(|e| e * e)
+                .sum::<f64>()
+                / n)
+                .sqrt();
+            if error_rms_um.is_nan() || error_rms_um > MAX_TRACKING_FRACTION * line.range_um() {
+                return Err(Stop::Fault(format!(
+                    "the scanner did not follow the fitted drive during refinement: RMS error {error_rms_um:.3} µm; the drive may be stuck or the sensor saturated"
+                )));
+            }
             let basis = self.basis(line.half_samples()).clone();
             let better = refine(
                 &basis,
@@ -146,11 +181,7 @@ impl Device {
             duration_s,
             started_device_s: started,
             settings: self.settings.clone(),
-            tracking_rms_um: if tracking_n > 0 {
-                (tracking_ss / tracking_n as f64).sqrt()
-            } else {
-                f64::NAN
-            },
+            tracking_rms_um,
         };
         {
             let mut prescans = self
@@ -208,7 +239,7 @@ impl Device {
             }
             let reference = from + (to - from) * k as f64 / steps as f64;
             let v = pid.update(reference, reading);
-            self.sample(v, reference, 0.0)?;
+            self.sample(v, reference, self.y_um)?;
         }
         Ok(())
     }
@@ -265,7 +296,17 @@ impl Device {
             continuous: false,
         };
         fit.check(&line, self.info.drive_min_v, self.info.drive_max_v)
-            .map_err(|e| DeviceError::FitOutOfRange(e.to_string()))?;
+            .map_err(|e| match &e {
+                FitError::OutOfLimits { half, .. } => {
+                    let name = if *half == Half::Forward {
+                        "forward"
+                    } else {
+                        "backward"
+                    };
+                    DeviceError::FitOutOfRange(format!("{name}.coefficients: {e}"))
+                }
+                _ => DeviceError::InvalidFit(e.to_string()),
+            })?;
         let order = fit.order();
         let record = FitRecord {
             fit,
@@ -356,23 +397,7 @@ impl Device {
         if let Some(job) = &mut self.job {
             job.frame_id = Some(frame_id.clone());
         }
-        // Step 3: the sensor off, the fitted drive.
-        self.scanner.set_sensor(false);
-        self.reading_um = f64::NAN;
-        self.set_state(ScannerState::Scanning);
-        self.set_phase("lead-in");
-        let table = record.fit.drive_line(&line);
-        let reference = line.reference_line();
-        let y_of = |l: usize| {
-            settings.offset_um - settings.range_um / 2.0
-                + settings.range_um * (l as f64 + 0.5) / lines as f64
-        };
-        self.ramp_to(table[0], true)?;
-        for _ in 0..settings.lead_in_cycles {
-            for k in 0..table.len() {
-                self.sample(table[k], reference[k], y_of(0))?;
-            }
-        }
+        // From the moment the frame has an id, WatchFrame can follow it.
         {
             let mut frame = self
                 .publisher
@@ -386,6 +411,23 @@ impl Device {
                 job_id,
                 lines: Vec::new(),
             });
+        }
+        // Step 3: the sensor off, the fitted drive.
+        self.scanner.set_sensor(false);
+        self.reading_um = f64::NAN;
+        self.set_state(ScannerState::Scanning);
+        self.set_phase("lead-in");
+        let table = record.fit.drive_line(&line);
+        let reference = line.reference_line();
+        let y_of = |l: usize| {
+            settings.offset_um - settings.range_um / 2.0
+                + settings.range_um * (l as f64 + 0.5) / lines as f64
+        };
+        self.ramp_to(table[0], y_of(0), true)?;
+        for _ in 0..settings.lead_in_cycles {
+            for k in 0..table.len() {
+                self.sample(table[k], reference[k], y_of(0))?;
+            }
         }
         let half = line.half_samples();
         let pixel_of: Vec<usize> = (0..half).map(|j| j * pixels / half).collect();
@@ -434,12 +476,20 @@ impl Device {
                 retrace[row + p] /= n;
                 retrace_x[row + p] /= n;
             }
+            // Live lines carry what the GSF file will hold (f32 metres), so a watcher
+            // sees the same numbers live and from the store.
+            let as_stored = |v: &[f64]| {
+                v.iter()
+                    .map(|h| f64::from((h * 1e-6) as f32) * 1e6)
+                    .collect()
+            };
             let msg = Arc::new(FrameLine {
                 frame_id: frame_id.clone(),
+                job_id: self.job.as_ref().map(|j| j.id.clone()).unwrap_or_default(),
                 line: l as u32,
                 lines: lines as u32,
-                trace_um: trace[row..row + pixels].to_vec(),
-                retrace_um: retrace[row..row + pixels].to_vec(),
+                trace_um: as_stored(&trace[row..row + pixels]),
+                retrace_um: as_stored(&retrace[row..row + pixels]),
             });
             {
                 let mut frame = self
@@ -477,6 +527,7 @@ impl Device {
             files,
             pixels: pixels as u32,
             lines: lines as u32,
+            served_line_rate_hz: line.line_rate_hz(),
             warnings: Vec::new(),
         };
         self.set_phase("saving");
@@ -510,7 +561,10 @@ impl Device {
         let s = &meta.settings;
         let extra = vec![
             ("FrameId".to_string(), meta.id.clone()),
-            ("LineRateHz".to_string(), s.line_rate_hz.to_string()),
+            (
+                "LineRateHz".to_string(),
+                meta.served_line_rate_hz.to_string(),
+            ),
             ("FitOrder".to_string(), meta.fit.fit.order().to_string()),
         ];
         let channels = [
@@ -538,8 +592,9 @@ impl Device {
     }
 }
 
-/// One channel of a frame as a GSF image: XReal/YReal the scan range, offsets its
-/// lower-left corner, heights in metres.
+/// One channel of a frame as a GSF image: XReal/YReal the scan range, heights in
+/// metres. Row 0 is line 0, the smallest y (`offset − range/2`), which Gwyddion shows
+/// at the top (its y axis points down); column 0 is the smallest x.
 fn gsf_channel<'a>(
     s: &crate::scan::ScanSettings,
     title: &'a str,

@@ -252,6 +252,8 @@ pub struct TelemetryBatch {
 pub struct FrameLine {
     /// The frame.
     pub frame_id: String,
+    /// The job acquiring it.
+    pub job_id: String,
     /// Line index.
     pub line: u32,
     /// Lines in the frame.
@@ -291,6 +293,10 @@ pub struct FrameMeta {
     pub pixels: u32,
     /// Lines.
     pub lines: u32,
+    /// The line rate actually served (a whole even number of samples per line), Hz;
+    /// 0 in frames saved before it was recorded.
+    #[serde(default)]
+    pub served_line_rate_hz: f64,
     /// Warnings.
     pub warnings: Vec<String>,
 }

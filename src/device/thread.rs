@@ -17,6 +17,9 @@ use crate::device::Scanner;
 use crate::postfit::FitBasis;
 use crate::scan::{ScanSettings, ScanSettingsPatch};
 
+/// Speed of every y move that is not a line step, µm/s.
+pub const Y_SLEW_UM_PER_S: f64 = 100.0;
+
 /// How the device thread runs.
 #[derive(Debug, Clone)]
 pub struct DeviceConfig {
@@ -361,6 +364,8 @@ pub(super) struct Device {
     pub settings: ScanSettings,
     /// The drive of the last sample, V.
     pub drive_v: f64,
+    /// The y position of the last sample, µm (ideal y axis; 0 at rest).
+    pub y_um: f64,
     /// The sensor's last reading (NaN when off or absent), µm.
     pub reading_um: f64,
     /// The fit basis, cached per half-line length.
@@ -422,6 +427,7 @@ impl Device {
             fault: None,
             settings: config.settings.clone(),
             drive_v: config.rest_v,
+            y_um: 0.0,
             reading_um: f64::NAN,
             basis: None,
             block_left: config.block_samples.max(1),
@@ -484,7 +490,7 @@ impl Device {
         // Ramp to rest; commands are no longer served, and shutdown does not stop it.
         self.state = ScannerState::Parking;
         self.publish(EventKind::StateChanged, None);
-        let _ = self.ramp_to(self.config.rest_v, false);
+        let _ = self.ramp_to(self.config.rest_v, 0.0, false);
         self.state = ScannerState::Idle;
         self.publish(EventKind::StateChanged, None);
     }
@@ -668,7 +674,7 @@ impl Device {
                 job.phase = "parking".into();
             }
             self.publish(EventKind::StateChanged, None);
-            let _ = self.ramp_to(self.config.rest_v, false);
+            let _ = self.ramp_to(self.config.rest_v, 0.0, false);
         }
         if let Err(Stop::Fault(reason)) = &result {
             tracing::error!(%reason, "scanner fault");
@@ -792,6 +798,7 @@ impl Device {
     ) -> Result<super::Reading, Stop> {
         let reading = self.scanner.step(drive_v, y_um);
         self.drive_v = drive_v;
+        self.y_um = y_um;
         self.reading_um = reading.sensor_um.unwrap_or(f64::NAN);
         self.telemetry_count += 1;
         if self.telemetry_count >= self.telemetry_every {
@@ -851,16 +858,27 @@ impl Device {
         Ok(())
     }
 
-    /// Ramps the drive to `target_v` at the park slew rate, sensor as it is.
-    /// `interruptible`: whether cancellation may stop it (parking is not).
-    pub(super) fn ramp_to(&mut self, target_v: f64, interruptible: bool) -> Result<(), Stop> {
+    /// Ramps the x drive to `target_v` at the park slew rate and y to `target_y_um` at
+    /// [`Y_SLEW_UM_PER_S`], together, sensor as it is. `interruptible`: whether
+    /// cancellation may stop it (parking is not).
+    pub(super) fn ramp_to(
+        &mut self,
+        target_v: f64,
+        target_y_um: f64,
+        interruptible: bool,
+    ) -> Result<(), Stop> {
         let dt = 1.0 / self.info.sample_rate_hz;
-        let start = self.drive_v;
-        let steps =
-            ((target_v - start).abs() / (self.config.park_slew_v_per_s * dt)).ceil() as usize;
+        let (x0, y0) = (self.drive_v, self.y_um);
+        let x_steps = (target_v - x0).abs() / (self.config.park_slew_v_per_s * dt);
+        let y_steps = (target_y_um - y0).abs() / (Y_SLEW_UM_PER_S * dt);
+        let steps = x_steps.max(y_steps).ceil() as usize;
         for k in 1..=steps {
-            let v = start + (target_v - start) * k as f64 / steps as f64;
-            match self.sample(v, f64::NAN, 0.0) {
+            let f = k as f64 / steps as f64;
+            match self.sample(
+                x0 + (target_v - x0) * f,
+                f64::NAN,
+                y0 + (target_y_um - y0) * f,
+            ) {
                 Ok(_) => {}
                 Err(stop) if interruptible => return Err(stop),
                 Err(_) => {}

@@ -144,8 +144,17 @@ pub async fn frame(client: &mut ScannerServiceClient<Channel>) -> pb::Frame {
         .into_inner()
 }
 
+/// Longest any test waits for a job: a bug fails the test instead of hanging CI.
+pub const JOB_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(120);
+
 /// Reads status events until job `id` ends; returns its final record.
 pub async fn wait_job(events: &mut tonic::Streaming<pb::StatusEvent>, id: &str) -> pb::Job {
+    tokio::time::timeout(JOB_TIMEOUT, wait_job_forever(events, id))
+        .await
+        .unwrap_or_else(|_| panic!("job {id} did not end within {JOB_TIMEOUT:?}"))
+}
+
+async fn wait_job_forever(events: &mut tonic::Streaming<pb::StatusEvent>, id: &str) -> pb::Job {
     while let Some(event) = events.message().await.expect("status stream") {
         if event.kind == pb::EventKind::JobEnded as i32 {
             if let Some(job) = event.status.and_then(|s| s.job) {
