@@ -27,6 +27,11 @@ pub enum DaemonError {
     /// The server failed.
     #[error("server: {0}")]
     Server(String),
+    /// Another daemon holds the data directory.
+    #[error(
+        "the data directory is in use by another postfitd (lock {0:?} is held); give each daemon its own storage.data_dir"
+    )]
+    Busy(std::path::PathBuf),
     /// The device thread did not stop cleanly.
     #[error("device thread: {0}")]
     Device(String),
@@ -50,12 +55,23 @@ pub async fn run(
     shutdown: CancellationToken,
     ready: impl FnOnce(),
 ) -> Result<StopReport, DaemonError> {
-    let store = Arc::new(FrameStore::open(&settings.raw.storage.data_dir)?);
+    let data_dir = &settings.raw.storage.data_dir;
+    std::fs::create_dir_all(data_dir)?;
+    // One daemon per data directory: a second one would write the same frame ids.
+    let lock_path = data_dir.join("postfitd.lock");
+    let lock = std::fs::File::create(&lock_path)?;
+    if lock.try_lock().is_err() {
+        return Err(DaemonError::Busy(lock_path));
+    }
+    let store = Arc::new(FrameStore::open(data_dir)?);
     let fit = match store.load_state("fit") {
         Ok(Some(value)) => match serde_json::from_value::<FitRecord>(value) {
             Ok(fit) => {
-                tracing::info!(order = fit.fit.order(), source = ?fit.source, "restored the last good fit");
-                Some(fit)
+                tracing::info!(order = fit.fit.order(), source = ?fit.source, locked = fit.locked, "restored the last good fit");
+                Some(FitRecord {
+                    restored: true,
+                    ..fit
+                })
             }
             Err(e) => {
                 tracing::warn!(error = %e, "the saved fit is unreadable; starting without a fit");
@@ -122,6 +138,7 @@ pub async fn run(
         Ok(Err(e)) => return Err(DaemonError::Device(e.to_string())),
         Err(_) => return Err(DaemonError::Device("did not stop in time".into())),
     };
+    drop(lock);
     tracing::info!("postfitd stopped");
     result.map(|()| StopReport { final_drive_v })
 }

@@ -1008,3 +1008,32 @@ async fn a_held_lease_refuses_other_clients_naming_its_holder() {
     .unwrap();
     d.stop().await;
 }
+
+#[tokio::test]
+async fn a_second_daemon_on_the_same_data_directory_refuses_to_start() {
+    let d = TestDaemon::start(small).await;
+    let mut raw = postfit::config::RawSettings::default();
+    raw.server.listen = "127.0.0.1:0".into();
+    raw.device.clock = postfit::device::ClockKind::Virtual;
+    raw.storage.data_dir = d.data_dir.clone();
+    let settings = postfit::config::Settings::validate(raw).unwrap();
+    let listener = tokio::net::TcpListener::bind(settings.listen)
+        .await
+        .unwrap();
+    let err = postfit::daemon::run(
+        settings,
+        listener,
+        tokio_util::sync::CancellationToken::new(),
+        || {},
+    )
+    .await
+    .unwrap_err();
+    assert!(
+        err.to_string().contains("in use by another postfitd"),
+        "{err}"
+    );
+    // The first one is unaffected.
+    let mut c = d.scanner().await;
+    assert!(c.get_status(pb::GetStatusRequest {}).await.is_ok());
+    d.stop().await;
+}

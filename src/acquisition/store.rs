@@ -273,15 +273,15 @@ impl FrameStore {
         }
 
         if let Err(e) = self.fill_and_rename(id, &files, &tmp_dir, &final_dir) {
-            if let Err(cleanup) = fs::remove_dir_all(&tmp_dir) {
-                if cleanup.kind() != io::ErrorKind::NotFound {
-                    tracing::warn!(
-                        path = %tmp_dir.display(),
-                        error = %cleanup,
-                        "cannot remove the temporary directory of a failed save; \
-                         it will be removed when the store is next opened"
-                    );
-                }
+            if let Err(cleanup) = fs::remove_dir_all(&tmp_dir)
+                && cleanup.kind() != io::ErrorKind::NotFound
+            {
+                tracing::warn!(
+                    path = %tmp_dir.display(),
+                    error = %cleanup,
+                    "cannot remove the temporary directory of a failed save; \
+                     it will be removed when the store is next opened"
+                );
             }
             return Err(e);
         }

@@ -24,6 +24,11 @@ use crate::device::{DeviceHandle, ScannerState};
 use pb::scanner_service_server::ScannerServiceServer;
 use pb::simulator_service_server::SimulatorServiceServer;
 
+/// Largest message the daemon sends: a 2048 × 2048 frame's pixels as doubles fit.
+/// Clients reading big frames with GetFrame must raise their own receive limit (or
+/// use WatchFrame, one line a message).
+pub const MAX_MESSAGE_BYTES: usize = 96 * 1024 * 1024;
+
 /// Serves the API on `listener` until `shutdown` is cancelled.
 ///
 /// # Errors
@@ -66,7 +71,9 @@ pub async fn serve(
         .trace_fn(|request| tracing::info_span!("rpc", path = %request.uri().path()))
         .layer(cors)
         .layer(tonic_web::GrpcWebLayer::new())
-        .add_service(ScannerServiceServer::new(scanner))
+        .add_service(
+            ScannerServiceServer::new(scanner).max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
         .add_optional_service(simulator)
         .add_service(health_service)
         .add_service(reflection_v1)

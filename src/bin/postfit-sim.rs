@@ -266,10 +266,10 @@ fn compare(args: CompareArgs) -> Result<()> {
     // Everything the user typed is checked before the first simulation.
     let rates = line_rates(&args.line_rates)?;
     let seed = seed(args.seed)?;
-    if let Some(sigma_nm) = args.sigma_nm {
-        if !(sigma_nm.is_finite() && sigma_nm >= 0.0) {
-            bail!("--sigma-nm must be a number ≥ 0, got {sigma_nm}");
-        }
+    if let Some(sigma_nm) = args.sigma_nm
+        && !(sigma_nm.is_finite() && sigma_nm >= 0.0)
+    {
+        bail!("--sigma-nm must be a number ≥ 0, got {sigma_nm}");
     }
     let mut scanner = load_params(args.params.as_deref())?;
     if let Some(sigma_nm) = args.sigma_nm {
@@ -396,10 +396,10 @@ fn read_waveform(path: &Path) -> Result<Vec<(f64, f64)>> {
             Ok(v)
         };
         let (t, v) = (field(ti, "t_s")?, field(vi, "drive_v")?);
-        if let Some(&(prev, _)) = waveform.last() {
-            if t <= prev {
-                bail!("{name} line {line}: t_s {t} does not increase (previous {prev})");
-            }
+        if let Some(&(prev, _)) = waveform.last()
+            && t <= prev
+        {
+            bail!("{name} line {line}: t_s {t} does not increase (previous {prev})");
         }
         waveform.push((t, v));
     }

@@ -59,7 +59,6 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");
-            eprintln!("postfitd: {e:#}");
             ExitCode::FAILURE
         }
     }
@@ -68,9 +67,14 @@ fn main() -> ExitCode {
 fn init_tracing(settings: &Settings) {
     let filter = EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| EnvFilter::new(&settings.raw.logging.filter));
+    // A closed or full stderr must never take the daemon down: tracing would report its
+    // own write errors with eprintln!, which panics on a closed pipe.
+    use std::io::IsTerminal;
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr);
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .log_internal_errors(false);
     match settings.raw.logging.format {
         LogFormat::Human => builder.init(),
         LogFormat::Json => builder.json().init(),
@@ -87,28 +91,27 @@ fn serve(settings: Settings) -> Result<()> {
             format!("cannot listen on {} (is another postfitd running? set server.listen or POSTFIT_SERVER__LISTEN)", settings.listen)
         })?;
         let shutdown = CancellationToken::new();
-        tokio::spawn(signals(shutdown.clone()));
+        signals(shutdown.clone())?;
         postfit::daemon::run(settings, listener, shutdown, || tracing::info!("ready")).await?;
         Ok(())
     })
 }
 
-/// Cancels `shutdown` on SIGINT or SIGTERM.
-async fn signals(shutdown: CancellationToken) {
-    let terminate = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(e) => {
-                tracing::error!(error = %e, "cannot listen for SIGTERM");
-                std::future::pending::<()>().await;
-            }
-        }
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT received"),
-        () = terminate => tracing::info!("SIGTERM received"),
-    }
-    shutdown.cancel();
+/// Cancels `shutdown` on SIGINT or SIGTERM. The handlers are installed before this
+/// returns, so a signal that arrives once the daemon says it is serving is never lost.
+fn signals(shutdown: CancellationToken) -> Result<()> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut interrupt = signal(SignalKind::interrupt()).context("listening for SIGINT")?;
+    let mut terminate = signal(SignalKind::terminate()).context("listening for SIGTERM")?;
+    tokio::spawn(async move {
+        let which = tokio::select! {
+            _ = interrupt.recv() => "SIGINT",
+            _ = terminate.recv() => "SIGTERM",
+        };
+        // Cancel first: nothing (not even logging) may stand between a signal and
+        // shutdown.
+        shutdown.cancel();
+        tracing::info!("{which} received: shutting down");
+    });
+    Ok(())
 }

@@ -208,6 +208,7 @@ impl Device {
             residual: report.residual,
             locked: false,
             refinements: refine_settings.iterations,
+            restored: false,
         });
         Ok(prescan_id)
     }
@@ -322,6 +323,7 @@ impl Device {
             },
             locked: lock,
             refinements: 0,
+            restored: false,
         };
         self.install_fit(record.clone());
         Ok(record)
@@ -342,7 +344,8 @@ impl Device {
             RefitPolicy::BeforeEveryFrame => true,
             RefitPolicy::Never => false,
             RefitPolicy::IfOlderThan => {
-                self.scanner.time_s() - fit.created_device_s > self.settings.refit_max_age_s
+                fit.restored
+                    || self.scanner.time_s() - fit.created_device_s > self.settings.refit_max_age_s
             }
         }
     }

@@ -156,6 +156,10 @@ pub struct FitRecord {
     pub locked: bool,
     /// Learning iterations it was refined by.
     pub refinements: usize,
+    /// Restored from disk at start: made in an earlier session, on another device
+    /// clock, so its age is unknown (an `if_older_than` policy refits).
+    #[serde(default, skip_serializing)]
+    pub restored: bool,
 }
 
 /// A prescan and how it was fitted.

@@ -685,10 +685,19 @@ impl Device {
             });
             self.state = ScannerState::Fault;
         } else {
-            self.state = ScannerState::Idle;
+            // A fault stays until a successful prescan clears it.
+            self.state = if self.fault.is_some() {
+                ScannerState::Fault
+            } else {
+                ScannerState::Idle
+            };
         }
         if let Some(job) = &mut self.job {
             job.state = state;
+            if state != JobState::Done {
+                // Its frame was never saved: do not point at it.
+                job.frame_id = None;
+            }
             job.error = error.clone();
             job.ended_device_s = Some(self.scanner.time_s());
             if state == JobState::Done {

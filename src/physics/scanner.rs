@@ -133,7 +133,7 @@ impl ScannerModel {
         let from = self.true_um;
         self.true_um = self.plant.step(drive_v) + self.drift_state.offset_um;
         self.samples += 1;
-        if self.samples % DRIFT_UPDATE_SAMPLES == 0 {
+        if self.samples.is_multiple_of(DRIFT_UPDATE_SAMPLES) {
             self.refresh_drift();
         }
         let sensor_um = self.sensor_on.then(|| self.sensor.read(from, self.true_um));

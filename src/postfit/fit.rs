@@ -431,7 +431,7 @@ pub(crate) fn continuous_projection(
             .expect("the basis has full rank");
         &r_inv * r_inv.transpose()
     };
-    let alt = |k: usize| if k % 2 == 0 { 1.0 } else { -1.0 };
+    let alt = |k: usize| if k.is_multiple_of(2) { 1.0 } else { -1.0 };
     // Constraints C·[cf; cb] = 0, rows: f(1) − b(−1), b(1) − f(−1).
     let mut c = DMatrix::zeros(2, 2 * n);
     for k in 0..n {

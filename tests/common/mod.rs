@@ -156,12 +156,11 @@ pub async fn wait_job(events: &mut tonic::Streaming<pb::StatusEvent>, id: &str) 
 
 async fn wait_job_forever(events: &mut tonic::Streaming<pb::StatusEvent>, id: &str) -> pb::Job {
     while let Some(event) = events.message().await.expect("status stream") {
-        if event.kind == pb::EventKind::JobEnded as i32 {
-            if let Some(job) = event.status.and_then(|s| s.job) {
-                if job.id == id {
-                    return job;
-                }
-            }
+        if event.kind == pb::EventKind::JobEnded as i32
+            && let Some(job) = event.status.and_then(|s| s.job)
+            && job.id == id
+        {
+            return job;
         }
     }
     panic!("status stream ended before job {id} did");

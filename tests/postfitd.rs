@@ -1,0 +1,88 @@
+//! The `postfitd` binary as an operator runs it: configuration errors, and signals.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::mpsc;
+use std::time::Duration;
+
+fn postfitd() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_postfitd"));
+    // Only what the test sets: no operator's POSTFIT_* leaks in.
+    for (key, _) in std::env::vars() {
+        if key.starts_with("POSTFIT_") {
+            c.env_remove(key);
+        }
+    }
+    c
+}
+
+#[test]
+fn a_bad_configuration_exits_2_with_one_line_naming_the_key() {
+    let out = postfitd()
+        .env("POSTFIT_SCAN__PIXELS", "0")
+        .arg("check-config")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.contains("scan.pixels"), "{err}");
+    let out = postfitd()
+        .arg("--config")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/deploy/postfitd.toml"))
+        .arg("check-config")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// SIGINT stops the daemon even after its log pipe was closed (a crashed log shipper
+/// must not leave an undying daemon driving the scanner).
+#[test]
+fn sigint_stops_the_daemon_even_with_its_stderr_closed() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = postfitd()
+        .env("POSTFIT_SERVER__LISTEN", "127.0.0.1:0")
+        .env("POSTFIT_DEVICE__CLOCK", "virtual")
+        .env("POSTFIT_STORAGE__DATA_DIR", dir.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    while !line.contains("serving") {
+        line.clear();
+        assert!(
+            stderr.read_line(&mut line).unwrap() > 0,
+            "the daemon ended before serving"
+        );
+    }
+    drop(stderr);
+    let status = Command::new("kill")
+        .arg("-INT")
+        .arg(child.id().to_string())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait());
+    });
+    let exited = rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("postfitd did not stop within 30 s of SIGINT")
+        .unwrap();
+    assert!(exited.success(), "{exited:?}");
+    assert!(
+        !dir.path().join("frames").read_dir().unwrap().any(|e| e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .starts_with(".tmp"))
+    );
+}
