@@ -22,6 +22,19 @@ use crate::scan::RefitPolicy;
 /// tens of percent of a saturated sensor or a stuck drive.
 const MAX_TRACKING_FRACTION: f64 = 0.05;
 
+/// A fault when an RMS tracking error is not a number or above
+/// [`MAX_TRACKING_FRACTION`] of the range.
+fn check_tracking(rms_um: f64, line: &ScanLine, what: &str) -> Result<(), Stop> {
+    if rms_um.is_nan() || rms_um > MAX_TRACKING_FRACTION * line.range_um() {
+        return Err(Stop::Fault(format!(
+            "{what}: RMS tracking error {rms_um:.3} µm ({:.1} % of the range, at most {:.0} % allowed); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke",
+            100.0 * rms_um / line.range_um(),
+            100.0 * MAX_TRACKING_FRACTION
+        )));
+    }
+    Ok(())
+}
+
 impl Device {
     /// A prescan job: prescan, fit, refine; a success clears a fault.
     pub(super) fn prescan_job(&mut self) -> Result<(), Stop> {
@@ -97,13 +110,11 @@ impl Device {
         };
         // A loop that did not track (saturated sensor, stuck drive, unstable loop, a scan
         // beyond the stroke) gives an average that is no drive: never fit it.
-        if tracking_rms_um.is_nan() || tracking_rms_um > MAX_TRACKING_FRACTION * line.range_um() {
-            return Err(Stop::Fault(format!(
-                "the prescan did not track the scan line: RMS tracking error {tracking_rms_um:.3} µm ({:.1} % of the range, at most {:.0} % allowed); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke",
-                100.0 * tracking_rms_um / line.range_um(),
-                100.0 * MAX_TRACKING_FRACTION
-            )));
-        }
+        check_tracking(
+            tracking_rms_um,
+            line,
+            "the prescan did not track the scan line",
+        )?;
         self.set_state(ScannerState::Fitting);
         self.set_phase("fit");
         let options = self.settings.fit_options();
@@ -152,11 +163,11 @@ impl Device {
                 .sum::<f64>()
                 / n)
                 .sqrt();
-            if error_rms_um.is_nan() || error_rms_um > MAX_TRACKING_FRACTION * line.range_um() {
-                return Err(Stop::Fault(format!(
-                    "the scanner did not follow the fitted drive during refinement: RMS error {error_rms_um:.3} µm; the drive may be stuck or the sensor saturated"
-                )));
-            }
+            check_tracking(
+                error_rms_um,
+                line,
+                "the scanner did not follow the fitted drive during refinement",
+            )?;
             let basis = self.basis(line.half_samples()).clone();
             let better = refine(
                 &basis,

@@ -114,25 +114,14 @@ impl Rig {
         line: &ScanLine,
         gains: PidGains,
         cycles: usize,
-        mut trace: Option<&mut Trace>,
+        trace: Option<&mut Trace>,
     ) {
-        self.set_sensor(true);
         let settings = PrescanSettings {
-            cycles,
+            cycles: cycles.max(1),
             discard_cycles: 0,
         };
-        let mut seq = PrescanSequence::new(
-            line,
-            gains,
-            settings,
-            self.model.drive_limits_v(),
-            self.last_drive_v,
-            self.reading_um,
-        )
-        .expect("cycles > 0");
-        while let Some(v) = seq.step(self.reading_um) {
-            self.step(v, trace.as_deref_mut());
-        }
+        // With nothing dropped the recording cannot be refused; its average is unused.
+        let _ = self.run_prescan(line, gains, settings, trace);
     }
 
     /// Runs a prescan and returns the averaged controller output.
@@ -145,17 +134,29 @@ impl Rig {
         gains: PidGains,
         settings: PrescanSettings,
     ) -> Result<AveragedCycle, PrescanError> {
+        self.run_prescan(line, gains, settings, None)
+    }
+
+    /// The closed loop of a prescan, from where the scanner is, recording when asked.
+    fn run_prescan(
+        &mut self,
+        line: &ScanLine,
+        gains: PidGains,
+        settings: PrescanSettings,
+        mut trace: Option<&mut Trace>,
+    ) -> Result<AveragedCycle, PrescanError> {
         self.set_sensor(true);
+        let limits = self.model.drive_limits_v();
         let mut seq = PrescanSequence::new(
             line,
             gains,
             settings,
-            self.model.drive_limits_v(),
+            limits,
             self.last_drive_v,
             self.reading_um,
         )?;
         while let Some(v) = seq.step(self.reading_um) {
-            self.step(v, None);
+            self.step(v, trace.as_deref_mut());
         }
         seq.finish()
     }
