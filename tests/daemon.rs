@@ -2,7 +2,7 @@
 
 mod common;
 
-use common::{TestDaemon, frame, small, wait_job};
+use common::{TestDaemon, frame, long_frame, small, wait_job};
 use postfit::api::pb;
 use tonic::Code;
 
@@ -337,13 +337,7 @@ async fn a_frame_uses_the_fit_of_the_prescan_run_just_before_it() {
 async fn a_second_job_during_a_frame_is_refused_naming_the_running_job() {
     // A long frame (1 line/s, 4096 lines: 68 simulated minutes) is still running when
     // the next calls arrive; then it is cancelled and the scanner parked.
-    let d = TestDaemon::start(|raw| {
-        raw.scan.pixels = 16;
-        raw.scan.lines = 4096;
-        raw.scan.line_rate_hz = 1.0;
-        raw.scan.refine_iterations = 0;
-    })
-    .await;
+    let d = TestDaemon::start(long_frame).await;
     let mut c = d.scanner().await;
     let mut events = c
         .watch_status(pb::WatchStatusRequest {})
@@ -512,13 +506,7 @@ async fn frames_and_the_last_good_fit_survive_a_restart() {
 
 #[tokio::test]
 async fn shutdown_mid_frame_parks_the_scanner_and_leaves_no_half_frame() {
-    let d = TestDaemon::start(|raw| {
-        raw.scan.pixels = 16;
-        raw.scan.lines = 4096;
-        raw.scan.line_rate_hz = 1.0;
-        raw.scan.refine_iterations = 0;
-    })
-    .await;
+    let d = TestDaemon::start(long_frame).await;
     let mut c = d.scanner().await;
     let job = c
         .start_frame(pb::StartFrameRequest::default())

@@ -36,6 +36,18 @@ fn check_tracking(rms_um: f64, line: &ScanLine, what: &str) -> Result<(), Stop> 
 }
 
 impl Device {
+    /// The sensor's reading at the start of the next sample, or a fault naming `during`
+    /// when there is none (a dropout): a closed loop must not run blind.
+    fn reading(&self, during: &str) -> Result<f64, Stop> {
+        if self.reading_um.is_finite() {
+            Ok(self.reading_um)
+        } else {
+            Err(Stop::Fault(format!(
+                "the displacement sensor gave no reading {during} (dropout); check the sensor"
+            )))
+        }
+    }
+
     /// A prescan job: prescan, fit, refine; a success clears a fault.
     pub(super) fn prescan_job(&mut self) -> Result<(), Stop> {
         let line = self.line()?;
@@ -85,10 +97,7 @@ impl Device {
         let (mut k, mut tracking_ss, mut tracking_n) = (0usize, 0.0, 0usize);
         let record_from = settings.discard_cycles * line.samples();
         while let Some(v) = {
-            let reading = self.reading_um;
-            if !reading.is_finite() {
-                return Err(Stop::Fault("the displacement sensor gave no reading during the prescan (dropout); check the sensor".into()));
-            }
+            let reading = self.reading("during the prescan")?;
             if k >= record_from {
                 let e = reference[k % reference.len()] - reading;
                 tracking_ss += e * e;
@@ -138,16 +147,7 @@ impl Device {
             )
             .map_err(|e| Stop::Failed(e.to_string()))?;
             let mut k = 0usize;
-            while let Some(v) = {
-                let reading = self.reading_um;
-                if !reading.is_finite() {
-                    return Err(Stop::Fault(
-                        "the displacement sensor gave no reading during refinement (dropout)"
-                            .into(),
-                    ));
-                }
-                seq.step(reading)
-            } {
+            while let Some(v) = { seq.step(self.reading("during refinement")?) } {
                 self.sample(v, reference[k % reference.len()], self.y_um)?;
                 k += 1;
             }
@@ -227,10 +227,7 @@ impl Device {
     /// Moves the reference from where the scanner is to the line's start at the scan
     /// speed, with the high-gain PID closed: the prescan then starts on the line.
     fn approach_closed_loop(&mut self, line: &ScanLine) -> Result<(), Stop> {
-        let from = self.reading_um;
-        if !from.is_finite() {
-            return Err(Stop::Fault("the displacement sensor gave no reading when switched on (dropout); check the sensor".into()));
-        }
+        let from = self.reading("when switched on")?;
         let to = line.reference(0);
         let speed_um_per_s = 2.0 * line.range_um() * line.line_rate_hz();
         let dt = 1.0 / self.info.sample_rate_hz;
@@ -243,12 +240,7 @@ impl Device {
         );
         pid.reset(self.drive_v, from);
         for k in 1..=steps {
-            let reading = self.reading_um;
-            if !reading.is_finite() {
-                return Err(Stop::Fault(
-                    "the displacement sensor gave no reading (dropout); check the sensor".into(),
-                ));
-            }
+            let reading = self.reading("on the way to the line start")?;
             let reference = from + (to - from) * k as f64 / steps as f64;
             let v = pid.update(reference, reading);
             self.sample(v, reference, self.y_um)?;

@@ -29,6 +29,15 @@ pub struct TestDaemon {
     task: JoinHandle<Result<StopReport, DaemonError>>,
 }
 
+/// A frame long enough (4096 lines at 1 line/s: 68 simulated minutes, seconds of
+/// wall time) to be still running when the next calls arrive.
+pub fn long_frame(raw: &mut RawSettings) {
+    raw.scan.pixels = 16;
+    raw.scan.lines = 4096;
+    raw.scan.line_rate_hz = 1.0;
+    raw.scan.refine_iterations = 0;
+}
+
 /// Small, fast scan settings: 32 × 8 pixels at 10 lines/s.
 pub fn small(raw: &mut RawSettings) {
     raw.scan.pixels = 32;
