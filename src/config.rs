@@ -21,6 +21,19 @@ pub struct ServerSettings {
     pub listen: String,
     /// Longest a graceful shutdown waits for calls and streams to end, s.
     pub shutdown_grace_s: f64,
+    /// PEM certificate chain for TLS; empty = plaintext. Needs `tls_key`.
+    pub tls_cert: PathBuf,
+    /// PEM private key for TLS; empty = plaintext. Needs `tls_cert`.
+    pub tls_key: PathBuf,
+    /// Most server streams (WatchStatus, WatchTelemetry, WatchFrame) open at once,
+    /// over all clients; one more answers RESOURCE_EXHAUSTED.
+    pub max_streams: usize,
+    /// Messages buffered per stream before its reader lags (it is told how many it
+    /// missed); the device never waits for a reader.
+    pub stream_buffer: usize,
+    /// Largest request message accepted, bytes (requests are small; this bounds what
+    /// a client can make the daemon decode).
+    pub max_request_bytes: usize,
 }
 
 impl Default for ServerSettings {
@@ -28,6 +41,88 @@ impl Default for ServerSettings {
         Self {
             listen: "127.0.0.1:50051".into(),
             shutdown_grace_s: 5.0,
+            tls_cert: PathBuf::new(),
+            tls_key: PathBuf::new(),
+            max_streams: 1024,
+            stream_buffer: 64,
+            max_request_bytes: 64 * 1024,
+        }
+    }
+}
+
+/// What a bearer token may do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Reads and streams.
+    Observer,
+    /// Also commands: jobs, fits, the lease, faults, the simulator.
+    Operator,
+    /// Also scan settings and forcing a lease free.
+    Admin,
+}
+
+/// One bearer token.
+#[derive(Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TokenSettings {
+    /// Who it belongs to (logged; the token never is).
+    pub name: String,
+    /// What it may do.
+    pub role: Role,
+    /// The secret, sent as `authorization: Bearer <token>`; at least 16 characters.
+    pub token: String,
+}
+
+impl std::fmt::Debug for TokenSettings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TokenSettings")
+            .field("name", &self.name)
+            .field("role", &self.role)
+            .field("token", &"<redacted>")
+            .finish()
+    }
+}
+
+/// `[auth]`: bearer tokens. With none, every client may do everything (keep the
+/// daemon on loopback then).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AuthSettings {
+    /// The tokens (`[[auth.tokens]]` tables).
+    pub tokens: Vec<TokenSettings>,
+}
+
+/// What a frame does when its prescan fails.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrescanFailure {
+    /// The frame is not started; the scanner is parked in FAULT.
+    Abort,
+    /// The frame is taken with the last good fit (for the same scan line), with a
+    /// warning in its metadata; the scanner reports a WARNING fault.
+    UseLastGoodFit,
+}
+
+/// `[faults]`: what makes a prescan or fit fail, and what a frame does then.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FaultSettings {
+    /// `abort` or `use_last_good_fit`.
+    pub prescan_failure: PrescanFailure,
+    /// Largest RMS tracking error of a prescan or a refinement cycle, % of the scan
+    /// range (a working loop tracks to ≈ 0.3 %).
+    pub max_tracking_error_pct: f64,
+    /// Largest RMS residual of the fit, V, in either direction.
+    pub max_fit_residual_v: f64,
+}
+
+impl Default for FaultSettings {
+    fn default() -> Self {
+        Self {
+            prescan_failure: PrescanFailure::Abort,
+            max_tracking_error_pct: 5.0,
+            max_fit_residual_v: 2.0,
         }
     }
 }
@@ -52,6 +147,10 @@ pub struct DeviceSettings {
     pub telemetry_rate_hz: f64,
     /// Events buffered per subscriber before a slow reader lags.
     pub event_capacity: usize,
+    /// The amplifier's slew limit, applied to every sample on every path, V/s.
+    pub max_slew_v_per_s: f64,
+    /// Memory a frame job may hold, MiB: bounds pixels × lines.
+    pub max_frame_mib: u64,
 }
 
 impl Default for DeviceSettings {
@@ -65,6 +164,8 @@ impl Default for DeviceSettings {
             rest_v: 0.0,
             telemetry_rate_hz: 1000.0,
             event_capacity: 1024,
+            max_slew_v_per_s: 1.0e6,
+            max_frame_mib: 1024,
         }
     }
 }
@@ -126,6 +227,10 @@ pub struct RawSettings {
     pub storage: StorageSettings,
     /// `[logging]`.
     pub logging: LoggingSettings,
+    /// `[auth]`.
+    pub auth: AuthSettings,
+    /// `[faults]`.
+    pub faults: FaultSettings,
     /// `[scan]`: the scan settings at start.
     pub scan: ScanSettings,
     /// `[simulator]`: the simulated scanner (with `device.kind = "simulator"`).
@@ -244,6 +349,82 @@ impl Settings {
                 "must be 1 to 1000000".into(),
             ));
         }
+        if !(raw.device.max_slew_v_per_s.is_finite()
+            && raw.device.max_slew_v_per_s >= raw.device.park_slew_v_per_s)
+        {
+            return Err(invalid(
+                "device.max_slew_v_per_s",
+                format!(
+                    "must be a number ≥ device.park_slew_v_per_s ({} V/s)",
+                    raw.device.park_slew_v_per_s
+                ),
+            ));
+        }
+        if !(1..=1 << 20).contains(&raw.device.max_frame_mib) {
+            return Err(invalid(
+                "device.max_frame_mib",
+                "must be 1 to 1048576 MiB".into(),
+            ));
+        }
+        let server = &raw.server;
+        if server.tls_cert.as_os_str().is_empty() != server.tls_key.as_os_str().is_empty() {
+            return Err(invalid(
+                "server.tls_cert",
+                "give both server.tls_cert and server.tls_key, or neither".into(),
+            ));
+        }
+        if !(1..=100_000).contains(&server.max_streams) {
+            return Err(invalid("server.max_streams", "must be 1 to 100000".into()));
+        }
+        if !(1..=100_000).contains(&server.stream_buffer) {
+            return Err(invalid(
+                "server.stream_buffer",
+                "must be 1 to 100000".into(),
+            ));
+        }
+        if !(1024..=64 << 20).contains(&server.max_request_bytes) {
+            return Err(invalid(
+                "server.max_request_bytes",
+                "must be 1024 to 67108864 bytes".into(),
+            ));
+        }
+        for (i, t) in raw.auth.tokens.iter().enumerate() {
+            let key = format!("auth.tokens[{i}]");
+            if t.name.trim().is_empty() {
+                return Err(invalid(&format!("{key}.name"), "must not be empty".into()));
+            }
+            if t.token.chars().count() < 16 || t.token.chars().any(char::is_whitespace) {
+                return Err(invalid(
+                    &format!("{key}.token"),
+                    format!(
+                        "the token of {:?} must be at least 16 characters without spaces",
+                        t.name
+                    ),
+                ));
+            }
+            if raw.auth.tokens[..i].iter().any(|o| o.token == t.token) {
+                return Err(invalid(
+                    &format!("{key}.token"),
+                    format!("the token of {:?} is also another entry's", t.name),
+                ));
+            }
+        }
+        let f = &raw.faults;
+        if !(f.max_tracking_error_pct.is_finite()
+            && f.max_tracking_error_pct > 0.0
+            && f.max_tracking_error_pct <= 100.0)
+        {
+            return Err(invalid(
+                "faults.max_tracking_error_pct",
+                "must be a percentage in (0, 100]".into(),
+            ));
+        }
+        if !(f.max_fit_residual_v.is_finite() && f.max_fit_residual_v > 0.0) {
+            return Err(invalid(
+                "faults.max_fit_residual_v",
+                "must be a number of volts > 0".into(),
+            ));
+        }
         raw.simulator.validate().map_err(|e| {
             invalid(
                 &format!("simulator.{}", e.field),
@@ -263,7 +444,7 @@ impl Settings {
             ));
         }
         raw.scan
-            .validate(raw.simulator.sample_rate_hz)
+            .validate(&Self::simulator_limits(&raw)?)
             .map_err(|e| {
                 invalid(
                     &format!("scan.{}", e.field),
@@ -271,6 +452,25 @@ impl Settings {
                 )
             })?;
         Ok(Self { listen, raw })
+    }
+
+    /// The limits of the simulated scanner these settings describe (the device thread
+    /// derives the same from the scanner it runs).
+    fn simulator_limits(raw: &RawSettings) -> Result<crate::scan::Limits, ConfigError> {
+        let p = &raw.simulator.plant;
+        let stroke = crate::device::scanner::major_loop_stroke_um(&raw.simulator).map_err(|e| {
+            ConfigError::Invalid {
+                key: format!("simulator.{}", e.field),
+                message: format!("{} ({})", e.value, e.expected),
+            }
+        })?;
+        Ok(crate::scan::Limits::new(
+            raw.simulator.sample_rate_hz,
+            stroke,
+            p.resonance_hz,
+            raw.device.max_frame_mib << 20,
+            crate::api::MAX_MESSAGE_BYTES as u64,
+        ))
     }
 
     /// Samples per pacing block.

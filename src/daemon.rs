@@ -35,6 +35,44 @@ pub enum DaemonError {
     /// The device thread did not stop cleanly.
     #[error("device thread: {0}")]
     Device(String),
+    /// The TLS certificate or key cannot be read.
+    #[error("server.{key} = {path:?}: {error}")]
+    Tls {
+        /// `tls_cert` or `tls_key`.
+        key: &'static str,
+        /// The file.
+        path: std::path::PathBuf,
+        /// Why it cannot be read.
+        error: std::io::Error,
+    },
+}
+
+/// The API's configuration from the settings: reads the TLS files.
+fn api_config(settings: &Settings) -> Result<crate::api::ApiConfig, DaemonError> {
+    let server = &settings.raw.server;
+    let read = |key: &'static str, path: &std::path::Path| {
+        std::fs::read(path).map_err(|error| DaemonError::Tls {
+            key,
+            path: path.to_path_buf(),
+            error,
+        })
+    };
+    let tls = if server.tls_cert.as_os_str().is_empty() {
+        None
+    } else {
+        Some((
+            read("tls_cert", &server.tls_cert)?,
+            read("tls_key", &server.tls_key)?,
+        ))
+    };
+    Ok(crate::api::ApiConfig {
+        telemetry_rate_hz: settings.raw.device.telemetry_rate_hz,
+        max_streams: server.max_streams,
+        stream_buffer: server.stream_buffer,
+        max_request_bytes: server.max_request_bytes,
+        auth: Arc::new(crate::api::auth::Auth::new(&settings.raw.auth.tokens)),
+        tls,
+    })
 }
 
 /// How the daemon stopped.
@@ -55,6 +93,7 @@ pub async fn run(
     shutdown: CancellationToken,
     ready: impl FnOnce(),
 ) -> Result<StopReport, DaemonError> {
+    let api = api_config(&settings)?;
     let data_dir = &settings.raw.storage.data_dir;
     std::fs::create_dir_all(data_dir)?;
     // One daemon per data directory: a second one would write the same frame ids.
@@ -96,6 +135,10 @@ pub async fn run(
         settings: raw.scan.clone(),
         fit,
         history: 64,
+        max_slew_v_per_s: raw.device.max_slew_v_per_s,
+        max_frame_bytes: raw.device.max_frame_mib << 20,
+        max_message_bytes: crate::api::MAX_MESSAGE_BYTES as u64,
+        faults: raw.faults.clone(),
     };
     // Shutdown reaches the device at once: the running job is cancelled and the
     // scanner parked while the server drains.
@@ -103,17 +146,17 @@ pub async fn run(
     let (handle, thread) =
         device::spawn(Box::new(scanner), config, store, device_shutdown.clone())?;
     let addr = listener.local_addr()?;
-    tracing::info!(%addr, clock = ?raw.device.clock, data_dir = %raw.storage.data_dir.display(), "postfitd serving");
+    let (auth_on, tls_on) = (api.auth.enabled(), api.tls.is_some());
+    tracing::info!(%addr, clock = ?raw.device.clock, data_dir = %raw.storage.data_dir.display(), auth = auth_on, tls = tls_on, "postfitd serving");
     if !addr.ip().is_loopback() {
-        tracing::warn!(%addr, "listening beyond loopback: anyone who can reach this port can drive the scanner");
+        if !auth_on {
+            tracing::warn!(%addr, "!!! LISTENING BEYOND LOOPBACK WITHOUT AUTH: anyone who can reach this port can drive the scanner; configure [[auth.tokens]] (and TLS) !!!");
+        } else if !tls_on {
+            tracing::warn!(%addr, "listening beyond loopback without TLS: bearer tokens cross the network in clear; set server.tls_cert and server.tls_key");
+        }
     }
+    let server = crate::api::serve(listener, handle.clone(), api, shutdown.clone());
     ready();
-    let server = crate::api::serve(
-        listener,
-        handle.clone(),
-        raw.device.telemetry_rate_hz,
-        shutdown.clone(),
-    );
     let grace = Duration::from_secs_f64(raw.server.shutdown_grace_s);
     let result = tokio::select! {
         result = server => result.map_err(|e| DaemonError::Server(e.to_string())),

@@ -99,17 +99,74 @@ pub struct SettingError {
 
 /// Most pixels per line or lines per frame.
 pub const MAX_PIXELS: u32 = 4096;
+/// Memory a frame job holds per pixel while it acquires and saves: four f64 arrays
+/// (trace, retrace and their true positions), the f32 GSF copies, and the truth
+/// JSON text (≈ 48 bytes a pixel), bytes.
+pub const FRAME_BYTES_PER_PIXEL: u64 = 4 * 8 + 2 * 4 + 48;
+/// Bytes a pixel takes in a GetFrame answer with pixels (trace and retrace as f64).
+pub const MESSAGE_BYTES_PER_PIXEL: u64 = 2 * 8;
+/// The fastest line rate as a fraction of the scanner's resonance: a half line must
+/// last at least 25 resonance periods, so that the ringing after a turnaround (decay
+/// time Q/(π·f_r), 1.6 ms at the defaults) has died out over most of the line.
+pub const MAX_LINE_RATE_PER_RESONANCE: f64 = 1.0 / 50.0;
+
+/// What the hardware and the daemon allow a scan to be: the bounds that
+/// [`ScanSettings::validate`] checks beyond each field's own range.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    /// Controller, DAC and ADC rate, Hz.
+    pub sample_rate_hz: f64,
+    /// The x positions the drive reaches, µm (lowest, highest).
+    pub stroke_um: (f64, f64),
+    /// The scanner's first resonance, Hz; 0 when unknown (no line-rate bound from it).
+    pub resonance_hz: f64,
+    /// Most pixels (pixels × lines) in one frame: the memory bound and the message
+    /// limit, whichever is lower.
+    pub max_frame_pixels: u64,
+}
+
+impl Limits {
+    /// Limits for a scanner of `sample_rate_hz`, `stroke_um` and `resonance_hz`, with
+    /// frames bounded by `max_frame_bytes` of memory and `max_message_bytes` a message.
+    pub fn new(
+        sample_rate_hz: f64,
+        stroke_um: (f64, f64),
+        resonance_hz: f64,
+        max_frame_bytes: u64,
+        max_message_bytes: u64,
+    ) -> Self {
+        Self {
+            sample_rate_hz,
+            stroke_um,
+            resonance_hz,
+            max_frame_pixels: (max_frame_bytes / FRAME_BYTES_PER_PIXEL)
+                .min(max_message_bytes / MESSAGE_BYTES_PER_PIXEL),
+        }
+    }
+
+    /// The fastest line rate the resonance allows, Hz (infinite when unknown).
+    pub fn max_line_rate_hz(&self) -> f64 {
+        if self.resonance_hz > 0.0 {
+            self.resonance_hz * MAX_LINE_RATE_PER_RESONANCE
+        } else {
+            f64::INFINITY
+        }
+    }
+}
 /// Most learning iterations.
 pub const MAX_REFINE_ITERATIONS: u32 = 10;
 /// Most prescan or lead-in cycles.
 pub const MAX_CYCLES: u32 = 100;
 
 impl ScanSettings {
-    /// Checks every field and the geometry at `sample_rate_hz`, returning the line.
+    /// Checks every field, the geometry at the sample rate, the scan against the
+    /// stroke, the line rate against the resonance and the frame against the memory
+    /// bound of `limits`, returning the line. Nothing is allocated before the checks.
     ///
     /// # Errors
     /// The first field out of range, by name, with what is allowed.
-    pub fn validate(&self, sample_rate_hz: f64) -> Result<ScanLine, SettingError> {
+    pub fn validate(&self, limits: &Limits) -> Result<ScanLine, SettingError> {
+        let sample_rate_hz = limits.sample_rate_hz;
         let bad = |field: &'static str, value: String, expected: String| {
             Err(SettingError {
                 field,
@@ -143,6 +200,57 @@ impl ScanSettings {
                 "lines",
                 self.lines.to_string(),
                 format!("1 to {MAX_PIXELS}"),
+            );
+        }
+        let frame_pixels = u64::from(self.pixels) * u64::from(self.lines);
+        if frame_pixels > limits.max_frame_pixels {
+            return bad(
+                "pixels",
+                format!(
+                    "{} (× lines {} = {frame_pixels} pixels)",
+                    self.pixels, self.lines
+                ),
+                format!(
+                    "pixels × lines at most {} (the frame must fit the daemon's frame memory bound and one GetFrame message)",
+                    limits.max_frame_pixels
+                ),
+            );
+        }
+        let (low, high) = (
+            self.offset_um - self.range_um / 2.0,
+            self.offset_um + self.range_um / 2.0,
+        );
+        let (min_um, max_um) = limits.stroke_um;
+        if low < min_um || high > max_um {
+            let field = if self.range_um > max_um - min_um {
+                "range_um"
+            } else {
+                "offset_um"
+            };
+            return bad(
+                field,
+                format!(
+                    "{} (the scan spans {low:.3} to {high:.3} µm)",
+                    if field == "range_um" {
+                        self.range_um
+                    } else {
+                        self.offset_um
+                    }
+                ),
+                format!(
+                    "a scan within the scanner's stroke, {min_um:.3} to {max_um:.3} µm: offset_um ± range_um/2 inside it"
+                ),
+            );
+        }
+        if self.line_rate_hz > limits.max_line_rate_hz() {
+            return bad(
+                "line_rate_hz",
+                self.line_rate_hz.to_string(),
+                format!(
+                    "at most {} lines/s: a half line must last ≥ 25 periods of the {} Hz resonance",
+                    limits.max_line_rate_hz(),
+                    limits.resonance_hz
+                ),
             );
         }
         let line = ScanLine::new(
@@ -293,9 +401,14 @@ impl ScanSettingsPatch {
 mod tests {
     use super::*;
 
+    /// The simulator's limits at the defaults: 100 kHz, 4.1–24.1 µm, 2 kHz.
+    fn limits() -> Limits {
+        Limits::new(100_000.0, (4.1, 24.1), 2000.0, 1 << 30, 96 << 20)
+    }
+
     #[test]
     fn defaults_are_valid_and_serve_4_lines_per_second() {
-        let line = ScanSettings::default().validate(100_000.0).unwrap();
+        let line = ScanSettings::default().validate(&limits()).unwrap();
         assert_eq!(line.samples(), 25_000);
     }
 
@@ -352,6 +465,48 @@ mod tests {
                 "line_rate_hz",
             ),
             (
+                // Above resonance / 50 = 40 lines/s (the sample rate would serve it).
+                ScanSettingsPatch {
+                    line_rate_hz: Some(41.0),
+                    pixels: Some(64),
+                    ..Default::default()
+                },
+                "line_rate_hz",
+            ),
+            (
+                ScanSettingsPatch {
+                    range_um: Some(30.0),
+                    ..Default::default()
+                },
+                "range_um",
+            ),
+            (
+                // 14.1 ± 9 µm fits; 20 + 9 µm leaves the stroke's top, 24.1 µm.
+                ScanSettingsPatch {
+                    offset_um: Some(20.0),
+                    ..Default::default()
+                },
+                "offset_um",
+            ),
+            (
+                ScanSettingsPatch {
+                    offset_um: Some(-1.0),
+                    range_um: Some(1.0),
+                    ..Default::default()
+                },
+                "offset_um",
+            ),
+            (
+                // 4096 × 4096 pixels: 1.4 GiB of frame memory, 256 MiB a message.
+                ScanSettingsPatch {
+                    pixels: Some(4096),
+                    lines: Some(4096),
+                    line_rate_hz: Some(1.0),
+                    ..Default::default()
+                },
+                "pixels",
+            ),
+            (
                 ScanSettingsPatch {
                     prescan_cycles: Some(1),
                     ..Default::default()
@@ -380,9 +535,11 @@ mod tests {
                 "refit_max_age_s",
             ),
             (
+                // 40 lines/s leaves 1250 samples a half line: fewer than 2000 pixels.
                 ScanSettingsPatch {
-                    line_rate_hz: Some(1000.0),
-                    pixels: Some(256),
+                    line_rate_hz: Some(40.0),
+                    pixels: Some(2000),
+                    lines: Some(16),
                     ..Default::default()
                 },
                 "pixels",
@@ -391,10 +548,27 @@ mod tests {
         for (patch, field) in cases {
             let err = patch
                 .apply(&ScanSettings::default())
-                .validate(100_000.0)
+                .validate(&limits())
                 .unwrap_err();
             assert_eq!(err.field, field, "{patch:?}");
         }
+    }
+
+    #[test]
+    fn the_frame_bound_is_the_lower_of_memory_and_message() {
+        // 96 MiB / 16 B = 6 291 456 pixels; 1 GiB / 88 B = 12 201 611.
+        assert_eq!(limits().max_frame_pixels, 6_291_456);
+        let small = Limits::new(100_000.0, (4.1, 24.1), 2000.0, 88 * 1000, 96 << 20);
+        assert_eq!(small.max_frame_pixels, 1000);
+        let ok = ScanSettings {
+            pixels: 2048,
+            lines: 3072,
+            line_rate_hz: 1.0,
+            ..ScanSettings::default()
+        };
+        assert!(ok.validate(&limits()).is_ok());
+        let too_many = ScanSettings { lines: 3073, ..ok };
+        assert_eq!(too_many.validate(&limits()).unwrap_err().field, "pixels");
     }
 
     #[test]

@@ -152,6 +152,7 @@ async fn every_rpc_answers_and_reflection_and_health_are_served() {
     assert!(!batch.drive_v.is_empty());
     c.release_control(pb::ReleaseControlRequest {
         lease_id: lease.lease_id,
+        ..Default::default()
     })
     .await
     .unwrap();
@@ -438,9 +439,12 @@ async fn refitting_absorbs_30_minutes_of_drift_and_a_locked_fit_does_not() {
     let mut c = d.scanner().await;
     let mut sim = d.simulator().await;
     let first = frame(&mut c).await;
-    sim.advance_clock(pb::AdvanceClockRequest { seconds: 1800.0 })
-        .await
-        .unwrap();
+    sim.advance_clock(pb::AdvanceClockRequest {
+        seconds: 1800.0,
+        ..Default::default()
+    })
+    .await
+    .unwrap();
     let refit = frame(&mut c).await;
     assert!(
         rms(&refit) <= 1.5 * rms(&first),
@@ -463,9 +467,12 @@ async fn refitting_absorbs_30_minutes_of_drift_and_a_locked_fit_does_not() {
     })
     .await
     .unwrap();
-    sim2.advance_clock(pb::AdvanceClockRequest { seconds: 1800.0 })
-        .await
-        .unwrap();
+    sim2.advance_clock(pb::AdvanceClockRequest {
+        seconds: 1800.0,
+        ..Default::default()
+    })
+    .await
+    .unwrap();
     let stale = frame(&mut c2).await;
     assert!(
         rms(&stale) >= 3.0 * rms(&first2),
@@ -646,6 +653,7 @@ async fn a_sensor_dropout_faults_the_scanner_until_a_good_prescan() {
     );
     sim.inject_fault(pb::InjectFaultRequest {
         fault: pb::SimFault::SensorDropout as i32,
+        ..Default::default()
     })
     .await
     .unwrap();
@@ -683,6 +691,7 @@ async fn a_sensor_dropout_faults_the_scanner_until_a_good_prescan() {
     );
     sim.inject_fault(pb::InjectFaultRequest {
         fault: pb::SimFault::None as i32,
+        ..Default::default()
     })
     .await
     .unwrap();
@@ -770,6 +779,7 @@ async fn a_saturated_sensor_or_a_stuck_drive_faults_the_prescan_and_keeps_the_go
     for fault in [pb::SimFault::SensorSaturation, pb::SimFault::StuckDrive] {
         sim.inject_fault(pb::InjectFaultRequest {
             fault: fault as i32,
+            ..Default::default()
         })
         .await
         .unwrap();
@@ -798,6 +808,7 @@ async fn a_saturated_sensor_or_a_stuck_drive_faults_the_prescan_and_keeps_the_go
         );
         sim.inject_fault(pb::InjectFaultRequest {
             fault: pb::SimFault::None as i32,
+            ..Default::default()
         })
         .await
         .unwrap();
@@ -975,6 +986,7 @@ async fn a_held_lease_refuses_other_clients_naming_its_holder() {
     .unwrap();
     a.release_control(pb::ReleaseControlRequest {
         lease_id: lease.lease_id,
+        ..Default::default()
     })
     .await
     .unwrap();

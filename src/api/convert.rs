@@ -8,7 +8,8 @@ use tonic::Status;
 use super::pb;
 use crate::device::{
     ClockKind, DeviceEvent, EventKind, FitRecord, FitSource, FrameLine, FrameMeta, JobInfo,
-    JobKind, JobState, PrescanRecord, ScannerState, SimFault, StatusSnapshot, TelemetryBatch,
+    JobKind, JobState, PrescanRecord, ScannerState, Severity, SimFault, StatusSnapshot,
+    TelemetryBatch,
 };
 use crate::postfit::{OrderResidual, TruthMetrics};
 use crate::scan::{FitOrderMode, RefitPolicy, ScanSettings, ScanSettingsPatch};
@@ -217,8 +218,16 @@ pub fn status(s: &StatusSnapshot, control_holder: Option<String>) -> pb::Status 
             drive_min_v: s.device.drive_min_v,
             drive_max_v: s.device.drive_max_v,
             clock: pb::ClockKind::from(s.clock) as i32,
+            stroke_min_um: s.device.stroke_um.0,
+            stroke_max_um: s.device.stroke_um.1,
+            resonance_hz: s.device.resonance_hz,
         }),
         fault: s.fault.as_ref().map(|f| pb::Fault {
+            severity: match f.severity {
+                Severity::Warning => pb::FaultSeverity::Warning,
+                Severity::Error => pb::FaultSeverity::Error,
+                Severity::Critical => pb::FaultSeverity::Critical,
+            } as i32,
             reason: f.reason.clone(),
             at_device_s: f.at_device_s,
             job_id: f.job_id.clone().unwrap_or_default(),
@@ -226,6 +235,7 @@ pub fn status(s: &StatusSnapshot, control_holder: Option<String>) -> pb::Status 
         device_time_s: s.device_time_s,
         max_lateness_s: s.max_lateness_s,
         frames_completed: s.frames_completed,
+        slew_limited_samples: s.slew_limited_samples,
         control_holder,
     }
 }
@@ -332,8 +342,9 @@ impl TryFrom<i32> for SimFaultArg {
             Ok(pb::SimFault::SensorDropout) => Ok(Self(SimFault::SensorDropout)),
             Ok(pb::SimFault::SensorSaturation) => Ok(Self(SimFault::SensorSaturation)),
             Ok(pb::SimFault::StuckDrive) => Ok(Self(SimFault::StuckDrive)),
+            Ok(pb::SimFault::DevicePanic) => Ok(Self(SimFault::DevicePanic)),
             Ok(pb::SimFault::Unspecified) | Err(_) => Err(Status::invalid_argument(format!(
-                "fault = {v} is not a SimFault (1 = NONE, 2 = SENSOR_DROPOUT, 3 = SENSOR_SATURATION, 4 = STUCK_DRIVE)"
+                "fault = {v} is not a SimFault (1 = NONE, 2 = SENSOR_DROPOUT, 3 = SENSOR_SATURATION, 4 = STUCK_DRIVE, 5 = DEVICE_PANIC)"
             ))),
         }
     }
@@ -350,6 +361,7 @@ impl From<SimFault> for pb::SimFault {
             SimFault::SensorDropout => Self::SensorDropout,
             SimFault::SensorSaturation => Self::SensorSaturation,
             SimFault::StuckDrive => Self::StuckDrive,
+            SimFault::DevicePanic => Self::DevicePanic,
         }
     }
 }

@@ -14,6 +14,7 @@ impl From<DeviceError> for Status {
             DeviceError::FitOutOfRange(_) => Code::OutOfRange,
             DeviceError::NoFit => Code::FailedPrecondition,
             DeviceError::Faulted(_) => Code::FailedPrecondition,
+            DeviceError::Critical(_) => Code::Unavailable,
             DeviceError::UnknownJob(_) => Code::NotFound,
             DeviceError::UnknownPrescan(_) => Code::NotFound,
             DeviceError::NotSimulator => Code::Unimplemented,

@@ -137,6 +137,12 @@ impl Leases {
         }
     }
 
+    /// Frees the lease in force, whoever holds it (an admin's override); returns who
+    /// held it.
+    pub fn force_release(&self) -> Option<String> {
+        self.current().take().map(|h| h.info.holder)
+    }
+
     /// Whether a mutating call carrying `lease_id` may proceed.
     ///
     /// # Errors
@@ -155,5 +161,71 @@ impl Leases {
     /// Who holds the lease now.
     pub fn holder(&self) -> Option<String> {
         self.current().as_ref().map(|h| h.info.holder.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn leases() -> Leases {
+        Leases::new(Duration::from_secs(10), Duration::from_secs(3600))
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_lease_expires_after_its_default_10_s_unless_renewed() {
+        let l = leases();
+        let a = l.acquire("alice", 0.0).unwrap();
+        assert!(
+            l.acquire("bob", 0.0)
+                .unwrap_err()
+                .message()
+                .contains("alice")
+        );
+        assert!(l.check("").is_err());
+        assert!(l.check(&a.id).is_ok());
+        tokio::time::advance(Duration::from_millis(9_999)).await;
+        assert_eq!(l.holder().as_deref(), Some("alice"));
+        // Renewed at 9.999 s for another 10 s: held at 19.998 s, free at 19.999 s.
+        l.renew(&a.id, 0.0).unwrap();
+        tokio::time::advance(Duration::from_millis(9_999)).await;
+        assert_eq!(l.holder().as_deref(), Some("alice"));
+        tokio::time::advance(Duration::from_millis(1)).await;
+        assert_eq!(l.holder(), None);
+        assert!(l.check("").is_ok(), "anyone may command once it expired");
+        assert_eq!(
+            l.renew(&a.id, 0.0).unwrap_err().code(),
+            tonic::Code::NotFound
+        );
+        let b = l.acquire("bob", 2.5).unwrap();
+        assert_ne!(a.id, b.id);
+        tokio::time::advance(Duration::from_millis(2_500)).await;
+        assert_eq!(l.holder(), None);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn release_and_forced_release_free_it() {
+        let l = leases();
+        let a = l.acquire("alice", 60.0).unwrap();
+        assert_eq!(
+            l.release("lease-x").unwrap_err().code(),
+            tonic::Code::NotFound
+        );
+        l.release(&a.id).unwrap();
+        assert_eq!(l.holder(), None);
+        l.acquire("carol", 3600.0).unwrap();
+        assert_eq!(l.force_release().as_deref(), Some("carol"));
+        assert_eq!(l.force_release(), None);
+        for bad in [f64::NAN, -1.0, 3600.5, f64::INFINITY] {
+            assert_eq!(
+                l.acquire("dave", bad).unwrap_err().code(),
+                tonic::Code::InvalidArgument,
+                "{bad}"
+            );
+        }
+        assert_eq!(
+            l.acquire("  ", 1.0).unwrap_err().code(),
+            tonic::Code::InvalidArgument
+        );
     }
 }

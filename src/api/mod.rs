@@ -5,6 +5,7 @@
 //! one place (`error`), and never touch the hardware: they talk to the device thread
 //! through its [`crate::device::DeviceHandle`].
 
+pub mod auth;
 pub mod convert;
 pub mod error;
 pub mod lease;
@@ -29,22 +30,47 @@ use pb::simulator_service_server::SimulatorServiceServer;
 /// use WatchFrame, one line a message).
 pub const MAX_MESSAGE_BYTES: usize = 96 * 1024 * 1024;
 
+/// How the API serves: limits, auth, TLS.
+#[derive(Debug, Clone)]
+pub struct ApiConfig {
+    /// Telemetry rate of the device, samples/s (streams decimate from it).
+    pub telemetry_rate_hz: f64,
+    /// Most server streams open at once over all clients.
+    pub max_streams: usize,
+    /// Messages buffered per stream before its reader lags.
+    pub stream_buffer: usize,
+    /// Largest request message decoded, bytes.
+    pub max_request_bytes: usize,
+    /// Bearer tokens (off when empty).
+    pub auth: Arc<auth::Auth>,
+    /// PEM certificate chain and key, for TLS.
+    pub tls: Option<(Vec<u8>, Vec<u8>)>,
+}
+
 /// Serves the API on `listener` until `shutdown` is cancelled.
 ///
 /// # Errors
-/// When the server cannot be built or fails.
+/// When the server cannot be built (a bad certificate) or fails.
 pub async fn serve(
     listener: TcpListener,
     device: DeviceHandle,
-    telemetry_rate_hz: f64,
+    config: ApiConfig,
     shutdown: CancellationToken,
 ) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     let leases = Arc::new(lease::Leases::new(
         Duration::from_secs(10),
         Duration::from_secs(3600),
     ));
-    let scanner =
-        scanner::ScannerApi::new(device.clone(), leases, shutdown.clone(), telemetry_rate_hz);
+    let scanner = scanner::ScannerApi::new(
+        device.clone(),
+        leases.clone(),
+        shutdown.clone(),
+        scanner::StreamLimits {
+            telemetry_rate_hz: config.telemetry_rate_hz,
+            max_streams: config.max_streams,
+            buffer: config.stream_buffer,
+        },
+    );
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_serving::<ScannerServiceServer<scanner::ScannerApi>>()
@@ -63,16 +89,33 @@ pub async fn serve(
         .allow_headers(Any)
         .allow_methods(Any)
         .expose_headers(Any);
-    let simulator = device
-        .is_simulator()
-        .then(|| SimulatorServiceServer::new(simulator::SimulatorApi::new(device.clone())));
-    let router = tonic::transport::Server::builder()
+    let max_request = config.max_request_bytes;
+    let simulator = device.is_simulator().then(|| {
+        SimulatorServiceServer::new(simulator::SimulatorApi::new(device.clone(), leases))
+            .max_decoding_message_size(max_request)
+    });
+    let mut builder = tonic::transport::Server::builder();
+    if let Some((cert, key)) = &config.tls {
+        builder = builder.tls_config(
+            tonic::transport::ServerTlsConfig::new()
+                .identity(tonic::transport::Identity::from_pem(cert, key)),
+        )?;
+    }
+    let router = builder
         .accept_http1(true)
+        // Dead peers (a laptop that went to sleep holding streams) are found and their
+        // streams closed.
+        .http2_keepalive_interval(Some(Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(10)))
+        .tcp_keepalive(Some(Duration::from_secs(60)))
         .trace_fn(|request| tracing::info_span!("rpc", path = %request.uri().path()))
         .layer(cors)
         .layer(tonic_web::GrpcWebLayer::new())
+        .layer(auth::AuthLayer::new(config.auth.clone()))
         .add_service(
-            ScannerServiceServer::new(scanner).max_encoding_message_size(MAX_MESSAGE_BYTES),
+            ScannerServiceServer::new(scanner)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES)
+                .max_decoding_message_size(max_request),
         )
         .add_optional_service(simulator)
         .add_service(health_service)

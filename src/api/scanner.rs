@@ -3,6 +3,7 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use tokio::sync::{broadcast, mpsc};
 use tokio_stream::Stream;
@@ -10,10 +11,12 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 
+use super::auth::{Caller, role_name};
 use super::convert::{self, timestamp};
 use super::lease::{LeaseInfo, Leases};
 use super::pb;
 use super::pb::scanner_service_server::ScannerService;
+use crate::config::Role;
 use crate::device::{
     Command, DeviceEvent, DeviceHandle, EventKind, FrameLine, FrameMeta, JobKind, JobState,
 };
@@ -22,8 +25,26 @@ use crate::scan::ScanSettingsPatch;
 /// A server stream of `T`.
 type ServerStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
-/// Messages buffered per streaming client before it lags (the device never waits).
-const CLIENT_BUFFER: usize = 64;
+/// How the service's streams are bounded.
+#[derive(Debug, Clone, Copy)]
+pub struct StreamLimits {
+    /// Telemetry rate of the device, samples/s (streams decimate from it).
+    pub telemetry_rate_hz: f64,
+    /// Most server streams open at once over all clients.
+    pub max_streams: usize,
+    /// Messages buffered per stream before its reader lags (the device never waits).
+    pub buffer: usize,
+}
+
+/// A held stream slot; the count goes down when the stream's task ends.
+#[derive(Debug)]
+struct StreamSlot(Arc<AtomicUsize>);
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
 
 /// The scanner service.
 #[derive(Debug, Clone)]
@@ -34,8 +55,10 @@ pub struct ScannerApi {
     leases: Arc<Leases>,
     /// Daemon shutdown: ends every stream.
     shutdown: CancellationToken,
-    /// Telemetry rate of the device, samples/s (streams decimate from it).
-    telemetry_rate_hz: f64,
+    /// Stream bounds.
+    limits: StreamLimits,
+    /// Server streams open now.
+    open_streams: Arc<AtomicUsize>,
 }
 
 impl ScannerApi {
@@ -44,13 +67,35 @@ impl ScannerApi {
         device: DeviceHandle,
         leases: Arc<Leases>,
         shutdown: CancellationToken,
-        telemetry_rate_hz: f64,
+        limits: StreamLimits,
     ) -> Self {
         Self {
             device,
             leases,
             shutdown,
-            telemetry_rate_hz,
+            limits,
+            open_streams: Arc::new(AtomicUsize::new(0)),
+        }
+    }
+
+    /// Server streams open now.
+    pub fn open_streams(&self) -> usize {
+        self.open_streams.load(Ordering::Acquire)
+    }
+
+    /// Takes a stream slot, or RESOURCE_EXHAUSTED when all are taken.
+    fn stream_slot(&self) -> Result<StreamSlot, Status> {
+        let max = self.limits.max_streams;
+        let taken = self
+            .open_streams
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+                (n < max).then_some(n + 1)
+            });
+        match taken {
+            Ok(_) => Ok(StreamSlot(self.open_streams.clone())),
+            Err(_) => Err(Status::resource_exhausted(format!(
+                "{max} streams are open, the most this daemon serves (server.max_streams); close one or try later"
+            ))),
         }
     }
 
@@ -76,19 +121,20 @@ impl ScannerApi {
             .map_err(|e| Status::internal(format!("frame {id}: unreadable metadata: {e}")))
     }
 
-    /// Spawns `forward` as the body of a stream; it gets the sender and stops when the
-    /// client goes away or the daemon shuts down.
-    fn stream<T, F, Fut>(&self, forward: F) -> ServerStream<T>
+    /// Spawns `forward` as the body of a stream holding `slot`; it gets the sender
+    /// and stops when the client goes away or the daemon shuts down.
+    fn stream<T, F, Fut>(&self, slot: StreamSlot, forward: F) -> ServerStream<T>
     where
         T: Send + 'static,
         F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
         Fut: std::future::Future<Output = ()> + Send + 'static,
     {
-        let (tx, rx) = mpsc::channel(CLIENT_BUFFER);
+        let (tx, rx) = mpsc::channel(self.limits.buffer.max(1));
         let closed = tx.clone();
         let shutdown = self.shutdown.clone();
         let body = forward(tx);
         tokio::spawn(async move {
+            let _slot = slot;
             tokio::select! {
                 () = body => {}
                 () = closed.closed() => {}
@@ -128,6 +174,7 @@ impl ScannerService for ScannerApi {
         &self,
         _: Request<pb::WatchStatusRequest>,
     ) -> Result<Response<Self::WatchStatusStream>, Status> {
+        let slot = self.stream_slot()?;
         // Subscribe before taking the snapshot, so nothing falls between them.
         let mut events = self.device.events();
         let first = pb::StatusEvent {
@@ -137,7 +184,7 @@ impl ScannerService for ScannerApi {
             frame_id: String::new(),
         };
         let leases = self.leases.clone();
-        Ok(Response::new(self.stream(move |tx| async move {
+        Ok(Response::new(self.stream(slot, move |tx| async move {
             if tx.send(Ok(first)).await.is_err() {
                 return;
             }
@@ -170,13 +217,15 @@ impl ScannerService for ScannerApi {
                 "rate_hz = {rate}: give 0 (the default) or a rate > 0"
             )));
         }
-        let every = if rate == 0.0 || rate >= self.telemetry_rate_hz {
+        let device_rate = self.limits.telemetry_rate_hz;
+        let every = if rate == 0.0 || rate >= device_rate {
             1
         } else {
-            (self.telemetry_rate_hz / rate).round() as usize
+            (device_rate / rate).round() as usize
         };
+        let slot = self.stream_slot()?;
         let mut batches = self.device.telemetry();
-        Ok(Response::new(self.stream(move |tx| async move {
+        Ok(Response::new(self.stream(slot, move |tx| async move {
             let mut lagged = 0u64;
             loop {
                 match batches.recv().await {
@@ -298,6 +347,7 @@ impl ScannerService for ScannerApi {
         request: Request<pb::WatchFrameRequest>,
     ) -> Result<Response<Self::WatchFrameStream>, Status> {
         let id = request.into_inner().id;
+        let slot = self.stream_slot()?;
         // Subscribe first, then decide: nothing that happens from here on is missed.
         let (lines, current) = self.device.frame_lines();
         let events = self.device.events();
@@ -321,7 +371,7 @@ impl ScannerService for ScannerApi {
         } else if id.starts_with("frame-") {
             match live_job(&id) {
                 Some(job) => job,
-                None => return self.stored_frame_lines(&id),
+                None => return self.stored_frame_lines(slot, &id),
             }
         } else {
             let job = self
@@ -335,7 +385,9 @@ impl ScannerService for ScannerApi {
             }
             if job.state.is_final() {
                 return match job.frame_id {
-                    Some(frame) if job.state == JobState::Done => self.stored_frame_lines(&frame),
+                    Some(frame) if job.state == JobState::Done => {
+                        self.stored_frame_lines(slot, &frame)
+                    }
                     _ => Err(Status::failed_precondition(format!(
                         "job {id} ended without a frame: {}",
                         job.error.unwrap_or_default()
@@ -349,7 +401,7 @@ impl ScannerService for ScannerApi {
             .map(|c| c.lines)
             .unwrap_or_default();
         let device = self.device.clone();
-        Ok(Response::new(self.stream(move |tx| {
+        Ok(Response::new(self.stream(slot, move |tx| {
             follow_frame(tx, device, job_id, so_far, lines, events)
         })))
     }
@@ -434,8 +486,35 @@ impl ScannerService for ScannerApi {
         &self,
         request: Request<pb::ReleaseControlRequest>,
     ) -> Result<Response<pb::ReleaseControlResponse>, Status> {
-        self.leases.release(&request.into_inner().lease_id)?;
+        let caller = Caller::of(&request);
+        let r = request.into_inner();
+        if r.force {
+            if caller.role < Role::Admin {
+                return Err(Status::permission_denied(format!(
+                    "force: freeing someone else's lease needs the admin role; the token {:?} has {}",
+                    caller.name,
+                    role_name(caller.role)
+                )));
+            }
+            if let Some(holder) = self.leases.force_release() {
+                tracing::warn!(caller = %caller.name, %holder, "control lease forced free");
+            }
+        } else {
+            self.leases.release(&r.lease_id)?;
+        }
         Ok(Response::new(pb::ReleaseControlResponse {}))
+    }
+
+    async fn clear_fault(
+        &self,
+        request: Request<pb::ClearFaultRequest>,
+    ) -> Result<Response<pb::Status>, Status> {
+        self.leases.check(&request.into_inner().lease_id)?;
+        self.device.request(Command::ClearFault).await?;
+        Ok(Response::new(convert::status(
+            &self.device.status(),
+            self.leases.holder(),
+        )))
     }
 }
 
@@ -443,6 +522,7 @@ impl ScannerApi {
     /// Every line of a stored frame, from its files.
     fn stored_frame_lines(
         &self,
+        slot: StreamSlot,
         id: &str,
     ) -> Result<Response<ServerStream<pb::FrameLine>>, Status> {
         let meta = self.frame_meta(id)?;
@@ -452,7 +532,7 @@ impl ScannerApi {
         );
         let (pixels, lines) = (meta.pixels as usize, meta.lines);
         let id = id.to_string();
-        Ok(Response::new(self.stream(move |tx| async move {
+        Ok(Response::new(self.stream(slot, move |tx| async move {
             for l in 0..lines as usize {
                 let line = pb::FrameLine {
                     frame_id: id.clone(),

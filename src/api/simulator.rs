@@ -3,7 +3,10 @@
 
 use tonic::{Request, Response, Status};
 
+use std::sync::Arc;
+
 use super::convert::SimFaultArg;
+use super::lease::Leases;
 use super::pb;
 use super::pb::simulator_service_server::SimulatorService;
 use crate::device::SimReply;
@@ -14,12 +17,14 @@ use crate::device::{Command, DeviceHandle, SimCommand};
 pub struct SimulatorApi {
     /// The device (a simulator).
     device: DeviceHandle,
+    /// The control lease: simulator commands change the scanner too.
+    leases: Arc<Leases>,
 }
 
 impl SimulatorApi {
     /// The service over a simulator `device`.
-    pub fn new(device: DeviceHandle) -> Self {
-        Self { device }
+    pub fn new(device: DeviceHandle, leases: Arc<Leases>) -> Self {
+        Self { device, leases }
     }
 }
 
@@ -29,10 +34,19 @@ impl SimulatorService for SimulatorApi {
         &self,
         request: Request<pb::InjectFaultRequest>,
     ) -> Result<Response<pb::InjectFaultResponse>, Status> {
-        let SimFaultArg(fault) = SimFaultArg::try_from(request.into_inner().fault)?;
+        let r = request.into_inner();
+        self.leases.check(&r.lease_id)?;
+        let SimFaultArg(fault) = SimFaultArg::try_from(r.fault)?;
+        let phase = r.at_phase.trim().to_string();
+        if phase.len() > 64 {
+            return Err(Status::invalid_argument(
+                "at_phase: give a phase name such as \"refine\" (at most 64 characters)",
+            ));
+        }
+        let at = (!phase.is_empty()).then_some(phase);
         match self
             .device
-            .request(|reply| Command::Sim(SimCommand::InjectFault(fault), reply))
+            .request(|reply| Command::Sim(SimCommand::InjectFault(fault, at), reply))
             .await?
         {
             SimReply::Fault(f) => Ok(Response::new(pb::InjectFaultResponse {
@@ -48,7 +62,9 @@ impl SimulatorService for SimulatorApi {
         &self,
         request: Request<pb::SetDriftRequest>,
     ) -> Result<Response<pb::SetDriftResponse>, Status> {
-        let enabled = request.into_inner().enabled;
+        let r = request.into_inner();
+        self.leases.check(&r.lease_id)?;
+        let enabled = r.enabled;
         match self
             .device
             .request(|reply| Command::Sim(SimCommand::SetDrift(enabled), reply))
@@ -65,7 +81,9 @@ impl SimulatorService for SimulatorApi {
         &self,
         request: Request<pb::AdvanceClockRequest>,
     ) -> Result<Response<pb::AdvanceClockResponse>, Status> {
-        let seconds = request.into_inner().seconds;
+        let r = request.into_inner();
+        self.leases.check(&r.lease_id)?;
+        let seconds = r.seconds;
         match self
             .device
             .request(|reply| Command::Sim(SimCommand::AdvanceClock(seconds), reply))

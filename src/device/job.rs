@@ -7,35 +7,33 @@ use std::time::SystemTime;
 
 use super::thread::{Device, Stop};
 use super::{
-    DeviceError, EventKind, FitRecord, FitSource, FrameLine, FrameMeta, PrescanRecord, ScannerState,
+    DeviceError, EventKind, FitRecord, FitSource, FrameLine, FrameMeta, PrescanRecord,
+    ScannerState, Severity,
 };
 use crate::acquisition::{FrameFiles, GsfImage};
+use crate::config::PrescanFailure;
 use crate::control::{Half, Pid, PidGains, ScanLine};
 use crate::postfit::FitError;
 use crate::postfit::metrics::TruthAccumulator;
 use crate::postfit::{Fit, LearningSequence, OrderResidual, Polynomial, PrescanSequence, refine};
 use crate::scan::RefitPolicy;
 
-/// Largest RMS tracking error of a prescan (and of a refinement iteration), as a
-/// fraction of the scan range, before the prescan is judged a fault. A working
-/// high-gain loop tracks to ≈ 0.3 %; 5 % is far outside that and far below the
-/// tens of percent of a saturated sensor or a stuck drive.
-const MAX_TRACKING_FRACTION: f64 = 0.05;
-
-/// A fault when an RMS tracking error is not a number or above
-/// [`MAX_TRACKING_FRACTION`] of the range.
-fn check_tracking(rms_um: f64, line: &ScanLine, what: &str) -> Result<(), Stop> {
-    if rms_um.is_nan() || rms_um > MAX_TRACKING_FRACTION * line.range_um() {
-        return Err(Stop::Fault(format!(
-            "{what}: RMS tracking error {rms_um:.3} µm ({:.1} % of the range, at most {:.0} % allowed); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke",
-            100.0 * rms_um / line.range_um(),
-            100.0 * MAX_TRACKING_FRACTION
-        )));
-    }
-    Ok(())
-}
-
 impl Device {
+    /// A fault when an RMS tracking error is not a number or above
+    /// `faults.max_tracking_error_pct` of the range. A working high-gain loop tracks to
+    /// ≈ 0.3 %; the default 5 % is far outside that and far below the tens of percent
+    /// of a saturated sensor or a stuck drive.
+    fn check_tracking(&self, rms_um: f64, line: &ScanLine, what: &str) -> Result<(), Stop> {
+        let max_pct = self.config.faults.max_tracking_error_pct;
+        let pct = 100.0 * rms_um / line.range_um();
+        if rms_um.is_nan() || pct > max_pct {
+            return Err(Stop::Fault(format!(
+                "{what}: RMS tracking error {rms_um:.3} µm ({pct:.1} % of the range, at most {max_pct} % allowed by faults.max_tracking_error_pct); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke"
+            )));
+        }
+        Ok(())
+    }
+
     /// The sensor's reading at the start of the next sample, or a fault naming `during`
     /// when there is none (a dropout): a closed loop must not run blind.
     fn reading(&self, during: &str) -> Result<f64, Stop> {
@@ -53,15 +51,12 @@ impl Device {
         let line = self.line()?;
         self.progress.1 = self.prescan_samples(&line);
         self.prescan_and_fit(&line)?;
-        if self.fault.take().is_some() {
-            tracing::info!("fault cleared by a successful prescan");
-        }
         Ok(())
     }
 
     fn line(&self) -> Result<ScanLine, Stop> {
         self.settings
-            .validate(self.info.sample_rate_hz)
+            .validate(&self.limits)
             .map_err(|e| Stop::Failed(format!("invalid setting {e}")))
     }
 
@@ -119,7 +114,7 @@ impl Device {
         };
         // A loop that did not track (saturated sensor, stuck drive, unstable loop, a scan
         // beyond the stroke) gives an average that is no drive: never fit it.
-        check_tracking(
+        self.check_tracking(
             tracking_rms_um,
             line,
             "the prescan did not track the scan line",
@@ -131,6 +126,15 @@ impl Device {
             .basis(line.half_samples())
             .fit(&average, &options)
             .map_err(|e| Stop::Failed(format!("fit failed: {e}")))?;
+        let max_residual_v = self.config.faults.max_fit_residual_v;
+        let residual = &report.residual;
+        let worst_v = residual.forward_rms_v.max(residual.backward_rms_v);
+        if worst_v.is_nan() || worst_v > max_residual_v {
+            return Err(Stop::Fault(format!(
+                "the fit failed its quality gate: RMS residual {:.3} V forward, {:.3} V backward (order {}), at most {max_residual_v} V allowed by faults.max_fit_residual_v; the prescan was too noisy or did not track",
+                residual.forward_rms_v, residual.backward_rms_v, residual.order
+            )));
+        }
         let mut fit = report.fit.clone();
         fit.check(line, min_v, max_v).map_err(|e| {
             Stop::Failed(format!("the fitted drive leaves the amplifier's range ({e}); reduce range_um or move offset_um"))
@@ -163,7 +167,7 @@ impl Device {
                 .sum::<f64>()
                 / n)
                 .sqrt();
-            check_tracking(
+            self.check_tracking(
                 error_rms_um,
                 line,
                 "the scanner did not follow the fitted drive during refinement",
@@ -221,6 +225,10 @@ impl Device {
             refinements: refine_settings.iterations,
             restored: false,
         });
+        // The scanner tracked and fitted: whatever fault there was is gone.
+        if let Some(fault) = self.fault.take() {
+            tracing::info!(reason = %fault.reason, "fault cleared by a successful prescan");
+        }
         Ok(prescan_id)
     }
 
@@ -269,7 +277,7 @@ impl Device {
         backward: Vec<f64>,
         lock: bool,
     ) -> Result<FitRecord, DeviceError> {
-        let line = self.settings.validate(self.info.sample_rate_hz)?;
+        let line = self.settings.validate(&self.limits)?;
         for (name, c) in [("forward", &forward), ("backward", &backward)] {
             if !(3..=6).contains(&c.len()) {
                 return Err(DeviceError::InvalidFit(format!(
@@ -311,6 +319,7 @@ impl Device {
                 }
                 _ => DeviceError::InvalidFit(e.to_string()),
             })?;
+        self.check_slew(&fit, &line)?;
         let order = fit.order();
         let record = FitRecord {
             fit,
@@ -330,6 +339,33 @@ impl Device {
         };
         self.install_fit(record.clone());
         Ok(record)
+    }
+
+    /// Refuses an override whose drive would change faster than the amplifier's slew
+    /// limit anywhere on the line (within a half, or in the jump at a turnaround):
+    /// the device would cut such steps, so the scan would not be the one asked for.
+    fn check_slew(&self, fit: &Fit, line: &ScanLine) -> Result<(), DeviceError> {
+        let table = fit.drive_line(line);
+        let n = table.len();
+        let (k, step) = (0..n)
+            .map(|k| (k, (table[(k + 1) % n] - table[k]).abs()))
+            .fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+        if step > self.max_step_v() {
+            let half = line.half_samples();
+            let field = if k + 1 == half || k + 1 == n {
+                "forward.coefficients and backward.coefficients (the jump at a turnaround)"
+            } else if k < half {
+                "forward.coefficients"
+            } else {
+                "backward.coefficients"
+            };
+            return Err(DeviceError::FitOutOfRange(format!(
+                "{field}: the drive changes by {step:.3} V in one sample ({:.0} V/s); at most {:.0} V/s (device.max_slew_v_per_s)",
+                step * self.info.sample_rate_hz,
+                self.config.max_slew_v_per_s
+            )));
+        }
+        Ok(())
     }
 
     /// Whether a frame must first refit, by policy and lock.
@@ -368,8 +404,17 @@ impl Device {
                 0
             };
         let previous_fit = self.fit.as_ref().map(|f| f.fit.clone());
+        let mut warnings = Vec::new();
         let prescan_id = if refit {
-            Some(self.prescan_and_fit(&line)?)
+            match self.prescan_and_fit(&line) {
+                Ok(id) => Some(id),
+                Err(Stop::Fault(reason)) if self.may_use_last_good_fit(&settings) => {
+                    let warning = self.fall_back_to_last_good_fit(&reason);
+                    warnings.push(warning);
+                    None
+                }
+                Err(stop) => return Err(stop),
+            }
         } else {
             None
         };
@@ -534,7 +579,7 @@ impl Device {
             pixels: pixels as u32,
             lines: lines as u32,
             served_line_rate_hz: line.line_rate_hz(),
-            warnings: Vec::new(),
+            warnings,
         };
         self.set_phase("saving");
         self.save_frame(
@@ -548,8 +593,36 @@ impl Device {
         Ok(())
     }
 
+    /// Whether a failed prescan may fall back to the fit in force: by policy, and only
+    /// for a fit made for the same scan line.
+    fn may_use_last_good_fit(&self, settings: &crate::scan::ScanSettings) -> bool {
+        self.config.faults.prescan_failure == PrescanFailure::UseLastGoodFit
+            && self
+                .fit
+                .as_ref()
+                .is_some_and(|f| f.settings.same_line_as(settings))
+    }
+
+    /// After a failed prescan under `use_last_good_fit`: a WARNING fault, the sensor
+    /// off, and the warning the frame carries.
+    fn fall_back_to_last_good_fit(&mut self, reason: &str) -> String {
+        let fit = self.fit.as_ref().expect("checked by may_use_last_good_fit");
+        let warning = format!(
+            "the prescan before this frame failed ({reason}); the frame was taken with the last good fit ({}, made at device time {:.1} s) instead (faults.prescan_failure = use_last_good_fit)",
+            fit.prescan_id.as_deref().unwrap_or("an override"),
+            fit.created_device_s
+        );
+        self.raise_fault(Severity::Warning, warning.clone());
+        self.state = ScannerState::Fault;
+        self.publish(EventKind::Fault, None);
+        self.scanner.set_sensor(false);
+        self.reading_um = f64::NAN;
+        warning
+    }
+
     /// Sets the phase without publishing an event (progress events carry it).
     fn set_phase_quiet(&mut self, phase: String) {
+        self.strike_armed(&phase);
         if let Some(job) = &mut self.job {
             job.phase = phase;
         }

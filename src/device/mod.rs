@@ -114,9 +114,25 @@ pub struct JobInfo {
     pub created_at: SystemTime,
 }
 
+/// How bad a fault is, and what clears it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Severity {
+    /// Degraded: a prescan failed, frames go on with the last good fit (policy
+    /// `use_last_good_fit`), each with a warning.
+    Warning,
+    /// A job stopped because the hardware misbehaved; the scanner is parked; frames are
+    /// refused until `ClearFault` or a successful prescan.
+    Error,
+    /// The device thread is gone; only a restart clears it.
+    Critical,
+}
+
 /// A fault that stopped the scanner.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Fault {
+    /// How bad it is.
+    pub severity: Severity,
     /// What went wrong, for the user.
     pub reason: String,
     /// Device time, s.
@@ -204,6 +220,8 @@ pub struct StatusSnapshot {
     pub max_lateness_s: f64,
     /// Frames completed since start.
     pub frames_completed: u64,
+    /// Samples whose commanded drive the slew limit cut (or that were not numbers).
+    pub slew_limited_samples: u64,
     /// The scan settings in force.
     pub settings: ScanSettings,
 }
@@ -329,8 +347,11 @@ pub enum DeviceError {
     )]
     NoFit,
     /// The scanner is in a fault.
-    #[error("scanner in fault: {0}; clear it with a successful prescan")]
+    #[error("scanner in fault: {0}; fix the cause, then ClearFault or run a prescan")]
     Faulted(String),
+    /// A CRITICAL fault cannot be cleared.
+    #[error("the fault is critical ({0}); restart the daemon")]
+    Critical(String),
     /// No such job.
     #[error("no job {0}")]
     UnknownJob(String),

@@ -18,6 +18,11 @@ pub struct DeviceInfo {
     pub drive_min_v: f64,
     /// Highest drive, V.
     pub drive_max_v: f64,
+    /// The x positions the drive reaches (the extremes of the quasi-static hysteresis
+    /// loop over the full drive range), µm, lowest first.
+    pub stroke_um: (f64, f64),
+    /// The first resonance of the x axis, Hz; 0 when unknown.
+    pub resonance_hz: f64,
 }
 
 /// The readings of one sample, taken at its end.
@@ -42,6 +47,8 @@ pub enum SimFault {
     SensorSaturation,
     /// The drive stays at its last value whatever is commanded.
     StuckDrive,
+    /// The driver panics at its next sample, once (tests the daemon's supervision).
+    DevicePanic,
 }
 
 /// The scanner hardware, driven sample by sample by the device thread.
@@ -90,6 +97,8 @@ pub struct SimulatedScanner {
     last_drive_v: f64,
     /// Sensor full scale, µm (what a saturated sensor reads).
     sensor_full_scale_um: f64,
+    /// The x positions the drive reaches, µm (lowest, highest).
+    stroke_um: (f64, f64),
 }
 
 impl SimulatedScanner {
@@ -105,6 +114,7 @@ impl SimulatedScanner {
             fault: SimFault::None,
             last_drive_v: 0.0,
             sensor_full_scale_um: 30.0,
+            stroke_um: major_loop_stroke_um(params)?,
         })
     }
 
@@ -112,6 +122,37 @@ impl SimulatedScanner {
     pub fn model(&self) -> &ScannerModel {
         &self.model
     }
+}
+
+/// The stroke of the simulated piezo: the extremes of its quasi-static major
+/// hysteresis loop (a slow full-range drive cycle, drift off), µm. With hysteresis a
+/// scan cannot reach the ends of `d · [min, max]`: at the defaults the loop spans
+/// ≈ 4.1 to 24.2 µm, not 0 to 28.3.
+///
+/// # Errors
+/// An invalid parameter.
+pub fn major_loop_stroke_um(params: &ScannerParams) -> Result<(f64, f64), ParamError> {
+    let mut model = ScannerModel::new(params, 0)?;
+    model.set_drift_enabled(false);
+    let (lo, hi) = (params.plant.drive_min_v, params.plant.drive_max_v);
+    // One second a cycle: slow against the resonance, so the motion is quasi-static.
+    let half = (params.sample_rate_hz * 0.5).round().max(2.0) as usize;
+    let mut extremes = (f64::INFINITY, f64::NEG_INFINITY);
+    for cycle in 0..2 {
+        for k in 0..2 * half {
+            let f = if k < half {
+                k as f64 / half as f64
+            } else {
+                (2 * half - k) as f64 / half as f64
+            };
+            let x = model.step(lo + (hi - lo) * f).true_um;
+            // The first cycle starts off the loop (virgin curve); use the second.
+            if cycle == 1 {
+                extremes = (extremes.0.min(x), extremes.1.max(x));
+            }
+        }
+    }
+    Ok(extremes)
 }
 
 impl Scanner for SimulatedScanner {
@@ -122,6 +163,8 @@ impl Scanner for SimulatedScanner {
             sample_rate_hz: self.params.sample_rate_hz,
             drive_min_v,
             drive_max_v,
+            stroke_um: self.stroke_um,
+            resonance_hz: self.params.plant.resonance_hz,
         }
     }
 
@@ -131,6 +174,10 @@ impl Scanner for SimulatedScanner {
 
     #[inline]
     fn step(&mut self, drive_v: f64, y_um: f64) -> Reading {
+        if self.fault == SimFault::DevicePanic {
+            self.fault = SimFault::None;
+            panic!("simulated driver failure (SIM_FAULT_DEVICE_PANIC)");
+        }
         let drive = if self.fault == SimFault::StuckDrive {
             self.last_drive_v
         } else {
@@ -178,5 +225,24 @@ impl SimulatorControl for SimulatedScanner {
 
     fn drift_enabled(&self) -> bool {
         self.model.drift_enabled()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_stroke_is_inside_the_linear_range_and_holds_the_default_scan() {
+        let params = ScannerParams::default();
+        let (lo, hi) = major_loop_stroke_um(&params).unwrap();
+        let d = params.plant.d_um_per_v;
+        // Hysteresis takes from both ends of d·[0, 150 V] = 0..28.3 µm.
+        assert!(lo > d * params.plant.drive_min_v + 1.0, "{lo}");
+        assert!(hi < d * params.plant.drive_max_v - 1.0, "{hi}");
+        // The default 18 µm scan at 14.1 µm (5.1..23.1 µm) fits, as it does in practice
+        // (the prescan tracks it), with about 1 µm to spare at each end.
+        assert!(lo < 14.1 - 9.0 && hi > 14.1 + 9.0, "{lo}..{hi}");
+        assert!(hi - lo < 21.0, "{lo}..{hi}");
     }
 }

@@ -10,12 +10,15 @@ use tokio_util::sync::CancellationToken;
 
 use super::{
     ClockKind, DeviceError, DeviceEvent, DeviceInfo, EventKind, FitRecord, FrameLine, JobInfo,
-    JobKind, JobState, PrescanRecord, ScannerState, SimFault, StatusSnapshot, TelemetryBatch,
+    JobKind, JobState, PrescanRecord, ScannerState, Severity, SimFault, StatusSnapshot,
+    TelemetryBatch,
 };
 use crate::acquisition::FrameStore;
+use crate::config::FaultSettings;
+use crate::config::PrescanFailure;
 use crate::device::Scanner;
 use crate::postfit::FitBasis;
-use crate::scan::{ScanSettings, ScanSettingsPatch};
+use crate::scan::{Limits, ScanSettings, ScanSettingsPatch};
 
 /// Speed of every y move that is not a line step, µm/s.
 pub const Y_SLEW_UM_PER_S: f64 = 100.0;
@@ -41,6 +44,14 @@ pub struct DeviceConfig {
     pub fit: Option<FitRecord>,
     /// Jobs and prescans kept in memory for GetJob / GetPrescan.
     pub history: usize,
+    /// The amplifier's slew limit, enforced on every sample, V/s.
+    pub max_slew_v_per_s: f64,
+    /// Memory a frame may hold, bytes (bounds pixels × lines).
+    pub max_frame_bytes: u64,
+    /// Largest message the API sends, bytes (a frame with its pixels must fit).
+    pub max_message_bytes: u64,
+    /// Fault gates and the prescan-failure policy.
+    pub faults: FaultSettings,
 }
 
 impl Default for DeviceConfig {
@@ -55,15 +66,20 @@ impl Default for DeviceConfig {
             settings: ScanSettings::default(),
             fit: None,
             history: 64,
+            max_slew_v_per_s: 1.0e6,
+            max_frame_bytes: 1 << 30,
+            max_message_bytes: 96 << 20,
+            faults: FaultSettings::default(),
         }
     }
 }
 
 /// What only a simulator does.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum SimCommand {
-    /// Inject (or clear) a fault.
-    InjectFault(SimFault),
+    /// Inject (or clear) a fault: now, or armed for when a job enters a phase that
+    /// starts with the text.
+    InjectFault(SimFault, Option<String>),
     /// Switch drift.
     SetDrift(bool),
     /// Let simulated time pass (virtual clock only).
@@ -108,6 +124,8 @@ pub enum Command {
     ),
     /// A simulator command.
     Sim(SimCommand, oneshot::Sender<Result<SimReply, DeviceError>>),
+    /// Clear a WARNING or ERROR fault.
+    ClearFault(oneshot::Sender<Result<(), DeviceError>>),
 }
 
 /// The frame being (or last) acquired, with its lines so far (for late joiners).
@@ -245,12 +263,9 @@ impl DeviceThread {
     /// # Errors
     /// When the thread panicked.
     pub fn join(self) -> Result<f64, String> {
-        self.join.join().map_err(|p| {
-            p.downcast_ref::<&str>()
-                .map(|s| s.to_string())
-                .or_else(|| p.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "device thread panicked".into())
-        })
+        self.join
+            .join()
+            .map_err(|p| format!("device thread panicked: {}", panic_message(p.as_ref())))
     }
 }
 
@@ -278,6 +293,7 @@ pub fn spawn(
         device_time_s: scanner.time_s(),
         max_lateness_s: 0.0,
         frames_completed: 0,
+        slew_limited_samples: 0,
         settings: config.settings.clone(),
     });
     let (status_tx, status_rx) = watch::channel(initial);
@@ -396,6 +412,14 @@ pub(super) struct Device {
     boot: String,
     /// Wall time of the last idle accounting (real-time clock).
     idle_mark: Instant,
+    /// What scans the hardware and the daemon allow.
+    pub limits: Limits,
+    /// Largest drive change of one sample, V (the slew limit).
+    max_step_v: f64,
+    /// Samples whose commanded drive the slew limit cut.
+    pub slew_limited_samples: u64,
+    /// A simulator fault armed for a job phase (phase prefix).
+    armed: Option<(SimFault, String)>,
 }
 
 impl Device {
@@ -411,6 +435,14 @@ impl Device {
         let telemetry_every = (info.sample_rate_hz / config.telemetry_rate_hz.max(1.0))
             .round()
             .max(1.0) as usize;
+        let limits = Limits::new(
+            info.sample_rate_hz,
+            info.stroke_um,
+            info.resonance_hz,
+            config.max_frame_bytes,
+            config.max_message_bytes,
+        );
+        let max_step_v = config.max_slew_v_per_s / info.sample_rate_hz;
         let boot = SystemTime::now()
             .duration_since(SystemTime::UNIX_EPOCH)
             .map(|d| d.as_secs())
@@ -443,6 +475,10 @@ impl Device {
             counters: (0, 0),
             boot: format!("{boot:x}"),
             idle_mark: Instant::now(),
+            limits,
+            max_step_v,
+            slew_limited_samples: 0,
+            armed: None,
             info,
             config,
         }
@@ -452,6 +488,65 @@ impl Device {
     /// final drive.
     fn run(mut self) -> f64 {
         tracing::info!(kind = %self.info.kind, sample_rate_hz = self.info.sample_rate_hz, clock = ?self.config.clock, "device thread started");
+        let served = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.serve()));
+        if let Err(panic) = served {
+            self.after_panic(&panic_message(panic.as_ref()));
+            return self.drive_v;
+        }
+        self.park_at_exit();
+        tracing::info!(
+            drive_v = self.drive_v,
+            "device thread stopped, scanner parked"
+        );
+        self.drive_v
+    }
+
+    /// Supervision after a panic in the thread: report a CRITICAL fault, fail the job,
+    /// try once to park, and end the thread, so that every command then answers
+    /// UNAVAILABLE (the command queue closes) while the last status stays readable.
+    fn after_panic(&mut self, message: &str) {
+        tracing::error!(panic = %message, "the device thread panicked; the scanner needs a restart of the daemon");
+        let reason = format!(
+            "the device thread panicked ({message}); the scanner is not driven any more: restart postfitd"
+        );
+        self.fault = Some(super::Fault {
+            severity: Severity::Critical,
+            reason: reason.clone(),
+            at_device_s: self.scanner.time_s(),
+            job_id: self.job.as_ref().map(|j| j.id.clone()),
+        });
+        if let Some(job) = &mut self.job {
+            job.state = JobState::Failed;
+            job.frame_id = None;
+            job.error = Some(reason);
+            job.ended_device_s = Some(self.scanner.time_s());
+        }
+        self.remember_job();
+        self.state = ScannerState::Fault;
+        self.publish(EventKind::Fault, None);
+        if self.job.is_some() {
+            self.publish(EventKind::JobEnded, None);
+            self.job = None;
+        }
+        // The driver may be unusable; park if it still answers, never panic twice.
+        let parked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            self.scanner.set_sensor(false);
+            let _ = self.ramp_to(self.config.rest_v, 0.0, false);
+        }));
+        match parked {
+            Ok(()) => tracing::warn!(drive_v = self.drive_v, "parked after the panic"),
+            Err(_) => {
+                tracing::error!(
+                    drive_v = self.drive_v,
+                    "could not park after the panic: the drive is left where it was"
+                )
+            }
+        }
+        self.publish(EventKind::StateChanged, None);
+    }
+
+    /// Serves commands until shutdown or until every handle is gone.
+    fn serve(&mut self) {
         self.scanner.set_sensor(false);
         loop {
             if self.shutdown.is_cancelled() {
@@ -466,12 +561,6 @@ impl Device {
                 Err(RecvTimeoutError::Disconnected) => break,
             }
         }
-        self.park_at_exit();
-        tracing::info!(
-            drive_v = self.drive_v,
-            "device thread stopped, scanner parked"
-        );
-        self.drive_v
     }
 
     /// Real-time clock: idle wall time is device time too (the scanner sits at its
@@ -517,6 +606,9 @@ impl Device {
             Command::Sim(command, reply) => {
                 let _ = reply.send(self.sim(command, true));
             }
+            Command::ClearFault(reply) => {
+                let _ = reply.send(self.clear_fault());
+            }
         }
     }
 
@@ -549,6 +641,59 @@ impl Device {
             Command::Sim(command, reply) => {
                 let _ = reply.send(self.sim(command, false));
             }
+            Command::ClearFault(reply) => {
+                let _ = reply.send(Err(busy()));
+            }
+        }
+    }
+
+    /// ClearFault: a WARNING or ERROR fault goes; a CRITICAL one cannot.
+    fn clear_fault(&mut self) -> Result<(), DeviceError> {
+        match &self.fault {
+            None => Ok(()),
+            Some(f) if f.severity == Severity::Critical => {
+                Err(DeviceError::Critical(f.reason.clone()))
+            }
+            Some(f) => {
+                tracing::info!(reason = %f.reason, "fault cleared by a client");
+                self.fault = None;
+                self.state = ScannerState::Idle;
+                self.publish(EventKind::StateChanged, None);
+                Ok(())
+            }
+        }
+    }
+
+    /// Records a fault (keeping the worse of it and one in force) and publishes it.
+    pub(super) fn raise_fault(&mut self, severity: Severity, reason: String) {
+        let job_id = self.job.as_ref().map(|j| j.id.clone());
+        if self.fault.as_ref().is_some_and(|f| f.severity > severity) {
+            return;
+        }
+        match severity {
+            Severity::Warning => tracing::warn!(%reason, "scanner degraded"),
+            _ => tracing::error!(%reason, ?severity, "scanner fault"),
+        }
+        self.fault = Some(super::Fault {
+            severity,
+            reason,
+            at_device_s: self.scanner.time_s(),
+            job_id,
+        });
+    }
+
+    /// Arms or fires a simulator fault when a job enters `phase`.
+    pub(super) fn strike_armed(&mut self, phase: &str) {
+        if self
+            .armed
+            .as_ref()
+            .is_some_and(|(_, prefix)| phase.starts_with(prefix.as_str()))
+        {
+            let (fault, _) = self.armed.take().expect("armed");
+            if let Some(sim) = self.scanner.simulator() {
+                tracing::warn!(?fault, phase, "armed simulator fault strikes");
+                sim.inject_fault(fault);
+            }
         }
     }
 
@@ -568,7 +713,7 @@ impl Device {
 
     fn update_settings(&mut self, patch: &ScanSettingsPatch) -> Result<ScanSettings, DeviceError> {
         let next = patch.apply(&self.settings);
-        next.validate(self.info.sample_rate_hz)?;
+        next.validate(&self.limits)?;
         if next != self.settings {
             self.settings = next;
             self.publish(EventKind::SettingsChanged, None);
@@ -596,9 +741,15 @@ impl Device {
         }
         let sim = self.scanner.simulator().ok_or(DeviceError::NotSimulator)?;
         let reply = match command {
-            SimCommand::InjectFault(fault) => {
+            SimCommand::InjectFault(fault, None) => {
                 sim.inject_fault(fault);
+                self.armed = None;
                 tracing::warn!(?fault, "simulator fault injected");
+                SimReply::Fault(sim.fault())
+            }
+            SimCommand::InjectFault(fault, Some(phase)) => {
+                tracing::warn!(?fault, phase, "simulator fault armed");
+                self.armed = Some((fault, phase));
                 SimReply::Fault(sim.fault())
             }
             SimCommand::SetDrift(on) => {
@@ -617,8 +768,11 @@ impl Device {
     /// Creates the job record, answers the client, runs the job to its end.
     fn start_job(&mut self, kind: JobKind, reply: oneshot::Sender<Result<JobInfo, DeviceError>>) {
         if let Some(fault) = &self.fault {
-            // A frame needs a healthy scanner; a prescan is how a fault is cleared.
-            if kind == JobKind::Frame {
+            // A frame needs a healthy scanner, unless the policy is to image on the last
+            // good fit; a prescan is how a fault is cleared (or ClearFault).
+            let degraded_ok = fault.severity == Severity::Warning
+                || self.config.faults.prescan_failure == PrescanFailure::UseLastGoodFit;
+            if kind == JobKind::Frame && !degraded_ok {
                 let _ = reply.send(Err(DeviceError::Faulted(fault.reason.clone())));
                 return;
             }
@@ -677,12 +831,7 @@ impl Device {
             let _ = self.ramp_to(self.config.rest_v, 0.0, false);
         }
         if let Err(Stop::Fault(reason)) = &result {
-            tracing::error!(%reason, "scanner fault");
-            self.fault = Some(super::Fault {
-                reason: reason.clone(),
-                at_device_s: self.scanner.time_s(),
-                job_id: self.job.as_ref().map(|j| j.id.clone()),
-            });
+            self.raise_fault(Severity::Error, reason.clone());
             self.state = ScannerState::Fault;
         } else {
             // A fault stays until a successful prescan clears it.
@@ -758,6 +907,7 @@ impl Device {
             device_time_s: self.scanner.time_s(),
             max_lateness_s: self.max_lateness_s,
             frames_completed: self.frames_completed,
+            slew_limited_samples: self.slew_limited_samples,
             settings: self.settings.clone(),
         })
     }
@@ -781,8 +931,10 @@ impl Device {
 
     /// Sets the phase of the running job and publishes it.
     pub(super) fn set_phase(&mut self, phase: impl Into<String>) {
+        let phase = phase.into();
+        self.strike_armed(&phase);
         if let Some(job) = &mut self.job {
-            job.phase = phase.into();
+            job.phase = phase;
         }
         self.remember_job();
         self.publish(EventKind::JobProgress, None);
@@ -805,6 +957,19 @@ impl Device {
         reference_um: f64,
         y_um: f64,
     ) -> Result<super::Reading, Stop> {
+        // The amplifier's slew limit, on every path (scan lines, overrides, the PID,
+        // ramps): a commanded step larger than one sample's worth is cut.
+        let step = drive_v - self.drive_v;
+        let drive_v = if !drive_v.is_finite() {
+            // Never pass a non-number to the amplifier: hold.
+            self.slew_limited_samples += 1;
+            self.drive_v
+        } else if step.abs() > self.max_step_v {
+            self.slew_limited_samples += 1;
+            self.drive_v + self.max_step_v.copysign(step)
+        } else {
+            drive_v
+        };
         let reading = self.scanner.step(drive_v, y_um);
         self.drive_v = drive_v;
         self.y_um = y_um;
@@ -896,6 +1061,11 @@ impl Device {
         Ok(())
     }
 
+    /// Largest drive change of one sample, V.
+    pub(super) fn max_step_v(&self) -> f64 {
+        self.max_step_v
+    }
+
     /// The fit basis for `half` samples, computed once per length.
     pub(super) fn basis(&mut self, half: usize) -> &FitBasis {
         if self.basis.as_ref().is_none_or(|b| b.samples() != half) {
@@ -903,4 +1073,13 @@ impl Device {
         }
         self.basis.as_ref().expect("just set")
     }
+}
+
+/// The text of a panic payload.
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "no message".into())
 }
