@@ -47,6 +47,25 @@ pub enum DaemonError {
     },
 }
 
+/// What to warn an operator of about where the daemon listens: beyond loopback without
+/// auth anyone on the network drives the scanner; with auth but no TLS the tokens
+/// cross the network in clear.
+pub fn exposure_warning(addr: std::net::SocketAddr, auth: bool, tls: bool) -> Option<&'static str> {
+    if addr.ip().is_loopback() {
+        None
+    } else if !auth {
+        Some(
+            "!!! LISTENING BEYOND LOOPBACK WITHOUT AUTH: anyone who can reach this port can drive the scanner; configure [[auth.tokens]] (and TLS) !!!",
+        )
+    } else if !tls {
+        Some(
+            "listening beyond loopback without TLS: bearer tokens cross the network in clear; set server.tls_cert and server.tls_key",
+        )
+    } else {
+        None
+    }
+}
+
 /// The API's configuration from the settings: reads the TLS files.
 fn api_config(settings: &Settings) -> Result<crate::api::ApiConfig, DaemonError> {
     let server = &settings.raw.server;
@@ -148,12 +167,8 @@ pub async fn run(
     let addr = listener.local_addr()?;
     let (auth_on, tls_on) = (api.auth.enabled(), api.tls.is_some());
     tracing::info!(%addr, clock = ?raw.device.clock, data_dir = %raw.storage.data_dir.display(), auth = auth_on, tls = tls_on, "postfitd serving");
-    if !addr.ip().is_loopback() {
-        if !auth_on {
-            tracing::warn!(%addr, "!!! LISTENING BEYOND LOOPBACK WITHOUT AUTH: anyone who can reach this port can drive the scanner; configure [[auth.tokens]] (and TLS) !!!");
-        } else if !tls_on {
-            tracing::warn!(%addr, "listening beyond loopback without TLS: bearer tokens cross the network in clear; set server.tls_cert and server.tls_key");
-        }
+    if let Some(warning) = exposure_warning(addr, auth_on, tls_on) {
+        tracing::warn!(%addr, "{warning}");
     }
     let server = crate::api::serve(listener, handle.clone(), api, shutdown.clone());
     ready();
@@ -184,4 +199,34 @@ pub async fn run(
     drop(lock);
     tracing::info!("postfitd stopped");
     result.map(|()| StopReport { final_drive_v })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn binding_beyond_loopback_without_auth_is_warned_of_loudly() {
+        let lan: std::net::SocketAddr = "0.0.0.0:50051".parse().unwrap();
+        let local: std::net::SocketAddr = "127.0.0.1:50051".parse().unwrap();
+        let v6: std::net::SocketAddr = "[::1]:50051".parse().unwrap();
+        assert!(
+            exposure_warning(lan, false, false)
+                .unwrap()
+                .contains("WITHOUT AUTH")
+        );
+        assert!(
+            exposure_warning(lan, false, true)
+                .unwrap()
+                .contains("WITHOUT AUTH")
+        );
+        assert!(
+            exposure_warning(lan, true, false)
+                .unwrap()
+                .contains("in clear")
+        );
+        assert_eq!(exposure_warning(lan, true, true), None);
+        assert_eq!(exposure_warning(local, false, false), None);
+        assert_eq!(exposure_warning(v6, false, false), None);
+    }
 }

@@ -86,3 +86,101 @@ fn sigint_stops_the_daemon_even_with_its_stderr_closed() {
             .starts_with(".tmp"))
     );
 }
+
+/// Tokens never reach the log, even at debug level and for refused calls; the
+/// token's name does.
+#[test]
+fn bearer_tokens_are_never_logged() {
+    const TOKEN: &str = "tok-9f8e7d6c5b4a39281706f5e4";
+    const WRONG: &str = "wrong-1a2b3c4d5e6f7a8b9c0d1e2f";
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("postfitd.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[[auth.tokens]]\nname = \"dashboard-7\"\nrole = \"observer\"\ntoken = \"{TOKEN}\"\n"
+        ),
+    )
+    .unwrap();
+    let mut child = postfitd()
+        .arg("--config")
+        .arg(&config)
+        .env("POSTFIT_SERVER__LISTEN", "127.0.0.1:0")
+        .env("POSTFIT_DEVICE__CLOCK", "virtual")
+        .env("POSTFIT_STORAGE__DATA_DIR", dir.path().join("data"))
+        .env("POSTFIT_LOGGING__FILTER", "debug")
+        .env_remove("RUST_LOG")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = BufReader::new(child.stderr.take().unwrap());
+    let mut log = String::new();
+    let mut line = String::new();
+    while !line.contains("serving") {
+        line.clear();
+        assert!(
+            stderr.read_line(&mut line).unwrap() > 0,
+            "ended before serving:\n{log}"
+        );
+        log.push_str(&line);
+    }
+    let addr = line
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("addr="))
+        .expect("the serving line names the address")
+        .to_string();
+    // Read the rest of the log on a thread until the daemon exits.
+    let reader = std::thread::spawn(move || {
+        let mut rest = String::new();
+        let _ = std::io::Read::read_to_string(&mut stderr, &mut rest);
+        rest
+    });
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    runtime.block_on(async {
+        use postfit::api::pb;
+        let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut c = pb::scanner_service_client::ScannerServiceClient::new(channel);
+        for (token, path, want) in [
+            (TOKEN, "status", tonic::Code::Ok),
+            (WRONG, "status", tonic::Code::Unauthenticated),
+            (TOKEN, "prescan", tonic::Code::PermissionDenied),
+        ] {
+            let auth: tonic::metadata::MetadataValue<_> =
+                format!("Bearer {token}").parse().unwrap();
+            let got = if path == "status" {
+                let mut r = tonic::Request::new(pb::GetStatusRequest {});
+                r.metadata_mut().insert("authorization", auth);
+                c.get_status(r).await.map(drop)
+            } else {
+                let mut r = tonic::Request::new(pb::StartPrescanRequest::default());
+                r.metadata_mut().insert("authorization", auth);
+                c.start_prescan(r).await.map(drop)
+            };
+            assert_eq!(got.err().map_or(tonic::Code::Ok, |s| s.code()), want);
+        }
+    });
+    assert!(
+        Command::new("kill")
+            .arg("-INT")
+            .arg(child.id().to_string())
+            .status()
+            .unwrap()
+            .success()
+    );
+    assert!(child.wait().unwrap().success());
+    log.push_str(&reader.join().unwrap());
+    assert!(
+        log.contains("dashboard-7"),
+        "the refusal names the token's owner:\n{log}"
+    );
+    assert!(!log.contains(TOKEN), "a token was logged:\n{log}");
+    assert!(!log.contains(WRONG), "a presented token was logged:\n{log}");
+}
