@@ -710,6 +710,9 @@ impl Device {
             None => tracing::info!("job done"),
         }
         self.remember_job();
+        // The job's last samples (the park, when it stopped early) end mid-block:
+        // watchers see them now, not when the next job samples.
+        self.flush_telemetry();
         if self.fault.is_some() && self.state == ScannerState::Fault {
             self.publish(EventKind::Fault, None);
         }
@@ -839,10 +842,7 @@ impl Device {
             }
             self.idle_mark = Instant::now();
         }
-        if !self.telemetry.drive_v.is_empty() {
-            let batch = std::mem::take(&mut self.telemetry);
-            let _ = self.publisher.telemetry.send(Arc::new(batch));
-        }
+        self.flush_telemetry();
         while let Ok(command) = self.commands.try_recv() {
             self.handle_busy(command);
         }
@@ -865,6 +865,14 @@ impl Device {
             return Err(Stop::Cancelled);
         }
         Ok(())
+    }
+
+    /// Sends the telemetry collected since the last batch, if any.
+    fn flush_telemetry(&mut self) {
+        if !self.telemetry.drive_v.is_empty() {
+            let batch = std::mem::take(&mut self.telemetry);
+            let _ = self.publisher.telemetry.send(Arc::new(batch));
+        }
     }
 
     /// Ramps the x drive to `target_v` at the park slew rate and y to `target_y_um` at
