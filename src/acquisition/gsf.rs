@@ -139,7 +139,8 @@ pub enum GsfError {
 /// [`GsfError::DataLength`] if `data_m` is not `x_res·y_res` long,
 /// [`GsfError::NonFinite`] for a pixel that is not a finite `f32`,
 /// [`GsfError::BadHeader`] for a zero resolution, a non-finite or non-positive size, a
-/// non-finite offset, a value holding a newline, CR or NUL, or an extra key that is
+/// non-finite offset, a value holding a newline, CR or NUL or starting or ending with
+/// whitespace (readers would drop it), or an extra key that is
 /// empty, reserved, padded with spaces or holds `=`; [`GsfError::Io`] if `w` fails.
 /// Nothing is written when validation fails.
 pub fn write_gsf(w: &mut impl Write, image: &GsfImage) -> Result<(), GsfError> {
@@ -263,10 +264,18 @@ fn check_key(key: &str) -> Result<(), GsfError> {
     Ok(())
 }
 
-/// Refuses a value that would break the line structure of the header.
+/// Refuses a value that would not read back as written: a newline, CR or NUL breaks
+/// the line structure of the header, and readers ignore whitespace at either end of a
+/// value (GSF definition).
 fn check_value(key: &str, value: &str) -> Result<(), GsfError> {
     if value.contains(['\n', '\r', '\0']) {
         return Err(bad(key, "value holds a newline, CR or NUL"));
+    }
+    if value.trim() != value {
+        return Err(bad(
+            key,
+            "value starts or ends with whitespace, which readers drop",
+        ));
     }
     Ok(())
 }
@@ -498,6 +507,8 @@ mod tests {
             (vec![("Note".into(), "two\nlines".into())], "Note"),
             (vec![("Note".into(), "nul\0".into())], "Note"),
             (vec![("Note".into(), "cr\r".into())], "Note"),
+            (vec![("Note".into(), " padded".into())], "Note"),
+            (vec![("Note".into(), "padded\t".into())], "Note"),
             (vec![("".into(), "v".into())], ""),
             (vec![("a=b".into(), "v".into())], "a=b"),
             (vec![(" pad".into(), "v".into())], " pad"),
