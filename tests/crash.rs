@@ -145,7 +145,7 @@ fn wait_bounded(mut child: Child) -> ExitStatus {
 }
 
 /// The log lines (parsed) whose level is `level` and whose message contains `text`.
-fn log_lines<'a>(log: &'a [String], level: &str, text: &str) -> Vec<Value> {
+fn log_lines(log: &[String], level: &str, text: &str) -> Vec<Value> {
     log.iter()
         .filter_map(|l| serde_json::from_str::<Value>(l).ok())
         .filter(|v| {

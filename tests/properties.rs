@@ -406,7 +406,7 @@ fn scan_settings_are_accepted_iff_within_the_documented_limits() {
     let counts = check(scan_settings(), |wire| {
         let known_mode = (0..=2).contains(&wire.fit_order_mode);
         let known_policy = (0..=3).contains(&wire.refit_policy);
-        let patch = match ScanSettingsPatch::try_from(wire.clone()) {
+        let patch = match ScanSettingsPatch::try_from(wire) {
             Ok(patch) => {
                 prop_assert!(known_mode && known_policy);
                 patch
