@@ -226,13 +226,8 @@ async fn a_tight_slew_limit_cuts_the_pid_steps_and_is_counted() {
     let job = r.handle.request(Command::StartPrescan).await.unwrap();
     let _ = ended(&mut events, &job.id).await;
     assert!(r.handle.status().slew_limited_samples > 0);
-    let seen = r.seen.lock().unwrap();
-    assert!(
-        seen.max_step_v <= max_step * (1.0 + 1e-9),
-        "{}",
-        seen.max_step_v
-    );
-    drop(seen);
+    let max_seen = r.seen.lock().unwrap().max_step_v;
+    assert!(max_seen <= max_step * (1.0 + 1e-9), "{max_seen}");
     r.shutdown.cancel();
     drop(r.handle);
     tokio::task::spawn_blocking(move || r.thread.join())
