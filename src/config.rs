@@ -114,6 +114,25 @@ impl Default for LoggingSettings {
     }
 }
 
+/// `[metrics]`: Prometheus metrics on their own HTTP port.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MetricsSettings {
+    /// Whether `GET /metrics` is served at all.
+    pub enabled: bool,
+    /// Address and port of the metrics endpoint (plain HTTP).
+    pub listen: String,
+}
+
+impl Default for MetricsSettings {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            listen: "127.0.0.1:9464".into(),
+        }
+    }
+}
+
 /// The whole configuration as read.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -126,6 +145,8 @@ pub struct RawSettings {
     pub storage: StorageSettings,
     /// `[logging]`.
     pub logging: LoggingSettings,
+    /// `[metrics]`.
+    pub metrics: MetricsSettings,
     /// `[scan]`: the scan settings at start.
     pub scan: ScanSettings,
     /// `[simulator]`: the simulated scanner (with `device.kind = "simulator"`).
@@ -137,6 +158,8 @@ pub struct RawSettings {
 pub struct Settings {
     /// The parsed listen address.
     pub listen: SocketAddr,
+    /// The parsed metrics address; `None` when metrics are not served.
+    pub metrics_listen: Option<SocketAddr>,
     /// Everything else, every value in range.
     pub raw: RawSettings,
 }
@@ -208,6 +231,22 @@ impl Settings {
                 ),
             )
         })?;
+        let metrics_listen: SocketAddr = raw.metrics.listen.parse().map_err(|_| {
+            invalid(
+                "metrics.listen",
+                format!(
+                    "`{}` is not an address:port such as 127.0.0.1:9464",
+                    raw.metrics.listen
+                ),
+            )
+        })?;
+        if raw.metrics.enabled && metrics_listen.port() != 0 && metrics_listen == listen {
+            return Err(invalid(
+                "metrics.listen",
+                format!("`{metrics_listen}` is server.listen too; give metrics their own port"),
+            ));
+        }
+        let metrics_listen = raw.metrics.enabled.then_some(metrics_listen);
         if !(raw.server.shutdown_grace_s.is_finite() && raw.server.shutdown_grace_s > 0.0) {
             return Err(invalid(
                 "server.shutdown_grace_s",
@@ -270,7 +309,11 @@ impl Settings {
                     format!("{} ({})", e.value, e.expected),
                 )
             })?;
-        Ok(Self { listen, raw })
+        Ok(Self {
+            listen,
+            metrics_listen,
+            raw,
+        })
     }
 
     /// Samples per pacing block.
@@ -294,6 +337,10 @@ mod tests {
         let loaded = Settings::load_with_env(Some(&path), no_env()).unwrap();
         assert_eq!(loaded.raw, RawSettings::default());
         assert_eq!(loaded.listen, "127.0.0.1:50051".parse().unwrap());
+        assert_eq!(
+            loaded.metrics_listen,
+            Some("127.0.0.1:9464".parse().unwrap())
+        );
     }
 
     #[test]
@@ -357,5 +404,36 @@ mod tests {
         assert_eq!(s.raw.device.clock, ClockKind::Virtual);
         assert_eq!(s.raw.storage.data_dir, PathBuf::from("/tmp/x"));
         assert_eq!(s.raw.scan.pixels, 64);
+    }
+
+    #[test]
+    fn metrics_can_be_switched_off_and_need_their_own_port() {
+        let env = |pairs: &[(&str, &str)]| {
+            config::Environment::with_prefix("POSTFIT").source(Some(
+                pairs
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), v.to_string()))
+                    .collect(),
+            ))
+        };
+        let off =
+            Settings::load_with_env(None, env(&[("POSTFIT_METRICS__ENABLED", "false")])).unwrap();
+        assert_eq!(off.metrics_listen, None);
+        let moved =
+            Settings::load_with_env(None, env(&[("POSTFIT_METRICS__LISTEN", "127.0.0.1:19464")]))
+                .unwrap();
+        assert_eq!(
+            moved.metrics_listen,
+            Some("127.0.0.1:19464".parse().unwrap())
+        );
+        let err =
+            Settings::load_with_env(None, env(&[("POSTFIT_METRICS__LISTEN", "127.0.0.1:50051")]))
+                .unwrap_err()
+                .to_string();
+        assert!(err.starts_with("metrics.listen"), "{err}");
+        let err = Settings::load_with_env(None, env(&[("POSTFIT_METRICS__LISTEN", "nowhere")]))
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("metrics.listen"), "{err}");
     }
 }

@@ -1,7 +1,9 @@
 //! The daemon as a whole: open the data directory, restore the last good fit, start
 //! the device thread, serve the API until shutdown, then stop in order — streams end,
 //! the running job is cancelled, the scanner parked, the device thread joined.
+//! Prometheus metrics ([`crate::metrics`]) are served on their own port alongside.
 
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -35,6 +37,25 @@ pub enum DaemonError {
     /// The device thread did not stop cleanly.
     #[error("device thread: {0}")]
     Device(String),
+    /// The metrics port cannot be bound.
+    #[error(
+        "cannot listen for metrics on {addr}: {source} (is another postfitd running? set metrics.listen or POSTFIT_METRICS__LISTEN, or metrics.enabled = false)"
+    )]
+    MetricsListen {
+        /// The address of `metrics.listen`.
+        addr: SocketAddr,
+        /// Why binding failed.
+        source: std::io::Error,
+    },
+}
+
+/// Where a daemon that is ready serves, as told to the `ready` callback of [`run`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Serving {
+    /// The gRPC API.
+    pub addr: SocketAddr,
+    /// The metrics endpoint (`GET /metrics`), when metrics are enabled.
+    pub metrics_addr: Option<SocketAddr>,
 }
 
 /// How the daemon stopped.
@@ -45,15 +66,16 @@ pub struct StopReport {
 }
 
 /// Runs the daemon on `listener` until `shutdown` is cancelled. `ready` is called once
-/// the device is up and the listener bound (for systemd's notify and for tests).
+/// the device is up and the listeners bound (for systemd's notify and for tests), with
+/// the addresses served.
 ///
 /// # Errors
-/// A data directory, simulator or server that fails.
+/// A data directory, simulator, metrics port or server that fails.
 pub async fn run(
     settings: Settings,
     listener: TcpListener,
     shutdown: CancellationToken,
-    ready: impl FnOnce(),
+    ready: impl FnOnce(&Serving),
 ) -> Result<StopReport, DaemonError> {
     let data_dir = &settings.raw.storage.data_dir;
     std::fs::create_dir_all(data_dir)?;
@@ -63,6 +85,15 @@ pub async fn run(
     if lock.try_lock().is_err() {
         return Err(DaemonError::Busy(lock_path));
     }
+    // Bound before anything starts, so a port in use is a startup error.
+    let metrics_listener = match settings.metrics_listen {
+        Some(addr) => Some(
+            TcpListener::bind(addr)
+                .await
+                .map_err(|source| DaemonError::MetricsListen { addr, source })?,
+        ),
+        None => None,
+    };
     let store = Arc::new(FrameStore::open(data_dir)?);
     let fit = match store.load_state("fit") {
         Ok(Some(value)) => match serde_json::from_value::<FitRecord>(value) {
@@ -103,16 +134,45 @@ pub async fn run(
     let (handle, thread) =
         device::spawn(Box::new(scanner), config, store, device_shutdown.clone())?;
     let addr = listener.local_addr()?;
+    // One registry whether or not it is served: the API's stream hooks need no branch.
+    let metrics = Arc::new(crate::metrics::Metrics::new());
+    let mut metrics_tasks = tokio::task::JoinSet::new();
+    let metrics_addr = match metrics_listener {
+        Some(metrics_listener) => {
+            let metrics_addr = metrics_listener.local_addr()?;
+            // Subscribed here, before any client can start a job: no job is missed.
+            let events = handle.events();
+            metrics_tasks.spawn(crate::metrics::observe(
+                metrics.clone(),
+                handle.clone(),
+                events,
+                shutdown.clone(),
+            ));
+            let (m, h, s) = (metrics.clone(), handle.clone(), shutdown.clone());
+            metrics_tasks.spawn(async move {
+                if let Err(e) = crate::metrics::serve(metrics_listener, m, h, s).await {
+                    tracing::error!(error = %e, "the metrics endpoint failed");
+                }
+            });
+            tracing::info!(addr = %metrics_addr, "metrics served at http://{metrics_addr}/metrics");
+            if !metrics_addr.ip().is_loopback() {
+                tracing::warn!(addr = %metrics_addr, "metrics listening beyond loopback: anyone who can reach this port can read them");
+            }
+            Some(metrics_addr)
+        }
+        None => None,
+    };
     tracing::info!(%addr, clock = ?raw.device.clock, data_dir = %raw.storage.data_dir.display(), "postfitd serving");
     if !addr.ip().is_loopback() {
         tracing::warn!(%addr, "listening beyond loopback: anyone who can reach this port can drive the scanner");
     }
-    ready();
+    ready(&Serving { addr, metrics_addr });
     let server = crate::api::serve(
         listener,
         handle.clone(),
         raw.device.telemetry_rate_hz,
         shutdown.clone(),
+        metrics,
     );
     let grace = Duration::from_secs_f64(raw.server.shutdown_grace_s);
     let result = tokio::select! {
@@ -127,6 +187,17 @@ pub async fn run(
     tracing::info!("shutting down: cancelling the running job and parking the scanner");
     device_shutdown.cancel();
     drop(handle);
+    // They saw the shutdown too; a scraper that keeps its connection open cannot hold
+    // the daemon past the grace period.
+    if tokio::time::timeout(grace, async {
+        while metrics_tasks.join_next().await.is_some() {}
+    })
+    .await
+    .is_err()
+    {
+        tracing::warn!("the metrics endpoint did not stop within the grace period");
+        metrics_tasks.abort_all();
+    }
     let joined = tokio::time::timeout(
         grace + Duration::from_secs(30),
         tokio::task::spawn_blocking(move || thread.join()),

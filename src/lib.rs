@@ -15,6 +15,7 @@
 //! | [`experiment`] | the methods of the paper run on the simulator, for comparison |
 //! | [`report`] | the comparison as table rows and PNG figures (writes files) |
 //! | [`acquisition`] | frames on disk: GSF images, JSON metadata, crash-safe store |
+//! | [`metrics`] | Prometheus metrics of the daemon, on their own HTTP port |
 //!
 //! Conventions, stated once: positions in µm, voltages in V, time in s, rates in Hz;
 //! a scan line is a triangle period of trace (forward) then retrace (backward); the
@@ -27,6 +28,7 @@ pub mod control;
 pub mod daemon;
 pub mod device;
 pub mod experiment;
+pub mod metrics;
 pub mod physics;
 pub mod postfit;
 pub mod report;

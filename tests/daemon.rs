@@ -996,7 +996,7 @@ async fn a_second_daemon_on_the_same_data_directory_refuses_to_start() {
         settings,
         listener,
         tokio_util::sync::CancellationToken::new(),
-        || {},
+        |_| {},
     )
     .await
     .unwrap_err();

@@ -47,6 +47,7 @@ fn sigint_stops_the_daemon_even_with_its_stderr_closed() {
     let dir = tempfile::tempdir().unwrap();
     let mut child = postfitd()
         .env("POSTFIT_SERVER__LISTEN", "127.0.0.1:0")
+        .env("POSTFIT_METRICS__LISTEN", "127.0.0.1:0")
         .env("POSTFIT_DEVICE__CLOCK", "virtual")
         .env("POSTFIT_STORAGE__DATA_DIR", dir.path())
         .stdout(Stdio::null())
@@ -85,4 +86,62 @@ fn sigint_stops_the_daemon_even_with_its_stderr_closed() {
             .to_string_lossy()
             .starts_with(".tmp"))
     );
+}
+
+/// Under systemd (`Type=notify`): READY=1 once serving, STOPPING=1 on SIGTERM, on the
+/// datagram socket named by NOTIFY_SOCKET, as sd_notify(3) specifies.
+#[test]
+fn systemd_is_told_ready_then_stopping() {
+    use std::os::unix::net::UnixDatagram;
+    let dir = tempfile::tempdir().unwrap();
+    let socket_path = dir.path().join("notify.sock");
+    let socket = UnixDatagram::bind(&socket_path).unwrap();
+    // A bound on the wait, not a pause: each receive returns as soon as a message is in.
+    socket
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    let mut child = postfitd()
+        .env("NOTIFY_SOCKET", &socket_path)
+        .env("POSTFIT_SERVER__LISTEN", "127.0.0.1:0")
+        .env("POSTFIT_METRICS__LISTEN", "127.0.0.1:0")
+        .env("POSTFIT_DEVICE__CLOCK", "virtual")
+        .env("POSTFIT_STORAGE__DATA_DIR", dir.path().join("data"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut buf = [0u8; 4096];
+    let mut receive = |what: &str| {
+        let n = socket
+            .recv(&mut buf)
+            .unwrap_or_else(|e| panic!("no {what} notification within 30 s: {e}"));
+        String::from_utf8(buf[..n].to_vec()).unwrap()
+    };
+    let ready = receive("READY=1");
+    let lines: Vec<&str> = ready.lines().collect();
+    assert!(lines.contains(&"READY=1"), "{ready:?}");
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("STATUS=serving on 127.0.0.1:")
+                && l.contains("metrics on 127.0.0.1:")),
+        "{ready:?}"
+    );
+    let status = Command::new("kill")
+        .arg("-TERM")
+        .arg(child.id().to_string())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let stopping = receive("STOPPING=1");
+    assert_eq!(stopping.lines().collect::<Vec<_>>(), ["STOPPING=1"]);
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait());
+    });
+    let exited = rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("postfitd did not stop within 30 s of SIGTERM")
+        .unwrap();
+    assert!(exited.success(), "{exited:?}");
 }

@@ -29,7 +29,8 @@ use pb::simulator_service_server::SimulatorServiceServer;
 /// use WatchFrame, one line a message).
 pub const MAX_MESSAGE_BYTES: usize = 96 * 1024 * 1024;
 
-/// Serves the API on `listener` until `shutdown` is cancelled.
+/// Serves the API on `listener` until `shutdown` is cancelled; its streams count in
+/// `metrics`.
 ///
 /// # Errors
 /// When the server cannot be built or fails.
@@ -38,13 +39,19 @@ pub async fn serve(
     device: DeviceHandle,
     telemetry_rate_hz: f64,
     shutdown: CancellationToken,
+    metrics: Arc<crate::metrics::Metrics>,
 ) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     let leases = Arc::new(lease::Leases::new(
         Duration::from_secs(10),
         Duration::from_secs(3600),
     ));
-    let scanner =
-        scanner::ScannerApi::new(device.clone(), leases, shutdown.clone(), telemetry_rate_hz);
+    let scanner = scanner::ScannerApi::new(
+        device.clone(),
+        leases,
+        shutdown.clone(),
+        telemetry_rate_hz,
+        metrics,
+    );
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_serving::<ScannerServiceServer<scanner::ScannerApi>>()

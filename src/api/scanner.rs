@@ -17,6 +17,7 @@ use super::pb::scanner_service_server::ScannerService;
 use crate::device::{
     Command, DeviceEvent, DeviceHandle, EventKind, FrameLine, FrameMeta, JobKind, JobState,
 };
+use crate::metrics::{Metrics, StreamKind};
 use crate::scan::ScanSettingsPatch;
 
 /// A server stream of `T`.
@@ -36,6 +37,8 @@ pub struct ScannerApi {
     shutdown: CancellationToken,
     /// Telemetry rate of the device, samples/s (streams decimate from it).
     telemetry_rate_hz: f64,
+    /// Counts open streams and lagged messages.
+    metrics: Arc<Metrics>,
 }
 
 impl ScannerApi {
@@ -45,12 +48,14 @@ impl ScannerApi {
         leases: Arc<Leases>,
         shutdown: CancellationToken,
         telemetry_rate_hz: f64,
+        metrics: Arc<Metrics>,
     ) -> Self {
         Self {
             device,
             leases,
             shutdown,
             telemetry_rate_hz,
+            metrics,
         }
     }
 
@@ -77,8 +82,9 @@ impl ScannerApi {
     }
 
     /// Spawns `forward` as the body of a stream; it gets the sender and stops when the
-    /// client goes away or the daemon shuts down.
-    fn stream<T, F, Fut>(&self, forward: F) -> ServerStream<T>
+    /// client goes away or the daemon shuts down. It counts as an open `kind` stream
+    /// in the metrics while it runs.
+    fn stream<T, F, Fut>(&self, kind: StreamKind, forward: F) -> ServerStream<T>
     where
         T: Send + 'static,
         F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
@@ -88,7 +94,9 @@ impl ScannerApi {
         let closed = tx.clone();
         let shutdown = self.shutdown.clone();
         let body = forward(tx);
+        let open = self.metrics.stream_opened(kind);
         tokio::spawn(async move {
+            let _open = open;
             tokio::select! {
                 () = body => {}
                 () = closed.closed() => {}
@@ -137,25 +145,32 @@ impl ScannerService for ScannerApi {
             frame_id: String::new(),
         };
         let leases = self.leases.clone();
-        Ok(Response::new(self.stream(move |tx| async move {
-            if tx.send(Ok(first)).await.is_err() {
-                return;
-            }
-            let mut lagged = 0u64;
-            loop {
-                match events.recv().await {
-                    Ok(event) => {
-                        let msg = convert::status_event(&event, lagged, leases.holder());
-                        lagged = 0;
-                        if tx.send(Ok(msg)).await.is_err() {
-                            return;
-                        }
-                    }
-                    Err(broadcast::error::RecvError::Lagged(n)) => lagged += n,
-                    Err(broadcast::error::RecvError::Closed) => return,
+        let metrics = self.metrics.clone();
+        Ok(Response::new(self.stream(
+            StreamKind::Status,
+            move |tx| async move {
+                if tx.send(Ok(first)).await.is_err() {
+                    return;
                 }
-            }
-        })))
+                let mut lagged = 0u64;
+                loop {
+                    match events.recv().await {
+                        Ok(event) => {
+                            let msg = convert::status_event(&event, lagged, leases.holder());
+                            lagged = 0;
+                            if tx.send(Ok(msg)).await.is_err() {
+                                return;
+                            }
+                        }
+                        Err(broadcast::error::RecvError::Lagged(n)) => {
+                            metrics.lagged(StreamKind::Status, n);
+                            lagged += n;
+                        }
+                        Err(broadcast::error::RecvError::Closed) => return,
+                    }
+                }
+            },
+        )))
     }
 
     type WatchTelemetryStream = ServerStream<pb::TelemetryBatch>;
@@ -176,22 +191,29 @@ impl ScannerService for ScannerApi {
             (self.telemetry_rate_hz / rate).round() as usize
         };
         let mut batches = self.device.telemetry();
-        Ok(Response::new(self.stream(move |tx| async move {
-            let mut lagged = 0u64;
-            loop {
-                match batches.recv().await {
-                    Ok(batch) => {
-                        let msg = convert::telemetry(&batch, every, lagged);
-                        lagged = 0;
-                        if tx.send(Ok(msg)).await.is_err() {
-                            return;
+        let metrics = self.metrics.clone();
+        Ok(Response::new(self.stream(
+            StreamKind::Telemetry,
+            move |tx| async move {
+                let mut lagged = 0u64;
+                loop {
+                    match batches.recv().await {
+                        Ok(batch) => {
+                            let msg = convert::telemetry(&batch, every, lagged);
+                            lagged = 0;
+                            if tx.send(Ok(msg)).await.is_err() {
+                                return;
+                            }
                         }
+                        Err(broadcast::error::RecvError::Lagged(n)) => {
+                            metrics.lagged(StreamKind::Telemetry, n);
+                            lagged += n;
+                        }
+                        Err(broadcast::error::RecvError::Closed) => return,
                     }
-                    Err(broadcast::error::RecvError::Lagged(n)) => lagged += n,
-                    Err(broadcast::error::RecvError::Closed) => return,
                 }
-            }
-        })))
+            },
+        )))
     }
 
     async fn get_scan_settings(
@@ -348,9 +370,9 @@ impl ScannerService for ScannerApi {
             .filter(|c| c.job_id == job_id)
             .map(|c| c.lines)
             .unwrap_or_default();
-        let device = self.device.clone();
-        Ok(Response::new(self.stream(move |tx| {
-            follow_frame(tx, device, job_id, so_far, lines, events)
+        let (device, metrics) = (self.device.clone(), self.metrics.clone());
+        Ok(Response::new(self.stream(StreamKind::Frame, move |tx| {
+            follow_frame(tx, device, job_id, so_far, lines, events, metrics)
         })))
     }
 
@@ -452,20 +474,23 @@ impl ScannerApi {
         );
         let (pixels, lines) = (meta.pixels as usize, meta.lines);
         let id = id.to_string();
-        Ok(Response::new(self.stream(move |tx| async move {
-            for l in 0..lines as usize {
-                let line = pb::FrameLine {
-                    frame_id: id.clone(),
-                    line: l as u32,
-                    lines,
-                    trace_um: trace[l * pixels..(l + 1) * pixels].to_vec(),
-                    retrace_um: retrace[l * pixels..(l + 1) * pixels].to_vec(),
-                };
-                if tx.send(Ok(line)).await.is_err() {
-                    return;
+        Ok(Response::new(self.stream(
+            StreamKind::Frame,
+            move |tx| async move {
+                for l in 0..lines as usize {
+                    let line = pb::FrameLine {
+                        frame_id: id.clone(),
+                        line: l as u32,
+                        lines,
+                        trace_um: trace[l * pixels..(l + 1) * pixels].to_vec(),
+                        retrace_um: retrace[l * pixels..(l + 1) * pixels].to_vec(),
+                    };
+                    if tx.send(Ok(line)).await.is_err() {
+                        return;
+                    }
                 }
-            }
-        })))
+            },
+        )))
     }
 }
 
@@ -478,6 +503,7 @@ async fn follow_frame(
     so_far: Vec<Arc<FrameLine>>,
     mut lines: broadcast::Receiver<Arc<FrameLine>>,
     mut events: broadcast::Receiver<DeviceEvent>,
+    metrics: Arc<Metrics>,
 ) {
     let mut next = 0u32;
     for line in &so_far {
@@ -505,6 +531,7 @@ async fn follow_frame(
                 }
                 Ok(_) => {}
                 Err(broadcast::error::RecvError::Lagged(n)) => {
+                    metrics.lagged(StreamKind::Frame, n);
                     let _ = tx.send(Err(Status::data_loss(format!("this reader fell {n} lines behind; read the frame with GetFrame")))).await;
                     return;
                 }
@@ -515,7 +542,10 @@ async fn follow_frame(
                 let ended = match event {
                     Ok(e) if e.kind == EventKind::JobEnded => e.status.job.clone().filter(|j| j.id == job_id),
                     Ok(_) => None,
-                    Err(broadcast::error::RecvError::Lagged(_)) => device.job(&job_id).filter(|j| j.state.is_final()),
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        metrics.lagged(StreamKind::Frame, n);
+                        device.job(&job_id).filter(|j| j.state.is_final())
+                    }
                     Err(broadcast::error::RecvError::Closed) => return,
                 };
                 if let Some(job) = ended {

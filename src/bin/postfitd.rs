@@ -1,6 +1,10 @@
 //! `postfitd`: the postfit daemon. Owns the scanner's device thread and serves the
 //! gRPC API (DESIGN §3) until SIGINT or SIGTERM.
 //!
+//! Under systemd (`Type=notify`, `deploy/postfitd.service`) it sends `READY=1` once the
+//! listeners are bound and the device thread is up, and `STOPPING=1` when a signal
+//! starts the shutdown; without `NOTIFY_SOCKET` both are no-ops.
+//!
 //! ```text
 //! postfitd [--config FILE]                 serve
 //! postfitd [--config FILE] check-config    validate the configuration and exit
@@ -92,7 +96,18 @@ fn serve(settings: Settings) -> Result<()> {
         })?;
         let shutdown = CancellationToken::new();
         signals(shutdown.clone())?;
-        postfit::daemon::run(settings, listener, shutdown, || tracing::info!("ready")).await?;
+        postfit::daemon::run(settings, listener, shutdown, |serving| {
+            let status = match serving.metrics_addr {
+                Some(m) => format!("serving on {}, metrics on {m}", serving.addr),
+                None => format!("serving on {}", serving.addr),
+            };
+            notify(&[
+                sd_notify::NotifyState::Ready,
+                sd_notify::NotifyState::Status(&status),
+            ]);
+            tracing::info!("ready");
+        })
+        .await?;
         Ok(())
     })
 }
@@ -111,7 +126,16 @@ fn signals(shutdown: CancellationToken) -> Result<()> {
         // Cancel first: nothing (not even logging) may stand between a signal and
         // shutdown.
         shutdown.cancel();
+        notify(&[sd_notify::NotifyState::Stopping]);
         tracing::info!("{which} received: shutting down");
     });
     Ok(())
+}
+
+/// Tells the service manager (systemd's `NOTIFY_SOCKET`) about a state change; a no-op
+/// without one. A manager that cannot be told is logged, never fatal.
+fn notify(state: &[sd_notify::NotifyState]) {
+    if let Err(e) = sd_notify::notify(state) {
+        tracing::warn!(error = %e, "could not notify the service manager");
+    }
 }

@@ -127,10 +127,12 @@ impl Device {
         self.set_state(ScannerState::Fitting);
         self.set_phase("fit");
         let options = self.settings.fit_options();
+        let fit_clock = std::time::Instant::now();
         let report = self
             .basis(line.half_samples())
             .fit(&average, &options)
             .map_err(|e| Stop::Failed(format!("fit failed: {e}")))?;
+        let fit_compute_s = fit_clock.elapsed().as_secs_f64();
         let mut fit = report.fit.clone();
         fit.check(line, min_v, max_v).map_err(|e| {
             Stop::Failed(format!("the fitted drive leaves the amplifier's range ({e}); reduce range_um or move offset_um"))
@@ -193,6 +195,8 @@ impl Device {
             started_device_s: started,
             settings: self.settings.clone(),
             tracking_rms_um,
+            fit_duration_s: self.scanner.time_s() - started - duration_s,
+            fit_compute_s,
         };
         {
             let mut prescans = self

@@ -181,6 +181,15 @@ pub struct PrescanRecord {
     pub settings: ScanSettings,
     /// RMS of `reference − measured` over the averaged cycles, µm.
     pub tracking_rms_um: f64,
+    /// Device time from the end of the recording to the fit in force, s: the
+    /// refinement's sensor-on cycles (the least-squares fit itself runs between two
+    /// samples and takes no device time).
+    #[serde(default)]
+    pub fit_duration_s: f64,
+    /// Wall-clock time the least-squares fit (orders 2..=5, both halves) took on the
+    /// device thread, s: on the real-time clock the device waits that long.
+    #[serde(default)]
+    pub fit_compute_s: f64,
 }
 
 /// The daemon's and scanner's state, as published after every change.

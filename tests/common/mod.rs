@@ -21,6 +21,8 @@ use postfit::daemon::{DaemonError, StopReport};
 pub struct TestDaemon {
     /// Where it listens.
     pub addr: SocketAddr,
+    /// Where its metrics are served (`None` with metrics disabled).
+    pub metrics_addr: Option<SocketAddr>,
     /// Its data directory.
     pub data_dir: PathBuf,
     /// Keeps a temporary data directory alive.
@@ -62,6 +64,7 @@ impl TestDaemon {
         raw.device.clock = postfit::device::ClockKind::Virtual;
         raw.storage.data_dir = data_dir.to_path_buf();
         raw.logging.filter = "warn".into();
+        raw.metrics.listen = "127.0.0.1:0".into();
         tweak(&mut raw);
         let settings = Settings::validate(raw).expect("valid test settings");
         // Bind first: the port is known and the server is ready when `run` starts.
@@ -75,13 +78,14 @@ impl TestDaemon {
             settings,
             listener,
             shutdown.clone(),
-            move || {
-                let _ = ready_tx.send(());
+            move |serving: &postfit::daemon::Serving| {
+                let _ = ready_tx.send(serving.metrics_addr);
             },
         ));
-        ready_rx.await.expect("daemon ready");
+        let metrics_addr = ready_rx.await.expect("daemon ready");
         Self {
             addr,
+            metrics_addr,
             data_dir: data_dir.to_path_buf(),
             _temp: None,
             shutdown,
