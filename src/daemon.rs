@@ -187,15 +187,15 @@ pub async fn run(
     tracing::info!("shutting down: cancelling the running job and parking the scanner");
     device_shutdown.cancel();
     drop(handle);
-    // They saw the shutdown too; a scraper that keeps its connection open cannot hold
-    // the daemon past the grace period.
-    if tokio::time::timeout(grace, async {
-        while metrics_tasks.join_next().await.is_some() {}
-    })
-    .await
-    .is_err()
+    // They saw the shutdown when the server did and have drained alongside it (a
+    // scrape takes milliseconds); a scraper that holds its connection open gets one
+    // more second, then is cut off.
+    let metrics_drained = async { while metrics_tasks.join_next().await.is_some() {} };
+    if tokio::time::timeout(Duration::from_secs(1), metrics_drained)
+        .await
+        .is_err()
     {
-        tracing::warn!("the metrics endpoint did not stop within the grace period");
+        tracing::warn!("the metrics endpoint did not stop in time; closing it");
         metrics_tasks.abort_all();
     }
     let joined = tokio::time::timeout(
