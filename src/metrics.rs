@@ -34,6 +34,7 @@ use tokio::net::TcpListener;
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 
+use crate::api::pb;
 use crate::device::{
     DeviceEvent, DeviceHandle, EventKind, FitRecord, FrameMeta, JobKind, JobState, ScannerState,
     StatusSnapshot,
@@ -75,6 +76,25 @@ impl StreamKind {
             StreamKind::Frame => "frame",
         }
     }
+}
+
+/// A message of a server stream: its type tells which kind of stream it is, so the
+/// API's one stream helper counts every stream without being told.
+pub trait StreamMessage {
+    /// The kind of stream that sends it.
+    const KIND: StreamKind;
+}
+
+impl StreamMessage for pb::StatusEvent {
+    const KIND: StreamKind = StreamKind::Status;
+}
+
+impl StreamMessage for pb::TelemetryBatch {
+    const KIND: StreamKind = StreamKind::Telemetry;
+}
+
+impl StreamMessage for pb::FrameLine {
+    const KIND: StreamKind = StreamKind::Frame;
 }
 
 /// `{kind, outcome}` of a job.

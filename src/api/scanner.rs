@@ -17,7 +17,7 @@ use super::pb::scanner_service_server::ScannerService;
 use crate::device::{
     Command, DeviceEvent, DeviceHandle, EventKind, FrameLine, FrameMeta, JobKind, JobState,
 };
-use crate::metrics::{Metrics, StreamKind};
+use crate::metrics::{Metrics, StreamKind, StreamMessage};
 use crate::scan::ScanSettingsPatch;
 
 /// A server stream of `T`.
@@ -82,11 +82,11 @@ impl ScannerApi {
     }
 
     /// Spawns `forward` as the body of a stream; it gets the sender and stops when the
-    /// client goes away or the daemon shuts down. It counts as an open `kind` stream
-    /// in the metrics while it runs.
-    fn stream<T, F, Fut>(&self, kind: StreamKind, forward: F) -> ServerStream<T>
+    /// client goes away or the daemon shuts down. While it runs it counts as an open
+    /// stream of its message's kind in the metrics.
+    fn stream<T, F, Fut>(&self, forward: F) -> ServerStream<T>
     where
-        T: Send + 'static,
+        T: StreamMessage + Send + 'static,
         F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
         Fut: std::future::Future<Output = ()> + Send + 'static,
     {
@@ -94,7 +94,7 @@ impl ScannerApi {
         let closed = tx.clone();
         let shutdown = self.shutdown.clone();
         let body = forward(tx);
-        let open = self.metrics.stream_opened(kind);
+        let open = self.metrics.stream_opened(T::KIND);
         tokio::spawn(async move {
             let _open = open;
             tokio::select! {
@@ -144,33 +144,29 @@ impl ScannerService for ScannerApi {
             lagged: 0,
             frame_id: String::new(),
         };
-        let leases = self.leases.clone();
-        let metrics = self.metrics.clone();
-        Ok(Response::new(self.stream(
-            StreamKind::Status,
-            move |tx| async move {
-                if tx.send(Ok(first)).await.is_err() {
-                    return;
-                }
-                let mut lagged = 0u64;
-                loop {
-                    match events.recv().await {
-                        Ok(event) => {
-                            let msg = convert::status_event(&event, lagged, leases.holder());
-                            lagged = 0;
-                            if tx.send(Ok(msg)).await.is_err() {
-                                return;
-                            }
+        let (leases, metrics) = (self.leases.clone(), self.metrics.clone());
+        Ok(Response::new(self.stream(move |tx| async move {
+            if tx.send(Ok(first)).await.is_err() {
+                return;
+            }
+            let mut lagged = 0u64;
+            loop {
+                match events.recv().await {
+                    Ok(event) => {
+                        let msg = convert::status_event(&event, lagged, leases.holder());
+                        lagged = 0;
+                        if tx.send(Ok(msg)).await.is_err() {
+                            return;
                         }
-                        Err(broadcast::error::RecvError::Lagged(n)) => {
-                            metrics.lagged(StreamKind::Status, n);
-                            lagged += n;
-                        }
-                        Err(broadcast::error::RecvError::Closed) => return,
                     }
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        metrics.lagged(StreamKind::Status, n);
+                        lagged += n;
+                    }
+                    Err(broadcast::error::RecvError::Closed) => return,
                 }
-            },
-        )))
+            }
+        })))
     }
 
     type WatchTelemetryStream = ServerStream<pb::TelemetryBatch>;
@@ -192,28 +188,25 @@ impl ScannerService for ScannerApi {
         };
         let mut batches = self.device.telemetry();
         let metrics = self.metrics.clone();
-        Ok(Response::new(self.stream(
-            StreamKind::Telemetry,
-            move |tx| async move {
-                let mut lagged = 0u64;
-                loop {
-                    match batches.recv().await {
-                        Ok(batch) => {
-                            let msg = convert::telemetry(&batch, every, lagged);
-                            lagged = 0;
-                            if tx.send(Ok(msg)).await.is_err() {
-                                return;
-                            }
+        Ok(Response::new(self.stream(move |tx| async move {
+            let mut lagged = 0u64;
+            loop {
+                match batches.recv().await {
+                    Ok(batch) => {
+                        let msg = convert::telemetry(&batch, every, lagged);
+                        lagged = 0;
+                        if tx.send(Ok(msg)).await.is_err() {
+                            return;
                         }
-                        Err(broadcast::error::RecvError::Lagged(n)) => {
-                            metrics.lagged(StreamKind::Telemetry, n);
-                            lagged += n;
-                        }
-                        Err(broadcast::error::RecvError::Closed) => return,
                     }
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        metrics.lagged(StreamKind::Telemetry, n);
+                        lagged += n;
+                    }
+                    Err(broadcast::error::RecvError::Closed) => return,
                 }
-            },
-        )))
+            }
+        })))
     }
 
     async fn get_scan_settings(
@@ -371,7 +364,7 @@ impl ScannerService for ScannerApi {
             .map(|c| c.lines)
             .unwrap_or_default();
         let (device, metrics) = (self.device.clone(), self.metrics.clone());
-        Ok(Response::new(self.stream(StreamKind::Frame, move |tx| {
+        Ok(Response::new(self.stream(move |tx| {
             follow_frame(tx, device, job_id, so_far, lines, events, metrics)
         })))
     }
@@ -474,23 +467,20 @@ impl ScannerApi {
         );
         let (pixels, lines) = (meta.pixels as usize, meta.lines);
         let id = id.to_string();
-        Ok(Response::new(self.stream(
-            StreamKind::Frame,
-            move |tx| async move {
-                for l in 0..lines as usize {
-                    let line = pb::FrameLine {
-                        frame_id: id.clone(),
-                        line: l as u32,
-                        lines,
-                        trace_um: trace[l * pixels..(l + 1) * pixels].to_vec(),
-                        retrace_um: retrace[l * pixels..(l + 1) * pixels].to_vec(),
-                    };
-                    if tx.send(Ok(line)).await.is_err() {
-                        return;
-                    }
+        Ok(Response::new(self.stream(move |tx| async move {
+            for l in 0..lines as usize {
+                let line = pb::FrameLine {
+                    frame_id: id.clone(),
+                    line: l as u32,
+                    lines,
+                    trace_um: trace[l * pixels..(l + 1) * pixels].to_vec(),
+                    retrace_um: retrace[l * pixels..(l + 1) * pixels].to_vec(),
+                };
+                if tx.send(Ok(line)).await.is_err() {
+                    return;
                 }
-            },
-        )))
+            }
+        })))
     }
 }
 
