@@ -1,7 +1,9 @@
 //! The daemon as a whole: open the data directory, restore the last good fit, start
 //! the device thread, serve the API until shutdown, then stop in order — streams end,
 //! the running job is cancelled, the scanner parked, the device thread joined.
+//! Prometheus metrics ([`crate::metrics`]) are served on their own port alongside.
 
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -45,6 +47,25 @@ pub enum DaemonError {
         /// Why it cannot be read.
         error: std::io::Error,
     },
+    /// The metrics port cannot be bound.
+    #[error(
+        "cannot listen for metrics on {addr}: {source} (is another postfitd running? set metrics.listen or POSTFIT_METRICS__LISTEN, or metrics.enabled = false)"
+    )]
+    MetricsListen {
+        /// The address of `metrics.listen`.
+        addr: SocketAddr,
+        /// Why binding failed.
+        source: std::io::Error,
+    },
+}
+
+/// Where a daemon that is ready serves, as told to the `ready` callback of [`run`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Serving {
+    /// The gRPC API.
+    pub addr: SocketAddr,
+    /// The metrics endpoint (`GET /metrics`), when metrics are enabled.
+    pub metrics_addr: Option<SocketAddr>,
 }
 
 /// What to warn an operator of about where the daemon listens: beyond loopback without
@@ -102,15 +123,16 @@ pub struct StopReport {
 }
 
 /// Runs the daemon on `listener` until `shutdown` is cancelled. `ready` is called once
-/// the device is up and the listener bound (for systemd's notify and for tests).
+/// the device is up and the listeners bound (for systemd's notify and for tests), with
+/// the addresses served.
 ///
 /// # Errors
-/// A data directory, simulator or server that fails.
+/// A data directory, simulator, metrics port or server that fails.
 pub async fn run(
     settings: Settings,
     listener: TcpListener,
     shutdown: CancellationToken,
-    ready: impl FnOnce(),
+    ready: impl FnOnce(&Serving),
 ) -> Result<StopReport, DaemonError> {
     let api = api_config(&settings)?;
     let data_dir = &settings.raw.storage.data_dir;
@@ -121,6 +143,15 @@ pub async fn run(
     if lock.try_lock().is_err() {
         return Err(DaemonError::Busy(lock_path));
     }
+    // Bound before anything starts, so a port in use is a startup error.
+    let metrics_listener = match settings.metrics_listen {
+        Some(addr) => Some(
+            TcpListener::bind(addr)
+                .await
+                .map_err(|source| DaemonError::MetricsListen { addr, source })?,
+        ),
+        None => None,
+    };
     let store = Arc::new(FrameStore::open(data_dir)?);
     let fit = match store.load_state("fit") {
         Ok(Some(value)) => match serde_json::from_value::<FitRecord>(value) {
@@ -165,13 +196,41 @@ pub async fn run(
     let (handle, thread) =
         device::spawn(Box::new(scanner), config, store, device_shutdown.clone())?;
     let addr = listener.local_addr()?;
+    // One registry whether or not it is served: the API's stream hooks need no branch.
+    let metrics = Arc::new(crate::metrics::Metrics::new());
+    let mut metrics_tasks = tokio::task::JoinSet::new();
+    let metrics_addr = match metrics_listener {
+        Some(metrics_listener) => {
+            let metrics_addr = metrics_listener.local_addr()?;
+            // Subscribed here, before any client can start a job: no job is missed.
+            let events = handle.events();
+            metrics_tasks.spawn(crate::metrics::observe(
+                metrics.clone(),
+                handle.clone(),
+                events,
+                shutdown.clone(),
+            ));
+            let (m, h, s) = (metrics.clone(), handle.clone(), shutdown.clone());
+            metrics_tasks.spawn(async move {
+                if let Err(e) = crate::metrics::serve(metrics_listener, m, h, s).await {
+                    tracing::error!(error = %e, "the metrics endpoint failed");
+                }
+            });
+            tracing::info!(addr = %metrics_addr, "metrics served at http://{metrics_addr}/metrics");
+            if !metrics_addr.ip().is_loopback() {
+                tracing::warn!(addr = %metrics_addr, "metrics listening beyond loopback: anyone who can reach this port can read them");
+            }
+            Some(metrics_addr)
+        }
+        None => None,
+    };
     let (auth_on, tls_on) = (api.auth.enabled(), api.tls.is_some());
     tracing::info!(%addr, clock = ?raw.device.clock, data_dir = %raw.storage.data_dir.display(), auth = auth_on, tls = tls_on, "postfitd serving");
     if let Some(warning) = exposure_warning(addr, auth_on, tls_on) {
         tracing::warn!(%addr, "{warning}");
     }
-    let server = crate::api::serve(listener, handle.clone(), api, shutdown.clone());
-    ready();
+    let server = crate::api::serve(listener, handle.clone(), api, shutdown.clone(), metrics);
+    ready(&Serving { addr, metrics_addr });
     let grace = Duration::from_secs_f64(raw.server.shutdown_grace_s);
     let result = tokio::select! {
         result = server => result.map_err(|e| DaemonError::Server(e.to_string())),
@@ -185,6 +244,17 @@ pub async fn run(
     tracing::info!("shutting down: cancelling the running job and parking the scanner");
     device_shutdown.cancel();
     drop(handle);
+    // They saw the shutdown when the server did and have drained alongside it (a
+    // scrape takes milliseconds); a scraper that holds its connection open gets one
+    // more second, then is cut off.
+    let metrics_drained = async { while metrics_tasks.join_next().await.is_some() {} };
+    if tokio::time::timeout(Duration::from_secs(1), metrics_drained)
+        .await
+        .is_err()
+    {
+        tracing::warn!("the metrics endpoint did not stop in time; closing it");
+        metrics_tasks.abort_all();
+    }
     let joined = tokio::time::timeout(
         grace + Duration::from_secs(30),
         tokio::task::spawn_blocking(move || thread.join()),

@@ -56,6 +56,7 @@ impl Postfitd {
             }
         }
         cmd.env("POSTFIT_SERVER__LISTEN", "127.0.0.1:0")
+            .env("POSTFIT_METRICS__LISTEN", "127.0.0.1:0")
             .env("POSTFIT_DEVICE__CLOCK", "virtual")
             .env("POSTFIT_STORAGE__DATA_DIR", data_dir)
             .env("POSTFIT_LOGGING__FORMAT", "json")

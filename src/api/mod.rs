@@ -47,7 +47,8 @@ pub struct ApiConfig {
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
 }
 
-/// Serves the API on `listener` until `shutdown` is cancelled.
+/// Serves the API on `listener` until `shutdown` is cancelled; its streams count in
+/// `metrics`.
 ///
 /// # Errors
 /// When the server cannot be built (a bad certificate) or fails.
@@ -56,6 +57,7 @@ pub async fn serve(
     device: DeviceHandle,
     config: ApiConfig,
     shutdown: CancellationToken,
+    metrics: Arc<crate::metrics::Metrics>,
 ) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     let leases = Arc::new(lease::Leases::new(
         Duration::from_secs(10),
@@ -70,6 +72,7 @@ pub async fn serve(
             max_streams: config.max_streams,
             buffer: config.stream_buffer,
         },
+        metrics,
     );
     let (health, health_service) = tonic_health::server::health_reporter();
     health

@@ -20,6 +20,7 @@ use crate::config::Role;
 use crate::device::{
     Command, DeviceEvent, DeviceHandle, EventKind, FrameLine, FrameMeta, JobKind, JobState,
 };
+use crate::metrics::{Metrics, StreamKind, StreamMessage};
 use crate::scan::ScanSettingsPatch;
 
 /// A server stream of `T`.
@@ -59,6 +60,8 @@ pub struct ScannerApi {
     limits: StreamLimits,
     /// Server streams open now.
     open_streams: Arc<AtomicUsize>,
+    /// Counts open streams and lagged messages.
+    metrics: Arc<Metrics>,
 }
 
 impl ScannerApi {
@@ -68,6 +71,7 @@ impl ScannerApi {
         leases: Arc<Leases>,
         shutdown: CancellationToken,
         limits: StreamLimits,
+        metrics: Arc<Metrics>,
     ) -> Self {
         Self {
             device,
@@ -75,6 +79,7 @@ impl ScannerApi {
             shutdown,
             limits,
             open_streams: Arc::new(AtomicUsize::new(0)),
+            metrics,
         }
     }
 
@@ -122,10 +127,11 @@ impl ScannerApi {
     }
 
     /// Spawns `forward` as the body of a stream holding `slot`; it gets the sender
-    /// and stops when the client goes away or the daemon shuts down.
+    /// and stops when the client goes away or the daemon shuts down. While it runs it
+    /// counts as an open stream of its message's kind in the metrics.
     fn stream<T, F, Fut>(&self, slot: StreamSlot, forward: F) -> ServerStream<T>
     where
-        T: Send + 'static,
+        T: StreamMessage + Send + 'static,
         F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
         Fut: std::future::Future<Output = ()> + Send + 'static,
     {
@@ -133,8 +139,10 @@ impl ScannerApi {
         let closed = tx.clone();
         let shutdown = self.shutdown.clone();
         let body = forward(tx);
+        let open = self.metrics.stream_opened(T::KIND);
         tokio::spawn(async move {
             let _slot = slot;
+            let _open = open;
             tokio::select! {
                 () = body => {}
                 () = closed.closed() => {}
@@ -183,7 +191,7 @@ impl ScannerService for ScannerApi {
             lagged: 0,
             frame_id: String::new(),
         };
-        let leases = self.leases.clone();
+        let (leases, metrics) = (self.leases.clone(), self.metrics.clone());
         Ok(Response::new(self.stream(slot, move |tx| async move {
             if tx.send(Ok(first)).await.is_err() {
                 return;
@@ -198,7 +206,10 @@ impl ScannerService for ScannerApi {
                             return;
                         }
                     }
-                    Err(broadcast::error::RecvError::Lagged(n)) => lagged += n,
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        metrics.lagged(StreamKind::Status, n);
+                        lagged += n;
+                    }
                     Err(broadcast::error::RecvError::Closed) => return,
                 }
             }
@@ -225,6 +236,7 @@ impl ScannerService for ScannerApi {
         };
         let slot = self.stream_slot()?;
         let mut batches = self.device.telemetry();
+        let metrics = self.metrics.clone();
         Ok(Response::new(self.stream(slot, move |tx| async move {
             let mut lagged = 0u64;
             loop {
@@ -236,7 +248,10 @@ impl ScannerService for ScannerApi {
                             return;
                         }
                     }
-                    Err(broadcast::error::RecvError::Lagged(n)) => lagged += n,
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        metrics.lagged(StreamKind::Telemetry, n);
+                        lagged += n;
+                    }
                     Err(broadcast::error::RecvError::Closed) => return,
                 }
             }
@@ -400,9 +415,9 @@ impl ScannerService for ScannerApi {
             .filter(|c| c.job_id == job_id)
             .map(|c| c.lines)
             .unwrap_or_default();
-        let device = self.device.clone();
+        let (device, metrics) = (self.device.clone(), self.metrics.clone());
         Ok(Response::new(self.stream(slot, move |tx| {
-            follow_frame(tx, device, job_id, so_far, lines, events)
+            follow_frame(tx, device, job_id, so_far, lines, events, metrics)
         })))
     }
 
@@ -558,6 +573,7 @@ async fn follow_frame(
     so_far: Vec<Arc<FrameLine>>,
     mut lines: broadcast::Receiver<Arc<FrameLine>>,
     mut events: broadcast::Receiver<DeviceEvent>,
+    metrics: Arc<Metrics>,
 ) {
     let mut next = 0u32;
     for line in &so_far {
@@ -585,6 +601,7 @@ async fn follow_frame(
                 }
                 Ok(_) => {}
                 Err(broadcast::error::RecvError::Lagged(n)) => {
+                    metrics.lagged(StreamKind::Frame, n);
                     let _ = tx.send(Err(Status::data_loss(format!("this reader fell {n} lines behind; read the frame with GetFrame")))).await;
                     return;
                 }
@@ -595,7 +612,10 @@ async fn follow_frame(
                 let ended = match event {
                     Ok(e) if e.kind == EventKind::JobEnded => e.status.job.clone().filter(|j| j.id == job_id),
                     Ok(_) => None,
-                    Err(broadcast::error::RecvError::Lagged(_)) => device.job(&job_id).filter(|j| j.state.is_final()),
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        metrics.lagged(StreamKind::Frame, n);
+                        device.job(&job_id).filter(|j| j.state.is_final())
+                    }
                     Err(broadcast::error::RecvError::Closed) => return,
                 };
                 if let Some(job) = ended {
