@@ -15,6 +15,7 @@
 //! | [`experiment`] | the methods of the paper run on the simulator, for comparison |
 //! | [`report`] | the comparison as table rows and PNG figures (writes files) |
 //! | [`acquisition`] | frames on disk: GSF images, JSON metadata, crash-safe store |
+//! | [`ctl`] | `postfitctl`, the operators' CLI over the public gRPC API |
 //!
 //! Conventions, stated once: positions in µm, voltages in V, time in s, rates in Hz;
 //! a scan line is a triangle period of trace (forward) then retrace (backward); the
@@ -24,6 +25,7 @@ pub mod acquisition;
 pub mod api;
 pub mod config;
 pub mod control;
+pub mod ctl;
 pub mod daemon;
 pub mod device;
 pub mod experiment;

@@ -4,6 +4,7 @@
 //! This is the only part of the library that reads a clock ([`timing`]) or writes
 //! files ([`plots`]); the numbers themselves come from [`crate::experiment`].
 
+pub mod frame_png;
 pub mod plots;
 pub mod timing;
 
