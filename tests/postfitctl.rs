@@ -470,3 +470,77 @@ async fn fit_get_json_then_fit_set_file_round_trips() {
     );
     d.stop().await;
 }
+
+/// A TLS front for the daemon on 127.0.0.1 (the daemon itself serves plaintext): a
+/// fresh CA, a certificate for 127.0.0.1 signed by it, and a byte proxy. Returns the
+/// CA in PEM, the front's address, and the proxy task (aborted by the caller).
+async fn tls_front(daemon: std::net::SocketAddr) -> (String, String, tokio::task::JoinHandle<()>) {
+    use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
+    use tokio_rustls::rustls;
+
+    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    let ca = CertifiedIssuer::self_signed(ca_params, KeyPair::generate().unwrap()).unwrap();
+    let leaf_key = KeyPair::generate().unwrap();
+    let leaf = CertificateParams::new(vec!["127.0.0.1".to_owned()])
+        .unwrap()
+        .signed_by(&leaf_key, &*ca)
+        .unwrap();
+    // The ring provider, as the client's tonic `tls-ring` uses; rustls 0.23.48 deprecates
+    // it for lacking post-quantum key exchange, which a loopback test does not need.
+    #[allow(deprecated)]
+    let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+    let mut config = rustls::ServerConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_no_client_auth()
+        .with_single_cert(
+            vec![leaf.der().clone()],
+            rustls::pki_types::PrivatePkcs8KeyDer::from(leaf_key.serialize_der()).into(),
+        )
+        .unwrap();
+    config.alpn_protocols = vec![b"h2".to_vec()];
+    let acceptor = tokio_rustls::TlsAcceptor::from(std::sync::Arc::new(config));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let task = tokio::spawn(async move {
+        while let Ok((tcp, _)) = listener.accept().await {
+            let acceptor = acceptor.clone();
+            tokio::spawn(async move {
+                let Ok(mut tls) = acceptor.accept(tcp).await else {
+                    return;
+                };
+                let Ok(mut upstream) = tokio::net::TcpStream::connect(daemon).await else {
+                    return;
+                };
+                let _ = tokio::io::copy_bidirectional(&mut tls, &mut upstream).await;
+            });
+        }
+    });
+    (ca.pem(), addr, task)
+}
+
+#[tokio::test]
+async fn an_https_daemon_is_reached_with_its_ca_and_refused_without() {
+    let d = TestDaemon::start(small).await;
+    let (ca_pem, addr, proxy) = tls_front(d.addr).await;
+    let dir = tempfile::tempdir().unwrap();
+    let ca_file = dir.path().join("ca.pem");
+    std::fs::write(&ca_file, ca_pem).unwrap();
+    let ca = ca_file.to_str().unwrap();
+
+    // HOST:PORT with --ca means https.
+    let v = json_ok(&ctl_at(&addr, &["--ca", ca, "status", "--json"]).await);
+    assert_eq!(v["state"], "SCANNER_STATE_IDLE");
+    // Not trusted without the CA: the handshake fails, the daemon is unreachable.
+    let out = ctl_at(&format!("https://{addr}"), &["status"]).await;
+    assert_error(
+        &out,
+        14,
+        "postfitctl: unavailable: cannot connect to https://",
+    );
+    // Plaintext to a TLS port does not get through either.
+    assert_ne!(ctl_at(&addr, &["status"]).await.status.code(), Some(0));
+    proxy.abort();
+    d.stop().await;
+}
