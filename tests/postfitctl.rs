@@ -544,3 +544,64 @@ async fn an_https_daemon_is_reached_with_its_ca_and_refused_without() {
     proxy.abort();
     d.stop().await;
 }
+
+#[tokio::test]
+async fn the_lease_fills_the_mutating_calls() {
+    let d = TestDaemon::start(small).await;
+    let lease = json_ok(&ctl(&d, &["control", "acquire", "--holder", "test", "--json"]).await);
+    assert_eq!(lease["holder"], "test");
+    let id = lease["leaseId"].as_str().unwrap().to_owned();
+    // Without it: refused, naming the holder.
+    let out = ctl(&d, &["settings", "set", "--lines", "16"]).await;
+    assert_error(&out, 9, "postfitctl: failed precondition: ");
+    assert!(stderr(&out).contains("test"), "{}", stderr(&out));
+    // With it: done.
+    let s = json_ok(
+        &ctl(
+            &d,
+            &["--lease", &id, "settings", "set", "--lines", "16", "--json"],
+        )
+        .await,
+    );
+    assert_eq!(s["lines"], 16);
+    assert!(ctl(&d, &["control", "release", &id]).await.status.success());
+    let status = json_ok(&ctl(&d, &["status", "--json"]).await);
+    assert!(status.get("controlHolder").is_none(), "{status}");
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn the_token_is_sent_as_a_bearer_authorization_header() {
+    // A server that only looks at the header: it answers PERMISSION_DENIED when the
+    // token arrived as `Bearer s3cret`, UNAUTHENTICATED otherwise.
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let check = |request: tonic::Request<()>| -> Result<tonic::Request<()>, tonic::Status> {
+        match request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+        {
+            Some("Bearer s3cret") => Err(tonic::Status::permission_denied("token received")),
+            Some(other) => Err(tonic::Status::unauthenticated(format!("got {other}"))),
+            None => Err(tonic::Status::unauthenticated("no token")),
+        }
+    };
+    let (_, health) = tonic_health::server::health_reporter();
+    let shutdown = tokio_util::sync::CancellationToken::new();
+    let server = tokio::spawn(
+        tonic::transport::Server::builder()
+            .layer(tonic::service::InterceptorLayer::new(check))
+            .add_service(health)
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(listener),
+                shutdown.clone().cancelled_owned(),
+            ),
+    );
+    let out = ctl_at(&addr, &["--token", "s3cret", "status"]).await;
+    assert_error(&out, 7, "postfitctl: permission denied: token received");
+    let out = ctl_at(&addr, &["status"]).await;
+    assert_error(&out, 16, "postfitctl: unauthenticated: no token");
+    shutdown.cancel();
+    server.await.unwrap().unwrap();
+}
