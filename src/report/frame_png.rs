@@ -36,7 +36,7 @@ const BAR_LABELS: u32 = 96;
 /// Font family of every text (fontconfig picks the installed sans-serif).
 const FONT: &str = "sans-serif";
 /// Title size, px.
-const TITLE_PX: u32 = 22;
+const TITLE_PX: u32 = 20;
 /// Axis description size, px.
 const DESC_PX: u32 = 18;
 /// Tick label size, px.
@@ -199,6 +199,17 @@ fn length_text(um: f64) -> String {
     }
 }
 
+/// A number without trailing zeros, negative ones with a real minus sign (a tick mark
+/// next to a hyphen reads as a double minus).
+fn signed_number(v: f64) -> String {
+    let text = trim_number(v.abs());
+    if v < 0.0 && text != "0" {
+        format!("\u{2212}{text}")
+    } else {
+        text
+    }
+}
+
 /// A number without trailing zeros.
 fn trim_number(v: f64) -> String {
     let s = format!("{v:.3}");
@@ -273,18 +284,17 @@ fn draw(
 
     // Title.
     let title = format!(
-        "{} · {}{} · {} × {} px · {} × {}",
+        "{} · {}{} · {} × {} px · {} scan",
         frame.frame_id,
         frame.channel,
-        if leveled { " (mean plane removed)" } else { "" },
+        if leveled { ", mean plane removed" } else { "" },
         frame.pixels,
         frame.lines,
-        length_text(frame.range_um),
         length_text(frame.range_um),
     );
     root.draw(&Text::new(
         title,
-        ((l.image_left + l.image_width / 2) as i32, (TOP / 2) as i32),
+        ((l.width / 2) as i32, (TOP / 2) as i32),
         (FONT, TITLE_PX)
             .into_font()
             .color(&BLACK)
@@ -312,8 +322,8 @@ fn draw(
         .y_desc("y (µm)")
         .x_labels(6)
         .y_labels(6)
-        .x_label_formatter(&|v| trim_number(*v))
-        .y_label_formatter(&|v| trim_number(-*v))
+        .x_label_formatter(&|v| signed_number(*v))
+        .y_label_formatter(&|v| signed_number(-*v))
         .axis_desc_style((FONT, DESC_PX))
         .label_style((FONT, LABEL_PX))
         .draw()
@@ -351,7 +361,7 @@ fn draw(
         .disable_x_axis()
         .y_desc("height (nm)")
         .y_labels(8)
-        .y_label_formatter(&|v| trim_number(*v))
+        .y_label_formatter(&|v| format!(" {}", signed_number(*v)))
         .axis_desc_style((FONT, DESC_PX))
         .label_style((FONT, LABEL_PX))
         .draw()
@@ -452,6 +462,9 @@ mod tests {
         assert_eq!(nice_length(12.0), 10.0);
         assert_eq!(length_text(5.0), "5 µm");
         assert_eq!(length_text(0.2), "200 nm");
+        assert_eq!(signed_number(-20.0), "\u{2212}20");
+        assert_eq!(signed_number(-0.0001), "0");
+        assert_eq!(signed_number(12.5), "12.5");
     }
 
     #[test]
