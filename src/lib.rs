@@ -15,6 +15,7 @@
 //! | [`experiment`] | the methods of the paper run on the simulator, for comparison |
 //! | [`report`] | the comparison as table rows and PNG figures (writes files) |
 //! | [`acquisition`] | frames on disk: GSF images, JSON metadata, crash-safe store |
+//! | [`ctl`] | `postfitctl`, the operators' CLI over the public gRPC API |
 //! | [`metrics`] | Prometheus metrics of the daemon, on their own HTTP port |
 //!
 //! Conventions, stated once: positions in µm, voltages in V, time in s, rates in Hz;
@@ -25,6 +26,7 @@ pub mod acquisition;
 pub mod api;
 pub mod config;
 pub mod control;
+pub mod ctl;
 pub mod daemon;
 pub mod device;
 pub mod experiment;
