@@ -175,8 +175,10 @@ pub struct Metrics {
     device_time: GaugeF64,
     /// 1 for the scanner's state, 0 for the others.
     scanner_state: Family<StateLabels, Gauge>,
-    /// 1 while a fault stops the scanner.
+    /// The fault's severity: 0 none, 1 warning, 2 error, 3 critical.
     fault: Gauge,
+    /// Samples whose drive the slew limit cut.
+    slew_limited: Counter,
     /// Frames completed since the daemon started.
     frames_completed: Counter,
 }
@@ -212,6 +214,7 @@ impl Metrics {
             device_time: GaugeF64::default(),
             scanner_state: Family::default(),
             fault: Gauge::default(),
+            slew_limited: Counter::default(),
             frames_completed: Counter::default(),
         };
         registry.register(
@@ -314,8 +317,13 @@ impl Metrics {
         );
         registry.register(
             "scanner_fault",
-            "1 while a fault stops the scanner (a successful prescan clears it)",
+            "Severity of the fault in force: 0 none, 1 warning (frames go on with the last good fit), 2 error (frames refused until ClearFault or a good prescan), 3 critical (device thread gone: restart)",
             metrics.fault.clone(),
+        );
+        registry.register(
+            "slew_limited_samples",
+            "Samples whose commanded drive the amplifier's slew limit cut (0 on a healthy scanner)",
+            metrics.slew_limited.clone(),
         );
         registry.register(
             "frames_completed",
@@ -436,7 +444,16 @@ impl Metrics {
                 .get_or_create(&StateLabels { state: label })
                 .set(i64::from(status.state == state));
         }
-        self.fault.set(i64::from(status.fault.is_some()));
+        self.fault
+            .set(status.fault.as_ref().map_or(0, |f| match f.severity {
+                crate::device::Severity::Warning => 1,
+                crate::device::Severity::Error => 2,
+                crate::device::Severity::Critical => 3,
+            }));
+        let cut = self.slew_limited.get();
+        if status.slew_limited_samples > cut {
+            self.slew_limited.inc_by(status.slew_limited_samples - cut);
+        }
         let counted = self.frames_completed.get();
         if status.frames_completed > counted {
             self.frames_completed

@@ -399,3 +399,47 @@ async fn metrics_disabled_bind_nothing_and_a_taken_port_stops_the_start() {
     );
     drop(taken);
 }
+
+#[tokio::test]
+async fn a_fault_shows_its_severity_and_the_failed_job() {
+    let d = TestDaemon::start(small).await;
+    let addr = d.metrics_addr.expect("metrics on");
+    let (mut c, mut sim) = (d.scanner().await, d.simulator().await);
+    sim.inject_fault(pb::InjectFaultRequest {
+        fault: pb::SimFault::SensorDropout as i32,
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let mut events = c
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let job = c
+        .start_prescan(pb::StartPrescanRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        common::wait_job(&mut events, &job.id).await.state,
+        pb::JobState::Failed as i32
+    );
+    let s = scrape_until(addr, "the failed prescan", |s| {
+        value(
+            s,
+            "postfit_jobs_total",
+            &[("kind", "prescan"), ("outcome", "failed")],
+        ) == 1.0
+    })
+    .await;
+    // Severity ERROR = 2; the state set says fault.
+    assert_eq!(value(&s, "postfit_scanner_fault", &[]), 2.0);
+    assert_eq!(
+        value(&s, "postfit_scanner_state", &[("state", "fault")]),
+        1.0
+    );
+    assert_eq!(value(&s, "postfit_slew_limited_samples_total", &[]), 0.0);
+    drop(events);
+    d.stop().await;
+}
