@@ -34,6 +34,9 @@ pub struct ServerSettings {
     /// Largest request message accepted, bytes (requests are small; this bounds what
     /// a client can make the daemon decode).
     pub max_request_bytes: usize,
+    /// Web origins (`https://dash.lab.example`) whose pages may call the API with
+    /// gRPC-Web; `*` = any (only with auth tokens). Empty: no web page may.
+    pub cors_origins: Vec<String>,
 }
 
 impl Default for ServerSettings {
@@ -46,6 +49,7 @@ impl Default for ServerSettings {
             max_streams: 1024,
             stream_buffer: 64,
             max_request_bytes: 64 * 1024,
+            cors_origins: Vec::new(),
         }
     }
 }
@@ -426,6 +430,27 @@ impl Settings {
                 "server.max_request_bytes",
                 "must be 1024 to 67108864 bytes".into(),
             ));
+        }
+        for (i, origin) in server.cors_origins.iter().enumerate() {
+            let key = format!("server.cors_origins[{i}]");
+            if origin == "*" {
+                if raw.auth.tokens.is_empty() {
+                    return Err(invalid(
+                        &key,
+                        "\"*\" lets every web page drive the scanner: configure [[auth.tokens]] first, or list the dashboards' origins".into(),
+                    ));
+                }
+            } else if !(origin.starts_with("http://") || origin.starts_with("https://"))
+                || origin.ends_with('/')
+                || http::HeaderValue::from_str(origin).is_err()
+            {
+                return Err(invalid(
+                    &key,
+                    format!(
+                        "`{origin}` is not an origin such as https://dash.lab.example:8080 (scheme, host, optional port; no path)"
+                    ),
+                ));
+            }
         }
         for (i, t) in raw.auth.tokens.iter().enumerate() {
             let key = format!("auth.tokens[{i}]");

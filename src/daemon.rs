@@ -112,6 +112,7 @@ fn api_config(settings: &Settings) -> Result<crate::api::ApiConfig, DaemonError>
         max_request_bytes: server.max_request_bytes,
         auth: Arc::new(crate::api::auth::Auth::new(&settings.raw.auth.tokens)),
         tls,
+        cors_origins: server.cors_origins.clone(),
     })
 }
 

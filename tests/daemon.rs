@@ -722,29 +722,45 @@ async fn a_sensor_dropout_faults_the_scanner_until_a_good_prescan() {
     d.stop().await;
 }
 
-#[tokio::test]
-async fn browsers_reach_the_api_over_grpc_web_with_cors() {
+/// One raw HTTP/1.1 exchange with the daemon.
+async fn http1(addr: std::net::SocketAddr, request: &str, body: &[u8]) -> String {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let d = TestDaemon::start(small).await;
-    let mut tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    tcp.write_all(request.as_bytes()).await.unwrap();
+    tcp.write_all(body).await.unwrap();
+    let mut response = Vec::new();
+    tcp.read_to_end(&mut response).await.unwrap();
+    String::from_utf8_lossy(&response).to_lowercase()
+}
+
+/// A gRPC-Web GetStatus from a page of `origin`.
+async fn grpc_web_status(addr: std::net::SocketAddr, origin: &str) -> String {
     // GetStatus with an empty request: one uncompressed frame of length 0.
     let body = [0u8, 0, 0, 0, 0];
     let request = format!(
-        "POST /postfit.v1.ScannerService/GetStatus HTTP/1.1\r\nhost: {}\r\ncontent-type: application/grpc-web+proto\r\nx-grpc-web: 1\r\norigin: http://dashboard.lab\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
-        d.addr,
+        "POST /postfit.v1.ScannerService/GetStatus HTTP/1.1\r\nhost: {addr}\r\ncontent-type: application/grpc-web+proto\r\nx-grpc-web: 1\r\norigin: {origin}\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
         body.len()
     );
-    tcp.write_all(request.as_bytes()).await.unwrap();
-    tcp.write_all(&body).await.unwrap();
-    let mut response = Vec::new();
-    tcp.read_to_end(&mut response).await.unwrap();
-    let text = String::from_utf8_lossy(&response).to_lowercase();
+    http1(addr, &request, &body).await
+}
+
+#[tokio::test]
+async fn browsers_reach_the_api_over_grpc_web_from_the_configured_origins_only() {
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.server.cors_origins = vec!["http://dashboard.lab".into()];
+    })
+    .await;
+    let text = grpc_web_status(d.addr, "http://dashboard.lab").await;
     assert!(text.starts_with("http/1.1 200"), "{text}");
     assert!(
         text.contains("content-type: application/grpc-web+proto"),
         "{text}"
     );
-    assert!(text.contains("access-control-allow-origin: *"), "{text}");
+    assert!(
+        text.contains("access-control-allow-origin: http://dashboard.lab"),
+        "{text}"
+    );
     assert!(
         text.contains("grpc-status:0"),
         "the trailer frame reports OK: {text}"
@@ -753,6 +769,32 @@ async fn browsers_reach_the_api_over_grpc_web_with_cors() {
         text.contains("simulator"),
         "the Status message names the device: {text}"
     );
+    // Another site's page gets no CORS grant: its browser will not let it read (or,
+    // after a preflight, send) the call.
+    let other = grpc_web_status(d.addr, "http://evil.example").await;
+    assert!(!other.contains("access-control-allow-origin"), "{other}");
+    // The preflight a browser sends before a call with a token allows the
+    // authorization header by name (a `*` would not cover it).
+    let preflight = http1(
+        d.addr,
+        &format!(
+            "OPTIONS /postfit.v1.ScannerService/StartFrame HTTP/1.1\r\nhost: {}\r\norigin: http://dashboard.lab\r\naccess-control-request-method: POST\r\naccess-control-request-headers: authorization,content-type,x-grpc-web\r\ncontent-length: 0\r\nconnection: close\r\n\r\n",
+            d.addr
+        ),
+        &[],
+    )
+    .await;
+    assert!(preflight.starts_with("http/1.1 200"), "{preflight}");
+    assert!(
+        preflight.contains("access-control-allow-headers: authorization,content-type"),
+        "{preflight}"
+    );
+    d.stop().await;
+    // By default no origin is granted.
+    let d = TestDaemon::start(small).await;
+    let text = grpc_web_status(d.addr, "http://dashboard.lab").await;
+    assert!(text.starts_with("http/1.1 200"), "{text}");
+    assert!(!text.contains("access-control-allow-origin"), "{text}");
     d.stop().await;
 }
 
@@ -1019,5 +1061,61 @@ async fn a_second_daemon_on_the_same_data_directory_refuses_to_start() {
     // The first one is unaffected.
     let mut c = d.scanner().await;
     assert!(c.get_status(pb::GetStatusRequest {}).await.is_ok());
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn watching_a_cancelled_frame_ends_at_once_instead_of_waiting_forever() {
+    let d = TestDaemon::start(long_frame).await;
+    let mut c = d.scanner().await;
+    let mut events = c
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let job = c
+        .start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    let frame_id = loop {
+        let e = events.message().await.unwrap().expect("status stream");
+        if let Some(j) = e.status.and_then(|s| s.job)
+            && j.id == job.id
+            && j.phase.starts_with("line")
+        {
+            break j.frame_id;
+        }
+    };
+    c.cancel_job(pb::CancelJobRequest {
+        id: job.id.clone(),
+        lease_id: String::new(),
+    })
+    .await
+    .unwrap();
+    assert_eq!(
+        wait_job(&mut events, &job.id).await.state,
+        pb::JobState::Cancelled as i32
+    );
+    // By frame id: never stored, not live: NOT_FOUND, not a stream that never ends.
+    let by_frame = tokio::time::timeout(
+        common::JOB_TIMEOUT,
+        c.watch_frame(pb::WatchFrameRequest { id: frame_id }),
+    )
+    .await
+    .expect("WatchFrame answered")
+    .unwrap_err();
+    assert_eq!(by_frame.code(), Code::NotFound, "{}", by_frame.message());
+    // By job id: the job ended without a frame.
+    let by_job = c
+        .watch_frame(pb::WatchFrameRequest { id: job.id })
+        .await
+        .unwrap_err();
+    assert_eq!(
+        by_job.code(),
+        Code::FailedPrecondition,
+        "{}",
+        by_job.message()
+    );
     d.stop().await;
 }

@@ -54,15 +54,22 @@ async fn fit(c: &mut Scanner) -> Option<pb::Fit> {
         .map(|r| r.into_inner())
 }
 
+/// The health of the scanner service, which must equal the server's overall health
+/// (what probes without a service name ask).
 async fn health(channel: Channel) -> i32 {
-    tonic_health::pb::health_client::HealthClient::new(channel)
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: "postfit.v1.ScannerService".into(),
+    let mut h = tonic_health::pb::health_client::HealthClient::new(channel);
+    let mut ask = async |service: &str| {
+        h.check(tonic_health::pb::HealthCheckRequest {
+            service: service.into(),
         })
         .await
         .unwrap()
         .into_inner()
         .status
+    };
+    let (scanner, overall) = (ask("postfit.v1.ScannerService").await, ask("").await);
+    assert_eq!(scanner, overall, "the overall health follows the scanner's");
+    scanner
 }
 
 const SERVING: i32 = tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
@@ -277,4 +284,65 @@ async fn a_panic_in_the_device_thread_is_a_critical_fault_and_commands_answer_un
     assert_eq!(job_after.state, pb::JobState::Failed as i32);
     // The daemon still stops in order; the supervisor parked the scanner.
     assert_eq!(d.stop().await.final_drive_v, 0.0);
+}
+
+#[tokio::test]
+async fn under_use_last_good_fit_an_error_fault_still_refuses_a_frame_that_would_not_prescan() {
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.faults.prescan_failure = PrescanFailure::UseLastGoodFit;
+    })
+    .await;
+    let (mut c, mut sim) = (d.scanner().await, d.simulator().await);
+    assert_eq!(run_job(&mut c, true).await.state, pb::JobState::Done as i32);
+    inject(&mut sim, pb::SimFault::StuckDrive, "").await;
+    assert_eq!(
+        run_job(&mut c, false).await.state,
+        pb::JobState::Failed as i32
+    );
+    assert_eq!(
+        status(&mut c).await.fault.unwrap().severity,
+        pb::FaultSeverity::Error as i32
+    );
+    // A frame that would image on the old fit without checking the scanner: refused.
+    c.update_scan_settings(pb::UpdateScanSettingsRequest {
+        settings: Some(pb::ScanSettings {
+            refit_policy: pb::RefitPolicy::Never as i32,
+            ..Default::default()
+        }),
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let refused = c
+        .start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), Code::FailedPrecondition);
+    // One that prescans first may go: it falls back to the last good fit, with a warning.
+    c.update_scan_settings(pb::UpdateScanSettingsRequest {
+        settings: Some(pb::ScanSettings {
+            refit_policy: pb::RefitPolicy::BeforeEveryFrame as i32,
+            ..Default::default()
+        }),
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let job = run_job(&mut c, true).await;
+    assert_eq!(job.state, pb::JobState::Done as i32, "{}", job.error);
+    let frame = c
+        .get_frame(pb::GetFrameRequest {
+            id: job.frame_id,
+            include_pixels: false,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(
+        frame.warnings.iter().any(|w| w.contains("last good fit")),
+        "{:?}",
+        frame.warnings
+    );
+    d.stop().await;
 }

@@ -224,8 +224,13 @@ async fn a_tight_slew_limit_cuts_the_pid_steps_and_is_counted() {
     let max_step = TIGHT_V_PER_S / RATE_HZ;
     let mut events = r.handle.events();
     let job = r.handle.request(Command::StartPrescan).await.unwrap();
-    let _ = ended(&mut events, &job.id).await;
-    assert!(r.handle.status().slew_limited_samples > 0);
+    // A prescan whose drive was cut is no basis for a fit: it faults, naming the limit.
+    assert_eq!(ended(&mut events, &job.id).await, JobState::Failed);
+    let status = r.handle.status();
+    assert!(status.slew_limited_samples > 0);
+    assert!(status.fit.is_none());
+    let reason = &status.fault.as_ref().expect("a fault").reason;
+    assert!(reason.contains("max_slew_v_per_s"), "{reason}");
     let max_seen = r.seen.lock().unwrap().max_step_v;
     assert!(max_seen <= max_step * (1.0 + 1e-9), "{max_seen}");
     r.shutdown.cancel();

@@ -31,14 +31,16 @@ pub struct Caller {
 }
 
 impl Caller {
-    /// The caller of `request` (an anonymous admin when the layer did not run, as in
-    /// handler unit tests).
+    /// The caller of `request`; an observer when the layer did not run (fail closed).
     pub fn of<T>(request: &tonic::Request<T>) -> Caller {
         request
             .extensions()
             .get::<Caller>()
             .cloned()
-            .unwrap_or_else(Caller::anonymous)
+            .unwrap_or_else(|| Caller {
+                name: "unknown".into(),
+                role: Role::Observer,
+            })
     }
 
     fn anonymous() -> Caller {
@@ -156,7 +158,10 @@ pub fn role_name(role: Role) -> &'static str {
 /// The role a gRPC method needs; `None` for the open services (health, reflection).
 /// Unknown methods of the postfit services need admin (deny by default).
 pub fn required_role(path: &str) -> Option<Role> {
-    let (service, method) = path.trim_start_matches('/').split_once('/')?;
+    let Some((service, method)) = path.trim_start_matches('/').split_once('/') else {
+        // Not a gRPC path: deny by default (tonic would not route it anyway).
+        return Some(Role::Admin);
+    };
     match service {
         "postfit.v1.ScannerService" => Some(match method {
             "GetStatus" | "WatchStatus" | "WatchTelemetry" | "GetScanSettings" | "GetPrescan"
@@ -316,6 +321,11 @@ mod tests {
                 "/postfit.v1.ScannerService/Nope",
                 "operator-token-0123456789"
             ),
+            Err(tonic::Code::PermissionDenied)
+        );
+        // Not a gRPC path at all: denied too.
+        assert_eq!(
+            call("/nonsense", "operator-token-0123456789"),
             Err(tonic::Code::PermissionDenied)
         );
     }

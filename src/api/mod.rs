@@ -21,7 +21,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 use tower_http::cors::{Any, CorsLayer};
 
-use crate::device::{DeviceHandle, ScannerState};
+use crate::device::DeviceHandle;
 use pb::scanner_service_server::ScannerServiceServer;
 use pb::simulator_service_server::SimulatorServiceServer;
 
@@ -45,6 +45,41 @@ pub struct ApiConfig {
     pub auth: Arc<auth::Auth>,
     /// PEM certificate chain and key, for TLS.
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
+    /// Web origins whose pages may call the API with gRPC-Web (`*`: any); none by
+    /// default, so that no web page a lab PC opens can drive the scanner.
+    pub cors_origins: Vec<String>,
+}
+
+/// CORS for browser dashboards: only the configured origins get the headers that let
+/// a page read the answer; with none, cross-origin calls fail in the browser. The
+/// request headers are listed (a `*` would not cover `authorization`).
+fn cors_layer(origins: &[String]) -> Result<CorsLayer, http::header::InvalidHeaderValue> {
+    use http::{HeaderName, Method, header};
+    let layer = CorsLayer::new()
+        .allow_methods([Method::POST, Method::OPTIONS])
+        .allow_headers([
+            header::AUTHORIZATION,
+            header::CONTENT_TYPE,
+            HeaderName::from_static("x-grpc-web"),
+            HeaderName::from_static("x-user-agent"),
+            HeaderName::from_static("grpc-timeout"),
+        ])
+        .expose_headers([
+            HeaderName::from_static("grpc-status"),
+            HeaderName::from_static("grpc-message"),
+            HeaderName::from_static("grpc-status-details-bin"),
+        ]);
+    Ok(if origins.iter().any(|o| o == "*") {
+        layer.allow_origin(Any)
+    } else if origins.is_empty() {
+        layer
+    } else {
+        let list = origins
+            .iter()
+            .map(|o| http::HeaderValue::from_str(o))
+            .collect::<Result<Vec<_>, _>>()?;
+        layer.allow_origin(tower_http::cors::AllowOrigin::list(list))
+    })
 }
 
 /// Serves the API on `listener` until `shutdown` is cancelled; its streams count in
@@ -75,9 +110,7 @@ pub async fn serve(
         metrics,
     );
     let (health, health_service) = tonic_health::server::health_reporter();
-    health
-        .set_serving::<ScannerServiceServer<scanner::ScannerApi>>()
-        .await;
+    set_health(&health, true).await;
     tokio::spawn(watch_health(device.clone(), health, shutdown.clone()));
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
@@ -87,11 +120,7 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
-    let cors = CorsLayer::new()
-        .allow_origin(Any)
-        .allow_headers(Any)
-        .allow_methods(Any)
-        .expose_headers(Any);
+    let cors = cors_layer(&config.cors_origins)?;
     let max_request = config.max_request_bytes;
     let simulator = device.is_simulator().then(|| {
         SimulatorServiceServer::new(simulator::SimulatorApi::new(device.clone(), leases))
@@ -130,7 +159,23 @@ pub async fn serve(
     Ok(())
 }
 
-/// Health follows the scanner: NOT_SERVING while in fault.
+/// Sets both the server's overall health (`""`, what probes without a service name
+/// ask) and the scanner service's.
+async fn set_health(health: &tonic_health::server::HealthReporter, serving: bool) {
+    use tonic_health::ServingStatus;
+    let status = if serving {
+        ServingStatus::Serving
+    } else {
+        ServingStatus::NotServing
+    };
+    health.set_service_status("", status).await;
+    health
+        .set_service_status("postfit.v1.ScannerService", status)
+        .await;
+}
+
+/// Health follows the scanner: NOT_SERVING while a fault is in force (whatever the
+/// state while a job runs), until ClearFault or a good prescan; and at shutdown.
 async fn watch_health(
     device: DeviceHandle,
     health: tonic_health::server::HealthReporter,
@@ -139,25 +184,15 @@ async fn watch_health(
     let mut status = device.watch_status();
     let mut faulted = false;
     loop {
-        let now = status.borrow_and_update().state == ScannerState::Fault;
+        let now = status.borrow_and_update().fault.is_some();
         if now != faulted {
             faulted = now;
-            if faulted {
-                health
-                    .set_not_serving::<ScannerServiceServer<scanner::ScannerApi>>()
-                    .await;
-            } else {
-                health
-                    .set_serving::<ScannerServiceServer<scanner::ScannerApi>>()
-                    .await;
-            }
+            set_health(&health, !faulted).await;
         }
         tokio::select! {
             changed = status.changed() => if changed.is_err() { break },
             () = shutdown.cancelled() => break,
         }
     }
-    health
-        .set_not_serving::<ScannerServiceServer<scanner::ScannerApi>>()
-        .await;
+    set_health(&health, false).await;
 }

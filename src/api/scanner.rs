@@ -366,11 +366,18 @@ impl ScannerService for ScannerApi {
         // Subscribe first, then decide: nothing that happens from here on is missed.
         let (lines, current) = self.device.frame_lines();
         let events = self.device.events();
+        // A frame is live while its job runs and lines are missing (a frame whose job
+        // failed or was cancelled is never completed: not live, and not stored).
         let live_job = |frame: &str| {
             current
                 .as_ref()
                 .filter(|c| {
-                    c.frame_id == frame && c.lines.last().is_none_or(|l| l.line + 1 < l.lines)
+                    c.frame_id == frame
+                        && c.lines.last().is_none_or(|l| l.line + 1 < l.lines)
+                        && self
+                            .device
+                            .job(&c.job_id)
+                            .is_some_and(|j| !j.state.is_final())
                 })
                 .map(|c| c.job_id.clone())
         };
@@ -546,6 +553,14 @@ impl ScannerApi {
             self.channel_um(id, "retrace")?,
         );
         let (pixels, lines) = (meta.pixels as usize, meta.lines);
+        let want = pixels * lines as usize;
+        if trace.len() != want || retrace.len() != want {
+            return Err(Status::data_loss(format!(
+                "frame {id}: its files hold {} and {} pixels where its metadata says {pixels} × {lines}",
+                trace.len(),
+                retrace.len()
+            )));
+        }
         let id = id.to_string();
         Ok(Response::new(self.stream(slot, move |tx| async move {
             for l in 0..lines as usize {
@@ -587,6 +602,21 @@ async fn follow_frame(
     }
     // Set once the job ended well: its lines are all in the buffer, drain them.
     let mut draining = false;
+    // The job may have ended between the caller's look and the subscription: then its
+    // JobEnded is not coming; look at the job itself once.
+    if let Some(job) = device.job(&job_id).filter(|j| j.state.is_final()) {
+        if job.state == JobState::Done {
+            draining = true;
+        } else {
+            let why = job.error.unwrap_or_default();
+            let _ = tx
+                .send(Err(Status::aborted(format!(
+                    "the frame job ended before the frame was complete: {why}"
+                ))))
+                .await;
+            return;
+        }
+    }
     loop {
         tokio::select! {
             line = lines.recv() => match line {

@@ -34,12 +34,19 @@ impl BearerToken {
     pub fn new(token: Option<&str>) -> Result<Self, CtlError> {
         let header = token
             .map(|t| {
-                format!("Bearer {t}").parse().map_err(|_| {
-                    CtlError::Usage(
-                        "--token / POSTFIT_TOKEN holds characters an HTTP header cannot carry"
-                            .into(),
-                    )
-                })
+                format!("Bearer {t}")
+                    .parse::<MetadataValue<Ascii>>()
+                    .map(|mut v| {
+                        // Never shown by Debug, never put in the HPACK table.
+                        v.set_sensitive(true);
+                        v
+                    })
+                    .map_err(|_| {
+                        CtlError::Usage(
+                            "--token / POSTFIT_TOKEN holds characters an HTTP header cannot carry"
+                                .into(),
+                        )
+                    })
             })
             .transpose()?;
         Ok(Self { header })

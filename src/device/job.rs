@@ -89,6 +89,7 @@ impl Device {
         )
         .map_err(|e| Stop::Failed(e.to_string()))?;
         let reference = line.reference_line();
+        let cut_before = self.slew_limited_samples;
         let (mut k, mut tracking_ss, mut tracking_n) = (0usize, 0.0, 0usize);
         let record_from = settings.discard_cycles * line.samples();
         while let Some(v) = {
@@ -103,6 +104,7 @@ impl Device {
             self.sample(v, reference[k % reference.len()], self.y_um)?;
             k += 1;
         }
+        self.check_uncut(cut_before, "prescan")?;
         let average = seq
             .finish()
             .map_err(|e| Stop::Fault(format!("prescan failed: {e}")))?;
@@ -153,10 +155,12 @@ impl Device {
             )
             .map_err(|e| Stop::Failed(e.to_string()))?;
             let mut k = 0usize;
+            let cut_before = self.slew_limited_samples;
             while let Some(v) = { seq.step(self.reading("during refinement")?) } {
                 self.sample(v, reference[k % reference.len()], self.y_um)?;
                 k += 1;
             }
+            self.check_uncut(cut_before, "refinement")?;
             let error = seq
                 .finish()
                 .map_err(|e| Stop::Fault(format!("refinement failed: {e}")))?;
@@ -190,6 +194,12 @@ impl Device {
             })?;
             fit = better;
         }
+        // A fit the amplifier cannot follow would be cut on every line of the frame.
+        self.check_slew(&fit, line).map_err(|e| {
+            Stop::Fault(format!(
+                "the fitted drive is too steep for the amplifier: {e}"
+            ))
+        })?;
         let record = PrescanRecord {
             id: prescan_id.clone(),
             average,
@@ -345,6 +355,19 @@ impl Device {
         Ok(record)
     }
 
+    /// A fault when the slew limit cut samples since `cut_before`: the recorded drive
+    /// would not be the one applied, so no fit may be made from it.
+    fn check_uncut(&self, cut_before: u64, what: &str) -> Result<(), Stop> {
+        let cut = self.slew_limited_samples - cut_before;
+        if cut > 0 {
+            return Err(Stop::Fault(format!(
+                "the amplifier's slew limit cut {cut} samples of the {what} (device.max_slew_v_per_s = {} V/s): the recorded drive is not the applied one; the loop may be unstable, or the limit too low",
+                self.config.max_slew_v_per_s
+            )));
+        }
+        Ok(())
+    }
+
     /// Refuses an override whose drive would change faster than the amplifier's slew
     /// limit anywhere on the line (within a half, or in the jump at a turnaround):
     /// the device would cut such steps, so the scan would not be the one asked for.
@@ -373,7 +396,7 @@ impl Device {
     }
 
     /// Whether a frame must first refit, by policy and lock.
-    fn needs_refit(&self) -> bool {
+    pub(super) fn needs_refit(&self) -> bool {
         let Some(fit) = &self.fit else {
             return self.settings.refit_policy != RefitPolicy::Never;
         };
@@ -495,6 +518,7 @@ impl Device {
         let mut truth = TruthAccumulator::new(&line, ringing_window);
         let mut has_truth = true;
         let first_line_s = self.scanner.time_s();
+        let cut_before = self.slew_limited_samples;
         for l in 0..lines {
             self.set_phase_quiet(format!("line {}/{}", l + 1, lines));
             let y = y_of(l);
@@ -558,6 +582,12 @@ impl Device {
                 }
                 let _ = self.publisher.lines.send(msg);
             }
+        }
+        let cut = self.slew_limited_samples - cut_before;
+        if cut > 0 {
+            warnings.push(format!(
+                "the amplifier's slew limit cut {cut} samples of this frame's drive (device.max_slew_v_per_s): the scan was not the fitted one there"
+            ));
         }
         let metrics = if has_truth { truth.finish() } else { None };
         let drift_v = previous_fit

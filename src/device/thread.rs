@@ -664,7 +664,8 @@ impl Device {
         }
     }
 
-    /// Records a fault (keeping the worse of it and one in force) and publishes it.
+    /// Records a fault, keeping the worse of it and one in force (the caller publishes
+    /// the new status).
     pub(super) fn raise_fault(&mut self, severity: Severity, reason: String) {
         let job_id = self.job.as_ref().map(|j| j.id.clone());
         if self.fault.as_ref().is_some_and(|f| f.severity > severity) {
@@ -770,8 +771,12 @@ impl Device {
         if let Some(fault) = &self.fault {
             // A frame needs a healthy scanner, unless the policy is to image on the last
             // good fit; a prescan is how a fault is cleared (or ClearFault).
+            // (Under use_last_good_fit an ERROR fault lets a frame start only if it
+            // prescans first: it then images on a fresh fit, or falls back with a
+            // warning in its metadata; never silently on the old fit.)
             let degraded_ok = fault.severity == Severity::Warning
-                || self.config.faults.prescan_failure == PrescanFailure::UseLastGoodFit;
+                || (self.config.faults.prescan_failure == PrescanFailure::UseLastGoodFit
+                    && self.needs_refit());
             if kind == JobKind::Frame && !degraded_ok {
                 let _ = reply.send(Err(DeviceError::Faulted(fault.reason.clone())));
                 return;
