@@ -122,7 +122,8 @@ pub enum Severity {
     /// `use_last_good_fit`), each with a warning.
     Warning,
     /// A job stopped because the hardware misbehaved; the scanner is parked; frames are
-    /// refused until `ClearFault` or a successful prescan.
+    /// refused until `ClearFault` or a successful prescan (under `use_last_good_fit`,
+    /// a frame that prescans first is admitted).
     Error,
     /// The device thread is gone; only a restart clears it.
     Critical,
