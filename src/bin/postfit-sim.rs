@@ -5,6 +5,9 @@
 //!   speed) and prints it as a table or, with `--json`, one JSON object a line.
 //! - `postfit-sim plant` plays a user's drive waveform on the simulated plant (sensor
 //!   off) and writes the motion, so a waveform can be tried before it meets hardware.
+//! - `postfit-sim load` starts the real daemon on loopback and measures frames under
+//!   200 `WatchStatus` streams and a stalled client, and `GetStatus` latency at
+//!   1 000 requests/s (DESIGN §6; [`postfit::report::load`]).
 
 use std::path::{Path, PathBuf};
 
@@ -36,6 +39,10 @@ enum Command {
     /// Measure postfit accuracy against the number of learning iterations K, for
     /// continuous fits of order 4 and 5 (how the default K was chosen).
     RefineSweep(SweepArgs),
+    /// Start the daemon in-process on loopback and measure it under load: frames with
+    /// and without 200 WatchStatus readers and a stalled client (real-time and virtual
+    /// clock), and GetStatus latency at 1000 requests/s from 8 clients (DESIGN §6).
+    Load(LoadArgs),
 }
 
 // Numeric arguments accept a leading `-` (`allow_negative_numbers`), so that a
@@ -97,6 +104,116 @@ struct CompareArgs {
     /// Leave out the timing rows (they depend on the machine).
     #[arg(long)]
     no_timing: bool,
+}
+
+#[derive(Args)]
+struct LoadArgs {
+    /// Pixels per line of the real-time frame.
+    #[arg(long, value_name = "N", default_value_t = 64)]
+    realtime_pixels: u32,
+    /// Lines of the real-time frame.
+    #[arg(long, value_name = "N", default_value_t = 32)]
+    realtime_lines: u32,
+    /// Line rate of the real-time frame, lines/s.
+    #[arg(
+        long,
+        value_name = "HZ",
+        default_value_t = 10.0,
+        allow_negative_numbers = true
+    )]
+    realtime_line_rate: f64,
+    /// Frames per real-time scenario (one daemon, one after another).
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    realtime_frames: usize,
+    /// Pixels per line of the virtual-clock frame.
+    #[arg(long, value_name = "N", default_value_t = 256)]
+    virtual_pixels: u32,
+    /// Lines of the virtual-clock frame.
+    #[arg(long, value_name = "N", default_value_t = 256)]
+    virtual_lines: u32,
+    /// Line rate of the virtual-clock frame, lines/s.
+    #[arg(
+        long,
+        value_name = "HZ",
+        default_value_t = 4.0,
+        allow_negative_numbers = true
+    )]
+    virtual_line_rate: f64,
+    /// Frames per virtual-clock scenario.
+    #[arg(long, value_name = "N", default_value_t = 5)]
+    virtual_frames: usize,
+    /// WatchStatus readers in the loaded frame scenarios.
+    #[arg(long, value_name = "N", default_value_t = 200)]
+    streams: usize,
+    /// HTTP/2 connections the readers share, round robin [default: one per reader].
+    #[arg(long, value_name = "N")]
+    connections: Option<usize>,
+    /// Leave out the client that opens WatchStatus and WatchTelemetry and never reads.
+    #[arg(long)]
+    no_stalled: bool,
+    /// The stalled client's HTTP/2 window (stream and connection), bytes: what its
+    /// transport takes in before the daemon's side backs up (65535 is HTTP/2's default).
+    #[arg(long, value_name = "BYTES", default_value_t = 65_535)]
+    stalled_window: u32,
+    /// GetStatus clients, one connection each.
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    status_clients: usize,
+    /// GetStatus requests per second over all clients.
+    #[arg(
+        long,
+        value_name = "HZ",
+        default_value_t = 1000.0,
+        allow_negative_numbers = true
+    )]
+    status_rate: f64,
+    /// Measured seconds of each GetStatus run.
+    #[arg(
+        long,
+        value_name = "S",
+        default_value_t = 10.0,
+        allow_negative_numbers = true
+    )]
+    status_duration_s: f64,
+    /// Unmeasured seconds before it, at the same pace.
+    #[arg(
+        long,
+        value_name = "S",
+        default_value_t = 1.0,
+        allow_negative_numbers = true
+    )]
+    status_warmup_s: f64,
+    /// Skip the GetStatus run during a real-time frame (keep the idle one).
+    #[arg(long)]
+    no_status_during_frame: bool,
+    /// Skip the real-time frame scenarios.
+    #[arg(long)]
+    no_realtime: bool,
+    /// Skip the virtual-clock frame scenarios.
+    #[arg(long)]
+    no_virtual: bool,
+    /// Skip the GetStatus latency runs.
+    #[arg(long)]
+    no_status: bool,
+    /// Seed of the simulator (0 ..= 2^64 − 1).
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_negative_numbers = true
+    )]
+    seed: i128,
+    /// Longest one frame may take, s; a hung run ends with an error.
+    #[arg(
+        long,
+        value_name = "S",
+        default_value_t = 120.0,
+        allow_negative_numbers = true
+    )]
+    timeout_s: f64,
+    /// One JSON object a line (`table`: `load_frame`, `load_status`, `load_check`)
+    /// instead of tables.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -165,6 +282,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Compare(args) => compare(args),
         Command::Plant(args) => plant(args),
         Command::RefineSweep(args) => refine_sweep(args),
+        Command::Load(args) => load(args),
         Command::Params => out(&toml::to_string_pretty(&ScannerParams::default())?),
     }
 }
@@ -228,6 +346,52 @@ fn refine_sweep(args: SweepArgs) -> Result<()> {
                 ))?;
             }
         }
+    }
+    Ok(())
+}
+
+fn load(args: LoadArgs) -> Result<()> {
+    use postfit::report::load::{self, FrameSize, LoadConfig};
+    let config = LoadConfig {
+        realtime_frame: FrameSize {
+            pixels: args.realtime_pixels,
+            lines: args.realtime_lines,
+            line_rate_hz: args.realtime_line_rate,
+        },
+        realtime_frames: args.realtime_frames,
+        virtual_frame: FrameSize {
+            pixels: args.virtual_pixels,
+            lines: args.virtual_lines,
+            line_rate_hz: args.virtual_line_rate,
+        },
+        virtual_frames: args.virtual_frames,
+        realtime: !args.no_realtime,
+        virtual_clock: !args.no_virtual,
+        streams: args.streams,
+        connections: args.connections.unwrap_or(args.streams.max(1)),
+        stalled: !args.no_stalled,
+        stalled_window_bytes: args.stalled_window,
+        status: !args.no_status,
+        status_during_frame: !args.no_status_during_frame,
+        status_clients: args.status_clients,
+        status_rate_hz: args.status_rate,
+        status_duration_s: args.status_duration_s,
+        status_warmup_s: args.status_warmup_s,
+        seed: seed(args.seed)?,
+        timeout_s: args.timeout_s,
+    };
+    config.validate()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the runtime")?;
+    let rows = runtime.block_on(load::run(&config, &|line: &str| eprintln!("{line}")))?;
+    if args.json {
+        for row in &rows {
+            out(&format!("{}\n", serde_json::to_string(row)?))?;
+        }
+    } else {
+        out(&load::render_text(&rows))?;
     }
     Ok(())
 }

@@ -5,6 +5,7 @@
 //! files ([`plots`]); the numbers themselves come from [`crate::experiment`].
 
 pub mod frame_png;
+pub mod load;
 pub mod plots;
 pub mod timing;
 
