@@ -24,6 +24,11 @@ RUN --mount=type=cache,target=/usr/local/cargo/registry \
  && install -D -m 0755 target/release/postfitd /out/postfitd
 
 FROM debian:bookworm-slim
+# The binary links fontconfig and freetype (the library's plotting is linked in, though
+# postfitd draws nothing): their runtime libraries only, no fonts.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libfontconfig1 libfreetype6 \
+ && rm -rf /var/lib/apt/lists/*
 RUN useradd --system --uid 10001 --user-group --no-create-home \
         --home-dir /var/lib/postfit --shell /usr/sbin/nologin postfit \
  && install -d -m 0750 -o postfit -g postfit /var/lib/postfit

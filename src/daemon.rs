@@ -49,13 +49,13 @@ pub enum DaemonError {
     },
     /// The metrics port cannot be bound.
     #[error(
-        "cannot listen for metrics on {addr}: {source} (is another postfitd running? set metrics.listen or POSTFIT_METRICS__LISTEN, or metrics.enabled = false)"
+        "cannot listen for metrics on {addr}: {error} (is another postfitd running? set metrics.listen or POSTFIT_METRICS__LISTEN, or metrics.enabled = false)"
     )]
     MetricsListen {
         /// The address of `metrics.listen`.
         addr: SocketAddr,
-        /// Why binding failed.
-        source: std::io::Error,
+        /// Why binding failed (in the message, not as a source: said once).
+        error: std::io::Error,
     },
 }
 
@@ -149,7 +149,7 @@ pub async fn run(
         Some(addr) => Some(
             TcpListener::bind(addr)
                 .await
-                .map_err(|source| DaemonError::MetricsListen { addr, source })?,
+                .map_err(|error| DaemonError::MetricsListen { addr, error })?,
         ),
         None => None,
     };

@@ -1119,3 +1119,25 @@ async fn watching_a_cancelled_frame_ends_at_once_instead_of_waiting_forever() {
     );
     d.stop().await;
 }
+
+#[tokio::test]
+async fn a_frame_that_may_not_prescan_and_has_no_fit_is_refused_up_front() {
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.scan.refit_policy = postfit::scan::RefitPolicy::Never;
+    })
+    .await;
+    let mut c = d.scanner().await;
+    let err = c
+        .start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition);
+    assert!(err.message().contains("no fit"), "{}", err.message());
+    assert!(
+        c.get_job(pb::GetJobRequest { id: String::new() })
+            .await
+            .is_err()
+    );
+    d.stop().await;
+}

@@ -782,6 +782,17 @@ impl Device {
                 return;
             }
         }
+        // A frame that will not prescan needs a fit for these scan settings now.
+        if kind == JobKind::Frame
+            && !self.needs_refit()
+            && !self
+                .fit
+                .as_ref()
+                .is_some_and(|f| f.settings.same_line_as(&self.settings))
+        {
+            let _ = reply.send(Err(DeviceError::NoFit));
+            return;
+        }
         self.counters.0 += 1;
         let info = JobInfo {
             id: format!("job-{}-{:04}", self.boot, self.counters.0),
