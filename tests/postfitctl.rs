@@ -148,6 +148,50 @@ async fn frame_start_watch_follows_the_job_to_its_end_and_the_frame_is_listed() 
     assert_eq!(frames[0]["pixels"], 32);
     assert_eq!(frames[0]["lines"], 8);
 
+    // The stored frame's lines, one JSON message each, equal GetFrame's pixels.
+    let out = ctl(&d, &["frames", "watch", &frame_id, "--json"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let lines: Vec<Value> = stdout(&out)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 8);
+    let pixels = c
+        .get_frame(pb::GetFrameRequest {
+            id: frame_id.clone(),
+            include_pixels: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    for (l, line) in lines.iter().enumerate() {
+        assert_eq!(line["line"], l as u64);
+        let trace: Vec<f64> = line["traceUm"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        // Equal to the last bit but for serde_json's default float parsing (1 ulp).
+        for (a, b) in trace.iter().zip(&pixels.trace_um[l * 32..(l + 1) * 32]) {
+            assert!((a - b).abs() <= 1e-15 * b.abs(), "line {l}: {a} vs {b}");
+        }
+        assert_eq!(trace.len(), 32);
+    }
+    // The prescan behind the fit: residuals of orders 2..5, as GetPrescan has them.
+    let p = json_ok(&ctl(&d, &["fit", "prescan", "--json"]).await);
+    let want = c
+        .get_prescan(pb::GetPrescanRequest { id: String::new() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(p["id"], want.id.as_str());
+    assert_eq!(
+        p["residuals"].as_array().unwrap().len(),
+        want.residuals.len()
+    );
+    assert_eq!(want.residuals.len(), 4);
+
     // Without a terminal and without --json: the events as text lines, then the job.
     let out = ctl(&d, &["prescan", "--watch"]).await;
     assert!(out.status.success(), "{}", stderr(&out));

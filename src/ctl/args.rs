@@ -257,6 +257,12 @@ pub enum FitCommand {
         #[arg(long)]
         lock: bool,
     },
+    /// A prescan (the last, or a named one): cycles, duration, tracking error, and the
+    /// fit residual of each order 2..5 (`--json` adds the averaged drive).
+    Prescan {
+        /// The prescan's id ("prescan-…"); the last one when left out.
+        id: Option<String>,
+    },
 }
 
 /// `frame …`
@@ -281,6 +287,13 @@ pub enum FramesCommand {
     },
     /// One stored frame; optionally its channels as GSF files and a PNG picture.
     Get(FramesGet),
+    /// Follow a frame's lines as they are acquired (the lines so far first), one line
+    /// of output each; ends with the frame.
+    Watch {
+        /// A frame id, or the id of the job acquiring it; the frame being acquired
+        /// when left out.
+        id: Option<String>,
+    },
 }
 
 /// `frames get ID …`

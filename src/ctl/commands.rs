@@ -78,6 +78,50 @@ pub async fn run(cli: Cli, out: &Out) -> Result<(), CtlError> {
             out.message(list.get_ref(), human::frames)
         }
         Command::Frames(FramesCommand::Get(args)) => frames_get(&mut c, &args, out).await,
+        Command::Frames(FramesCommand::Watch { id }) => {
+            let mut lines = c
+                .scanner
+                .watch_frame(pb::WatchFrameRequest {
+                    id: id.unwrap_or_default(),
+                })
+                .await?
+                .into_inner();
+            while let Some(line) = lines.message().await? {
+                out.message(&line, |l| {
+                    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+                    format!(
+                        "{}  line {:>4}/{}  mean height trace {:8.2} nm  retrace {:8.2} nm",
+                        l.frame_id,
+                        l.line + 1,
+                        l.lines,
+                        1e3 * mean(&l.trace_um),
+                        1e3 * mean(&l.retrace_um)
+                    )
+                })?;
+            }
+            Ok(())
+        }
+        Command::Fit(FitCommand::Prescan { id }) => {
+            let p = c
+                .scanner
+                .get_prescan(pb::GetPrescanRequest {
+                    id: id.unwrap_or_default(),
+                })
+                .await?;
+            out.message(p.get_ref(), |p| {
+                let mut text = format!(
+                    "prescan               {}\ncycles                {} used, {} dropped\nduration (s)          {:.3}\ntracking RMS (µm)     {:.4}\nresidual RMS (V)      order  forward  backward",
+                    p.id, p.cycles_used, p.cycles_dropped, p.duration_s, p.tracking_rms_um
+                );
+                for r in &p.residuals {
+                    text.push_str(&format!(
+                        "\n                      {:>5}  {:7.4}  {:8.4}",
+                        r.order, r.forward_rms_v, r.backward_rms_v
+                    ));
+                }
+                text
+            })
+        }
         Command::Job(JobCommand::Get { id }) => {
             let job = c.scanner.get_job(pb::GetJobRequest { id }).await?;
             out.message(job.get_ref(), human::job)
