@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{TestDaemon, small, wait_job};
+use common::{TestDaemon, run_job, small, wait_job};
 use postfit::api::pb;
 use postfit::config::PrescanFailure;
 use tonic::Code;
@@ -28,23 +28,6 @@ async fn status(c: &mut Scanner) -> pb::Status {
         .await
         .unwrap()
         .into_inner()
-}
-
-/// Starts a job with `start` and follows it to its end.
-async fn run_job(c: &mut Scanner, frame: bool) -> pb::Job {
-    let mut events = c
-        .watch_status(pb::WatchStatusRequest {})
-        .await
-        .unwrap()
-        .into_inner();
-    let job = if frame {
-        c.start_frame(pb::StartFrameRequest::default()).await
-    } else {
-        c.start_prescan(pb::StartPrescanRequest::default()).await
-    }
-    .unwrap()
-    .into_inner();
-    wait_job(&mut events, &job.id).await
 }
 
 async fn fit(c: &mut Scanner) -> Option<pb::Fit> {

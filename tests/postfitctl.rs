@@ -9,7 +9,7 @@ mod common;
 use std::path::Path;
 use std::process::Output;
 
-use common::{JOB_TIMEOUT, TestDaemon, frame, small, wait_job};
+use common::{JOB_TIMEOUT, TestDaemon, frame, small};
 use postfit::api::pb;
 use postfit::report::frame_png;
 use serde_json::Value;
@@ -450,18 +450,8 @@ async fn exit_codes_follow_the_grpc_code_and_errors_are_one_line() {
 async fn fit_get_json_then_fit_set_file_round_trips() {
     let d = TestDaemon::start(small).await;
     let mut c = d.scanner().await;
-    let mut events = c
-        .watch_status(pb::WatchStatusRequest {})
-        .await
-        .unwrap()
-        .into_inner();
-    let job = c
-        .start_prescan(pb::StartPrescanRequest::default())
-        .await
-        .unwrap()
-        .into_inner();
     assert_eq!(
-        wait_job(&mut events, &job.id).await.state,
+        common::run_job(&mut c, false).await.state,
         pb::JobState::Done as i32
     );
 

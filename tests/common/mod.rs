@@ -178,3 +178,23 @@ async fn wait_job_forever(events: &mut tonic::Streaming<pb::StatusEvent>, id: &s
     }
     panic!("status stream ended before job {id} did");
 }
+
+/// Starts a frame (or a prescan) and follows WatchStatus (subscribed first) to the
+/// job's end; returns its final record.
+pub async fn run_job(client: &mut ScannerServiceClient<Channel>, frame: bool) -> pb::Job {
+    let mut events = client
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .expect("watch")
+        .into_inner();
+    let job = if frame {
+        client.start_frame(pb::StartFrameRequest::default()).await
+    } else {
+        client
+            .start_prescan(pb::StartPrescanRequest::default())
+            .await
+    }
+    .expect("start the job")
+    .into_inner();
+    wait_job(&mut events, &job.id).await
+}
