@@ -385,7 +385,9 @@ fn load(args: LoadArgs) -> Result<()> {
         .enable_all()
         .build()
         .context("starting the runtime")?;
-    let rows = runtime.block_on(load::run(&config, &|line: &str| eprintln!("{line}")))?;
+    let start = std::time::Instant::now();
+    let progress = |line: &str| eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64());
+    let rows = runtime.block_on(load::run(&config, &progress))?;
     if args.json {
         for row in &rows {
             out(&format!("{}\n", serde_json::to_string(row)?))?;

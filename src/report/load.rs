@@ -1461,20 +1461,20 @@ pub fn render_text(rows: &[LoadRow]) -> String {
                     );
                 }
             }
-            if loaded.iter().any(|f| f.stalled.is_some()) {
-                out.push_str("\nstalled client  window B  open status/telemetry streams  on waking: status received (lagged)  telemetry received (lagged)\n");
-                for f in &loaded {
-                    if let Some(s) = &f.stalled {
-                        let _ = writeln!(
-                            out,
-                            "{:<14}  {:>8}  {:>29}  {:>34}  {:>27}",
-                            f.clock,
-                            s.window_bytes,
-                            format!("{}/{}", s.open_status_streams, s.open_telemetry_streams),
-                            format!("{} ({})", s.status_received, s.status_lagged),
-                            format!("{} ({})", s.telemetry_received, s.telemetry_lagged),
-                        );
-                    }
+        }
+        if frames.iter().any(|f| f.stalled.is_some()) {
+            out.push_str("\nstalled client  window B  open status/telemetry streams  on waking: status received (lagged)  telemetry received (lagged)\n");
+            for f in &frames {
+                if let Some(s) = &f.stalled {
+                    let _ = writeln!(
+                        out,
+                        "{:<14}  {:>8}  {:>29}  {:>34}  {:>27}",
+                        f.clock,
+                        s.window_bytes,
+                        format!("{}/{}", s.open_status_streams, s.open_telemetry_streams),
+                        format!("{} ({})", s.status_received, s.status_lagged),
+                        format!("{} ({})", s.telemetry_received, s.telemetry_lagged),
+                    );
                 }
             }
         }
