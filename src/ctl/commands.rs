@@ -304,9 +304,13 @@ async fn frames_get(c: &mut Clients, args: &FramesGet, out: &Out) -> Result<(), 
             ColormapArg::Gold => Colormap::Gold,
             ColormapArg::Gray => Colormap::Gray,
         };
-        frame_png::write_png(path, &channel, colormap, args.level).map_err(|e| CtlError::Io {
-            path: e.path,
-            message: e.message,
+        frame_png::write_png(path, &channel, colormap, args.level).map_err(|e| {
+            // No half-drawn picture is left behind under the name asked for.
+            let _ = std::fs::remove_file(path);
+            CtlError::Io {
+                path: e.path,
+                message: e.message,
+            }
         })?;
         written.push(path.display().to_string());
     }
