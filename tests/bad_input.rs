@@ -573,6 +573,22 @@ async fn every_bad_request_is_refused_by_name_and_changes_nothing() {
     let mut c = d.scanner().await;
     // A daemon with a fit and a frame, so that there is something to disturb.
     common::frame(&mut c).await;
+    // The job's end is published before the job is taken off the status: wait
+    // (a bounded number of round trips) until the status shows no job.
+    let mut idle = false;
+    for _ in 0..1000 {
+        let status = c
+            .get_status(pb::GetStatusRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        if status.job.is_none() {
+            idle = true;
+            break;
+        }
+        tokio::task::yield_now().await;
+    }
+    assert!(idle, "the status still shows the finished job");
     let before = observe(&d).await;
     assert!(before.2.is_some() && before.3.len() == 1);
     let mut failures = Vec::new();

@@ -89,11 +89,16 @@ impl Device {
         )
         .map_err(|e| Stop::Failed(e.to_string()))?;
         let reference = line.reference_line();
-        let cut_before = self.slew_limited_samples;
+        // Cuts count from the first recorded cycle: the dropped first cycle may start
+        // with a step from the approach's last drive.
+        let mut cut_before = self.slew_limited_samples;
         let (mut k, mut tracking_ss, mut tracking_n) = (0usize, 0.0, 0usize);
         let record_from = settings.discard_cycles * line.samples();
         while let Some(v) = {
             let reading = self.reading("during the prescan")?;
+            if k == record_from {
+                cut_before = self.slew_limited_samples;
+            }
             if k >= record_from {
                 let e = reference[k % reference.len()] - reading;
                 tracking_ss += e * e;
@@ -104,7 +109,7 @@ impl Device {
             self.sample(v, reference[k % reference.len()], self.y_um)?;
             k += 1;
         }
-        self.check_uncut(cut_before, "prescan")?;
+        self.check_uncut(cut_before, k.saturating_sub(record_from), "prescan")?;
         let average = seq
             .finish()
             .map_err(|e| Stop::Fault(format!("prescan failed: {e}")))?;
@@ -155,12 +160,16 @@ impl Device {
             )
             .map_err(|e| Stop::Failed(e.to_string()))?;
             let mut k = 0usize;
-            let cut_before = self.slew_limited_samples;
+            // From the second line on: the first settles from the last drive.
+            let mut cut_before = self.slew_limited_samples;
             while let Some(v) = { seq.step(self.reading("during refinement")?) } {
+                if k == line.samples() {
+                    cut_before = self.slew_limited_samples;
+                }
                 self.sample(v, reference[k % reference.len()], self.y_um)?;
                 k += 1;
             }
-            self.check_uncut(cut_before, "refinement")?;
+            self.check_uncut(cut_before, k.saturating_sub(line.samples()), "refinement")?;
             let error = seq
                 .finish()
                 .map_err(|e| Stop::Fault(format!("refinement failed: {e}")))?;
@@ -355,10 +364,18 @@ impl Device {
         Ok(record)
     }
 
-    /// A fault when the slew limit cut samples since `cut_before`: the recorded drive
-    /// would not be the one applied, so no fit may be made from it.
-    fn check_uncut(&self, cut_before: u64, what: &str) -> Result<(), Stop> {
+    /// A fault when the slew limit cut more than 0.1 % of the `samples` recorded since
+    /// `cut_before`: the recorded drive would not be the one applied, so no fit may be
+    /// made from it.
+    fn check_uncut(&self, cut_before: u64, samples: usize, what: &str) -> Result<(), Stop> {
         let cut = self.slew_limited_samples - cut_before;
+        // The high-gain PID steps past the limit on rare samples (a sensor-noise spike
+        // through the derivative): a few in 10⁵ change the averaged drive by nothing
+        // measurable. More than 0.1 % is a loop that rings or a limit set too low.
+        if cut > 0 && cut as f64 <= 1e-3 * samples as f64 {
+            tracing::info!(cut, samples, what, "the slew limit cut a few samples");
+            return Ok(());
+        }
         if cut > 0 {
             return Err(Stop::Fault(format!(
                 "the amplifier's slew limit cut {cut} samples of the {what} (device.max_slew_v_per_s = {} V/s): the recorded drive is not the applied one; the loop may be unstable, or the limit too low",

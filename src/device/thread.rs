@@ -506,6 +506,10 @@ impl Device {
     /// UNAVAILABLE (the command queue closes) while the last status stays readable.
     fn after_panic(&mut self, message: &str) {
         tracing::error!(panic = %message, "the device thread panicked; the scanner needs a restart of the daemon");
+        // Close the command queue first: from now on every command answers UNAVAILABLE,
+        // also while the park below runs.
+        let (_, closed) = std::sync::mpsc::sync_channel(0);
+        drop(std::mem::replace(&mut self.commands, closed));
         let reason = format!(
             "the device thread panicked ({message}); the scanner is not driven any more: restart postfitd"
         );
