@@ -340,16 +340,7 @@ async fn a_second_job_during_a_frame_is_refused_naming_the_running_job() {
     // the next calls arrive; then it is cancelled and the scanner parked.
     let d = TestDaemon::start(long_frame).await;
     let mut c = d.scanner().await;
-    let mut events = c
-        .watch_status(pb::WatchStatusRequest {})
-        .await
-        .unwrap()
-        .into_inner();
-    let job = c
-        .start_frame(pb::StartFrameRequest::default())
-        .await
-        .unwrap()
-        .into_inner();
+    let (mut events, job) = common::start_watched(&mut c, true).await;
     for second in [
         c.start_frame(pb::StartFrameRequest::default())
             .await
@@ -1068,16 +1059,7 @@ async fn a_second_daemon_on_the_same_data_directory_refuses_to_start() {
 async fn watching_a_cancelled_frame_ends_at_once_instead_of_waiting_forever() {
     let d = TestDaemon::start(long_frame).await;
     let mut c = d.scanner().await;
-    let mut events = c
-        .watch_status(pb::WatchStatusRequest {})
-        .await
-        .unwrap()
-        .into_inner();
-    let job = c
-        .start_frame(pb::StartFrameRequest::default())
-        .await
-        .unwrap()
-        .into_inner();
+    let (mut events, job) = common::start_watched(&mut c, true).await;
     let frame_id = loop {
         let e = events.message().await.unwrap().expect("status stream");
         if let Some(j) = e.status.and_then(|s| s.job)

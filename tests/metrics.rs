@@ -411,18 +411,8 @@ async fn a_fault_shows_its_severity_and_the_failed_job() {
     })
     .await
     .unwrap();
-    let mut events = c
-        .watch_status(pb::WatchStatusRequest {})
-        .await
-        .unwrap()
-        .into_inner();
-    let job = c
-        .start_prescan(pb::StartPrescanRequest::default())
-        .await
-        .unwrap()
-        .into_inner();
     assert_eq!(
-        common::wait_job(&mut events, &job.id).await.state,
+        common::run_job(&mut c, false).await.state,
         pb::JobState::Failed as i32
     );
     let s = scrape_until(addr, "the failed prescan", |s| {
@@ -440,6 +430,5 @@ async fn a_fault_shows_its_severity_and_the_failed_job() {
         1.0
     );
     assert_eq!(value(&s, "postfit_slew_limited_samples_total", &[]), 0.0);
-    drop(events);
     d.stop().await;
 }

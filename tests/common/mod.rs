@@ -179,10 +179,13 @@ async fn wait_job_forever(events: &mut tonic::Streaming<pb::StatusEvent>, id: &s
     panic!("status stream ended before job {id} did");
 }
 
-/// Starts a frame (or a prescan) and follows WatchStatus (subscribed first) to the
-/// job's end; returns its final record.
-pub async fn run_job(client: &mut ScannerServiceClient<Channel>, frame: bool) -> pb::Job {
-    let mut events = client
+/// Subscribes to WatchStatus, then starts a frame (or a prescan): nothing of the job
+/// is missed. Returns the event stream and the job as accepted.
+pub async fn start_watched(
+    client: &mut ScannerServiceClient<Channel>,
+    frame: bool,
+) -> (tonic::Streaming<pb::StatusEvent>, pb::Job) {
+    let events = client
         .watch_status(pb::WatchStatusRequest {})
         .await
         .expect("watch")
@@ -196,5 +199,12 @@ pub async fn run_job(client: &mut ScannerServiceClient<Channel>, frame: bool) ->
     }
     .expect("start the job")
     .into_inner();
+    (events, job)
+}
+
+/// Starts a frame (or a prescan) and follows WatchStatus to the job's end; returns
+/// its final record.
+pub async fn run_job(client: &mut ScannerServiceClient<Channel>, frame: bool) -> pb::Job {
+    let (mut events, job) = start_watched(client, frame).await;
     wait_job(&mut events, &job.id).await
 }
