@@ -14,7 +14,7 @@ use postfit::acquisition::FrameStore;
 use postfit::device::{
     self, ClockKind, Command, DeviceConfig, EventKind, JobState, SimulatedScanner,
 };
-use postfit::physics::ScannerParams;
+use postfit_core::physics::ScannerParams;
 
 fn frame(c: &mut Criterion) {
     let dir = tempfile::tempdir().expect("temp dir");

@@ -3,240 +3,25 @@
 //! variables (`__` between levels, e.g. `POSTFIT_SERVER__LISTEN=0.0.0.0:50051`) — then
 //! validated once into [`Settings`] with real types. Every key, with its default, is
 //! documented in `deploy/postfitd.toml`.
+//!
+//! Each part owns its section's type (`[server]` and `[auth]` in [`crate::api`],
+//! `[device]` and `[faults]` in [`crate::device`], `[storage]` in
+//! [`crate::acquisition`], `[metrics]` in [`crate::metrics`], `[logging]` in
+//! [`crate::logging`], `[scan]` and `[simulator]` in `postfit_core`); this module only
+//! assembles them into one tree and checks every value once, before anything starts.
 
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::device::ClockKind;
-use crate::physics::ScannerParams;
-use crate::scan::ScanSettings;
-
-/// `[server]`: where the gRPC API listens.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct ServerSettings {
-    /// Address and port of the gRPC API (also gRPC-Web, health, reflection).
-    pub listen: String,
-    /// Longest a graceful shutdown waits for calls and streams to end, s.
-    pub shutdown_grace_s: f64,
-    /// PEM certificate chain for TLS; empty = plaintext. Needs `tls_key`.
-    pub tls_cert: PathBuf,
-    /// PEM private key for TLS; empty = plaintext. Needs `tls_cert`.
-    pub tls_key: PathBuf,
-    /// Most server streams (WatchStatus, WatchTelemetry, WatchFrame) open at once,
-    /// over all clients; one more answers RESOURCE_EXHAUSTED.
-    pub max_streams: usize,
-    /// Messages buffered per stream before its reader lags (it is told how many it
-    /// missed); the device never waits for a reader.
-    pub stream_buffer: usize,
-    /// Largest request message accepted, bytes (requests are small; this bounds what
-    /// a client can make the daemon decode).
-    pub max_request_bytes: usize,
-    /// Web origins (`https://dash.lab.example`) whose pages may call the API with
-    /// gRPC-Web; `*` = any (only with auth tokens). Empty: no web page may.
-    pub cors_origins: Vec<String>,
-}
-
-impl Default for ServerSettings {
-    fn default() -> Self {
-        Self {
-            listen: "127.0.0.1:50051".into(),
-            shutdown_grace_s: 5.0,
-            tls_cert: PathBuf::new(),
-            tls_key: PathBuf::new(),
-            max_streams: 1024,
-            stream_buffer: 64,
-            max_request_bytes: 64 * 1024,
-            cors_origins: Vec::new(),
-        }
-    }
-}
-
-/// What a bearer token may do.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Role {
-    /// Reads and streams.
-    Observer,
-    /// Also commands: jobs, fits, the lease, faults, the simulator.
-    Operator,
-    /// Also scan settings and forcing a lease free.
-    Admin,
-}
-
-/// One bearer token.
-#[derive(Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TokenSettings {
-    /// Who it belongs to (logged; the token never is).
-    pub name: String,
-    /// What it may do.
-    pub role: Role,
-    /// The secret, sent as `authorization: Bearer <token>`; at least 16 characters.
-    pub token: String,
-}
-
-impl std::fmt::Debug for TokenSettings {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("TokenSettings")
-            .field("name", &self.name)
-            .field("role", &self.role)
-            .field("token", &"<redacted>")
-            .finish()
-    }
-}
-
-/// `[auth]`: bearer tokens. With none, every client may do everything (keep the
-/// daemon on loopback then).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct AuthSettings {
-    /// The tokens (`[[auth.tokens]]` tables).
-    pub tokens: Vec<TokenSettings>,
-}
-
-/// What a frame does when its prescan fails.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PrescanFailure {
-    /// The frame is not started; the scanner is parked in FAULT.
-    Abort,
-    /// The frame is taken with the last good fit (for the same scan line), with a
-    /// warning in its metadata; the scanner reports a WARNING fault.
-    UseLastGoodFit,
-}
-
-/// `[faults]`: what makes a prescan or fit fail, and what a frame does then.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct FaultSettings {
-    /// `abort` or `use_last_good_fit`.
-    pub prescan_failure: PrescanFailure,
-    /// Largest RMS tracking error of a prescan or a refinement cycle, % of the scan
-    /// range (a working loop tracks to ≈ 0.3 %).
-    pub max_tracking_error_pct: f64,
-    /// Largest RMS residual of the fit, V, in either direction.
-    pub max_fit_residual_v: f64,
-}
-
-impl Default for FaultSettings {
-    fn default() -> Self {
-        Self {
-            prescan_failure: PrescanFailure::Abort,
-            max_tracking_error_pct: 5.0,
-            max_fit_residual_v: 2.0,
-        }
-    }
-}
-
-/// `[device]`: the scanner and its thread.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DeviceSettings {
-    /// `realtime` (paced to the wall clock) or `virtual` (as fast as the CPU allows).
-    pub clock: ClockKind,
-    /// The hardware: only `simulator` exists so far.
-    pub kind: String,
-    /// Seed of the simulator's noise and drift.
-    pub seed: u64,
-    /// Length of a pacing block, ms: commands, telemetry and pacing happen per block.
-    pub block_ms: f64,
-    /// Slew rate of parking and every move that is not a scan line, V/s.
-    pub park_slew_v_per_s: f64,
-    /// Drive at rest, V.
-    pub rest_v: f64,
-    /// Most telemetry samples per second.
-    pub telemetry_rate_hz: f64,
-    /// Events buffered per subscriber before a slow reader lags.
-    pub event_capacity: usize,
-    /// The amplifier's slew limit, applied to every sample on every path, V/s.
-    pub max_slew_v_per_s: f64,
-    /// Memory a frame job may hold, MiB: bounds pixels × lines.
-    pub max_frame_mib: u64,
-}
-
-impl Default for DeviceSettings {
-    fn default() -> Self {
-        Self {
-            clock: ClockKind::Realtime,
-            kind: "simulator".into(),
-            seed: 1,
-            block_ms: 10.0,
-            park_slew_v_per_s: 300.0,
-            rest_v: 0.0,
-            telemetry_rate_hz: 1000.0,
-            event_capacity: 1024,
-            max_slew_v_per_s: 1.0e6,
-            max_frame_mib: 1024,
-        }
-    }
-}
-
-/// `[storage]`: where frames and the last good fit live.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct StorageSettings {
-    /// The data directory (created if missing).
-    pub data_dir: PathBuf,
-}
-
-impl Default for StorageSettings {
-    fn default() -> Self {
-        Self {
-            data_dir: PathBuf::from("data"),
-        }
-    }
-}
-
-/// Log output format.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum LogFormat {
-    /// Human-readable lines.
-    Human,
-    /// One JSON object a line.
-    Json,
-}
-
-/// `[logging]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LoggingSettings {
-    /// `human` or `json`.
-    pub format: LogFormat,
-    /// A tracing filter, e.g. `info` or `postfit=debug,tower=warn` (RUST_LOG overrides).
-    pub filter: String,
-}
-
-impl Default for LoggingSettings {
-    fn default() -> Self {
-        Self {
-            format: LogFormat::Human,
-            filter: "info".into(),
-        }
-    }
-}
-
-/// `[metrics]`: Prometheus metrics on their own HTTP port.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct MetricsSettings {
-    /// Whether `GET /metrics` is served at all.
-    pub enabled: bool,
-    /// Address and port of the metrics endpoint (plain HTTP).
-    pub listen: String,
-}
-
-impl Default for MetricsSettings {
-    fn default() -> Self {
-        Self {
-            enabled: true,
-            listen: "127.0.0.1:9464".into(),
-        }
-    }
-}
+use crate::acquisition::StorageSettings;
+use crate::api::{AuthSettings, ServerSettings};
+use crate::device::{DeviceSettings, FaultSettings};
+use crate::logging::LoggingSettings;
+use crate::metrics::MetricsSettings;
+use postfit_core::physics::ScannerParams;
+use postfit_core::scan::ScanSettings;
 
 /// The whole configuration as read.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -524,7 +309,7 @@ impl Settings {
 
     /// The limits of the simulated scanner these settings describe (the device thread
     /// derives the same from the scanner it runs).
-    fn simulator_limits(raw: &RawSettings) -> Result<crate::scan::Limits, ConfigError> {
+    fn simulator_limits(raw: &RawSettings) -> Result<postfit_core::scan::Limits, ConfigError> {
         let p = &raw.simulator.plant;
         let stroke = crate::device::scanner::major_loop_stroke_um(&raw.simulator).map_err(|e| {
             ConfigError::Invalid {
@@ -532,7 +317,7 @@ impl Settings {
                 message: format!("{} ({})", e.value, e.expected),
             }
         })?;
-        Ok(crate::scan::Limits::new(
+        Ok(postfit_core::scan::Limits::new(
             raw.simulator.sample_rate_hz,
             stroke,
             p.resonance_hz,
@@ -551,6 +336,8 @@ impl Settings {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::device::ClockKind;
+    use std::path::PathBuf;
 
     fn no_env() -> config::Environment {
         config::Environment::with_prefix("POSTFIT_TEST_NONE")

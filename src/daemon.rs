@@ -22,7 +22,7 @@ pub enum DaemonError {
     Store(#[from] crate::acquisition::StoreError),
     /// The simulator's parameters are invalid.
     #[error(transparent)]
-    Param(#[from] crate::physics::ParamError),
+    Param(#[from] postfit_core::physics::ParamError),
     /// An OS resource (thread, socket) failed.
     #[error("{0}")]
     Io(#[from] std::io::Error),

@@ -1,22 +1,20 @@
-//! postfit: accurate, low-noise driving of an SPM piezo x-scanner by *postfitting*.
+//! postfit: the daemon `postfitd`, which owns an SPM piezo x-scanner and serves the
+//! *postfitting* control scheme over gRPC.
 //!
-//! Before every image a high-gain PID prescans a few lines with the displacement
-//! sensor; its output, averaged and fitted with one polynomial per scan direction,
-//! then drives the scanner open-loop, sensor off, while the image is taken
-//! (`../shared/paper/`, DESIGN §1).
-//!
-//! The crate is cut so that the science is sans-I/O:
+//! The scheme itself (physics, control, prescan averaging, fit, refinement, scan
+//! settings) lives in the sans-I/O crate `postfit_core`; the generated gRPC code in
+//! `postfit_proto`; the GSF format in `postfit_gsf`. This crate is everything that
+//! touches the world:
 //!
 //! | module | owns |
 //! |---|---|
-//! | [`physics`] | the simulated world: piezo plant eqs (1)–(2), sensor, drift, grating |
-//! | [`control`] | the PID, the triangle reference and scan-line geometry |
-//! | [`postfit`] | prescan averaging, polynomial fit, refinement, truth metrics |
-//! | [`experiment`] | the methods of the paper run on the simulator, for comparison |
-//! | [`report`] | the comparison as table rows and PNG figures (writes files) |
+//! | [`device`] | the one device thread, the `Scanner` trait and its backends, jobs |
 //! | [`acquisition`] | frames on disk: GSF images, JSON metadata, crash-safe store |
-//! | [`ctl`] | `postfitctl`, the operators' CLI over the public gRPC API |
+//! | [`api`] | the tonic services, validation, auth, lease, errors → `Status` |
 //! | [`metrics`] | Prometheus metrics of the daemon, on their own HTTP port |
+//! | [`logging`] | the daemon's log lines: format and filter |
+//! | [`config`] | assembles each part's settings into one strict tree |
+//! | [`daemon`] | wires them together: start, serve, drain, park, stop |
 //!
 //! Conventions, stated once: positions in µm, voltages in V, time in s, rates in Hz;
 //! a scan line is a triangle period of trace (forward) then retrace (backward); the
@@ -25,13 +23,7 @@
 pub mod acquisition;
 pub mod api;
 pub mod config;
-pub mod control;
-pub mod ctl;
 pub mod daemon;
 pub mod device;
-pub mod experiment;
+pub mod logging;
 pub mod metrics;
-pub mod physics;
-pub mod postfit;
-pub mod report;
-pub mod scan;

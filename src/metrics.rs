@@ -34,7 +34,7 @@ use tokio::net::TcpListener;
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 
-use crate::api::pb;
+use postfit_proto as pb;
 use crate::device::{
     DeviceEvent, DeviceHandle, EventKind, FitRecord, FrameMeta, JobKind, JobState, ScannerState,
     StatusSnapshot,
@@ -610,6 +610,26 @@ pub async fn serve(
         .with_graceful_shutdown(shutdown.cancelled_owned())
         .await
 }
+
+/// `[metrics]`: Prometheus metrics on their own HTTP port.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MetricsSettings {
+    /// Whether `GET /metrics` is served at all.
+    pub enabled: bool,
+    /// Address and port of the metrics endpoint (plain HTTP).
+    pub listen: String,
+}
+
+impl Default for MetricsSettings {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            listen: "127.0.0.1:9464".into(),
+        }
+    }
+}
+
 
 #[cfg(test)]
 mod tests {

@@ -8,11 +8,11 @@
 //!
 //! | module | owns |
 //! |---|---|
-//! | [`gsf`] | the GSF format: writer and reader, no file system |
+//! | [`gsf`] | the GSF format (the `postfit-gsf` crate): writer and reader, no file system |
 //! | [`store`] | the frame directory layout, atomic writes, listing, state files |
 
-pub mod gsf;
 pub mod store;
 
-pub use gsf::{GsfData, GsfError, GsfImage, read_gsf, write_gsf};
-pub use store::{FrameFiles, FrameStore, StoreError};
+pub use postfit_gsf as gsf;
+pub use postfit_gsf::{GsfData, GsfError, GsfImage, read_gsf, write_gsf};
+pub use store::{FrameFiles, FrameStore, StorageSettings, StoreError};

@@ -644,6 +644,24 @@ fn io_error(action: &str, path: &Path, error: io::Error) -> StoreError {
     }
 }
 
+
+/// `[storage]`: where frames and the last good fit live.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StorageSettings {
+    /// The data directory (created if missing).
+    pub data_dir: PathBuf,
+}
+
+impl Default for StorageSettings {
+    fn default() -> Self {
+        Self {
+            data_dir: PathBuf::from("data"),
+        }
+    }
+}
+
+
 #[cfg(test)]
 mod tests {
     use super::*;

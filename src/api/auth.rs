@@ -19,7 +19,7 @@ use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 use tonic::Status;
 
-use crate::config::{Role, TokenSettings};
+use super::settings::{Role, TokenSettings};
 
 /// Who called, as the auth layer found: put in every request's extensions.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -11,8 +11,8 @@ use crate::device::{
     JobKind, JobState, PrescanRecord, ScannerState, Severity, SimFault, StatusSnapshot,
     TelemetryBatch,
 };
-use crate::postfit::{OrderResidual, TruthMetrics};
-use crate::scan::{FitOrderMode, RefitPolicy, ScanSettings, ScanSettingsPatch};
+use postfit_core::postfit::{OrderResidual, TruthMetrics};
+use postfit_core::scan::{FitOrderMode, RefitPolicy, ScanSettings, ScanSettingsPatch};
 
 /// A wall-clock time as a protobuf timestamp.
 pub fn timestamp(t: SystemTime) -> prost_types::Timestamp {
@@ -98,9 +98,10 @@ impl From<&JobInfo> for pb::Job {
     }
 }
 
-impl From<&ScanSettings> for pb::ScanSettings {
-    fn from(s: &ScanSettings) -> Self {
-        Self {
+/// The settings as the API shows them (a free function: both types are foreign here).
+pub fn settings(s: &ScanSettings) -> pb::ScanSettings {
+    {
+        pb::ScanSettings {
             range_um: Some(s.range_um),
             offset_um: Some(s.offset_um),
             pixels: Some(s.pixels),
@@ -125,10 +126,13 @@ impl From<&ScanSettings> for pb::ScanSettings {
     }
 }
 
-impl TryFrom<pb::ScanSettings> for ScanSettingsPatch {
-    type Error = Status;
-
-    fn try_from(s: pb::ScanSettings) -> Result<Self, Status> {
+/// A settings update from the API: unset fields keep their value.
+///
+/// # Errors
+///
+/// `INVALID_ARGUMENT` naming the field for an enum value outside the proto's.
+pub fn settings_patch(s: pb::ScanSettings) -> Result<ScanSettingsPatch, Status> {
+    {
         let fit_order_mode = match pb::FitOrderMode::try_from(s.fit_order_mode) {
             Ok(pb::FitOrderMode::Unspecified) => None,
             Ok(pb::FitOrderMode::Fixed) => Some(FitOrderMode::Fixed),
@@ -152,7 +156,7 @@ impl TryFrom<pb::ScanSettings> for ScanSettingsPatch {
                 )));
             }
         };
-        Ok(Self {
+        Ok(ScanSettingsPatch {
             range_um: s.range_um,
             offset_um: s.offset_um,
             pixels: s.pixels,
@@ -170,9 +174,10 @@ impl TryFrom<pb::ScanSettings> for ScanSettingsPatch {
     }
 }
 
-impl From<&OrderResidual> for pb::OrderResidual {
-    fn from(r: &OrderResidual) -> Self {
-        Self {
+/// One order's fit residual.
+pub fn order_residual(r: &OrderResidual) -> pb::OrderResidual {
+    {
+        pb::OrderResidual {
             order: r.order as u32,
             forward_rms_v: r.forward_rms_v,
             backward_rms_v: r.backward_rms_v,
@@ -196,8 +201,8 @@ impl From<&FitRecord> for pb::Fit {
             } as i32,
             created_at: Some(timestamp(f.created_at)),
             prescan_id: f.prescan_id.clone().unwrap_or_default(),
-            settings: Some((&f.settings).into()),
-            residual: Some((&f.residual).into()),
+            settings: Some(settings(&f.settings)),
+            residual: Some(order_residual(&f.residual)),
             locked: f.locked,
             continuous: f.fit.continuous,
             refinements: f.refinements as u32,
@@ -262,20 +267,21 @@ impl From<&PrescanRecord> for pb::Prescan {
             forward_v: p.average.forward.clone(),
             backward_v: p.average.backward.clone(),
             phase_u: (0..m).map(|j| 2.0 * j as f64 / m as f64 - 1.0).collect(),
-            residuals: p.sweep.iter().map(Into::into).collect(),
+            residuals: p.sweep.iter().map(order_residual).collect(),
             cycles_used: p.average.cycles_used as u32,
             cycles_dropped: p.cycles_dropped as u32,
             duration_s: p.duration_s,
             started_device_s: p.started_device_s,
-            settings: Some((&p.settings).into()),
+            settings: Some(settings(&p.settings)),
             tracking_rms_um: p.tracking_rms_um,
         }
     }
 }
 
-impl From<&TruthMetrics> for pb::TruthMetrics {
-    fn from(m: &TruthMetrics) -> Self {
-        Self {
+/// The truth metrics of a simulated drive, in the API's units.
+pub fn truth(m: &TruthMetrics) -> pb::TruthMetrics {
+    {
+        pb::TruthMetrics {
             rms_error_pct: m.rms_error_pct(),
             max_error_pct: m.max_error_pct(),
             rms_error_nm: m.rms_error_um * 1e3,
@@ -290,13 +296,13 @@ impl From<&FrameMeta> for pb::Frame {
         Self {
             id: f.id.clone(),
             created_at: Some(timestamp(f.created_at)),
-            settings: Some((&f.settings).into()),
+            settings: Some(settings(&f.settings)),
             fit: Some((&f.fit).into()),
             prescan_id: f.prescan_id.clone().unwrap_or_default(),
             started_device_s: f.started_device_s,
             duration_s: f.duration_s,
             prescan_duration_s: f.prescan_duration_s,
-            truth: f.truth.as_ref().map(Into::into),
+            truth: f.truth.as_ref().map(truth),
             drift_since_previous_fit_v: f.drift_since_previous_fit_v,
             files: f.files.clone(),
             pixels: f.pixels,

@@ -9,8 +9,8 @@ pub mod auth;
 pub mod convert;
 pub mod error;
 pub mod lease;
-pub mod pb;
 pub mod scanner;
+pub mod settings;
 pub mod simulator;
 
 use std::sync::Arc;
@@ -24,10 +24,9 @@ use crate::device::DeviceHandle;
 use pb::scanner_service_server::ScannerServiceServer;
 use pb::simulator_service_server::SimulatorServiceServer;
 
-/// Largest message the daemon sends: a 2048 × 2048 frame's pixels as doubles fit.
-/// Clients reading big frames with GetFrame must raise their own receive limit (or
-/// use WatchFrame, one line a message).
-pub const MAX_MESSAGE_BYTES: usize = 96 * 1024 * 1024;
+pub use postfit_proto as pb;
+pub use postfit_proto::MAX_MESSAGE_BYTES;
+pub use settings::{AuthSettings, Role, ServerSettings, TokenSettings};
 
 /// How the API serves: limits, auth, TLS.
 #[derive(Debug, Clone)]

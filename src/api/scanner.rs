@@ -16,12 +16,11 @@ use super::convert::{self, timestamp};
 use super::lease::{LeaseInfo, Leases};
 use super::pb;
 use super::pb::scanner_service_server::ScannerService;
-use crate::config::Role;
+use crate::api::Role;
 use crate::device::{
     Command, DeviceEvent, DeviceHandle, EventKind, FrameLine, FrameMeta, JobKind, JobState,
 };
 use crate::metrics::{Metrics, StreamKind, StreamMessage};
-use crate::scan::ScanSettingsPatch;
 
 /// A server stream of `T`.
 type ServerStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
@@ -262,7 +261,9 @@ impl ScannerService for ScannerApi {
         &self,
         _: Request<pb::GetScanSettingsRequest>,
     ) -> Result<Response<pb::ScanSettings>, Status> {
-        Ok(Response::new((&self.device.status().settings).into()))
+        Ok(Response::new(convert::settings(
+            &self.device.status().settings,
+        )))
     }
 
     async fn update_scan_settings(
@@ -271,7 +272,7 @@ impl ScannerService for ScannerApi {
     ) -> Result<Response<pb::ScanSettings>, Status> {
         let r = request.into_inner();
         self.leases.check(&r.lease_id)?;
-        let patch = ScanSettingsPatch::try_from(r.settings.unwrap_or_default())?;
+        let patch = convert::settings_patch(r.settings.unwrap_or_default())?;
         let settings = self
             .device
             .request(|reply| Command::UpdateSettings(patch, reply))
@@ -283,7 +284,7 @@ impl ScannerService for ScannerApi {
                 }
                 other => Status::from(other),
             })?;
-        Ok(Response::new((&settings).into()))
+        Ok(Response::new(convert::settings(&settings)))
     }
 
     async fn start_prescan(

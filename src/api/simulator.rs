@@ -118,11 +118,11 @@ impl SimulatorService for SimulatorApi {
                 .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
                 .unwrap_or_default()
         };
-        let metrics: Option<crate::postfit::TruthMetrics> =
+        let metrics: Option<postfit_core::postfit::TruthMetrics> =
             serde_json::from_value(truth["metrics"].clone()).ok();
         Ok(Response::new(pb::FrameTruth {
             frame_id: id,
-            metrics: metrics.as_ref().map(Into::into),
+            metrics: metrics.as_ref().map(super::convert::truth),
             trace_x_um: numbers("trace_x_um"),
             retrace_x_um: numbers("retrace_x_um"),
             pixels: meta["pixels"].as_u64().unwrap_or(0) as u32,

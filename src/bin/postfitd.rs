@@ -18,7 +18,8 @@ use clap::{Parser, Subcommand};
 use tokio_util::sync::CancellationToken;
 use tracing_subscriber::EnvFilter;
 
-use postfit::config::{LogFormat, Settings};
+use postfit::config::Settings;
+use postfit::logging::LogFormat;
 
 #[derive(Parser)]
 #[command(

@@ -11,12 +11,14 @@ use super::{
     ScannerState, Severity,
 };
 use crate::acquisition::{FrameFiles, GsfImage};
-use crate::config::PrescanFailure;
-use crate::control::{Half, Pid, PidGains, ScanLine};
-use crate::postfit::FitError;
-use crate::postfit::metrics::TruthAccumulator;
-use crate::postfit::{Fit, LearningSequence, OrderResidual, Polynomial, PrescanSequence, refine};
-use crate::scan::RefitPolicy;
+use super::settings::PrescanFailure;
+use postfit_core::control::{Half, Pid, PidGains, ScanLine};
+use postfit_core::postfit::FitError;
+use postfit_core::postfit::truth::TruthAccumulator;
+use postfit_core::postfit::{
+    Fit, LearningSequence, OrderResidual, Polynomial, PrescanSequence, refine,
+};
+use postfit_core::scan::RefitPolicy;
 
 impl Device {
     /// A fault when an RMS tracking error is not a number or above
@@ -646,7 +648,7 @@ impl Device {
 
     /// Whether a failed prescan may fall back to the fit in force: by policy, and only
     /// for a fit made for the same scan line.
-    fn may_use_last_good_fit(&self, settings: &crate::scan::ScanSettings) -> bool {
+    fn may_use_last_good_fit(&self, settings: &postfit_core::scan::ScanSettings) -> bool {
         self.config.faults.prescan_failure == PrescanFailure::UseLastGoodFit
             && self
                 .fit
@@ -726,7 +728,7 @@ impl Device {
 /// metres. Row 0 is line 0, the smallest y (`offset − range/2`), which Gwyddion shows
 /// at the top (its y axis points down); column 0 is the smallest x.
 fn gsf_channel<'a>(
-    s: &crate::scan::ScanSettings,
+    s: &postfit_core::scan::ScanSettings,
     title: &'a str,
     extra: &'a [(String, String)],
     data_m: &'a [f64],

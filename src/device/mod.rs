@@ -3,11 +3,12 @@
 //!
 //! Handlers never touch the hardware: they send a [`Command`] with a oneshot for the
 //! reply through a [`DeviceHandle`]; the thread answers, runs jobs sample by sample
-//! (the sequences of [`crate::postfit::sequence`]), and publishes the latest status on
+//! (the sequences of [`postfit_core::postfit::sequence`]), and publishes the latest status on
 //! a `watch` and events on bounded `broadcast` channels, which never block it.
 
 mod job;
 pub mod scanner;
+pub mod settings;
 mod thread;
 
 use std::sync::Arc;
@@ -15,13 +16,14 @@ use std::time::SystemTime;
 
 use serde::{Deserialize, Serialize};
 
+pub use settings::{DeviceSettings, FaultSettings, PrescanFailure};
 pub use scanner::{DeviceInfo, Reading, Scanner, SimFault, SimulatedScanner, SimulatorControl};
 pub use thread::{
     Command, DeviceConfig, DeviceHandle, DeviceThread, FrameInProgress, SimCommand, SimReply, spawn,
 };
 
-use crate::postfit::{AveragedCycle, Fit, OrderResidual, TruthMetrics};
-use crate::scan::{ScanSettings, SettingError};
+use postfit_core::postfit::{AveragedCycle, Fit, OrderResidual, TruthMetrics};
+use postfit_core::scan::{ScanSettings, SettingError};
 
 /// What the scanner is doing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

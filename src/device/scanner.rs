@@ -1,11 +1,11 @@
 //! The hardware boundary: the [`Scanner`] trait, and [`SimulatedScanner`] over
-//! [`crate::physics`].
+//! [`postfit_core::physics`].
 //!
 //! The trait is narrow on purpose: a sample in (the x drive and the y position), the
 //! readings out, the sensor switched, the limits reported. A real DAQ implements it
 //! without touching `api/` or `postfit/`; the device thread is the only caller.
 
-use crate::physics::{Grating, ParamError, ScannerModel, ScannerParams};
+use postfit_core::physics::{Grating, ParamError, ScannerModel, ScannerParams};
 
 /// What the hardware is.
 #[derive(Debug, Clone, PartialEq)]

@@ -14,11 +14,10 @@ use super::{
     TelemetryBatch,
 };
 use crate::acquisition::FrameStore;
-use crate::config::FaultSettings;
-use crate::config::PrescanFailure;
+use super::settings::{FaultSettings, PrescanFailure};
 use crate::device::Scanner;
-use crate::postfit::FitBasis;
-use crate::scan::{Limits, ScanSettings, ScanSettingsPatch};
+use postfit_core::postfit::FitBasis;
+use postfit_core::scan::{Limits, ScanSettings, ScanSettingsPatch};
 
 /// Speed of every y move that is not a line step, µm/s.
 pub const Y_SLEW_UM_PER_S: f64 = 100.0;

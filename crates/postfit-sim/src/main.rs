@@ -1,0 +1,685 @@
+//! `postfit-sim`: the simulated scanner, offline.
+//!
+//! - `postfit-sim compare` runs the comparison of DESIGN §6 (open loop, low- and
+//!   high-gain PID, postfit of orders 2..5, continuous, refined; fit residuals; drift;
+//!   speed) and prints it as a table or, with `--json`, one JSON object a line.
+//! - `postfit-sim plant` plays a user's drive waveform on the simulated plant (sensor
+//!   off) and writes the motion, so a waveform can be tried before it meets hardware.
+//! - `postfit-sim load` starts the real daemon on loopback and measures frames under
+//!   200 `WatchStatus` streams and a stalled client, and `GetStatus` latency at
+//!   1 000 requests/s (DESIGN §6; [`crate::load`]).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+
+use postfit_core::experiment::{Method, Rig, Scenario};
+use postfit_core::physics::ScannerParams;
+
+use crate::report::Row;
+
+mod load;
+mod report;
+
+#[derive(Parser)]
+#[command(
+    version,
+    about = "The postfit scanner simulator, offline: the paper's comparison, and a plant to try drive waveforms on"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Compare open loop, PID and postfit on the simulated scanner (DESIGN §6).
+    Compare(CompareArgs),
+    /// Play a drive waveform (CSV `t_s,drive_v`) on the simulated plant, sensor off.
+    Plant(PlantArgs),
+    /// Print the simulator's default parameters as TOML, a starting point for `--params`.
+    Params,
+    /// Measure postfit accuracy against the number of learning iterations K, for
+    /// continuous fits of order 4 and 5 (how the default K was chosen).
+    RefineSweep(SweepArgs),
+    /// Start the daemon in-process on loopback and measure it under load: frames with
+    /// and without 200 WatchStatus readers and a stalled client (real-time and virtual
+    /// clock), and GetStatus latency at 1000 requests/s from 8 clients (DESIGN §6).
+    Load(LoadArgs),
+}
+
+// Numeric arguments accept a leading `-` (`allow_negative_numbers`), so that a
+// negative value reaches the validation below and is refused with a message that says
+// what is allowed, instead of clap taking `-4` for an unknown flag.
+
+#[derive(Args)]
+struct SweepArgs {
+    /// Scan line rate, lines per second (> 0); repeat for several (default: 4 and 10).
+    #[arg(long = "line-rate", value_name = "HZ", allow_negative_numbers = true)]
+    line_rates: Vec<f64>,
+    /// Largest K measured.
+    #[arg(long, default_value_t = 5)]
+    max_k: usize,
+    /// Seed of every noise source and of the drift (0 ..= 2^64 − 1).
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_negative_numbers = true
+    )]
+    seed: i128,
+    /// One JSON object a line instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct CompareArgs {
+    /// Scan line rate, lines per second (> 0); repeat for several (default: 4 and 10).
+    #[arg(long = "line-rate", value_name = "HZ", allow_negative_numbers = true)]
+    line_rates: Vec<f64>,
+    /// Displacement sensor noise σ, nm RMS (≥ 0) [default: the params' `sensor.noise_um`,
+    /// 100 nm by default].
+    #[arg(long, value_name = "N", allow_negative_numbers = true)]
+    sigma_nm: Option<f64>,
+    /// Seed of every noise source and of the drift (0 ..= 2^64 − 1).
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_negative_numbers = true
+    )]
+    seed: i128,
+    /// Learning iterations of the `postfit_refined` method (with 0 that row is the
+    /// unrefined order-5 continuous fit, `postfit_order5_continuous`).
+    #[arg(long, value_name = "K")]
+    refinements: Option<usize>,
+    /// Simulator parameters (TOML; `postfit-sim params` prints the defaults to start from).
+    #[arg(long, value_name = "FILE")]
+    params: Option<PathBuf>,
+    /// One JSON object a line instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Write the paper's figures (Fig. 3, 4, 6) as PNGs into this directory (created
+    /// if missing; checked before the comparison runs).
+    #[arg(long, value_name = "DIR")]
+    plots: Option<PathBuf>,
+    /// Leave out the timing rows (they depend on the machine).
+    #[arg(long)]
+    no_timing: bool,
+}
+
+#[derive(Args)]
+struct LoadArgs {
+    /// Pixels per line of the real-time frame.
+    #[arg(long, value_name = "N", default_value_t = 64)]
+    realtime_pixels: u32,
+    /// Lines of the real-time frame.
+    #[arg(long, value_name = "N", default_value_t = 32)]
+    realtime_lines: u32,
+    /// Line rate of the real-time frame, lines/s.
+    #[arg(
+        long,
+        value_name = "HZ",
+        default_value_t = 10.0,
+        allow_negative_numbers = true
+    )]
+    realtime_line_rate: f64,
+    /// Frames per real-time scenario (one daemon, one after another).
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    realtime_frames: usize,
+    /// Pixels per line of the virtual-clock frame.
+    #[arg(long, value_name = "N", default_value_t = 256)]
+    virtual_pixels: u32,
+    /// Lines of the virtual-clock frame.
+    #[arg(long, value_name = "N", default_value_t = 256)]
+    virtual_lines: u32,
+    /// Line rate of the virtual-clock frame, lines/s.
+    #[arg(
+        long,
+        value_name = "HZ",
+        default_value_t = 4.0,
+        allow_negative_numbers = true
+    )]
+    virtual_line_rate: f64,
+    /// Frames per virtual-clock scenario.
+    #[arg(long, value_name = "N", default_value_t = 5)]
+    virtual_frames: usize,
+    /// WatchStatus readers in the loaded frame scenarios.
+    #[arg(long, value_name = "N", default_value_t = 200)]
+    streams: usize,
+    /// HTTP/2 connections the readers share, round robin [default: one per reader].
+    #[arg(long, value_name = "N")]
+    connections: Option<usize>,
+    /// Leave out the client that opens WatchStatus and WatchTelemetry and never reads.
+    #[arg(long)]
+    no_stalled: bool,
+    /// The stalled client's HTTP/2 window (stream and connection), bytes: what its
+    /// transport takes in before the daemon's side backs up (65535 is HTTP/2's default).
+    #[arg(long, value_name = "BYTES", default_value_t = 65_535)]
+    stalled_window: u32,
+    /// GetStatus clients, one connection each.
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    status_clients: usize,
+    /// GetStatus requests per second over all clients.
+    #[arg(
+        long,
+        value_name = "HZ",
+        default_value_t = 1000.0,
+        allow_negative_numbers = true
+    )]
+    status_rate: f64,
+    /// Measured seconds of each GetStatus run.
+    #[arg(
+        long,
+        value_name = "S",
+        default_value_t = 10.0,
+        allow_negative_numbers = true
+    )]
+    status_duration_s: f64,
+    /// Unmeasured seconds before it, at the same pace.
+    #[arg(
+        long,
+        value_name = "S",
+        default_value_t = 1.0,
+        allow_negative_numbers = true
+    )]
+    status_warmup_s: f64,
+    /// Skip the GetStatus run during a real-time frame (keep the idle one).
+    #[arg(long)]
+    no_status_during_frame: bool,
+    /// Skip the real-time frame scenarios.
+    #[arg(long)]
+    no_realtime: bool,
+    /// Skip the virtual-clock frame scenarios.
+    #[arg(long)]
+    no_virtual: bool,
+    /// Skip the GetStatus latency runs.
+    #[arg(long)]
+    no_status: bool,
+    /// Seed of the simulator (0 ..= 2^64 − 1).
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_negative_numbers = true
+    )]
+    seed: i128,
+    /// Longest one frame may take, s; a hung run ends with an error.
+    #[arg(
+        long,
+        value_name = "S",
+        default_value_t = 120.0,
+        allow_negative_numbers = true
+    )]
+    timeout_s: f64,
+    /// One JSON object a line (`table`: `load_frame`, `load_status`, `load_check`)
+    /// instead of tables.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct PlantArgs {
+    /// The drive waveform: CSV with a header and columns `t_s,drive_v`, times
+    /// increasing. Played as a DAC would: row i starts at DAC sample
+    /// s_i = round((t_i − t_0)/dt) and is held until the next row's sample (rows on the
+    /// same sample: the later wins); output runs from sample 0 to s_last inclusive, so
+    /// the last row plays for one sample. At most 100 000 000 samples (1000 s at
+    /// 100 kHz).
+    #[arg(long, value_name = "FILE.csv")]
+    drive: PathBuf,
+    /// Simulator parameters as TOML (`postfit-sim params` prints the defaults, with
+    /// sections `[plant]`, `[sensor]`, `[drift]`, `[grating]`); keys left out keep
+    /// their defaults, unknown keys are refused.
+    #[arg(long, value_name = "FILE.toml")]
+    params: Option<PathBuf>,
+    /// Where to write `t_s,drive_v,x_um,h_um,drive_cmd_v`, one row per DAC sample
+    /// (default: stdout): the sample's start time, the voltage applied at the piezo
+    /// during it (clamped to the drive limits, DAC-quantised, with amplifier noise),
+    /// the true position and the hysteresis state at its start, and the commanded
+    /// value from the waveform.
+    #[arg(long, value_name = "FILE.csv")]
+    out: Option<PathBuf>,
+    /// Seed of the amplifier noise and the drift (0 ..= 2^64 − 1).
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_negative_numbers = true
+    )]
+    seed: i128,
+    /// Switch the drift off (warm-up, creep, wander).
+    #[arg(long)]
+    no_drift: bool,
+}
+
+fn main() -> std::process::ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        // The reader went away (`postfit-sim compare | head`): not an error.
+        Err(e) if is_broken_pipe(&e) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("postfit-sim: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain()
+        .filter_map(|c| c.downcast_ref::<std::io::Error>())
+        .any(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+}
+
+/// Writes `text` to stdout, returning (not panicking on) a closed pipe.
+fn out(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut stdout = std::io::stdout().lock();
+    stdout.write_all(text.as_bytes())?;
+    Ok(())
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Compare(args) => compare(args),
+        Command::Plant(args) => plant(args),
+        Command::RefineSweep(args) => refine_sweep(args),
+        Command::Load(args) => load(args),
+        Command::Params => out(&toml::to_string_pretty(&ScannerParams::default())?),
+    }
+}
+
+/// The seed as the simulator takes it.
+fn seed(seed: i128) -> Result<u64> {
+    u64::try_from(seed).map_err(|_| {
+        anyhow::anyhow!("--seed must be a whole number from 0 to 18446744073709551615, got {seed}")
+    })
+}
+
+/// The line rates to run: the default pair when none is given; each must be finite and
+/// > 0; a repeated value is run once, at its first place.
+fn line_rates(given: &[f64]) -> Result<Vec<f64>> {
+    if given.is_empty() {
+        return Ok(vec![4.0, 10.0]);
+    }
+    let mut rates: Vec<f64> = Vec::with_capacity(given.len());
+    for &rate in given {
+        if !(rate.is_finite() && rate > 0.0) {
+            bail!("--line-rate must be a number > 0, got {rate}");
+        }
+        if !rates.contains(&rate) {
+            rates.push(rate);
+        }
+    }
+    Ok(rates)
+}
+
+fn refine_sweep(args: SweepArgs) -> Result<()> {
+    let rates = line_rates(&args.line_rates)?;
+    let seed = seed(args.seed)?;
+    if !args.json {
+        out("RMS position error (% of range) after K learning iterations, continuous fits\n")?;
+    }
+    for rate in rates {
+        let scenario = Scenario {
+            line_rate_hz: rate,
+            seed,
+            ..Scenario::default()
+        };
+        for order in [4, 5] {
+            let sweep = scenario.refinement_sweep(order, args.max_k)?;
+            if args.json {
+                for (k, m) in sweep.iter().enumerate() {
+                    let row = serde_json::json!({
+                        "table": "refine_sweep", "line_rate_hz": rate, "order": order, "iterations": k,
+                        "rms_error_pct": m.rms_error_pct(), "max_error_pct": m.max_error_pct(),
+                    });
+                    out(&format!("{row}\n"))?;
+                }
+            } else {
+                let cells: Vec<String> = sweep
+                    .iter()
+                    .enumerate()
+                    .map(|(k, m)| format!("K={k}: {:.3}", m.rms_error_pct()))
+                    .collect();
+                out(&format!(
+                    "{rate:>6.2} lines/s, order {order}:  {}\n",
+                    cells.join("  ")
+                ))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+fn load(args: LoadArgs) -> Result<()> {
+    use crate::load::{self, FrameSize, LoadConfig};
+    let config = LoadConfig {
+        realtime_frame: FrameSize {
+            pixels: args.realtime_pixels,
+            lines: args.realtime_lines,
+            line_rate_hz: args.realtime_line_rate,
+        },
+        realtime_frames: args.realtime_frames,
+        virtual_frame: FrameSize {
+            pixels: args.virtual_pixels,
+            lines: args.virtual_lines,
+            line_rate_hz: args.virtual_line_rate,
+        },
+        virtual_frames: args.virtual_frames,
+        realtime: !args.no_realtime,
+        virtual_clock: !args.no_virtual,
+        streams: args.streams,
+        connections: args.connections.unwrap_or(args.streams.max(1)),
+        stalled: !args.no_stalled,
+        stalled_window_bytes: args.stalled_window,
+        status: !args.no_status,
+        status_during_frame: !args.no_status_during_frame,
+        status_clients: args.status_clients,
+        status_rate_hz: args.status_rate,
+        status_duration_s: args.status_duration_s,
+        status_warmup_s: args.status_warmup_s,
+        seed: seed(args.seed)?,
+        timeout_s: args.timeout_s,
+    };
+    config.validate()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the runtime")?;
+    let start = std::time::Instant::now();
+    let progress = |line: &str| eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64());
+    let rows = runtime.block_on(load::run(&config, &progress))?;
+    if args.json {
+        for row in &rows {
+            out(&format!("{}\n", serde_json::to_string(row)?))?;
+        }
+    } else {
+        out(&load::render_text(&rows))?;
+    }
+    Ok(())
+}
+
+fn load_params(path: Option<&Path>) -> Result<ScannerParams> {
+    let params = match path {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?
+        }
+        None => ScannerParams::default(),
+    };
+    params.validate()?;
+    Ok(params)
+}
+
+/// Above this RMS error, % of range, the high-gain PID does not track, and the postfit
+/// rows, all fitted to its output, say nothing (it is 0.2–0.4 % at the defaults).
+const PID_HIGH_TRACKING_LIMIT_PCT: f64 = 2.0;
+
+/// Makes `dir` a directory to write figures into, before any time is spent on the
+/// comparison.
+fn prepare_plot_dir(dir: &Path) -> Result<()> {
+    if dir.exists() && !dir.is_dir() {
+        bail!(
+            "--plots {}: exists and is not a directory (give a directory to write the PNGs into)",
+            dir.display()
+        );
+    }
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("--plots {}: cannot create the directory", dir.display()))
+}
+
+fn compare(args: CompareArgs) -> Result<()> {
+    // Everything the user typed is checked before the first simulation.
+    let rates = line_rates(&args.line_rates)?;
+    let seed = seed(args.seed)?;
+    if let Some(sigma_nm) = args.sigma_nm
+        && !(sigma_nm.is_finite() && sigma_nm >= 0.0)
+    {
+        bail!("--sigma-nm must be a number ≥ 0, got {sigma_nm}");
+    }
+    let mut scanner = load_params(args.params.as_deref())?;
+    if let Some(sigma_nm) = args.sigma_nm {
+        scanner.sensor.noise_um = sigma_nm * 1e-3;
+    }
+    if let Some(dir) = &args.plots {
+        prepare_plot_dir(dir)?;
+    }
+    let mut base = Scenario {
+        scanner,
+        seed,
+        ..Scenario::default()
+    };
+    if let Some(k) = args.refinements {
+        base.refine.iterations = k;
+    }
+    let methods = Method::all(base.refine.iterations);
+    let emit = |rows: &[Row]| -> Result<()> {
+        if args.json {
+            for row in rows {
+                out(&format!("{}\n", serde_json::to_string(row)?))?;
+            }
+        } else {
+            out(&format!("{}\n", report::render_text(rows)))?;
+        }
+        Ok(())
+    };
+    let mut runs = Vec::new();
+    let mut untracked = Vec::new();
+    for &rate in &rates {
+        let scenario = Scenario {
+            line_rate_hz: rate,
+            ..base.clone()
+        };
+        let results = scenario
+            .run(&methods)
+            .with_context(|| format!("at {rate} lines/s"))?;
+        emit(&report::method_rows(
+            scenario.line()?.line_rate_hz(),
+            &results,
+        ))?;
+        let pid_high = results
+            .iter()
+            .find(|r| r.method == Method::PidHigh)
+            .map(|r| r.metrics.rms_error_pct());
+        if let Some(rms) = pid_high.filter(|&rms| rms > PID_HIGH_TRACKING_LIMIT_PCT || rms.is_nan())
+        {
+            untracked.push(format!("{rms:.1} % at {rate} lines/s"));
+        }
+        runs.push((scenario, results));
+    }
+    if !untracked.is_empty() {
+        eprintln!(
+            "postfit-sim: warning: pid_high does not track (RMS error {}; limit {PID_HIGH_TRACKING_LIMIT_PCT} %), and every postfit row is fitted to its output, so those rows are meaningless; with --params, check that the default high-gain tuning suits the plant (e.g. its resonance)",
+            untracked.join(", ")
+        );
+    }
+    // DESIGN §6: drift at 10 lines/s.
+    let drift_scenario = Scenario {
+        line_rate_hz: 10.0,
+        ..base.clone()
+    };
+    let drift = drift_scenario.drift(30.0).context("drift scenario")?;
+    emit(&report::drift_rows(10.0, &drift))?;
+    if !args.no_timing {
+        let speed = report::timing::closed_loop_speed(&base, 20.0)?;
+        let (cold, warm) = report::timing::fit_time_ms(&base, 200)?;
+        let timing = |what: &str, value: f64, unit: &str| Row::Timing {
+            what: what.into(),
+            value,
+            unit: unit.into(),
+        };
+        emit(&[
+            timing("closed_loop_simulation_speed", speed, "x_real_time"),
+            timing("fit_time_warm", warm, "ms"),
+            timing("fit_time_cold", cold, "ms"),
+        ])?;
+    }
+    if let Some(dir) = &args.plots {
+        let written = report::plots::write_all(dir, &base, &runs)?;
+        for p in written {
+            eprintln!("wrote {}", p.display());
+        }
+    }
+    Ok(())
+}
+
+/// The most DAC samples `plant` plays (1000 s at the default 100 kHz): a waveform
+/// longer than that is more likely a typo in `t_s` than a wish to wait for hours.
+const MAX_PLANT_SAMPLES: u64 = 100_000_000;
+
+/// A drive waveform read from CSV: `(t_s, drive_v)` rows, times strictly increasing.
+fn read_waveform(path: &Path) -> Result<Vec<(f64, f64)>> {
+    let name = path.display();
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .with_context(|| format!("opening {name}"))?;
+    let headers = reader
+        .headers()
+        .with_context(|| format!("{name} line 1 (the header)"))?
+        .clone();
+    if headers.iter().all(str::is_empty) {
+        bail!("{name} is empty: expected a header `t_s,drive_v` and rows");
+    }
+    let col = |column: &str| {
+        headers.iter().position(|h| h == column).with_context(|| {
+            format!("{name}: no column `{column}` (the header must name t_s and drive_v)")
+        })
+    };
+    let (ti, vi) = (col("t_s")?, col("drive_v")?);
+    let mut waveform: Vec<(f64, f64)> = Vec::new();
+    for record in reader.records() {
+        let record = record.map_err(|e| csv_error(&name, e))?;
+        let line = record.position().map_or(0, csv::Position::line);
+        let field = |idx: usize, column: &str| -> Result<f64> {
+            let text = record.get(idx).unwrap_or("");
+            let v: f64 = text.parse().with_context(|| {
+                format!("{name} line {line}: {column} `{text}` is not a number")
+            })?;
+            if !v.is_finite() {
+                bail!("{name} line {line}: {column} `{text}` is not finite");
+            }
+            Ok(v)
+        };
+        let (t, v) = (field(ti, "t_s")?, field(vi, "drive_v")?);
+        if let Some(&(prev, _)) = waveform.last()
+            && t <= prev
+        {
+            bail!("{name} line {line}: t_s {t} does not increase (previous {prev})");
+        }
+        waveform.push((t, v));
+    }
+    if waveform.is_empty() {
+        bail!("{name} has a header but no rows: expected rows `t_s,drive_v`");
+    }
+    Ok(waveform)
+}
+
+/// A CSV reading error as `FILE line N: what`, where csv knows the line.
+fn csv_error(name: &impl std::fmt::Display, e: csv::Error) -> anyhow::Error {
+    match e.kind() {
+        csv::ErrorKind::UnequalLengths {
+            pos: Some(pos),
+            expected_len,
+            len,
+        } => anyhow::anyhow!(
+            "{name} line {}: {len} fields, but the header has {expected_len}",
+            pos.line()
+        ),
+        csv::ErrorKind::Utf8 {
+            pos: Some(pos),
+            err,
+        } => {
+            anyhow::anyhow!("{name} line {}: not UTF-8 text ({err})", pos.line())
+        }
+        _ => anyhow::Error::new(e).context(format!("reading {name}")),
+    }
+}
+
+/// The DAC sample at which each row of `waveform` starts: `round((t_i − t_0)/dt)`.
+/// A row holds until the next row's start (of rows that start at the same sample the
+/// later wins), and the last row plays for exactly one sample, so the output has
+/// `starts.last() + 1` samples.
+///
+/// Rounding, not flooring: `0.3 / 1e-5` is 29 999.999…, and the row at 0.3 s belongs to
+/// sample 30 000, not to nothing.
+///
+/// # Errors
+/// More than [`MAX_PLANT_SAMPLES`] samples.
+fn dac_starts(waveform: &[(f64, f64)], dt_s: f64, sample_rate_hz: f64) -> Result<Vec<u64>> {
+    let t0 = waveform[0].0;
+    let duration_s = waveform[waveform.len() - 1].0 - t0;
+    let last = (duration_s / dt_s).round();
+    // Compared as a float first: a huge (or infinite) `last` never becomes an integer.
+    if last >= MAX_PLANT_SAMPLES as f64 || last.is_nan() {
+        bail!(
+            "the waveform lasts {duration_s} s, {} DAC samples at {sample_rate_hz} Hz; plant plays at most {MAX_PLANT_SAMPLES} samples ({} s at this rate)",
+            last + 1.0,
+            MAX_PLANT_SAMPLES as f64 / sample_rate_hz
+        );
+    }
+    Ok(waveform
+        .iter()
+        .map(|&(t, _)| ((t - t0) / dt_s).round() as u64)
+        .collect())
+}
+
+fn plant(args: PlantArgs) -> Result<()> {
+    let seed = seed(args.seed)?;
+    let mut params = load_params(args.params.as_deref())?;
+    if args.no_drift {
+        params.drift.enabled = false;
+    }
+    let waveform = read_waveform(&args.drive)?;
+    let dt = params.dt_s();
+    let starts = dac_starts(&waveform, dt, params.sample_rate_hz)
+        .with_context(|| args.drive.display().to_string())?;
+    let samples = starts[starts.len() - 1] + 1;
+    let mut rig = Rig::new(&params, seed)?;
+    rig.set_sensor(false);
+    let (min_v, max_v) = rig.model.drive_limits_v();
+    let t0 = waveform[0].0;
+    let out: Box<dyn std::io::Write> = match &args.out {
+        Some(p) => {
+            Box::new(std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?)
+        }
+        None => Box::new(std::io::stdout().lock()),
+    };
+    let mut writer = csv::Writer::from_writer(std::io::BufWriter::new(out));
+    writer.write_record(["t_s", "drive_v", "x_um", "h_um", "drive_cmd_v"])?;
+    let (mut row, mut clamped) = (0usize, 0u64);
+    for k in 0..samples {
+        while row + 1 < starts.len() && starts[row + 1] <= k {
+            row += 1;
+        }
+        let command_v = waveform[row].1;
+        if !(min_v..=max_v).contains(&command_v) {
+            clamped += 1;
+        }
+        // The row of sample k: the state at its start, and the voltage applied during
+        // it, which the plant knows only once it has stepped.
+        let t = t0 + k as f64 * dt;
+        let x = rig.model.true_um();
+        let h = rig.model.plant().h_um();
+        rig.step(command_v, None);
+        let applied_v = rig.model.applied_v();
+        writer.write_record(&[
+            format!("{t:.9}"),
+            format!("{applied_v}"),
+            format!("{x:.6}"),
+            format!("{h:.6}"),
+            format!("{command_v}"),
+        ])?;
+    }
+    writer.flush()?;
+    if clamped > 0 {
+        eprintln!(
+            "postfit-sim: warning: {clamped} of {samples} samples were outside the drive limits {min_v}..{max_v} V and were clamped"
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,372 @@
+//! One function per command: build the request, make the call, print the answer.
+
+use std::io::Read as _;
+use std::path::Path;
+
+use super::args::{
+    ChannelArg, Cli, ColormapArg, Command, ControlCommand, FaultCommand, FitCommand, FrameCommand,
+    FramesCommand, FramesGet, JobCommand, OnOff, SettingsCommand, SimCommand,
+};
+use super::client::{self, Clients};
+use super::error::CtlError;
+use super::output::Out;
+use super::watch::{self, JobStart};
+use super::{fit_file, human};
+use crate::frame_png::{self, Colormap, FrameChannel};
+use postfit_gsf::{self as gsf, GsfImage};
+use postfit_proto as pb;
+
+/// Runs the command of `cli`, printing to `out`.
+///
+/// # Errors
+/// Whatever stopped it; [`CtlError::exit_code`] gives the exit status.
+pub async fn run(cli: Cli, out: &Out) -> Result<(), CtlError> {
+    let mut c = client::connect(&cli.addr, cli.ca.as_deref(), cli.token.as_deref()).await?;
+    let lease_id = cli.lease.clone().unwrap_or_default();
+    match cli.command {
+        Command::Status => {
+            let status = c.scanner.get_status(pb::GetStatusRequest {}).await?;
+            out.message(status.get_ref(), human::status)
+        }
+        Command::Watch => watch::watch_status(&mut c, out).await,
+        Command::Telemetry { rate_hz } => watch::watch_telemetry(&mut c, rate_hz, out).await,
+        Command::Settings(SettingsCommand::Get) => {
+            let s = c
+                .scanner
+                .get_scan_settings(pb::GetScanSettingsRequest {})
+                .await?;
+            out.message(s.get_ref(), human::settings)
+        }
+        Command::Settings(SettingsCommand::Set(set)) => {
+            let request = pb::UpdateScanSettingsRequest {
+                settings: Some(set.to_pb()),
+                lease_id,
+            };
+            let s = c.scanner.update_scan_settings(request).await?;
+            out.message(s.get_ref(), human::settings)
+        }
+        Command::Prescan { watch } => {
+            start_job(&mut c, JobStart::Prescan, watch, lease_id, out).await
+        }
+        Command::Frame(FrameCommand::Start { watch }) => {
+            start_job(&mut c, JobStart::Frame, watch, lease_id, out).await
+        }
+        Command::Fit(FitCommand::Get) => {
+            let fit = c.scanner.get_fit(pb::GetFitRequest {}).await?;
+            out.message(fit.get_ref(), human::fit)
+        }
+        Command::Fit(FitCommand::Set { file, lock }) => {
+            let parsed = read_fit_file(&file)?;
+            let request = pb::SetFitRequest {
+                forward: Some(pb::Polynomial {
+                    coefficients: parsed.forward,
+                }),
+                backward: Some(pb::Polynomial {
+                    coefficients: parsed.backward,
+                }),
+                lock,
+                lease_id,
+            };
+            let fit = c.scanner.set_fit(request).await?;
+            out.message(fit.get_ref(), human::fit)
+        }
+        Command::Frames(FramesCommand::List { limit }) => {
+            let list = c
+                .scanner
+                .list_frames(pb::ListFramesRequest { limit })
+                .await?;
+            out.message(list.get_ref(), human::frames)
+        }
+        Command::Frames(FramesCommand::Get(args)) => frames_get(&mut c, &args, out).await,
+        Command::Frames(FramesCommand::Watch { id }) => {
+            let mut lines = c
+                .scanner
+                .watch_frame(pb::WatchFrameRequest {
+                    id: id.unwrap_or_default(),
+                })
+                .await?
+                .into_inner();
+            while let Some(line) = lines.message().await? {
+                out.message(&line, |l| {
+                    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+                    format!(
+                        "{}  line {:>4}/{}  mean height trace {:8.2} nm  retrace {:8.2} nm",
+                        l.frame_id,
+                        l.line + 1,
+                        l.lines,
+                        1e3 * mean(&l.trace_um),
+                        1e3 * mean(&l.retrace_um)
+                    )
+                })?;
+            }
+            Ok(())
+        }
+        Command::Fit(FitCommand::Prescan { id }) => {
+            let p = c
+                .scanner
+                .get_prescan(pb::GetPrescanRequest {
+                    id: id.unwrap_or_default(),
+                })
+                .await?;
+            out.message(p.get_ref(), |p| {
+                let mut text = format!(
+                    "prescan               {}\ncycles                {} used, {} dropped\nduration (s)          {:.3}\ntracking RMS (µm)     {:.4}\nresidual RMS (V)      order  forward  backward",
+                    p.id, p.cycles_used, p.cycles_dropped, p.duration_s, p.tracking_rms_um
+                );
+                for r in &p.residuals {
+                    text.push_str(&format!(
+                        "\n                      {:>5}  {:7.4}  {:8.4}",
+                        r.order, r.forward_rms_v, r.backward_rms_v
+                    ));
+                }
+                text
+            })
+        }
+        Command::Job(JobCommand::Get { id }) => {
+            let job = c.scanner.get_job(pb::GetJobRequest { id }).await?;
+            out.message(job.get_ref(), human::job)
+        }
+        Command::Job(JobCommand::Cancel { id }) => {
+            let job = c
+                .scanner
+                .cancel_job(pb::CancelJobRequest { id, lease_id })
+                .await?;
+            out.message(job.get_ref(), human::job)
+        }
+        Command::Control(ControlCommand::Acquire { holder, duration_s }) => {
+            let request = pb::AcquireControlRequest { holder, duration_s };
+            let lease = c.scanner.acquire_control(request).await?;
+            out.message(lease.get_ref(), human::lease)
+        }
+        Command::Control(ControlCommand::Renew { id, duration_s }) => {
+            let request = pb::RenewControlRequest {
+                lease_id: id,
+                duration_s,
+            };
+            let lease = c.scanner.renew_control(request).await?;
+            out.message(lease.get_ref(), human::lease)
+        }
+        Command::Control(ControlCommand::Release { id, force }) => {
+            let id = id.unwrap_or_default();
+            let request = pb::ReleaseControlRequest {
+                lease_id: id.clone(),
+                force,
+            };
+            let r = c.scanner.release_control(request).await?;
+            out.message(r.get_ref(), |_| {
+                if force {
+                    "released the lease in force (forced)".to_string()
+                } else {
+                    format!("released {id}")
+                }
+            })
+        }
+        Command::Fault(FaultCommand::Clear) => {
+            let request = pb::ClearFaultRequest { lease_id };
+            let status = c.scanner.clear_fault(request).await?;
+            out.message(status.get_ref(), human::status)
+        }
+        Command::Sim(SimCommand::Fault { fault, at_phase }) => {
+            let request = pb::InjectFaultRequest {
+                fault: pb::SimFault::from(fault) as i32,
+                at_phase: at_phase.unwrap_or_default(),
+                lease_id,
+            };
+            let r = c.simulator.inject_fault(request).await?;
+            out.message(r.get_ref(), |r| {
+                format!("fault                 {}", human::sim_fault_name(r.fault))
+            })
+        }
+        Command::Sim(SimCommand::Drift { state }) => {
+            let request = pb::SetDriftRequest {
+                enabled: state == OnOff::On,
+                lease_id,
+            };
+            let r = c.simulator.set_drift(request).await?;
+            out.message(r.get_ref(), |r| {
+                format!(
+                    "drift                 {}",
+                    if r.enabled { "on" } else { "off" }
+                )
+            })
+        }
+        Command::Sim(SimCommand::Truth { frame_id }) => {
+            let request = pb::GetFrameTruthRequest { id: frame_id };
+            let truth = c.simulator.get_frame_truth(request).await?;
+            out.message(truth.get_ref(), human::truth)
+        }
+        Command::Sim(SimCommand::Advance { seconds }) => {
+            let request = pb::AdvanceClockRequest { seconds, lease_id };
+            let r = c.simulator.advance_clock(request).await?;
+            out.message(r.get_ref(), |r| {
+                format!("device time (s)       {:.3}", r.device_time_s)
+            })
+        }
+    }
+}
+
+/// `prescan` / `frame start`, with or without `--watch`.
+async fn start_job(
+    c: &mut Clients,
+    start: JobStart,
+    follow: bool,
+    lease_id: String,
+    out: &Out,
+) -> Result<(), CtlError> {
+    if follow {
+        let job = watch::start_and_follow(c, start, lease_id, out).await?;
+        if out.json {
+            // The last event printed already says how the job ended.
+            return Ok(());
+        }
+        return out.text(&human::job(&job));
+    }
+    let job = match start {
+        JobStart::Frame => {
+            c.scanner
+                .start_frame(pb::StartFrameRequest { lease_id })
+                .await?
+        }
+        JobStart::Prescan => {
+            c.scanner
+                .start_prescan(pb::StartPrescanRequest { lease_id })
+                .await?
+        }
+    };
+    out.message(job.get_ref(), human::job)
+}
+
+/// Reads and parses a fit file (`-`: standard input).
+fn read_fit_file(path: &Path) -> Result<fit_file::FitFile, CtlError> {
+    let text = if path == Path::new("-") {
+        let mut text = String::new();
+        std::io::stdin()
+            .read_to_string(&mut text)
+            .map_err(|e| CtlError::io("standard input", e))?;
+        text
+    } else {
+        std::fs::read_to_string(path).map_err(|e| CtlError::io(path, e))?
+    };
+    fit_file::parse(&text).map_err(|message| CtlError::Data {
+        path: path.to_path_buf(),
+        message,
+    })
+}
+
+/// `frames get ID [--gsf DIR] [--png FILE]`.
+async fn frames_get(c: &mut Clients, args: &FramesGet, out: &Out) -> Result<(), CtlError> {
+    let include_pixels = args.gsf.is_some() || args.png.is_some();
+    let mut frame = c
+        .scanner
+        .get_frame(pb::GetFrameRequest {
+            id: args.id.clone(),
+            include_pixels,
+        })
+        .await?
+        .into_inner();
+    let mut written = Vec::new();
+    if include_pixels {
+        let n = frame.pixels as usize * frame.lines as usize;
+        if frame.trace_um.len() != n || frame.retrace_um.len() != n {
+            return Err(CtlError::from(tonic::Status::data_loss(format!(
+                "frame {} is {} × {} pixels but the daemon sent {} trace and {} retrace heights",
+                frame.id,
+                frame.pixels,
+                frame.lines,
+                frame.trace_um.len(),
+                frame.retrace_um.len()
+            ))));
+        }
+    }
+    if let Some(dir) = &args.gsf {
+        written.extend(write_gsf_files(dir, &frame)?);
+    }
+    if let Some(path) = &args.png {
+        let settings = frame.settings.unwrap_or_default();
+        let range_um = settings.range_um.unwrap_or(0.0);
+        let edge_um = settings.offset_um.unwrap_or(0.0) - range_um / 2.0;
+        let (name, heights) = match args.channel {
+            ChannelArg::Trace => ("trace", &frame.trace_um),
+            ChannelArg::Retrace => ("retrace", &frame.retrace_um),
+        };
+        let channel = FrameChannel {
+            frame_id: &frame.id,
+            channel: name,
+            pixels: frame.pixels as usize,
+            lines: frame.lines as usize,
+            range_um,
+            x_min_um: edge_um,
+            y_min_um: edge_um,
+            heights_um: heights,
+        };
+        let colormap = match args.colormap {
+            ColormapArg::Viridis => Colormap::Viridis,
+            ColormapArg::Gold => Colormap::Gold,
+            ColormapArg::Gray => Colormap::Gray,
+        };
+        frame_png::write_png(path, &channel, colormap, args.level).map_err(|e| {
+            // No half-drawn picture is left behind under the name asked for.
+            let _ = std::fs::remove_file(path);
+            CtlError::Io {
+                path: e.path,
+                message: e.message,
+            }
+        })?;
+        written.push(path.display().to_string());
+    }
+    // The pixels went to files; stdout keeps the metadata.
+    frame.trace_um.clear();
+    frame.retrace_um.clear();
+    out.message(&frame, human::frame)?;
+    if !out.json {
+        for file in written {
+            out.text(&format!("wrote {file}"))?;
+        }
+    }
+    Ok(())
+}
+
+/// Writes `<id>-trace.gsf` and `<id>-retrace.gsf` into `dir` (created if missing),
+/// each through a temporary file renamed into place; returns the paths written.
+fn write_gsf_files(dir: &Path, frame: &pb::Frame) -> Result<Vec<String>, CtlError> {
+    std::fs::create_dir_all(dir).map_err(|e| CtlError::io(dir, e))?;
+    let settings = frame.settings.unwrap_or_default();
+    let range_um = settings.range_um.unwrap_or(0.0);
+    let edge_m = (settings.offset_um.unwrap_or(0.0) - range_um / 2.0) * 1e-6;
+    let mut extra = vec![
+        ("FrameId".to_owned(), frame.id.clone()),
+        (
+            "LineRateHz".to_owned(),
+            frame.served_line_rate_hz.to_string(),
+        ),
+    ];
+    if let Some(fit) = &frame.fit {
+        extra.push(("FitOrder".to_owned(), fit.order.to_string()));
+    }
+    let mut written = Vec::new();
+    for (name, title, heights_um) in [
+        ("trace", "Topography (trace)", &frame.trace_um),
+        ("retrace", "Topography (retrace)", &frame.retrace_um),
+    ] {
+        let data_m: Vec<f64> = heights_um.iter().map(|h| h * 1e-6).collect();
+        let image = GsfImage {
+            x_res: frame.pixels as usize,
+            y_res: frame.lines as usize,
+            x_real_m: range_um * 1e-6,
+            y_real_m: range_um * 1e-6,
+            x_offset_m: edge_m,
+            y_offset_m: edge_m,
+            z_units: "m",
+            title,
+            extra: &extra,
+            data_m: &data_m,
+        };
+        let path = dir.join(format!("{}-{name}.gsf", frame.id));
+        let bytes = gsf::encode(&image).map_err(|e| CtlError::io(&path, e))?;
+        let temp = dir.join(format!(".{}-{name}.gsf.tmp", frame.id));
+        std::fs::write(&temp, &bytes).map_err(|e| CtlError::io(&temp, e))?;
+        std::fs::rename(&temp, &path).map_err(|e| CtlError::io(&path, e))?;
+        written.push(path.display().to_string());
+    }
+    Ok(written)
+}

@@ -1,0 +1,387 @@
+//! The human output of `postfitctl`: short aligned `label  value` blocks and one-line
+//! events, units in the labels (µm, V, %, s, Hz).
+
+use std::fmt::Write as _;
+
+use postfit_proto as pb;
+
+/// Label column width of the `label  value` blocks.
+const LABEL_WIDTH: usize = 22;
+
+/// `rows` as aligned `label  value` lines.
+fn block(rows: &[(&str, String)]) -> String {
+    let mut out = String::new();
+    for (label, value) in rows {
+        let _ = writeln!(out, "{label:<LABEL_WIDTH$}{value}");
+    }
+    out
+}
+
+macro_rules! enum_names {
+    ($($fn_name:ident: $ty:ident, $prefix:literal;)*) => {
+        $(
+            /// The enum value's name without its prefix (`IDLE`), or its number.
+            pub fn $fn_name(value: i32) -> String {
+                pb::$ty::try_from(value).map_or_else(
+                    |_| value.to_string(),
+                    |v| v.as_str_name().trim_start_matches($prefix).to_owned(),
+                )
+            }
+        )*
+    };
+}
+
+enum_names! {
+    state_name: ScannerState, "SCANNER_STATE_";
+    clock_name: ClockKind, "CLOCK_KIND_";
+    event_name: EventKind, "EVENT_KIND_";
+    job_state_name: JobState, "JOB_STATE_";
+    job_kind_name: JobKind, "JOB_KIND_";
+    fit_source_name: FitSource, "FIT_SOURCE_";
+    order_mode_name: FitOrderMode, "FIT_ORDER_MODE_";
+    refit_name: RefitPolicy, "REFIT_POLICY_";
+    sim_fault_name: SimFault, "SIM_FAULT_";
+}
+
+/// An optional value, or `-`.
+fn opt<T: std::fmt::Display>(v: Option<T>) -> String {
+    v.map_or_else(|| "-".to_owned(), |v| v.to_string())
+}
+
+/// A timestamp in RFC 3339, or `-`.
+fn time(t: Option<&prost_types::Timestamp>) -> String {
+    opt(t)
+}
+
+/// `job-3  FRAME  RUNNING  42.0 %  line 3/8`.
+pub fn job_summary(job: &pb::Job) -> String {
+    let mut s = format!(
+        "{}  {}  {}  {:.1} %",
+        job.id,
+        job_kind_name(job.kind),
+        job_state_name(job.state),
+        job.progress * 100.0
+    );
+    if !job.phase.is_empty() {
+        let _ = write!(s, "  {}", job.phase);
+    }
+    s
+}
+
+/// The status block.
+pub fn status(s: &pb::Status) -> String {
+    let mut rows = vec![("state", state_name(s.state))];
+    if let Some(d) = &s.device {
+        rows.push((
+            "device",
+            format!(
+                "{}, {} clock, {:.0} Hz sampling, drive {}..{} V, stroke {:.2}..{:.2} µm",
+                d.kind,
+                clock_name(d.clock).to_lowercase(),
+                d.sample_rate_hz,
+                d.drive_min_v,
+                d.drive_max_v,
+                d.stroke_min_um,
+                d.stroke_max_um
+            ),
+        ));
+    }
+    rows.push(("device time (s)", format!("{:.3}", s.device_time_s)));
+    rows.push(("max lateness (s)", format!("{:.6}", s.max_lateness_s)));
+    rows.push(("frames completed", s.frames_completed.to_string()));
+    rows.push((
+        "control lease",
+        s.control_holder
+            .as_ref()
+            .map_or_else(|| "free".to_owned(), |h| format!("held by {h}")),
+    ));
+    rows.push(("job", s.job.as_ref().map_or("-".into(), job_summary)));
+    rows.push(("fit", s.fit.as_ref().map_or("none".into(), fit_summary)));
+    if let Some(f) = &s.fault {
+        let job = if f.job_id.is_empty() {
+            String::new()
+        } else {
+            format!(" (job {})", f.job_id)
+        };
+        let severity = pb::FaultSeverity::try_from(f.severity)
+            .map_or("UNKNOWN", |s| s.as_str_name())
+            .trim_start_matches("FAULT_SEVERITY_");
+        rows.push((
+            "fault",
+            format!("{severity}: {} at {:.3} s{job}", f.reason, f.at_device_s),
+        ));
+    }
+    block(&rows)
+}
+
+/// `order 5 PRESCAN prescan-2, 4 coefficients/half, locked`.
+fn fit_summary(f: &pb::Fit) -> String {
+    let mut s = format!("order {} from {}", f.order, fit_source_name(f.source));
+    if !f.prescan_id.is_empty() {
+        let _ = write!(s, " {}", f.prescan_id);
+    }
+    if f.locked {
+        s.push_str(", locked");
+    }
+    s
+}
+
+/// One line per status event: device time, kind, state, the job, the frame.
+pub fn event_line(e: &pb::StatusEvent) -> String {
+    let status = e.status.clone().unwrap_or_default();
+    let mut s = format!(
+        "{:>10.3} s  {:<17} {:<12}",
+        status.device_time_s,
+        event_name(e.kind),
+        state_name(status.state)
+    );
+    if let Some(job) = &status.job {
+        let _ = write!(s, " {}", job_summary(job));
+        if !job.error.is_empty() {
+            let _ = write!(s, "  error: {}", job.error);
+        }
+    }
+    if !e.frame_id.is_empty() {
+        let _ = write!(s, "  frame {}", e.frame_id);
+    }
+    if let Some(f) = &status.fault {
+        let _ = write!(s, "  fault: {}", f.reason);
+    }
+    if e.lagged > 0 {
+        let _ = write!(s, "  ({} events missed)", e.lagged);
+    }
+    s.trim_end().to_owned()
+}
+
+/// The scan settings block.
+pub fn settings(s: &pb::ScanSettings) -> String {
+    block(&[
+        ("range (µm)", opt(s.range_um)),
+        ("offset (µm)", opt(s.offset_um)),
+        ("pixels", opt(s.pixels)),
+        ("lines", opt(s.lines)),
+        ("line rate (Hz)", opt(s.line_rate_hz)),
+        ("prescan cycles", opt(s.prescan_cycles)),
+        ("fit order", opt(s.fit_order)),
+        ("fit order mode", order_mode_name(s.fit_order_mode)),
+        ("fit continuous", opt(s.fit_continuous)),
+        ("refine iterations", opt(s.refine_iterations)),
+        ("refit policy", refit_name(s.refit_policy)),
+        ("refit max age (s)", opt(s.refit_max_age_s)),
+        ("lead-in cycles", opt(s.lead_in_cycles)),
+    ])
+}
+
+/// The job block.
+pub fn job(j: &pb::Job) -> String {
+    let mut rows = vec![
+        ("job", j.id.clone()),
+        ("kind", job_kind_name(j.kind)),
+        ("state", job_state_name(j.state)),
+        ("progress (%)", format!("{:.1}", j.progress * 100.0)),
+        ("phase", j.phase.clone()),
+    ];
+    if !j.error.is_empty() {
+        rows.push(("error", j.error.clone()));
+    }
+    if !j.frame_id.is_empty() {
+        rows.push(("frame", j.frame_id.clone()));
+    }
+    if !j.prescan_id.is_empty() {
+        rows.push(("prescan", j.prescan_id.clone()));
+    }
+    rows.push(("started (device s)", format!("{:.3}", j.started_device_s)));
+    if j.ended_device_s > 0.0 {
+        rows.push(("ended (device s)", format!("{:.3}", j.ended_device_s)));
+    }
+    rows.push(("created", time(j.created_at.as_ref())));
+    block(&rows)
+}
+
+/// Coefficients as `c0 c1 …` with enough digits to reuse.
+fn coefficients(p: Option<&pb::Polynomial>) -> String {
+    p.map_or_else(
+        || "-".into(),
+        |p| {
+            p.coefficients
+                .iter()
+                .map(|c| format!("{c:.6}"))
+                .collect::<Vec<_>>()
+                .join("  ")
+        },
+    )
+}
+
+/// The fit block.
+pub fn fit(f: &pb::Fit) -> String {
+    let mut rows = vec![
+        ("order", f.order.to_string()),
+        ("source", fit_source_name(f.source)),
+        ("forward c0.. (V)", coefficients(f.forward.as_ref())),
+        ("backward c0.. (V)", coefficients(f.backward.as_ref())),
+        ("locked", f.locked.to_string()),
+        ("continuous", f.continuous.to_string()),
+        ("refinements", f.refinements.to_string()),
+    ];
+    if !f.prescan_id.is_empty() {
+        rows.push(("prescan", f.prescan_id.clone()));
+    }
+    if let Some(r) = &f.residual {
+        rows.push((
+            "residual fwd/bwd (V)",
+            format!("{:.4} / {:.4}", r.forward_rms_v, r.backward_rms_v),
+        ));
+    }
+    if let Some(s) = &f.settings {
+        rows.push((
+            "for range/offset (µm)",
+            format!("{} / {}", opt(s.range_um), opt(s.offset_um)),
+        ));
+        rows.push(("for line rate (Hz)", opt(s.line_rate_hz)));
+    }
+    rows.push(("created", time(f.created_at.as_ref())));
+    rows.push(("created (device s)", format!("{:.3}", f.created_device_s)));
+    block(&rows)
+}
+
+/// The truth metrics as `RMS 0.12 % (21 nm), max 0.4 %, noise 0.5 nm`.
+fn truth_summary(t: &pb::TruthMetrics) -> String {
+    format!(
+        "RMS {:.3} % ({:.1} nm), max {:.3} %, noise {:.2} nm, ringing {:.2} nm",
+        t.rms_error_pct, t.rms_error_nm, t.max_error_pct, t.noise_rms_nm, t.ringing_rms_nm
+    )
+}
+
+/// The frame block (metadata; pixels go to files).
+pub fn frame(f: &pb::Frame) -> String {
+    let s = f.settings.unwrap_or_default();
+    let mut rows = vec![
+        ("frame", f.id.clone()),
+        ("created", time(f.created_at.as_ref())),
+        ("size (px)", format!("{} × {}", f.pixels, f.lines)),
+        (
+            "range/offset (µm)",
+            format!("{} / {}", opt(s.range_um), opt(s.offset_um)),
+        ),
+        ("line rate (Hz)", format!("{}", f.served_line_rate_hz)),
+        ("started (device s)", format!("{:.3}", f.started_device_s)),
+        ("duration (s)", format!("{:.3}", f.duration_s)),
+        ("prescan+fit (s)", format!("{:.3}", f.prescan_duration_s)),
+    ];
+    if !f.prescan_id.is_empty() {
+        rows.push(("prescan", f.prescan_id.clone()));
+    }
+    if let Some(fit) = &f.fit {
+        rows.push(("fit", fit_summary(fit)));
+    }
+    if let Some(d) = f.drift_since_previous_fit_v {
+        rows.push(("fit drift (V RMS)", format!("{d:.4}")));
+    }
+    if let Some(t) = &f.truth {
+        rows.push(("truth", truth_summary(t)));
+    }
+    for w in &f.warnings {
+        rows.push(("warning", w.clone()));
+    }
+    for file in &f.files {
+        rows.push(("file (daemon side)", file.clone()));
+    }
+    block(&rows)
+}
+
+/// Stored frames as a table, newest first.
+pub fn frames(list: &pb::ListFramesResponse) -> String {
+    let mut out = format!(
+        "{:<16} {:<28} {:>11} {:>10} {:>9} {:>9} {:>7}\n",
+        "frame", "created", "size (px)", "range (µm)", "rate (Hz)", "time (s)", "RMS %"
+    );
+    for f in &list.frames {
+        let s = f.settings.unwrap_or_default();
+        let _ = writeln!(
+            out,
+            "{:<16} {:<28} {:>11} {:>10} {:>9} {:>9.2} {:>7}",
+            f.id,
+            time(f.created_at.as_ref()),
+            format!("{}×{}", f.pixels, f.lines),
+            opt(s.range_um),
+            format!("{:.3}", f.served_line_rate_hz),
+            f.duration_s,
+            f.truth
+                .as_ref()
+                .map_or("-".into(), |t| format!("{:.3}", t.rms_error_pct)),
+        );
+    }
+    out
+}
+
+/// The lease block, with the line to paste into a shell.
+pub fn lease(l: &pb::ControlLease) -> String {
+    let mut out = block(&[
+        ("lease", l.lease_id.clone()),
+        ("holder", l.holder.clone()),
+        ("expires", time(l.expires_at.as_ref())),
+    ]);
+    let _ = writeln!(out, "\nexport POSTFIT_LEASE={}", l.lease_id);
+    out
+}
+
+/// The simulator's truth of a frame: the metrics and the size.
+pub fn truth(t: &pb::FrameTruth) -> String {
+    let mut rows = vec![
+        ("frame", t.frame_id.clone()),
+        ("size (px)", format!("{} × {}", t.pixels, t.lines)),
+    ];
+    if let Some(m) = &t.metrics {
+        rows.push(("RMS error (%)", format!("{:.4}", m.rms_error_pct)));
+        rows.push(("max error (%)", format!("{:.4}", m.max_error_pct)));
+        rows.push(("RMS error (nm)", format!("{:.2}", m.rms_error_nm)));
+        rows.push(("noise (nm RMS)", format!("{:.3}", m.noise_rms_nm)));
+        rows.push(("ringing (nm RMS)", format!("{:.3}", m.ringing_rms_nm)));
+    }
+    rows.push((
+        "true x (µm)",
+        "per pixel in --json (traceXUm, retraceXUm)".into(),
+    ));
+    block(&rows)
+}
+
+/// The header of the telemetry columns.
+pub const TELEMETRY_HEADER: &str = "      t (s)  reference (µm)  measured (µm)  drive (V)";
+
+/// One telemetry batch as rows of the columns of [`TELEMETRY_HEADER`].
+pub fn telemetry_rows(b: &pb::TelemetryBatch) -> String {
+    let mut out = String::new();
+    let n = b.device_time_s.len();
+    let at = |v: &[f64], i: usize| v.get(i).copied().unwrap_or(f64::NAN);
+    for i in 0..n {
+        let _ = writeln!(
+            out,
+            "{:>11.5} {:>15.4} {:>14.4} {:>10.4}",
+            b.device_time_s[i],
+            at(&b.reference_um, i),
+            at(&b.measured_um, i),
+            at(&b.drive_v, i)
+        );
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn enum_names_lose_their_prefix() {
+        assert_eq!(state_name(pb::ScannerState::Scanning as i32), "SCANNING");
+        assert_eq!(job_state_name(pb::JobState::Done as i32), "DONE");
+        assert_eq!(state_name(99), "99");
+    }
+
+    #[test]
+    fn blocks_are_aligned() {
+        let text = block(&[("a", "1".into()), ("longer (µm)", "2".into())]);
+        for line in text.lines() {
+            assert_eq!(line.chars().count(), LABEL_WIDTH + 1, "{line:?}");
+        }
+    }
+}

@@ -1,0 +1,650 @@
+//! `postfitctl` as an operator runs it: the real binary as a child process against the
+//! real daemon (in this process, virtual clock, loopback, temporary data directory).
+//! Its output is checked against the daemon's own answers through the generated
+//! client, the GSF files against the project's reader, the PNG against the frame's
+//! heights after decoding it with the independent `png` crate.
+
+#[path = "../../../tests/it/common/mod.rs"]
+mod common;
+
+use std::path::Path;
+use std::process::Output;
+
+use common::{JOB_TIMEOUT, TestDaemon, frame, small};
+use postfit::api::pb;
+use postfitctl::frame_png;
+use serde_json::Value;
+
+/// Runs `postfitctl --addr HOST:PORT ARGS…` (no scheme: the bare form is accepted),
+/// with none of the POSTFIT_ environment of the caller, and waits for it (bounded).
+async fn ctl(d: &TestDaemon, args: &[&str]) -> Output {
+    ctl_at(&d.addr.to_string(), args).await
+}
+
+async fn ctl_at(addr: &str, args: &[&str]) -> Output {
+    let mut command = tokio::process::Command::new(env!("CARGO_BIN_EXE_postfitctl"));
+    command
+        .arg("--addr")
+        .arg(addr)
+        .args(args)
+        .env_remove("POSTFIT_ADDR")
+        .env_remove("POSTFIT_TOKEN")
+        .env_remove("POSTFIT_LEASE")
+        .stdin(std::process::Stdio::null())
+        .kill_on_drop(true);
+    tokio::time::timeout(JOB_TIMEOUT, command.output())
+        .await
+        .unwrap_or_else(|_| panic!("postfitctl {args:?} did not finish within {JOB_TIMEOUT:?}"))
+        .expect("postfitctl runs")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8(o.stdout.clone()).expect("UTF-8 stdout")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8(o.stderr.clone()).expect("UTF-8 stderr")
+}
+
+/// Asserts success and returns stdout parsed as one JSON document.
+fn json_ok(o: &Output) -> Value {
+    assert!(o.status.success(), "exit {:?}: {}", o.status, stderr(o));
+    serde_json::from_str(&stdout(o)).unwrap_or_else(|e| panic!("{e}: {}", stdout(o)))
+}
+
+/// Asserts exit `code` and one line on stderr starting with `prefix`.
+fn assert_error(o: &Output, code: i32, prefix: &str) {
+    let err = stderr(o);
+    assert_eq!(o.status.code(), Some(code), "stderr: {err}");
+    assert_eq!(err.lines().count(), 1, "one line: {err:?}");
+    assert!(err.starts_with(prefix), "{err:?} starts with {prefix:?}");
+}
+
+#[tokio::test]
+async fn status_json_has_the_fields_of_the_status_message() {
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    let want = c
+        .get_status(pb::GetStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let v = json_ok(&ctl(&d, &["status", "--json"]).await);
+    // Every field without presence is there, by its proto3 JSON name.
+    for key in [
+        "state",
+        "device",
+        "deviceTimeS",
+        "maxLatenessS",
+        "framesCompleted",
+    ] {
+        assert!(v.get(key).is_some(), "{key} in {v}");
+    }
+    assert_eq!(v["state"], "SCANNER_STATE_IDLE");
+    assert_eq!(v["framesCompleted"], want.frames_completed.to_string());
+    let device = want.device.unwrap();
+    assert_eq!(v["device"]["kind"], device.kind.as_str());
+    assert_eq!(v["device"]["sampleRateHz"], device.sample_rate_hz);
+    assert_eq!(v["device"]["driveMaxV"], device.drive_max_v);
+    assert_eq!(v["device"]["clock"], "CLOCK_KIND_VIRTUAL");
+    assert!(
+        v.get("job").is_none(),
+        "no job runs: the optional is left out"
+    );
+
+    // The human form names the state and the units.
+    let human = ctl(&d, &["status"]).await;
+    assert!(human.status.success());
+    let text = stdout(&human);
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with("state") && l.ends_with("IDLE")),
+        "{text}"
+    );
+    assert!(text.contains("device time (s)"), "{text}");
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn frame_start_watch_follows_the_job_to_its_end_and_the_frame_is_listed() {
+    let d = TestDaemon::start(small).await;
+    let out = ctl(&d, &["frame", "start", "--watch", "--json"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let events: Vec<Value> = stdout(&out)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect();
+    assert!(events.len() >= 2, "progress and the end: {events:?}");
+    let last = events.last().unwrap();
+    assert_eq!(last["kind"], "EVENT_KIND_JOB_ENDED");
+    let job = &last["status"]["job"];
+    assert_eq!(job["state"], "JOB_STATE_DONE");
+    assert_eq!(job["kind"], "JOB_KIND_FRAME");
+    let job_id = job["id"].as_str().unwrap();
+    let frame_id = job["frameId"].as_str().unwrap().to_owned();
+    assert!(frame_id.starts_with("frame-"), "{frame_id}");
+    // Every event printed is of this job; progress never goes back.
+    let mut progress = 0.0;
+    for e in &events {
+        assert_eq!(e["status"]["job"]["id"], job_id);
+        let p = e["status"]["job"]["progress"].as_f64().unwrap();
+        assert!(p >= progress, "{p} after {progress}");
+        progress = p;
+    }
+
+    // The daemon agrees.
+    let mut c = d.scanner().await;
+    let record = c
+        .get_job(pb::GetJobRequest { id: job_id.into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(record.state, pb::JobState::Done as i32);
+    assert_eq!(record.frame_id, frame_id);
+
+    let list = json_ok(&ctl(&d, &["frames", "list", "--json"]).await);
+    let frames = list["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 1);
+    assert_eq!(frames[0]["id"], frame_id.as_str());
+    assert_eq!(frames[0]["pixels"], 32);
+    assert_eq!(frames[0]["lines"], 8);
+
+    // The stored frame's lines, one JSON message each, equal GetFrame's pixels.
+    let out = ctl(&d, &["frames", "watch", &frame_id, "--json"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let lines: Vec<Value> = stdout(&out)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 8);
+    let pixels = c
+        .get_frame(pb::GetFrameRequest {
+            id: frame_id.clone(),
+            include_pixels: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    for (l, line) in lines.iter().enumerate() {
+        assert_eq!(line["line"], l as u64);
+        let trace: Vec<f64> = line["traceUm"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        // Equal to the last bit but for serde_json's default float parsing (1 ulp).
+        for (a, b) in trace.iter().zip(&pixels.trace_um[l * 32..(l + 1) * 32]) {
+            assert!((a - b).abs() <= 1e-15 * b.abs(), "line {l}: {a} vs {b}");
+        }
+        assert_eq!(trace.len(), 32);
+    }
+    // The prescan behind the fit: residuals of orders 2..5, as GetPrescan has them.
+    let p = json_ok(&ctl(&d, &["fit", "prescan", "--json"]).await);
+    let want = c
+        .get_prescan(pb::GetPrescanRequest { id: String::new() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(p["id"], want.id.as_str());
+    assert_eq!(
+        p["residuals"].as_array().unwrap().len(),
+        want.residuals.len()
+    );
+    assert_eq!(want.residuals.len(), 4);
+
+    // Without a terminal and without --json: the events as text lines, then the job.
+    let out = ctl(&d, &["prescan", "--watch"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(text.starts_with("started job-"), "{text}");
+    assert!(text.contains("JOB_ENDED"), "{text}");
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with("state") && l.ends_with("DONE")),
+        "{text}"
+    );
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn a_failed_job_under_watch_exits_10_with_its_error() {
+    let d = TestDaemon::start(small).await;
+    let inject = json_ok(&ctl(&d, &["sim", "fault", "dropout", "--json"]).await);
+    assert_eq!(inject["fault"], "SIM_FAULT_SENSOR_DROPOUT");
+    let out = ctl(&d, &["prescan", "--watch", "--json"]).await;
+    assert_error(&out, 10, "postfitctl: job job-");
+    assert!(stderr(&out).contains("failed: "), "{}", stderr(&out));
+    assert!(stderr(&out).contains("dropout"), "{}", stderr(&out));
+    // The scanner is in fault, a frame is refused (FAILED_PRECONDITION = 9), and
+    // `fault clear` brings it back once the sensor is fixed.
+    let status = json_ok(&ctl(&d, &["status", "--json"]).await);
+    assert_eq!(status["state"], "SCANNER_STATE_FAULT");
+    assert_eq!(status["fault"]["severity"], "FAULT_SEVERITY_ERROR");
+    assert_error(&ctl(&d, &["frame", "start"]).await, 9, "postfitctl: ");
+    json_ok(&ctl(&d, &["sim", "fault", "none", "--json"]).await);
+    let cleared = json_ok(&ctl(&d, &["fault", "clear", "--json"]).await);
+    assert_eq!(cleared["state"], "SCANNER_STATE_IDLE");
+    d.stop().await;
+}
+
+/// Pearson correlation.
+fn correlation(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        sab += (x - ma) * (y - mb);
+        saa += (x - ma) * (x - ma);
+        sbb += (y - mb) * (y - mb);
+    }
+    sab / (saa * sbb).sqrt()
+}
+
+/// Decodes an RGB(A) PNG: (width, height, RGB bytes row by row).
+fn decode_png(path: &Path) -> (u32, u32, Vec<[u8; 3]>) {
+    let decoder = png::Decoder::new(std::fs::File::open(path).expect("the PNG exists"));
+    let mut reader = decoder.read_info().expect("a PNG header");
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).expect("a PNG frame");
+    let channels = match info.color_type {
+        png::ColorType::Rgb => 3,
+        png::ColorType::Rgba => 4,
+        other => panic!("unexpected colour type {other:?}"),
+    };
+    assert_eq!(info.bit_depth, png::BitDepth::Eight);
+    let pixels = buf[..info.buffer_size()]
+        .chunks(channels)
+        .map(|c| [c[0], c[1], c[2]])
+        .collect();
+    (info.width, info.height, pixels)
+}
+
+#[tokio::test]
+async fn frames_get_png_shows_the_grating_and_gsf_files_hold_the_frame() {
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    let id = frame(&mut c).await.id;
+    let data = c
+        .get_frame(pb::GetFrameRequest {
+            id: id.clone(),
+            include_pixels: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let (pixels, lines) = (data.pixels as usize, data.lines as usize);
+    assert_eq!((pixels, lines), (32, 8));
+
+    let dir = tempfile::tempdir().unwrap();
+    let png_path = dir.path().join("f.png");
+    let gsf_dir = dir.path().join("gsf");
+    let out = ctl(
+        &d,
+        &[
+            "frames",
+            "get",
+            &id,
+            "--png",
+            png_path.to_str().unwrap(),
+            "--gsf",
+            gsf_dir.to_str().unwrap(),
+            "--json",
+        ],
+    )
+    .await;
+    let meta = json_ok(&out);
+    assert_eq!(meta["id"], id.as_str());
+    assert_eq!(meta["traceUm"], Value::Array(vec![]), "pixels go to files");
+
+    // The designed size: 32 × 8 pixels become 16 × 64 blocks, a 512 × 512 image area
+    // inside margins of 84 (left), 56 (top), 86 (bottom) and 148 (colour bar) pixels.
+    let layout = frame_png::layout(pixels, lines);
+    assert_eq!(
+        (
+            layout.scale_x,
+            layout.scale_y,
+            layout.image_width,
+            layout.image_height
+        ),
+        (16, 64, 512, 512)
+    );
+    let (width, height, rgb) = decode_png(&png_path);
+    assert_eq!((width, height), (84 + 512 + 148, 56 + 512 + 86));
+    assert_eq!((width, height), (layout.width, layout.height));
+
+    // Pixel-exact: every block is one colour. Its lightness follows the height.
+    let at = |x: u32, y: u32| rgb[(y * width + x) as usize];
+    let luma =
+        |c: [u8; 3]| 0.2126 * f64::from(c[0]) + 0.7152 * f64::from(c[1]) + 0.0722 * f64::from(c[2]);
+    let mut block_luma = Vec::with_capacity(pixels * lines);
+    for row in 0..lines as u32 {
+        for column in 0..pixels as u32 {
+            let x0 = layout.image_left + column * layout.scale_x;
+            let y0 = layout.image_top + row * layout.scale_y;
+            let colour = at(x0, y0);
+            for dy in 0..layout.scale_y {
+                for dx in 0..layout.scale_x {
+                    assert_eq!(at(x0 + dx, y0 + dy), colour, "block ({row}, {column})");
+                }
+            }
+            block_luma.push(luma(colour));
+        }
+    }
+    let heights = &data.trace_um;
+    let r = correlation(&block_luma, heights);
+    assert!(r > 0.9, "pixel lightness vs height: r = {r}");
+    let column_means = |v: &[f64]| -> Vec<f64> {
+        (0..pixels)
+            .map(|p| (0..lines).map(|l| v[l * pixels + p]).sum::<f64>() / lines as f64)
+            .collect()
+    };
+    let row_means = |v: &[f64]| -> Vec<f64> {
+        (0..lines)
+            .map(|l| v[l * pixels..(l + 1) * pixels].iter().sum::<f64>() / pixels as f64)
+            .collect()
+    };
+    let r = correlation(&column_means(&block_luma), &column_means(heights));
+    assert!(r > 0.9, "column profile: r = {r}");
+    // Line 0 at the top: the row profile matches only when not flipped.
+    let r = correlation(&row_means(&block_luma), &row_means(heights));
+    assert!(r > 0.9, "row profile: r = {r}");
+    let (argmax, _) = heights
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .unwrap();
+    let (argmin, _) = heights
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .unwrap();
+    let brightest = block_luma.iter().copied().fold(f64::MIN, f64::max);
+    let darkest = block_luma.iter().copied().fold(f64::MAX, f64::min);
+    assert_eq!(
+        block_luma[argmax], brightest,
+        "the highest pixel is the lightest"
+    );
+    assert_eq!(
+        block_luma[argmin], darkest,
+        "the lowest pixel is the darkest"
+    );
+
+    // The GSF files, read back with the project's reader, hold GetFrame's heights in
+    // metres, and describe the image as the daemon's own files do.
+    for (name, want) in [("trace", &data.trace_um), ("retrace", &data.retrace_um)] {
+        let path = gsf_dir.join(format!("{id}-{name}.gsf"));
+        let ours = postfit_gsf::read_gsf(&std::fs::read(&path).unwrap())
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert_eq!((ours.x_res, ours.y_res), (pixels, lines));
+        let want_m: Vec<f32> = want.iter().map(|h| (h * 1e-6) as f32).collect();
+        assert_eq!(ours.data, want_m, "{name}");
+        let daemon_path = d
+            .data_dir
+            .join("frames")
+            .join(&id)
+            .join(format!("{id}-{name}.gsf"));
+        let daemon = postfit_gsf::read_gsf(&std::fs::read(&daemon_path).unwrap()).unwrap();
+        for key in [
+            "XRes", "YRes", "XReal", "YReal", "XOffset", "YOffset", "XYUnits", "ZUnits", "Title",
+            "FrameId", "FitOrder",
+        ] {
+            assert_eq!(ours.value(key), daemon.value(key), "{name} {key}");
+        }
+    }
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn exit_codes_follow_the_grpc_code_and_errors_are_one_line() {
+    let d = TestDaemon::start(small).await;
+    assert_error(
+        &ctl(&d, &["job", "get", "nope"]).await,
+        5,
+        "postfitctl: not found: ",
+    );
+    assert_error(
+        &ctl(&d, &["settings", "set", "--pixels", "0"]).await,
+        3,
+        "postfitctl: invalid argument: ",
+    );
+    // Usage errors: 64, one line, not clap's 2.
+    assert_error(
+        &ctl(&d, &["frames", "get"]).await,
+        64,
+        "postfitctl: usage: ",
+    );
+    assert_error(
+        &ctl(&d, &["--bogus", "status"]).await,
+        64,
+        "postfitctl: usage: ",
+    );
+    assert_error(
+        &ctl(&d, &["sim", "fault", "gremlins"]).await,
+        64,
+        "postfitctl: usage: ",
+    );
+    let help = ctl(&d, &["--help"]).await;
+    assert_eq!(help.status.code(), Some(0));
+    assert!(stdout(&help).contains("Exit status:"), "{}", stdout(&help));
+    // Nothing changed: the settings are the test's.
+    let s = json_ok(&ctl(&d, &["settings", "get", "--json"]).await);
+    assert_eq!(s["pixels"], 32);
+    d.stop().await;
+
+    // A daemon that is not there: 14, naming the address tried.
+    let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = free.local_addr().unwrap().to_string();
+    drop(free);
+    let out = ctl_at(&addr, &["status"]).await;
+    assert_error(&out, 14, "postfitctl: unavailable: ");
+    assert!(
+        stderr(&out).contains(&format!("http://{addr}")),
+        "{}",
+        stderr(&out)
+    );
+    assert!(stderr(&out).contains("postfitd"), "{}", stderr(&out));
+}
+
+#[tokio::test]
+async fn fit_get_json_then_fit_set_file_round_trips() {
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    assert_eq!(
+        common::run_job(&mut c, false).await.state,
+        pb::JobState::Done as i32
+    );
+
+    let got = ctl(&d, &["fit", "get", "--json"]).await;
+    let mut fit = json_ok(&got);
+    assert_eq!(fit["source"], "FIT_SOURCE_PRESCAN");
+    // Edit: move the forward half by 0.25 V, as an operator would.
+    let c0 = fit["forward"]["coefficients"][0].as_f64().unwrap();
+    fit["forward"]["coefficients"][0] = Value::from(c0 + 0.25);
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("fit.json");
+    std::fs::write(&file, fit.to_string()).unwrap();
+    let set = json_ok(
+        &ctl(
+            &d,
+            &[
+                "fit",
+                "set",
+                "--file",
+                file.to_str().unwrap(),
+                "--lock",
+                "--json",
+            ],
+        )
+        .await,
+    );
+    assert_eq!(set["source"], "FIT_SOURCE_OVERRIDE");
+
+    let want = |half: &str| -> Vec<f64> {
+        fit[half]["coefficients"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    let in_force = c.get_fit(pb::GetFitRequest {}).await.unwrap().into_inner();
+    assert_eq!(in_force.forward.unwrap().coefficients, want("forward"));
+    assert_eq!(in_force.backward.unwrap().coefficients, want("backward"));
+    assert_eq!(in_force.source, pb::FitSource::Override as i32);
+    assert!(in_force.locked);
+
+    // The plain form, too; a file of the wrong shape is refused before any call.
+    std::fs::write(
+        &file,
+        serde_json::json!({"forward": want("backward"), "backward": want("forward")}).to_string(),
+    )
+    .unwrap();
+    let out = ctl(&d, &["fit", "set", "--file", file.to_str().unwrap()]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let in_force = c.get_fit(pb::GetFitRequest {}).await.unwrap().into_inner();
+    assert_eq!(in_force.forward.unwrap().coefficients, want("backward"));
+    assert!(!in_force.locked);
+    std::fs::write(&file, r#"{"forward": [1, 2, 3]}"#).unwrap();
+    assert_error(
+        &ctl(&d, &["fit", "set", "--file", file.to_str().unwrap()]).await,
+        65,
+        "postfitctl: ",
+    );
+    d.stop().await;
+}
+
+/// A TLS front for the daemon on 127.0.0.1 (the daemon itself serves plaintext): a
+/// fresh CA, a certificate for 127.0.0.1 signed by it, and a byte proxy. Returns the
+/// CA in PEM, the front's address, and the proxy task (aborted by the caller).
+async fn tls_front(daemon: std::net::SocketAddr) -> (String, String, tokio::task::JoinHandle<()>) {
+    use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
+    use tokio_rustls::rustls;
+
+    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    let ca = CertifiedIssuer::self_signed(ca_params, KeyPair::generate().unwrap()).unwrap();
+    let leaf_key = KeyPair::generate().unwrap();
+    let leaf = CertificateParams::new(vec!["127.0.0.1".to_owned()])
+        .unwrap()
+        .signed_by(&leaf_key, &*ca)
+        .unwrap();
+    // The ring provider, as the client's tonic `tls-ring` uses; rustls 0.23.48 deprecates
+    // it for lacking post-quantum key exchange, which a loopback test does not need.
+    #[allow(deprecated)]
+    let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+    let mut config = rustls::ServerConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_no_client_auth()
+        .with_single_cert(
+            vec![leaf.der().clone()],
+            rustls::pki_types::PrivatePkcs8KeyDer::from(leaf_key.serialize_der()).into(),
+        )
+        .unwrap();
+    config.alpn_protocols = vec![b"h2".to_vec()];
+    let acceptor = tokio_rustls::TlsAcceptor::from(std::sync::Arc::new(config));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let task = tokio::spawn(async move {
+        while let Ok((tcp, _)) = listener.accept().await {
+            let acceptor = acceptor.clone();
+            tokio::spawn(async move {
+                let Ok(mut tls) = acceptor.accept(tcp).await else {
+                    return;
+                };
+                let Ok(mut upstream) = tokio::net::TcpStream::connect(daemon).await else {
+                    return;
+                };
+                let _ = tokio::io::copy_bidirectional(&mut tls, &mut upstream).await;
+            });
+        }
+    });
+    (ca.pem(), addr, task)
+}
+
+#[tokio::test]
+async fn an_https_daemon_is_reached_with_its_ca_and_refused_without() {
+    let d = TestDaemon::start(small).await;
+    let (ca_pem, addr, proxy) = tls_front(d.addr).await;
+    let dir = tempfile::tempdir().unwrap();
+    let ca_file = dir.path().join("ca.pem");
+    std::fs::write(&ca_file, ca_pem).unwrap();
+    let ca = ca_file.to_str().unwrap();
+
+    // HOST:PORT with --ca means https.
+    let v = json_ok(&ctl_at(&addr, &["--ca", ca, "status", "--json"]).await);
+    assert_eq!(v["state"], "SCANNER_STATE_IDLE");
+    // Not trusted without the CA: the handshake fails, the daemon is unreachable.
+    let out = ctl_at(&format!("https://{addr}"), &["status"]).await;
+    assert_error(
+        &out,
+        14,
+        "postfitctl: unavailable: cannot connect to https://",
+    );
+    // Plaintext to a TLS port does not get through either.
+    assert_ne!(ctl_at(&addr, &["status"]).await.status.code(), Some(0));
+    proxy.abort();
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn the_lease_fills_the_mutating_calls() {
+    let d = TestDaemon::start(small).await;
+    let lease = json_ok(&ctl(&d, &["control", "acquire", "--holder", "test", "--json"]).await);
+    assert_eq!(lease["holder"], "test");
+    let id = lease["leaseId"].as_str().unwrap().to_owned();
+    // Without it: refused, naming the holder.
+    let out = ctl(&d, &["settings", "set", "--lines", "16"]).await;
+    assert_error(&out, 9, "postfitctl: failed precondition: ");
+    assert!(stderr(&out).contains("test"), "{}", stderr(&out));
+    // With it: done.
+    let s = json_ok(
+        &ctl(
+            &d,
+            &["--lease", &id, "settings", "set", "--lines", "16", "--json"],
+        )
+        .await,
+    );
+    assert_eq!(s["lines"], 16);
+    assert!(ctl(&d, &["control", "release", &id]).await.status.success());
+    let status = json_ok(&ctl(&d, &["status", "--json"]).await);
+    assert!(status.get("controlHolder").is_none(), "{status}");
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn the_token_is_sent_as_a_bearer_authorization_header() {
+    // A server that only looks at the header: it answers PERMISSION_DENIED when the
+    // token arrived as `Bearer s3cret`, UNAUTHENTICATED otherwise.
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let check = |request: tonic::Request<()>| -> Result<tonic::Request<()>, tonic::Status> {
+        match request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+        {
+            Some("Bearer s3cret") => Err(tonic::Status::permission_denied("token received")),
+            Some(other) => Err(tonic::Status::unauthenticated(format!("got {other}"))),
+            None => Err(tonic::Status::unauthenticated("no token")),
+        }
+    };
+    let (_, health) = tonic_health::server::health_reporter();
+    let shutdown = tokio_util::sync::CancellationToken::new();
+    let server = tokio::spawn(
+        tonic::transport::Server::builder()
+            .layer(tonic::service::InterceptorLayer::new(check))
+            .add_service(health)
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(listener),
+                shutdown.clone().cancelled_owned(),
+            ),
+    );
+    let out = ctl_at(&addr, &["--token", "s3cret", "status"]).await;
+    assert_error(&out, 7, "postfitctl: permission denied: token received");
+    let out = ctl_at(&addr, &["status"]).await;
+    assert_error(&out, 16, "postfitctl: unauthenticated: no token");
+    shutdown.cancel();
+    server.await.unwrap().unwrap();
+}

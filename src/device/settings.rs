@@ -1,0 +1,84 @@
+//! `[device]` and `[faults]`: the scanner's thread, its pacing and limits, and what
+//! makes a prescan or a fit fail.
+
+use serde::{Deserialize, Serialize};
+
+use super::ClockKind;
+
+/// What a frame does when its prescan fails.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrescanFailure {
+    /// The frame is not started; the scanner is parked in FAULT.
+    Abort,
+    /// The frame is taken with the last good fit (for the same scan line), with a
+    /// warning in its metadata; the scanner reports a WARNING fault.
+    UseLastGoodFit,
+}
+
+/// `[faults]`: what makes a prescan or fit fail, and what a frame does then.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FaultSettings {
+    /// `abort` or `use_last_good_fit`.
+    pub prescan_failure: PrescanFailure,
+    /// Largest RMS tracking error of a prescan or a refinement cycle, % of the scan
+    /// range (a working loop tracks to ≈ 0.3 %).
+    pub max_tracking_error_pct: f64,
+    /// Largest RMS residual of the fit, V, in either direction.
+    pub max_fit_residual_v: f64,
+}
+
+impl Default for FaultSettings {
+    fn default() -> Self {
+        Self {
+            prescan_failure: PrescanFailure::Abort,
+            max_tracking_error_pct: 5.0,
+            max_fit_residual_v: 2.0,
+        }
+    }
+}
+
+/// `[device]`: the scanner and its thread.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DeviceSettings {
+    /// `realtime` (paced to the wall clock) or `virtual` (as fast as the CPU allows).
+    pub clock: ClockKind,
+    /// The hardware: only `simulator` exists so far.
+    pub kind: String,
+    /// Seed of the simulator's noise and drift.
+    pub seed: u64,
+    /// Length of a pacing block, ms: commands, telemetry and pacing happen per block.
+    pub block_ms: f64,
+    /// Slew rate of parking and every move that is not a scan line, V/s.
+    pub park_slew_v_per_s: f64,
+    /// Drive at rest, V.
+    pub rest_v: f64,
+    /// Most telemetry samples per second.
+    pub telemetry_rate_hz: f64,
+    /// Events buffered per subscriber before a slow reader lags.
+    pub event_capacity: usize,
+    /// The amplifier's slew limit, applied to every sample on every path, V/s.
+    pub max_slew_v_per_s: f64,
+    /// Memory a frame job may hold, MiB: bounds pixels × lines.
+    pub max_frame_mib: u64,
+}
+
+impl Default for DeviceSettings {
+    fn default() -> Self {
+        Self {
+            clock: ClockKind::Realtime,
+            kind: "simulator".into(),
+            seed: 1,
+            block_ms: 10.0,
+            park_slew_v_per_s: 300.0,
+            rest_v: 0.0,
+            telemetry_rate_hz: 1000.0,
+            event_capacity: 1024,
+            max_slew_v_per_s: 1.0e6,
+            max_frame_mib: 1024,
+        }
+    }
+}
+

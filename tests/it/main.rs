@@ -1,0 +1,19 @@
+//! The daemon's integration tests, one binary (as ripgrep keeps its own): each module
+//! starts the real daemon on `127.0.0.1:0` with the virtual clock and a temporary data
+//! directory through [`common`], drives it through its public gRPC API (or runs the
+//! `postfitd` binary), and shuts it down at the end.
+
+mod common;
+
+mod auth;
+mod bad_input;
+mod crash;
+mod daemon;
+mod faults;
+mod gsf_store;
+mod metrics;
+mod postfitd;
+mod properties;
+mod slew;
+mod storage_faults;
+mod streams;

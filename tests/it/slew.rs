@@ -1,0 +1,242 @@
+//! The drive's slew rate is limited on every path (issue 4.2): the device thread runs
+//! on a scanner that records every drive it is given, through a prescan, a frame with
+//! an override, a cancel mid-line, and a shutdown mid-frame; no step between two
+//! samples may exceed the amplifier's limit, and parking ramps at the park rate.
+
+use std::sync::{Arc, Mutex};
+
+use postfit::acquisition::FrameStore;
+use postfit::device::{
+    self, ClockKind, Command, DeviceConfig, DeviceEvent, DeviceHandle, DeviceInfo, EventKind,
+    JobState, Reading, Scanner, SimulatedScanner, SimulatorControl,
+};
+use postfit_core::physics::ScannerParams;
+use postfit_core::scan::ScanSettings;
+use tokio_util::sync::CancellationToken;
+
+/// What the recorder saw.
+#[derive(Debug, Default)]
+struct Seen {
+    /// The last drive, V.
+    last: Option<f64>,
+    /// Largest |Δv| between consecutive samples, V.
+    max_step_v: f64,
+    /// Samples given a drive that is not a number.
+    not_finite: usize,
+    /// Every drive, V (for the park ramp).
+    drives: Vec<f64>,
+}
+
+/// A simulated scanner that records the drive of every sample.
+struct Recording {
+    inner: SimulatedScanner,
+    seen: Arc<Mutex<Seen>>,
+}
+
+impl Scanner for Recording {
+    fn info(&self) -> DeviceInfo {
+        self.inner.info()
+    }
+    fn set_sensor(&mut self, on: bool) {
+        self.inner.set_sensor(on);
+    }
+    fn step(&mut self, drive_v: f64, y_um: f64) -> Reading {
+        let mut seen = self.seen.lock().unwrap();
+        if !drive_v.is_finite() {
+            seen.not_finite += 1;
+        }
+        if let Some(last) = seen.last {
+            seen.max_step_v = seen.max_step_v.max((drive_v - last).abs());
+        }
+        seen.last = Some(drive_v);
+        seen.drives.push(drive_v);
+        drop(seen);
+        self.inner.step(drive_v, y_um)
+    }
+    fn time_s(&self) -> f64 {
+        self.inner.time_s()
+    }
+    fn idle(&mut self, seconds: f64) {
+        self.inner.idle(seconds);
+    }
+    fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
+        self.inner.simulator()
+    }
+}
+
+/// The shipped limit: 10 V a sample.
+const SLEW_V_PER_S: f64 = 1.0e6;
+/// A tight limit that the high-gain PID's steps exceed: 0.2 V a sample.
+const TIGHT_V_PER_S: f64 = 20_000.0;
+const PARK_V_PER_S: f64 = 300.0;
+const RATE_HZ: f64 = 100_000.0;
+
+struct Rig {
+    handle: DeviceHandle,
+    thread: device::DeviceThread,
+    shutdown: CancellationToken,
+    seen: Arc<Mutex<Seen>>,
+    _dir: tempfile::TempDir,
+}
+
+fn rig(max_slew_v_per_s: f64) -> Rig {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(FrameStore::open(dir.path()).unwrap());
+    let seen = Arc::new(Mutex::new(Seen::default()));
+    let scanner = Recording {
+        inner: SimulatedScanner::new(&ScannerParams::default(), 3).unwrap(),
+        seen: seen.clone(),
+    };
+    let config = DeviceConfig {
+        clock: ClockKind::Virtual,
+        park_slew_v_per_s: PARK_V_PER_S,
+        max_slew_v_per_s,
+        settings: ScanSettings {
+            pixels: 32,
+            lines: 6,
+            line_rate_hz: 10.0,
+            ..ScanSettings::default()
+        },
+        ..DeviceConfig::default()
+    };
+    let shutdown = CancellationToken::new();
+    let (handle, thread) =
+        device::spawn(Box::new(scanner), config, store, shutdown.clone()).unwrap();
+    Rig {
+        handle,
+        thread,
+        shutdown,
+        seen,
+        _dir: dir,
+    }
+}
+
+async fn ended(events: &mut tokio::sync::broadcast::Receiver<DeviceEvent>, id: &str) -> JobState {
+    loop {
+        let e = events.recv().await.unwrap();
+        if e.kind == EventKind::JobEnded
+            && let Some(job) = &e.status.job
+            && job.id == id
+        {
+            return job.state;
+        }
+    }
+}
+
+#[tokio::test]
+async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
+    let r = rig(SLEW_V_PER_S);
+    let max_step = SLEW_V_PER_S / RATE_HZ;
+    let mut events = r.handle.events();
+    // Prescan (the high-gain PID, the approach ramp) and a frame.
+    let job = r.handle.request(Command::StartFrame).await.unwrap();
+    assert_eq!(ended(&mut events, &job.id).await, JobState::Done);
+    // An override: a valid drive within the limits, then a frame with it.
+    let status = r.handle.status();
+    let fit = status.fit.as_ref().unwrap().fit.clone();
+    let record = r
+        .handle
+        .request(|reply| Command::SetFit {
+            forward: fit.forward.coefficients.clone(),
+            backward: fit.backward.coefficients.clone(),
+            lock: true,
+            reply,
+        })
+        .await
+        .unwrap();
+    assert!(record.locked);
+    let job = r.handle.request(Command::StartFrame).await.unwrap();
+    assert_eq!(ended(&mut events, &job.id).await, JobState::Done);
+    // A cancel in the middle of a line: the cancel parks.
+    let job = r.handle.request(Command::StartFrame).await.unwrap();
+    loop {
+        let e = events.recv().await.unwrap();
+        if e.status
+            .job
+            .as_ref()
+            .is_some_and(|j| j.phase.starts_with("line"))
+        {
+            break;
+        }
+    }
+    r.handle
+        .request(|reply| Command::CancelJob(job.id.clone(), reply))
+        .await
+        .unwrap();
+    assert_eq!(ended(&mut events, &job.id).await, JobState::Cancelled);
+    let after_cancel = r.seen.lock().unwrap().last.unwrap();
+    assert!(
+        after_cancel.abs() < 1e-9,
+        "the cancel parked at 0 V: {after_cancel}"
+    );
+    // A shutdown in the middle of a frame parks too.
+    let job = r.handle.request(Command::StartFrame).await.unwrap();
+    loop {
+        let e = events.recv().await.unwrap();
+        if e.status
+            .job
+            .as_ref()
+            .is_some_and(|j| j.id == job.id && j.phase.starts_with("line"))
+        {
+            break;
+        }
+    }
+    let parks_from = r.seen.lock().unwrap().drives.len();
+    let cut = r.handle.status().slew_limited_samples;
+    r.shutdown.cancel();
+    drop(r.handle);
+    let final_v = tokio::task::spawn_blocking(move || r.thread.join())
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(final_v, 0.0);
+    let seen = r.seen.lock().unwrap();
+    assert_eq!(seen.not_finite, 0);
+    assert!(
+        seen.max_step_v <= max_step * (1.0 + 1e-9),
+        "a step of {} V beyond the {} V a sample limit",
+        seen.max_step_v,
+        max_step
+    );
+    // The shipped limit cut nothing here: it bounds faults, not the scheme.
+    assert_eq!(cut, 0, "largest step {} V", seen.max_step_v);
+    // The park after shutdown falls at no more than the park rate (0.003 V a sample),
+    // and reaches rest.
+    let park = &seen.drives[parks_from..];
+    let park_start = park.iter().rposition(|&v| v > 20.0).unwrap_or(0);
+    let ramp = &park[park_start..];
+    let steepest = ramp
+        .windows(2)
+        .map(|w| (w[1] - w[0]).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        steepest <= PARK_V_PER_S / RATE_HZ * (1.0 + 1e-6),
+        "park step {steepest} V"
+    );
+    assert_eq!(*ramp.last().unwrap(), 0.0);
+}
+
+#[tokio::test]
+async fn a_tight_slew_limit_cuts_the_pid_steps_and_is_counted() {
+    // 20 000 V/s is 0.2 V a sample: the high-gain PID's noisy steps exceed it, so the
+    // limiter acts (and the status counts it) while no step passes it.
+    let r = rig(TIGHT_V_PER_S);
+    let max_step = TIGHT_V_PER_S / RATE_HZ;
+    let mut events = r.handle.events();
+    let job = r.handle.request(Command::StartPrescan).await.unwrap();
+    // A prescan whose drive was cut is no basis for a fit: it faults, naming the limit.
+    assert_eq!(ended(&mut events, &job.id).await, JobState::Failed);
+    let status = r.handle.status();
+    assert!(status.slew_limited_samples > 0);
+    assert!(status.fit.is_none());
+    let reason = &status.fault.as_ref().expect("a fault").reason;
+    assert!(reason.contains("max_slew_v_per_s"), "{reason}");
+    let max_seen = r.seen.lock().unwrap().max_step_v;
+    assert!(max_seen <= max_step * (1.0 + 1e-9), "{max_seen}");
+    r.shutdown.cancel();
+    drop(r.handle);
+    tokio::task::spawn_blocking(move || r.thread.join())
+        .await
+        .unwrap()
+        .unwrap();
+}

@@ -1,0 +1,128 @@
+//! Streams under load (issue 4.5): a limit on concurrent streams, and a client that
+//! never reads lags without slowing the device or the other readers.
+
+use crate::common;
+
+use common::{TestDaemon, small, wait_job};
+use postfit::api::pb;
+use tonic::Code;
+
+#[tokio::test]
+async fn streams_past_the_limit_answer_resource_exhausted_until_one_closes() {
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.server.max_streams = 3;
+    })
+    .await;
+    let mut c = d.scanner().await;
+    let a = c.watch_status(pb::WatchStatusRequest {}).await.unwrap();
+    let b = c
+        .watch_telemetry(pb::WatchTelemetryRequest { rate_hz: 0.0 })
+        .await
+        .unwrap();
+    let third = c.watch_status(pb::WatchStatusRequest {}).await.unwrap();
+    let refused = c.watch_status(pb::WatchStatusRequest {}).await.unwrap_err();
+    assert_eq!(refused.code(), Code::ResourceExhausted);
+    assert!(
+        refused.message().contains("server.max_streams"),
+        "{}",
+        refused.message()
+    );
+    let refused = c
+        .watch_frame(pb::WatchFrameRequest { id: String::new() })
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), Code::ResourceExhausted);
+    // Unary calls are not streams: they still answer.
+    assert!(c.get_status(pb::GetStatusRequest {}).await.is_ok());
+    // A client hangs up: its slot frees once the daemon sees the reset (bounded poll).
+    drop(third);
+    let mut reopened = None;
+    for _ in 0..500 {
+        match c.watch_status(pb::WatchStatusRequest {}).await {
+            Ok(s) => {
+                reopened = Some(s);
+                break;
+            }
+            Err(s) if s.code() == Code::ResourceExhausted => {
+                tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+            }
+            Err(s) => panic!("{s}"),
+        }
+    }
+    assert!(
+        reopened.is_some(),
+        "the closed stream's slot was never freed"
+    );
+    drop((a, b, reopened));
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn a_client_that_never_reads_lags_and_slows_no_one() {
+    // Small buffers, so the stalled reader falls behind within one small frame.
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.device.event_capacity = 8;
+        raw.server.stream_buffer = 2;
+    })
+    .await;
+    let mut c = d.scanner().await;
+    // The stalled client: its own connection, a stream opened and never read, while
+    // the frame runs (HTTP/2 flow control stops its bytes at its socket).
+    let stalled_client = d.scanner().await;
+    let mut stalled_client = stalled_client;
+    let mut stalled = stalled_client
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let mut stalled_telemetry = stalled_client
+        .watch_telemetry(pb::WatchTelemetryRequest { rate_hz: 0.0 })
+        .await
+        .unwrap()
+        .into_inner();
+    // A reader that keeps up sees every event of the frame, in order, to its end.
+    let mut events = c
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let job = c
+        .start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    let ended = wait_job(&mut events, &job.id).await;
+    assert_eq!(ended.state, pb::JobState::Done as i32, "{}", ended.error);
+    // The device went on: more frames run while the stalled streams still wait.
+    common::frame(&mut c).await;
+    // The stalled reader finally reads: it is told it missed events.
+    let mut lagged = 0;
+    for _ in 0..10_000 {
+        let Some(e) = stalled.message().await.unwrap() else {
+            break;
+        };
+        lagged += e.lagged;
+        if lagged > 0 {
+            break;
+        }
+    }
+    assert!(lagged > 0, "the stalled reader was never told it lagged");
+    let mut telemetry_lagged = 0;
+    for _ in 0..10_000 {
+        let Some(b) = stalled_telemetry.message().await.unwrap() else {
+            break;
+        };
+        telemetry_lagged += b.lagged;
+        if telemetry_lagged > 0 {
+            break;
+        }
+    }
+    assert!(
+        telemetry_lagged > 0,
+        "the stalled telemetry reader was never told it lagged"
+    );
+    drop((stalled, stalled_telemetry, events));
+    d.stop().await;
+}
