@@ -10,11 +10,9 @@
 # loopback, as above, or behind whatever authenticates your clients.
 
 FROM rust:1.95-bookworm AS builder
-# The library's plotting (postfit-sim's figures) links fontconfig at build time;
-# postfitd itself does not use it, so the runtime image needs no fonts.
-RUN apt-get update \
- && apt-get install -y --no-install-recommends libfontconfig1-dev \
- && rm -rf /var/lib/apt/lists/*
+# postfitd depends on no plotting or font crate (the PNG drawing lives in postfitctl
+# and postfit-sim, which this image does not build), so the builder needs no system
+# packages beyond the Rust image's.
 WORKDIR /src
 COPY . .
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
@@ -24,11 +22,8 @@ RUN --mount=type=cache,target=/usr/local/cargo/registry \
  && install -D -m 0755 target/release/postfitd /out/postfitd
 
 FROM debian:bookworm-slim
-# The binary links fontconfig and freetype (the library's plotting is linked in, though
-# postfitd draws nothing): their runtime libraries only, no fonts.
-RUN apt-get update \
- && apt-get install -y --no-install-recommends libfontconfig1 libfreetype6 \
- && rm -rf /var/lib/apt/lists/*
+# postfitd links only the C library (`ldd postfitd`: libc, libgcc_s, libm): no fonts,
+# no fontconfig, no OpenSSL (TLS is rustls).
 RUN useradd --system --uid 10001 --user-group --no-create-home \
         --home-dir /var/lib/postfit --shell /usr/sbin/nologin postfit \
  && install -d -m 0750 -o postfit -g postfit /var/lib/postfit
