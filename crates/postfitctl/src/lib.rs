@@ -56,6 +56,19 @@
 //! 1 (CANCELLED) when it was cancelled; 64 usage error; 65 bad input file; 74 local
 //! file error; 130 Ctrl-C while watching a job. Every error is one line on stderr,
 //! `postfitctl: <code name>: <message>`.
+//!
+//! | module | owns |
+//! |---|---|
+//! | [`args`] | the command line (clap), parsed into requests |
+//! | [`client`] | the connection: address, TLS, token and lease interceptor |
+//! | [`commands`] | one function per command, calling the API |
+//! | [`watch`] | following a job's events to its end, with a progress bar |
+//! | [`human`] | the human-readable output blocks |
+//! | [`json`] | canonical proto3 JSON output, from the descriptor set |
+//! | [`output`] | stdout handling (a closed pipe ends quietly) |
+//! | [`fit_file`] | reading a fit for `fit set` from JSON |
+//! | [`frame_png`] | drawing a frame channel as a PNG (colour map, axes, scale bar) |
+//! | [`error`] | errors and the exit codes they map to |
 
 pub mod args;
 pub mod client;
