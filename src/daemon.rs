@@ -1,6 +1,8 @@
 //! The daemon as a whole: open the data directory, restore the last good fit, start
-//! the device thread, serve the API until shutdown, then stop in order — streams end,
-//! the running job is cancelled, the scanner parked, the device thread joined.
+//! the device thread (and with it the frame writer), serve the API until shutdown,
+//! then stop in order — streams end, the running job is cancelled (a frame being
+//! saved is saved first), the scanner parked, the device thread joined, the writer
+//! joined once it has saved the last fit.
 //! Prometheus metrics ([`crate::metrics`]) are served on their own port alongside.
 
 use std::net::SocketAddr;
@@ -116,6 +118,17 @@ fn api_config(settings: &Settings) -> Result<crate::api::ApiConfig, DaemonError>
     })
 }
 
+/// What a program embedding the daemon (a test, a benchmark) may change beyond its
+/// settings; `postfitd` uses the default.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// How the frame store syncs its writes; `None` is the operating system's
+    /// `fsync` ([`crate::acquisition::OsDurability`]). A testing knob: a slowed or
+    /// gated sync shows that the device thread keeps its schedule while frames are
+    /// written. There is no configuration key for it.
+    pub durability: Option<Arc<dyn crate::acquisition::Durability>>,
+}
+
 /// How the daemon stopped.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StopReport {
@@ -135,6 +148,20 @@ pub async fn run(
     shutdown: CancellationToken,
     ready: impl FnOnce(&Serving),
 ) -> Result<StopReport, DaemonError> {
+    run_with(settings, listener, shutdown, ready, RunOptions::default()).await
+}
+
+/// [`run`] with `options` (a test's or benchmark's hooks).
+///
+/// # Errors
+/// As [`run`].
+pub async fn run_with(
+    settings: Settings,
+    listener: TcpListener,
+    shutdown: CancellationToken,
+    ready: impl FnOnce(&Serving),
+    options: RunOptions,
+) -> Result<StopReport, DaemonError> {
     let api = api_config(&settings)?;
     let data_dir = &settings.raw.storage.data_dir;
     std::fs::create_dir_all(data_dir)?;
@@ -153,7 +180,10 @@ pub async fn run(
         ),
         None => None,
     };
-    let store = Arc::new(FrameStore::open(data_dir)?);
+    let durability = options
+        .durability
+        .unwrap_or_else(|| Arc::new(crate::acquisition::OsDurability));
+    let store = Arc::new(FrameStore::open_with(data_dir, durability)?);
     let fit = match store.load_state("fit") {
         Ok(Some(value)) => match serde_json::from_value::<FitRecord>(value) {
             Ok(fit) => {

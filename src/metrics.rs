@@ -9,8 +9,9 @@
 //!   (truth metrics, drift between fits);
 //! - the API's server streams, through [`Metrics::stream_opened`] (a guard counts the
 //!   connected clients) and [`Metrics::lagged`];
-//! - the device's latest status, read at every scrape (state, fault, device time,
-//!   lateness, frames completed), so those are never stale.
+//! - the device's latest status and the frame index, read at every scrape (state,
+//!   fault, device time, lateness, frames completed, frames stored), so those are
+//!   never stale; no metric reads a file.
 //!
 //! Every name starts with `postfit_` and ends in its unit (`_seconds`, `_volts`,
 //! `_meters`, `_ratio`); durations are in device time unless the help text says wall
@@ -34,11 +35,11 @@ use tokio::net::TcpListener;
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 
-use postfit_proto as pb;
 use crate::device::{
     DeviceEvent, DeviceHandle, EventKind, FitRecord, FrameMeta, JobKind, JobState, ScannerState,
     StatusSnapshot,
 };
+use postfit_proto as pb;
 
 /// A gauge of an `f64`.
 type GaugeF64 = Gauge<f64, AtomicU64>;
@@ -181,6 +182,10 @@ pub struct Metrics {
     slew_limited: Counter,
     /// Frames completed since the daemon started.
     frames_completed: Counter,
+    /// Frames in the frame index (stored, listed by ListFrames).
+    store_frames: Gauge,
+    /// Frame directories left out of the index at start: unreadable metadata.
+    store_unreadable: Gauge,
 }
 
 impl Default for Metrics {
@@ -216,6 +221,8 @@ impl Metrics {
             fault: Gauge::default(),
             slew_limited: Counter::default(),
             frames_completed: Counter::default(),
+            store_frames: Gauge::default(),
+            store_unreadable: Gauge::default(),
         };
         registry.register(
             "build",
@@ -330,6 +337,16 @@ impl Metrics {
             "Frames completed and stored since the daemon started",
             metrics.frames_completed.clone(),
         );
+        registry.register(
+            "store_frames",
+            "Frames stored in the data directory and listed by ListFrames (the frame index)",
+            metrics.store_frames.clone(),
+        );
+        registry.register(
+            "store_unreadable_frames",
+            "Frame directories left out of the frame list at start because their metadata could not be read or parsed (the log names each)",
+            metrics.store_unreadable.clone(),
+        );
         // Every labelled series exists from the start, at zero: a query sees 0, not
         // nothing, before the first job or stream.
         for kind in ["prescan", "frame"] {
@@ -433,6 +450,14 @@ impl Metrics {
         }
     }
 
+    /// Sets the store gauges from the frame index (in memory: no file is read).
+    pub fn store(&self, index: &crate::acquisition::FrameIndex) {
+        self.store_frames
+            .set(i64::try_from(index.len()).unwrap_or(i64::MAX));
+        self.store_unreadable
+            .set(i64::try_from(index.unreadable_at_start()).unwrap_or(i64::MAX));
+    }
+
     /// The exposition of every metric, the status metrics taken from `status`:
     /// OpenMetrics text when `openmetrics`, else the Prometheus text format 0.0.4.
     pub fn scrape(&self, status: &StatusSnapshot, openmetrics: bool) -> String {
@@ -498,18 +523,11 @@ impl Metrics {
             }
             EventKind::FrameCompleted => {
                 let Some(id) = &event.frame_id else { return };
-                match device.store().get(id) {
-                    Ok(Some(value)) => match serde_json::from_value::<FrameMeta>(value) {
-                        Ok(meta) => self.frame_stored(&meta),
-                        Err(e) => {
-                            tracing::warn!(frame = %id, error = %e, "metrics: unreadable frame metadata")
-                        }
-                    },
-                    Ok(None) => {
-                        tracing::warn!(frame = %id, "metrics: a completed frame is not in the store")
-                    }
-                    Err(e) => {
-                        tracing::warn!(frame = %id, error = %e, "metrics: cannot read the frame")
+                // From the index, which has the frame before its event is published.
+                match device.frame_index().get(id) {
+                    Some(meta) => self.frame_stored(&meta),
+                    None => {
+                        tracing::warn!(frame = %id, "metrics: a completed frame is not in the frame index")
                     }
                 }
             }
@@ -589,6 +607,7 @@ async fn get_metrics(State(s): State<Scrape>, headers: HeaderMap) -> impl IntoRe
     } else {
         prometheus_client::encoding::prometheus_text::CONTENT_TYPE
     };
+    s.metrics.store(s.device.frame_index());
     let body = s.metrics.scrape(&s.device.status(), openmetrics);
     (StatusCode::OK, [(header::CONTENT_TYPE, content_type)], body)
 }
@@ -629,7 +648,6 @@ impl Default for MetricsSettings {
         }
     }
 }
-
 
 #[cfg(test)]
 mod tests {

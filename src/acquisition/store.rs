@@ -20,13 +20,15 @@
 //! is ever half written under its final name. State files go the same way through a
 //! temporary file in `data_dir/`.
 
-use std::fs::{self, File, OpenOptions};
+use std::fs::{self, OpenOptions};
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use serde_json::Value;
 
+use super::durability::{Durability, OsDurability};
 use super::gsf::{self, GsfError, GsfImage};
 
 /// Prefix of everything written but not yet renamed into place.
@@ -149,9 +151,13 @@ pub enum StoreError {
 }
 
 /// Frames and state on disk under one data directory. Shareable between threads:
-/// every method takes `&self`.
+/// every method takes `&self`. Every method but [`FrameStore::next_id`] does file
+/// I/O and may block: the daemon calls them from its writer thread or from
+/// `spawn_blocking`, never from the device thread or a tokio worker.
 #[derive(Debug)]
 pub struct FrameStore {
+    /// How writes are synced.
+    durability: Arc<dyn Durability>,
     /// The data directory, for state files.
     data_dir: PathBuf,
     /// `data_dir/frames`, one directory per frame.
@@ -173,6 +179,19 @@ impl FrameStore {
     /// [`StoreError::Io`] if the directory cannot be created or listed, or a leftover
     /// cannot be removed.
     pub fn open(data_dir: &Path) -> Result<FrameStore, StoreError> {
+        Self::open_with(data_dir, Arc::new(OsDurability))
+    }
+
+    /// [`FrameStore::open`], syncing through `durability` (a slowed or gated sync in
+    /// tests and benchmarks; [`OsDurability`] is what `open` uses).
+    ///
+    /// # Errors
+    ///
+    /// As [`FrameStore::open`].
+    pub fn open_with(
+        data_dir: &Path,
+        durability: Arc<dyn Durability>,
+    ) -> Result<FrameStore, StoreError> {
         let frames_dir = data_dir.join("frames");
         fs::create_dir_all(&frames_dir)
             .map_err(|e| io_error("create the frames directory", &frames_dir, e))?;
@@ -203,6 +222,7 @@ impl FrameStore {
             );
         }
         Ok(FrameStore {
+            durability,
             data_dir: data_dir.to_owned(),
             frames_dir,
             next_number: AtomicU64::new(highest + 1),
@@ -305,9 +325,12 @@ impl FrameStore {
         let action = format!("write frame {id} to");
         for (name, bytes) in files {
             let path = tmp_dir.join(name);
-            write_synced(&path, bytes).map_err(|e| io_error(&action, &path, e))?;
+            self.write_synced(&path, bytes)
+                .map_err(|e| io_error(&action, &path, e))?;
         }
-        sync_dir(tmp_dir).map_err(|e| io_error(&action, tmp_dir, e))?;
+        self.durability
+            .sync_dir(tmp_dir)
+            .map_err(|e| io_error(&action, tmp_dir, e))?;
         match fs::rename(tmp_dir, final_dir) {
             Ok(()) => {}
             Err(e)
@@ -323,7 +346,33 @@ impl FrameStore {
             }
             Err(e) => return Err(io_error(&action, final_dir, e)),
         }
-        sync_dir(&self.frames_dir).map_err(|e| io_error(&action, &self.frames_dir, e))
+        self.durability
+            .sync_dir(&self.frames_dir)
+            .map_err(|e| io_error(&action, &self.frames_dir, e))
+    }
+
+    /// Creates `path` (which must not exist), writes `bytes`, flushes and syncs it.
+    fn write_synced(&self, path: &Path, bytes: &[u8]) -> io::Result<()> {
+        let mut file = OpenOptions::new().write(true).create_new(true).open(path)?;
+        file.write_all(bytes)?;
+        file.flush()?;
+        self.durability.sync_file(&file, path)
+    }
+
+    /// The ids of every frame directory under a final name, newest (highest number)
+    /// first, without reading any of them.
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::Io`] if `frames/` cannot be listed.
+    pub fn ids(&self) -> Result<Vec<String>, StoreError> {
+        let mut ids: Vec<(u64, String)> = entries(&self.frames_dir)?
+            .into_iter()
+            .filter(|(_, _, is_dir)| *is_dir)
+            .filter_map(|(name, _, _)| parse_id(&name).map(|n| (n, name)))
+            .collect();
+        ids.sort_unstable_by_key(|&(number, _)| std::cmp::Reverse(number));
+        Ok(ids.into_iter().map(|(_, id)| id).collect())
     }
 
     /// Returns the metadata of every complete frame, newest (highest number) first.
@@ -335,15 +384,9 @@ impl FrameStore {
     ///
     /// [`StoreError::Io`] if `frames/` itself cannot be listed.
     pub fn list(&self) -> Result<Vec<Value>, StoreError> {
-        let mut ids: Vec<(u64, String)> = entries(&self.frames_dir)?
-            .into_iter()
-            .filter(|(_, _, is_dir)| *is_dir)
-            .filter_map(|(name, _, _)| parse_id(&name).map(|n| (n, name)))
-            .collect();
-        ids.sort_unstable_by_key(|&(number, _)| std::cmp::Reverse(number));
-
+        let ids = self.ids()?;
         let mut frames = Vec::with_capacity(ids.len());
-        for (_, id) in ids {
+        for id in ids {
             match self.get(&id) {
                 Ok(Some(meta)) => frames.push(meta),
                 Ok(None) => tracing::warn!(
@@ -430,7 +473,8 @@ impl FrameStore {
             STATE_TMP_SEQ.fetch_add(1, Ordering::Relaxed)
         ));
         let action = "save state file";
-        let result = write_synced(&tmp, &json_bytes(value))
+        let result = self
+            .write_synced(&tmp, &json_bytes(value))
             .map_err(|e| io_error(action, &tmp, e))
             .and_then(|()| fs::rename(&tmp, &path).map_err(|e| io_error(action, &path, e)));
         if let Err(e) = result {
@@ -438,7 +482,9 @@ impl FrameStore {
             let _ = fs::remove_file(&tmp);
             return Err(e);
         }
-        sync_dir(&self.data_dir).map_err(|e| io_error(action, &self.data_dir, e))
+        self.durability
+            .sync_dir(&self.data_dir)
+            .map_err(|e| io_error(action, &self.data_dir, e))
     }
 
     /// Loads the state document `name` saved by [`FrameStore::save_state`], or `None`
@@ -536,6 +582,12 @@ fn valid_name(name: &str) -> bool {
             .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
 }
 
+/// The number of frame id `id` (`frame-000042` → 42), or `None` if `id` is not
+/// exactly a frame id as [`FrameStore::next_id`] makes them.
+pub fn frame_number(id: &str) -> Option<u64> {
+    parse_id(id)
+}
+
 /// `frame-` and the number, zero-padded to six digits.
 fn format_id(number: u64) -> String {
     format!("{ID_PREFIX}{number:0ID_DIGITS$}")
@@ -585,27 +637,6 @@ fn remove_leftover(path: &Path, is_dir: bool) -> Result<(), StoreError> {
     result.map_err(|e| io_error("remove the leftover of an interrupted write", path, e))
 }
 
-/// Creates `path` (which must not exist), writes `bytes`, flushes and syncs it.
-fn write_synced(path: &Path, bytes: &[u8]) -> io::Result<()> {
-    let mut file = OpenOptions::new().write(true).create_new(true).open(path)?;
-    file.write_all(bytes)?;
-    file.flush()?;
-    file.sync_all()
-}
-
-/// Syncs a directory, making the entries created or renamed in it durable.
-#[cfg(unix)]
-fn sync_dir(dir: &Path) -> io::Result<()> {
-    File::open(dir)?.sync_all()
-}
-
-/// Directories cannot be opened for syncing here; renames are as durable as the
-/// file system makes them.
-#[cfg(not(unix))]
-fn sync_dir(_dir: &Path) -> io::Result<()> {
-    Ok(())
-}
-
 /// The bytes of `path`, or `None` if it does not exist.
 fn read_optional(path: &Path) -> Result<Option<Vec<u8>>, StoreError> {
     match fs::read(path) {
@@ -644,7 +675,6 @@ fn io_error(action: &str, path: &Path, error: io::Error) -> StoreError {
     }
 }
 
-
 /// `[storage]`: where frames and the last good fit live.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -660,7 +690,6 @@ impl Default for StorageSettings {
         }
     }
 }
-
 
 #[cfg(test)]
 mod tests {

@@ -9,6 +9,7 @@ impl From<DeviceError> for Status {
     fn from(e: DeviceError) -> Self {
         let code = match &e {
             DeviceError::Busy { .. } => Code::FailedPrecondition,
+            DeviceError::Saving { .. } => Code::FailedPrecondition,
             DeviceError::Setting(_) => Code::InvalidArgument,
             DeviceError::InvalidFit(_) => Code::InvalidArgument,
             DeviceError::FitOutOfRange(_) => Code::OutOfRange,

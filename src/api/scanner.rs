@@ -16,6 +16,7 @@ use super::convert::{self, timestamp};
 use super::lease::{LeaseInfo, Leases};
 use super::pb;
 use super::pb::scanner_service_server::ScannerService;
+use crate::acquisition::FrameStore;
 use crate::api::Role;
 use crate::device::{
     Command, DeviceEvent, DeviceHandle, EventKind, FrameLine, FrameMeta, JobKind, JobState,
@@ -103,26 +104,25 @@ impl ScannerApi {
         }
     }
 
-    /// One channel of a stored frame, µm.
-    fn channel_um(&self, id: &str, channel: &str) -> Result<Vec<f64>, Status> {
-        let data = self
-            .device
-            .store()
-            .read_channel(id, channel)?
-            .ok_or_else(|| {
-                Status::data_loss(format!("frame {id}: the {channel} file is missing"))
-            })?;
-        Ok(data.into_iter().map(|m| m * 1e6).collect())
+    /// The metadata of a stored frame, from the in-memory index (no file is read).
+    fn frame_meta(&self, id: &str) -> Result<Arc<FrameMeta>, Status> {
+        self.device
+            .frame_index()
+            .get(id)
+            .ok_or_else(|| Status::not_found(format!("no frame {id}")))
     }
 
-    fn frame_meta(&self, id: &str) -> Result<FrameMeta, Status> {
-        let value = self
-            .device
-            .store()
-            .get(id)?
-            .ok_or_else(|| Status::not_found(format!("no frame {id}")))?;
-        serde_json::from_value(value)
-            .map_err(|e| Status::internal(format!("frame {id}: unreadable metadata: {e}")))
+    /// The trace and retrace of a stored frame, µm, read on a blocking thread.
+    async fn pixels_um(&self, id: &str) -> Result<(Vec<f64>, Vec<f64>), Status> {
+        let store = self.device.store().clone();
+        let id = id.to_owned();
+        blocking(move || {
+            Ok((
+                channel_um(&store, &id, "trace")?,
+                channel_um(&store, &id, "retrace")?,
+            ))
+        })
+        .await
     }
 
     /// Spawns `forward` as the body of a stream holding `slot`; it gets the sender
@@ -367,14 +367,15 @@ impl ScannerService for ScannerApi {
         // Subscribe first, then decide: nothing that happens from here on is missed.
         let (lines, current) = self.device.frame_lines();
         let events = self.device.events();
-        // A frame is live while its job runs and lines are missing (a frame whose job
-        // failed or was cancelled is never completed: not live, and not stored).
+        // A frame is live while its job runs: while its lines come, and while it is
+        // saved (all its lines are then in memory, as they will be stored). A frame
+        // whose job failed or was cancelled is never completed: not live, and not
+        // stored.
         let live_job = |frame: &str| {
             current
                 .as_ref()
                 .filter(|c| {
                     c.frame_id == frame
-                        && c.lines.last().is_none_or(|l| l.line + 1 < l.lines)
                         && self
                             .device
                             .job(&c.job_id)
@@ -394,7 +395,7 @@ impl ScannerService for ScannerApi {
         } else if id.starts_with("frame-") {
             match live_job(&id) {
                 Some(job) => job,
-                None => return self.stored_frame_lines(slot, &id),
+                None => return self.stored_frame_lines(slot, &id).await,
             }
         } else {
             let job = self
@@ -409,7 +410,7 @@ impl ScannerService for ScannerApi {
             if job.state.is_final() {
                 return match job.frame_id {
                     Some(frame) if job.state == JobState::Done => {
-                        self.stored_frame_lines(slot, &frame)
+                        self.stored_frame_lines(slot, &frame).await
                     }
                     _ => Err(Status::failed_precondition(format!(
                         "job {id} ended without a frame: {}",
@@ -435,10 +436,9 @@ impl ScannerService for ScannerApi {
     ) -> Result<Response<pb::Frame>, Status> {
         let r = request.into_inner();
         let meta = self.frame_meta(&r.id)?;
-        let mut frame = pb::Frame::from(&meta);
+        let mut frame = pb::Frame::from(meta.as_ref());
         if r.include_pixels {
-            frame.trace_um = self.channel_um(&r.id, "trace")?;
-            frame.retrace_um = self.channel_um(&r.id, "retrace")?;
+            (frame.trace_um, frame.retrace_um) = self.pixels_um(&r.id).await?;
         }
         Ok(Response::new(frame))
     }
@@ -447,17 +447,15 @@ impl ScannerService for ScannerApi {
         &self,
         request: Request<pb::ListFramesRequest>,
     ) -> Result<Response<pb::ListFramesResponse>, Status> {
+        // From memory, the limit applied first: no file is read.
         let limit = request.into_inner().limit as usize;
-        let mut frames = Vec::new();
-        for value in self.device.store().list()? {
-            match serde_json::from_value::<FrameMeta>(value) {
-                Ok(meta) => frames.push(pb::Frame::from(&meta)),
-                Err(e) => tracing::warn!(error = %e, "skipping a frame with unreadable metadata"),
-            }
-            if limit > 0 && frames.len() >= limit {
-                break;
-            }
-        }
+        let frames = self
+            .device
+            .frame_index()
+            .newest(limit)
+            .iter()
+            .map(|meta| pb::Frame::from(meta.as_ref()))
+            .collect();
         Ok(Response::new(pb::ListFramesResponse { frames }))
     }
 
@@ -542,17 +540,14 @@ impl ScannerService for ScannerApi {
 }
 
 impl ScannerApi {
-    /// Every line of a stored frame, from its files.
-    fn stored_frame_lines(
+    /// Every line of a stored frame, from its files (read on a blocking thread).
+    async fn stored_frame_lines(
         &self,
         slot: StreamSlot,
         id: &str,
     ) -> Result<Response<ServerStream<pb::FrameLine>>, Status> {
         let meta = self.frame_meta(id)?;
-        let (trace, retrace) = (
-            self.channel_um(id, "trace")?,
-            self.channel_um(id, "retrace")?,
-        );
+        let (trace, retrace) = self.pixels_um(id).await?;
         let (pixels, lines) = (meta.pixels as usize, meta.lines);
         let want = pixels * lines as usize;
         if trace.len() != want || retrace.len() != want {
@@ -578,6 +573,23 @@ impl ScannerApi {
             }
         })))
     }
+}
+
+/// Runs `read` (file I/O) on tokio's blocking pool, off the async workers.
+pub(super) async fn blocking<T: Send + 'static>(
+    read: impl FnOnce() -> Result<T, Status> + Send + 'static,
+) -> Result<T, Status> {
+    tokio::task::spawn_blocking(read)
+        .await
+        .map_err(|e| Status::internal(format!("reading the frame store failed: {e}")))?
+}
+
+/// One channel of a stored frame, µm (blocking file I/O).
+fn channel_um(store: &FrameStore, id: &str, channel: &str) -> Result<Vec<f64>, Status> {
+    let data = store
+        .read_channel(id, channel)?
+        .ok_or_else(|| Status::data_loss(format!("frame {id}: the {channel} file is missing")))?;
+    Ok(data.into_iter().map(|m| m * 1e6).collect())
 }
 
 /// Sends the lines of frame job `job_id`: `so_far` first, then live ones in order,

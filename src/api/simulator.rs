@@ -103,11 +103,16 @@ impl SimulatorService for SimulatorApi {
         request: Request<pb::GetFrameTruthRequest>,
     ) -> Result<Response<pb::FrameTruth>, Status> {
         let id = request.into_inner().id;
-        let store = self.device.store();
-        let meta = store
-            .get(&id)?
+        let meta = self
+            .device
+            .frame_index()
+            .get(&id)
             .ok_or_else(|| Status::not_found(format!("no frame {id}")))?;
-        let truth = store.read_extra(&id, "truth")?.ok_or_else(|| {
+        let store = self.device.store().clone();
+        let read_id = id.clone();
+        let truth =
+            super::scanner::blocking(move || Ok(store.read_extra(&read_id, "truth")?)).await?;
+        let truth = truth.ok_or_else(|| {
             Status::not_found(format!(
                 "frame {id} has no ground truth (not taken by the simulator)"
             ))
@@ -125,8 +130,8 @@ impl SimulatorService for SimulatorApi {
             metrics: metrics.as_ref().map(super::convert::truth),
             trace_x_um: numbers("trace_x_um"),
             retrace_x_um: numbers("retrace_x_um"),
-            pixels: meta["pixels"].as_u64().unwrap_or(0) as u32,
-            lines: meta["lines"].as_u64().unwrap_or(0) as u32,
+            pixels: meta.pixels,
+            lines: meta.lines,
         }))
     }
 }

@@ -5,13 +5,13 @@
 use std::sync::Arc;
 use std::time::SystemTime;
 
+use super::settings::PrescanFailure;
 use super::thread::{Device, Stop};
 use super::{
     DeviceError, EventKind, FitRecord, FitSource, FrameLine, FrameMeta, PrescanRecord,
     ScannerState, Severity,
 };
-use crate::acquisition::{FrameFiles, GsfImage};
-use super::settings::PrescanFailure;
+use crate::acquisition::{BuildFrame, ChannelImage, FrameContent};
 use postfit_core::control::{Half, Pid, PidGains, ScanLine};
 use postfit_core::postfit::FitError;
 use postfit_core::postfit::truth::TruthAccumulator;
@@ -281,14 +281,11 @@ impl Device {
         Ok(())
     }
 
-    /// Puts `record` in force, persists it, tells everyone.
+    /// Puts `record` in force, hands it to the writer to persist (without waiting:
+    /// the lead-in follows at once), tells everyone.
     fn install_fit(&mut self, record: FitRecord) {
         match serde_json::to_value(&record) {
-            Ok(value) => {
-                if let Err(e) = self.store.save_state("fit", &value) {
-                    tracing::error!(error = %e, "could not save the fit as the last good fit");
-                }
-            }
+            Ok(value) => self.writer.save_fit(value),
             Err(e) => tracing::error!(error = %e, "could not serialise the fit"),
         }
         self.fit = Some(record);
@@ -490,7 +487,7 @@ impl Device {
                     "the fit in force leaves the amplifier's range: {e}"
                 ))
             })?;
-        let frame_id = self.store.next_id();
+        let frame_id = self.writer.next_id();
         if let Some(job) = &mut self.job {
             job.frame_id = Some(frame_id.clone());
         }
@@ -636,10 +633,10 @@ impl Device {
         };
         self.set_phase("saving");
         self.save_frame(
-            &meta,
-            &trace,
-            &retrace,
-            has_truth.then_some((&trace_x, &retrace_x)),
+            meta,
+            trace,
+            retrace,
+            has_truth.then_some((trace_x, retrace_x)),
         )?;
         self.frames_completed += 1;
         self.publish(EventKind::FrameCompleted, Some(frame_id));
@@ -681,68 +678,73 @@ impl Device {
         }
     }
 
+    /// Hands the frame to the writer and holds the scanner until it is durable (see
+    /// [`Device::hold_until_durable`]); the files are built on the writer thread.
     fn save_frame(
         &mut self,
-        meta: &FrameMeta,
-        trace: &[f64],
-        retrace: &[f64],
-        truth: Option<(&Vec<f64>, &Vec<f64>)>,
+        meta: FrameMeta,
+        trace: Vec<f64>,
+        retrace: Vec<f64>,
+        truth: Option<(Vec<f64>, Vec<f64>)>,
     ) -> Result<(), Stop> {
-        let to_m = |v: &[f64]| v.iter().map(|h| h * 1e-6).collect::<Vec<f64>>();
-        let (trace_m, retrace_m) = (to_m(trace), to_m(retrace));
-        let s = &meta.settings;
-        let extra = vec![
-            ("FrameId".to_string(), meta.id.clone()),
-            (
-                "LineRateHz".to_string(),
-                meta.served_line_rate_hz.to_string(),
-            ),
-            ("FitOrder".to_string(), meta.fit.fit.order().to_string()),
-        ];
-        let channels = [
-            gsf_channel(s, "Topography (trace)", &extra, &trace_m),
-            gsf_channel(s, "Topography (retrace)", &extra, &retrace_m),
-        ];
-        let meta_json =
-            serde_json::to_value(meta).map_err(|e| Stop::Failed(format!("frame metadata: {e}")))?;
-        let truth_json = truth.map(|(tx, rx)| {
-            serde_json::json!({ "trace_x_um": tx, "retrace_x_um": rx, "metrics": meta.truth })
+        let id = meta.id.clone();
+        let build: BuildFrame = Box::new(move |meta: &FrameMeta| {
+            let to_m = |v: Vec<f64>| v.into_iter().map(|h| h * 1e-6).collect::<Vec<f64>>();
+            let s = &meta.settings;
+            let extra = vec![
+                ("FrameId".to_string(), meta.id.clone()),
+                (
+                    "LineRateHz".to_string(),
+                    meta.served_line_rate_hz.to_string(),
+                ),
+                ("FitOrder".to_string(), meta.fit.fit.order().to_string()),
+            ];
+            let channels = vec![
+                gsf_channel(s, "trace", "Topography (trace)", &extra, to_m(trace)),
+                gsf_channel(s, "retrace", "Topography (retrace)", &extra, to_m(retrace)),
+            ];
+            let extra_json = truth
+                .map(|(tx, rx)| {
+                    let value = serde_json::json!({ "trace_x_um": tx, "retrace_x_um": rx, "metrics": meta.truth });
+                    ("truth".to_string(), value)
+                })
+                .into_iter()
+                .collect();
+            Ok(FrameContent {
+                channels,
+                extra_json,
+            })
         });
-        let extra_json: Vec<(&str, &serde_json::Value)> =
-            truth_json.iter().map(|v| ("truth", v)).collect();
-        let files = FrameFiles {
-            id: &meta.id,
-            meta: &meta_json,
-            channels: &channels,
-            channel_names: &["trace", "retrace"],
-            extra_json: &extra_json,
+        let failed = |e: crate::acquisition::SaveError| {
+            Stop::Failed(format!("could not save frame {id}: {e}"))
         };
-        self.store
-            .save(&files)
-            .map_err(|e| Stop::Failed(format!("could not save frame {}: {e}", meta.id)))?;
+        let pending = self.writer.save_frame(meta, build).map_err(failed)?;
+        self.hold_until_durable(&id, &pending).map_err(failed)?;
         Ok(())
     }
 }
 
-/// One channel of a frame as a GSF image: XReal/YReal the scan range, heights in
-/// metres. Row 0 is line 0, the smallest y (`offset − range/2`), which Gwyddion shows
-/// at the top (its y axis points down); column 0 is the smallest x.
-fn gsf_channel<'a>(
+/// One channel of a frame as a GSF image named `name`: XReal/YReal the scan range,
+/// heights in metres. Row 0 is line 0, the smallest y (`offset − range/2`), which
+/// Gwyddion shows at the top (its y axis points down); column 0 is the smallest x.
+fn gsf_channel(
     s: &postfit_core::scan::ScanSettings,
-    title: &'a str,
-    extra: &'a [(String, String)],
-    data_m: &'a [f64],
-) -> GsfImage<'a> {
-    GsfImage {
+    name: &str,
+    title: &str,
+    extra: &[(String, String)],
+    data_m: Vec<f64>,
+) -> ChannelImage {
+    ChannelImage {
+        name: name.to_owned(),
         x_res: s.pixels as usize,
         y_res: s.lines as usize,
         x_real_m: s.range_um * 1e-6,
         y_real_m: s.range_um * 1e-6,
         x_offset_m: (s.offset_um - s.range_um / 2.0) * 1e-6,
         y_offset_m: (s.offset_um - s.range_um / 2.0) * 1e-6,
-        z_units: "m",
-        title,
-        extra,
+        z_units: "m".to_owned(),
+        title: title.to_owned(),
+        extra: extra.to_vec(),
         data_m,
     }
 }

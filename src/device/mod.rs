@@ -16,8 +16,8 @@ use std::time::SystemTime;
 
 use serde::{Deserialize, Serialize};
 
-pub use settings::{DeviceSettings, FaultSettings, PrescanFailure};
 pub use scanner::{DeviceInfo, Reading, Scanner, SimFault, SimulatedScanner, SimulatorControl};
+pub use settings::{DeviceSettings, FaultSettings, PrescanFailure};
 pub use thread::{
     Command, DeviceConfig, DeviceHandle, DeviceThread, FrameInProgress, SimCommand, SimReply, spawn,
 };
@@ -376,6 +376,17 @@ pub enum DeviceError {
     /// Only on the virtual clock.
     #[error("only on the virtual clock (device.clock = \"virtual\")")]
     NotVirtualClock,
+    /// The running job is writing its frame to disk: a new job starts once it has
+    /// ended (its `JOB_ENDED` is published when the frame is durable).
+    #[error(
+        "job {job_id} is saving frame {frame_id} to disk; start the next job once it has ended (JOB_ENDED)"
+    )]
+    Saving {
+        /// The job saving.
+        job_id: String,
+        /// The frame being saved.
+        frame_id: String,
+    },
     /// A request argument is out of range.
     #[error("{field}: {message}")]
     Argument {

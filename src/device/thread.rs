@@ -8,13 +8,15 @@ use std::time::{Duration, Instant, SystemTime};
 use tokio::sync::{broadcast, oneshot, watch};
 use tokio_util::sync::CancellationToken;
 
+use super::settings::{FaultSettings, PrescanFailure};
 use super::{
     ClockKind, DeviceError, DeviceEvent, DeviceInfo, EventKind, FitRecord, FrameLine, JobInfo,
     JobKind, JobState, PrescanRecord, ScannerState, Severity, SimFault, StatusSnapshot,
     TelemetryBatch,
 };
-use crate::acquisition::FrameStore;
-use super::settings::{FaultSettings, PrescanFailure};
+use crate::acquisition::{
+    FrameIndex, FrameStore, FrameWriter, PendingFrame, SaveOutcome, WriterThread,
+};
 use crate::device::Scanner;
 use postfit_core::postfit::FitBasis;
 use postfit_core::scan::{Limits, ScanSettings, ScanSettingsPatch};
@@ -164,8 +166,10 @@ pub struct DeviceHandle {
     lines: broadcast::Sender<Arc<FrameLine>>,
     /// Jobs, prescans, the current frame.
     shared: Arc<Shared>,
-    /// The frame store.
+    /// The frame store, for reading (on `spawn_blocking`).
     store: Arc<FrameStore>,
+    /// The metadata of every stored frame.
+    index: Arc<FrameIndex>,
     /// Whether the device is a simulator.
     simulator: bool,
 }
@@ -237,9 +241,16 @@ impl DeviceHandle {
         }
     }
 
-    /// The frame store.
+    /// The frame store, for reading; its methods block on file I/O, so call them on
+    /// `spawn_blocking`.
     pub fn store(&self) -> &Arc<FrameStore> {
         &self.store
+    }
+
+    /// The metadata of every stored frame, in memory (updated as frames become
+    /// durable).
+    pub fn frame_index(&self) -> &Arc<FrameIndex> {
+        &self.index
     }
 
     /// Whether the device is a simulator.
@@ -253,32 +264,44 @@ impl DeviceHandle {
 pub struct DeviceThread {
     /// The OS thread; it returns the drive it left the scanner at.
     join: std::thread::JoinHandle<f64>,
+    /// The frame writer, which ends after the device thread (it saves what the device
+    /// handed it last).
+    writer: WriterThread,
 }
 
 impl DeviceThread {
-    /// Waits for the thread to end (it parks the scanner first) and returns the drive
-    /// it left the scanner at, V.
+    /// Waits for the thread to end (it parks the scanner first), then for the frame
+    /// writer to save what it was handed last, and returns the drive the scanner was
+    /// left at, V.
     ///
     /// # Errors
-    /// When the thread panicked.
+    /// When the device thread or the writer panicked.
     pub fn join(self) -> Result<f64, String> {
-        self.join
+        let drive = self
+            .join
             .join()
-            .map_err(|p| format!("device thread panicked: {}", panic_message(p.as_ref())))
+            .map_err(|p| format!("device thread panicked: {}", panic_message(p.as_ref())));
+        // The device's FrameWriter is gone with its thread: the writer ends.
+        let written = self.writer.join();
+        let drive = drive?;
+        written.map(|()| drive)
     }
 }
 
-/// Starts the device thread on `scanner`. It runs until `shutdown` is cancelled (or
-/// every handle is dropped), then cancels any job, parks the scanner and returns.
+/// Starts the device thread on `scanner`, and the frame writer on `store` (after
+/// indexing the frames in it). It runs until `shutdown` is cancelled (or every
+/// handle is dropped), then cancels any job, parks the scanner and returns.
 ///
 /// # Errors
-/// When the OS cannot start the thread.
+/// When the OS cannot start a thread, or `frames/` cannot be listed.
 pub fn spawn(
     mut scanner: Box<dyn Scanner>,
     config: DeviceConfig,
     store: Arc<FrameStore>,
     shutdown: CancellationToken,
 ) -> std::io::Result<(DeviceHandle, DeviceThread)> {
+    let index = Arc::new(FrameIndex::scan(&store).map_err(std::io::Error::other)?);
+    let (writer, writer_thread) = crate::acquisition::writer::spawn(store.clone(), index.clone())?;
     let (tx, rx) = std::sync::mpsc::sync_channel(256);
     let info = scanner.info();
     let simulator = scanner.simulator().is_some();
@@ -307,7 +330,8 @@ pub fn spawn(
         telemetry: telemetry.clone(),
         lines: lines.clone(),
         shared: shared.clone(),
-        store: store.clone(),
+        store,
+        index,
         simulator,
     };
     let publisher = Publisher {
@@ -317,11 +341,17 @@ pub fn spawn(
         lines,
         shared,
     };
-    let device = Device::new(scanner, info, config, store, rx, shutdown, publisher);
+    let device = Device::new(scanner, info, config, writer, rx, shutdown, publisher);
     let join = std::thread::Builder::new()
         .name("postfit-device".into())
         .spawn(move || device.run())?;
-    Ok((handle, DeviceThread { join }))
+    Ok((
+        handle,
+        DeviceThread {
+            join,
+            writer: writer_thread,
+        },
+    ))
 }
 
 /// The device thread's outlets.
@@ -359,8 +389,10 @@ pub(super) struct Device {
     pub info: DeviceInfo,
     /// How the thread runs.
     pub config: DeviceConfig,
-    /// Frames on disk.
-    pub store: Arc<FrameStore>,
+    /// Writes fits and frames (the device thread itself never touches a file).
+    pub writer: FrameWriter,
+    /// The frame being written by the writer, while its job waits for it.
+    saving: Option<String>,
     /// Incoming commands.
     commands: Receiver<Command>,
     /// Daemon shutdown.
@@ -426,7 +458,7 @@ impl Device {
         scanner: Box<dyn Scanner>,
         info: DeviceInfo,
         config: DeviceConfig,
-        store: Arc<FrameStore>,
+        writer: FrameWriter,
         commands: Receiver<Command>,
         shutdown: CancellationToken,
         publisher: Publisher,
@@ -448,7 +480,8 @@ impl Device {
             .unwrap_or(0);
         Self {
             scanner,
-            store,
+            writer,
+            saving: None,
             commands,
             shutdown,
             publisher,
@@ -622,11 +655,22 @@ impl Device {
         };
         match command {
             Command::StartPrescan(reply) | Command::StartFrame(reply) => {
-                let _ = reply.send(Err(busy()));
+                let refusal = match &self.saving {
+                    Some(frame_id) => DeviceError::Saving {
+                        job_id: self.job.as_ref().map(|j| j.id.clone()).unwrap_or_default(),
+                        frame_id: frame_id.clone(),
+                    },
+                    None => busy(),
+                };
+                let _ = reply.send(Err(refusal));
             }
             Command::CancelJob(id, reply) => {
                 let running = self.job.as_ref().is_some_and(|j| j.id == id);
-                if running {
+                if running && self.saving.is_some() {
+                    // The frame is acquired in full: it is kept, not thrown away.
+                    tracing::info!("cancel of a job that is saving its frame: the save goes on");
+                    let _ = reply.send(Ok(self.job.clone().expect("running")));
+                } else if running {
                     self.cancel = true;
                     let mut info = self.job.clone().expect("running");
                     info.phase = "cancelling".into();
@@ -889,6 +933,44 @@ impl Device {
         self.publish(EventKind::StateChanged, None);
         self.scanner.set_sensor(false);
         self.reading_um = f64::NAN;
+    }
+
+    /// Holds the scanner where it is until the writer reports frame `frame_id`
+    /// durable (or failed), serving commands meanwhile: on the real-time clock it
+    /// keeps sampling the held drive, paced in blocks (so the schedule, and its
+    /// lateness, go on through the save); on the virtual clock no device time passes,
+    /// as when idle, and commands are served every few milliseconds of wall time.
+    /// While it waits, StartFrame and StartPrescan are refused naming the frame
+    /// ([`DeviceError::Saving`]), and CancelJob of this job answers with the job and
+    /// does not stop the save; a shutdown waits for the save too.
+    pub(super) fn hold_until_durable(
+        &mut self,
+        frame_id: &str,
+        pending: &PendingFrame,
+    ) -> SaveOutcome {
+        self.saving = Some(frame_id.to_owned());
+        let outcome = loop {
+            if let Some(outcome) = pending.try_outcome() {
+                break outcome;
+            }
+            match self.config.clock {
+                ClockKind::Realtime => {
+                    // Only Shutdown can stop a sample here (a cancel is not taken while
+                    // saving), and the save is waited for regardless.
+                    let _ = self.sample(self.drive_v, f64::NAN, self.y_um);
+                }
+                ClockKind::Virtual => {
+                    if let Some(outcome) = pending.wait(Duration::from_millis(2)) {
+                        break outcome;
+                    }
+                    while let Ok(command) = self.commands.try_recv() {
+                        self.handle_busy(command);
+                    }
+                }
+            }
+        };
+        self.saving = None;
+        outcome
     }
 
     /// Stores the running job's record where handlers find it.

@@ -109,6 +109,31 @@ impl Postfitd {
             .expect("connect to postfitd")
     }
 
+    /// Reads the log (bounded) until a line at `level` whose message contains `text`
+    /// and for which `also` holds; returns it (it stays in the log kept).
+    fn wait_log(&mut self, level: &str, text: &str, also: impl Fn(&Value) -> bool) -> Value {
+        loop {
+            let line = match self.log.recv_timeout(PROCESS_TIMEOUT) {
+                Ok(line) => line,
+                Err(e) => panic!(
+                    "postfitd did not log {text:?} ({e}); its log: {:#?}",
+                    self.seen
+                ),
+            };
+            let found = serde_json::from_str::<Value>(&line).ok().filter(|v| {
+                v["level"] == level
+                    && v["fields"]["message"]
+                        .as_str()
+                        .is_some_and(|m| m.contains(text))
+                    && also(v)
+            });
+            self.seen.push(line);
+            if let Some(found) = found {
+                return found;
+            }
+        }
+    }
+
     /// SIGKILL; waits for the process and returns its log.
     fn kill9(mut self) -> Vec<String> {
         self.child.kill().expect("SIGKILL");
@@ -266,7 +291,9 @@ async fn sigkill_mid_frame_leaves_only_complete_frames_and_the_restart_recovers(
         .into_inner();
     assert_eq!(status.state, pb::ScannerState::Scanning as i32);
     assert_eq!(status.job.as_ref().expect("running job").id, job.id);
-    // The second frame's prescan put a new fit in force (and on disk) before its lines.
+    // The second frame's prescan put a new fit in force before its lines, and the
+    // writer saves it alongside (the device does not wait for the disk): the kill
+    // comes once the daemon has said it is on disk.
     let fit_before = status.fit.expect("a fit in force");
     assert_eq!(fit_before.source, pb::FitSource::Prescan as i32);
     assert_ne!(
@@ -274,6 +301,10 @@ async fn sigkill_mid_frame_leaves_only_complete_frames_and_the_restart_recovers(
         first.fit.as_ref().unwrap().prescan_id
     );
     drop(lines);
+    let mut d = d;
+    d.wait_log("INFO", "saved the last good fit", |v| {
+        v["fields"]["prescan_id"] == fit_before.prescan_id.as_str()
+    });
 
     let log = d.kill9();
 

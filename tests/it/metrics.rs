@@ -48,7 +48,7 @@ async fn get(addr: SocketAddr, path: &str, accept: Option<&str>) -> (u16, String
 }
 
 /// Scrapes and parses `/metrics`.
-async fn scrape(addr: SocketAddr) -> Scrape {
+pub(crate) async fn scrape(addr: SocketAddr) -> Scrape {
     let (status, content_type, body) = get(addr, "/metrics", None).await;
     assert_eq!(status, 200, "{body}");
     assert!(
@@ -59,7 +59,7 @@ async fn scrape(addr: SocketAddr) -> Scrape {
 }
 
 /// The value of the one sample `name{labels…}`.
-fn value(s: &Scrape, name: &str, labels: &[(&str, &str)]) -> f64 {
+pub(crate) fn value(s: &Scrape, name: &str, labels: &[(&str, &str)]) -> f64 {
     let found: Vec<_> = s
         .samples
         .iter()

@@ -65,26 +65,33 @@ async fn an_unwritable_frames_directory_fails_the_frame_parks_and_keeps_serving(
         ended.error
     );
 
-    // Not stuck: the daemon answers and the scanner is idle, not scanning.
-    let status = c
-        .get_status(pb::GetStatusRequest {})
-        .await
-        .expect("status")
-        .into_inner();
+    // Not stuck: the daemon answers and the scanner is idle, not scanning. The job's
+    // end is published just before the job is taken off the status: wait (a bounded
+    // number of round trips) until the status shows no job.
+    let mut status = None;
+    for _ in 0..1000 {
+        let now = c
+            .get_status(pb::GetStatusRequest {})
+            .await
+            .expect("status")
+            .into_inner();
+        if now.job.is_none() {
+            status = Some(now);
+            break;
+        }
+        tokio::task::yield_now().await;
+    }
+    let status = status.expect("the finished job leaves the status");
     assert_eq!(status.state, pb::ScannerState::Idle as i32);
-    assert!(status.job.is_none());
     assert_eq!(status.frames_completed, 0);
-    // ListFrames answers too, with an error naming the path while frames/ is gone.
+    // ListFrames answers too, from the frame index (in memory: it reads no file),
+    // and the frame that was not saved is not in it.
     let listed = c
         .list_frames(pb::ListFramesRequest { limit: 0 })
         .await
-        .expect_err("frames/ cannot be listed");
-    assert_eq!(listed.code(), tonic::Code::Internal);
-    assert!(
-        listed.message().contains(&path) && listed.message().contains("Not a directory"),
-        "{}",
-        listed.message()
-    );
+        .expect("ListFrames answers from memory")
+        .into_inner();
+    assert!(listed.frames.is_empty(), "{:?}", listed.frames);
 
     // Parked: the drive ramps down to rest at no more than the park slew rate after
     // the frame's last line, and its last sample is the rest drive.

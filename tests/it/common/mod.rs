@@ -57,8 +57,30 @@ impl TestDaemon {
         d
     }
 
+    /// Starts a daemon in a fresh temporary data directory with `options` (test hooks
+    /// such as a gated sync); `tweak` edits the settings.
+    pub async fn start_with(
+        options: postfit::daemon::RunOptions,
+        tweak: impl FnOnce(&mut RawSettings),
+    ) -> Self {
+        let temp = tempfile::tempdir().expect("temp dir");
+        let dir = temp.path().to_path_buf();
+        let mut d = Self::start_in_with(&dir, options, tweak).await;
+        d._temp = Some(temp);
+        d
+    }
+
     /// Starts a daemon on `data_dir` (kept after stop, for restart tests).
     pub async fn start_in(data_dir: &Path, tweak: impl FnOnce(&mut RawSettings)) -> Self {
+        Self::start_in_with(data_dir, postfit::daemon::RunOptions::default(), tweak).await
+    }
+
+    /// Starts a daemon on `data_dir` with `options`.
+    pub async fn start_in_with(
+        data_dir: &Path,
+        options: postfit::daemon::RunOptions,
+        tweak: impl FnOnce(&mut RawSettings),
+    ) -> Self {
         let mut raw = RawSettings::default();
         raw.server.listen = "127.0.0.1:0".into();
         raw.device.clock = postfit::device::ClockKind::Virtual;
@@ -74,13 +96,14 @@ impl TestDaemon {
         let addr = listener.local_addr().expect("addr");
         let shutdown = CancellationToken::new();
         let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-        let task = tokio::spawn(postfit::daemon::run(
+        let task = tokio::spawn(postfit::daemon::run_with(
             settings,
             listener,
             shutdown.clone(),
             move |serving: &postfit::daemon::Serving| {
                 let _ = ready_tx.send(serving.metrics_addr);
             },
+            options,
         ));
         let metrics_addr = ready_rx.await.expect("daemon ready");
         Self {
