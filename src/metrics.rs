@@ -172,6 +172,8 @@ pub struct Metrics {
     stream_lagged: Family<StreamLabels, Counter>,
     /// Worst lateness of the real-time schedule.
     max_lateness: GaugeF64,
+    /// Worst lateness while the last frame was saved.
+    save_lateness: GaugeF64,
     /// Device time.
     device_time: GaugeF64,
     /// 1 for the scanner's state, 0 for the others.
@@ -216,6 +218,7 @@ impl Metrics {
             stream_clients: Family::default(),
             stream_lagged: Family::default(),
             max_lateness: GaugeF64::default(),
+            save_lateness: GaugeF64::default(),
             device_time: GaugeF64::default(),
             scanner_state: Family::default(),
             fault: Gauge::default(),
@@ -310,6 +313,12 @@ impl Metrics {
             "Worst lateness of the device's real-time schedule since start (wall clock)",
             Unit::Seconds,
             metrics.max_lateness.clone(),
+        );
+        registry.register_with_unit(
+            "device_save_max_lateness",
+            "Worst lateness of the device's real-time schedule while the last frame was being written to disk (wall clock; the device holds the scanner and keeps its schedule meanwhile)",
+            Unit::Seconds,
+            metrics.save_lateness.clone(),
         );
         registry.register_with_unit(
             "device_time",
@@ -463,6 +472,7 @@ impl Metrics {
     pub fn scrape(&self, status: &StatusSnapshot, openmetrics: bool) -> String {
         let _one_at_a_time = self.scrape.lock().unwrap_or_else(|e| e.into_inner());
         self.max_lateness.set(status.max_lateness_s);
+        self.save_lateness.set(status.last_save_max_lateness_s);
         self.device_time.set(status.device_time_s);
         for (state, label) in STATES {
             self.scanner_state

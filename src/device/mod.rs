@@ -230,6 +230,10 @@ pub struct StatusSnapshot {
     pub device_time_s: f64,
     /// Worst lateness of the real-time schedule, s.
     pub max_lateness_s: f64,
+    /// Worst lateness of the real-time schedule while the last frame was being saved
+    /// (the device holds the scanner, sampling, until the writer reports it durable),
+    /// s; 0 before the first save and on the virtual clock.
+    pub last_save_max_lateness_s: f64,
     /// Frames completed since start.
     pub frames_completed: u64,
     /// Samples whose commanded drive the slew limit cut (or that were not numbers).

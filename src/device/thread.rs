@@ -314,6 +314,7 @@ pub fn spawn(
         fault: None,
         device_time_s: scanner.time_s(),
         max_lateness_s: 0.0,
+        last_save_max_lateness_s: 0.0,
         frames_completed: 0,
         slew_limited_samples: 0,
         settings: config.settings.clone(),
@@ -393,6 +394,8 @@ pub(super) struct Device {
     pub writer: FrameWriter,
     /// The frame being written by the writer, while its job waits for it.
     saving: Option<String>,
+    /// Worst lateness while the last frame was saved, s.
+    last_save_max_lateness_s: f64,
     /// Incoming commands.
     commands: Receiver<Command>,
     /// Daemon shutdown.
@@ -482,6 +485,7 @@ impl Device {
             scanner,
             writer,
             saving: None,
+            last_save_max_lateness_s: 0.0,
             commands,
             shutdown,
             publisher,
@@ -949,6 +953,8 @@ impl Device {
         pending: &PendingFrame,
     ) -> SaveOutcome {
         self.saving = Some(frame_id.to_owned());
+        // The worst lateness of the save alone, then folded into the worst since start.
+        let worst_before = std::mem::take(&mut self.max_lateness_s);
         let outcome = loop {
             if let Some(outcome) = pending.try_outcome() {
                 break outcome;
@@ -970,6 +976,8 @@ impl Device {
             }
         };
         self.saving = None;
+        self.last_save_max_lateness_s = self.max_lateness_s;
+        self.max_lateness_s = self.max_lateness_s.max(worst_before);
         outcome
     }
 
@@ -1010,6 +1018,7 @@ impl Device {
             fault: self.fault.clone(),
             device_time_s: self.scanner.time_s(),
             max_lateness_s: self.max_lateness_s,
+            last_save_max_lateness_s: self.last_save_max_lateness_s,
             frames_completed: self.frames_completed,
             slew_limited_samples: self.slew_limited_samples,
             settings: self.settings.clone(),

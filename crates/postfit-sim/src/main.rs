@@ -8,6 +8,9 @@
 //! - `postfit-sim load` starts the real daemon on loopback and measures frames under
 //!   200 `WatchStatus` streams and a stalled client, and `GetStatus` latency at
 //!   1 000 requests/s (DESIGN §6; [`crate::load`]).
+//! - `postfit-sim slow-disk` starts the real daemon on loopback with every `fsync`
+//!   slowed and reports the device thread's lateness across a frame save
+//!   ([`crate::slow_disk`]).
 
 use std::path::{Path, PathBuf};
 
@@ -21,6 +24,7 @@ use crate::report::Row;
 
 mod load;
 mod report;
+mod slow_disk;
 
 #[derive(Parser)]
 #[command(
@@ -47,6 +51,40 @@ enum Command {
     /// and without 200 WatchStatus readers and a stalled client (real-time and virtual
     /// clock), and GetStatus latency at 1000 requests/s from 8 clients (DESIGN §6).
     Load(LoadArgs),
+    /// Start the daemon in-process on loopback (real-time clock, temporary data
+    /// directory) with every fsync slowed, and report the device thread's lateness and
+    /// a command's round trip while frames are saved.
+    SlowDisk(SlowDiskArgs),
+}
+
+#[derive(Args)]
+struct SlowDiskArgs {
+    /// Pixels per line.
+    #[arg(long, value_name = "N", default_value_t = 32)]
+    pixels: u32,
+    /// Lines per frame.
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    lines: u32,
+    /// Line rate, lines/s.
+    #[arg(
+        long,
+        value_name = "HZ",
+        default_value_t = 10.0,
+        allow_negative_numbers = true
+    )]
+    line_rate: f64,
+    /// Delay added to every file and directory sync of the frame store, ms.
+    #[arg(long, value_name = "MS", default_value_t = 200)]
+    sync_delay_ms: u64,
+    /// Frames, one after another.
+    #[arg(long, value_name = "N", default_value_t = 3)]
+    frames: usize,
+    /// Longest wait for one frame, s.
+    #[arg(long, value_name = "S", default_value_t = 120.0)]
+    timeout_s: f64,
+    /// One JSON object a line instead of a table.
+    #[arg(long)]
+    json: bool,
 }
 
 // Numeric arguments accept a leading `-` (`allow_negative_numbers`), so that a
@@ -287,6 +325,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Plant(args) => plant(args),
         Command::RefineSweep(args) => refine_sweep(args),
         Command::Load(args) => load(args),
+        Command::SlowDisk(args) => slow_disk(args),
         Command::Params => out(&toml::to_string_pretty(&ScannerParams::default())?),
     }
 }
@@ -350,6 +389,41 @@ fn refine_sweep(args: SweepArgs) -> Result<()> {
                 ))?;
             }
         }
+    }
+    Ok(())
+}
+
+fn slow_disk(args: SlowDiskArgs) -> Result<()> {
+    if !(args.line_rate.is_finite() && args.line_rate > 0.0) {
+        bail!("--line-rate {}: give a rate > 0 lines/s", args.line_rate);
+    }
+    if args.frames == 0 {
+        bail!("--frames 0: give at least one frame");
+    }
+    if !(args.timeout_s.is_finite() && args.timeout_s > 0.0) {
+        bail!("--timeout-s {}: give a time > 0 s", args.timeout_s);
+    }
+    let config = slow_disk::SlowDiskConfig {
+        pixels: args.pixels,
+        lines: args.lines,
+        line_rate_hz: args.line_rate,
+        sync_delay_ms: args.sync_delay_ms,
+        frames: args.frames,
+        timeout_s: args.timeout_s,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the runtime")?;
+    let start = std::time::Instant::now();
+    let progress = |line: &str| eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64());
+    let rows = runtime.block_on(slow_disk::run(&config, &progress))?;
+    if args.json {
+        for row in &rows {
+            out(&format!("{}\n", serde_json::to_string(row)?))?;
+        }
+    } else {
+        out(&slow_disk::render_text(&rows))?;
     }
     Ok(())
 }
