@@ -377,3 +377,77 @@ impl Writer {
         Ok(paths)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::acquisition::durability::{Durability, OsDurability};
+    use std::path::Path;
+    use std::sync::Condvar;
+
+    /// Holds the first sync of a state file (`.tmp-fit…`) until opened; counts them.
+    #[derive(Debug, Default)]
+    struct HoldFirstFit {
+        /// (fit syncs begun, open).
+        state: Mutex<(u32, bool)>,
+        changed: Condvar,
+    }
+
+    impl Durability for HoldFirstFit {
+        fn sync_file(&self, file: &std::fs::File, path: &Path) -> std::io::Result<()> {
+            let is_fit = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with(".tmp-fit.json"));
+            if is_fit {
+                let mut state = self.state.lock().unwrap();
+                state.0 += 1;
+                self.changed.notify_all();
+                let (state, _) = self
+                    .changed
+                    .wait_timeout_while(state, Duration::from_secs(60), |(_, open)| !*open)
+                    .unwrap();
+                drop(state);
+            }
+            OsDurability.sync_file(file, path)
+        }
+
+        fn sync_dir(&self, dir: &Path) -> std::io::Result<()> {
+            OsDurability.sync_dir(dir)
+        }
+    }
+
+    #[test]
+    fn fits_handed_over_while_one_is_written_coalesce_to_the_latest() {
+        let dir = tempfile::tempdir().unwrap();
+        let hold = Arc::new(HoldFirstFit::default());
+        let store = Arc::new(FrameStore::open_with(dir.path(), hold.clone()).unwrap());
+        let (writer, thread) = spawn(store.clone(), Arc::new(FrameIndex::new())).unwrap();
+        writer.save_fit(serde_json::json!({ "n": 1 }));
+        {
+            let state = hold.state.lock().unwrap();
+            let (state, _) = hold
+                .changed
+                .wait_timeout_while(state, Duration::from_secs(60), |(begun, _)| *begun == 0)
+                .unwrap();
+            assert_eq!(state.0, 1, "the first fit is being synced");
+        }
+        // Handed over without blocking while the writer is stuck on the first.
+        for n in 2..=5 {
+            writer.save_fit(serde_json::json!({ "n": n }));
+        }
+        hold.state.lock().unwrap().1 = true;
+        hold.changed.notify_all();
+        drop(writer);
+        thread.join().unwrap();
+        assert_eq!(
+            store.load_state("fit").unwrap(),
+            Some(serde_json::json!({ "n": 5 }))
+        );
+        assert_eq!(
+            hold.state.lock().unwrap().0,
+            2,
+            "fits 2 to 4 were never written"
+        );
+    }
+}
