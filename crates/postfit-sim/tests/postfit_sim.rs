@@ -1,6 +1,7 @@
 //! `postfit-sim` as a user runs it: the comparison's JSON contract and the paper's
-//! claims it must reproduce (issue #2 figures), and the plant tool on waveforms whose
-//! answer is known analytically.
+//! claims it must reproduce (issue #2 figures), the plant tool on waveforms whose
+//! answer is known analytically, and the load benchmark's rows on tiny runs whose
+//! counts are known (readers, open streams, requests scheduled).
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -532,4 +533,91 @@ fn compare_warns_once_when_the_high_gain_pid_does_not_track() {
     assert!(warnings[0].contains("pid_high"), "{stderr}");
     assert!(warnings[0].contains("postfit row"), "{stderr}");
     std::fs::remove_dir_all(dir).ok();
+}
+
+/// The rows of `postfit-sim load --json` with `args`; panics unless the run succeeds.
+fn load_json(args: &[&str]) -> Vec<Value> {
+    let out = postfit_sim()
+        .args(["load", "--json"])
+        .args(args)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}")))
+        .collect()
+}
+
+#[test]
+fn load_on_the_virtual_clock_counts_every_reader_and_the_stalled_clients_streams() {
+    let rows = load_json(&[
+        "--no-realtime",
+        "--no-status",
+        "--virtual-frames",
+        "1",
+        "--virtual-pixels",
+        "32",
+        "--virtual-lines",
+        "8",
+        "--streams",
+        "3",
+    ]);
+    let tables: Vec<&str> = rows.iter().map(|r| r["table"].as_str().unwrap()).collect();
+    assert_eq!(
+        tables,
+        ["load_frame", "load_frame", "load_check", "load_check"]
+    );
+    let (base, loaded) = (&rows[0], &rows[1]);
+    assert_eq!(
+        (base["clock"].as_str(), base["load"].as_str()),
+        (Some("virtual"), Some("none"))
+    );
+    assert_eq!(loaded["load"], "streams");
+    assert!(base["readers"].is_null() && base["stalled"].is_null());
+    // Every reader was streaming before the frame began: each sees what the monitor saw.
+    let readers = &loaded["readers"];
+    assert_eq!(readers["readers"], 3);
+    assert_eq!(readers["readers_missed_end"], 0);
+    assert_eq!(readers["events_min"], readers["monitor_events"]);
+    assert_eq!(readers["events_max"], readers["monitor_events"]);
+    // The daemon's metrics while the frame ran: 3 readers + the monitor + the stalled
+    // client on WatchStatus, the stalled client alone on WatchTelemetry.
+    let stalled = &loaded["stalled"];
+    assert_eq!(stalled["open_status_streams"], 5);
+    assert_eq!(stalled["open_telemetry_streams"], 1);
+    assert_eq!(stalled["window_bytes"], 65_535);
+}
+
+#[test]
+fn load_status_sends_every_scheduled_request_and_orders_its_percentiles() {
+    // 2 clients × 20 req/s for 0.5 s: 20 requests due in the measured window.
+    let rows = load_json(&[
+        "--no-realtime",
+        "--no-virtual",
+        "--no-status-during-frame",
+        "--status-clients",
+        "2",
+        "--status-rate",
+        "40",
+        "--status-duration-s",
+        "0.5",
+        "--status-warmup-s",
+        "0",
+    ]);
+    let tables: Vec<&str> = rows.iter().map(|r| r["table"].as_str().unwrap()).collect();
+    assert_eq!(tables, ["load_status", "load_check"]);
+    let s = &rows[0];
+    assert_eq!(s["during"], "idle");
+    assert_eq!(s["scheduled"], 20);
+    let sent = s["requests"].as_u64().unwrap() + s["skipped"].as_u64().unwrap();
+    assert_eq!(sent, 20, "{s}");
+    let l = &s["latency"];
+    let p: Vec<f64> = ["p50_ms", "p90_ms", "p99_ms", "p999_ms", "max_ms"]
+        .iter()
+        .map(|k| l[k].as_f64().unwrap())
+        .collect();
+    assert!(p[0] > 0.0 && p.windows(2).all(|w| w[0] <= w[1]), "{l}");
 }
