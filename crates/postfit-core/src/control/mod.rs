@@ -4,6 +4,8 @@
 
 pub mod line;
 pub mod pid;
+pub mod stability;
 
 pub use line::{Half, LineError, ScanLine};
 pub use pid::{Pid, PidGains};
+pub use stability::{LoopPlant, StabilityError, check_pid};
