@@ -147,12 +147,13 @@ impl Settings {
                 "must be a number of seconds > 0".into(),
             ));
         }
-        if raw.device.kind != "simulator" {
+        if !crate::device::backend::KINDS.contains(&raw.device.kind.as_str()) {
             return Err(invalid(
                 "device.kind",
                 format!(
-                    "`{}` is not available; only \"simulator\" is",
-                    raw.device.kind
+                    "`{}` is not a scanner backend; available: {}",
+                    raw.device.kind,
+                    crate::device::backend::KINDS.join(", ")
                 ),
             ));
         }
@@ -280,6 +281,7 @@ impl Settings {
                 format!("{} ({})", e.value, e.expected),
             )
         })?;
+        Self::check_prescan_pid(&raw)?;
         let p = &raw.simulator.plant;
         if !(raw.device.rest_v.is_finite()
             && (p.drive_min_v..=p.drive_max_v).contains(&raw.device.rest_v))
@@ -307,16 +309,49 @@ impl Settings {
         })
     }
 
+    /// The prescan PID must close a stable loop on the scanner configured (the device
+    /// thread checks again against what the scanner reports when it starts).
+    fn check_prescan_pid(raw: &RawSettings) -> Result<(), ConfigError> {
+        use postfit_core::control::stability::{self, StabilityError};
+        let info = crate::device::backend::expected_info(&raw.device.kind, &raw.simulator)
+            .map_err(|e| ConfigError::Invalid {
+                key: "device.kind".into(),
+                message: e.to_string(),
+            })?;
+        let Some(plant) = crate::device::loop_plant(&info) else {
+            return Ok(());
+        };
+        stability::check_pid(&raw.device.prescan_pid, &plant, stability::DEFAULT_MARGIN)
+            .map(|_| ())
+            .map_err(|e| {
+                let key = match &e {
+                    StabilityError::NotANumber { name, .. }
+                        if !name.ends_with("_hz")
+                            && *name != "damping"
+                            && *name != "gain_um_per_v" =>
+                    {
+                        format!("device.prescan_pid.{name}")
+                    }
+                    _ => "device.prescan_pid".to_string(),
+                };
+                ConfigError::Invalid {
+                    key,
+                    message: e.to_string(),
+                }
+            })
+    }
+
     /// The limits of the simulated scanner these settings describe (the device thread
     /// derives the same from the scanner it runs).
     fn simulator_limits(raw: &RawSettings) -> Result<postfit_core::scan::Limits, ConfigError> {
         let p = &raw.simulator.plant;
-        let stroke = crate::device::scanner::major_loop_stroke_um(&raw.simulator).map_err(|e| {
-            ConfigError::Invalid {
-                key: format!("simulator.{}", e.field),
-                message: format!("{} ({})", e.value, e.expected),
-            }
-        })?;
+        let stroke =
+            crate::device::simulator::major_loop_stroke_um(&raw.simulator).map_err(|e| {
+                ConfigError::Invalid {
+                    key: format!("simulator.{}", e.field),
+                    message: format!("{} ({})", e.value, e.expected),
+                }
+            })?;
         Ok(postfit_core::scan::Limits::new(
             raw.simulator.sample_rate_hz,
             stroke,
@@ -384,6 +419,52 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("sundial"), "{err}");
+    }
+
+    #[test]
+    fn an_unknown_backend_is_refused_listing_the_backends() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bad.toml");
+        std::fs::write(&path, "[device]\nkind = \"nidaq\"\n").unwrap();
+        let err = Settings::load_with_env(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("device.kind"), "{err}");
+        assert!(err.contains("nidaq") && err.contains("simulator"), "{err}");
+    }
+
+    #[test]
+    fn the_prescan_pid_is_a_setting_checked_for_stability() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("pid.toml");
+        // The shipped tuning, written out, is the default.
+        std::fs::write(
+            &path,
+            "[device.prescan_pid]\nkp_v_per_um = 0.05\nki_v_per_um_s = 5.0e4\nkd_v_s_per_um = 3.5e-4\nderivative_filter_s = 20e-6\n",
+        )
+        .unwrap();
+        let s = Settings::load_with_env(Some(&path), no_env()).unwrap();
+        assert_eq!(
+            s.raw.device.prescan_pid,
+            postfit_core::control::PidGains::HIGH
+        );
+        // Ten times the derivative gain: the loop rings up at the resonance.
+        std::fs::write(&path, "[device.prescan_pid]\nkd_v_s_per_um = 3.5e-3\n").unwrap();
+        let err = Settings::load_with_env(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("device.prescan_pid: "), "{err}");
+        assert!(err.contains("unstable"), "{err}");
+        std::fs::write(&path, "[device.prescan_pid]\nkp_v_per_um = -1.0\n").unwrap();
+        let err = Settings::load_with_env(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("device.prescan_pid.kp_v_per_um"), "{err}");
+        std::fs::write(&path, "[device.prescan_pid]\nkp = 1.0\n").unwrap();
+        let err = Settings::load_with_env(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("kp"), "{err}");
     }
 
     #[test]

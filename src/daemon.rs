@@ -12,7 +12,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::acquisition::FrameStore;
 use crate::config::Settings;
-use crate::device::{self, DeviceConfig, FitRecord, SimulatedScanner};
+use crate::device::{self, DeviceConfig, FitRecord};
 
 /// Something that stops the daemon from starting or running.
 #[derive(Debug, thiserror::Error)]
@@ -20,9 +20,12 @@ pub enum DaemonError {
     /// The data directory cannot be used.
     #[error(transparent)]
     Store(#[from] crate::acquisition::StoreError),
-    /// The simulator's parameters are invalid.
+    /// The scanner backend cannot be built (unknown kind, invalid parameters).
     #[error(transparent)]
-    Param(#[from] postfit_core::physics::ParamError),
+    Backend(#[from] crate::device::backend::BackendError),
+    /// The device thread refused the configuration or could not start.
+    #[error(transparent)]
+    Spawn(#[from] crate::device::SpawnError),
     /// An OS resource (thread, socket) failed.
     #[error("{0}")]
     Io(#[from] std::io::Error),
@@ -175,7 +178,7 @@ pub async fn run(
         }
     };
     let raw = &settings.raw;
-    let scanner = SimulatedScanner::new(&raw.simulator, raw.device.seed)?;
+    let scanner = device::backend::build(&raw.device.kind, &raw.simulator, raw.device.seed)?;
     let config = DeviceConfig {
         clock: raw.device.clock,
         block_samples: settings.block_samples(),
@@ -190,12 +193,12 @@ pub async fn run(
         max_frame_bytes: raw.device.max_frame_mib << 20,
         max_message_bytes: crate::api::MAX_MESSAGE_BYTES as u64,
         faults: raw.faults.clone(),
+        prescan_pid: raw.device.prescan_pid,
     };
     // Shutdown reaches the device at once: the running job is cancelled and the
     // scanner parked while the server drains.
     let device_shutdown = shutdown.child_token();
-    let (handle, thread) =
-        device::spawn(Box::new(scanner), config, store, device_shutdown.clone())?;
+    let (handle, thread) = device::spawn(scanner, config, store, device_shutdown.clone())?;
     let addr = listener.local_addr()?;
     // One registry whether or not it is served: the API's stream hooks need no branch.
     let metrics = Arc::new(crate::metrics::Metrics::new());

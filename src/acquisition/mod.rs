@@ -8,11 +8,14 @@
 //!
 //! | module | owns |
 //! |---|---|
+//! | [`binning`] | a scan line's samples into trace and retrace pixels (pure) |
 //! | [`gsf`] | the GSF format (the `postfit-gsf` crate): writer and reader, no file system |
 //! | [`store`] | the frame directory layout, atomic writes, listing, state files |
 
+pub mod binning;
 pub mod store;
 
+pub use binning::LineBinning;
 pub use postfit_gsf as gsf;
 pub use postfit_gsf::{GsfData, GsfError, GsfImage, read_gsf, write_gsf};
 pub use store::{FrameFiles, FrameStore, StorageSettings, StoreError};

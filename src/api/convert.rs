@@ -8,11 +8,33 @@ use tonic::Status;
 use super::pb;
 use crate::device::{
     ClockKind, DeviceEvent, EventKind, FitRecord, FitSource, FrameLine, FrameMeta, JobInfo,
-    JobKind, JobState, PrescanRecord, ScannerState, Severity, SimFault, StatusSnapshot,
-    TelemetryBatch,
+    JobKind, JobState, PhaseTrigger, PrescanRecord, ScannerState, Severity, SimFault,
+    StatusSnapshot, TelemetryBatch,
 };
 use postfit_core::postfit::{OrderResidual, TruthMetrics};
 use postfit_core::scan::{FitOrderMode, RefitPolicy, ScanSettings, ScanSettingsPatch};
+
+/// `InjectFault.at_phase`: empty for now, otherwise a phase such as `"refine"`,
+/// `"line"` or `"line 3/256"`, parsed once here.
+///
+/// # Errors
+/// `INVALID_ARGUMENT` naming the field for a text that is not a phase.
+pub fn at_phase(text: &str) -> Result<Option<PhaseTrigger>, Status> {
+    let text = text.trim();
+    if text.is_empty() {
+        return Ok(None);
+    }
+    if text.len() > 64 {
+        return Err(Status::invalid_argument(
+            "at_phase: give a phase name such as \"refine\" (at most 64 characters)",
+        ));
+    }
+    text.parse()
+        .map(Some)
+        .map_err(|e: crate::device::UnknownPhase| {
+            Status::invalid_argument(format!("at_phase: {e}"))
+        })
+}
 
 /// A wall-clock time as a protobuf timestamp.
 pub fn timestamp(t: SystemTime) -> prost_types::Timestamp {
@@ -87,7 +109,7 @@ impl From<&JobInfo> for pb::Job {
             kind: pb::JobKind::from(j.kind) as i32,
             state: pb::JobState::from(j.state) as i32,
             progress: j.progress,
-            phase: j.phase.clone(),
+            phase: j.phase.to_string(),
             error: j.error.clone().unwrap_or_default(),
             frame_id: j.frame_id.clone().unwrap_or_default(),
             prescan_id: j.prescan_id.clone().unwrap_or_default(),

@@ -87,4 +87,3 @@ pub struct AuthSettings {
     /// The tokens (`[[auth.tokens]]` tables).
     pub tokens: Vec<TokenSettings>,
 }
-

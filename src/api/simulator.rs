@@ -9,8 +9,7 @@ use super::convert::SimFaultArg;
 use super::lease::Leases;
 use super::pb;
 use super::pb::simulator_service_server::SimulatorService;
-use crate::device::SimReply;
-use crate::device::{Command, DeviceHandle, SimCommand};
+use crate::device::{Command, DeviceHandle};
 
 /// The simulator service.
 #[derive(Debug, Clone)]
@@ -37,25 +36,14 @@ impl SimulatorService for SimulatorApi {
         let r = request.into_inner();
         self.leases.check(&r.lease_id)?;
         let SimFaultArg(fault) = SimFaultArg::try_from(r.fault)?;
-        let phase = r.at_phase.trim().to_string();
-        if phase.len() > 64 {
-            return Err(Status::invalid_argument(
-                "at_phase: give a phase name such as \"refine\" (at most 64 characters)",
-            ));
-        }
-        let at = (!phase.is_empty()).then_some(phase);
-        match self
+        let at = super::convert::at_phase(&r.at_phase)?;
+        let fault = self
             .device
-            .request(|reply| Command::Sim(SimCommand::InjectFault(fault, at), reply))
-            .await?
-        {
-            SimReply::Fault(f) => Ok(Response::new(pb::InjectFaultResponse {
-                fault: pb::SimFault::from(f) as i32,
-            })),
-            other => Err(Status::internal(format!(
-                "unexpected simulator reply {other:?}"
-            ))),
-        }
+            .request(|reply| Command::InjectFault { fault, at, reply })
+            .await?;
+        Ok(Response::new(pb::InjectFaultResponse {
+            fault: pb::SimFault::from(fault) as i32,
+        }))
     }
 
     async fn set_drift(
@@ -65,16 +53,11 @@ impl SimulatorService for SimulatorApi {
         let r = request.into_inner();
         self.leases.check(&r.lease_id)?;
         let enabled = r.enabled;
-        match self
+        let enabled = self
             .device
-            .request(|reply| Command::Sim(SimCommand::SetDrift(enabled), reply))
-            .await?
-        {
-            SimReply::Drift(enabled) => Ok(Response::new(pb::SetDriftResponse { enabled })),
-            other => Err(Status::internal(format!(
-                "unexpected simulator reply {other:?}"
-            ))),
-        }
+            .request(|reply| Command::SetDrift(enabled, reply))
+            .await?;
+        Ok(Response::new(pb::SetDriftResponse { enabled }))
     }
 
     async fn advance_clock(
@@ -84,18 +67,11 @@ impl SimulatorService for SimulatorApi {
         let r = request.into_inner();
         self.leases.check(&r.lease_id)?;
         let seconds = r.seconds;
-        match self
+        let device_time_s = self
             .device
-            .request(|reply| Command::Sim(SimCommand::AdvanceClock(seconds), reply))
-            .await?
-        {
-            SimReply::Time(device_time_s) => {
-                Ok(Response::new(pb::AdvanceClockResponse { device_time_s }))
-            }
-            other => Err(Status::internal(format!(
-                "unexpected simulator reply {other:?}"
-            ))),
-        }
+            .request(|reply| Command::AdvanceClock(seconds, reply))
+            .await?;
+        Ok(Response::new(pb::AdvanceClockResponse { device_time_s }))
     }
 
     async fn get_frame_truth(

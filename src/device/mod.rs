@@ -2,13 +2,34 @@
 //! clock, and what it tells the rest of the daemon.
 //!
 //! Handlers never touch the hardware: they send a [`Command`] with a oneshot for the
-//! reply through a [`DeviceHandle`]; the thread answers, runs jobs sample by sample
-//! (the sequences of [`postfit_core::postfit::sequence`]), and publishes the latest status on
-//! a `watch` and events on bounded `broadcast` channels, which never block it.
+//! reply through a [`DeviceHandle`]; the thread answers, runs jobs (the sequences of
+//! [`postfit_core::postfit::sequence`]) through the [`Scanner`] trait a block at a
+//! time, and publishes the latest status on a `watch` and events on bounded
+//! `broadcast` channels, which never block it.
+//!
+//! | module | owns |
+//! |---|---|
+//! | [`scanner`] | the backend trait, its errors and what a backend reports |
+//! | [`simulator`] | the simulated scanner and its sample clock |
+//! | [`recording`] | a backend that records what it is given and fails on cue |
+//! | [`backend`] | `device.kind`: which backends exist, building one |
+//! | [`phase`] | the typed phase of a job, and the phase a fault is armed for |
+//! | `io` | the scanner seen from the device: slew limit, telemetry, blocks |
+//! | `publish` | status, events, telemetry, lines, the shared records |
+//! | `thread` | the command loop, job start and end, park, faults |
+//! | `prescan`, `frame`, `job` | the jobs as steps over the device |
 
+pub mod backend;
+mod frame;
+mod io;
 mod job;
+pub mod phase;
+mod prescan;
+mod publish;
+pub mod recording;
 pub mod scanner;
 pub mod settings;
+pub mod simulator;
 mod thread;
 
 use std::sync::Arc;
@@ -16,10 +37,17 @@ use std::time::SystemTime;
 
 use serde::{Deserialize, Serialize};
 
+pub use phase::{Phase, PhaseKind, PhaseTrigger, UnknownPhase};
+pub use publish::FrameInProgress;
+pub use recording::{Recorded, RecordingScanner, Script};
+pub use scanner::{
+    DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimFault, SimulatorControl,
+};
 pub use settings::{DeviceSettings, FaultSettings, PrescanFailure};
-pub use scanner::{DeviceInfo, Reading, Scanner, SimFault, SimulatedScanner, SimulatorControl};
+pub use simulator::SimulatedScanner;
 pub use thread::{
-    Command, DeviceConfig, DeviceHandle, DeviceThread, FrameInProgress, SimCommand, SimReply, spawn,
+    Command, DeviceConfig, DeviceHandle, DeviceThread, SpawnError, Y_SLEW_UM_PER_S, loop_plant,
+    spawn,
 };
 
 use postfit_core::postfit::{AveragedCycle, Fit, OrderResidual, TruthMetrics};
@@ -101,7 +129,7 @@ pub struct JobInfo {
     /// Fraction done, 0..1.
     pub progress: f64,
     /// What it is doing now.
-    pub phase: String,
+    pub phase: Phase,
     /// Why it failed.
     pub error: Option<String>,
     /// The frame it made.

@@ -1,9 +1,10 @@
-//! `[device]` and `[faults]`: the scanner's thread, its pacing and limits, and what
-//! makes a prescan or a fit fail.
+//! `[device]` and `[faults]`: the scanner's backend and thread, its pacing and limits,
+//! the prescan's PID, and what makes a prescan or a fit fail.
 
 use serde::{Deserialize, Serialize};
 
 use super::ClockKind;
+use postfit_core::control::PidGains;
 
 /// What a frame does when its prescan fails.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -45,7 +46,8 @@ impl Default for FaultSettings {
 pub struct DeviceSettings {
     /// `realtime` (paced to the wall clock) or `virtual` (as fast as the CPU allows).
     pub clock: ClockKind,
-    /// The hardware: only `simulator` exists so far.
+    /// The backend: one of [`super::backend::KINDS`] (`simulator`, its parameters in
+    /// `[simulator]`).
     pub kind: String,
     /// Seed of the simulator's noise and drift.
     pub seed: u64,
@@ -63,6 +65,10 @@ pub struct DeviceSettings {
     pub max_slew_v_per_s: f64,
     /// Memory a frame job may hold, MiB: bounds pixels × lines.
     pub max_frame_mib: u64,
+    /// `[device.prescan_pid]`: the PID of the prescan and the approach (kp_v_per_um,
+    /// ki_v_per_um_s, kd_v_s_per_um, derivative_filter_s), checked for a stable loop
+    /// against the scanner's resonance before use.
+    pub prescan_pid: PidGains,
 }
 
 impl Default for DeviceSettings {
@@ -78,7 +84,7 @@ impl Default for DeviceSettings {
             event_capacity: 1024,
             max_slew_v_per_s: 1.0e6,
             max_frame_mib: 1024,
+            prescan_pid: PidGains::HIGH,
         }
     }
 }
-

@@ -1,33 +1,49 @@
-//! The device thread: command loop, pacing, publication.
+//! The device thread: the command loop, what it does between blocks, how a job starts
+//! and ends (and how a stopped job parks and faults), supervision after a panic.
+//!
+//! The parts it runs: [`Io`] (the scanner, slew limit, telemetry, block counting),
+//! [`Publisher`] (status, events, the shared records), and the jobs (`prescan.rs`,
+//! `frame.rs`, `job.rs`) as functions over the [`Device`].
 
-use std::collections::VecDeque;
+use std::sync::Arc;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
 use tokio::sync::{broadcast, oneshot, watch};
 use tokio_util::sync::CancellationToken;
 
+use super::io::Io;
+use super::phase::{Phase, PhaseTrigger};
+use super::publish::{FrameInProgress, Publisher, Shared};
+use super::scanner::{Reading, ScannerError};
+use super::settings::{FaultSettings, PrescanFailure};
 use super::{
     ClockKind, DeviceError, DeviceEvent, DeviceInfo, EventKind, FitRecord, FrameLine, JobInfo,
     JobKind, JobState, PrescanRecord, ScannerState, Severity, SimFault, StatusSnapshot,
     TelemetryBatch,
 };
 use crate::acquisition::FrameStore;
-use super::settings::{FaultSettings, PrescanFailure};
 use crate::device::Scanner;
+use postfit_core::control::PidGains;
+use postfit_core::control::stability::{self, LoopPlant};
 use postfit_core::postfit::FitBasis;
 use postfit_core::scan::{Limits, ScanSettings, ScanSettingsPatch};
 
 /// Speed of every y move that is not a line step, µm/s.
 pub const Y_SLEW_UM_PER_S: f64 = 100.0;
 
+/// How many failed blocks a park tolerates before it gives up (a lost device stops it
+/// at once).
+const PARK_FAILURES: usize = 3;
+
 /// How the device thread runs.
 #[derive(Debug, Clone)]
 pub struct DeviceConfig {
-    /// How device time advances.
+    /// How device time advances (a simulator is set to it; other backends are
+    /// real-time).
     pub clock: ClockKind,
-    /// Samples per block: the unit of pacing, command handling and telemetry.
+    /// Samples per block: the unit of transfers, pacing, command handling and
+    /// telemetry.
     pub block_samples: usize,
     /// Slew rate of every drive transition that is not a scan line, V/s.
     pub park_slew_v_per_s: f64,
@@ -51,6 +67,9 @@ pub struct DeviceConfig {
     pub max_message_bytes: u64,
     /// Fault gates and the prescan-failure policy.
     pub faults: FaultSettings,
+    /// The prescan's (and the approach's) PID, checked for stability against the
+    /// scanner at start.
+    pub prescan_pid: PidGains,
 }
 
 impl Default for DeviceConfig {
@@ -69,31 +88,9 @@ impl Default for DeviceConfig {
             max_frame_bytes: 1 << 30,
             max_message_bytes: 96 << 20,
             faults: FaultSettings::default(),
+            prescan_pid: PidGains::HIGH,
         }
     }
-}
-
-/// What only a simulator does.
-#[derive(Debug, Clone, PartialEq)]
-pub enum SimCommand {
-    /// Inject (or clear) a fault: now, or armed for when a job enters a phase that
-    /// starts with the text.
-    InjectFault(SimFault, Option<String>),
-    /// Switch drift.
-    SetDrift(bool),
-    /// Let simulated time pass (virtual clock only).
-    AdvanceClock(f64),
-}
-
-/// A simulator command's answer.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum SimReply {
-    /// The fault in force.
-    Fault(SimFault),
-    /// Whether drift acts.
-    Drift(bool),
-    /// Device time now, s.
-    Time(f64),
 }
 
 /// A request to the device thread; each carries a oneshot for the answer.
@@ -121,32 +118,22 @@ pub enum Command {
         ScanSettingsPatch,
         oneshot::Sender<Result<ScanSettings, DeviceError>>,
     ),
-    /// A simulator command.
-    Sim(SimCommand, oneshot::Sender<Result<SimReply, DeviceError>>),
+    /// Simulator: inject (or clear) a fault now, or arm it for when a job enters a
+    /// phase; answers the fault in force.
+    InjectFault {
+        /// The fault.
+        fault: SimFault,
+        /// When: `None` now.
+        at: Option<PhaseTrigger>,
+        /// The answer.
+        reply: oneshot::Sender<Result<SimFault, DeviceError>>,
+    },
+    /// Simulator: switch drift; answers whether it acts.
+    SetDrift(bool, oneshot::Sender<Result<bool, DeviceError>>),
+    /// Simulator on the virtual clock: let time pass; answers device time, s.
+    AdvanceClock(f64, oneshot::Sender<Result<f64, DeviceError>>),
     /// Clear a WARNING or ERROR fault.
     ClearFault(oneshot::Sender<Result<(), DeviceError>>),
-}
-
-/// The frame being (or last) acquired, with its lines so far (for late joiners).
-#[derive(Debug, Clone, PartialEq)]
-pub struct FrameInProgress {
-    /// The frame.
-    pub frame_id: String,
-    /// The job acquiring it.
-    pub job_id: String,
-    /// Its lines so far, in order.
-    pub lines: Vec<Arc<FrameLine>>,
-}
-
-/// What handlers read without asking the device thread.
-#[derive(Debug, Default)]
-pub(crate) struct Shared {
-    /// Recent jobs, oldest first.
-    pub jobs: Mutex<VecDeque<JobInfo>>,
-    /// Recent prescans, oldest first.
-    pub prescans: Mutex<VecDeque<Arc<PrescanRecord>>>,
-    /// The frame being (or last) acquired.
-    pub frame: Mutex<Option<FrameInProgress>>,
 }
 
 /// The daemon's side of the device: send commands, read state, subscribe.
@@ -268,20 +255,106 @@ impl DeviceThread {
     }
 }
 
+/// Why the device thread could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum SpawnError {
+    /// The OS could not start the thread.
+    #[error("cannot start the device thread: {0}")]
+    Io(#[from] std::io::Error),
+    /// The prescan PID would not close a stable loop on this scanner.
+    #[error("device.prescan_pid: {0}")]
+    UnstablePid(stability::StabilityError),
+    /// The configuration asks what this backend cannot do.
+    #[error("{key}: {message}")]
+    Unsupported {
+        /// The key.
+        key: &'static str,
+        /// What the backend cannot do.
+        message: String,
+    },
+}
+
+/// What the stability check needs, from what the scanner reports; `None` when it does
+/// not report its dynamics.
+pub fn loop_plant(info: &DeviceInfo) -> Option<LoopPlant> {
+    let known = [
+        info.sample_rate_hz,
+        info.resonance_hz,
+        info.damping,
+        info.gain_um_per_v,
+        info.sensor_bandwidth_hz,
+    ]
+    .iter()
+    .all(|v| v.is_finite() && *v > 0.0);
+    known.then_some(LoopPlant {
+        sample_rate_hz: info.sample_rate_hz,
+        resonance_hz: info.resonance_hz,
+        damping: info.damping,
+        gain_um_per_v: info.gain_um_per_v,
+        sensor_bandwidth_hz: info.sensor_bandwidth_hz,
+    })
+}
+
+/// Checks what the configuration asks of the scanner it runs: the prescan PID's
+/// stability on the scanner's reported dynamics, the virtual clock only on a
+/// simulator.
+fn check_config(
+    config: &DeviceConfig,
+    info: &DeviceInfo,
+    simulator: bool,
+) -> Result<(), SpawnError> {
+    if config.clock == ClockKind::Virtual && !simulator {
+        return Err(SpawnError::Unsupported {
+            key: "device.clock",
+            message: format!(
+                "\"virtual\" needs the simulator; the {} backend runs on its own clock",
+                info.kind
+            ),
+        });
+    }
+    match loop_plant(info) {
+        Some(plant) => {
+            let radius =
+                stability::check_pid(&config.prescan_pid, &plant, stability::DEFAULT_MARGIN)
+                    .map_err(SpawnError::UnstablePid)?;
+            tracing::info!(
+                spectral_radius = radius,
+                "the prescan PID closes a stable loop on this scanner"
+            );
+        }
+        None => tracing::warn!(
+            kind = %info.kind,
+            "the scanner does not report its resonance, damping, gain and sensor bandwidth: the prescan PID's stability is not checked"
+        ),
+    }
+    if !info.closed_loop {
+        tracing::warn!(kind = %info.kind, "the scanner cannot close a loop at its sample rate: prescans will be refused");
+    }
+    Ok(())
+}
+
 /// Starts the device thread on `scanner`. It runs until `shutdown` is cancelled (or
 /// every handle is dropped), then cancels any job, parks the scanner and returns.
 ///
 /// # Errors
-/// When the OS cannot start the thread.
+/// The prescan PID is not stable on the scanner, the configuration asks what the
+/// backend cannot do, or the OS cannot start the thread.
 pub fn spawn(
     mut scanner: Box<dyn Scanner>,
     config: DeviceConfig,
     store: Arc<FrameStore>,
     shutdown: CancellationToken,
-) -> std::io::Result<(DeviceHandle, DeviceThread)> {
+) -> Result<(DeviceHandle, DeviceThread), SpawnError> {
     let (tx, rx) = std::sync::mpsc::sync_channel(256);
     let info = scanner.info();
-    let simulator = scanner.simulator().is_some();
+    let simulator = match scanner.simulator() {
+        Some(sim) => {
+            sim.set_clock(config.clock, config.block_samples);
+            true
+        }
+        None => false,
+    };
+    check_config(&config, &info, simulator)?;
     let initial = Arc::new(StatusSnapshot {
         state: ScannerState::Idle,
         job: None,
@@ -316,26 +389,21 @@ pub fn spawn(
         telemetry,
         lines,
         shared,
+        history: config.history,
     };
-    let device = Device::new(scanner, info, config, store, rx, shutdown, publisher);
+    let io = Io::new(
+        scanner,
+        info,
+        config.rest_v,
+        config.max_slew_v_per_s,
+        config.telemetry_rate_hz,
+        config.block_samples,
+    );
+    let device = Device::new(io, config, store, rx, shutdown, publisher);
     let join = std::thread::Builder::new()
         .name("postfit-device".into())
         .spawn(move || device.run())?;
     Ok((handle, DeviceThread { join }))
-}
-
-/// The device thread's outlets.
-pub(super) struct Publisher {
-    /// Latest status.
-    pub status: watch::Sender<Arc<StatusSnapshot>>,
-    /// Status events.
-    pub events: broadcast::Sender<DeviceEvent>,
-    /// Telemetry.
-    pub telemetry: broadcast::Sender<Arc<TelemetryBatch>>,
-    /// Frame lines.
-    pub lines: broadcast::Sender<Arc<FrameLine>>,
-    /// Shared state.
-    pub shared: Arc<Shared>,
 }
 
 /// Why a job stopped before its end.
@@ -349,12 +417,14 @@ pub(super) enum Stop {
     Failed(String),
     /// It failed and the scanner is in fault.
     Fault(String),
+    /// The scanner backend failed: a fault of the error's severity.
+    Hardware(ScannerError),
 }
 
 /// The device thread's state. Only this thread touches the scanner.
 pub(super) struct Device {
-    /// The hardware.
-    pub scanner: Box<dyn Scanner>,
+    /// The scanner, slew limit, telemetry, blocks.
+    pub io: Io,
     /// What the hardware is.
     pub info: DeviceInfo,
     /// How the thread runs.
@@ -377,32 +447,14 @@ pub(super) struct Device {
     pub fault: Option<super::Fault>,
     /// Scan settings in force.
     pub settings: ScanSettings,
-    /// The drive of the last sample, V.
-    pub drive_v: f64,
-    /// The y position of the last sample, µm (ideal y axis; 0 at rest).
-    pub y_um: f64,
-    /// The sensor's last reading (NaN when off or absent), µm.
-    pub reading_um: f64,
     /// The fit basis, cached per half-line length.
     pub basis: Option<FitBasis>,
-    /// Samples left in the current block.
-    block_left: usize,
-    /// Wall and device time at the start of the paced run.
-    pace_origin: (Instant, f64),
-    /// Worst lateness, s.
-    pub max_lateness_s: f64,
-    /// Telemetry being collected.
-    telemetry: TelemetryBatch,
-    /// Samples between telemetry samples.
-    telemetry_every: usize,
-    /// Samples since the last telemetry sample.
-    telemetry_count: usize,
     /// Cancellation requested for the running job.
     cancel: bool,
     /// Frames completed since start.
     pub frames_completed: u64,
-    /// Progress: samples done and planned for the running job.
-    pub progress: (usize, usize),
+    /// Progress: samples planned for the running job ([`Io::samples_done`] counts).
+    pub progress_total: usize,
     /// Progress last published.
     progress_published: f64,
     /// Id counters: jobs, prescans.
@@ -413,27 +465,20 @@ pub(super) struct Device {
     idle_mark: Instant,
     /// What scans the hardware and the daemon allow.
     pub limits: Limits,
-    /// Largest drive change of one sample, V (the slew limit).
-    max_step_v: f64,
-    /// Samples whose commanded drive the slew limit cut.
-    pub slew_limited_samples: u64,
-    /// A simulator fault armed for a job phase (phase prefix).
-    armed: Option<(SimFault, String)>,
+    /// A simulator fault armed for a job phase.
+    armed: Option<(SimFault, PhaseTrigger)>,
 }
 
 impl Device {
     fn new(
-        scanner: Box<dyn Scanner>,
-        info: DeviceInfo,
+        io: Io,
         config: DeviceConfig,
         store: Arc<FrameStore>,
         commands: Receiver<Command>,
         shutdown: CancellationToken,
         publisher: Publisher,
     ) -> Self {
-        let telemetry_every = (info.sample_rate_hz / config.telemetry_rate_hz.max(1.0))
-            .round()
-            .max(1.0) as usize;
+        let info = io.info.clone();
         let limits = Limits::new(
             info.sample_rate_hz,
             info.stroke_um,
@@ -441,13 +486,12 @@ impl Device {
             config.max_frame_bytes,
             config.max_message_bytes,
         );
-        let max_step_v = config.max_slew_v_per_s / info.sample_rate_hz;
         let boot = SystemTime::now()
             .duration_since(SystemTime::UNIX_EPOCH)
             .map(|d| d.as_secs())
             .unwrap_or(0);
         Self {
-            scanner,
+            io,
             store,
             commands,
             shutdown,
@@ -457,26 +501,15 @@ impl Device {
             fit: config.fit.clone(),
             fault: None,
             settings: config.settings.clone(),
-            drive_v: config.rest_v,
-            y_um: 0.0,
-            reading_um: f64::NAN,
             basis: None,
-            block_left: config.block_samples.max(1),
-            pace_origin: (Instant::now(), 0.0),
-            max_lateness_s: 0.0,
-            telemetry: TelemetryBatch::default(),
-            telemetry_every,
-            telemetry_count: 0,
             cancel: false,
             frames_completed: 0,
-            progress: (0, 0),
+            progress_total: 0,
             progress_published: -1.0,
             counters: (0, 0),
             boot: format!("{boot:x}"),
             idle_mark: Instant::now(),
             limits,
-            max_step_v,
-            slew_limited_samples: 0,
             armed: None,
             info,
             config,
@@ -490,14 +523,14 @@ impl Device {
         let served = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.serve()));
         if let Err(panic) = served {
             self.after_panic(&panic_message(panic.as_ref()));
-            return self.drive_v;
+            return self.io.drive_v;
         }
         self.park_at_exit();
         tracing::info!(
-            drive_v = self.drive_v,
+            drive_v = self.io.drive_v,
             "device thread stopped, scanner parked"
         );
-        self.drive_v
+        self.io.drive_v
     }
 
     /// Supervision after a panic in the thread: report a CRITICAL fault, fail the job,
@@ -515,14 +548,14 @@ impl Device {
         self.fault = Some(super::Fault {
             severity: Severity::Critical,
             reason: reason.clone(),
-            at_device_s: self.scanner.time_s(),
+            at_device_s: self.io.time_s(),
             job_id: self.job.as_ref().map(|j| j.id.clone()),
         });
         if let Some(job) = &mut self.job {
             job.state = JobState::Failed;
             job.frame_id = None;
             job.error = Some(reason);
-            job.ended_device_s = Some(self.scanner.time_s());
+            job.ended_device_s = Some(self.io.time_s());
         }
         self.remember_job();
         self.state = ScannerState::Fault;
@@ -533,14 +566,19 @@ impl Device {
         }
         // The driver may be unusable; park if it still answers, never panic twice.
         let parked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            self.scanner.set_sensor(false);
-            let _ = self.ramp_to(self.config.rest_v, 0.0, false);
+            let _ = self.io.set_sensor(false);
+            self.park()
         }));
         match parked {
-            Ok(()) => tracing::warn!(drive_v = self.drive_v, "parked after the panic"),
+            Ok(Ok(())) => tracing::warn!(drive_v = self.io.drive_v, "parked after the panic"),
+            Ok(Err(e)) => tracing::error!(
+                error = %e,
+                drive_v = self.io.drive_v,
+                "could not park after the panic: the drive is left where it was"
+            ),
             Err(_) => {
                 tracing::error!(
-                    drive_v = self.drive_v,
+                    drive_v = self.io.drive_v,
                     "could not park after the panic: the drive is left where it was"
                 )
             }
@@ -550,7 +588,9 @@ impl Device {
 
     /// Serves commands until shutdown or until every handle is gone.
     fn serve(&mut self) {
-        self.scanner.set_sensor(false);
+        if let Err(e) = self.io.set_sensor(false) {
+            self.hardware_fault_idle(&e);
+        }
         loop {
             if self.shutdown.is_cancelled() {
                 break;
@@ -572,18 +612,37 @@ impl Device {
         let now = Instant::now();
         if self.config.clock == ClockKind::Realtime {
             let elapsed = now.duration_since(self.idle_mark).as_secs_f64();
-            self.scanner.idle(elapsed);
+            if let Err(e) = self.io.idle(elapsed) {
+                self.hardware_fault_idle(&e);
+            }
             self.publish_quiet();
         }
         self.idle_mark = now;
+    }
+
+    /// A backend error while no job runs: a fault of its severity, once.
+    fn hardware_fault_idle(&mut self, e: &ScannerError) {
+        let reason = format!("the scanner failed while idle: {e}");
+        if self.fault.as_ref().is_some_and(|f| f.reason == reason) {
+            return;
+        }
+        self.raise_fault(e.severity(), reason);
+        self.state = ScannerState::Fault;
+        self.publish(EventKind::Fault, None);
     }
 
     fn park_at_exit(&mut self) {
         // Ramp to rest; commands are no longer served, and shutdown does not stop it.
         self.state = ScannerState::Parking;
         self.publish(EventKind::StateChanged, None);
-        let _ = self.ramp_to(self.config.rest_v, 0.0, false);
-        self.state = ScannerState::Idle;
+        if let Err(e) = self.park() {
+            tracing::error!(error = %e, drive_v = self.io.drive_v, "could not park at exit");
+        }
+        self.state = if self.fault.is_some() {
+            ScannerState::Fault
+        } else {
+            ScannerState::Idle
+        };
         self.publish(EventKind::StateChanged, None);
     }
 
@@ -606,8 +665,14 @@ impl Device {
             Command::UpdateSettings(patch, reply) => {
                 let _ = reply.send(self.update_settings(&patch));
             }
-            Command::Sim(command, reply) => {
-                let _ = reply.send(self.sim(command, true));
+            Command::InjectFault { fault, at, reply } => {
+                let _ = reply.send(self.inject_fault(fault, at));
+            }
+            Command::SetDrift(on, reply) => {
+                let _ = reply.send(self.set_drift(on));
+            }
+            Command::AdvanceClock(seconds, reply) => {
+                let _ = reply.send(self.advance_clock(seconds));
             }
             Command::ClearFault(reply) => {
                 let _ = reply.send(self.clear_fault());
@@ -624,25 +689,35 @@ impl Device {
             Command::StartPrescan(reply) | Command::StartFrame(reply) => {
                 let _ = reply.send(Err(busy()));
             }
-            Command::CancelJob(id, reply) => {
-                let running = self.job.as_ref().is_some_and(|j| j.id == id);
-                if running {
+            Command::CancelJob(id, reply) => match &self.job {
+                Some(job) if job.id == id => {
                     self.cancel = true;
-                    let mut info = self.job.clone().expect("running");
-                    info.phase = "cancelling".into();
+                    let mut info = job.clone();
+                    info.phase = Phase::Cancelling;
                     let _ = reply.send(Ok(info));
-                } else {
+                }
+                _ => {
                     let _ = reply.send(self.finished_job(&id));
                 }
-            }
+            },
             Command::SetFit { reply, .. } => {
                 let _ = reply.send(Err(busy()));
             }
             Command::UpdateSettings(_, reply) => {
                 let _ = reply.send(Err(busy()));
             }
-            Command::Sim(command, reply) => {
-                let _ = reply.send(self.sim(command, false));
+            Command::InjectFault { fault, at, reply } => {
+                let _ = reply.send(self.inject_fault(fault, at));
+            }
+            Command::SetDrift(on, reply) => {
+                let _ = reply.send(self.set_drift(on));
+            }
+            Command::AdvanceClock(_, reply) => {
+                let _ = reply.send(Err(if self.config.clock != ClockKind::Virtual {
+                    DeviceError::NotVirtualClock
+                } else {
+                    busy()
+                }));
             }
             Command::ClearFault(reply) => {
                 let _ = reply.send(Err(busy()));
@@ -681,37 +756,27 @@ impl Device {
         self.fault = Some(super::Fault {
             severity,
             reason,
-            at_device_s: self.scanner.time_s(),
+            at_device_s: self.io.time_s(),
             job_id,
         });
     }
 
-    /// Arms or fires a simulator fault when a job enters `phase`.
-    pub(super) fn strike_armed(&mut self, phase: &str) {
-        if self
-            .armed
-            .as_ref()
-            .is_some_and(|(_, prefix)| phase.starts_with(prefix.as_str()))
-        {
-            let (fault, _) = self.armed.take().expect("armed");
-            if let Some(sim) = self.scanner.simulator() {
-                tracing::warn!(?fault, phase, "armed simulator fault strikes");
+    /// Fires a simulator fault armed for `phase`, as a job enters it.
+    fn strike_armed(&mut self, phase: Phase) {
+        if self.armed.as_ref().is_some_and(|(_, at)| at.matches(phase)) {
+            let Some((fault, _)) = self.armed.take() else {
+                return;
+            };
+            if let Some(sim) = self.io.scanner().simulator() {
+                tracing::warn!(?fault, %phase, "armed simulator fault strikes");
                 sim.inject_fault(fault);
             }
         }
     }
 
     fn finished_job(&self, id: &str) -> Result<JobInfo, DeviceError> {
-        let jobs = self
-            .publisher
-            .shared
-            .jobs
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
-        jobs.iter()
-            .rev()
-            .find(|j| j.id == id)
-            .cloned()
+        self.publisher
+            .job(id)
             .ok_or_else(|| DeviceError::UnknownJob(id.into()))
     }
 
@@ -725,53 +790,80 @@ impl Device {
         Ok(self.settings.clone())
     }
 
-    fn sim(&mut self, command: SimCommand, idle: bool) -> Result<SimReply, DeviceError> {
-        let clock = self.config.clock;
-        if let SimCommand::AdvanceClock(seconds) = command {
-            if clock != ClockKind::Virtual {
-                return Err(DeviceError::NotVirtualClock);
-            }
-            if !idle {
-                return Err(DeviceError::Busy {
-                    job_id: self.job.as_ref().map(|j| j.id.clone()).unwrap_or_default(),
-                });
-            }
-            if !(seconds.is_finite() && seconds > 0.0 && seconds <= 86_400.0) {
-                return Err(DeviceError::Argument {
-                    field: "seconds",
-                    message: format!("{seconds} is not in (0, 86400]"),
-                });
-            }
-        }
-        let sim = self.scanner.simulator().ok_or(DeviceError::NotSimulator)?;
-        let reply = match command {
-            SimCommand::InjectFault(fault, None) => {
-                sim.inject_fault(fault);
-                self.armed = None;
-                tracing::warn!(?fault, "simulator fault injected");
-                SimReply::Fault(sim.fault())
-            }
-            SimCommand::InjectFault(fault, Some(phase)) => {
-                tracing::warn!(?fault, phase, "simulator fault armed");
-                self.armed = Some((fault, phase));
-                SimReply::Fault(sim.fault())
-            }
-            SimCommand::SetDrift(on) => {
-                sim.set_drift(on);
-                SimReply::Drift(sim.drift_enabled())
-            }
-            SimCommand::AdvanceClock(seconds) => {
-                self.scanner.idle(seconds);
-                self.publish_quiet();
-                SimReply::Time(self.scanner.time_s())
-            }
-        };
-        Ok(reply)
+    /// `NotSimulator` unless the scanner is one.
+    fn simulator_only(&mut self) -> Result<(), DeviceError> {
+        self.io
+            .scanner()
+            .simulator()
+            .map(|_| ())
+            .ok_or(DeviceError::NotSimulator)
     }
 
-    /// Creates the job record, answers the client, runs the job to its end.
-    fn start_job(&mut self, kind: JobKind, reply: oneshot::Sender<Result<JobInfo, DeviceError>>) {
+    /// InjectFault: now (`at` is `None`), or armed for a phase.
+    fn inject_fault(
+        &mut self,
+        fault: SimFault,
+        at: Option<PhaseTrigger>,
+    ) -> Result<SimFault, DeviceError> {
+        let sim = self
+            .io
+            .scanner()
+            .simulator()
+            .ok_or(DeviceError::NotSimulator)?;
+        match at {
+            None => {
+                sim.inject_fault(fault);
+                tracing::warn!(?fault, "simulator fault injected");
+                let now = sim.fault();
+                self.armed = None;
+                Ok(now)
+            }
+            Some(at) => {
+                tracing::warn!(?fault, %at, "simulator fault armed");
+                let now = sim.fault();
+                self.armed = Some((fault, at));
+                Ok(now)
+            }
+        }
+    }
+
+    /// SetDrift.
+    fn set_drift(&mut self, on: bool) -> Result<bool, DeviceError> {
+        let sim = self
+            .io
+            .scanner()
+            .simulator()
+            .ok_or(DeviceError::NotSimulator)?;
+        sim.set_drift(on);
+        Ok(sim.drift_enabled())
+    }
+
+    /// AdvanceClock, while idle on the virtual clock.
+    fn advance_clock(&mut self, seconds: f64) -> Result<f64, DeviceError> {
+        if self.config.clock != ClockKind::Virtual {
+            return Err(DeviceError::NotVirtualClock);
+        }
+        if !(seconds.is_finite() && seconds > 0.0 && seconds <= 86_400.0) {
+            return Err(DeviceError::Argument {
+                field: "seconds",
+                message: format!("{seconds} is not in (0, 86400]"),
+            });
+        }
+        self.simulator_only()?;
+        if let Err(e) = self.io.idle(seconds) {
+            self.hardware_fault_idle(&e);
+        }
+        self.publish_quiet();
+        Ok(self.io.time_s())
+    }
+
+    /// Why a job of `kind` may not start now, if it may not.
+    fn refuse_job(&self, kind: JobKind) -> Option<DeviceError> {
         if let Some(fault) = &self.fault {
+            // Nothing drives a scanner in a CRITICAL fault.
+            if fault.severity == Severity::Critical {
+                return Some(DeviceError::Critical(fault.reason.clone()));
+            }
             // A frame needs a healthy scanner, unless the policy is to image on the last
             // good fit; a prescan is how a fault is cleared (or ClearFault).
             // (Under use_last_good_fit an ERROR fault lets a frame start only if it
@@ -781,8 +873,7 @@ impl Device {
                 || (self.config.faults.prescan_failure == PrescanFailure::UseLastGoodFit
                     && self.needs_refit());
             if kind == JobKind::Frame && !degraded_ok {
-                let _ = reply.send(Err(DeviceError::Faulted(fault.reason.clone())));
-                return;
+                return Some(DeviceError::Faulted(fault.reason.clone()));
             }
         }
         // A frame that will not prescan needs a fit for these scan settings now.
@@ -793,7 +884,15 @@ impl Device {
                 .as_ref()
                 .is_some_and(|f| f.settings.same_line_as(&self.settings))
         {
-            let _ = reply.send(Err(DeviceError::NoFit));
+            return Some(DeviceError::NoFit);
+        }
+        None
+    }
+
+    /// Creates the job record, answers the client, runs the job to its end.
+    fn start_job(&mut self, kind: JobKind, reply: oneshot::Sender<Result<JobInfo, DeviceError>>) {
+        if let Some(refused) = self.refuse_job(kind) {
+            let _ = reply.send(Err(refused));
             return;
         }
         self.counters.0 += 1;
@@ -802,11 +901,11 @@ impl Device {
             kind,
             state: JobState::Running,
             progress: 0.0,
-            phase: "starting".into(),
+            phase: Phase::Starting,
             error: None,
             frame_id: None,
             prescan_id: None,
-            started_device_s: self.scanner.time_s(),
+            started_device_s: self.io.time_s(),
             ended_device_s: None,
             created_at: SystemTime::now(),
         };
@@ -817,9 +916,9 @@ impl Device {
         let _entered = span.enter();
         tracing::info!("job started");
         self.cancel = false;
-        self.progress = (0, 0);
+        self.io.samples_done = 0;
+        self.progress_total = 0;
         self.progress_published = -1.0;
-        self.pace_origin = (Instant::now(), self.scanner.time_s());
         let result = match kind {
             JobKind::Prescan => self.prescan_job(),
             JobKind::Frame => self.frame_job(),
@@ -827,8 +926,9 @@ impl Device {
         self.end_job(result);
     }
 
-    fn end_job(&mut self, result: Result<(), Stop>) {
-        let (state, error) = match &result {
+    /// What a job's stop makes of it: its final state and error.
+    fn outcome(result: &Result<(), Stop>) -> (JobState, Option<String>) {
+        match result {
             Ok(()) => (JobState::Done, None),
             Err(Stop::Cancelled) => (
                 JobState::Cancelled,
@@ -839,26 +939,41 @@ impl Device {
                 Some("cancelled: the daemon is shutting down".to_string()),
             ),
             Err(Stop::Failed(m) | Stop::Fault(m)) => (JobState::Failed, Some(m.clone())),
-        };
+            Err(Stop::Hardware(e)) => (JobState::Failed, Some(format!("the scanner failed: {e}"))),
+        }
+    }
+
+    fn end_job(&mut self, result: Result<(), Stop>) {
+        let (state, error) = Self::outcome(&result);
         if result.is_err() {
             // Whatever stopped the job, the scanner is parked safely.
             self.state = ScannerState::Parking;
             if let Some(job) = &mut self.job {
-                job.phase = "parking".into();
+                job.phase = Phase::Parking;
             }
             self.publish(EventKind::StateChanged, None);
-            let _ = self.ramp_to(self.config.rest_v, 0.0, false);
+            if let Err(e) = self.park() {
+                tracing::error!(error = %e, drive_v = self.io.drive_v, "could not park: the drive is left where it was");
+            }
         }
-        if let Err(Stop::Fault(reason)) = &result {
-            self.raise_fault(Severity::Error, reason.clone());
-            self.state = ScannerState::Fault;
-        } else {
-            // A fault stays until a successful prescan clears it.
-            self.state = if self.fault.is_some() {
-                ScannerState::Fault
-            } else {
-                ScannerState::Idle
-            };
+        match &result {
+            Err(Stop::Fault(reason)) => {
+                self.raise_fault(Severity::Error, reason.clone());
+                self.state = ScannerState::Fault;
+            }
+            Err(Stop::Hardware(e)) => {
+                let reason = error.clone().unwrap_or_else(|| e.to_string());
+                self.raise_fault(e.severity(), reason);
+                self.state = ScannerState::Fault;
+            }
+            _ => {
+                // A fault stays until a successful prescan clears it.
+                self.state = if self.fault.is_some() {
+                    ScannerState::Fault
+                } else {
+                    ScannerState::Idle
+                };
+            }
         }
         if let Some(job) = &mut self.job {
             job.state = state;
@@ -867,10 +982,10 @@ impl Device {
                 job.frame_id = None;
             }
             job.error = error.clone();
-            job.ended_device_s = Some(self.scanner.time_s());
+            job.ended_device_s = Some(self.io.time_s());
             if state == JobState::Done {
                 job.progress = 1.0;
-                job.phase = "done".into();
+                job.phase = Phase::Done;
             }
         }
         match &error {
@@ -884,30 +999,20 @@ impl Device {
         if self.fault.is_some() && self.state == ScannerState::Fault {
             self.publish(EventKind::Fault, None);
         }
-        self.publish(EventKind::JobEnded, None);
+        // The event carries the ended job; the latest status is already without it,
+        // so a client that saw JobEnded and asks GetStatus finds the scanner free.
+        let ended = self.snapshot();
         self.job = None;
-        self.publish(EventKind::StateChanged, None);
-        self.scanner.set_sensor(false);
-        self.reading_um = f64::NAN;
+        self.publisher.publish_job_end(ended, self.snapshot());
+        if let Err(e) = self.io.set_sensor(false) {
+            tracing::error!(error = %e, "could not switch the sensor off");
+        }
     }
 
     /// Stores the running job's record where handlers find it.
     pub(super) fn remember_job(&self) {
         if let Some(job) = &self.job {
-            let mut jobs = self
-                .publisher
-                .shared
-                .jobs
-                .lock()
-                .unwrap_or_else(|e| e.into_inner());
-            if let Some(slot) = jobs.iter_mut().rev().find(|j| j.id == job.id) {
-                *slot = job.clone();
-            } else {
-                jobs.push_back(job.clone());
-                while jobs.len() > self.config.history {
-                    jobs.pop_front();
-                }
-            }
+            self.publisher.remember_job(job);
         }
     }
 
@@ -926,40 +1031,37 @@ impl Device {
             device: self.info.clone(),
             clock: self.config.clock,
             fault: self.fault.clone(),
-            device_time_s: self.scanner.time_s(),
-            max_lateness_s: self.max_lateness_s,
+            device_time_s: self.io.time_s(),
+            max_lateness_s: self.io.max_lateness_s(),
             frames_completed: self.frames_completed,
-            slew_limited_samples: self.slew_limited_samples,
+            slew_limited_samples: self.io.slew_limited_samples,
             settings: self.settings.clone(),
         })
     }
 
     /// Publishes the status and an event.
     pub(super) fn publish(&self, kind: EventKind, frame_id: Option<String>) {
-        let status = self.snapshot();
-        self.publisher.status.send_replace(status.clone());
-        // No subscriber is not an error.
-        let _ = self.publisher.events.send(DeviceEvent {
-            kind,
-            status,
-            frame_id,
-        });
+        self.publisher.publish(self.snapshot(), kind, frame_id);
     }
 
     /// Publishes the status without an event (time passed).
     fn publish_quiet(&self) {
-        self.publisher.status.send_replace(self.snapshot());
+        self.publisher.publish_quiet(self.snapshot());
     }
 
     /// Sets the phase of the running job and publishes it.
-    pub(super) fn set_phase(&mut self, phase: impl Into<String>) {
-        let phase = phase.into();
-        self.strike_armed(&phase);
+    pub(super) fn set_phase(&mut self, phase: Phase) {
+        self.set_phase_quiet(phase);
+        self.remember_job();
+        self.publish(EventKind::JobProgress, None);
+    }
+
+    /// Sets the phase without publishing an event (progress events carry it).
+    pub(super) fn set_phase_quiet(&mut self, phase: Phase) {
+        self.strike_armed(phase);
         if let Some(job) = &mut self.job {
             job.phase = phase;
         }
-        self.remember_job();
-        self.publish(EventKind::JobProgress, None);
     }
 
     /// Changes the scanner's state and publishes it.
@@ -970,67 +1072,65 @@ impl Device {
         }
     }
 
-    /// One sample: `drive_v` on x, `y_um` on y; `reference_um` is for telemetry.
-    /// Every `block_samples` samples: pacing, telemetry, commands, cancellation.
+    /// Switches the sensor for a job.
+    pub(super) fn sensor(&mut self, on: bool) -> Result<(), Stop> {
+        self.io.set_sensor(on).map_err(Stop::Hardware)
+    }
+
+    /// One closed-loop sample: `drive_v` on x, `y_um` on y; `reference_um` is for
+    /// telemetry. At the end of a block: commands, progress, cancellation.
     #[inline]
     pub(super) fn sample(
         &mut self,
         drive_v: f64,
         reference_um: f64,
         y_um: f64,
-    ) -> Result<super::Reading, Stop> {
-        // The amplifier's slew limit, on every path (scan lines, overrides, the PID,
-        // ramps): a commanded step larger than one sample's worth is cut.
-        let step = drive_v - self.drive_v;
-        let drive_v = if !drive_v.is_finite() {
-            // Never pass a non-number to the amplifier: hold.
-            self.slew_limited_samples += 1;
-            self.drive_v
-        } else if step.abs() > self.max_step_v {
-            self.slew_limited_samples += 1;
-            self.drive_v + self.max_step_v.copysign(step)
-        } else {
-            drive_v
-        };
-        let reading = self.scanner.step(drive_v, y_um);
-        self.drive_v = drive_v;
-        self.y_um = y_um;
-        self.reading_um = reading.sensor_um.unwrap_or(f64::NAN);
-        self.telemetry_count += 1;
-        if self.telemetry_count >= self.telemetry_every {
-            self.telemetry_count = 0;
-            let t = &mut self.telemetry;
-            t.device_time_s.push(self.scanner.time_s());
-            t.reference_um.push(reference_um);
-            t.measured_um.push(self.reading_um);
-            t.drive_v.push(drive_v);
-        }
-        self.progress.0 += 1;
-        self.block_left -= 1;
-        if self.block_left == 0 {
+    ) -> Result<Reading, Stop> {
+        let reading = self
+            .io
+            .step(drive_v, reference_um, y_um)
+            .map_err(Stop::Hardware)?;
+        if self.io.block_due() {
             self.end_block()?;
         }
         Ok(reading)
     }
 
-    fn end_block(&mut self) -> Result<(), Stop> {
-        self.block_left = self.config.block_samples.max(1);
-        if self.config.clock == ClockKind::Realtime {
-            let (wall0, dev0) = self.pace_origin;
-            let due = wall0 + Duration::from_secs_f64((self.scanner.time_s() - dev0).max(0.0));
-            let now = Instant::now();
-            if now < due {
-                std::thread::sleep(due - now);
-            } else {
-                self.max_lateness_s = self.max_lateness_s.max((now - due).as_secs_f64());
+    /// `n` open-loop samples from `sample(k)` = `(drive_v, reference_um, y_um)`,
+    /// written a block at a time; `each(k, reading)` sees every reading in order.
+    pub(super) fn open_loop(
+        &mut self,
+        n: usize,
+        mut sample: impl FnMut(usize) -> (f64, f64, f64),
+        mut each: impl FnMut(usize, &Reading),
+    ) -> Result<(), Stop> {
+        let mut k = 0;
+        while k < n {
+            let m = self.io.block_room().min(n - k);
+            let readings = self
+                .io
+                .write(m, |i| sample(k + i))
+                .map_err(Stop::Hardware)?;
+            for (i, r) in readings.iter().enumerate() {
+                each(k + i, r);
             }
-            self.idle_mark = Instant::now();
+            k += m;
+            if self.io.block_due() {
+                self.end_block()?;
+            }
         }
+        Ok(())
+    }
+
+    /// Between blocks: telemetry, commands, progress, shutdown and cancellation.
+    fn end_block(&mut self) -> Result<(), Stop> {
+        self.io.next_block();
+        self.idle_mark = Instant::now();
         self.flush_telemetry();
         while let Ok(command) = self.commands.try_recv() {
             self.handle_busy(command);
         }
-        let (done, total) = self.progress;
+        let (done, total) = (self.io.samples_done, self.progress_total);
         if total > 0 {
             let fraction = (done as f64 / total as f64).min(1.0);
             if fraction - self.progress_published >= 0.01 {
@@ -1053,44 +1153,80 @@ impl Device {
 
     /// Sends the telemetry collected since the last batch, if any.
     fn flush_telemetry(&mut self) {
-        if !self.telemetry.drive_v.is_empty() {
-            let batch = std::mem::take(&mut self.telemetry);
-            let _ = self.publisher.telemetry.send(Arc::new(batch));
+        if let Some(batch) = self.io.take_telemetry() {
+            self.publisher.telemetry(batch);
         }
     }
 
     /// Ramps the x drive to `target_v` at the park slew rate and y to `target_y_um` at
-    /// [`Y_SLEW_UM_PER_S`], together, sensor as it is. `interruptible`: whether
-    /// cancellation may stop it (parking is not).
-    pub(super) fn ramp_to(
-        &mut self,
-        target_v: f64,
-        target_y_um: f64,
-        interruptible: bool,
-    ) -> Result<(), Stop> {
+    /// [`Y_SLEW_UM_PER_S`], together, sensor as it is, open-loop. Cancellation and
+    /// shutdown stop it; a backend error stops it.
+    pub(super) fn ramp_to(&mut self, target_v: f64, target_y_um: f64) -> Result<(), Stop> {
+        let (x0, y0, steps) = self.ramp_plan(target_v, target_y_um);
+        self.open_loop(
+            steps,
+            |k| {
+                let f = (k + 1) as f64 / steps as f64;
+                (
+                    x0 + (target_v - x0) * f,
+                    f64::NAN,
+                    y0 + (target_y_um - y0) * f,
+                )
+            },
+            |_, _| {},
+        )
+    }
+
+    /// Where a ramp starts and how many samples it takes.
+    fn ramp_plan(&self, target_v: f64, target_y_um: f64) -> (f64, f64, usize) {
         let dt = 1.0 / self.info.sample_rate_hz;
-        let (x0, y0) = (self.drive_v, self.y_um);
+        let (x0, y0) = (self.io.drive_v, self.io.y_um);
         let x_steps = (target_v - x0).abs() / (self.config.park_slew_v_per_s * dt);
         let y_steps = (target_y_um - y0).abs() / (Y_SLEW_UM_PER_S * dt);
-        let steps = x_steps.max(y_steps).ceil() as usize;
-        for k in 1..=steps {
-            let f = k as f64 / steps as f64;
-            match self.sample(
-                x0 + (target_v - x0) * f,
-                f64::NAN,
-                y0 + (target_y_um - y0) * f,
-            ) {
-                Ok(_) => {}
-                Err(stop) if interruptible => return Err(stop),
-                Err(_) => {}
+        (x0, y0, x_steps.max(y_steps).ceil() as usize)
+    }
+
+    /// Parks: ramps to the rest drive and y = 0 at the park slew rate. Neither
+    /// cancellation nor shutdown stops it; a failed block is retried from where the
+    /// drive is, up to [`PARK_FAILURES`] times; a lost device ends it at once.
+    ///
+    /// # Errors
+    /// The backend error that ended the park early.
+    pub(super) fn park(&mut self) -> Result<(), ScannerError> {
+        let (target_v, target_y_um) = (self.config.rest_v, 0.0);
+        let mut failures = 0;
+        loop {
+            let (x0, y0, steps) = self.ramp_plan(target_v, target_y_um);
+            let result = self.open_loop(
+                steps,
+                |k| {
+                    let f = (k + 1) as f64 / steps as f64;
+                    (
+                        x0 + (target_v - x0) * f,
+                        f64::NAN,
+                        y0 + (target_y_um - y0) * f,
+                    )
+                },
+                |_, _| {},
+            );
+            match result {
+                Ok(()) => return Ok(()),
+                // Commands were served between blocks; the park goes on.
+                Err(Stop::Cancelled | Stop::Shutdown | Stop::Failed(_) | Stop::Fault(_)) => {}
+                Err(Stop::Hardware(e)) => {
+                    failures += 1;
+                    tracing::error!(error = %e, failures, "a block of the park failed");
+                    if matches!(e, ScannerError::DeviceLost(_)) || failures >= PARK_FAILURES {
+                        return Err(e);
+                    }
+                }
             }
         }
-        Ok(())
     }
 
     /// Largest drive change of one sample, V.
     pub(super) fn max_step_v(&self) -> f64 {
-        self.max_step_v
+        self.io.max_step_v()
     }
 
     /// The fit basis for `half` samples, computed once per length.

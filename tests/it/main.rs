@@ -1,7 +1,8 @@
 //! The daemon's integration tests, one binary (as ripgrep keeps its own): each module
 //! starts the real daemon on `127.0.0.1:0` with the virtual clock and a temporary data
 //! directory through [`common`], drives it through its public gRPC API (or runs the
-//! `postfitd` binary), and shuts it down at the end.
+//! `postfitd` binary), and shuts it down at the end; `device_thread` and `slew` run the
+//! device thread alone, on the recording backend.
 
 mod common;
 
@@ -9,6 +10,7 @@ mod auth;
 mod bad_input;
 mod crash;
 mod daemon;
+mod device_thread;
 mod faults;
 mod gsf_store;
 mod metrics;

@@ -7,62 +7,12 @@ use std::sync::{Arc, Mutex};
 
 use postfit::acquisition::FrameStore;
 use postfit::device::{
-    self, ClockKind, Command, DeviceConfig, DeviceEvent, DeviceHandle, DeviceInfo, EventKind,
-    JobState, Reading, Scanner, SimulatedScanner, SimulatorControl,
+    self, ClockKind, Command, DeviceConfig, DeviceEvent, DeviceHandle, EventKind, JobState, Phase,
+    Recorded, RecordingScanner, SimulatedScanner,
 };
 use postfit_core::physics::ScannerParams;
 use postfit_core::scan::ScanSettings;
 use tokio_util::sync::CancellationToken;
-
-/// What the recorder saw.
-#[derive(Debug, Default)]
-struct Seen {
-    /// The last drive, V.
-    last: Option<f64>,
-    /// Largest |Δv| between consecutive samples, V.
-    max_step_v: f64,
-    /// Samples given a drive that is not a number.
-    not_finite: usize,
-    /// Every drive, V (for the park ramp).
-    drives: Vec<f64>,
-}
-
-/// A simulated scanner that records the drive of every sample.
-struct Recording {
-    inner: SimulatedScanner,
-    seen: Arc<Mutex<Seen>>,
-}
-
-impl Scanner for Recording {
-    fn info(&self) -> DeviceInfo {
-        self.inner.info()
-    }
-    fn set_sensor(&mut self, on: bool) {
-        self.inner.set_sensor(on);
-    }
-    fn step(&mut self, drive_v: f64, y_um: f64) -> Reading {
-        let mut seen = self.seen.lock().unwrap();
-        if !drive_v.is_finite() {
-            seen.not_finite += 1;
-        }
-        if let Some(last) = seen.last {
-            seen.max_step_v = seen.max_step_v.max((drive_v - last).abs());
-        }
-        seen.last = Some(drive_v);
-        seen.drives.push(drive_v);
-        drop(seen);
-        self.inner.step(drive_v, y_um)
-    }
-    fn time_s(&self) -> f64 {
-        self.inner.time_s()
-    }
-    fn idle(&mut self, seconds: f64) {
-        self.inner.idle(seconds);
-    }
-    fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
-        self.inner.simulator()
-    }
-}
 
 /// The shipped limit: 10 V a sample.
 const SLEW_V_PER_S: f64 = 1.0e6;
@@ -75,18 +25,18 @@ struct Rig {
     handle: DeviceHandle,
     thread: device::DeviceThread,
     shutdown: CancellationToken,
-    seen: Arc<Mutex<Seen>>,
+    seen: Arc<Mutex<Recorded>>,
     _dir: tempfile::TempDir,
 }
 
 fn rig(max_slew_v_per_s: f64) -> Rig {
     let dir = tempfile::tempdir().unwrap();
     let store = Arc::new(FrameStore::open(dir.path()).unwrap());
-    let seen = Arc::new(Mutex::new(Seen::default()));
-    let scanner = Recording {
-        inner: SimulatedScanner::new(&ScannerParams::default(), 3).unwrap(),
-        seen: seen.clone(),
-    };
+    // The in-tree recording backend over the simulator.
+    let scanner = RecordingScanner::new(Box::new(
+        SimulatedScanner::new(&ScannerParams::default(), 3).unwrap(),
+    ));
+    let seen = scanner.record();
     let config = DeviceConfig {
         clock: ClockKind::Virtual,
         park_slew_v_per_s: PARK_V_PER_S,
@@ -154,7 +104,7 @@ async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
         if e.status
             .job
             .as_ref()
-            .is_some_and(|j| j.phase.starts_with("line"))
+            .is_some_and(|j| matches!(j.phase, Phase::Line { .. }))
         {
             break;
         }
@@ -164,7 +114,7 @@ async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
         .await
         .unwrap();
     assert_eq!(ended(&mut events, &job.id).await, JobState::Cancelled);
-    let after_cancel = r.seen.lock().unwrap().last.unwrap();
+    let after_cancel = *r.seen.lock().unwrap().drives_v.last().unwrap();
     assert!(
         after_cancel.abs() < 1e-9,
         "the cancel parked at 0 V: {after_cancel}"
@@ -176,12 +126,12 @@ async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
         if e.status
             .job
             .as_ref()
-            .is_some_and(|j| j.id == job.id && j.phase.starts_with("line"))
+            .is_some_and(|j| j.id == job.id && matches!(j.phase, Phase::Line { .. }))
         {
             break;
         }
     }
-    let parks_from = r.seen.lock().unwrap().drives.len();
+    let parks_from = r.seen.lock().unwrap().drives_v.len();
     let cut = r.handle.status().slew_limited_samples;
     r.shutdown.cancel();
     drop(r.handle);
@@ -202,7 +152,7 @@ async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
     assert_eq!(cut, 0, "largest step {} V", seen.max_step_v);
     // The park after shutdown falls at no more than the park rate (0.003 V a sample),
     // and reaches rest.
-    let park = &seen.drives[parks_from..];
+    let park = &seen.drives_v[parks_from..];
     let park_start = park.iter().rposition(|&v| v > 20.0).unwrap_or(0);
     let ramp = &park[park_start..];
     let steepest = ramp

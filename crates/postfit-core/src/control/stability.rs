@@ -172,7 +172,7 @@ pub fn spectral_radius(gains: &PidGains, plant: &LoopPlant) -> Result<(f64, f64)
 pub fn check_pid(gains: &PidGains, plant: &LoopPlant, margin: f64) -> Result<f64, StabilityError> {
     let (radius, frequency_hz) = spectral_radius(gains, plant)?;
     let limit = 1.0 - margin;
-    if !(radius < limit) {
+    if radius.is_nan() || radius >= limit {
         return Err(StabilityError::Unstable {
             radius,
             limit,

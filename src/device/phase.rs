@@ -1,0 +1,356 @@
+//! Where a job is: the typed [`Phase`] that progress, status and the simulator's
+//! armed faults use, and the [`PhaseTrigger`] a client names a phase with.
+//!
+//! The API shows a phase as text (`"line 3/256"`, its [`std::fmt::Display`]) and takes a
+//! trigger as text (`InjectFault.at_phase`), parsed once at the edge with
+//! [`PhaseTrigger::from_str`](std::str::FromStr).
+
+use std::fmt;
+use std::str::FromStr;
+
+/// What a running job is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Accepted, not sampling yet.
+    Starting,
+    /// Closed-loop move from where the scanner is to the line's start.
+    Approach,
+    /// The high-gain PID prescan, recording.
+    Prescan,
+    /// The least-squares fit of the averaged drive.
+    Fit,
+    /// A learning iteration, sensor on, open-loop.
+    Refine {
+        /// 1-based.
+        iteration: u32,
+        /// Iterations in all.
+        of: u32,
+    },
+    /// Open-loop cycles on the first line before imaging.
+    LeadIn,
+    /// Imaging a line.
+    Line {
+        /// 1-based.
+        line: u32,
+        /// Lines in the frame.
+        of: u32,
+    },
+    /// Writing the frame.
+    Saving,
+    /// Ramping to rest after the job stopped.
+    Parking,
+    /// A cancel was asked for and is being served.
+    Cancelling,
+    /// Finished.
+    Done,
+}
+
+impl Phase {
+    /// The kind, without the counts.
+    pub fn kind(self) -> PhaseKind {
+        match self {
+            Self::Starting => PhaseKind::Starting,
+            Self::Approach => PhaseKind::Approach,
+            Self::Prescan => PhaseKind::Prescan,
+            Self::Fit => PhaseKind::Fit,
+            Self::Refine { .. } => PhaseKind::Refine,
+            Self::LeadIn => PhaseKind::LeadIn,
+            Self::Line { .. } => PhaseKind::Line,
+            Self::Saving => PhaseKind::Saving,
+            Self::Parking => PhaseKind::Parking,
+            Self::Cancelling => PhaseKind::Cancelling,
+            Self::Done => PhaseKind::Done,
+        }
+    }
+
+    /// The 1-based index of a counted phase (refinement iteration, line).
+    pub fn index(self) -> Option<u32> {
+        match self {
+            Self::Refine { iteration, .. } => Some(iteration),
+            Self::Line { line, .. } => Some(line),
+            _ => None,
+        }
+    }
+}
+
+impl fmt::Display for Phase {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Refine { iteration, of } => write!(f, "refine {iteration}/{of}"),
+            Self::Line { line, of } => write!(f, "line {line}/{of}"),
+            other => f.write_str(other.kind().name()),
+        }
+    }
+}
+
+impl FromStr for Phase {
+    type Err = UnknownPhase;
+
+    /// The inverse of [`Phase`]'s display: `"prescan"`, `"line 3/256"`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let unknown = || UnknownPhase(s.to_string());
+        let (name, count) = match s.split_once(' ') {
+            Some((name, count)) => (name, Some(count)),
+            None => (s, None),
+        };
+        let kind = PhaseKind::ALL
+            .into_iter()
+            .find(|k| k.name() == name)
+            .ok_or_else(unknown)?;
+        let counts = match count {
+            Some(count) => {
+                let (i, n) = count.split_once('/').ok_or_else(unknown)?;
+                Some((
+                    i.parse::<u32>().map_err(|_| unknown())?,
+                    n.parse::<u32>().map_err(|_| unknown())?,
+                ))
+            }
+            None => None,
+        };
+        Ok(match (kind, counts) {
+            (PhaseKind::Refine, Some((iteration, of))) => Self::Refine { iteration, of },
+            (PhaseKind::Line, Some((line, of))) => Self::Line { line, of },
+            (PhaseKind::Refine | PhaseKind::Line, None) | (_, Some(_)) => return Err(unknown()),
+            (PhaseKind::Starting, None) => Self::Starting,
+            (PhaseKind::Approach, None) => Self::Approach,
+            (PhaseKind::Prescan, None) => Self::Prescan,
+            (PhaseKind::Fit, None) => Self::Fit,
+            (PhaseKind::LeadIn, None) => Self::LeadIn,
+            (PhaseKind::Saving, None) => Self::Saving,
+            (PhaseKind::Parking, None) => Self::Parking,
+            (PhaseKind::Cancelling, None) => Self::Cancelling,
+            (PhaseKind::Done, None) => Self::Done,
+        })
+    }
+}
+
+impl serde::Serialize for Phase {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Phase {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        let text = String::deserialize(deserializer)?;
+        text.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// A phase without its counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PhaseKind {
+    /// [`Phase::Starting`].
+    Starting,
+    /// [`Phase::Approach`].
+    Approach,
+    /// [`Phase::Prescan`].
+    Prescan,
+    /// [`Phase::Fit`].
+    Fit,
+    /// [`Phase::Refine`].
+    Refine,
+    /// [`Phase::LeadIn`].
+    LeadIn,
+    /// [`Phase::Line`].
+    Line,
+    /// [`Phase::Saving`].
+    Saving,
+    /// [`Phase::Parking`].
+    Parking,
+    /// [`Phase::Cancelling`].
+    Cancelling,
+    /// [`Phase::Done`].
+    Done,
+}
+
+impl PhaseKind {
+    /// Every kind, in the order a job passes them.
+    pub const ALL: [Self; 11] = [
+        Self::Starting,
+        Self::Approach,
+        Self::Prescan,
+        Self::Fit,
+        Self::Refine,
+        Self::LeadIn,
+        Self::Line,
+        Self::Saving,
+        Self::Parking,
+        Self::Cancelling,
+        Self::Done,
+    ];
+
+    /// The name the API shows.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Starting => "starting",
+            Self::Approach => "approach",
+            Self::Prescan => "prescan",
+            Self::Fit => "fit",
+            Self::Refine => "refine",
+            Self::LeadIn => "lead-in",
+            Self::Line => "line",
+            Self::Saving => "saving",
+            Self::Parking => "parking",
+            Self::Cancelling => "cancelling",
+            Self::Done => "done",
+        }
+    }
+
+    /// Whether a job enters it with a count (`refine i/n`, `line i/n`).
+    fn counted(self) -> bool {
+        matches!(self, Self::Refine | Self::Line)
+    }
+}
+
+/// The phase a simulator fault is armed for: a kind, and for a counted phase
+/// optionally which one (`"line"` is every line, `"line 3"` or `"line 3/256"` the
+/// third).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PhaseTrigger {
+    /// The kind of phase.
+    pub kind: PhaseKind,
+    /// For a counted phase: which one (1-based); `None` for the first entered.
+    pub index: Option<u32>,
+}
+
+impl PhaseTrigger {
+    /// Whether a job entering `phase` fires it.
+    pub fn matches(&self, phase: Phase) -> bool {
+        phase.kind() == self.kind && self.index.is_none_or(|i| phase.index() == Some(i))
+    }
+}
+
+impl fmt::Display for PhaseTrigger {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.kind.name())?;
+        match self.index {
+            Some(i) => write!(f, " {i}"),
+            None => Ok(()),
+        }
+    }
+}
+
+/// A phase name that is not one.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "`{0}` is not a phase; give one of starting, approach, prescan, fit, refine [i[/n]], lead-in, line [i[/n]], saving, parking"
+)]
+pub struct UnknownPhase(pub String);
+
+impl FromStr for PhaseTrigger {
+    type Err = UnknownPhase;
+
+    /// `name`, or for `refine` and `line` also `name i` or `name i/n` (the `n` is
+    /// what the status shows and is not checked).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let unknown = || UnknownPhase(s.to_string());
+        let text = s.trim();
+        let (name, count) = match text.split_once(' ') {
+            Some((name, count)) => (name, Some(count.trim())),
+            None => (text, None),
+        };
+        let kind = PhaseKind::ALL
+            .into_iter()
+            .find(|k| k.name() == name)
+            .ok_or_else(unknown)?;
+        let index = match count {
+            None => None,
+            Some(_) if !kind.counted() => return Err(unknown()),
+            Some(count) => {
+                let first = count.split_once('/').map_or(count, |(i, _)| i);
+                let i: u32 = first.trim().parse().map_err(|_| unknown())?;
+                if i == 0 {
+                    return Err(unknown());
+                }
+                Some(i)
+            }
+        };
+        Ok(Self { kind, index })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn phases_show_as_the_api_always_showed_them() {
+        assert_eq!(Phase::Line { line: 3, of: 256 }.to_string(), "line 3/256");
+        assert_eq!(
+            Phase::Refine {
+                iteration: 1,
+                of: 2
+            }
+            .to_string(),
+            "refine 1/2"
+        );
+        assert_eq!(Phase::LeadIn.to_string(), "lead-in");
+        assert_eq!(Phase::Prescan.to_string(), "prescan");
+        assert_eq!(Phase::Parking.to_string(), "parking");
+    }
+
+    #[test]
+    fn a_phase_reads_back_from_its_text() {
+        for phase in [
+            Phase::Starting,
+            Phase::Approach,
+            Phase::Refine {
+                iteration: 2,
+                of: 3,
+            },
+            Phase::Line { line: 7, of: 64 },
+            Phase::LeadIn,
+            Phase::Done,
+        ] {
+            assert_eq!(phase.to_string().parse::<Phase>(), Ok(phase));
+        }
+        assert!("line 3".parse::<Phase>().is_err());
+        assert!("fit 1/2".parse::<Phase>().is_err());
+    }
+
+    #[test]
+    fn a_trigger_names_a_kind_or_one_counted_phase() {
+        let line: PhaseTrigger = "line".parse().unwrap();
+        assert!(line.matches(Phase::Line { line: 1, of: 6 }));
+        assert!(line.matches(Phase::Line { line: 5, of: 6 }));
+        assert!(!line.matches(Phase::LeadIn));
+        let third: PhaseTrigger = "line 3/256".parse().unwrap();
+        assert!(third.matches(Phase::Line { line: 3, of: 256 }));
+        assert!(!third.matches(Phase::Line { line: 30, of: 256 }));
+        assert_eq!(third, "line 3".parse().unwrap());
+        let refine: PhaseTrigger = " refine ".parse().unwrap();
+        assert!(refine.matches(Phase::Refine {
+            iteration: 2,
+            of: 2
+        }));
+        assert!(!refine.matches(Phase::Prescan));
+        let lead: PhaseTrigger = "lead-in".parse().unwrap();
+        assert!(lead.matches(Phase::LeadIn));
+    }
+
+    #[test]
+    fn an_unknown_phase_is_refused_with_the_list() {
+        for bad in [
+            "lin",
+            "scan",
+            "line x",
+            "line 0",
+            "prescan 2",
+            "",
+            "line 3/",
+        ] {
+            let err = bad.parse::<PhaseTrigger>();
+            if bad == "line 3/" {
+                // The count after the slash is what the status shows; not checked.
+                assert!(err.is_ok(), "{bad}");
+                continue;
+            }
+            let err = err.unwrap_err().to_string();
+            assert!(
+                err.contains("lead-in") && err.contains("refine"),
+                "{bad}: {err}"
+            );
+        }
+    }
+}

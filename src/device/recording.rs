@@ -1,0 +1,184 @@
+//! The recording backend: any [`Scanner`] (the simulator, in the tests) behind a
+//! scanner that records every sample it is given and every sensor switch, and fails
+//! on cue with any [`ScannerError`] — what a test needs to check the slew limit on
+//! every path, the park's ramp, and that each kind of backend error faults and parks.
+//!
+//! It goes through the same trait as any backend: the device cannot tell it from the
+//! scanner it wraps. The record is shared ([`RecordingScanner::record`]), so a test
+//! reads it, or arms a [`Script`], while the device thread runs.
+
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use super::scanner::{DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimulatorControl};
+
+/// When the backend fails, and how.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Script {
+    /// Fail the transfer that would write the `n`-th sample (1-based) written with the
+    /// sensor off after the script was armed (open-loop samples: a ramp, the lead-in,
+    /// the lines).
+    pub after_open_loop_samples: u64,
+    /// The error. [`ScannerError::DeviceLost`] stays: every later call fails too;
+    /// any other fails that one transfer.
+    pub error: ScannerError,
+}
+
+/// What the recorder saw.
+#[derive(Debug, Default)]
+pub struct Recorded {
+    /// Every drive written, in order, V.
+    pub drives_v: Vec<f64>,
+    /// Every y written, in order, µm.
+    pub ys_um: Vec<f64>,
+    /// The sensor switches: (samples written before it, on).
+    pub sensor: Vec<(usize, bool)>,
+    /// Largest |Δv| between consecutive samples, V.
+    pub max_step_v: f64,
+    /// Samples given a drive that is not a number.
+    pub not_finite: usize,
+    /// The largest block one transfer wrote.
+    pub largest_block: usize,
+    /// Transfers made.
+    pub transfers: usize,
+    /// The errors returned: (samples written before it, error).
+    pub failures: Vec<(usize, ScannerError)>,
+    /// The script in force.
+    script: Option<Script>,
+    /// Open-loop samples written since the script was armed.
+    open_loop_since_armed: u64,
+    /// Whether the sensor is on.
+    sensor_on: bool,
+    /// A lost device stays lost.
+    lost: Option<ScannerError>,
+}
+
+impl Recorded {
+    /// Arms `script` from now on (its count starts at zero).
+    pub fn arm(&mut self, script: Script) {
+        self.script = Some(script);
+        self.open_loop_since_armed = 0;
+    }
+
+    /// Whether the device was lost.
+    pub fn lost(&self) -> bool {
+        self.lost.is_some()
+    }
+
+    /// Fails the transfer of `block` if the script says so.
+    fn scripted_failure(&mut self, block: usize) -> Option<ScannerError> {
+        if let Some(lost) = &self.lost {
+            return Some(lost.clone());
+        }
+        let script = self.script.as_ref()?;
+        let open = if self.sensor_on { 0 } else { block as u64 };
+        if self.open_loop_since_armed + open < script.after_open_loop_samples {
+            self.open_loop_since_armed += open;
+            return None;
+        }
+        let error = script.error.clone();
+        self.script = None;
+        if matches!(error, ScannerError::DeviceLost(_)) {
+            self.lost = Some(error.clone());
+        }
+        Some(error)
+    }
+
+    /// Books a block written.
+    fn book(&mut self, drive: &[DriveSample]) {
+        self.transfers += 1;
+        self.largest_block = self.largest_block.max(drive.len());
+        for d in drive {
+            if !d.drive_v.is_finite() {
+                self.not_finite += 1;
+            }
+            if let Some(&last) = self.drives_v.last() {
+                self.max_step_v = self.max_step_v.max((d.drive_v - last).abs());
+            }
+            self.drives_v.push(d.drive_v);
+            self.ys_um.push(d.y_um);
+        }
+    }
+}
+
+/// A scanner that records what it is given and fails on cue.
+pub struct RecordingScanner {
+    /// The scanner that does the work.
+    inner: Box<dyn Scanner>,
+    /// The record, shared with the test.
+    record: Arc<Mutex<Recorded>>,
+}
+
+impl RecordingScanner {
+    /// Records what `inner` is given.
+    pub fn new(inner: Box<dyn Scanner>) -> Self {
+        Self {
+            inner,
+            record: Arc::new(Mutex::new(Recorded::default())),
+        }
+    }
+
+    /// The record, to read or arm while the device runs.
+    pub fn record(&self) -> Arc<Mutex<Recorded>> {
+        self.record.clone()
+    }
+
+    /// The record, locked (a poisoned lock still holds the record).
+    fn lock(&self) -> MutexGuard<'_, Recorded> {
+        self.record.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+impl Scanner for RecordingScanner {
+    fn info(&self) -> DeviceInfo {
+        self.inner.info()
+    }
+
+    fn set_sensor(&mut self, on: bool) -> Result<(), ScannerError> {
+        {
+            let mut record = self.lock();
+            if let Some(lost) = &record.lost {
+                return Err(lost.clone());
+            }
+            let at = record.drives_v.len();
+            record.sensor.push((at, on));
+            record.sensor_on = on;
+        }
+        self.inner.set_sensor(on)
+    }
+
+    fn transfer(
+        &mut self,
+        drive: &[DriveSample],
+        readings: &mut [Reading],
+    ) -> Result<(), ScannerError> {
+        {
+            let mut record = self.lock();
+            if let Some(error) = record.scripted_failure(drive.len()) {
+                let at = record.drives_v.len();
+                record.failures.push((at, error.clone()));
+                return Err(error);
+            }
+            record.book(drive);
+        }
+        self.inner.transfer(drive, readings)
+    }
+
+    fn time_s(&self) -> f64 {
+        self.inner.time_s()
+    }
+
+    fn idle(&mut self, seconds: f64) -> Result<(), ScannerError> {
+        if let Some(lost) = &self.lock().lost {
+            return Err(lost.clone());
+        }
+        self.inner.idle(seconds)
+    }
+
+    fn max_lateness_s(&self) -> f64 {
+        self.inner.max_lateness_s()
+    }
+
+    fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
+        self.inner.simulator()
+    }
+}

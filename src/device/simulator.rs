@@ -1,0 +1,319 @@
+//! The simulated scanner: [`postfit_core::physics`] and a grating behind the
+//! [`Scanner`] trait, with its own sample clock (as fast as the CPU allows, or paced to
+//! the wall clock in short blocks) and the faults a client can inject.
+
+use std::time::{Duration, Instant};
+
+use postfit_core::physics::{Grating, ParamError, ScannerModel, ScannerParams};
+
+use super::ClockKind;
+use super::scanner::{
+    DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimFault, SimulatorControl,
+};
+
+/// The simulator's sample clock: how its time relates to the wall clock.
+#[derive(Debug, Clone)]
+struct SampleClock {
+    /// Virtual (no pacing) or real-time.
+    kind: ClockKind,
+    /// Samples between two pacing points (real-time).
+    pace_samples: usize,
+    /// Samples since the last pacing point.
+    since_pace: usize,
+    /// Wall and device time the stream started at.
+    origin: (Instant, f64),
+    /// Worst lateness, s.
+    max_lateness_s: f64,
+}
+
+impl SampleClock {
+    /// After `time_s` of device time: at a pacing point, waits until the wall clock
+    /// has caught up with the device (or records how late it is).
+    #[inline]
+    fn advance(&mut self, samples: usize, time_s: f64) {
+        if self.kind != ClockKind::Realtime {
+            return;
+        }
+        self.since_pace += samples;
+        if self.since_pace < self.pace_samples {
+            return;
+        }
+        self.since_pace = 0;
+        let (wall0, dev0) = self.origin;
+        let due = wall0 + Duration::from_secs_f64((time_s - dev0).max(0.0));
+        let now = Instant::now();
+        if now < due {
+            std::thread::sleep(due - now);
+        } else {
+            self.max_lateness_s = self.max_lateness_s.max((now - due).as_secs_f64());
+        }
+    }
+
+    /// A new stream starts at device time `time_s`, now.
+    fn restart(&mut self, time_s: f64) {
+        self.origin = (Instant::now(), time_s);
+        self.since_pace = 0;
+    }
+}
+
+/// The simulated scanner and the grating under its tip.
+#[derive(Debug, Clone)]
+pub struct SimulatedScanner {
+    /// The physics.
+    model: ScannerModel,
+    /// The sample.
+    grating: Grating,
+    /// The parameters, for rebuilding the model when drift is switched.
+    params: ScannerParams,
+    /// The injected fault.
+    fault: SimFault,
+    /// The drive of the last sample (for a stuck drive), V.
+    last_drive_v: f64,
+    /// Sensor full scale, µm (what a saturated sensor reads).
+    sensor_full_scale_um: f64,
+    /// The x positions the drive reaches, µm (lowest, highest).
+    stroke_um: (f64, f64),
+    /// Its sample clock.
+    clock: SampleClock,
+}
+
+impl SimulatedScanner {
+    /// A simulated scanner at rest on the virtual clock, its noise and drift from
+    /// `seed`.
+    ///
+    /// # Errors
+    /// An invalid parameter.
+    pub fn new(params: &ScannerParams, seed: u64) -> Result<Self, ParamError> {
+        Ok(Self {
+            model: ScannerModel::new(params, seed)?,
+            grating: Grating::new(&params.grating)?,
+            params: params.clone(),
+            fault: SimFault::None,
+            last_drive_v: 0.0,
+            sensor_full_scale_um: 30.0,
+            stroke_um: major_loop_stroke_um(params)?,
+            clock: SampleClock {
+                kind: ClockKind::Virtual,
+                pace_samples: 1000,
+                since_pace: 0,
+                origin: (Instant::now(), 0.0),
+                max_lateness_s: 0.0,
+            },
+        })
+    }
+
+    /// The physics (for tests).
+    pub fn model(&self) -> &ScannerModel {
+        &self.model
+    }
+
+    /// One sample of the physics and the injected fault.
+    #[inline]
+    fn step(&mut self, drive_v: f64, y_um: f64) -> Reading {
+        if self.fault == SimFault::DevicePanic {
+            self.fault = SimFault::None;
+            panic!("simulated driver failure (SIM_FAULT_DEVICE_PANIC)");
+        }
+        let drive = if self.fault == SimFault::StuckDrive {
+            self.last_drive_v
+        } else {
+            drive_v
+        };
+        self.last_drive_v = drive;
+        let out = self.model.step(drive);
+        let sensor_um = out.sensor_um.map(|s| match self.fault {
+            SimFault::SensorDropout => f64::NAN,
+            SimFault::SensorSaturation => self.sensor_full_scale_um,
+            _ => s,
+        });
+        Reading {
+            sensor_um,
+            height_um: self.grating.height_um(out.true_um, y_um),
+            true_x_um: Some(out.true_um),
+        }
+    }
+}
+
+/// The stroke of the simulated piezo: the extremes of its quasi-static major
+/// hysteresis loop (a slow full-range drive cycle, drift off), µm. With hysteresis a
+/// scan cannot reach the ends of `d · [min, max]`: at the defaults the loop spans
+/// ≈ 4.1 to 24.2 µm, not 0 to 28.3.
+///
+/// # Errors
+/// An invalid parameter.
+pub fn major_loop_stroke_um(params: &ScannerParams) -> Result<(f64, f64), ParamError> {
+    let mut model = ScannerModel::new(params, 0)?;
+    model.set_drift_enabled(false);
+    let (lo, hi) = (params.plant.drive_min_v, params.plant.drive_max_v);
+    // One second a cycle: slow against the resonance, so the motion is quasi-static.
+    let half = (params.sample_rate_hz * 0.5).round().max(2.0) as usize;
+    let mut extremes = (f64::INFINITY, f64::NEG_INFINITY);
+    for cycle in 0..2 {
+        for k in 0..2 * half {
+            let f = if k < half {
+                k as f64 / half as f64
+            } else {
+                (2 * half - k) as f64 / half as f64
+            };
+            let x = model.step(lo + (hi - lo) * f).true_um;
+            // The first cycle starts off the loop (virgin curve); use the second.
+            if cycle == 1 {
+                extremes = (extremes.0.min(x), extremes.1.max(x));
+            }
+        }
+    }
+    Ok(extremes)
+}
+
+/// What the simulated scanner reports about itself, from its parameters and stroke.
+pub fn simulator_info(params: &ScannerParams, stroke_um: (f64, f64)) -> DeviceInfo {
+    DeviceInfo {
+        kind: "simulator".into(),
+        sample_rate_hz: params.sample_rate_hz,
+        drive_min_v: params.plant.drive_min_v,
+        drive_max_v: params.plant.drive_max_v,
+        stroke_um,
+        resonance_hz: params.plant.resonance_hz,
+        damping: params.plant.damping,
+        gain_um_per_v: params.plant.d_um_per_v,
+        sensor_bandwidth_hz: params.sensor.bandwidth_hz,
+        min_block_samples: 1,
+        max_block_samples: 1 << 20,
+        closed_loop: true,
+    }
+}
+
+impl Scanner for SimulatedScanner {
+    fn info(&self) -> DeviceInfo {
+        let (drive_min_v, drive_max_v) = self.model.drive_limits_v();
+        DeviceInfo {
+            drive_min_v,
+            drive_max_v,
+            ..simulator_info(&self.params, self.stroke_um)
+        }
+    }
+
+    fn set_sensor(&mut self, on: bool) -> Result<(), ScannerError> {
+        self.model.set_sensor(on);
+        Ok(())
+    }
+
+    #[inline]
+    fn transfer(
+        &mut self,
+        drive: &[DriveSample],
+        readings: &mut [Reading],
+    ) -> Result<(), ScannerError> {
+        if drive.len() != readings.len() {
+            return Err(ScannerError::Refused(format!(
+                "{} drive samples but room for {} readings",
+                drive.len(),
+                readings.len()
+            )));
+        }
+        for (d, r) in drive.iter().zip(readings.iter_mut()) {
+            *r = self.step(d.drive_v, d.y_um);
+        }
+        let time_s = self.model.time_s();
+        self.clock.advance(drive.len(), time_s);
+        Ok(())
+    }
+
+    fn time_s(&self) -> f64 {
+        self.model.time_s()
+    }
+
+    fn idle(&mut self, seconds: f64) -> Result<(), ScannerError> {
+        self.model.idle(seconds);
+        self.clock.restart(self.model.time_s());
+        Ok(())
+    }
+
+    fn max_lateness_s(&self) -> f64 {
+        self.clock.max_lateness_s
+    }
+
+    fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
+        Some(self)
+    }
+}
+
+impl SimulatorControl for SimulatedScanner {
+    fn inject_fault(&mut self, fault: SimFault) {
+        self.fault = fault;
+    }
+
+    fn fault(&self) -> SimFault {
+        self.fault
+    }
+
+    fn set_drift(&mut self, enabled: bool) {
+        self.model.set_drift_enabled(enabled);
+    }
+
+    fn drift_enabled(&self) -> bool {
+        self.model.drift_enabled()
+    }
+
+    fn set_clock(&mut self, clock: ClockKind, pace_samples: usize) {
+        self.clock.kind = clock;
+        self.clock.pace_samples = pace_samples.max(1);
+        self.clock.restart(self.model.time_s());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_stroke_is_inside_the_linear_range_and_holds_the_default_scan() {
+        let params = ScannerParams::default();
+        let (lo, hi) = major_loop_stroke_um(&params).unwrap();
+        let d = params.plant.d_um_per_v;
+        // Hysteresis takes from both ends of d·[0, 150 V] = 0..28.3 µm.
+        assert!(lo > d * params.plant.drive_min_v + 1.0, "{lo}");
+        assert!(hi < d * params.plant.drive_max_v - 1.0, "{hi}");
+        // The default 18 µm scan at 14.1 µm (5.1..23.1 µm) fits, as it does in practice
+        // (the prescan tracks it), with about 1 µm to spare at each end.
+        assert!(lo < 14.1 - 9.0 && hi > 14.1 + 9.0, "{lo}..{hi}");
+        assert!(hi - lo < 21.0, "{lo}..{hi}");
+    }
+
+    #[test]
+    fn a_block_reads_what_the_same_samples_one_by_one_read() {
+        let params = ScannerParams::default();
+        let mut a = SimulatedScanner::new(&params, 5).unwrap();
+        let mut b = SimulatedScanner::new(&params, 5).unwrap();
+        a.set_sensor(true).unwrap();
+        b.set_sensor(true).unwrap();
+        let drive: Vec<DriveSample> = (0..500)
+            .map(|k| DriveSample {
+                drive_v: 50.0 + 0.1 * k as f64,
+                y_um: 3.0,
+            })
+            .collect();
+        let mut block = vec![Reading::default(); drive.len()];
+        a.transfer(&drive, &mut block).unwrap();
+        for (d, expect) in drive.iter().zip(&block) {
+            let mut one = [Reading::default()];
+            b.transfer(std::slice::from_ref(d), &mut one).unwrap();
+            assert_eq!(&one[0], expect);
+        }
+        assert_eq!(a.time_s(), b.time_s());
+        assert!((a.time_s() - 500.0 / params.sample_rate_hz).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_block_without_room_for_its_readings_is_refused() {
+        let mut s = SimulatedScanner::new(&ScannerParams::default(), 1).unwrap();
+        let drive = [DriveSample {
+            drive_v: 1.0,
+            y_um: 0.0,
+        }; 3];
+        let mut readings = [Reading::default(); 2];
+        let err = s.transfer(&drive, &mut readings).unwrap_err();
+        assert!(matches!(err, ScannerError::Refused(_)), "{err}");
+        assert_eq!(s.time_s(), 0.0);
+    }
+}

@@ -1,0 +1,385 @@
+//! The device thread on its own, on the virtual clock, without tonic: only
+//! `postfit::device` (and a frame store in a temporary directory). The scanner is the
+//! in-tree recording backend over the simulator, so every sample the device wrote is
+//! there to check, and the backend fails on cue with each kind of [`ScannerError`].
+
+use std::sync::{Arc, Mutex};
+
+use postfit::acquisition::FrameStore;
+use postfit::device::{
+    self, ClockKind, Command, DeviceConfig, DeviceError, DeviceEvent, DeviceHandle, EventKind,
+    JobState, Phase, PhaseKind, Recorded, RecordingScanner, ScannerError, ScannerState, Script,
+    Severity, SimulatedScanner, SpawnError,
+};
+use postfit_core::control::PidGains;
+use postfit_core::physics::ScannerParams;
+use postfit_core::scan::ScanSettings;
+use tokio::sync::broadcast::Receiver;
+use tokio_util::sync::CancellationToken;
+
+const RATE_HZ: f64 = 100_000.0;
+const PARK_V_PER_S: f64 = 300.0;
+const LINE_RATE_HZ: f64 = 10.0;
+const LINES: u32 = 6;
+const BLOCK: usize = 1000;
+/// Samples of one scan line.
+const LINE_SAMPLES: u64 = (RATE_HZ / LINE_RATE_HZ) as u64;
+
+struct Rig {
+    handle: DeviceHandle,
+    thread: device::DeviceThread,
+    shutdown: CancellationToken,
+    record: Arc<Mutex<Recorded>>,
+    _dir: tempfile::TempDir,
+}
+
+fn config() -> DeviceConfig {
+    DeviceConfig {
+        clock: ClockKind::Virtual,
+        block_samples: BLOCK,
+        park_slew_v_per_s: PARK_V_PER_S,
+        settings: ScanSettings {
+            pixels: 32,
+            lines: LINES,
+            line_rate_hz: LINE_RATE_HZ,
+            ..ScanSettings::default()
+        },
+        ..DeviceConfig::default()
+    }
+}
+
+fn recording() -> RecordingScanner {
+    RecordingScanner::new(Box::new(
+        SimulatedScanner::new(&ScannerParams::default(), 3).unwrap(),
+    ))
+}
+
+fn rig() -> Rig {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(FrameStore::open(dir.path()).unwrap());
+    let scanner = recording();
+    let record = scanner.record();
+    let shutdown = CancellationToken::new();
+    let (handle, thread) =
+        device::spawn(Box::new(scanner), config(), store, shutdown.clone()).unwrap();
+    Rig {
+        handle,
+        thread,
+        shutdown,
+        record,
+        _dir: dir,
+    }
+}
+
+impl Rig {
+    async fn stop(self) -> f64 {
+        self.shutdown.cancel();
+        drop(self.handle);
+        tokio::task::spawn_blocking(move || self.thread.join())
+            .await
+            .unwrap()
+            .unwrap()
+    }
+}
+
+/// Follows `id` to its end; returns the phases it was seen in (each once, in order)
+/// and its last event.
+async fn follow(events: &mut Receiver<DeviceEvent>, id: &str) -> (Vec<Phase>, DeviceEvent) {
+    let mut phases: Vec<Phase> = Vec::new();
+    loop {
+        let e = events.recv().await.unwrap();
+        let Some(job) = e.status.job.as_ref().filter(|j| j.id == id) else {
+            continue;
+        };
+        if phases.last() != Some(&job.phase) {
+            phases.push(job.phase);
+        }
+        if e.kind == EventKind::JobEnded {
+            return (phases, e);
+        }
+    }
+}
+
+/// The position of a phase kind in a job's order.
+fn rank(p: Phase) -> usize {
+    PhaseKind::ALL
+        .iter()
+        .position(|k| *k == p.kind())
+        .unwrap_or(usize::MAX)
+}
+
+#[tokio::test]
+async fn a_prescan_then_a_frame_pass_their_phases_in_order() {
+    let r = rig();
+    let mut events = r.handle.events();
+    let job = r.handle.request(Command::StartPrescan).await.unwrap();
+    let (phases, end) = follow(&mut events, &job.id).await;
+    assert_eq!(end.status.job.as_ref().unwrap().state, JobState::Done);
+    let kinds: Vec<PhaseKind> = phases.iter().map(|p| p.kind()).collect();
+    assert_eq!(
+        kinds,
+        [
+            PhaseKind::Starting,
+            PhaseKind::Approach,
+            PhaseKind::Prescan,
+            PhaseKind::Fit,
+            PhaseKind::Refine,
+            PhaseKind::Refine,
+            PhaseKind::Done
+        ],
+        "{phases:?}"
+    );
+    assert_eq!(
+        phases[4],
+        Phase::Refine {
+            iteration: 1,
+            of: 2
+        }
+    );
+    assert_eq!(
+        phases[5],
+        Phase::Refine {
+            iteration: 2,
+            of: 2
+        }
+    );
+    // A frame on the fit just made (lock it, so the frame does not prescan again).
+    let fit = r.handle.status().fit.clone().unwrap().fit;
+    r.handle
+        .request(|reply| Command::SetFit {
+            forward: fit.forward.coefficients.clone(),
+            backward: fit.backward.coefficients.clone(),
+            lock: true,
+            reply,
+        })
+        .await
+        .unwrap();
+    let before = r.record.lock().unwrap().drives_v.len();
+    let job = r.handle.request(Command::StartFrame).await.unwrap();
+    let (phases, end) = follow(&mut events, &job.id).await;
+    assert_eq!(
+        end.status.job.as_ref().unwrap().state,
+        JobState::Done,
+        "{phases:?}"
+    );
+    // Lead-in, every line in order, saving, done; never back to an earlier phase.
+    assert_eq!(phases.first(), Some(&Phase::Starting));
+    assert!(
+        phases.windows(2).all(|w| rank(w[0]) <= rank(w[1])),
+        "{phases:?}"
+    );
+    let lines: Vec<u32> = phases
+        .iter()
+        .filter_map(|p| match p {
+            Phase::Line { line, of } => Some(*line).filter(|_| *of == LINES),
+            _ => None,
+        })
+        .collect();
+    assert!(lines.windows(2).all(|w| w[0] < w[1]), "{lines:?}");
+    assert_eq!(lines.last(), Some(&LINES), "{phases:?}");
+    assert!(phases.contains(&Phase::LeadIn) && phases.contains(&Phase::Saving));
+    assert_eq!(phases.last(), Some(&Phase::Done));
+    {
+        let record = r.record.lock().unwrap();
+        // The frame wrote its lines open-loop in whole blocks, sensor off: the ramp, the
+        // lead-in and the lines, and nothing closed-loop.
+        let frame_samples = record.drives_v.len() - before;
+        let expected = LINE_SAMPLES as usize * (2 + LINES as usize);
+        assert!(
+            frame_samples >= expected && frame_samples < expected + LINE_SAMPLES as usize,
+            "{frame_samples} vs {expected}"
+        );
+        assert_eq!(record.largest_block, BLOCK);
+        assert!(record.sensor.iter().all(|&(at, on)| at < before || !on));
+    }
+    assert_eq!(r.handle.status().frames_completed, 1);
+    assert_eq!(r.stop().await, 0.0);
+}
+
+#[tokio::test]
+async fn a_cancel_parks_at_the_park_slew_rate() {
+    let r = rig();
+    let mut events = r.handle.events();
+    let job = r.handle.request(Command::StartFrame).await.unwrap();
+    loop {
+        let e = events.recv().await.unwrap();
+        if e.status
+            .job
+            .as_ref()
+            .is_some_and(|j| matches!(j.phase, Phase::Line { line: 2, .. }))
+        {
+            break;
+        }
+    }
+    let cancelled_at = r.record.lock().unwrap().drives_v.len();
+    r.handle
+        .request(|reply| Command::CancelJob(job.id.clone(), reply))
+        .await
+        .unwrap();
+    let (phases, end) = follow(&mut events, &job.id).await;
+    let ended = end.status.job.as_ref().unwrap();
+    assert_eq!(ended.state, JobState::Cancelled);
+    assert_eq!(phases.last(), Some(&Phase::Parking), "{phases:?}");
+    assert_eq!(end.status.state, ScannerState::Idle);
+    assert!(end.status.fault.is_none());
+    {
+        let record = r.record.lock().unwrap();
+        let after = &record.drives_v[cancelled_at..];
+        // From where the line was to rest: no step steeper than the park rate once the
+        // ramp starts (its last drive above 20 V), and it ends at rest.
+        let start = after.iter().rposition(|&v| v > 20.0).unwrap();
+        let ramp = &after[start..];
+        let park_step_v = PARK_V_PER_S / RATE_HZ;
+        let steepest = ramp
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            steepest <= park_step_v * (1.0 + 1e-6),
+            "{steepest} V a sample"
+        );
+        assert!(
+            ramp.len() as f64 >= 20.0 / park_step_v,
+            "{} samples",
+            ramp.len()
+        );
+        assert_eq!(*ramp.last().unwrap(), 0.0);
+    }
+    r.stop().await;
+}
+
+/// Runs a frame (with its prescan) whose backend fails with `error` half-way through
+/// its third line; returns the rig, the job's last event and the lines published.
+async fn frame_failing_with(error: ScannerError) -> (Rig, DeviceEvent, usize) {
+    let r = rig();
+    let (mut lines, _) = r.handle.frame_lines();
+    let mut events = r.handle.events();
+    // Open-loop samples: the ramp to the first line's y (the longer of the two
+    // ramps: the drive ends the refinement near the line start), 2 lead-in cycles,
+    // 2.5 lines.
+    let s = &config().settings;
+    let y0_um = s.offset_um - s.range_um / 2.0 + s.range_um * 0.5 / f64::from(s.lines);
+    let ramp = (y0_um / device::Y_SLEW_UM_PER_S * RATE_HZ).ceil() as u64;
+    r.record.lock().unwrap().arm(Script {
+        after_open_loop_samples: ramp + 4 * LINE_SAMPLES + LINE_SAMPLES / 2,
+        error,
+    });
+    let job = r.handle.request(Command::StartFrame).await.unwrap();
+    let (phases, end) = follow(&mut events, &job.id).await;
+    assert!(
+        phases.contains(&Phase::Line { line: 3, of: LINES }),
+        "{phases:?}"
+    );
+    let mut published = 0;
+    while lines.try_recv().is_ok() {
+        published += 1;
+    }
+    (r, end, published)
+}
+
+#[tokio::test]
+async fn an_underrun_or_a_limit_mid_frame_faults_and_parks() {
+    for (error, text) in [
+        (
+            ScannerError::Underrun("the output FIFO ran dry".into()),
+            "the scanner failed: underrun: the output FIFO ran dry",
+        ),
+        (
+            ScannerError::LimitHit("amplifier over-current".into()),
+            "the scanner failed: limit hit: amplifier over-current",
+        ),
+    ] {
+        let (r, end, published) = frame_failing_with(error).await;
+        let job = end.status.job.as_ref().unwrap();
+        assert_eq!(job.state, JobState::Failed);
+        assert_eq!(job.error.as_deref(), Some(text));
+        assert_eq!(job.frame_id, None);
+        // Two whole lines made it out; the third did not.
+        assert_eq!(published, 2);
+        let status = r.handle.status();
+        assert_eq!(status.state, ScannerState::Fault);
+        let fault = status.fault.as_ref().unwrap();
+        assert_eq!(fault.severity, Severity::Error);
+        assert_eq!(fault.reason, text);
+        assert_eq!(status.frames_completed, 0);
+        // Parked: after the failed block, a ramp at the park rate to rest.
+        {
+            let record = r.record.lock().unwrap();
+            let (failed_at, _) = record.failures[0].clone();
+            let park = &record.drives_v[failed_at..];
+            let park_step_v = PARK_V_PER_S / RATE_HZ;
+            assert!(!park.is_empty());
+            assert!(
+                park.windows(2)
+                    .all(|w| (w[1] - w[0]).abs() <= park_step_v * (1.0 + 1e-6))
+            );
+            assert_eq!(*park.last().unwrap(), 0.0);
+        }
+        // An ERROR fault: a frame is refused until it is cleared; a prescan clears it.
+        let refused = r.handle.request(Command::StartFrame).await.unwrap_err();
+        assert!(matches!(refused, DeviceError::Faulted(_)), "{refused}");
+        let mut events = r.handle.events();
+        let job = r.handle.request(Command::StartPrescan).await.unwrap();
+        let (_, end) = follow(&mut events, &job.id).await;
+        assert_eq!(end.status.job.as_ref().unwrap().state, JobState::Done);
+        assert!(r.handle.status().fault.is_none());
+        r.stop().await;
+    }
+}
+
+#[tokio::test]
+async fn a_lost_device_mid_frame_is_a_critical_fault_and_nothing_drives_it() {
+    let (r, end, published) =
+        frame_failing_with(ScannerError::DeviceLost("USB unplugged".into())).await;
+    let job = end.status.job.as_ref().unwrap();
+    assert_eq!(job.state, JobState::Failed);
+    assert_eq!(
+        job.error.as_deref(),
+        Some("the scanner failed: device lost: USB unplugged")
+    );
+    assert_eq!(published, 2);
+    let status = r.handle.status();
+    assert_eq!(status.state, ScannerState::Fault);
+    assert_eq!(status.fault.as_ref().unwrap().severity, Severity::Critical);
+    {
+        let record = r.record.lock().unwrap();
+        // The park tried once and stopped: a lost device takes no samples.
+        let (failed_at, _) = record.failures[0];
+        assert_eq!(record.drives_v.len(), failed_at);
+        assert!(record.lost());
+    }
+    // Nothing starts on it, and the fault cannot be cleared.
+    for refused in [
+        r.handle.request(Command::StartPrescan).await.unwrap_err(),
+        r.handle.request(Command::StartFrame).await.unwrap_err(),
+        r.handle.request(Command::ClearFault).await.unwrap_err(),
+    ] {
+        assert!(matches!(refused, DeviceError::Critical(_)), "{refused}");
+    }
+    r.stop().await;
+}
+
+#[tokio::test]
+async fn an_unstable_prescan_pid_is_refused_when_the_device_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(FrameStore::open(dir.path()).unwrap());
+    let config = DeviceConfig {
+        prescan_pid: PidGains {
+            kd_v_s_per_um: 10.0 * PidGains::HIGH.kd_v_s_per_um,
+            ..PidGains::HIGH
+        },
+        ..config()
+    };
+    let err = device::spawn(
+        Box::new(recording()),
+        config,
+        store,
+        CancellationToken::new(),
+    )
+    .err()
+    .unwrap();
+    assert!(matches!(err, SpawnError::UnstablePid(_)), "{err}");
+    let text = err.to_string();
+    assert!(text.starts_with("device.prescan_pid: "), "{text}");
+    assert!(text.contains("unstable"), "{text}");
+}
