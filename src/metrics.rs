@@ -34,11 +34,11 @@ use tokio::net::TcpListener;
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 
+use postfit_proto as pb;
 use crate::device::{
     DeviceEvent, DeviceHandle, EventKind, FitRecord, FrameMeta, JobKind, JobState, ScannerState,
     StatusSnapshot,
 };
-use postfit_proto as pb;
 
 /// A gauge of an `f64`.
 type GaugeF64 = Gauge<f64, AtomicU64>;
@@ -629,6 +629,7 @@ impl Default for MetricsSettings {
         }
     }
 }
+
 
 #[cfg(test)]
 mod tests {

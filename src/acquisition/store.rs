@@ -644,6 +644,7 @@ fn io_error(action: &str, path: &Path, error: io::Error) -> StoreError {
     }
 }
 
+
 /// `[storage]`: where frames and the last good fit live.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -659,6 +660,7 @@ impl Default for StorageSettings {
         }
     }
 }
+
 
 #[cfg(test)]
 mod tests {
