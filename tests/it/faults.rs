@@ -329,3 +329,46 @@ async fn under_use_last_good_fit_an_error_fault_still_refuses_a_frame_that_would
     );
     d.stop().await;
 }
+
+#[tokio::test]
+async fn at_phase_names_a_phase_or_is_refused_naming_the_field() {
+    let d = TestDaemon::start(small).await;
+    let (mut c, mut sim) = (d.scanner().await, d.simulator().await);
+    for bad in ["scanning", "line x", "prescan 2", "lin"] {
+        let err = sim
+            .inject_fault(pb::InjectFaultRequest {
+                fault: pb::SimFault::SensorDropout as i32,
+                at_phase: bad.into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{bad}");
+        assert!(err.message().starts_with("at_phase: "), "{}", err.message());
+        assert!(err.message().contains("lead-in"), "{}", err.message());
+    }
+    // Nothing was armed: a prescan runs clean.
+    assert_eq!(
+        run_job(&mut c, false).await.state,
+        pb::JobState::Done as i32
+    );
+    // One line by number ("line 3", "line 3/8": the count is what the status
+    // shows): the driver panics as the frame enters its third line, and the failed
+    // job's record shows where it was.
+    inject(&mut sim, pb::SimFault::DevicePanic, "line 3/8").await;
+    let mut events = c
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let job = c
+        .start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    let ended = wait_job(&mut events, &job.id).await;
+    assert_eq!(ended.state, pb::JobState::Failed as i32);
+    assert!(ended.error.contains("panicked"), "{}", ended.error);
+    assert_eq!(ended.phase, "line 3/8");
+    d.stop().await;
+}
