@@ -9,17 +9,20 @@
 //!
 //! | module | owns |
 //! |---|---|
+//! | [`binning`] | a scan line's samples into trace and retrace pixels (pure) |
 //! | [`gsf`] | the GSF format (the `postfit-gsf` crate): writer and reader, no file system |
 //! | [`store`] | the frame directory layout, atomic writes, listing, state files |
 //! | [`durability`] | how writes are synced (a slowed or gated sync for tests) |
 //! | [`index`] | the metadata of every stored frame, in memory |
 //! | [`writer`] | the thread that writes fits and frames for the device |
 
+pub mod binning;
 pub mod durability;
 pub mod index;
 pub mod store;
 pub mod writer;
 
+pub use binning::LineBinning;
 pub use durability::{Durability, OsDurability, SlowDurability};
 pub use index::FrameIndex;
 pub use postfit_gsf as gsf;
