@@ -68,10 +68,19 @@ async fn a_client_that_never_reads_lags_and_slows_no_one() {
     })
     .await;
     let mut c = d.scanner().await;
-    // The stalled client: its own connection, a stream opened and never read, while
-    // the frame runs (HTTP/2 flow control stops its bytes at its socket).
-    let stalled_client = d.scanner().await;
-    let mut stalled_client = stalled_client;
+    // The stalled client: its own connection with a small HTTP/2 window, a stream
+    // opened and never read while the frames run (flow control stops its bytes at the
+    // server after about a kilobyte, so the server's stream falls behind the device's
+    // events for certain, not only when a frame happens to publish more than a 64 KiB
+    // window's worth).
+    let stalled_channel = tonic::transport::Endpoint::from_shared(format!("http://{}", d.addr))
+        .expect("endpoint")
+        .initial_stream_window_size(Some(1024))
+        .initial_connection_window_size(Some(1024))
+        .connect()
+        .await
+        .expect("connect");
+    let mut stalled_client = pb::scanner_service_client::ScannerServiceClient::new(stalled_channel);
     let mut stalled = stalled_client
         .watch_status(pb::WatchStatusRequest {})
         .await
@@ -98,9 +107,15 @@ async fn a_client_that_never_reads_lags_and_slows_no_one() {
     // The device went on: more frames run while the stalled streams still wait.
     common::frame(&mut c).await;
     // The stalled reader finally reads: it is told it missed events.
+    // Every read is bounded: a stream that never says it lagged fails the test
+    // instead of hanging it.
+    let read = std::time::Duration::from_secs(10);
     let mut lagged = 0;
     for _ in 0..10_000 {
-        let Some(e) = stalled.message().await.unwrap() else {
+        let Ok(next) = tokio::time::timeout(read, stalled.message()).await else {
+            break;
+        };
+        let Some(e) = next.unwrap() else {
             break;
         };
         lagged += e.lagged;
@@ -111,7 +126,10 @@ async fn a_client_that_never_reads_lags_and_slows_no_one() {
     assert!(lagged > 0, "the stalled reader was never told it lagged");
     let mut telemetry_lagged = 0;
     for _ in 0..10_000 {
-        let Some(b) = stalled_telemetry.message().await.unwrap() else {
+        let Ok(next) = tokio::time::timeout(read, stalled_telemetry.message()).await else {
+            break;
+        };
+        let Some(b) = next.unwrap() else {
             break;
         };
         telemetry_lagged += b.lagged;
