@@ -11,6 +11,7 @@
 //! | [`device`] | the one device thread, the `Scanner` trait and its backends, jobs |
 //! | [`acquisition`] | frames on disk: GSF images, JSON metadata, crash-safe store |
 //! | [`api`] | the tonic services, validation, auth, lease, errors → `Status` |
+//! | [`records`] | the fit in force and a stored frame's metadata, shared by device and store |
 //! | [`metrics`] | Prometheus metrics of the daemon, on their own HTTP port |
 //! | [`logging`] | the daemon's log lines: format and filter |
 //! | [`config`] | assembles each part's settings into one strict tree |
@@ -27,3 +28,4 @@ pub mod daemon;
 pub mod device;
 pub mod logging;
 pub mod metrics;
+pub mod records;

@@ -5,7 +5,7 @@
 //! system directly, so that a test or a benchmark can slow a sync down or hold it
 //! until it opens a gate (see `postfit-sim slow-disk` and `tests/it/slow_save.rs`),
 //! and show that the device thread keeps its schedule and keeps serving while a frame
-//! is written. The daemon uses [`OsDurability`] unless [`crate::daemon::RunOptions`]
+//! is written. The daemon uses [`OsDurability`] unless the daemon's `RunOptions`
 //! says otherwise; there is no configuration key for it.
 
 use std::fmt::Debug;

@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, RwLock};
 
 use super::store::{FrameStore, StoreError, frame_number};
-use crate::device::FrameMeta;
+use crate::records::FrameMeta;
 
 /// The metadata of every stored frame, by frame number. Shareable between threads.
 #[derive(Debug, Default)]

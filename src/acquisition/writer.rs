@@ -28,7 +28,7 @@ use serde_json::Value;
 use super::gsf::GsfImage;
 use super::index::FrameIndex;
 use super::store::{FrameFiles, FrameStore, StoreError};
-use crate::device::FrameMeta;
+use crate::records::FrameMeta;
 
 /// Messages the channel holds at most. One frame is in flight at a time (its job
 /// does not end before it is durable) and fit wakes do not pile up (one per slot

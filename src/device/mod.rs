@@ -37,6 +37,7 @@ use std::time::SystemTime;
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::records::{FitRecord, FitSource, FrameMeta};
 pub use phase::{Phase, PhaseKind, PhaseTrigger, UnknownPhase};
 pub use publish::FrameInProgress;
 pub use recording::{Recorded, RecordingScanner, Script};
@@ -50,7 +51,7 @@ pub use thread::{
     spawn,
 };
 
-use postfit_core::postfit::{AveragedCycle, Fit, OrderResidual, TruthMetrics};
+use postfit_core::postfit::{AveragedCycle, OrderResidual};
 use postfit_core::scan::{ScanSettings, SettingError};
 
 /// What the scanner is doing.
@@ -172,43 +173,6 @@ pub struct Fault {
     pub job_id: Option<String>,
 }
 
-/// Where a fit came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum FitSource {
-    /// Fitted to a prescan.
-    Prescan,
-    /// Set by a client.
-    Override,
-}
-
-/// The fit in force, with where it came from (persisted as the last good fit).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct FitRecord {
-    /// The polynomials.
-    pub fit: Fit,
-    /// Where it came from.
-    pub source: FitSource,
-    /// Wall-clock time it was made.
-    pub created_at: SystemTime,
-    /// Device time it was made, s.
-    pub created_device_s: f64,
-    /// The prescan it was fitted to.
-    pub prescan_id: Option<String>,
-    /// The scan settings it belongs to.
-    pub settings: ScanSettings,
-    /// RMS residual against its prescan (zero for an override).
-    pub residual: OrderResidual,
-    /// Whether later frames keep it.
-    pub locked: bool,
-    /// Learning iterations it was refined by.
-    pub refinements: usize,
-    /// Restored from disk at start: made in an earlier session, on another device
-    /// clock, so its age is unknown (an `if_older_than` policy refits).
-    #[serde(default, skip_serializing)]
-    pub restored: bool,
-}
-
 /// A prescan and how it was fitted.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PrescanRecord {
@@ -328,43 +292,6 @@ pub struct FrameLine {
     pub trace_um: Vec<f64>,
     /// Retrace heights, µm, pixel 0 at the left.
     pub retrace_um: Vec<f64>,
-}
-
-/// A stored frame's metadata (the frame's JSON file).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct FrameMeta {
-    /// `frame-NNNNNN`.
-    pub id: String,
-    /// Wall-clock time it was completed.
-    pub created_at: SystemTime,
-    /// The scan settings.
-    pub settings: ScanSettings,
-    /// The fit that drove it.
-    pub fit: FitRecord,
-    /// The prescan run for it, if one was.
-    pub prescan_id: Option<String>,
-    /// Device time its first line started, s.
-    pub started_device_s: f64,
-    /// Device time it took, prescan included, s.
-    pub duration_s: f64,
-    /// Device time of its prescan + fit (+ refinement), s.
-    pub prescan_duration_s: f64,
-    /// Truth metrics (simulator only).
-    pub truth: Option<TruthMetrics>,
-    /// RMS drive change between this frame's fit and the previous one, V.
-    pub drift_since_previous_fit_v: Option<f64>,
-    /// The frame's files.
-    pub files: Vec<String>,
-    /// Pixels per line.
-    pub pixels: u32,
-    /// Lines.
-    pub lines: u32,
-    /// The line rate actually served (a whole even number of samples per line), Hz;
-    /// 0 in frames saved before it was recorded.
-    #[serde(default)]
-    pub served_line_rate_hz: f64,
-    /// Warnings.
-    pub warnings: Vec<String>,
 }
 
 /// Why the device refused or could not do something.

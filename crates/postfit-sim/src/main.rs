@@ -1,16 +1,25 @@
 //! `postfit-sim`: the simulated scanner, offline.
 //!
-//! - `postfit-sim compare` runs the comparison of DESIGN §6 (open loop, low- and
+//! - `postfit-sim compare` runs the paper's comparison (open loop, low- and
 //!   high-gain PID, postfit of orders 2..5, continuous, refined; fit residuals; drift;
 //!   speed) and prints it as a table or, with `--json`, one JSON object a line.
 //! - `postfit-sim plant` plays a user's drive waveform on the simulated plant (sensor
 //!   off) and writes the motion, so a waveform can be tried before it meets hardware.
 //! - `postfit-sim load` starts the real daemon on loopback and measures frames under
 //!   200 `WatchStatus` streams and a stalled client, and `GetStatus` latency at
-//!   1 000 requests/s (DESIGN §6; [`crate::load`]).
+//!   1 000 requests/s ([`crate::load`]).
 //! - `postfit-sim slow-disk` starts the real daemon on loopback with every `fsync`
 //!   slowed and reports the device thread's lateness across a frame save
 //!   ([`crate::slow_disk`]).
+//!
+//! | module | owns |
+//! |---|---|
+//! | [`report`] | the comparison as rows, its timing, and the paper's figures as PNGs |
+//! | [`load`] | the load benchmark against the in-process daemon |
+//! | [`slow_disk`] | the device's lateness across a slowed frame save |
+//!
+//! `compare`, `plant`, `params` and `refine-sweep` use only `postfit-core`; `load` and
+//! `slow-disk` run the daemon (`postfit`) and talk to it through its public API.
 
 use std::path::{Path, PathBuf};
 
@@ -38,7 +47,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Compare open loop, PID and postfit on the simulated scanner (DESIGN §6).
+    /// Compare open loop, PID and postfit on the simulated scanner.
     Compare(CompareArgs),
     /// Play a drive waveform (CSV `t_s,drive_v`) on the simulated plant, sensor off.
     Plant(PlantArgs),
@@ -49,7 +58,7 @@ enum Command {
     RefineSweep(SweepArgs),
     /// Start the daemon in-process on loopback and measure it under load: frames with
     /// and without 200 WatchStatus readers and a stalled client (real-time and virtual
-    /// clock), and GetStatus latency at 1000 requests/s from 8 clients (DESIGN §6).
+    /// clock), and GetStatus latency at 1000 requests/s from 8 clients.
     Load(LoadArgs),
     /// Start the daemon in-process on loopback (real-time clock, temporary data
     /// directory) with every fsync slowed, and report the device thread's lateness and
@@ -571,7 +580,7 @@ fn compare(args: CompareArgs) -> Result<()> {
             untracked.join(", ")
         );
     }
-    // DESIGN §6: drift at 10 lines/s.
+    // Drift is measured at 10 lines/s, as the comparison states it.
     let drift_scenario = Scenario {
         line_rate_hz: 10.0,
         ..base.clone()
