@@ -1072,11 +1072,12 @@ impl Device {
         pending: &PendingFrame,
     ) -> SaveOutcome {
         self.saving = Some(frame_id.to_owned());
-        // The lateness the save adds, measured against the schedule as it stood when the
-        // save began: the scanner paces each block to its own sample clock, so wall time
-        // running ahead of device time is lateness (the scanner's own worst figure since
-        // start stays in `Io::max_lateness_s`).
-        let (wall0, device0) = (Instant::now(), self.io.time_s());
+        // The lateness the save adds: wall time running ahead of device time, counted
+        // from the end of the first held block. The scanner paces each block to its own
+        // sample clock, so at a block's end the two agree; mid-block (where the save
+        // begins) the simulator may be up to a block ahead, which is not lateness. The
+        // scanner's own worst figure since start stays in `Io::max_lateness_s`.
+        let mut origin: Option<(Instant, f64)> = None;
         let mut worst_s = 0.0_f64;
         let outcome = loop {
             if let Some(outcome) = pending.try_outcome() {
@@ -1090,6 +1091,8 @@ impl Device {
                     let (drive_v, y_um) = (self.io.drive_v, self.io.y_um);
                     let n = self.io.block_room();
                     let _ = self.open_loop(n, |_| (drive_v, f64::NAN, y_um), |_, _| {});
+                    let (wall0, device0) =
+                        *origin.get_or_insert_with(|| (Instant::now(), self.io.time_s()));
                     let late_s = wall0.elapsed().as_secs_f64() - (self.io.time_s() - device0);
                     worst_s = worst_s.max(late_s);
                 }
