@@ -4,8 +4,8 @@
 //! validated once into [`Settings`] with real types. Every key, with its default, is
 //! documented in `deploy/postfitd.toml`.
 //!
-//! Each part owns its section's type (`[server]` and `[auth]` in [`crate::api`],
-//! `[device]` and `[faults]` in [`crate::device`], `[storage]` in
+//! Each part owns its section's type (`[server]`, `[auth]` and `[dashboard]` in
+//! [`crate::api`], `[device]` and `[faults]` in [`crate::device`], `[storage]` in
 //! [`crate::acquisition`], `[metrics]` in [`crate::metrics`], `[logging]` in
 //! [`crate::logging`], `[scan]` and `[simulator]` in `postfit_core`); this module only
 //! assembles them into one tree and checks every value once, before anything starts.
@@ -16,7 +16,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::acquisition::StorageSettings;
-use crate::api::{AuthSettings, ServerSettings};
+use crate::api::{AuthSettings, DashboardSettings, ServerSettings};
 use crate::device::{DeviceSettings, FaultSettings};
 use crate::logging::LoggingSettings;
 use crate::metrics::MetricsSettings;
@@ -41,6 +41,8 @@ pub struct RawSettings {
     pub faults: FaultSettings,
     /// `[metrics]`.
     pub metrics: MetricsSettings,
+    /// `[dashboard]`.
+    pub dashboard: DashboardSettings,
     /// `[scan]`: the scan settings at start.
     pub scan: ScanSettings,
     /// `[simulator]`: the simulated scanner (with `device.kind = "simulator"`).

@@ -118,6 +118,7 @@ fn api_config(settings: &Settings) -> Result<crate::api::ApiConfig, DaemonError>
         auth: Arc::new(crate::api::auth::Auth::new(&settings.raw.auth.tokens)),
         tls,
         cors_origins: server.cors_origins.clone(),
+        dashboard: settings.raw.dashboard.enabled,
     })
 }
 
@@ -260,6 +261,10 @@ pub async fn run_with(
     };
     let (auth_on, tls_on) = (api.auth.enabled(), api.tls.is_some());
     tracing::info!(%addr, clock = ?raw.device.clock, data_dir = %raw.storage.data_dir.display(), auth = auth_on, tls = tls_on, "postfitd serving");
+    if api.dashboard {
+        let url = crate::api::dashboard::url(addr, tls_on);
+        tracing::info!(%url, "lab dashboard at {url}");
+    }
     if let Some(warning) = exposure_warning(addr, auth_on, tls_on) {
         tracing::warn!(%addr, "{warning}");
     }

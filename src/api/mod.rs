@@ -1,5 +1,6 @@
 //! The gRPC API: `ScannerService`, `SimulatorService` (simulator only), health,
-//! reflection (v1 and v1alpha) and gRPC-Web with CORS, on one port.
+//! reflection (v1 and v1alpha) and gRPC-Web with CORS, on one port; beside them the lab
+//! dashboard's page and downloads ([`dashboard`]).
 //!
 //! Handlers validate their input here (`convert`), map domain errors to statuses in
 //! one place (`error`), and never touch the hardware: they talk to the device thread
@@ -7,6 +8,7 @@
 
 pub mod auth;
 pub mod convert;
+pub mod dashboard;
 pub mod error;
 pub mod lease;
 pub mod scanner;
@@ -26,7 +28,7 @@ use pb::simulator_service_server::SimulatorServiceServer;
 
 pub use postfit_proto as pb;
 pub use postfit_proto::MAX_MESSAGE_BYTES;
-pub use settings::{AuthSettings, Role, ServerSettings, TokenSettings};
+pub use settings::{AuthSettings, DashboardSettings, Role, ServerSettings, TokenSettings};
 
 /// How the API serves: limits, auth, TLS.
 #[derive(Debug, Clone)]
@@ -46,6 +48,8 @@ pub struct ApiConfig {
     /// Web origins whose pages may call the API with gRPC-Web (`*`: any); none by
     /// default, so that no web page a lab PC opens can drive the scanner.
     pub cors_origins: Vec<String>,
+    /// Serve the lab dashboard at `/` (`dashboard.enabled`).
+    pub dashboard: bool,
 }
 
 /// CORS for browser dashboards: only the configured origins get the headers that let
@@ -144,6 +148,13 @@ pub async fn serve(
         .http2_keepalive_interval(Some(Duration::from_secs(30)))
         .http2_keepalive_timeout(Some(Duration::from_secs(10)))
         .trace_fn(|request| tracing::info_span!("rpc", path = %request.uri().path()))
+        // Outermost: the page and its downloads are answered before CORS and gRPC-Web
+        // (same origin; their auth is the dashboard's own, over the same tokens).
+        .layer(dashboard::DashboardLayer::new(
+            config.dashboard,
+            config.auth.clone(),
+            device.clone(),
+        ))
         .layer(cors)
         .layer(tonic_web::GrpcWebLayer::new())
         .layer(auth::AuthLayer::new(config.auth.clone()))

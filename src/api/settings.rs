@@ -1,4 +1,5 @@
-//! `[server]` and `[auth]`: how the API listens, what it admits, and who may do what.
+//! `[server]`, `[auth]` and `[dashboard]`: how the API listens, what it admits, who may
+//! do what, and whether the lab dashboard is served beside it.
 
 use std::path::PathBuf;
 
@@ -86,4 +87,19 @@ impl std::fmt::Debug for TokenSettings {
 pub struct AuthSettings {
     /// The tokens (`[[auth.tokens]]` tables).
     pub tokens: Vec<TokenSettings>,
+}
+
+/// `[dashboard]`: the lab dashboard, a web page served at `/` on the gRPC port (same
+/// origin as the gRPC-Web API it calls, so it needs no CORS).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DashboardSettings {
+    /// Serve the page and its frame downloads; off, `/` is not answered.
+    pub enabled: bool,
+}
+
+impl Default for DashboardSettings {
+    fn default() -> Self {
+        Self { enabled: true }
+    }
 }

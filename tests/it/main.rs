@@ -11,6 +11,7 @@ mod bad_input;
 mod crash;
 mod daemon;
 mod device_thread;
+mod dashboard;
 mod faults;
 mod frame_index;
 mod gsf_store;

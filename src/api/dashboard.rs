@@ -1,0 +1,434 @@
+//! The lab dashboard: a web page served at `/` on the gRPC port, beside gRPC and
+//! gRPC-Web, so the page and the API share one origin and need no CORS.
+//!
+//! The page (`web/`, built by esbuild into `web/dist/`) is embedded in the binary with
+//! `include_bytes!`: nothing is read from disk to serve it and nothing needs installing
+//! beside `postfitd`. The page talks to the daemon only through the public gRPC-Web API.
+//! Two small HTTP routes sit beside it, under the same bearer-token auth as the API:
+//!
+//! - `GET /frames/<id>/<file>`: a stored frame's GSF or JSON file, as a download. The id
+//!   is validated as GetFrame validates it (not a frame id, or no such frame: 404), and
+//!   the file must be one the frame's metadata lists.
+//! - `GET /dashboard/whoami`: the caller's token name and role (the gRPC API has no
+//!   call that says it), so the page can show the role its token was given.
+//!
+//! This is a tower layer in front of the gRPC services: a GET or HEAD for one of these
+//! paths is answered here; everything else (every gRPC call is a POST) goes on.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::{Arc, LazyLock};
+use std::task::{Context, Poll};
+
+use bytes::Bytes;
+use http::{HeaderValue, Method, Request, Response, StatusCode, header};
+use http_body_util::Full;
+use sha2::{Digest, Sha256};
+
+use super::auth::{Auth, role_name};
+use crate::device::{DeviceHandle, FrameMeta};
+
+/// The method whose role a download and whoami need: what reading a frame needs.
+const READ_FRAME_PATH: &str = "/postfit.v1.ScannerService/GetFrame";
+
+/// One embedded file of the page.
+struct Asset {
+    /// Its content type.
+    content_type: &'static str,
+    /// Its bytes, from `web/dist/`.
+    bytes: &'static [u8],
+}
+
+/// The page: `index.html` and what it loads.
+const INDEX: Asset = Asset {
+    content_type: "text/html; charset=utf-8",
+    bytes: include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/web/dist/index.html")),
+};
+/// The bundled script.
+const APP_JS: Asset = Asset {
+    content_type: "text/javascript; charset=utf-8",
+    bytes: include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/web/dist/app.js")),
+};
+/// The bundled style sheet.
+const APP_CSS: Asset = Asset {
+    content_type: "text/css; charset=utf-8",
+    bytes: include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/web/dist/app.css")),
+};
+
+/// The content security policy of every answer: the page loads only its own assets
+/// and talks only to its own origin (gRPC-Web and the routes above).
+const CSP: &str = "default-src 'self'; img-src 'self' data: blob:; connect-src 'self'; \
+                   style-src 'self'; script-src 'self'; frame-ancestors 'none'; base-uri 'none'";
+
+/// One ETag for all assets: they change together, with the binary.
+static ETAG: LazyLock<HeaderValue> = LazyLock::new(|| {
+    let mut hash = Sha256::new();
+    for asset in [&INDEX, &APP_JS, &APP_CSS] {
+        hash.update(asset.bytes);
+    }
+    let digest = hash.finalize();
+    let hex: String = digest[..8].iter().map(|b| format!("{b:02x}")).collect();
+    HeaderValue::from_str(&format!("\"{hex}\"")).unwrap_or(HeaderValue::from_static("\"0\""))
+});
+
+/// What a GET path asks for.
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum Route {
+    /// An embedded asset.
+    Asset(&'static str),
+    /// The caller's name and role.
+    WhoAmI,
+    /// A file of a stored frame: its id and the file name.
+    FrameFile { id: String, file: String },
+}
+
+impl Route {
+    /// The route of `path`, or `None` for a path the dashboard does not serve.
+    fn parse(path: &str) -> Option<Route> {
+        match path {
+            "/" | "/index.html" => Some(Route::Asset("index.html")),
+            "/app.js" => Some(Route::Asset("app.js")),
+            "/app.css" => Some(Route::Asset("app.css")),
+            "/dashboard/whoami" => Some(Route::WhoAmI),
+            _ => {
+                let rest = path.strip_prefix("/frames/")?;
+                let (id, file) = rest.split_once('/')?;
+                Some(Route::FrameFile {
+                    id: id.to_owned(),
+                    file: file.to_owned(),
+                })
+            }
+        }
+    }
+}
+
+/// What the dashboard needs to answer.
+struct Dashboard {
+    auth: Arc<Auth>,
+    device: DeviceHandle,
+}
+
+/// The tower layer that serves the dashboard in front of the gRPC services.
+#[derive(Clone)]
+pub struct DashboardLayer {
+    dashboard: Option<Arc<Dashboard>>,
+}
+
+impl std::fmt::Debug for DashboardLayer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DashboardLayer")
+            .field("enabled", &self.dashboard.is_some())
+            .finish()
+    }
+}
+
+impl DashboardLayer {
+    /// The dashboard over `device` with `auth` for its routes; with `enabled` false
+    /// every request goes on to the gRPC services untouched.
+    pub fn new(enabled: bool, auth: Arc<Auth>, device: DeviceHandle) -> Self {
+        Self {
+            dashboard: enabled.then(|| Arc::new(Dashboard { auth, device })),
+        }
+    }
+}
+
+impl<S> tower::Layer<S> for DashboardLayer {
+    type Service = DashboardService<S>;
+
+    fn layer(&self, inner: S) -> Self::Service {
+        DashboardService {
+            inner,
+            dashboard: self.dashboard.clone(),
+        }
+    }
+}
+
+/// The service of [`DashboardLayer`].
+#[derive(Clone)]
+pub struct DashboardService<S> {
+    inner: S,
+    dashboard: Option<Arc<Dashboard>>,
+}
+
+impl<S> std::fmt::Debug for DashboardService<S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DashboardService")
+            .field("enabled", &self.dashboard.is_some())
+            .finish()
+    }
+}
+
+/// The future of [`DashboardService`].
+type ServiceFuture<E> =
+    Pin<Box<dyn Future<Output = Result<Response<tonic::body::Body>, E>> + Send + 'static>>;
+
+impl<S, B, R> tower::Service<Request<B>> for DashboardService<S>
+where
+    S: tower::Service<Request<B>, Response = Response<R>>,
+    S::Future: Send + 'static,
+    S::Error: Send + 'static,
+    R: http_body::Body<Data = Bytes> + Send + 'static,
+    R::Error: Into<tonic::codegen::StdError>,
+{
+    type Response = Response<tonic::body::Body>;
+    type Error = S::Error;
+    type Future = ServiceFuture<S::Error>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, request: Request<B>) -> Self::Future {
+        let route = (request.method() == Method::GET || request.method() == Method::HEAD)
+            .then(|| Route::parse(request.uri().path()))
+            .flatten();
+        if let (Some(dashboard), Some(route)) = (&self.dashboard, route) {
+            let dashboard = dashboard.clone();
+            let head = request.method() == Method::HEAD;
+            let headers = request.headers().clone();
+            return Box::pin(async move {
+                let mut response = dashboard.answer(route, &headers).await;
+                if head {
+                    *response.body_mut() = tonic::body::Body::empty();
+                }
+                Ok(response)
+            });
+        }
+        let future = self.inner.call(request);
+        Box::pin(async move {
+            future
+                .await
+                .map(|response| response.map(tonic::body::Body::new))
+        })
+    }
+}
+
+/// An answer with `body`, its content type and the security headers.
+fn respond(status: StatusCode, content_type: &str, body: Bytes) -> Response<tonic::body::Body> {
+    let mut response = Response::new(tonic::body::Body::new(Full::<Bytes>::new(body)));
+    *response.status_mut() = status;
+    let headers = response.headers_mut();
+    if let Ok(value) = HeaderValue::from_str(content_type) {
+        headers.insert(header::CONTENT_TYPE, value);
+    }
+    headers.insert(
+        header::X_CONTENT_TYPE_OPTIONS,
+        HeaderValue::from_static("nosniff"),
+    );
+    headers.insert(
+        header::CONTENT_SECURITY_POLICY,
+        HeaderValue::from_static(CSP),
+    );
+    headers.insert(
+        header::REFERRER_POLICY,
+        HeaderValue::from_static("no-referrer"),
+    );
+    response
+}
+
+/// A plain-text error answer.
+fn error(status: StatusCode, message: &str) -> Response<tonic::body::Body> {
+    let mut response = respond(
+        status,
+        "text/plain; charset=utf-8",
+        Bytes::from(format!("{message}\n")),
+    );
+    response
+        .headers_mut()
+        .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    response
+}
+
+impl Dashboard {
+    async fn answer(&self, route: Route, headers: &http::HeaderMap) -> Response<tonic::body::Body> {
+        match route {
+            Route::Asset(name) => asset(name, headers),
+            Route::WhoAmI => self.who_am_i(headers),
+            Route::FrameFile { id, file } => self.frame_file(headers, id, file).await,
+        }
+    }
+
+    /// The caller, or the error answer the API would give (as HTTP).
+    fn caller(
+        &self,
+        headers: &http::HeaderMap,
+    ) -> Result<super::auth::Caller, Response<tonic::body::Body>> {
+        let authorization = headers.get(header::AUTHORIZATION).map(|v| v.as_bytes());
+        self.auth
+            .check(READ_FRAME_PATH, authorization)
+            .map_err(|status| {
+                let code = match status.code() {
+                    tonic::Code::Unauthenticated => StatusCode::UNAUTHORIZED,
+                    _ => StatusCode::FORBIDDEN,
+                };
+                error(code, status.message())
+            })
+    }
+
+    fn who_am_i(&self, headers: &http::HeaderMap) -> Response<tonic::body::Body> {
+        let caller = match self.caller(headers) {
+            Ok(caller) => caller,
+            Err(response) => return response,
+        };
+        let body = serde_json::json!({
+            "auth": self.auth.enabled(),
+            "name": caller.name,
+            "role": role_name(caller.role),
+        });
+        let mut response = respond(
+            StatusCode::OK,
+            "application/json",
+            Bytes::from(body.to_string()),
+        );
+        response
+            .headers_mut()
+            .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+        response
+    }
+
+    async fn frame_file(
+        &self,
+        headers: &http::HeaderMap,
+        id: String,
+        file: String,
+    ) -> Response<tonic::body::Body> {
+        if let Err(response) = self.caller(headers) {
+            return response;
+        }
+        let store = self.device.store().clone();
+        let read = tokio::task::spawn_blocking(move || read_frame_file(&store, &id, &file)).await;
+        match read {
+            Ok(Ok((name, bytes))) => {
+                let content_type = if name.ends_with(".json") {
+                    "application/json"
+                } else {
+                    "application/octet-stream"
+                };
+                let mut response = respond(StatusCode::OK, content_type, Bytes::from(bytes));
+                let headers = response.headers_mut();
+                // The name is a frame file's own (checked against the metadata):
+                // plain ASCII, no quotes.
+                if let Ok(value) =
+                    HeaderValue::from_str(&format!("attachment; filename=\"{name}\""))
+                {
+                    headers.insert(header::CONTENT_DISPOSITION, value);
+                }
+                headers.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+                response
+            }
+            Ok(Err((status, message))) => error(status, &message),
+            Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, &e.to_string()),
+        }
+    }
+}
+
+/// An embedded asset, or 304 when the browser has it.
+fn asset(name: &str, headers: &http::HeaderMap) -> Response<tonic::body::Body> {
+    let asset = match name {
+        "app.js" => &APP_JS,
+        "app.css" => &APP_CSS,
+        _ => &INDEX,
+    };
+    let etag = ETAG.clone();
+    let fresh = headers
+        .get(header::IF_NONE_MATCH)
+        .is_some_and(|tag| tag.as_bytes() == etag.as_bytes());
+    let mut response = if fresh {
+        respond(StatusCode::NOT_MODIFIED, asset.content_type, Bytes::new())
+    } else {
+        respond(
+            StatusCode::OK,
+            asset.content_type,
+            Bytes::from_static(asset.bytes),
+        )
+    };
+    let headers = response.headers_mut();
+    headers.insert(header::ETAG, etag);
+    // Revalidated on every load: a new postfitd serves its own page at once.
+    headers.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    response
+}
+
+/// Why a frame file cannot be served: the HTTP status and the message.
+type FileError = (StatusCode, String);
+
+/// Reads file `file` of frame `id`: the id as GetFrame validates it, the file one the
+/// metadata lists (so no path leaves the frame's directory). Returns its name and
+/// bytes.
+fn read_frame_file(
+    store: &crate::acquisition::FrameStore,
+    id: &str,
+    file: &str,
+) -> Result<(String, Vec<u8>), FileError> {
+    let internal = |e: &dyn std::fmt::Display| (StatusCode::INTERNAL_SERVER_ERROR, e.to_string());
+    let value = store
+        .get(id)
+        .map_err(|e| internal(&e))?
+        .ok_or_else(|| (StatusCode::NOT_FOUND, format!("no frame {id}")))?;
+    let meta: FrameMeta = serde_json::from_value(value)
+        .map_err(|e| internal(&format!("frame {id}: unreadable metadata: {e}")))?;
+    let listed = meta.files.iter().find(|path| {
+        std::path::Path::new(path.as_str())
+            .file_name()
+            .is_some_and(|name| name == file)
+    });
+    let Some(listed) = listed else {
+        return Err((
+            StatusCode::NOT_FOUND,
+            format!("frame {id} has no file {file:?} (it has {:?})", meta.files),
+        ));
+    };
+    let path = store.data_dir().join(listed);
+    match std::fs::read(&path) {
+        Ok(bytes) => Ok((file.to_owned(), bytes)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err((
+            StatusCode::NOT_FOUND,
+            format!("frame {id}: {file} is missing from the data directory"),
+        )),
+        Err(e) => Err(internal(&format!("frame {id}: {file}: {e}"))),
+    }
+}
+
+/// The URL of the dashboard served at `addr`, for the log line at start.
+pub fn url(addr: std::net::SocketAddr, tls: bool) -> String {
+    let scheme = if tls { "https" } else { "http" };
+    format!("{scheme}://{addr}/")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paths_route_to_assets_downloads_or_nothing() {
+        assert_eq!(Route::parse("/"), Some(Route::Asset("index.html")));
+        assert_eq!(Route::parse("/app.js"), Some(Route::Asset("app.js")));
+        assert_eq!(Route::parse("/dashboard/whoami"), Some(Route::WhoAmI));
+        assert_eq!(
+            Route::parse("/frames/frame-000001/frame-000001-trace.gsf"),
+            Some(Route::FrameFile {
+                id: "frame-000001".into(),
+                file: "frame-000001-trace.gsf".into()
+            })
+        );
+        assert_eq!(Route::parse("/postfit.v1.ScannerService/GetStatus"), None);
+        assert_eq!(Route::parse("/frames/frame-000001"), None);
+    }
+
+    #[test]
+    fn the_embedded_page_loads_its_script_and_style() {
+        let page = std::str::from_utf8(INDEX.bytes).expect("utf-8 page");
+        assert!(
+            page.contains("app.js") && page.contains("app.css"),
+            "{page}"
+        );
+        assert!(!APP_JS.bytes.is_empty() && !APP_CSS.bytes.is_empty());
+    }
+
+    #[test]
+    fn the_url_names_the_scheme_and_port() {
+        let addr: std::net::SocketAddr = "127.0.0.1:50051".parse().unwrap();
+        assert_eq!(url(addr, false), "http://127.0.0.1:50051/");
+        assert_eq!(url(addr, true), "https://127.0.0.1:50051/");
+    }
+}

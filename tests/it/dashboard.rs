@@ -1,0 +1,749 @@
+//! The lab dashboard (issue 10): the page served at `/` beside gRPC and gRPC-Web on one
+//! port, its frame downloads under the API's auth, and the page itself in a real
+//! browser (Debian's chromium driven by playwright-core: `web/tests/dashboard.mjs`).
+//!
+//! The browser tests need `node`, `/usr/bin/chromium` (or `POSTFIT_CHROMIUM`) and
+//! `web/node_modules` (`npm ci` in `web/`). Without them they say SKIPPED, and why, on
+//! the terminal and pass; under `CI=true` a missing piece fails them.
+
+use std::io::Write as _;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+
+use http_body_util::BodyExt;
+use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
+
+use crate::common::{self, TestDaemon};
+use postfit::api::pb;
+use postfit::api::{Role, TokenSettings};
+use postfit::config::RawSettings;
+
+const OBSERVER: &str = "observer-token-0123456789";
+const OPERATOR: &str = "operator-token-0123456789";
+
+/// Longest one browser scenario may take (chromium start included) before it fails.
+const BROWSER_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// One browser at a time: two cores, and timings stay sane.
+static BROWSER: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// An HTTP/1.1 answer: status, headers, body.
+struct Answer {
+    status: u16,
+    headers: http::HeaderMap,
+    body: Vec<u8>,
+}
+
+impl Answer {
+    fn header(&self, name: &str) -> &str {
+        self.headers
+            .get(name)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+    }
+}
+
+/// One HTTP/1.1 request to `addr`.
+async fn http(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: Vec<u8>,
+) -> Answer {
+    let stream = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    let (mut sender, conn) =
+        hyper::client::conn::http1::handshake(hyper_util::rt::TokioIo::new(stream))
+            .await
+            .expect("http handshake");
+    tokio::spawn(conn);
+    let mut request = hyper::Request::builder()
+        .method(method)
+        .uri(path)
+        .header(hyper::header::HOST, addr.to_string());
+    for (k, v) in headers {
+        request = request.header(*k, *v);
+    }
+    let response = sender
+        .send_request(
+            request
+                .body(http_body_util::Full::new(hyper::body::Bytes::from(body)))
+                .expect("request"),
+        )
+        .await
+        .expect("response");
+    let status = response.status().as_u16();
+    let headers = response.headers().clone();
+    let body = response
+        .into_body()
+        .collect()
+        .await
+        .expect("body")
+        .to_bytes()
+        .to_vec();
+    Answer {
+        status,
+        headers,
+        body,
+    }
+}
+
+async fn get(addr: SocketAddr, path: &str, token: Option<&str>) -> Answer {
+    let auth = token.map(|t| format!("Bearer {t}"));
+    let headers: Vec<(&str, &str)> = auth
+        .as_deref()
+        .map(|a| vec![("authorization", a)])
+        .unwrap_or_default();
+    http(addr, "GET", path, &headers, Vec::new()).await
+}
+
+fn tokens(raw: &mut RawSettings) {
+    let t = |name: &str, role, token: &str| TokenSettings {
+        name: name.into(),
+        role,
+        token: token.into(),
+    };
+    raw.auth.tokens = vec![
+        t("wall-screen", Role::Observer, OBSERVER),
+        t("afm", Role::Operator, OPERATOR),
+    ];
+}
+
+/// 32 × 16 pixels at 10 lines/s: a frame takes milliseconds on the virtual clock.
+fn small_frame(raw: &mut RawSettings) {
+    raw.scan.pixels = 32;
+    raw.scan.lines = 16;
+    raw.scan.line_rate_hz = 10.0;
+    raw.scan.refine_iterations = 0;
+}
+
+#[tokio::test]
+async fn the_page_is_served_at_the_root_beside_grpc_and_grpc_web() {
+    let d = TestDaemon::start(small_frame).await;
+    let page = get(d.addr, "/", None).await;
+    assert_eq!(page.status, 200);
+    assert_eq!(page.header("content-type"), "text/html; charset=utf-8");
+    let html = String::from_utf8(page.body).expect("utf-8");
+    assert!(html.contains("data-testid=\"frame-trace\""), "{html}");
+    assert!(html.contains("src=\"app.js\""), "{html}");
+    let js = get(d.addr, "/app.js", None).await;
+    assert_eq!(js.status, 200);
+    assert_eq!(js.header("content-type"), "text/javascript; charset=utf-8");
+    assert!(js.body.len() > 10_000, "{} bytes of script", js.body.len());
+    let css = get(d.addr, "/app.css", None).await;
+    assert_eq!(css.header("content-type"), "text/css; charset=utf-8");
+    assert!(page.headers.contains_key("content-security-policy"));
+    // Revalidation: the same ETag answers 304.
+    let etag = js.header("etag").to_owned();
+    let again = http(
+        d.addr,
+        "GET",
+        "/app.js",
+        &[("if-none-match", etag.as_str())],
+        Vec::new(),
+    )
+    .await;
+    assert_eq!(again.status, 304);
+
+    // gRPC on the same port.
+    let mut client = d.scanner().await;
+    let status = client
+        .get_status(pb::GetStatusRequest {})
+        .await
+        .expect("GetStatus over gRPC")
+        .into_inner();
+    assert_eq!(status.state, pb::ScannerState::Idle as i32);
+
+    // gRPC-Web on the same port: an empty GetStatusRequest, framed.
+    let web = http(
+        d.addr,
+        "POST",
+        "/postfit.v1.ScannerService/GetStatus",
+        &[
+            ("content-type", "application/grpc-web+proto"),
+            ("x-grpc-web", "1"),
+        ],
+        vec![0, 0, 0, 0, 0],
+    )
+    .await;
+    assert_eq!(web.status, 200);
+    assert_eq!(web.header("content-type"), "application/grpc-web+proto");
+    let body = String::from_utf8_lossy(&web.body);
+    assert!(body.contains("grpc-status:0"), "{body}");
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn with_the_dashboard_disabled_the_root_serves_no_page() {
+    let d = TestDaemon::start(|raw| raw.dashboard.enabled = false).await;
+    let page = get(d.addr, "/", None).await;
+    assert_ne!(page.header("content-type"), "text/html; charset=utf-8");
+    assert!(!String::from_utf8_lossy(&page.body).contains("<html"));
+    let mut client = d.scanner().await;
+    client
+        .get_status(pb::GetStatusRequest {})
+        .await
+        .expect("gRPC still served");
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn frame_files_download_under_the_apis_auth_with_ids_validated() {
+    let d = TestDaemon::start(|raw| {
+        small_frame(raw);
+        tokens(raw);
+    })
+    .await;
+    // A frame, made by the operator.
+    let channel = d.channel().await;
+    let mut client = pb::scanner_service_client::ScannerServiceClient::with_interceptor(
+        channel,
+        |mut r: tonic::Request<()>| {
+            r.metadata_mut().insert(
+                "authorization",
+                format!("Bearer {OPERATOR}").parse().expect("header"),
+            );
+            Ok(r)
+        },
+    );
+    let mut events = client
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .expect("watch")
+        .into_inner();
+    let job = client
+        .start_frame(pb::StartFrameRequest::default())
+        .await
+        .expect("start frame")
+        .into_inner();
+    let job = common::wait_job(&mut events, &job.id).await;
+    let id = job.frame_id;
+    let trace = format!("/frames/{id}/{id}-trace.gsf");
+
+    assert_eq!(get(d.addr, &trace, None).await.status, 401);
+    assert_eq!(
+        get(d.addr, &trace, Some("not-a-token-0000000000"))
+            .await
+            .status,
+        401
+    );
+    let file = get(d.addr, &trace, Some(OBSERVER)).await;
+    assert_eq!(file.status, 200);
+    let on_disk =
+        std::fs::read(d.data_dir.join(format!("frames/{id}/{id}-trace.gsf"))).expect("gsf");
+    assert_eq!(file.body, on_disk);
+    assert!(file.header("content-disposition").contains("attachment"));
+    let json = get(d.addr, &format!("/frames/{id}/{id}.json"), Some(OBSERVER)).await;
+    assert_eq!(json.status, 200);
+    assert_eq!(json.header("content-type"), "application/json");
+    let meta: serde_json::Value = serde_json::from_slice(&json.body).expect("json");
+    assert_eq!(meta["id"], id.as_str());
+    // Ids as GetFrame validates them: not a frame id, or no such frame.
+    for bad in [
+        "/frames/..%2F..%2Fetc/passwd".to_owned(),
+        "/frames/frame-999999/frame-999999.json".to_owned(),
+        format!("/frames/{id}/..%2F..%2Fpostfitd.lock"),
+        format!("/frames/{id}/postfitd.lock"),
+    ] {
+        assert_eq!(get(d.addr, &bad, Some(OBSERVER)).await.status, 404, "{bad}");
+    }
+    let who = get(d.addr, "/dashboard/whoami", Some(OBSERVER)).await;
+    let who: serde_json::Value = serde_json::from_slice(&who.body).expect("whoami");
+    assert_eq!(who["role"], "observer");
+    assert_eq!(who["name"], "wall-screen");
+    assert_eq!(get(d.addr, "/dashboard/whoami", None).await.status, 401);
+    // The page itself is open: it is what asks for the token.
+    assert_eq!(get(d.addr, "/", None).await.status, 200);
+    d.stop().await;
+}
+
+// ---------------------------------------------------------------- in a browser
+
+/// Why the browser tests cannot run here, if they cannot.
+fn browser_missing(web: &Path) -> Option<String> {
+    let chromium = std::env::var("POSTFIT_CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+    if !Path::new(&chromium).exists() {
+        return Some(format!(
+            "no chromium at {chromium} (apt-get install chromium)"
+        ));
+    }
+    if std::process::Command::new("node")
+        .arg("--version")
+        .output()
+        .map(|o| !o.status.success())
+        .unwrap_or(true)
+    {
+        return Some("no node on PATH".into());
+    }
+    if !web.join("node_modules/playwright-core").exists() {
+        return Some(format!(
+            "no {} (run `npm ci` in web/)",
+            web.join("node_modules/playwright-core").display()
+        ));
+    }
+    None
+}
+
+/// The web folder, or `None` (said on the terminal) when the browser tests are skipped.
+fn web_dir(test: &str) -> Option<PathBuf> {
+    let web = Path::new(env!("CARGO_MANIFEST_DIR")).join("web");
+    let Some(missing) = browser_missing(&web) else {
+        return Some(web);
+    };
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("browser test {test}: {missing}; CI must run the browser tests");
+    }
+    // Straight to the terminal, past the test harness's capture: a skip must be seen.
+    let _ = writeln!(
+        std::io::stderr().lock(),
+        "SKIPPED browser test dashboard::{test}: {missing}"
+    );
+    None
+}
+
+/// What a scenario printed: its STEP lines and its RESULT.
+struct Run {
+    result: serde_json::Value,
+}
+
+/// Runs `scenario` of web/tests/dashboard.mjs against `addr`; `on_step` sees each
+/// STEP line and may answer on the script's stdin. Fails the test if the script does.
+async fn run_scenario<F, Fut>(
+    web: &Path,
+    addr: SocketAddr,
+    scenario: &str,
+    options: serde_json::Value,
+    mut on_step: F,
+) -> Run
+where
+    F: FnMut(String) -> Fut,
+    Fut: std::future::Future<Output = Option<String>>,
+{
+    let mut child = tokio::process::Command::new("node")
+        .arg(web.join("tests/dashboard.mjs"))
+        .arg(addr.to_string())
+        .arg(scenario)
+        .arg(options.to_string())
+        .current_dir(web)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("run node");
+    let mut stdin = child.stdin.take().expect("stdin");
+    let mut lines = BufReader::new(child.stdout.take().expect("stdout")).lines();
+    let mut stderr = child.stderr.take().expect("stderr");
+    let mut output = String::new();
+    let mut result = None;
+    let read = async {
+        while let Some(line) = lines.next_line().await.expect("read the script") {
+            if line.starts_with("GREW") {
+                // What grew in the heap, by constructor (POSTFIT_HEAP_SNAPSHOT=1).
+                let _ = writeln!(std::io::stderr().lock(), "{line}");
+            }
+            output.push_str(&line);
+            output.push('\n');
+            if let Some(json) = line.strip_prefix("RESULT ") {
+                result = Some(serde_json::from_str(json).expect("RESULT is json"));
+            } else if line.starts_with("STEP ")
+                && let Some(answer) = on_step(line).await
+            {
+                stdin
+                    .write_all(format!("{answer}\n").as_bytes())
+                    .await
+                    .expect("answer the script");
+            }
+        }
+        child.wait().await.expect("node exit")
+    };
+    let status = tokio::time::timeout(BROWSER_TIMEOUT, read)
+        .await
+        .unwrap_or_else(|_| {
+            panic!("browser scenario {scenario} did not end within {BROWSER_TIMEOUT:?}:\n{output}")
+        });
+    let mut errors = String::new();
+    let _ = tokio::io::AsyncReadExt::read_to_string(&mut stderr, &mut errors).await;
+    assert!(
+        status.success(),
+        "browser scenario {scenario} failed ({status}):\n{output}\n{errors}"
+    );
+    let result: serde_json::Value =
+        result.unwrap_or_else(|| panic!("scenario {scenario} printed no RESULT:\n{output}"));
+    assert_eq!(
+        result["console_errors"],
+        serde_json::json!([]),
+        "the page logged errors in {scenario}"
+    );
+    Run { result }
+}
+
+async fn no_steps(_: String) -> Option<String> {
+    None
+}
+
+/// Pearson's r.
+fn correlation(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        sab += (x - ma) * (y - mb);
+        saa += (x - ma).powi(2);
+        sbb += (y - mb).powi(2);
+    }
+    sab / (saa * sbb).sqrt()
+}
+
+#[tokio::test]
+async fn browser_start_frame_runs_to_the_end_and_the_canvas_holds_getframes_pixels() {
+    let Some(web) = web_dir("frame") else { return };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(small_frame).await;
+    let screenshot = std::env::var("POSTFIT_DASHBOARD_SCREENSHOT").ok();
+    let run = run_scenario(
+        &web,
+        d.addr,
+        "frame",
+        serde_json::json!({ "screenshot": screenshot }),
+        no_steps,
+    )
+    .await;
+    let r = &run.result;
+    assert_eq!(r["state"], "idle", "{r}");
+    let id = r["frame_id"].as_str().expect("frame id").to_owned();
+    assert_eq!(r["lines_text"], "line 16 of 16");
+    let mut client = d.scanner().await;
+    let frame = client
+        .get_frame(pb::GetFrameRequest {
+            id: id.clone(),
+            include_pixels: true,
+        })
+        .await
+        .expect("GetFrame")
+        .into_inner();
+    let (w, h) = (
+        r["width"].as_u64().unwrap_or(0),
+        r["height"].as_u64().unwrap_or(0),
+    );
+    let (px, ln) = (u64::from(frame.pixels), u64::from(frame.lines));
+    assert!(
+        w % px == 0 && h % ln == 0 && w / px == h / ln && w > 0,
+        "canvas {w}×{h} is not an integer multiple of {px}×{ln}"
+    );
+    let scale = w / px;
+    let positions: Vec<f64> = r["positions"]
+        .as_array()
+        .expect("positions")
+        .iter()
+        .map(|v| v.as_f64().expect("every pixel painted"))
+        .collect();
+    // One sample per frame pixel, at the centre of its block.
+    let mut canvas = Vec::new();
+    for line in 0..ln {
+        for pixel in 0..px {
+            let (x, y) = (pixel * scale + scale / 2, line * scale + scale / 2);
+            canvas.push(positions[(y * w + x) as usize]);
+        }
+    }
+    let corr = correlation(&canvas, &frame.trace_um);
+    assert!(corr >= 0.99, "trace canvas against GetFrame: r = {corr}");
+    let _ = writeln!(
+        std::io::stderr().lock(),
+        "dashboard: first status painted {} ms after navigation; trace canvas r = {corr:.5}",
+        r["first_status_ms"]
+    );
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn browser_a_second_page_opened_mid_frame_shows_the_same_lines() {
+    let Some(web) = web_dir("midframe") else {
+        return;
+    };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(|raw| {
+        // 4096 lines of 100 000 samples each: many seconds of wall time on the virtual
+        // clock, time enough to open a second page; the scenario cancels it once
+        // compared.
+        common::long_frame(raw);
+        raw.scan.pixels = 32;
+    })
+    .await;
+    let run = run_scenario(
+        &web,
+        d.addr,
+        "midframe",
+        serde_json::json!({ "open_second_at": 50 }),
+        no_steps,
+    )
+    .await;
+    assert!(
+        run.result["common_lines"].as_u64().unwrap_or(0) >= 50,
+        "{}",
+        run.result
+    );
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn browser_an_observer_sees_disabled_controls_and_a_forced_call_is_refused() {
+    let Some(web) = web_dir("observer") else {
+        return;
+    };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(|raw| {
+        small_frame(raw);
+        tokens(raw);
+    })
+    .await;
+    let run = run_scenario(
+        &web,
+        d.addr,
+        "observer",
+        serde_json::json!({ "token": OBSERVER }),
+        no_steps,
+    )
+    .await;
+    let r = &run.result;
+    assert!(r["role"].as_str().unwrap_or("").contains("observer"), "{r}");
+    assert!(
+        r["message"]
+            .as_str()
+            .unwrap_or("")
+            .contains("PERMISSION_DENIED"),
+        "{r}"
+    );
+    // The refused call changed nothing: no job ran.
+    let channel = d.channel().await;
+    let mut client = pb::scanner_service_client::ScannerServiceClient::with_interceptor(
+        channel,
+        |mut r: tonic::Request<()>| {
+            r.metadata_mut().insert(
+                "authorization",
+                format!("Bearer {OBSERVER}").parse().expect("header"),
+            );
+            Ok(r)
+        },
+    );
+    let status = client
+        .get_status(pb::GetStatusRequest {})
+        .await
+        .expect("status")
+        .into_inner();
+    assert_eq!(status.state, pb::ScannerState::Idle as i32);
+    assert!(status.job.is_none(), "{:?}", status.job);
+    assert_eq!(status.frames_completed, 0);
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn browser_a_refused_setting_is_shown_at_its_field_and_changes_nothing() {
+    let Some(web) = web_dir("settings") else {
+        return;
+    };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(small_frame).await;
+    let run = run_scenario(
+        &web,
+        d.addr,
+        "settings",
+        serde_json::json!({ "bad_pixels": 1 }),
+        no_steps,
+    )
+    .await;
+    let r = &run.result;
+    let error = r["error"].as_str().unwrap_or("");
+    assert!(error.contains("pixels"), "{r}");
+    assert_eq!(r["before"], "32");
+    let settings = d
+        .scanner()
+        .await
+        .get_scan_settings(pb::GetScanSettingsRequest {})
+        .await
+        .expect("settings")
+        .into_inner();
+    assert_eq!(
+        settings.pixels,
+        Some(32),
+        "the refused submit changed nothing"
+    );
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn browser_the_page_says_disconnected_and_comes_back_after_a_restart() {
+    let Some(web) = web_dir("restart") else {
+        return;
+    };
+    let _one = BROWSER.lock().await;
+    let temp = tempfile::tempdir().expect("temp dir");
+    let dir = temp.path().to_path_buf();
+    let first = TestDaemon::start_in(&dir, small_frame).await;
+    let addr = first.addr;
+    let daemon = std::sync::Arc::new(tokio::sync::Mutex::new(Some(first)));
+    let run = run_scenario(&web, addr, "restart", serde_json::json!({}), |step| {
+        let (daemon, dir) = (daemon.clone(), dir.clone());
+        async move {
+            let mut slot = daemon.lock().await;
+            if step.starts_with("STEP connected") {
+                if let Some(d) = slot.take() {
+                    d.stop().await;
+                }
+                None
+            } else if step.starts_with("STEP disconnected") {
+                let again = TestDaemon::start_in(&dir, |raw| {
+                    small_frame(raw);
+                    raw.server.listen = addr.to_string();
+                })
+                .await;
+                *slot = Some(again);
+                Some("GO".to_owned())
+            } else {
+                None
+            }
+        }
+    })
+    .await;
+    assert_eq!(run.result["disconnected_text"], "disconnected");
+    assert_eq!(run.result["state_after"], "idle");
+    if let Some(d) = daemon.lock().await.take() {
+        d.stop().await;
+    }
+}
+
+#[tokio::test]
+async fn browser_fifty_frames_in_one_page_keep_the_js_heap_bounded() {
+    let Some(web) = web_dir("heap") else { return };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(small_frame).await;
+    let run = run_scenario(
+        &web,
+        d.addr,
+        "heap",
+        serde_json::json!({ "frames": 50, "snapshot": std::env::var("POSTFIT_HEAP_SNAPSHOT").is_ok() }),
+        no_steps,
+    )
+    .await;
+    let heap = run.result["heap"].as_array().expect("heap figures").clone();
+    let bytes = |i: usize| heap[i]["bytes"].as_f64().unwrap_or(f64::NAN);
+    let (after5, after50) = (bytes(0), bytes(heap.len() - 1));
+    let _ = writeln!(
+        std::io::stderr().lock(),
+        "dashboard: JS heap after 5 frames {:.2} MB, after 50 {:.2} MB ({heap:?})",
+        after5 / 1e6,
+        after50 / 1e6
+    );
+    // Bounded: 45 more frames may not grow the heap by 1 MB (measured: +0.2 MB, compiled
+    // code and performance entries; with @connectrpc/connect 2.3.0, which keeps every
+    // message of a stream alive until the stream ends, it grew by 13 MB).
+    assert!(
+        after50 < after5 + 1e6,
+        "the heap grew from {after5} to {after50} bytes over 45 frames"
+    );
+    d.stop().await;
+}
+
+/// Figures for BENCHMARKS.md and the README's screenshot (by hand, not in CI):
+///
+/// ```sh
+/// POSTFIT_DASHBOARD_SCREENSHOT=$PWD/docs/dashboard.png \
+///   cargo test --test it dashboard::bench -- --ignored --nocapture
+/// ```
+///
+/// On the real-time clock: five page loads (navigation to the first status painted),
+/// then a 64 × 64 frame at 8 lines/s started over gRPC, its lines followed both by a
+/// native tonic client and by the page; a line's latency is the time from its arrival
+/// at the native client to its paint on the page's canvas (wall clock, one machine).
+/// FrameLine carries no device timestamp, so the device → native-client part (one
+/// loopback hop of the same stream) is not in the figure.
+#[tokio::test]
+#[ignore = "a benchmark and the README's screenshot: run by hand"]
+async fn bench_first_status_and_line_latency_with_a_screenshot() {
+    let Some(web) = web_dir("bench") else { return };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(|raw| {
+        raw.device.clock = postfit::device::ClockKind::Realtime;
+        raw.scan.pixels = 64;
+        raw.scan.lines = 64;
+        raw.scan.line_rate_hz = 8.0;
+        raw.scan.refine_iterations = 0;
+    })
+    .await;
+    let arrivals = std::sync::Arc::new(tokio::sync::Mutex::new(Vec::<(u32, f64)>::new()));
+    let watcher = std::sync::Arc::new(tokio::sync::Mutex::new(None));
+    let screenshot = std::env::var("POSTFIT_DASHBOARD_SCREENSHOT").ok();
+    let mut client = d.scanner().await;
+    let run = run_scenario(
+        &web,
+        d.addr,
+        "bench",
+        serde_json::json!({ "loads": 5, "at_line": 36, "screenshot": screenshot }),
+        |step| {
+            let (arrivals, watcher, mut client) =
+                (arrivals.clone(), watcher.clone(), client.clone());
+            async move {
+                if !step.starts_with("STEP ready") {
+                    return None;
+                }
+                let job = client
+                    .start_frame(pb::StartFrameRequest::default())
+                    .await
+                    .expect("start frame")
+                    .into_inner();
+                let mut lines = client
+                    .watch_frame(pb::WatchFrameRequest { id: job.id })
+                    .await
+                    .expect("watch frame")
+                    .into_inner();
+                *watcher.lock().await = Some(tokio::spawn(async move {
+                    while let Ok(Some(line)) = lines.message().await {
+                        let now = std::time::SystemTime::now()
+                            .duration_since(std::time::UNIX_EPOCH)
+                            .map(|t| t.as_secs_f64() * 1e3)
+                            .unwrap_or(f64::NAN);
+                        arrivals.lock().await.push((line.line, now));
+                    }
+                }));
+                Some("GO".to_owned())
+            }
+        },
+    )
+    .await;
+    if let Some(task) = watcher.lock().await.take() {
+        let _ = task.await;
+    }
+    let painted: Vec<Option<f64>> = run.result["painted_epoch_ms"]
+        .as_array()
+        .expect("painted")
+        .iter()
+        .map(serde_json::Value::as_f64)
+        .collect();
+    let mut latency: Vec<f64> = arrivals
+        .lock()
+        .await
+        .iter()
+        .filter_map(|&(line, at)| {
+            painted
+                .get(line as usize)
+                .copied()
+                .flatten()
+                .map(|p| p - at)
+        })
+        .collect();
+    latency.sort_by(f64::total_cmp);
+    let pct = |q: f64| latency[((latency.len() - 1) as f64 * q).round() as usize];
+    let _ = writeln!(
+        std::io::stderr().lock(),
+        "bench: first status painted (ms after navigation) {}; line native-client → canvas over {} lines: median {:.1} ms, p90 {:.1} ms, max {:.1} ms",
+        run.result["first_status_ms"],
+        latency.len(),
+        pct(0.5),
+        pct(0.9),
+        pct(1.0)
+    );
+    let _ = client.get_status(pb::GetStatusRequest {}).await;
+    d.stop().await;
+}

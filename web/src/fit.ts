@@ -1,0 +1,105 @@
+// The fit panel: each direction's averaged prescan drive and its fitted polynomial
+// (V against the phase u of a half line), the RMS residual of orders 2 to 5, the
+// coefficients, the source and age of the fit, and the drift since the previous fit.
+import uPlot from "uplot";
+import { scanner } from "./api";
+import { setText } from "./dom";
+import { trim } from "./image";
+import { type Fit, FitSource, type Prescan } from "./gen/postfit/v1/scanner_pb";
+
+/** v(u) = Σ c_k u^k. */
+function poly(c: number[], u: number): number {
+  let v = 0;
+  for (let k = c.length - 1; k >= 0; k--) v = v * u + c[k];
+  return v;
+}
+
+export class FitPanel {
+  private plot: uPlot;
+  private drift: number | undefined;
+
+  constructor(el: HTMLElement) {
+    this.plot = new uPlot(
+      {
+        width: Math.max(320, Math.min(640, el.clientWidth || 560)),
+        height: 220,
+        scales: { x: { time: false } },
+        axes: [{ label: "phase u" }, { label: "drive, V" }],
+        series: [
+          { label: "u" },
+          { label: "forward avg", stroke: "#3b6fb6", width: 1 },
+          { label: "forward fit", stroke: "#0b2c5e", width: 2, dash: [6, 3] },
+          { label: "backward avg", stroke: "#d9822b", width: 1 },
+          { label: "backward fit", stroke: "#7a3c00", width: 2, dash: [6, 3] },
+        ],
+      },
+      [[], [], [], [], []],
+      el,
+    );
+  }
+
+  /** Shows the drift of the newest frame's fit against the one before, V RMS. */
+  setDrift(v: number | undefined): void {
+    this.drift = v;
+  }
+
+  /** Updates the age of the fit in force. */
+  age(fit: Fit | undefined, nowDeviceS: number): void {
+    if (!fit) {
+      setText("fit-summary", "no fit yet: run a prescan");
+      return;
+    }
+    const source = fit.source === FitSource.OVERRIDE ? "override" : "prescan";
+    const age = Math.max(0, nowDeviceS - fit.createdDeviceS);
+    const drift = this.drift === undefined ? "" : `, drift since previous fit ${trim(this.drift * 1000)} mV RMS`;
+    setText(
+      "fit-summary",
+      `order ${fit.order}, ${source}${fit.locked ? ", locked" : ""}, ${fit.refinements} refinements, age ${trim(age)} s (device)${drift}`,
+    );
+  }
+
+  /** Reloads the prescan behind the fit in force and draws both. */
+  async refresh(fit: Fit | undefined, nowDeviceS: number): Promise<void> {
+    let prescan: Prescan | null = null;
+    try {
+      if (!fit) fit = await scanner.getFit({});
+    } catch {
+      fit = undefined;
+    }
+    try {
+      prescan = await scanner.getPrescan({ id: fit?.prescanId ?? "" });
+    } catch {
+      prescan = null;
+    }
+    this.age(fit, nowDeviceS);
+    const u = prescan?.phaseU.length ? prescan.phaseU : Array.from({ length: 101 }, (_, i) => -1 + i / 50);
+    const fwd = fit?.forward?.coefficients ?? [];
+    const bwd = fit?.backward?.coefficients ?? [];
+    const nan = () => u.map(() => null);
+    this.plot.setData([
+      [...u],
+      prescan ? [...prescan.forwardV] : nan(),
+      fwd.length ? u.map((x) => poly(fwd, x)) : nan(),
+      prescan ? [...prescan.backwardV] : nan(),
+      bwd.length ? u.map((x) => poly(bwd, x)) : nan(),
+    ] as uPlot.AlignedData);
+    const residuals = document.querySelector("#residuals tbody");
+    residuals?.replaceChildren(
+      ...(prescan?.residuals ?? []).map((r) => row(String(r.order), trim(r.forwardRmsV * 1000), trim(r.backwardRmsV * 1000))),
+    );
+    const coefficients = document.querySelector("#coefficients tbody");
+    coefficients?.replaceChildren(
+      ...fwd.map((c, k) => row(`c${k}`, c.toPrecision(6), (bwd[k] ?? NaN).toPrecision(6))),
+    );
+  }
+}
+
+function row(...cells: string[]): HTMLTableRowElement {
+  const tr = document.createElement("tr");
+  for (const c of cells) {
+    const td = document.createElement("td");
+    td.textContent = c;
+    tr.append(td);
+  }
+  return tr;
+}

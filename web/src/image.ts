@@ -1,0 +1,146 @@
+// Frame images on canvas, as `postfitctl frames get --png` draws them: viridis from the
+// lowest to the highest height, line 0 at the top, pixel 0 at the left, one canvas
+// pixel per frame pixel (the page scales it with CSS, pixelated), a colour bar in nm,
+// µm axes and a scale bar.
+
+/** Viridis as postfitctl's plotters draws it: linear between these 8 colours. */
+const VIRIDIS: ReadonlyArray<readonly [number, number, number]> = [
+  [68, 1, 84],
+  [70, 50, 127],
+  [54, 92, 141],
+  [39, 127, 143],
+  [31, 162, 136],
+  [74, 194, 110],
+  [160, 219, 57],
+  [254, 232, 37],
+];
+
+/** 256 entries of the map, RGB. */
+export const LUT: Uint8ClampedArray = (() => {
+  const lut = new Uint8ClampedArray(256 * 3);
+  for (let i = 0; i < 256; i++) {
+    const x = (i / 255) * (VIRIDIS.length - 1);
+    const k = Math.min(VIRIDIS.length - 2, Math.floor(x));
+    const f = x - k;
+    for (let c = 0; c < 3; c++) {
+      lut[i * 3 + c] = Math.round(VIRIDIS[k][c] + (VIRIDIS[k + 1][c] - VIRIDIS[k][c]) * f);
+    }
+  }
+  return lut;
+})();
+
+/** A frame channel being filled line by line. */
+export class Channel {
+  readonly heights: Float64Array;
+  readonly have: Uint8Array;
+  min = Infinity;
+  max = -Infinity;
+  constructor(
+    readonly pixels: number,
+    readonly lines: number,
+  ) {
+    this.heights = new Float64Array(pixels * lines);
+    this.have = new Uint8Array(lines);
+  }
+
+  /** Stores line `line`; returns whether the height range grew (a full redraw). */
+  setLine(line: number, values: ArrayLike<number>): boolean {
+    if (line >= this.lines || values.length !== this.pixels) return false;
+    let grew = false;
+    for (let i = 0; i < this.pixels; i++) {
+      const v = values[i];
+      this.heights[line * this.pixels + i] = v;
+      if (Number.isFinite(v)) {
+        if (v < this.min) ((this.min = v), (grew = true));
+        if (v > this.max) ((this.max = v), (grew = true));
+      }
+    }
+    this.have[line] = 1;
+    return grew;
+  }
+
+  /** Lines held so far. */
+  count(): number {
+    let n = 0;
+    for (const h of this.have) n += h;
+    return n;
+  }
+}
+
+/** Draws `channel` on `canvas` (sized to it): every held line, or only `rows`. */
+export function draw(canvas: HTMLCanvasElement, channel: Channel, rows?: number[]): void {
+  if (canvas.width !== channel.pixels || canvas.height !== channel.lines) {
+    canvas.width = channel.pixels;
+    canvas.height = channel.lines;
+    rows = undefined;
+  }
+  const ctx = canvas.getContext("2d");
+  if (!ctx) return;
+  const span = channel.max > channel.min ? channel.max - channel.min : 1;
+  const paint = (line: number, image: ImageData, y: number) => {
+    for (let i = 0; i < channel.pixels; i++) {
+      const v = channel.heights[line * channel.pixels + i];
+      const o = (y * channel.pixels + i) * 4;
+      if (!Number.isFinite(v)) {
+        image.data[o + 3] = 0;
+        continue;
+      }
+      const k = Math.max(0, Math.min(255, Math.round(((v - channel.min) / span) * 255))) * 3;
+      image.data[o] = LUT[k];
+      image.data[o + 1] = LUT[k + 1];
+      image.data[o + 2] = LUT[k + 2];
+      image.data[o + 3] = 255;
+    }
+  };
+  if (rows) {
+    const image = ctx.createImageData(channel.pixels, 1);
+    for (const line of rows) {
+      paint(line, image, 0);
+      ctx.putImageData(image, 0, line);
+    }
+    return;
+  }
+  const image = ctx.createImageData(channel.pixels, channel.lines);
+  for (let line = 0; line < channel.lines; line++) {
+    if (channel.have[line]) paint(line, image, line);
+  }
+  ctx.putImageData(image, 0, 0);
+}
+
+/** The colour bar: the map from bottom (lowest) to top (highest). */
+export function drawColourBar(canvas: HTMLCanvasElement): void {
+  const ctx = canvas.getContext("2d");
+  if (!ctx) return;
+  canvas.width = 1;
+  canvas.height = 256;
+  const image = ctx.createImageData(1, 256);
+  for (let y = 0; y < 256; y++) {
+    const k = (255 - y) * 3;
+    image.data.set([LUT[k], LUT[k + 1], LUT[k + 2], 255], y * 4);
+  }
+  ctx.putImageData(image, 0, 0);
+}
+
+/** The scale factor that shows a `pixels` × `lines` frame about `target` CSS pixels
+ * wide: an integer, so every frame pixel is the same block. */
+export function cssScale(pixels: number, lines: number, target: number): number {
+  return Math.max(1, Math.floor(target / Math.max(pixels, lines)));
+}
+
+/** A "nice" length ≤ `max` (1, 2 or 5 times a power of ten). */
+export function niceLength(max: number): number {
+  if (!(max > 0)) return 0;
+  const p = 10 ** Math.floor(Math.log10(max));
+  for (const m of [5, 2, 1]) if (m * p <= max) return m * p;
+  return p;
+}
+
+/** A length in µm as text (nm below 1 µm). */
+export function lengthText(um: number): string {
+  return um >= 1 ? `${trim(um)} µm` : `${trim(um * 1000)} nm`;
+}
+
+/** A number without trailing zeros, at most 3 decimals. */
+export function trim(v: number): string {
+  return Number(v.toFixed(3)).toString();
+}

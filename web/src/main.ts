@@ -1,0 +1,703 @@
+// The lab dashboard: status, controls, the frame being acquired, the scope, the fit,
+// the scan settings and the stored frames, live, from postfitd's public gRPC-Web API.
+import "uplot/dist/uPlot.min.css";
+import "./app.css";
+
+import { timestampDate } from "@bufbuild/protobuf/wkt";
+import { authHeaders, describe, isUnauthenticated, scanner, setToken, token, whoAmI, type WhoAmI } from "./api";
+import { $, delay, setText } from "./dom";
+import { Channel, cssScale, draw, drawColourBar, lengthText, niceLength, trim } from "./image";
+import { FitPanel } from "./fit";
+import { Scope } from "./scope";
+import { SettingsForm } from "./settings";
+import {
+  ClockKind,
+  EventKind,
+  FaultSeverity,
+  type Frame,
+  type FrameLine,
+  JobKind,
+  JobState,
+  ScannerState,
+  type Status,
+  type StatusEvent,
+} from "./gen/postfit/v1/scanner_pb";
+
+// ------------------------------------------------------------------ state of the tab
+
+/** What the page knows, from the last status and this tab's own lease. */
+const tab = {
+  status: undefined as Status | undefined,
+  connected: false,
+  who: null as WhoAmI | null,
+  /** This tab's lease: kept in sessionStorage so that a reload keeps it. */
+  lease: loadLease(),
+  /** The name this tab acquires control under (unique per tab). */
+  holder: holderName(),
+};
+
+interface Lease {
+  id: string;
+  holder: string;
+  expiresMs: number;
+}
+
+function loadLease(): Lease | null {
+  try {
+    const raw = sessionStorage.getItem("postfit.lease");
+    return raw ? (JSON.parse(raw) as Lease) : null;
+  } catch {
+    return null;
+  }
+}
+
+function saveLease(lease: Lease | null): void {
+  tab.lease = lease;
+  if (lease) sessionStorage.setItem("postfit.lease", JSON.stringify(lease));
+  else sessionStorage.removeItem("postfit.lease");
+}
+
+function holderName(): string {
+  let id = sessionStorage.getItem("postfit.tab");
+  if (!id) {
+    id = Math.random().toString(36).slice(2, 8);
+    sessionStorage.setItem("postfit.tab", id);
+  }
+  return `dashboard ${id}`;
+}
+
+/** The lease id to send with a mutating call: ours while we hold it. */
+function leaseId(): string {
+  return tab.lease && ownsLease() ? tab.lease.id : "";
+}
+
+function ownsLease(): boolean {
+  return !!tab.lease && tab.status?.controlHolder === tab.lease.holder;
+}
+
+// ------------------------------------------------------------------ messages
+
+function say(text: string, error = false): void {
+  const m = $("message");
+  m.textContent = text;
+  m.classList.toggle("error", error);
+  m.dataset.kind = error ? "error" : "info";
+}
+
+/** Runs a mutating call from a button, showing its refusal next to the controls. */
+async function command(what: string, call: () => Promise<unknown>): Promise<void> {
+  try {
+    await call();
+    say(`${what}: done`);
+  } catch (e) {
+    say(`${what} refused: ${describe(e)}`, true);
+  }
+}
+
+// ------------------------------------------------------------------ status
+
+const STATE_NAMES: Record<number, string> = {
+  [ScannerState.IDLE]: "idle",
+  [ScannerState.PRESCANNING]: "prescanning",
+  [ScannerState.FITTING]: "fitting",
+  [ScannerState.SCANNING]: "scanning",
+  [ScannerState.PARKING]: "parking",
+  [ScannerState.FAULT]: "fault",
+};
+
+const SEVERITY_NAMES: Record<number, string> = {
+  [FaultSeverity.WARNING]: "warning",
+  [FaultSeverity.ERROR]: "error",
+  [FaultSeverity.CRITICAL]: "critical",
+};
+
+function setConnection(state: "connecting" | "connected" | "disconnected", why = ""): void {
+  const c = $("connection");
+  c.dataset.state = state;
+  c.textContent = state;
+  c.title = why;
+}
+
+function jobRunning(s: Status | undefined): boolean {
+  const j = s?.job;
+  return !!j && (j.state === JobState.QUEUED || j.state === JobState.RUNNING);
+}
+
+let painted = false;
+
+function renderStatus(): void {
+  const s = tab.status;
+  if (!s) return;
+  if (!painted) {
+    painted = true;
+    // For the benchmark: navigation to the first status on the page.
+    requestAnimationFrame(() => performance.mark("postfit:first-status-painted"));
+  }
+  const state = $("state");
+  state.textContent = STATE_NAMES[s.state] ?? "unknown";
+  state.dataset.state = STATE_NAMES[s.state] ?? "unknown";
+  const job = s.job;
+  setText("job", job ? `${job.id} (${job.kind === JobKind.FRAME ? "frame" : "prescan"})` : "none");
+  setText("phase", job?.phase || "–");
+  const progress = job ? job.progress : 0;
+  ($("progress-bar") as HTMLProgressElement).value = progress;
+  setText("progress", job ? `${(progress * 100).toFixed(1)} %` : "–");
+  const fault = $("fault");
+  if (s.fault) {
+    const severity = SEVERITY_NAMES[s.fault.severity] ?? "fault";
+    fault.textContent = `${severity}: ${s.fault.reason}`;
+    fault.dataset.severity = severity;
+  } else {
+    fault.textContent = "none";
+    fault.dataset.severity = "none";
+  }
+  const holder = s.controlHolder;
+  setText("lease-holder", holder === undefined ? "free" : ownsLease() ? `${holder} (this tab)` : holder);
+  setText(
+    "lease-expiry",
+    ownsLease() && tab.lease ? `expires ${new Date(tab.lease.expiresMs).toLocaleTimeString()}` : "",
+  );
+  setText("frames-completed", `${s.framesCompleted} since start`);
+  const clock = s.device?.clock === ClockKind.VIRTUAL ? "virtual clock" : s.device?.clock === ClockKind.REALTIME ? "real-time clock" : "";
+  setText("clock", `${s.device?.kind ?? ""} · ${clock}`);
+  renderControls();
+}
+
+// ------------------------------------------------------------------ controls
+
+/** Enables `id` or disables it with the reason as its tooltip. */
+function gate(id: string, reason: string | null): void {
+  const b = $(id) as HTMLButtonElement;
+  b.disabled = reason !== null;
+  b.title = reason ?? "";
+  const wrap = b.parentElement;
+  if (wrap?.classList.contains("wrap")) wrap.title = reason ?? "";
+  b.dataset.reason = reason ?? "";
+}
+
+/** Why this tab may not command at all, or null. */
+function commandRefusal(): string | null {
+  if (!tab.connected) return "disconnected from postfitd";
+  if (tab.who && tab.who.role === "observer") return `your token (${tab.who.name}) has the observer role: commands need operator`;
+  if (tab.who === null && tab.status) return "no accepted token";
+  const holder = tab.status?.controlHolder;
+  if (holder !== undefined && !ownsLease()) return `control is held by ${holder}`;
+  if (tab.status?.fault?.severity === FaultSeverity.CRITICAL) return "the device is gone (CRITICAL fault): restart postfitd";
+  return null;
+}
+
+function renderControls(): void {
+  const s = tab.status;
+  const base = commandRefusal();
+  const running = jobRunning(s);
+  const busy = running ? `a job is running (${s?.job?.id})` : null;
+  gate("start-prescan", base ?? busy);
+  gate("start-frame", base ?? busy);
+  gate("cancel-job", base ?? (running ? null : "no job is running"));
+  gate("clear-fault", base ?? (s?.fault ? (s.fault.severity === FaultSeverity.CRITICAL ? "a CRITICAL fault needs a restart" : null) : "no fault"));
+  const roleRefusal = !tab.connected
+    ? "disconnected from postfitd"
+    : tab.who?.role === "observer"
+      ? `your token (${tab.who.name}) has the observer role: the lease needs operator`
+      : null;
+  const holder = s?.controlHolder;
+  gate("acquire-control", roleRefusal ?? (ownsLease() ? "this tab holds control" : holder !== undefined ? `control is held by ${holder}` : null));
+  gate("renew-control", roleRefusal ?? (ownsLease() ? null : "this tab holds no lease"));
+  gate("release-control", roleRefusal ?? (ownsLease() ? null : "this tab holds no lease"));
+}
+
+const LEASE_S = 30;
+let renewTimer: number | undefined;
+
+function keepLease(): void {
+  window.clearTimeout(renewTimer);
+  if (!tab.lease) return;
+  // Renewed at a third of its duration: two renewals may fail before it lapses.
+  renewTimer = window.setTimeout(() => void renew(false), (LEASE_S / 3) * 1000);
+}
+
+async function acquire(): Promise<void> {
+  await command("Acquire control", async () => {
+    const l = await scanner.acquireControl({ holder: tab.holder, durationS: LEASE_S });
+    saveLease({ id: l.leaseId, holder: l.holder, expiresMs: l.expiresAt ? timestampDate(l.expiresAt).getTime() : 0 });
+    keepLease();
+  });
+  renderStatus();
+}
+
+async function renew(byHand: boolean): Promise<void> {
+  const lease = tab.lease;
+  if (!lease) return;
+  try {
+    const l = await scanner.renewControl({ leaseId: lease.id, durationS: LEASE_S });
+    saveLease({ id: l.leaseId, holder: l.holder, expiresMs: l.expiresAt ? timestampDate(l.expiresAt).getTime() : 0 });
+    if (byHand) say("Renew control: done");
+    keepLease();
+  } catch (e) {
+    if (!tab.connected) {
+      keepLease();
+      return;
+    }
+    say(`the lease could not be renewed: ${describe(e)}`, true);
+    saveLease(null);
+  }
+  renderStatus();
+}
+
+async function release(): Promise<void> {
+  const lease = tab.lease;
+  if (!lease) return;
+  await command("Release control", () => scanner.releaseControl({ leaseId: lease.id }));
+  saveLease(null);
+  window.clearTimeout(renewTimer);
+  renderStatus();
+}
+
+function wireControls(): void {
+  $("start-prescan").addEventListener("click", () => void command("Start prescan", () => scanner.startPrescan({ leaseId: leaseId() })));
+  $("start-frame").addEventListener("click", () => void command("Start frame", () => scanner.startFrame({ leaseId: leaseId() })));
+  $("cancel-job").addEventListener("click", () => {
+    const id = tab.status?.job?.id ?? "";
+    void command("Cancel", () => scanner.cancelJob({ id, leaseId: leaseId() }));
+  });
+  $("clear-fault").addEventListener("click", () => void command("Clear fault", () => scanner.clearFault({ leaseId: leaseId() })));
+  $("acquire-control").addEventListener("click", () => void acquire());
+  $("renew-control").addEventListener("click", () => void renew(true));
+  $("release-control").addEventListener("click", () => void release());
+  window.addEventListener("pagehide", () => {
+    // A tab that goes away gives its lease back (best effort; it would lapse anyway).
+    if (tab.lease && ownsLease()) void scanner.releaseControl({ leaseId: tab.lease.id }).catch(() => undefined);
+  });
+}
+
+// ------------------------------------------------------------------ auth
+
+let tokenGiven: (() => void) | null = null;
+
+function askToken(why: string): Promise<void> {
+  const form = $("token-form") as HTMLFormElement;
+  form.hidden = false;
+  say(why, true);
+  ($("token-input") as HTMLInputElement).focus();
+  return new Promise((resolve) => (tokenGiven = resolve));
+}
+
+function wireToken(): void {
+  const form = $("token-form") as HTMLFormElement;
+  form.addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    const input = $("token-input") as HTMLInputElement;
+    setToken(input.value.trim());
+    input.value = "";
+    form.hidden = true;
+    tokenGiven?.();
+    tokenGiven = null;
+  });
+  $("forget-token").addEventListener("click", () => {
+    setToken("");
+    location.reload();
+  });
+}
+
+async function refreshWho(): Promise<boolean> {
+  try {
+    tab.who = await whoAmI();
+  } catch {
+    return true;
+  }
+  const role = $("role");
+  if (tab.who) {
+    role.textContent = tab.who.auth ? `${tab.who.name} · ${tab.who.role}` : "no auth · admin";
+    role.dataset.role = tab.who.role;
+    ($("forget-token") as HTMLButtonElement).hidden = !tab.who.auth;
+    return true;
+  }
+  role.textContent = "";
+  return false;
+}
+
+// ------------------------------------------------------------------ the frame
+
+/** A frame shown in the frame panel: live from WatchFrame or loaded with GetFrame. */
+class FrameView {
+  readonly trace: Channel;
+  readonly retrace: Channel;
+  private pending = new Set<number>();
+  private full = true;
+  private scheduled = false;
+  /** For the latency figure: when each line arrived and was painted (ms, page clock). */
+  readonly arrivedMs: number[] = [];
+  readonly paintedMs: number[] = [];
+
+  constructor(
+    readonly id: string,
+    readonly pixels: number,
+    readonly lines: number,
+  ) {
+    this.trace = new Channel(pixels, lines);
+    this.retrace = new Channel(pixels, lines);
+    setText("frame-id", id);
+    const scale = cssScale(pixels, lines, 256);
+    for (const name of ["frame-trace", "frame-retrace"]) {
+      const c = $(name) as HTMLCanvasElement;
+      c.width = pixels;
+      c.height = lines;
+      c.getContext("2d")?.clearRect(0, 0, pixels, lines);
+      c.style.width = `${pixels * scale}px`;
+      c.style.height = `${lines * scale}px`;
+      c.dataset.frameId = id;
+    }
+    this.renderLines();
+  }
+
+  addLine(line: FrameLine): void {
+    this.arrivedMs[line.line] = performance.now();
+    const grewT = this.trace.setLine(line.line, line.traceUm);
+    const grewR = this.retrace.setLine(line.line, line.retraceUm);
+    if (grewT || grewR) this.full = true;
+    this.pending.add(line.line);
+    this.schedule();
+  }
+
+  fill(frame: Frame): void {
+    for (let l = 0; l < this.lines; l++) {
+      if (this.trace.have[l] && this.retrace.have[l]) continue;
+      this.trace.setLine(l, frame.traceUm.slice(l * this.pixels, (l + 1) * this.pixels));
+      this.retrace.setLine(l, frame.retraceUm.slice(l * this.pixels, (l + 1) * this.pixels));
+    }
+    this.full = true;
+    this.schedule();
+  }
+
+  private schedule(): void {
+    if (this.scheduled) return;
+    this.scheduled = true;
+    requestAnimationFrame(() => this.paint());
+  }
+
+  private paint(): void {
+    this.scheduled = false;
+    const rows = this.full ? undefined : [...this.pending];
+    draw($("frame-trace") as HTMLCanvasElement, this.trace, rows);
+    draw($("frame-retrace") as HTMLCanvasElement, this.retrace, rows);
+    const now = performance.now();
+    for (const l of rows ?? this.pending) if (this.paintedMs[l] === undefined) this.paintedMs[l] = now;
+    this.pending.clear();
+    this.full = false;
+    this.renderLines();
+  }
+
+  renderLines(): void {
+    const n = this.trace.count();
+    const s = tab.status;
+    let left = "";
+    const job = s?.job;
+    const rate = s?.fit?.settings?.lineRateHz ?? settingsForm?.current?.lineRateHz ?? 0;
+    if (job && jobRunning(s) && job.kind === JobKind.FRAME && n < this.lines && rate > 0) {
+      left = `, ≈ ${trim((this.lines - n) / rate)} s left (device time)`;
+    }
+    const el = $("frame-lines");
+    el.textContent = `line ${n} of ${this.lines}${left}`;
+    el.dataset.count = String(n);
+    el.dataset.lines = String(this.lines);
+    const lo = Math.min(this.trace.min, this.retrace.min);
+    const hi = Math.max(this.trace.max, this.retrace.max);
+    if (Number.isFinite(lo) && Number.isFinite(hi)) {
+      // Each image has its own range; the bar gives the trace's (the retrace's in the title).
+      setText("bar-max", `${trim(this.trace.max * 1000)}`);
+      setText("bar-min", `${trim(this.trace.min * 1000)}`);
+      $("colour-bar").title = `trace ${trim(this.trace.min * 1000)}…${trim(this.trace.max * 1000)} nm; retrace ${trim(this.retrace.min * 1000)}…${trim(this.retrace.max * 1000)} nm`;
+    }
+  }
+}
+
+let view: FrameView | null = null;
+let watching: { job: string; abort: AbortController } | null = null;
+
+/** Axes in µm and the scale bar for a frame of `range_um` around `offset_um`. */
+function renderAxes(rangeUm: number, offsetUm: number, pixels: number, lines: number): void {
+  const lo = offsetUm - rangeUm / 2;
+  const hi = offsetUm + rangeUm / 2;
+  for (const ch of ["trace", "retrace"]) {
+    $(`${ch}-xaxis`).textContent = `${trim(lo)} µm … x … ${trim(hi)} µm`;
+    $(`${ch}-yaxis`).textContent = `y ${trim(lo)} … ${trim(hi)} µm`;
+  }
+  const scale = cssScale(pixels, lines, 256);
+  const widthPx = pixels * scale;
+  const bar = niceLength(rangeUm / 3);
+  ($("scale-bar") as HTMLElement).style.width = `${Math.round((bar / rangeUm) * widthPx)}px`;
+  setText("scale-label", lengthText(bar));
+}
+
+/** Follows the lines of the FRAME job `job` into a live view. */
+async function watchFrame(job: string): Promise<void> {
+  if (watching?.job === job) return;
+  watching?.abort.abort();
+  const abort = new AbortController();
+  watching = { job, abort };
+  let frameId = "";
+  try {
+    for await (const line of scanner.watchFrame({ id: job }, { signal: abort.signal })) {
+      if (!view || view.id !== line.frameId) {
+        view = new FrameView(line.frameId, line.traceUm.length, line.lines);
+        const st = settingsForm?.current;
+        if (st) renderAxes(st.rangeUm ?? 0, st.offsetUm ?? 0, line.traceUm.length, line.lines);
+        clearFrameMeta();
+      }
+      frameId = line.frameId;
+      view.addLine(line);
+    }
+  } catch (e) {
+    if (abort.signal.aborted) return;
+    say(`frame lines: ${describe(e)}`, true);
+  } finally {
+    if (watching?.abort === abort) watching = null;
+  }
+  if (frameId && view?.id === frameId) {
+    // The frame is complete (or its job ended): fill any line missed, show the record.
+    try {
+      const frame = await scanner.getFrame({ id: frameId, includePixels: view.trace.count() < view.lines });
+      if (frame.traceUm.length) view.fill(frame);
+      showFrameMeta(frame);
+    } catch {
+      // A cancelled frame is never stored: nothing more to show.
+    }
+  }
+}
+
+/** Shows stored frame `id` in the frame panel. */
+async function showStoredFrame(id: string): Promise<void> {
+  try {
+    const frame = await scanner.getFrame({ id, includePixels: true });
+    if (jobRunning(tab.status) && watching) return; // the live frame has the panel
+    view = new FrameView(frame.id, frame.pixels, frame.lines);
+    view.fill(frame);
+    renderAxes(frame.settings?.rangeUm ?? 0, frame.settings?.offsetUm ?? 0, frame.pixels, frame.lines);
+    showFrameMeta(frame);
+  } catch (e) {
+    say(`frame ${id}: ${describe(e)}`, true);
+  }
+}
+
+function clearFrameMeta(): void {
+  $("frame-meta").replaceChildren();
+  $("downloads").replaceChildren();
+}
+
+function showFrameMeta(frame: Frame): void {
+  const dl = $("frame-meta");
+  const rows: [string, string][] = [
+    ["completed", frame.createdAt ? timestampDate(frame.createdAt).toLocaleString() : "–"],
+    ["size", `${frame.pixels} × ${frame.lines} px, ${trim(frame.settings?.rangeUm ?? 0)} µm`],
+    ["line rate", `${trim(frame.servedLineRateHz)} Hz`],
+    ["duration", `${trim(frame.durationS)} s (prescan ${trim(frame.prescanDurationS)} s)`],
+    ["fit", `order ${frame.fit?.order ?? "–"}${frame.fit?.locked ? ", locked" : ""}`],
+  ];
+  if (frame.driftSincePreviousFitV !== undefined) rows.push(["drift since previous fit", `${trim(frame.driftSincePreviousFitV * 1000)} mV RMS`]);
+  if (frame.truth) {
+    rows.push(["position error", `${trim(frame.truth.rmsErrorNm)} nm RMS (${trim(frame.truth.rmsErrorPct)} %), max ${trim(frame.truth.maxErrorPct)} %`]);
+    rows.push(["noise / ringing", `${trim(frame.truth.noiseRmsNm)} / ${trim(frame.truth.ringingRmsNm)} nm RMS`]);
+  }
+  for (const w of frame.warnings) rows.push(["warning", w]);
+  dl.replaceChildren(
+    ...rows.flatMap(([k, v]) => {
+      const dt = document.createElement("dt");
+      dt.textContent = k;
+      const dd = document.createElement("dd");
+      dd.textContent = v;
+      return [dt, dd];
+    }),
+  );
+  const downloads = $("downloads");
+  downloads.replaceChildren(
+    ...frame.files.map((path) => {
+      const name = path.split("/").pop() ?? path;
+      const b = document.createElement("button");
+      b.type = "button";
+      b.textContent = `⤓ ${name}`;
+      b.dataset.testid = "download";
+      b.addEventListener("click", () => void download(frame.id, name));
+      return b;
+    }),
+  );
+}
+
+/** Downloads a frame file through the authenticated HTTP route (a plain link could
+ * not carry the token). */
+async function download(id: string, name: string): Promise<void> {
+  const response = await fetch(`/frames/${encodeURIComponent(id)}/${encodeURIComponent(name)}`, { headers: authHeaders() });
+  if (!response.ok) {
+    say(`download ${name}: HTTP ${response.status} ${await response.text()}`, true);
+    return;
+  }
+  const url = URL.createObjectURL(await response.blob());
+  const a = document.createElement("a");
+  a.href = url;
+  a.download = name;
+  a.click();
+  setTimeout(() => URL.revokeObjectURL(url), 10_000);
+}
+
+// ------------------------------------------------------------------ gallery
+
+const thumbs = new Map<string, HTMLCanvasElement>();
+const GALLERY = 12;
+
+async function refreshFrames(): Promise<void> {
+  let frames: Frame[];
+  try {
+    frames = (await scanner.listFrames({ limit: GALLERY })).frames;
+  } catch {
+    return;
+  }
+  const list = $("frames-list");
+  const items = frames.map((f) => {
+    const li = document.createElement("li");
+    li.dataset.frameId = f.id;
+    const b = document.createElement("button");
+    b.type = "button";
+    b.title = `show ${f.id}`;
+    let thumb = thumbs.get(f.id);
+    if (!thumb) {
+      thumb = document.createElement("canvas");
+      thumb.className = "thumb";
+      thumbs.set(f.id, thumb);
+      void loadThumb(f.id, thumb);
+    }
+    const label = document.createElement("span");
+    label.textContent = `${f.id} · ${f.pixels}×${f.lines}`;
+    b.append(thumb, label);
+    b.addEventListener("click", () => void showStoredFrame(f.id));
+    li.append(b);
+    return li;
+  });
+  list.replaceChildren(...items);
+  // Bounded: thumbnails of frames no longer listed are dropped.
+  const shown = new Set(frames.map((f) => f.id));
+  for (const id of [...thumbs.keys()]) if (!shown.has(id)) thumbs.delete(id);
+  // Drift since the previous fit, from the newest frame.
+  fitPanel?.setDrift(frames[0]?.driftSincePreviousFitV);
+}
+
+async function loadThumb(id: string, canvas: HTMLCanvasElement): Promise<void> {
+  try {
+    const f = await scanner.getFrame({ id, includePixels: true });
+    const ch = new Channel(f.pixels, f.lines);
+    for (let l = 0; l < f.lines; l++) ch.setLine(l, f.traceUm.slice(l * f.pixels, (l + 1) * f.pixels));
+    draw(canvas, ch);
+  } catch {
+    // Left blank: the gallery still lists it.
+  }
+}
+
+// ------------------------------------------------------------------ the status loop
+
+let settingsForm: SettingsForm | null = null;
+let fitPanel: FitPanel | null = null;
+let scope: Scope | null = null;
+
+function onEvent(ev: StatusEvent): void {
+  const before = tab.status;
+  tab.status = ev.status;
+  renderStatus();
+  const s = ev.status;
+  if (scope) scope.virtual = s?.device?.clock === ClockKind.VIRTUAL;
+  const job = s?.job;
+  if (job && job.kind === JobKind.FRAME && jobRunning(s) && s?.state === ScannerState.SCANNING) void watchFrame(job.id);
+  switch (ev.kind) {
+    case EventKind.FRAME_COMPLETED:
+      void refreshFrames();
+      // A frame whose lines this page never followed (it ran between two events).
+      if (!watching && view?.id !== ev.frameId) void showStoredFrame(ev.frameId);
+      break;
+    case EventKind.FIT_UPDATED:
+      void fitPanel?.refresh(s?.fit, s?.deviceTimeS ?? 0);
+      break;
+    case EventKind.SETTINGS_CHANGED:
+      void settingsForm?.load();
+      break;
+    default:
+      break;
+  }
+  if (ev.kind !== EventKind.FIT_UPDATED) fitPanel?.age(s?.fit, s?.deviceTimeS ?? 0);
+  if (before?.state !== s?.state) scope?.phase(s?.state === ScannerState.PRESCANNING);
+  view?.renderLines();
+}
+
+async function onConnected(): Promise<void> {
+  tab.connected = true;
+  setConnection("connected");
+  if (tab.lease && !ownsLease()) saveLease(null);
+  if (tab.lease) keepLease();
+  await Promise.all([refreshWho(), settingsForm?.load(), refreshFrames(), fitPanel?.refresh(tab.status?.fit, tab.status?.deviceTimeS ?? 0)]);
+  renderStatus();
+  scope?.start();
+  if (!view && !jobRunning(tab.status)) {
+    const newest = $("frames-list").querySelector("li")?.dataset.frameId;
+    if (newest) await showStoredFrame(newest);
+  }
+  document.body.dataset.ready = "true";
+}
+
+async function statusLoop(): Promise<never> {
+  let backoffMs = 250;
+  for (;;) {
+    try {
+      setConnection(tab.connected ? "connected" : "connecting");
+      let first = true;
+      for await (const ev of scanner.watchStatus({})) {
+        onEvent(ev);
+        if (first) {
+          first = false;
+          backoffMs = 250;
+          await onConnected();
+        }
+      }
+      throw new Error("the status stream ended (postfitd stopped?)");
+    } catch (e) {
+      if (isUnauthenticated(e)) {
+        tab.connected = false;
+        setConnection("disconnected", describe(e));
+        await askToken(token() ? "the token was refused: give another" : "this daemon needs a token");
+        continue;
+      }
+      tab.connected = false;
+      watching?.abort.abort();
+      watching = null;
+      scope?.stop();
+      setConnection("disconnected", describe(e));
+      renderControls();
+      await delay(backoffMs);
+      backoffMs = Math.min(backoffMs * 2, 5000);
+    }
+  }
+}
+
+// ------------------------------------------------------------------ start
+
+function start(): void {
+  drawColourBar($("colour-bar") as HTMLCanvasElement);
+  wireControls();
+  wireToken();
+  settingsForm = new SettingsForm($("settings-form") as HTMLFormElement, leaseId, (st) => {
+    if (view && st) renderAxes(st.rangeUm ?? 0, st.offsetUm ?? 0, view.pixels, view.lines);
+  });
+  fitPanel = new FitPanel($("fit-plot"));
+  scope = new Scope($("scope"));
+  // For tests and lab scripts: what the page holds, read-only.
+  (window as unknown as { postfitDashboard: unknown }).postfitDashboard = {
+    frame: () =>
+      view && {
+        id: view.id,
+        pixels: view.pixels,
+        lines: view.lines,
+        count: view.trace.count(),
+        trace: Array.from(view.trace.heights),
+        have: Array.from(view.trace.have),
+      },
+    latency: () => view && { arrivedMs: view.arrivedMs, paintedMs: view.paintedMs, timeOrigin: performance.timeOrigin },
+  };
+  void statusLoop();
+}
+
+start();

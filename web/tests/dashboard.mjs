@@ -1,0 +1,410 @@
+// Browser tests of the lab dashboard: Debian's chromium driven by playwright-core,
+// against a postfitd that the caller started (tests/it/dashboard.rs runs this with the
+// daemon on 127.0.0.1 and the virtual clock).
+//
+//   node tests/dashboard.mjs <host:port> <scenario> [options as JSON]
+//
+// Every wait is on a page condition with a bounded timeout; nothing sleeps. The script
+// prints `STEP <name>` lines as it goes (the Rust side may act on them) and one
+// `RESULT <json>` line at the end; it exits 0 when every assertion held.
+import { mkdtempSync, rmSync, mkdirSync } from "node:fs";
+import { tmpdir } from "node:os";
+import { join, dirname } from "node:path";
+import { createInterface } from "node:readline";
+import { chromium } from "playwright-core";
+
+const [addr, scenario, optionsJson] = process.argv.slice(2);
+if (!addr || !scenario) {
+  console.error("usage: node tests/dashboard.mjs <host:port> <scenario> [options-json]");
+  process.exit(2);
+}
+const options = optionsJson ? JSON.parse(optionsJson) : {};
+const base = `http://${addr}/`;
+const WAIT_MS = options.wait_ms ?? 30_000;
+const executablePath = process.env.POSTFIT_CHROMIUM ?? "/usr/bin/chromium";
+
+function step(name, detail) {
+  console.log(`STEP ${name}${detail === undefined ? "" : " " + JSON.stringify(detail)}`);
+}
+
+function check(ok, message) {
+  if (!ok) throw new Error(`assertion failed: ${message}`);
+}
+
+/** Lines from the caller on stdin (the Rust side answers STEP lines with GO lines). */
+const stdin = createInterface({ input: process.stdin });
+const stdinLines = [];
+let stdinWaiter = null;
+stdin.on("line", (line) => {
+  stdinLines.push(line);
+  stdinWaiter?.();
+});
+async function waitForStdin(expected) {
+  const deadline = Date.now() + WAIT_MS;
+  for (;;) {
+    const i = stdinLines.indexOf(expected);
+    if (i >= 0) {
+      stdinLines.splice(i, 1);
+      return;
+    }
+    if (Date.now() > deadline) throw new Error(`no ${expected} on stdin within ${WAIT_MS} ms`);
+    await new Promise((resolve) => {
+      stdinWaiter = resolve;
+      setTimeout(resolve, 250).unref();
+    });
+  }
+}
+
+/** Viridis as the page (and postfitctl) draws it, for reading heights back. */
+const VIRIDIS = [
+  [68, 1, 84], [70, 50, 127], [54, 92, 141], [39, 127, 143],
+  [31, 162, 136], [74, 194, 110], [160, 219, 57], [254, 232, 37],
+];
+const LUT = Array.from({ length: 256 }, (_, i) => {
+  const x = (i / 255) * 7;
+  const k = Math.min(6, Math.floor(x));
+  const f = x - k;
+  return VIRIDIS[k].map((c, j) => Math.round(c + (VIRIDIS[k + 1][j] - c) * f));
+});
+
+/** The colour-map position (0..1) of each pixel of an RGBA image, nearest entry. */
+function invert(rgba) {
+  const out = [];
+  for (let p = 0; p < rgba.length; p += 4) {
+    if (rgba[p + 3] === 0) {
+      out.push(null);
+      continue;
+    }
+    let best = 0;
+    let bestD = Infinity;
+    for (let i = 0; i < 256; i++) {
+      const [r, g, b] = LUT[i];
+      const d = (r - rgba[p]) ** 2 + (g - rgba[p + 1]) ** 2 + (b - rgba[p + 2]) ** 2;
+      if (d < bestD) ((bestD = d), (best = i));
+    }
+    out.push(best / 255);
+  }
+  return out;
+}
+
+const userDataDirs = [];
+/** A fresh browser (its own profile, so its own connection pool). */
+async function launch() {
+  const userDataDir = mkdtempSync(join(tmpdir(), "postfit-chromium-"));
+  userDataDirs.push(userDataDir);
+  const ctx = await chromium.launchPersistentContext(userDataDir, {
+    executablePath,
+    headless: true,
+    args: [
+      "--no-sandbox",
+      "--headless",
+      "--disable-gpu",
+      "--disable-quic",
+      "--no-first-run",
+      "--disable-background-networking",
+      "--disable-component-update",
+      "--disable-sync",
+    ],
+    viewport: { width: 1400, height: 1000 },
+  });
+  ctx.setDefaultTimeout(WAIT_MS);
+  contexts.push(ctx);
+  return ctx;
+}
+const contexts = [];
+const context = await launch();
+
+const consoleErrors = [];
+const pages = [];
+async function open(ctx = context) {
+  const page = await ctx.newPage();
+  pages.push(page);
+  page.on("console", (m) => {
+    if (m.type() === "error") consoleErrors.push(m.text());
+  });
+  page.on("pageerror", (e) => consoleErrors.push(String(e)));
+  page.on("response", (r) => {
+    if (r.status() >= 400 && !options.expect_http_errors) consoleErrors.push(`HTTP ${r.status()} ${r.url()}`);
+  });
+  await page.goto(base);
+  return page;
+}
+
+const byId = (id) => `[data-testid="${id}"]`;
+
+/** Waits for `fn(arg)` to hold in `page`, polled every 50 ms (not on animation frames:
+ * a page in a background tab gets none). */
+function until(page, fn, arg) {
+  return page.waitForFunction(fn, arg, { polling: 50, timeout: WAIT_MS });
+}
+
+async function waitConnected(page) {
+  await page.waitForSelector(`${byId("connection")}[data-state="connected"]`);
+  await page.waitForSelector("body[data-ready=true]");
+}
+
+async function waitIdle(page) {
+  await until(page, () => document.querySelector('[data-testid="state"]')?.dataset.state === "idle");
+}
+
+/** Waits until the shown frame has all its lines; returns its id. */
+async function waitFrameComplete(page, notId = "") {
+  await until(page, (notId) => {
+    const f = window.postfitDashboard.frame();
+    return f && f.id !== notId && f.count === f.lines;
+  }, notId);
+  return page.evaluate(() => window.postfitDashboard.frame().id);
+}
+
+async function canvasPositions(page) {
+  return page.evaluate(() => {
+    const c = document.querySelector('[data-testid="frame-trace"]');
+    const data = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+    return { width: c.width, height: c.height, rgba: Array.from(data) };
+  });
+}
+
+async function heapBytes(page) {
+  const cdp = await context.newCDPSession(page);
+  await cdp.send("HeapProfiler.collectGarbage");
+  const { usedSize } = await cdp.send("Runtime.getHeapUsage");
+  await cdp.detach();
+  return usedSize;
+}
+
+/** Self size by constructor name in a heap snapshot (to find what grows). */
+async function heapByName(page) {
+  const cdp = await context.newCDPSession(page);
+  await cdp.send("HeapProfiler.collectGarbage");
+  let chunks = "";
+  cdp.on("HeapProfiler.addHeapSnapshotChunk", (e) => (chunks += e.chunk));
+  await cdp.send("HeapProfiler.takeHeapSnapshot", { reportProgress: false });
+  await cdp.detach();
+  const snap = JSON.parse(chunks);
+  const f = snap.snapshot.meta.node_fields;
+  const types = snap.snapshot.meta.node_types[0];
+  const n = f.length;
+  const by = new Map();
+  for (let i = 0; i < snap.nodes.length; i += n) {
+    const key = `${types[snap.nodes[i]]}:${snap.strings[snap.nodes[i + 1]].slice(0, 60)}`;
+    const e = by.get(key) ?? [0, 0];
+    e[0] += snap.nodes[i + 3];
+    e[1] += 1;
+    by.set(key, e);
+  }
+  return by;
+}
+
+const scenarios = {
+  /** The page loads, shows the state; Start frame runs to the end; the trace canvas. */
+  async frame() {
+    const page = await open();
+    await waitConnected(page);
+    const state = await page.textContent(byId("state"));
+    check(state === "idle", `state shown is ${state}`);
+    const firstStatusMs = await page.evaluate(() => performance.getEntriesByName("postfit:first-status-painted")[0]?.startTime ?? null);
+    step("loaded", { state, first_status_ms: firstStatusMs });
+    const before = await page.evaluate(() => window.postfitDashboard.frame()?.id ?? "");
+    await page.click(byId("start-frame"));
+    const frameId = await waitFrameComplete(page, before);
+    await waitIdle(page);
+    await until(page, (id) => document.querySelector('[data-testid="frame-id"]').textContent === id, frameId);
+    await page.waitForSelector(`${byId("frames-list")} li[data-frame-id="${frameId}"]`);
+    const linesText = await page.textContent(byId("frame-lines"));
+    const { width, height, rgba } = await canvasPositions(page);
+    if (options.screenshot) {
+      mkdirSync(dirname(options.screenshot), { recursive: true });
+      await page.screenshot({ path: options.screenshot, fullPage: true });
+    }
+    return { state, first_status_ms: firstStatusMs, frame_id: frameId, lines_text: linesText, width, height, positions: invert(rgba) };
+  },
+
+  /** A second page, in a second browser (a colleague down the hall), opened mid-frame
+   * shows the same lines, from line 0. (Not a second tab of the same browser: over
+   * plain HTTP/1.1 a browser keeps at most 6 connections to one host, and each tab's
+   * streams hold one each; see the README.) */
+  async midframe() {
+    const one = await open();
+    await waitConnected(one);
+    await one.click(byId("start-frame"));
+    const atLeast = options.open_second_at ?? 100;
+    await until(one, (n) => (window.postfitDashboard.frame()?.count ?? 0) >= n, atLeast);
+    step("first page has lines", await one.evaluate(() => window.postfitDashboard.frame().count));
+    const two = await open(await launch());
+    await waitConnected(two);
+    const stateOfTwo = await two.textContent(byId("state"));
+    check(stateOfTwo === "scanning", `the second page opened mid-frame (it shows ${stateOfTwo})`);
+    const seenByOne = await one.evaluate(() => window.postfitDashboard.frame().count);
+    await until(two, (n) => (window.postfitDashboard.frame()?.count ?? 0) >= n, seenByOne);
+    const [a, b] = await Promise.all([one, two].map((p) => p.evaluate(() => window.postfitDashboard.frame())));
+    check(a.id === b.id, `both pages show one frame (${a.id}, ${b.id})`);
+    check(b.have[0] === 1, "the second page has line 0, sent before it opened");
+    let common = 0;
+    for (let l = 0; l < a.lines; l++) {
+      if (!(a.have[l] && b.have[l])) continue;
+      common++;
+      for (let i = 0; i < a.pixels; i++) {
+        const k = l * a.pixels + i;
+        check(a.trace[k] === b.trace[k], `line ${l} pixel ${i}: ${a.trace[k]} vs ${b.trace[k]}`);
+      }
+    }
+    check(common >= seenByOne, `${common} lines in common, the first page had ${seenByOne}`);
+    await one.click(byId("cancel-job"));
+    await waitIdle(one);
+    await waitIdle(two);
+    return { frame_id: a.id, common_lines: common, second_opened_after: seenByOne };
+  },
+
+  /** With an observer token: controls disabled with the reason, a forced call refused. */
+  async observer() {
+    const page = await open();
+    await page.waitForSelector(`${byId("token-input")}:visible`);
+    await page.fill(byId("token-input"), options.token);
+    await page.press(byId("token-input"), "Enter");
+    await waitConnected(page);
+    await until(page, () => document.getElementById("role")?.dataset.role === "observer");
+    const role = await page.textContent("#role");
+    const gates = {};
+    for (const id of ["start-prescan", "start-frame", "cancel-job", "acquire-control", "release-control", "clear-fault"]) {
+      gates[id] = await page.evaluate((id) => {
+        const b = document.querySelector(`[data-testid="${id}"]`);
+        return { disabled: b.disabled, title: b.title };
+      }, id);
+      check(gates[id].disabled, `${id} is disabled`);
+      check(gates[id].title.length > 0, `${id} says why`);
+    }
+    check(/observer/.test(gates["start-frame"].title), `start-frame's reason names the role: ${gates["start-frame"].title}`);
+    // Force the button on and click it: the daemon must refuse.
+    await page.evaluate(() => {
+      const b = document.querySelector('[data-testid="start-frame"]');
+      b.disabled = false;
+      b.click();
+    });
+    await until(page, () => /refused/.test(document.querySelector('[data-testid="message"]').textContent));
+    const message = await page.textContent(byId("message"));
+    check(/PERMISSION_DENIED/.test(message), `the refusal is shown: ${message}`);
+    const url = page.url();
+    check(!url.includes(options.token), "the token is not in the URL");
+    const stored = await page.evaluate(() => ({ local: JSON.stringify(localStorage), session: sessionStorage.getItem("postfit.token") }));
+    check(!stored.local.includes(options.token), "the token is not in localStorage");
+    check(stored.session === options.token, "the token is in sessionStorage");
+    const state = await page.textContent(byId("state"));
+    return { role, message, state, gates };
+  },
+
+  /** A refused settings submit shows the error at its field and changes nothing. */
+  async settings() {
+    const page = await open();
+    await waitConnected(page);
+    const form = byId("settings-form");
+    await until(page, () => document.querySelector('[name="pixels"]').value !== "");
+    const before = await page.inputValue(`${form} [name="pixels"]`);
+    await page.fill(`${form} [name="pixels"]`, String(options.bad_pixels ?? 1));
+    await page.click(byId("settings-apply"));
+    await until(page, () => document.querySelector('[data-testid="error-pixels"]').textContent !== "");
+    const error = await page.textContent(byId("error-pixels"));
+    const others = await page.evaluate(() =>
+      [...document.querySelectorAll(".field-error")].filter((e) => e.dataset.testid !== "error-pixels" && e.textContent !== "").length,
+    );
+    check(others === 0, "no other field is marked");
+    const note = await page.textContent(byId("settings-note"));
+    return { before, error, note };
+  },
+
+  /** The page says "disconnected" while the daemon is away and comes back. */
+  async restart() {
+    const page = await open();
+    await waitConnected(page);
+    step("connected");
+    await page.waitForSelector(`${byId("connection")}[data-state="disconnected"]`);
+    const text = await page.textContent(byId("connection"));
+    check(text === "disconnected", `the page says ${text}`);
+    step("disconnected");
+    await waitForStdin("GO");
+    await page.waitForSelector(`${byId("connection")}[data-state="connected"]`);
+    const state = await page.textContent(byId("state"));
+    return { disconnected_text: text, state_after: state };
+  },
+
+  /** Figures for BENCHMARKS.md and the README's screenshot: time to the first status
+   * painted over several loads; then a frame the caller starts (real-time clock), a
+   * screenshot mid-frame, and when each line was painted (wall clock, ms). */
+  async bench() {
+    const firstStatusMs = [];
+    for (let i = 0; i < (options.loads ?? 5); i++) {
+      const page = await open();
+      await waitConnected(page);
+      firstStatusMs.push(await page.evaluate(() => performance.getEntriesByName("postfit:first-status-painted")[0]?.startTime ?? null));
+      await page.close();
+    }
+    const page = await open();
+    await waitConnected(page);
+    step("ready");
+    await waitForStdin("GO");
+    await until(page, (n) => (window.postfitDashboard.frame()?.count ?? 0) >= n && document.querySelector('[data-testid="state"]').dataset.state === "scanning", options.at_line ?? 32);
+    if (options.screenshot) {
+      mkdirSync(dirname(options.screenshot), { recursive: true });
+      await page.screenshot({ path: options.screenshot, fullPage: true });
+    }
+    const frameId = await waitFrameComplete(page);
+    const painted = await page.evaluate(() => {
+      const l = window.postfitDashboard.latency();
+      return l.paintedMs.map((t) => (t === undefined ? null : l.timeOrigin + t));
+    });
+    return { first_status_ms: firstStatusMs, frame_id: frameId, painted_epoch_ms: painted };
+  },
+
+  /** 50 frames in a row in one page: the JS heap stays bounded. */
+  async heap() {
+    const page = await open();
+    await waitConnected(page);
+    const frames = options.frames ?? 50;
+    const heap = [];
+    const snapshots = [];
+    let last = await page.evaluate(() => window.postfitDashboard.frame()?.id ?? "");
+    for (let i = 1; i <= frames; i++) {
+      await page.waitForSelector(`${byId("start-frame")}:enabled`);
+      await page.click(byId("start-frame"));
+      last = await waitFrameComplete(page, last);
+      await waitIdle(page);
+      if (i === 5 || i % 10 === 0) heap.push({ frame: i, bytes: await heapBytes(page) });
+      if (options.snapshot && i === 5) snapshots.push(await heapByName(page));
+    }
+    if (options.snapshot) {
+      const after = await heapByName(page);
+      const grew = [...after].map(([k, [size, count]]) => [k, size - (snapshots[0].get(k)?.[0] ?? 0), count - (snapshots[0].get(k)?.[1] ?? 0)]);
+      grew.sort((a, b) => b[1] - a[1]);
+      console.log("GREW " + JSON.stringify(grew.slice(0, 25)));
+    }
+    return { frames, heap };
+  },
+};
+
+let code = 0;
+try {
+  const run = scenarios[scenario];
+  if (!run) throw new Error(`no scenario ${scenario}`);
+  const result = await run();
+  result.console_errors = consoleErrors;
+  console.log(`RESULT ${JSON.stringify(result)}`);
+} catch (e) {
+  console.log(`FAILED ${e?.stack ?? e}`);
+  for (const [i, p] of pages.entries()) {
+    const seen = await p
+      .evaluate(() => ({
+        connection: document.querySelector('[data-testid="connection"]')?.textContent,
+        state: document.querySelector('[data-testid="state"]')?.textContent,
+        message: document.querySelector('[data-testid="message"]')?.textContent,
+        frame: (({ id, count, lines } = window.postfitDashboard?.frame() ?? {}) => ({ id, count, lines }))(),
+      }))
+      .catch((err) => String(err));
+    console.log(`page ${i}: ${JSON.stringify(seen)}`);
+  }
+  if (consoleErrors.length) console.log(`console errors: ${JSON.stringify(consoleErrors)}`);
+  code = 1;
+} finally {
+  for (const ctx of contexts) await ctx.close().catch(() => undefined);
+  for (const dir of userDataDirs) rmSync(dir, { recursive: true, force: true });
+  stdin.close();
+}
+process.exit(code);
