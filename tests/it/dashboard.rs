@@ -459,6 +459,18 @@ async fn browser_start_frame_runs_to_the_end_and_the_canvas_holds_getframes_pixe
 }
 
 #[tokio::test]
+async fn browser_hidden_tabs_close_their_streams_so_a_fourth_tab_connects() {
+    let Some(web) = web_dir("tabs") else {
+        return;
+    };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(small_frame).await;
+    let run = run_scenario(&web, d.addr, "tabs", serde_json::json!({}), no_steps).await;
+    assert_eq!(run.result["fourth_tab_state"], "idle", "{}", run.result);
+    d.stop().await;
+}
+
+#[tokio::test]
 async fn browser_a_second_page_opened_mid_frame_shows_the_same_lines() {
     let Some(web) = web_dir("midframe") else {
         return;

@@ -111,7 +111,7 @@ const SEVERITY_NAMES: Record<number, string> = {
   [FaultSeverity.CRITICAL]: "critical",
 };
 
-function setConnection(state: "connecting" | "connected" | "disconnected", why = ""): void {
+function setConnection(state: "connecting" | "connected" | "disconnected" | "paused", why = ""): void {
   const c = $("connection");
   c.dataset.state = state;
   c.textContent = state;
@@ -204,6 +204,17 @@ function renderControls(): void {
   gate("acquire-control", roleRefusal ?? (ownsLease() ? "this tab holds control" : holder !== undefined ? `control is held by ${holder}` : null));
   gate("renew-control", roleRefusal ?? (ownsLease() ? null : "this tab holds no lease"));
   gate("release-control", roleRefusal ?? (ownsLease() ? null : "this tab holds no lease"));
+  gate("settings-apply", settingsRefusal());
+}
+
+/** Why this tab may not change the scan settings, or null: they need the admin role. */
+function settingsRefusal(): string | null {
+  if (!tab.connected) return "disconnected from postfitd";
+  if (tab.who && tab.who.role !== "admin") return `your token (${tab.who.name}) has the ${tab.who.role} role: scan settings need admin`;
+  if (tab.who === null && tab.status) return "no accepted token";
+  const holder = tab.status?.controlHolder;
+  if (holder !== undefined && !ownsLease()) return `control is held by ${holder}`;
+  return null;
 }
 
 const LEASE_S = 30;
@@ -639,13 +650,51 @@ async function onConnected(): Promise<void> {
   document.body.dataset.ready = "true";
 }
 
+// A browser gives one host at most six HTTP/1.1 connections, and each gRPC-Web stream
+// holds one: a hidden tab closes its streams (status, scope, frame) until it is shown
+// again, so tabs in the background do not starve the one in front.
+let statusAbort: AbortController | null = null;
+
+const hidden = (): boolean => document.visibilityState === "hidden";
+
+function untilShown(): Promise<void> {
+  return new Promise((resolve) => {
+    const check = (): void => {
+      if (hidden()) return;
+      document.removeEventListener("visibilitychange", check);
+      resolve();
+    };
+    document.addEventListener("visibilitychange", check);
+    check();
+  });
+}
+
+/** Closes every stream of this tab (the lease, renewed by unary calls, is kept). */
+function closeStreams(): void {
+  tab.connected = false;
+  watching?.abort.abort();
+  watching = null;
+  scope?.stop();
+  renderControls();
+}
+
 async function statusLoop(): Promise<never> {
   let backoffMs = 250;
+  document.addEventListener("visibilitychange", () => {
+    if (hidden()) statusAbort?.abort();
+  });
   for (;;) {
+    if (hidden()) {
+      closeStreams();
+      setConnection("paused", "this tab is hidden: its streams are closed until it is shown");
+      await untilShown();
+    }
+    const abort = new AbortController();
+    statusAbort = abort;
     try {
       setConnection(tab.connected ? "connected" : "connecting");
       let first = true;
-      for await (const ev of scanner.watchStatus({})) {
+      for await (const ev of scanner.watchStatus({}, { signal: abort.signal })) {
         onEvent(ev);
         if (first) {
           first = false;
@@ -655,18 +704,15 @@ async function statusLoop(): Promise<never> {
       }
       throw new Error("the status stream ended (postfitd stopped?)");
     } catch (e) {
+      if (abort.signal.aborted && hidden()) continue;
       if (isUnauthenticated(e)) {
         tab.connected = false;
         setConnection("disconnected", describe(e));
         await askToken(token() ? "the token was refused: give another" : "this daemon needs a token");
         continue;
       }
-      tab.connected = false;
-      watching?.abort.abort();
-      watching = null;
-      scope?.stop();
+      closeStreams();
       setConnection("disconnected", describe(e));
-      renderControls();
       await delay(backoffMs);
       backoffMs = Math.min(backoffMs * 2, 5000);
     }

@@ -255,6 +255,37 @@ const scenarios = {
     return { frame_id: a.id, common_lines: common, second_opened_after: seenByOne };
   },
 
+  /** Tabs of one browser: a hidden tab closes its streams, so a fourth tab connects
+   * beside three hidden ones (one host gets six HTTP/1.1 connections, and three
+   * visible tabs hold two streams each), and a tab shown again comes back. */
+  async tabs() {
+    const setHidden = (page, hidden) =>
+      page.evaluate((h) => {
+        Object.defineProperty(document, "visibilityState", { value: h ? "hidden" : "visible", configurable: true });
+        document.dispatchEvent(new Event("visibilitychange"));
+      }, hidden);
+    const hiddenTabs = [];
+    for (let i = 0; i < 3; i++) {
+      const page = await open();
+      await waitConnected(page);
+      await setHidden(page, true);
+      await page.waitForSelector(`${byId("connection")}[data-state="paused"]`);
+      hiddenTabs.push(page);
+    }
+    const front = await open();
+    await waitConnected(front);
+    const state = await front.textContent(byId("state"));
+    check(state === "idle", `the fourth tab shows ${state}`);
+    await setHidden(front, true);
+    await front.waitForSelector(`${byId("connection")}[data-state="paused"]`);
+    await setHidden(hiddenTabs[0], false);
+    await hiddenTabs[0].waitForSelector(`${byId("connection")}[data-state="connected"]`);
+    const paused = [];
+    for (const p of hiddenTabs.slice(1)) paused.push(await p.getAttribute(byId("connection"), "data-state"));
+    check(paused.every((s) => s === "paused"), `the tabs still hidden say ${paused}`);
+    return { fourth_tab_state: state, still_hidden: paused };
+  },
+
   /** With an observer token: controls disabled with the reason, a forced call refused. */
   async observer() {
     const page = await open();
@@ -265,7 +296,7 @@ const scenarios = {
     await until(page, () => document.getElementById("role")?.dataset.role === "observer");
     const role = await page.textContent("#role");
     const gates = {};
-    for (const id of ["start-prescan", "start-frame", "cancel-job", "acquire-control", "release-control", "clear-fault"]) {
+    for (const id of ["start-prescan", "start-frame", "cancel-job", "acquire-control", "release-control", "clear-fault", "settings-apply"]) {
       gates[id] = await page.evaluate((id) => {
         const b = document.querySelector(`[data-testid="${id}"]`);
         return { disabled: b.disabled, title: b.title };
@@ -274,6 +305,7 @@ const scenarios = {
       check(gates[id].title.length > 0, `${id} says why`);
     }
     check(/observer/.test(gates["start-frame"].title), `start-frame's reason names the role: ${gates["start-frame"].title}`);
+    check(/admin/.test(gates["settings-apply"].title), `settings-apply's reason names the role it needs: ${gates["settings-apply"].title}`);
     // Force the button on and click it: the daemon must refuse.
     await page.evaluate(() => {
       const b = document.querySelector('[data-testid="start-frame"]');
