@@ -121,6 +121,13 @@ struct StreamLabels {
     stream: &'static str,
 }
 
+/// `{drive_mode}` of a frame.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, EncodeLabelSet)]
+struct ModeLabels {
+    /// `postfit`, `open_loop` or `closed_loop`.
+    drive_mode: &'static str,
+}
+
 /// `{state}` of the scanner.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, EncodeLabelSet)]
 struct StateLabels {
@@ -159,13 +166,21 @@ pub struct Metrics {
     /// RMS drive change between the last frame's fit and the fit before it.
     fit_drift: GaugeF64,
     /// Truth of the last simulated frame: RMS position error / range.
-    frame_error_rms: GaugeF64,
+    frame_error_rms: Family<ModeLabels, GaugeF64>,
     /// Truth of the last simulated frame: largest |position error| / range.
-    frame_error_max: GaugeF64,
+    frame_error_max: Family<ModeLabels, GaugeF64>,
     /// Truth of the last simulated frame: RMS random motion.
-    frame_noise: GaugeF64,
+    frame_noise: Family<ModeLabels, GaugeF64>,
     /// Truth of the last simulated frame: RMS deterministic high-frequency error.
-    frame_ringing: GaugeF64,
+    frame_ringing: Family<ModeLabels, GaugeF64>,
+    /// Last simulated frame of each mode: RMS height error against the ideal image.
+    frame_height_error: Family<ModeLabels, GaugeF64>,
+    /// Last simulated frame of each mode: fine-feature contrast over the ideal's.
+    frame_fine_contrast: Family<ModeLabels, GaugeF64>,
+    /// Last monitored frame of each mode: the worst line's monitored tracking error.
+    frame_monitor_error_max: Family<ModeLabels, GaugeF64>,
+    /// Frames stored since start, by drive mode.
+    frames_stored: Family<ModeLabels, Counter>,
     /// Server streams open now, by kind.
     stream_clients: Family<StreamLabels, Gauge>,
     /// Messages server streams missed because their client read too slowly, by kind.
@@ -211,10 +226,14 @@ impl Metrics {
             fit_compute: Histogram::new(exponential_buckets(1e-5, 2.0, 16)),
             fit_residual: Family::default(),
             fit_drift: GaugeF64::default(),
-            frame_error_rms: GaugeF64::default(),
-            frame_error_max: GaugeF64::default(),
-            frame_noise: GaugeF64::default(),
-            frame_ringing: GaugeF64::default(),
+            frame_error_rms: Family::default(),
+            frame_error_max: Family::default(),
+            frame_noise: Family::default(),
+            frame_ringing: Family::default(),
+            frame_height_error: Family::default(),
+            frame_fine_contrast: Family::default(),
+            frame_monitor_error_max: Family::default(),
+            frames_stored: Family::default(),
             stream_clients: Family::default(),
             stream_lagged: Family::default(),
             max_lateness: GaugeF64::default(),
@@ -276,27 +295,50 @@ impl Metrics {
         );
         registry.register_with_unit(
             "frame_position_error_rms",
-            "Last simulated frame: RMS true position error over whole lines, as a fraction of the scan range",
+            "Last simulated frame of each drive mode: RMS true position error over whole lines, as a fraction of the scan range",
             Unit::Other("ratio".into()),
             metrics.frame_error_rms.clone(),
         );
         registry.register_with_unit(
             "frame_position_error_max",
-            "Last simulated frame: largest true position error over whole lines, as a fraction of the scan range",
+            "Last simulated frame of each drive mode: largest true position error over whole lines, as a fraction of the scan range",
             Unit::Other("ratio".into()),
             metrics.frame_error_max.clone(),
         );
         registry.register_with_unit(
             "frame_position_noise_rms",
-            "Last simulated frame: RMS random (cycle-to-cycle) motion",
+            "Last simulated frame of each drive mode: RMS random (cycle-to-cycle) motion",
             Unit::Meters,
             metrics.frame_noise.clone(),
         );
         registry.register_with_unit(
             "frame_position_ringing_rms",
-            "Last simulated frame: RMS deterministic high-frequency position error",
+            "Last simulated frame of each drive mode: RMS deterministic high-frequency position error",
             Unit::Meters,
             metrics.frame_ringing.clone(),
+        );
+        registry.register_with_unit(
+            "frame_height_error_rms",
+            "Last simulated frame of each drive mode: RMS height error against the ideal image of the sample at the same pixels",
+            Unit::Meters,
+            metrics.frame_height_error.clone(),
+        );
+        registry.register_with_unit(
+            "frame_fine_contrast",
+            "Last simulated frame of each drive mode: contrast of the sample's fine features over the ideal image's (1 = as sharp)",
+            Unit::Other("ratio".into()),
+            metrics.frame_fine_contrast.clone(),
+        );
+        registry.register_with_unit(
+            "frame_monitor_error_max",
+            "Last monitored frame of each drive mode: the worst line's tracking error seen by the sensor (read, not fed back), as a fraction of the scan range",
+            Unit::Other("ratio".into()),
+            metrics.frame_monitor_error_max.clone(),
+        );
+        registry.register(
+            "frames_stored_by_mode",
+            "Frames stored since start, by drive mode (postfit, open_loop, closed_loop)",
+            metrics.frames_stored.clone(),
         );
         registry.register(
             "stream_clients",
@@ -449,13 +491,44 @@ impl Metrics {
         if let Some(drift) = meta.drift_since_previous_fit_v {
             self.fit_drift.set(drift);
         }
+        let mode = ModeLabels {
+            drive_mode: meta.settings.drive_mode.name(),
+        };
+        self.frames_stored.get_or_create(&mode).inc();
         if let Some(t) = &meta.truth
             && t.range_um > 0.0
         {
-            self.frame_error_rms.set(t.rms_error_um / t.range_um);
-            self.frame_error_max.set(t.max_error_um / t.range_um);
-            self.frame_noise.set(t.noise_rms_um * 1e-6);
-            self.frame_ringing.set(t.ringing_rms_um * 1e-6);
+            self.frame_error_rms
+                .get_or_create(&mode)
+                .set(t.rms_error_um / t.range_um);
+            self.frame_error_max
+                .get_or_create(&mode)
+                .set(t.max_error_um / t.range_um);
+            self.frame_noise
+                .get_or_create(&mode)
+                .set(t.noise_rms_um * 1e-6);
+            self.frame_ringing
+                .get_or_create(&mode)
+                .set(t.ringing_rms_um * 1e-6);
+        }
+        if let Some(f) = &meta.fidelity {
+            self.frame_height_error
+                .get_or_create(&mode)
+                .set(f.height_rms_error_nm * 1e-9);
+            if let Some(ratio) = f.fine_contrast_ratio {
+                self.frame_fine_contrast.get_or_create(&mode).set(ratio);
+            }
+        }
+        if let Some(worst) = meta
+            .monitor_error_pct
+            .iter()
+            .flatten()
+            .copied()
+            .reduce(f64::max)
+        {
+            self.frame_monitor_error_max
+                .get_or_create(&mode)
+                .set(worst / 100.0);
         }
     }
 

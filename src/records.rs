@@ -7,7 +7,7 @@ use std::time::SystemTime;
 
 use serde::{Deserialize, Serialize};
 
-use postfit_core::postfit::{Fit, OrderResidual, TruthMetrics};
+use postfit_core::postfit::{Fit, ImageFidelity, OrderResidual, TruthMetrics};
 use postfit_core::scan::ScanSettings;
 
 /// Where a fit came from.
@@ -56,8 +56,10 @@ pub struct FrameMeta {
     pub created_at: SystemTime,
     /// The scan settings.
     pub settings: ScanSettings,
-    /// The fit that drove it.
-    pub fit: FitRecord,
+    /// The fit that drove it: postfit frames have one, open- and closed-loop frames
+    /// none.
+    #[serde(default)]
+    pub fit: Option<FitRecord>,
     /// The prescan run for it, if one was.
     pub prescan_id: Option<String>,
     /// Device time its first line started, s.
@@ -68,6 +70,13 @@ pub struct FrameMeta {
     pub prescan_duration_s: f64,
     /// Truth metrics (simulator only).
     pub truth: Option<TruthMetrics>,
+    /// Fidelity against the ideal image of the sample (simulator only).
+    #[serde(default)]
+    pub fidelity: Option<ImageFidelity>,
+    /// Per line, the monitored tracking error, % of the range (`None` for a line the
+    /// sensor gave no reading on; empty when the sensor was not monitored).
+    #[serde(default)]
+    pub monitor_error_pct: Vec<Option<f64>>,
     /// RMS drive change between this frame's fit and the previous one, V.
     pub drift_since_previous_fit_v: Option<f64>,
     /// The frame's files.

@@ -10,6 +10,7 @@
 //! | module | owns |
 //! |---|---|
 //! | [`binning`] | a scan line's samples into trace and retrace pixels (pure) |
+//! | [`monitor`] | the sensor read while imaging: each line's tracking error and span (pure) |
 //! | [`gsf`] | the GSF format (the `postfit-gsf` crate): writer and reader, no file system |
 //! | [`store`] | the frame directory layout, atomic writes, listing, state files |
 //! | [`durability`] | how writes are synced (a slowed or gated sync for tests) |
@@ -19,12 +20,14 @@
 pub mod binning;
 pub mod durability;
 pub mod index;
+pub mod monitor;
 pub mod store;
 pub mod writer;
 
 pub use binning::LineBinning;
 pub use durability::{Durability, OsDurability, SlowDurability};
 pub use index::FrameIndex;
+pub use monitor::{LineCheck, LineMonitor};
 pub use postfit_gsf as gsf;
 pub use postfit_gsf::{GsfData, GsfError, GsfImage, read_gsf, write_gsf};
 pub use store::{FrameFiles, FrameStore, StorageSettings, StoreError};

@@ -11,8 +11,8 @@ use crate::device::{
     JobKind, JobState, PhaseTrigger, PrescanRecord, ScannerState, Severity, SimFault,
     StatusSnapshot, TelemetryBatch,
 };
-use postfit_core::postfit::{OrderResidual, TruthMetrics};
-use postfit_core::scan::{FitOrderMode, RefitPolicy, ScanSettings, ScanSettingsPatch};
+use postfit_core::postfit::{ImageFidelity, OrderResidual, TruthMetrics};
+use postfit_core::scan::{DriveMode, FitOrderMode, RefitPolicy, ScanSettings, ScanSettingsPatch};
 
 /// `InjectFault.at_phase`: empty for now, otherwise a phase such as `"refine"`,
 /// `"line"` or `"line 3/256"`, parsed once here.
@@ -144,7 +144,36 @@ pub fn settings(s: &ScanSettings) -> pb::ScanSettings {
             } as i32,
             refit_max_age_s: Some(s.refit_max_age_s),
             lead_in_cycles: Some(s.lead_in_cycles),
+            drive_mode: drive_mode(s.drive_mode) as i32,
+            monitor_sensor: Some(s.monitor_sensor),
+            monitor_max_error_pct: Some(s.monitor_max_error_pct),
         }
+    }
+}
+
+/// A drive mode as the API names it.
+pub fn drive_mode(m: DriveMode) -> pb::DriveMode {
+    match m {
+        DriveMode::Postfit => pb::DriveMode::Postfit,
+        DriveMode::OpenLoop => pb::DriveMode::OpenLoop,
+        DriveMode::ClosedLoop => pb::DriveMode::ClosedLoop,
+    }
+}
+
+/// A drive mode from the API: `None` when unset (UNSPECIFIED).
+///
+/// # Errors
+///
+/// `INVALID_ARGUMENT` naming `field` for a value outside the proto's enum.
+pub fn drive_mode_from(value: i32, field: &str) -> Result<Option<DriveMode>, Status> {
+    match pb::DriveMode::try_from(value) {
+        Ok(pb::DriveMode::Unspecified) => Ok(None),
+        Ok(pb::DriveMode::Postfit) => Ok(Some(DriveMode::Postfit)),
+        Ok(pb::DriveMode::OpenLoop) => Ok(Some(DriveMode::OpenLoop)),
+        Ok(pb::DriveMode::ClosedLoop) => Ok(Some(DriveMode::ClosedLoop)),
+        Err(_) => Err(Status::invalid_argument(format!(
+            "{field} = {value} is not a DriveMode (1 = POSTFIT, 2 = OPEN_LOOP, 3 = CLOSED_LOOP)"
+        ))),
     }
 }
 
@@ -192,6 +221,9 @@ pub fn settings_patch(s: pb::ScanSettings) -> Result<ScanSettingsPatch, Status> 
             refit_policy,
             refit_max_age_s: s.refit_max_age_s,
             lead_in_cycles: s.lead_in_cycles,
+            drive_mode: drive_mode_from(s.drive_mode, "settings.drive_mode")?,
+            monitor_sensor: s.monitor_sensor,
+            monitor_max_error_pct: s.monitor_max_error_pct,
         })
     }
 }
@@ -300,16 +332,17 @@ impl From<&PrescanRecord> for pb::Prescan {
     }
 }
 
-/// The truth metrics of a simulated drive, in the API's units.
-pub fn truth(m: &TruthMetrics) -> pb::TruthMetrics {
-    {
-        pb::TruthMetrics {
-            rms_error_pct: m.rms_error_pct(),
-            max_error_pct: m.max_error_pct(),
-            rms_error_nm: m.rms_error_um * 1e3,
-            noise_rms_nm: m.noise_rms_um * 1e3,
-            ringing_rms_nm: m.ringing_rms_um * 1e3,
-        }
+/// The truth metrics of a simulated drive, with the image's fidelity when known, in
+/// the API's units.
+pub fn truth(m: &TruthMetrics, fidelity: Option<&ImageFidelity>) -> pb::TruthMetrics {
+    pb::TruthMetrics {
+        rms_error_pct: m.rms_error_pct(),
+        max_error_pct: m.max_error_pct(),
+        rms_error_nm: m.rms_error_um * 1e3,
+        noise_rms_nm: m.noise_rms_um * 1e3,
+        ringing_rms_nm: m.ringing_rms_um * 1e3,
+        height_rms_error_nm: fidelity.map(|f| f.height_rms_error_nm),
+        fine_contrast_ratio: fidelity.and_then(|f| f.fine_contrast_ratio),
     }
 }
 
@@ -319,12 +352,12 @@ impl From<&FrameMeta> for pb::Frame {
             id: f.id.clone(),
             created_at: Some(timestamp(f.created_at)),
             settings: Some(settings(&f.settings)),
-            fit: Some((&f.fit).into()),
+            fit: f.fit.as_ref().map(Into::into),
             prescan_id: f.prescan_id.clone().unwrap_or_default(),
             started_device_s: f.started_device_s,
             duration_s: f.duration_s,
             prescan_duration_s: f.prescan_duration_s,
-            truth: f.truth.as_ref().map(truth),
+            truth: f.truth.as_ref().map(|t| truth(t, f.fidelity.as_ref())),
             drift_since_previous_fit_v: f.drift_since_previous_fit_v,
             files: f.files.clone(),
             pixels: f.pixels,
@@ -333,6 +366,12 @@ impl From<&FrameMeta> for pb::Frame {
             retrace_um: Vec::new(),
             warnings: f.warnings.clone(),
             served_line_rate_hz: f.served_line_rate_hz,
+            drive_mode: drive_mode(f.settings.drive_mode) as i32,
+            monitor_error_pct: f
+                .monitor_error_pct
+                .iter()
+                .map(|e| e.unwrap_or(f64::NAN))
+                .collect(),
         }
     }
 }
@@ -345,6 +384,7 @@ impl From<&FrameLine> for pb::FrameLine {
             lines: l.lines,
             trace_um: l.trace_um.clone(),
             retrace_um: l.retrace_um.clone(),
+            monitor_error_pct: l.monitor_error_pct,
         }
     }
 }

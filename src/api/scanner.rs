@@ -351,8 +351,16 @@ impl ScannerService for ScannerApi {
         &self,
         request: Request<pb::StartFrameRequest>,
     ) -> Result<Response<pb::Job>, Status> {
-        self.leases.check(&request.into_inner().lease_id)?;
-        let job = self.device.request(Command::StartFrame).await?;
+        let request = request.into_inner();
+        self.leases.check(&request.lease_id)?;
+        let job = match super::convert::drive_mode_from(request.drive_mode, "drive_mode")? {
+            Some(mode) => {
+                self.device
+                    .request(|reply| Command::StartFrameIn(mode, reply))
+                    .await?
+            }
+            None => self.device.request(Command::StartFrame).await?,
+        };
         Ok(Response::new((&job).into()))
     }
 
@@ -558,6 +566,7 @@ impl ScannerApi {
             )));
         }
         let id = id.to_string();
+        let monitored = meta.monitor_error_pct.clone();
         Ok(Response::new(self.stream(slot, move |tx| async move {
             for l in 0..lines as usize {
                 let line = pb::FrameLine {
@@ -566,6 +575,7 @@ impl ScannerApi {
                     lines,
                     trace_um: trace[l * pixels..(l + 1) * pixels].to_vec(),
                     retrace_um: retrace[l * pixels..(l + 1) * pixels].to_vec(),
+                    monitor_error_pct: monitored.get(l).copied().flatten(),
                 };
                 if tx.send(Ok(line)).await.is_err() {
                     return;

@@ -103,7 +103,9 @@ impl SimulatorService for SimulatorApi {
             serde_json::from_value(truth["metrics"].clone()).ok();
         Ok(Response::new(pb::FrameTruth {
             frame_id: id,
-            metrics: metrics.as_ref().map(super::convert::truth),
+            metrics: metrics
+                .as_ref()
+                .map(|m| super::convert::truth(m, meta.fidelity.as_ref())),
             trace_x_um: numbers("trace_x_um"),
             retrace_x_um: numbers("retrace_x_um"),
             pixels: meta.pixels,

@@ -1,20 +1,29 @@
-//! The frame job, as named steps over the [`Device`]: refit by policy (or fall back to
-//! the last good fit), take the fit for the frame, lead in on the first line, acquire
-//! the lines open-loop with the sensor off (each written a block at a time, binned
-//! into pixels by [`crate::acquisition::binning`] and published as it ends), then
-//! store the frame.
+//! The frame job, as named steps over the [`Device`], in one of three drive modes:
+//!
+//! - postfit: refit by policy (or fall back to the last good fit), take the fit for
+//!   the frame, and write its drive open-loop;
+//! - open loop: write the linear triangle (position over the nominal sensitivity);
+//! - closed loop: the prescan PID on the sensor throughout the image.
+//!
+//! Then lead in on the first line and acquire the lines (open-loop ones written a block
+//! at a time, binned into pixels by [`crate::acquisition::binning`] and published as
+//! each ends), and store the frame. In the open-loop modes the sensor is off, or read
+//! and never fed back (`scan.monitor_sensor`): each line's tracking error is recorded,
+//! and a line the scanner did not follow faults the job, naming the line.
 
 use std::sync::Arc;
 use std::time::SystemTime;
 
 use super::phase::Phase;
+use super::scanner::Reading;
 use super::settings::PrescanFailure;
 use super::thread::{Device, Stop};
 use super::{EventKind, FitRecord, FrameLine, FrameMeta, ScannerState, Severity};
-use crate::acquisition::LineBinning;
-use postfit_core::control::ScanLine;
+use crate::acquisition::{LineBinning, LineCheck, LineMonitor};
+use postfit_core::control::{Pid, ScanLine};
+use postfit_core::postfit::ImageFidelity;
 use postfit_core::postfit::truth::{TruthAccumulator, TruthMetrics};
-use postfit_core::scan::ScanSettings;
+use postfit_core::scan::{DriveMode, ScanSettings};
 
 /// What the refit step leaves for the frame.
 struct Refit {
@@ -24,6 +33,9 @@ struct Refit {
     duration_s: f64,
     /// The frame's warnings so far.
     warnings: Vec<String>,
+    /// Whether the prescan failed and the frame falls back to the last good fit (the
+    /// sensor is then not to be trusted for monitoring either).
+    fell_back: bool,
 }
 
 /// The images of a frame, pixel 0 at the left, line 0 first.
@@ -38,19 +50,48 @@ struct Acquired {
     retrace_x: Vec<f64>,
     /// Truth metrics, when the scanner knows its true position.
     truth: Option<TruthMetrics>,
+    /// Fidelity against the ideal image, when the scanner knows its sample.
+    fidelity: Option<ImageFidelity>,
+    /// Per line, its monitored tracking error, % of the range (`None`: no reading);
+    /// empty when unmonitored.
+    monitor_error_pct: Vec<Option<f64>>,
+    /// Monitored lines on which the sensor gave no reading at all.
+    blind_lines: u32,
     /// Whether it did.
     has_truth: bool,
     /// Device time the first line started, s.
     first_line_s: f64,
 }
 
+/// How a frame's lines are driven.
+enum Drive {
+    /// One line of drive samples, written open-loop (postfit's fitted drive, or the
+    /// open-loop mode's linear triangle).
+    Table(Vec<f64>),
+    /// The prescan PID on the sensor, sample by sample (closed-loop mode).
+    Pid(Pid),
+}
+
+/// What the sensor is doing while imaging.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Sensing {
+    /// Off (the paper's postfitting: sensor off while imaging).
+    Off,
+    /// Read, never fed back (`scan.monitor_sensor`).
+    Monitored,
+    /// Fed back (closed-loop mode).
+    FedBack,
+}
+
 impl Device {
-    /// A frame job: refit by policy, lead in, acquire the lines, store the frame.
-    pub(super) fn frame_job(&mut self) -> Result<(), Stop> {
+    /// A frame job in `mode`: for postfit refit by policy and take the fit; lead in,
+    /// acquire the lines, store the frame.
+    pub(super) fn frame_job(&mut self, mode: DriveMode) -> Result<(), Stop> {
         let line = self.line()?;
-        let settings = self.settings.clone();
+        let mut settings = self.settings.clone();
+        settings.drive_mode = mode;
         let started = self.io.time_s();
-        let refit = self.needs_refit();
+        let refit = mode == DriveMode::Postfit && self.needs_refit();
         let frame_samples =
             line.samples() * (settings.lead_in_cycles as usize + settings.lines as usize);
         self.progress_total = frame_samples
@@ -59,36 +100,101 @@ impl Device {
             } else {
                 0
             };
-        let previous_fit = self.fit.as_ref().map(|f| f.fit.clone());
+        let sensing = match mode {
+            DriveMode::ClosedLoop => Sensing::FedBack,
+            _ if settings.monitor_sensor => Sensing::Monitored,
+            _ => Sensing::Off,
+        };
+        if sensing == Sensing::FedBack && !self.info.closed_loop {
+            return Err(Stop::Failed(format!(
+                "the {} backend cannot close a loop at its sample rate: it cannot image in closed-loop mode",
+                self.info.kind
+            )));
+        }
+        let (record, refit_result, drift_v) = if mode == DriveMode::Postfit {
+            let previous_fit = self.fit.as_ref().map(|f| f.fit.clone());
+            let refit_result = self.refit_for_frame(&line, &settings, refit, started)?;
+            let record = self.fit_for_frame(&line, &settings)?;
+            let drift_v = previous_fit
+                .filter(|_| refit_result.prescan_id.is_some())
+                .map(|prev| prev.rms_difference_v(&record.fit, &line));
+            (Some(record), refit_result, drift_v)
+        } else {
+            let none = Refit {
+                prescan_id: None,
+                duration_s: 0.0,
+                warnings: Vec::new(),
+                fell_back: false,
+            };
+            (None, none, None)
+        };
         let Refit {
             prescan_id,
             duration_s: prescan_duration_s,
             mut warnings,
-        } = self.refit_for_frame(&line, &settings, refit, started)?;
-        let record = self.fit_for_frame(&line, &settings)?;
+            fell_back,
+        } = refit_result;
+        let sensing = if fell_back && sensing == Sensing::Monitored {
+            warnings.push(
+                "the lines were not monitored: the sensor failed the prescan, so its readings are not trusted for this frame".into(),
+            );
+            Sensing::Off
+        } else {
+            sensing
+        };
+        let mut drive = match (&record, mode) {
+            (Some(record), _) => Drive::Table(record.fit.drive_line(&line)),
+            (None, DriveMode::OpenLoop) => Drive::Table(self.linear_drive(&line)?),
+            (None, _) => {
+                let dt = 1.0 / self.info.sample_rate_hz;
+                let pid = Pid::new(
+                    self.config.prescan_pid,
+                    dt,
+                    self.info.drive_min_v,
+                    self.info.drive_max_v,
+                );
+                Drive::Pid(pid)
+            }
+        };
         let frame_id = self.writer.next_id();
         if let Some(job) = &mut self.job {
             job.frame_id = Some(frame_id.clone());
         }
         // From the moment the frame has an id, WatchFrame can follow it.
         self.publisher.begin_frame(&frame_id, &self.job_id());
-        // Step 3: the sensor off, the fitted drive.
-        self.sensor(false)?;
+        self.sensor(sensing != Sensing::Off)?;
         self.set_state(ScannerState::Scanning);
         self.set_phase(Phase::LeadIn);
-        let table = record.fit.drive_line(&line);
-        self.lead_in(&line, &settings, &table)?;
+        self.lead_in(&line, &settings, &mut drive, sensing)?;
         let cut_before = self.io.slew_limited_samples;
-        let acquired = self.acquire_lines(&line, &settings, &table, &frame_id)?;
+        let acquired = self.acquire_lines(&line, &settings, &mut drive, sensing, &frame_id)?;
         let cut = self.io.slew_limited_samples - cut_before;
-        if cut > 0 {
+        if cut > 0 && mode != DriveMode::ClosedLoop {
             warnings.push(format!(
-                "the amplifier's slew limit cut {cut} samples of this frame's drive (device.max_slew_v_per_s): the scan was not the fitted one there"
+                "the amplifier's slew limit cut {cut} samples of this frame's drive (device.max_slew_v_per_s): the scan was not the one asked for there"
             ));
         }
-        let drift_v = previous_fit
-            .filter(|_| prescan_id.is_some())
-            .map(|prev| prev.rms_difference_v(&record.fit, &line));
+        if let Some((line_no, worst)) = acquired
+            .monitor_error_pct
+            .iter()
+            .enumerate()
+            .filter_map(|(l, e)| e.map(|e| (l, e)))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            && worst > settings.monitor_max_error_pct
+        {
+            warnings.push(format!(
+                "the monitored tracking error reached {worst:.2} % of the range (line {} of {}), above scan.monitor_max_error_pct = {} %: the image is distorted by about that much",
+                line_no + 1,
+                settings.lines,
+                settings.monitor_max_error_pct
+            ));
+        }
+        if acquired.blind_lines > 0 {
+            warnings.push(format!(
+                "the sensor gave no reading on {} of {} lines (dropout): those lines were not monitored",
+                acquired.blind_lines, settings.lines
+            ));
+        }
         let has_truth = acquired.has_truth;
         let rel = |name: &str| format!("frames/{frame_id}/{frame_id}{name}");
         let mut files = vec![rel("-trace.gsf"), rel("-retrace.gsf"), rel(".json")];
@@ -105,6 +211,8 @@ impl Device {
             duration_s: self.io.time_s() - started,
             prescan_duration_s,
             truth: acquired.truth,
+            fidelity: acquired.fidelity,
+            monitor_error_pct: acquired.monitor_error_pct,
             drift_since_previous_fit_v: drift_v,
             files,
             pixels: settings.pixels,
@@ -131,6 +239,26 @@ impl Device {
         Ok(())
     }
 
+    /// The open-loop mode's drive: the linear triangle, each position divided by the
+    /// scanner's nominal sensitivity over its stroke (the drive range maps linearly
+    /// onto the stroke, as a regular AFM's linear calibration does), no compensation.
+    fn linear_drive(&self, line: &ScanLine) -> Result<Vec<f64>, Stop> {
+        let (lo_um, hi_um) = self.info.stroke_um;
+        let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
+        if hi_um.partial_cmp(&lo_um) != Some(std::cmp::Ordering::Greater) {
+            return Err(Stop::Failed(format!(
+                "the {} backend does not know its stroke: it cannot image in open-loop mode",
+                self.info.kind
+            )));
+        }
+        let volts_per_um = (max_v - min_v) / (hi_um - lo_um);
+        Ok(line
+            .reference_line()
+            .iter()
+            .map(|x| (min_v + (x - lo_um) * volts_per_um).clamp(min_v, max_v))
+            .collect())
+    }
+
     /// The running job's id ("" outside a job).
     fn job_id(&self) -> String {
         self.job.as_ref().map(|j| j.id.clone()).unwrap_or_default()
@@ -151,6 +279,7 @@ impl Device {
                 prescan_id: None,
                 duration_s: 0.0,
                 warnings,
+                fell_back: false,
             });
         }
         let prescan_id = match self.prescan_and_fit(line) {
@@ -162,6 +291,7 @@ impl Device {
             Err(stop) => return Err(stop),
         };
         Ok(Refit {
+            fell_back: prescan_id.is_none(),
             prescan_id,
             duration_s: self.io.time_s() - started,
             warnings,
@@ -195,41 +325,108 @@ impl Device {
         Ok(record)
     }
 
-    /// Ramps to the first line's start and runs the lead-in cycles on it.
+    /// Goes to the first line's start (a ramp open-loop, the approach closed-loop) and
+    /// runs the lead-in cycles on it; a monitored cycle the scanner did not follow
+    /// faults.
     fn lead_in(
         &mut self,
         line: &ScanLine,
         settings: &ScanSettings,
-        table: &[f64],
+        drive: &mut Drive,
+        sensing: Sensing,
     ) -> Result<(), Stop> {
         let reference = line.reference_line();
         let y0 = line_y_um(settings, 0);
-        self.ramp_to(table[0], y0)?;
-        let n = table.len() * settings.lead_in_cycles as usize;
-        self.open_loop(
-            n,
-            |k| (table[k % table.len()], reference[k % reference.len()], y0),
-            |_, _| {},
-        )
+        match drive {
+            Drive::Table(table) => self.ramp_to(table[0], y0)?,
+            Drive::Pid(pid) => {
+                // The first reading after switching on, then the approach.
+                self.sample(self.io.drive_v, f64::NAN, self.io.y_um)?;
+                self.approach_closed_loop(line, y0)?;
+                pid.reset(self.io.drive_v, self.reading("at the line start")?);
+            }
+        }
+        let mut monitor = LineMonitor::new(&reference, line.range_um());
+        for cycle in 0..settings.lead_in_cycles {
+            self.drive_line(drive, &reference, y0, |k, r| monitor.push(k, r.sensor_um))?;
+            if sensing != Sensing::Off {
+                self.check_followed(
+                    monitor.finish(),
+                    &format!("lead-in cycle {} of {}", cycle + 1, settings.lead_in_cycles),
+                )?;
+            }
+        }
+        Ok(())
     }
 
-    /// The lines: each written open-loop, binned, and published as it ends.
+    /// One line period at `y_um`: the table open-loop a block at a time, or the PID
+    /// sample by sample; `each(k, reading)` sees every reading in order.
+    fn drive_line(
+        &mut self,
+        drive: &mut Drive,
+        reference: &[f64],
+        y_um: f64,
+        mut each: impl FnMut(usize, &Reading),
+    ) -> Result<(), Stop> {
+        match drive {
+            Drive::Table(table) => {
+                let table = &*table;
+                self.open_loop(table.len(), |k| (table[k], reference[k], y_um), each)
+            }
+            Drive::Pid(pid) => {
+                for (k, &r) in reference.iter().enumerate() {
+                    let measured = self.reading("while imaging closed-loop")?;
+                    let v = pid.update(r, measured);
+                    let reading = self.sample(v, r, y_um)?;
+                    each(k, &reading);
+                }
+                Ok(())
+            }
+        }
+    }
+
+    /// Faults when a monitored pass shows the scanner did not follow its drive (a
+    /// stuck drive, a saturated sensor). A pass with no reading at all (a dropout)
+    /// cannot be checked: the caller counts it.
+    fn check_followed(&self, check: Option<LineCheck>, during: &str) -> Result<(), Stop> {
+        match check {
+            Some(c) if !c.followed() => Err(Stop::Fault(format!(
+                "{during}: the scanner stopped following its drive: the sensor saw it span {:.3} µm of the {:.3} µm line (tracking error {:.1} % of the range); the drive may be stuck or the sensor saturated",
+                c.span_um, c.range_um, c.error_pct
+            ))),
+            _ => Ok(()),
+        }
+    }
+
+    /// The lines: each driven, binned, checked (when the sensor is read) and published
+    /// as it ends.
     fn acquire_lines(
         &mut self,
         line: &ScanLine,
         settings: &ScanSettings,
-        table: &[f64],
+        drive: &mut Drive,
+        sensing: Sensing,
         frame_id: &str,
     ) -> Result<Acquired, Stop> {
         let (pixels, lines) = (settings.pixels as usize, settings.lines as usize);
         let reference = line.reference_line();
+        let samples = reference.len();
         let binning = LineBinning::new(line.half_samples(), pixels);
         let mut trace = vec![0.0; pixels * lines];
         let mut retrace = vec![0.0; pixels * lines];
         let mut trace_x = vec![0.0; pixels * lines];
         let mut retrace_x = vec![0.0; pixels * lines];
-        let mut heights = vec![0.0; table.len()];
-        let mut xs = vec![0.0; table.len()];
+        let sample = self.io.scanner().sample_truth();
+        let (mut ideal_trace, mut ideal_retrace) = match sample {
+            Some(_) => (vec![0.0; pixels * lines], vec![0.0; pixels * lines]),
+            None => (Vec::new(), Vec::new()),
+        };
+        let mut heights = vec![0.0; samples];
+        let mut xs = vec![0.0; samples];
+        let mut ideal = vec![0.0; samples];
+        let mut monitor = LineMonitor::new(&reference, line.range_um());
+        let mut monitor_error_pct = Vec::new();
+        let mut blind_lines = 0u32;
         let ringing_window = (self.info.sample_rate_hz / 2000.0).round() as usize;
         let mut truth = TruthAccumulator::new(line, ringing_window);
         let mut has_truth = true;
@@ -241,20 +438,33 @@ impl Device {
                 of: lines as u32,
             });
             let y = line_y_um(settings, l);
-            self.open_loop(
-                table.len(),
-                |k| (table[k], reference[k], y),
-                |k, reading| {
-                    let x = reading.true_x_um.unwrap_or(f64::NAN);
-                    has_truth &= reading.true_x_um.is_some();
-                    truth.push(x);
-                    heights[k] = reading.height_um;
-                    xs[k] = x;
-                },
-            )?;
+            self.drive_line(drive, &reference, y, |k, reading| {
+                let x = reading.true_x_um.unwrap_or(f64::NAN);
+                has_truth &= reading.true_x_um.is_some();
+                truth.push(x);
+                heights[k] = reading.height_um;
+                xs[k] = x;
+                monitor.push(k, reading.sensor_um);
+            })?;
             let row = l * pixels..(l + 1) * pixels;
             binning.bin(&heights, &mut trace[row.clone()], &mut retrace[row.clone()]);
             binning.bin(&xs, &mut trace_x[row.clone()], &mut retrace_x[row.clone()]);
+            if let Some(g) = &sample {
+                for (h, r) in ideal.iter_mut().zip(&reference) {
+                    *h = g.height_um(*r, y);
+                }
+                binning.bin(
+                    &ideal,
+                    &mut ideal_trace[row.clone()],
+                    &mut ideal_retrace[row.clone()],
+                );
+            }
+            let check = (sensing != Sensing::Off).then(|| monitor.finish());
+            if let Some(check) = check {
+                self.check_followed(check, &format!("line {} of {lines}", l + 1))?;
+                monitor_error_pct.push(check.map(|c| c.error_pct));
+                blind_lines += u32::from(check.is_none());
+            }
             self.publisher.line(Arc::new(FrameLine {
                 frame_id: frame_id.to_string(),
                 job_id: job_id.clone(),
@@ -262,10 +472,22 @@ impl Device {
                 lines: lines as u32,
                 trace_um: as_stored(&trace[row.clone()]),
                 retrace_um: as_stored(&retrace[row]),
+                monitor_error_pct: check.flatten().map(|c| c.error_pct),
             }));
         }
+        let fidelity = sample.map(|g| {
+            let p = g.params();
+            let period_px = p.fine_pitch_um / (settings.range_um / pixels as f64);
+            let of = |image: &[f64], ideal: &[f64]| {
+                ImageFidelity::measure(image, ideal, pixels, period_px, p.height_um / 2.0)
+            };
+            ImageFidelity::both(&of(&trace, &ideal_trace), &of(&retrace, &ideal_retrace))
+        });
         Ok(Acquired {
+            blind_lines,
             truth: if has_truth { truth.finish() } else { None },
+            fidelity: has_truth.then_some(fidelity).flatten(),
+            monitor_error_pct,
             trace,
             retrace,
             trace_x,

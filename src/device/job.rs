@@ -200,17 +200,33 @@ impl Device {
         let build: BuildFrame = Box::new(move |meta: &FrameMeta| {
             let to_m = |v: Vec<f64>| v.into_iter().map(|h| h * 1e-6).collect::<Vec<f64>>();
             let s = &meta.settings;
-            let extra = vec![
+            let mode = s.drive_mode.name();
+            let mut extra = vec![
                 ("FrameId".to_string(), meta.id.clone()),
                 (
                     "LineRateHz".to_string(),
                     meta.served_line_rate_hz.to_string(),
                 ),
-                ("FitOrder".to_string(), meta.fit.fit.order().to_string()),
+                ("DriveMode".to_string(), mode.to_string()),
             ];
+            if let Some(fit) = &meta.fit {
+                extra.push(("FitOrder".to_string(), fit.fit.order().to_string()));
+            }
             let channels = vec![
-                gsf_channel(s, "trace", "Topography (trace)", &extra, to_m(trace)),
-                gsf_channel(s, "retrace", "Topography (retrace)", &extra, to_m(retrace)),
+                gsf_channel(
+                    s,
+                    "trace",
+                    &format!("Topography (trace, {mode})"),
+                    &extra,
+                    to_m(trace),
+                ),
+                gsf_channel(
+                    s,
+                    "retrace",
+                    &format!("Topography (retrace, {mode})"),
+                    &extra,
+                    to_m(retrace),
+                ),
             ];
             let extra_json = truth
                 .map(|(tx, rx)| {

@@ -292,6 +292,9 @@ pub struct FrameLine {
     pub trace_um: Vec<f64>,
     /// Retrace heights, µm, pixel 0 at the left.
     pub retrace_um: Vec<f64>,
+    /// The monitored tracking error of the line, % of the range (the sensor read,
+    /// not fed back); `None` when it was not monitored.
+    pub monitor_error_pct: Option<f64>,
 }
 
 /// Why the device refused or could not do something.

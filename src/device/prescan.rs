@@ -64,7 +64,7 @@ impl Device {
         self.sensor(true)?;
         // The first reading after switching on.
         self.sample(self.io.drive_v, f64::NAN, self.io.y_um)?;
-        self.approach_closed_loop(line)?;
+        self.approach_closed_loop(line, self.io.y_um)?;
         self.set_phase(Phase::Prescan);
         let recorded = self.record_prescan(line, started)?;
         self.set_state(ScannerState::Fitting);
@@ -117,7 +117,7 @@ impl Device {
 
     /// The sensor's reading at the start of the next sample, or a fault naming `during`
     /// when there is none (a dropout): a closed loop must not run blind.
-    fn reading(&self, during: &str) -> Result<f64, Stop> {
+    pub(super) fn reading(&self, during: &str) -> Result<f64, Stop> {
         if self.io.reading_um.is_finite() {
             Ok(self.io.reading_um)
         } else {
@@ -128,8 +128,14 @@ impl Device {
     }
 
     /// Moves the reference from where the scanner is to the line's start at the scan
-    /// speed, with the prescan PID closed: the prescan then starts on the line.
-    fn approach_closed_loop(&mut self, line: &ScanLine) -> Result<(), Stop> {
+    /// speed, with the prescan PID closed (and y from where it is to `y_to_um`): the
+    /// prescan (or a closed-loop frame) then starts on the line.
+    pub(super) fn approach_closed_loop(
+        &mut self,
+        line: &ScanLine,
+        y_to_um: f64,
+    ) -> Result<(), Stop> {
+        let y_from = self.io.y_um;
         let from = self.reading("when switched on")?;
         let to = line.reference(0);
         let speed_um_per_s = 2.0 * line.range_um() * line.line_rate_hz();
@@ -144,9 +150,10 @@ impl Device {
         pid.reset(self.io.drive_v, from);
         for k in 1..=steps {
             let reading = self.reading("on the way to the line start")?;
-            let reference = from + (to - from) * k as f64 / steps as f64;
+            let f = k as f64 / steps as f64;
+            let reference = from + (to - from) * f;
             let v = pid.update(reference, reading);
-            self.sample(v, reference, self.io.y_um)?;
+            self.sample(v, reference, y_from + (y_to_um - y_from) * f)?;
         }
         Ok(())
     }

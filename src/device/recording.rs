@@ -14,9 +14,10 @@ use super::scanner::{DeviceInfo, DriveSample, Reading, Scanner, ScannerError, Si
 /// When the backend fails, and how.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Script {
-    /// Fail the transfer that would write the `n`-th sample (1-based) written with the
-    /// sensor off after the script was armed (open-loop samples: a ramp, the lead-in,
-    /// the lines).
+    /// Fail the transfer that would write the `n`-th open-loop sample (1-based) after
+    /// the script was armed: a sample written with the sensor off, or in a block of
+    /// more than one (a ramp, the lead-in, the lines, monitored or not; closed loops
+    /// write one sample at a time).
     pub after_open_loop_samples: u64,
     /// The error. [`ScannerError::DeviceLost`] stays: every later call fails too;
     /// any other fails that one transfer.
@@ -70,7 +71,11 @@ impl Recorded {
             return Some(lost.clone());
         }
         let script = self.script.as_ref()?;
-        let open = if self.sensor_on { 0 } else { block as u64 };
+        let open = if self.sensor_on && block == 1 {
+            0
+        } else {
+            block as u64
+        };
         if self.open_loop_since_armed + open < script.after_open_loop_samples {
             self.open_loop_since_armed += open;
             return None;
@@ -180,5 +185,9 @@ impl Scanner for RecordingScanner {
 
     fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
         self.inner.simulator()
+    }
+
+    fn sample_truth(&self) -> Option<postfit_core::physics::Grating> {
+        self.inner.sample_truth()
     }
 }

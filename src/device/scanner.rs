@@ -158,6 +158,11 @@ pub trait Scanner: Send {
     fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
         None
     }
+    /// The sample under the tip, when the backend knows it (a simulator): a frame is
+    /// then measured against the ideal image of it. Real hardware says `None`.
+    fn sample_truth(&self) -> Option<postfit_core::physics::Grating> {
+        None
+    }
 }
 
 /// What only a simulator can do.

@@ -236,6 +236,10 @@ impl Scanner for SimulatedScanner {
     fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
         Some(self)
     }
+
+    fn sample_truth(&self) -> Option<Grating> {
+        Some(self.grating.clone())
+    }
 }
 
 impl SimulatorControl for SimulatedScanner {

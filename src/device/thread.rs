@@ -29,7 +29,7 @@ use crate::device::Scanner;
 use postfit_core::control::PidGains;
 use postfit_core::control::stability::{self, LoopPlant};
 use postfit_core::postfit::FitBasis;
-use postfit_core::scan::{Limits, ScanSettings, ScanSettingsPatch};
+use postfit_core::scan::{DriveMode, Limits, ScanSettings, ScanSettingsPatch};
 
 /// Speed of every y move that is not a line step, µm/s.
 pub const Y_SLEW_UM_PER_S: f64 = 100.0;
@@ -100,8 +100,10 @@ impl Default for DeviceConfig {
 pub enum Command {
     /// Start a prescan job.
     StartPrescan(oneshot::Sender<Result<JobInfo, DeviceError>>),
-    /// Start a frame job.
+    /// Start a frame job in the settings' drive mode.
     StartFrame(oneshot::Sender<Result<JobInfo, DeviceError>>),
+    /// Start a frame job in this drive mode (StartFrame's per-frame override).
+    StartFrameIn(DriveMode, oneshot::Sender<Result<JobInfo, DeviceError>>),
     /// Cancel a job.
     CancelJob(String, oneshot::Sender<Result<JobInfo, DeviceError>>),
     /// Override the fit.
@@ -686,8 +688,9 @@ impl Device {
     /// Answers a command while no job runs; starts jobs.
     fn handle_idle(&mut self, command: Command) {
         match command {
-            Command::StartPrescan(reply) => self.start_job(JobKind::Prescan, reply),
-            Command::StartFrame(reply) => self.start_job(JobKind::Frame, reply),
+            Command::StartPrescan(reply) => self.start_job(JobKind::Prescan, None, reply),
+            Command::StartFrame(reply) => self.start_job(JobKind::Frame, None, reply),
+            Command::StartFrameIn(mode, reply) => self.start_job(JobKind::Frame, Some(mode), reply),
             Command::CancelJob(id, reply) => {
                 let _ = reply.send(self.finished_job(&id));
             }
@@ -723,7 +726,9 @@ impl Device {
             job_id: self.job.as_ref().map(|j| j.id.clone()).unwrap_or_default(),
         };
         match command {
-            Command::StartPrescan(reply) | Command::StartFrame(reply) => {
+            Command::StartPrescan(reply)
+            | Command::StartFrame(reply)
+            | Command::StartFrameIn(_, reply) => {
                 let refusal = match &self.saving {
                     Some(frame_id) => DeviceError::Saving {
                         job_id: self.job.as_ref().map(|j| j.id.clone()).unwrap_or_default(),
@@ -907,7 +912,7 @@ impl Device {
     }
 
     /// Why a job of `kind` may not start now, if it may not.
-    fn refuse_job(&self, kind: JobKind) -> Option<DeviceError> {
+    fn refuse_job(&self, kind: JobKind, mode: DriveMode) -> Option<DeviceError> {
         if let Some(fault) = &self.fault {
             // Nothing drives a scanner in a CRITICAL fault.
             if fault.severity == Severity::Critical {
@@ -925,8 +930,9 @@ impl Device {
                 return Some(DeviceError::Faulted(fault.reason.clone()));
             }
         }
-        // A frame that will not prescan needs a fit for these scan settings now.
+        // A postfit frame that will not prescan needs a fit for these scan settings now.
         if kind == JobKind::Frame
+            && mode == DriveMode::Postfit
             && !self.needs_refit()
             && !self
                 .fit
@@ -939,8 +945,14 @@ impl Device {
     }
 
     /// Creates the job record, answers the client, runs the job to its end.
-    fn start_job(&mut self, kind: JobKind, reply: oneshot::Sender<Result<JobInfo, DeviceError>>) {
-        if let Some(refused) = self.refuse_job(kind) {
+    fn start_job(
+        &mut self,
+        kind: JobKind,
+        mode: Option<DriveMode>,
+        reply: oneshot::Sender<Result<JobInfo, DeviceError>>,
+    ) {
+        let mode = mode.unwrap_or(self.settings.drive_mode);
+        if let Some(refused) = self.refuse_job(kind, mode) {
             let _ = reply.send(Err(refused));
             return;
         }
@@ -970,7 +982,7 @@ impl Device {
         self.progress_published = -1.0;
         let result = match kind {
             JobKind::Prescan => self.prescan_job(),
-            JobKind::Frame => self.frame_job(),
+            JobKind::Frame => self.frame_job(mode),
         };
         self.end_job(result);
     }

@@ -181,8 +181,9 @@ async fn a_prescan_then_a_frame_pass_their_phases_in_order() {
     assert_eq!(phases.last(), Some(&Phase::Done));
     {
         let record = r.record.lock().unwrap();
-        // The frame wrote its lines open-loop in whole blocks, sensor off: the ramp, the
-        // lead-in and the lines, and nothing closed-loop.
+        // The frame wrote its lines open-loop in whole blocks: the ramp, the lead-in and
+        // the lines, and nothing closed-loop; the sensor was on, read to monitor the
+        // lines (scan.monitor_sensor), never fed back.
         let frame_samples = record.drives_v.len() - before;
         let expected = LINE_SAMPLES as usize * (2 + LINES as usize);
         assert!(
@@ -190,7 +191,7 @@ async fn a_prescan_then_a_frame_pass_their_phases_in_order() {
             "{frame_samples} vs {expected}"
         );
         assert_eq!(record.largest_block, BLOCK);
-        assert!(record.sensor.iter().all(|&(at, on)| at < before || !on));
+        assert!(record.sensor.iter().any(|&(at, on)| at >= before && on));
     }
     assert_eq!(r.handle.status().frames_completed, 1);
     assert_eq!(r.stop().await, 0.0);

@@ -134,7 +134,14 @@ async fn under_use_last_good_fit_the_frame_is_taken_with_a_warning() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(frame.warnings.len(), 1, "{:?}", frame.warnings);
+    // The fallback, and (the sensor having failed) the lines taken unmonitored.
+    assert_eq!(frame.warnings.len(), 2, "{:?}", frame.warnings);
+    assert!(
+        frame.warnings[1].contains("not monitored"),
+        "{}",
+        frame.warnings[1]
+    );
+    assert!(frame.monitor_error_pct.is_empty());
     assert!(
         frame.warnings[0].contains("last good fit"),
         "{}",

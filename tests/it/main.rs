@@ -12,6 +12,7 @@ mod crash;
 mod daemon;
 mod dashboard;
 mod device_thread;
+mod drive_modes;
 mod faults;
 mod frame_index;
 mod gsf_store;

@@ -249,8 +249,24 @@ async fn two_frames_show_in_the_metrics_as_the_api_reports_them() {
             "postfit_frame_position_ringing_rms_meters",
             truth.ringing_rms_nm * 1e-9,
         ),
+        (
+            "postfit_frame_height_error_rms_meters",
+            truth
+                .height_rms_error_nm
+                .expect("the simulator knows its sample")
+                * 1e-9,
+        ),
+        (
+            "postfit_frame_fine_contrast_ratio",
+            truth.fine_contrast_ratio.unwrap_or(f64::NAN),
+        ),
     ] {
-        let got = value(&s, name, &[]);
+        if name == "postfit_frame_fine_contrast_ratio" && want.is_nan() {
+            // Not resolved at these pixels: the gauge is not set.
+            assert!(s.samples.iter().all(|x| x.metric != name), "{name} set");
+            continue;
+        }
+        let got = value(&s, name, &[("drive_mode", "postfit")]);
         assert!(
             want > 0.0 && (got - want).abs() <= 1e-9 * want,
             "{name}: {got} vs {want}"

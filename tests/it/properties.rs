@@ -346,11 +346,15 @@ prop_compose! {
         refit_policy in any_enum(),
         refit_max_age_s in field(0.0..1e6f64, any_f64()),
         lead_in_cycles in field(0..=100u32, any_u32()),
+        drive_mode in prop_oneof![24 => 0..=3i32, 1 => any::<i32>()],
+        monitor_sensor in proptest::option::of(any::<bool>()),
+        monitor_max_error_pct in field(0.0..=100.0f64, any_f64()),
     ) -> pb::ScanSettings {
         pb::ScanSettings {
             range_um, offset_um, pixels, lines, line_rate_hz, prescan_cycles, fit_order,
             fit_order_mode, fit_continuous, refine_iterations, refit_policy,
-            refit_max_age_s, lead_in_cycles,
+            refit_max_age_s, lead_in_cycles, drive_mode, monitor_sensor,
+            monitor_max_error_pct,
         }
     }
 }
@@ -384,7 +388,7 @@ fn first_outside_limits(s: &ScanSettings) -> Option<&'static str> {
     } else {
         "offset_um"
     };
-    let checks: [(&str, bool); 14] = [
+    let checks: [(&str, bool); 15] = [
         (
             "range_um",
             s.range_um.is_finite() && s.range_um > 0.0 && s.range_um <= 1000.0,
@@ -395,7 +399,7 @@ fn first_outside_limits(s: &ScanSettings) -> Option<&'static str> {
         ),
         ("pixels", (2..=4096).contains(&s.pixels)),
         ("lines", (1..=4096).contains(&s.lines)),
-        // 96 MiB a GetFrame message at 16 bytes a pixel (below the 1 GiB / 88 B bound).
+        // 96 MiB a GetFrame message at 16 bytes a pixel (below the 1 GiB / 104 B bound).
         (
             "pixels",
             u64::from(s.pixels) * u64::from(s.lines) <= 96 * 1024 * 1024 / 16,
@@ -423,6 +427,12 @@ fn first_outside_limits(s: &ScanSettings) -> Option<&'static str> {
             s.refit_max_age_s.is_finite() && s.refit_max_age_s > 0.0,
         ),
         ("lead_in_cycles", s.lead_in_cycles <= 100),
+        (
+            "monitor_max_error_pct",
+            s.monitor_max_error_pct.is_finite()
+                && s.monitor_max_error_pct > 0.0
+                && s.monitor_max_error_pct <= 100.0,
+        ),
     ];
     checks.iter().find(|(_, ok)| !ok).map(|(field, _)| *field)
 }
@@ -436,18 +446,25 @@ fn scan_settings_are_accepted_iff_within_the_documented_limits() {
     let counts = check(scan_settings(), |wire| {
         let known_mode = (0..=2).contains(&wire.fit_order_mode);
         let known_policy = (0..=3).contains(&wire.refit_policy);
+        let known_drive = (0..=3).contains(&wire.drive_mode);
         let patch = match postfit::api::convert::settings_patch(wire) {
             Ok(patch) => {
-                prop_assert!(known_mode && known_policy);
+                prop_assert!(known_mode && known_policy && known_drive);
                 patch
             }
             Err(status) => {
-                prop_assert!(!(known_mode && known_policy), "{}", status.message());
+                prop_assert!(
+                    !(known_mode && known_policy && known_drive),
+                    "{}",
+                    status.message()
+                );
                 prop_assert_eq!(status.code(), tonic::Code::InvalidArgument);
-                let field = if known_mode {
+                let field = if !known_mode {
+                    "settings.fit_order_mode"
+                } else if !known_policy {
                     "settings.refit_policy"
                 } else {
-                    "settings.fit_order_mode"
+                    "settings.drive_mode"
                 };
                 prop_assert!(status.message().starts_with(field), "{}", status.message());
                 return Ok("bad enum");

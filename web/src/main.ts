@@ -12,6 +12,7 @@ import { Scope } from "./scope";
 import { SettingsForm } from "./settings";
 import {
   ClockKind,
+  DriveMode,
   EventKind,
   FaultSeverity,
   type Frame,
@@ -502,12 +503,20 @@ function showFrameMeta(frame: Frame): void {
     ["size", `${frame.pixels} × ${frame.lines} px, ${trim(frame.settings?.rangeUm ?? 0)} µm`],
     ["line rate", `${trim(frame.servedLineRateHz)} Hz`],
     ["duration", `${trim(frame.durationS)} s (prescan ${trim(frame.prescanDurationS)} s)`],
-    ["fit", `order ${frame.fit?.order ?? "–"}${frame.fit?.locked ? ", locked" : ""}`],
+    ["drive mode", DriveMode[frame.driveMode]?.toLowerCase().replace("_", " ") ?? "–"],
+    ["fit", frame.fit ? `order ${frame.fit.order}${frame.fit.locked ? ", locked" : ""}` : "none (not a postfit frame)"],
   ];
   if (frame.driftSincePreviousFitV !== undefined) rows.push(["drift since previous fit", `${trim(frame.driftSincePreviousFitV * 1000)} mV RMS`]);
   if (frame.truth) {
     rows.push(["position error", `${trim(frame.truth.rmsErrorNm)} nm RMS (${trim(frame.truth.rmsErrorPct)} %), max ${trim(frame.truth.maxErrorPct)} %`]);
     rows.push(["noise / ringing", `${trim(frame.truth.noiseRmsNm)} / ${trim(frame.truth.ringingRmsNm)} nm RMS`]);
+    if (frame.truth.heightRmsErrorNm !== undefined) {
+      const contrast = frame.truth.fineContrastRatio;
+      rows.push([
+        "image vs ideal",
+        `height error ${trim(frame.truth.heightRmsErrorNm)} nm RMS; fine contrast ${contrast === undefined ? "not resolved" : trim(contrast)}`,
+      ]);
+    }
   }
   for (const w of frame.warnings) rows.push(["warning", w]);
   dl.replaceChildren(

@@ -3,9 +3,12 @@
 // the message is shown next to that field, and the daemon changed nothing.
 import { Code, ConnectError } from "@connectrpc/connect";
 import { describe, scanner } from "./api";
-import { FitOrderMode, RefitPolicy, type ScanSettings } from "./gen/postfit/v1/scanner_pb";
+import { DriveMode, FitOrderMode, RefitPolicy, type ScanSettings } from "./gen/postfit/v1/scanner_pb";
 
-type Kind = "float" | "uint" | "bool" | "order-mode" | "refit";
+type Kind = "float" | "uint" | "bool" | "order-mode" | "refit" | "drive-mode";
+
+/** The kinds shown as a select of the enum's values. */
+const isEnum = (k: Kind): boolean => k === "order-mode" || k === "refit" || k === "drive-mode";
 
 /** The form's fields, as ScanSettings names them (snake_case, the daemon's words). */
 const FIELDS: ReadonlyArray<{ name: string; key: keyof ScanSettings; kind: Kind; label: string }> = [
@@ -22,6 +25,9 @@ const FIELDS: ReadonlyArray<{ name: string; key: keyof ScanSettings; kind: Kind;
   { name: "refit_policy", key: "refitPolicy", kind: "refit", label: "refit policy" },
   { name: "refit_max_age_s", key: "refitMaxAgeS", kind: "float", label: "refit max age, s" },
   { name: "lead_in_cycles", key: "leadInCycles", kind: "uint", label: "lead-in cycles" },
+  { name: "drive_mode", key: "driveMode", kind: "drive-mode", label: "drive mode" },
+  { name: "monitor_sensor", key: "monitorSensor", kind: "bool", label: "monitor sensor" },
+  { name: "monitor_max_error_pct", key: "monitorMaxErrorPct", kind: "float", label: "monitor max error, %" },
 ];
 
 const ENUMS: Record<string, [number, string][]> = {
@@ -33,6 +39,11 @@ const ENUMS: Record<string, [number, string][]> = {
     [RefitPolicy.BEFORE_EVERY_FRAME, "before every frame"],
     [RefitPolicy.NEVER, "never"],
     [RefitPolicy.IF_OLDER_THAN, "if older than"],
+  ],
+  "drive-mode": [
+    [DriveMode.POSTFIT, "postfit"],
+    [DriveMode.OPEN_LOOP, "open loop"],
+    [DriveMode.CLOSED_LOOP, "closed loop"],
   ],
 };
 
@@ -53,7 +64,7 @@ export class SettingsForm {
       const label = document.createElement("label");
       label.textContent = f.label;
       let input: HTMLInputElement | HTMLSelectElement;
-      if (f.kind === "order-mode" || f.kind === "refit") {
+      if (isEnum(f.kind)) {
         const select = document.createElement("select");
         for (const [value, text] of ENUMS[f.kind]) select.add(new Option(text, String(value)));
         input = select;
@@ -117,7 +128,7 @@ export class SettingsForm {
       const was = this.current?.[f.key];
       let value: unknown;
       if (input instanceof HTMLInputElement && input.type === "checkbox") value = input.checked;
-      else if (f.kind === "order-mode" || f.kind === "refit") value = Number(input.value);
+      else if (isEnum(f.kind)) value = Number(input.value);
       else {
         const text = input.value.trim();
         const n = Number(text);

@@ -32,6 +32,38 @@ pub enum RefitPolicy {
     IfOlderThan,
 }
 
+/// How a frame drives the x scanner (the three images of the paper's Fig. 5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DriveMode {
+    /// Prescan with the high-gain PID, fit, then the fitted drive open-loop (the
+    /// postfitting scheme): undistorted and sharp.
+    #[default]
+    Postfit,
+    /// The regular scan: a linear triangle of drive, the position divided by the
+    /// scanner's nominal sensitivity, no compensation: sharp but distorted.
+    OpenLoop,
+    /// The high-gain PID on the sensor throughout the image, as a closed-loop scanner
+    /// images: undistorted but blurred by the sensor's noise.
+    ClosedLoop,
+}
+
+impl DriveMode {
+    /// The name used in the config file, the frame JSON and the metrics' labels.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Postfit => "postfit",
+            Self::OpenLoop => "open_loop",
+            Self::ClosedLoop => "closed_loop",
+        }
+    }
+
+    /// Whether the sensor is fed back while imaging.
+    pub fn feeds_back(self) -> bool {
+        self == Self::ClosedLoop
+    }
+}
+
 /// Valid scan settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -62,6 +94,15 @@ pub struct ScanSettings {
     pub refit_max_age_s: f64,
     /// Line periods before the first line of a frame.
     pub lead_in_cycles: u32,
+    /// How frames drive the scanner.
+    pub drive_mode: DriveMode,
+    /// In the open-loop modes (postfit, open loop): read the sensor while imaging,
+    /// never feeding it back, to check each line's tracking and catch a drive that
+    /// stops following. Off: the sensor is off while imaging (the paper's scheme).
+    pub monitor_sensor: bool,
+    /// A frame whose monitored tracking error exceeds this on a line, % of the range,
+    /// gets a warning.
+    pub monitor_max_error_pct: f64,
 }
 
 impl Default for ScanSettings {
@@ -81,6 +122,9 @@ impl Default for ScanSettings {
             refit_policy: RefitPolicy::BeforeEveryFrame,
             refit_max_age_s: 600.0,
             lead_in_cycles: 2,
+            drive_mode: DriveMode::Postfit,
+            monitor_sensor: true,
+            monitor_max_error_pct: 1.0,
         }
     }
 }
@@ -99,10 +143,10 @@ pub struct SettingError {
 
 /// Most pixels per line or lines per frame.
 pub const MAX_PIXELS: u32 = 4096;
-/// Memory a frame job holds per pixel while it acquires and saves: four f64 arrays
-/// (trace, retrace and their true positions), the f32 GSF copies, and the truth
-/// JSON text (≈ 48 bytes a pixel), bytes.
-pub const FRAME_BYTES_PER_PIXEL: u64 = 4 * 8 + 2 * 4 + 48;
+/// Memory a frame job holds per pixel while it acquires and saves: six f64 arrays
+/// (trace, retrace, their true positions and their ideal images), the f32 GSF copies,
+/// and the truth JSON text (≈ 48 bytes a pixel), bytes.
+pub const FRAME_BYTES_PER_PIXEL: u64 = 6 * 8 + 2 * 4 + 48;
 /// Bytes a pixel takes in a GetFrame answer with pixels (trace and retrace as f64).
 pub const MESSAGE_BYTES_PER_PIXEL: u64 = 2 * 8;
 /// The fastest line rate as a fraction of the scanner's resonance: a half line must
@@ -306,6 +350,16 @@ impl ScanSettings {
                 format!("0 to {MAX_CYCLES}"),
             );
         }
+        if !(self.monitor_max_error_pct.is_finite()
+            && self.monitor_max_error_pct > 0.0
+            && self.monitor_max_error_pct <= 100.0)
+        {
+            return bad(
+                "monitor_max_error_pct",
+                self.monitor_max_error_pct.to_string(),
+                "a percentage > 0 and ≤ 100".into(),
+            );
+        }
         Ok(line)
     }
 
@@ -374,6 +428,12 @@ pub struct ScanSettingsPatch {
     pub refit_max_age_s: Option<f64>,
     /// New `lead_in_cycles`.
     pub lead_in_cycles: Option<u32>,
+    /// New `drive_mode`.
+    pub drive_mode: Option<DriveMode>,
+    /// New `monitor_sensor`.
+    pub monitor_sensor: Option<bool>,
+    /// New `monitor_max_error_pct`.
+    pub monitor_max_error_pct: Option<f64>,
 }
 
 impl ScanSettingsPatch {
@@ -393,6 +453,11 @@ impl ScanSettingsPatch {
             refit_policy: self.refit_policy.unwrap_or(base.refit_policy),
             refit_max_age_s: self.refit_max_age_s.unwrap_or(base.refit_max_age_s),
             lead_in_cycles: self.lead_in_cycles.unwrap_or(base.lead_in_cycles),
+            drive_mode: self.drive_mode.unwrap_or(base.drive_mode),
+            monitor_sensor: self.monitor_sensor.unwrap_or(base.monitor_sensor),
+            monitor_max_error_pct: self
+                .monitor_max_error_pct
+                .unwrap_or(base.monitor_max_error_pct),
         }
     }
 }
@@ -556,9 +621,9 @@ mod tests {
 
     #[test]
     fn the_frame_bound_is_the_lower_of_memory_and_message() {
-        // 96 MiB / 16 B = 6 291 456 pixels; 1 GiB / 88 B = 12 201 611.
+        // 96 MiB / 16 B = 6 291 456 pixels; 1 GiB / 104 B = 10 324 440.
         assert_eq!(limits().max_frame_pixels, 6_291_456);
-        let small = Limits::new(100_000.0, (4.1, 24.1), 2000.0, 88 * 1000, 96 << 20);
+        let small = Limits::new(100_000.0, (4.1, 24.1), 2000.0, 104 * 1000, 96 << 20);
         assert_eq!(small.max_frame_pixels, 1000);
         let ok = ScanSettings {
             pixels: 2048,

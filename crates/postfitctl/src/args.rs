@@ -170,6 +170,16 @@ pub struct SettingsSet {
     /// Line periods run before the first line of a frame.
     #[arg(long)]
     pub lead_in_cycles: Option<u32>,
+    /// How frames drive the scanner (prescan, fit and refit apply to postfit only).
+    #[arg(long, value_enum)]
+    pub drive_mode: Option<DriveModeArg>,
+    /// Postfit and open-loop modes: read the sensor while imaging (never fed back) to
+    /// check each line; false is the paper's sensor-off.
+    #[arg(long, value_name = "BOOL")]
+    pub monitor_sensor: Option<bool>,
+    /// A monitored line's tracking error above this, % of the range, warns the frame.
+    #[arg(long)]
+    pub monitor_max_error_pct: Option<f64>,
 }
 
 impl SettingsSet {
@@ -194,6 +204,32 @@ impl SettingsSet {
                 .map_or(pb::RefitPolicy::Unspecified, Into::into) as i32,
             refit_max_age_s: self.refit_max_age_s,
             lead_in_cycles: self.lead_in_cycles,
+            drive_mode: self
+                .drive_mode
+                .map_or(pb::DriveMode::Unspecified, Into::into) as i32,
+            monitor_sensor: self.monitor_sensor,
+            monitor_max_error_pct: self.monitor_max_error_pct,
+        }
+    }
+}
+
+/// `--drive-mode`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DriveModeArg {
+    /// Prescan + fit, then the fitted drive open-loop (undistorted and sharp).
+    Postfit,
+    /// The regular scan: a linear triangle, no compensation (sharp, distorted).
+    OpenLoop,
+    /// The high-gain PID on the sensor throughout (undistorted, blurred by noise).
+    ClosedLoop,
+}
+
+impl From<DriveModeArg> for pb::DriveMode {
+    fn from(m: DriveModeArg) -> Self {
+        match m {
+            DriveModeArg::Postfit => Self::Postfit,
+            DriveModeArg::OpenLoop => Self::OpenLoop,
+            DriveModeArg::ClosedLoop => Self::ClosedLoop,
         }
     }
 }
@@ -268,11 +304,14 @@ pub enum FitCommand {
 /// `frame …`
 #[derive(Debug, Subcommand)]
 pub enum FrameCommand {
-    /// Start acquiring a frame (by the refit policy, prescan + fit first).
+    /// Start acquiring a frame (postfit: by the refit policy, prescan + fit first).
     Start {
         /// Follow the job to its end with a progress bar.
         #[arg(long)]
         watch: bool,
+        /// This frame's drive mode (default: the scan settings' drive_mode).
+        #[arg(long, value_enum)]
+        drive_mode: Option<DriveModeArg>,
     },
 }
 

@@ -48,8 +48,9 @@ pub async fn run(cli: Cli, out: &Out) -> Result<(), CtlError> {
         Command::Prescan { watch } => {
             start_job(&mut c, JobStart::Prescan, watch, lease_id, out).await
         }
-        Command::Frame(FrameCommand::Start { watch }) => {
-            start_job(&mut c, JobStart::Frame, watch, lease_id, out).await
+        Command::Frame(FrameCommand::Start { watch, drive_mode }) => {
+            let mode = drive_mode.map_or(pb::DriveMode::Unspecified, Into::into) as i32;
+            start_job(&mut c, JobStart::Frame(mode), watch, lease_id, out).await
         }
         Command::Fit(FitCommand::Get) => {
             let fit = c.scanner.get_fit(pb::GetFitRequest {}).await?;
@@ -222,9 +223,12 @@ async fn start_job(
         return out.text(&human::job(&job));
     }
     let job = match start {
-        JobStart::Frame => {
+        JobStart::Frame(drive_mode) => {
             c.scanner
-                .start_frame(pb::StartFrameRequest { lease_id })
+                .start_frame(pb::StartFrameRequest {
+                    lease_id,
+                    drive_mode,
+                })
                 .await?
         }
         JobStart::Prescan => {
@@ -333,21 +337,22 @@ fn write_gsf_files(dir: &Path, frame: &pb::Frame) -> Result<Vec<String>, CtlErro
     let settings = frame.settings.unwrap_or_default();
     let range_um = settings.range_um.unwrap_or(0.0);
     let edge_m = (settings.offset_um.unwrap_or(0.0) - range_um / 2.0) * 1e-6;
+    // The mode as the daemon's own files name it (`open_loop`).
+    let mode = human::drive_mode_name(frame.drive_mode).to_lowercase();
     let mut extra = vec![
         ("FrameId".to_owned(), frame.id.clone()),
         (
             "LineRateHz".to_owned(),
             frame.served_line_rate_hz.to_string(),
         ),
+        ("DriveMode".to_owned(), mode.clone()),
     ];
     if let Some(fit) = &frame.fit {
         extra.push(("FitOrder".to_owned(), fit.order.to_string()));
     }
     let mut written = Vec::new();
-    for (name, title, heights_um) in [
-        ("trace", "Topography (trace)", &frame.trace_um),
-        ("retrace", "Topography (retrace)", &frame.retrace_um),
-    ] {
+    for (name, heights_um) in [("trace", &frame.trace_um), ("retrace", &frame.retrace_um)] {
+        let title = format!("Topography ({name}, {mode})");
         let data_m: Vec<f64> = heights_um.iter().map(|h| h * 1e-6).collect();
         let image = GsfImage {
             x_res: frame.pixels as usize,
@@ -357,7 +362,7 @@ fn write_gsf_files(dir: &Path, frame: &pb::Frame) -> Result<Vec<String>, CtlErro
             x_offset_m: edge_m,
             y_offset_m: edge_m,
             z_units: "m",
-            title,
+            title: &title,
             extra: &extra,
             data_m: &data_m,
         };

@@ -40,6 +40,7 @@ enum_names! {
     fit_source_name: FitSource, "FIT_SOURCE_";
     order_mode_name: FitOrderMode, "FIT_ORDER_MODE_";
     refit_name: RefitPolicy, "REFIT_POLICY_";
+    drive_mode_name: DriveMode, "DRIVE_MODE_";
     sim_fault_name: SimFault, "SIM_FAULT_";
 }
 
@@ -169,6 +170,9 @@ pub fn settings(s: &pb::ScanSettings) -> String {
         ("refit policy", refit_name(s.refit_policy)),
         ("refit max age (s)", opt(s.refit_max_age_s)),
         ("lead-in cycles", opt(s.lead_in_cycles)),
+        ("drive mode", drive_mode_name(s.drive_mode)),
+        ("monitor sensor", opt(s.monitor_sensor)),
+        ("monitor max error (%)", opt(s.monitor_max_error_pct)),
     ])
 }
 
@@ -252,12 +256,25 @@ fn truth_summary(t: &pb::TruthMetrics) -> String {
     )
 }
 
+/// The image's fidelity against the ideal image of the sample.
+fn fidelity_summary(t: &pb::TruthMetrics) -> Option<String> {
+    let height = t.height_rms_error_nm?;
+    Some(format!(
+        "height error {height:.2} nm RMS, fine-feature contrast {}",
+        t.fine_contrast_ratio
+            .map_or("- (not resolved at these pixels)".to_owned(), |r| format!(
+                "{r:.3} of the ideal"
+            ))
+    ))
+}
+
 /// The frame block (metadata; pixels go to files).
 pub fn frame(f: &pb::Frame) -> String {
     let s = f.settings.unwrap_or_default();
     let mut rows = vec![
         ("frame", f.id.clone()),
         ("created", time(f.created_at.as_ref())),
+        ("drive mode", drive_mode_name(f.drive_mode)),
         ("size (px)", format!("{} × {}", f.pixels, f.lines)),
         (
             "range/offset (µm)",
@@ -279,6 +296,23 @@ pub fn frame(f: &pb::Frame) -> String {
     }
     if let Some(t) = &f.truth {
         rows.push(("truth", truth_summary(t)));
+        if let Some(fidelity) = fidelity_summary(t) {
+            rows.push(("image vs ideal", fidelity));
+        }
+    }
+    let monitored: Vec<f64> = f
+        .monitor_error_pct
+        .iter()
+        .copied()
+        .filter(|e| e.is_finite())
+        .collect();
+    if !monitored.is_empty() {
+        let worst = monitored.iter().copied().fold(0.0, f64::max);
+        let mean = monitored.iter().sum::<f64>() / monitored.len() as f64;
+        rows.push((
+            "monitored error (%)",
+            format!("mean {mean:.3}, worst line {worst:.3} (sensor read, not fed back)"),
+        ));
     }
     for w in &f.warnings {
         rows.push(("warning", w.clone()));
@@ -292,16 +326,17 @@ pub fn frame(f: &pb::Frame) -> String {
 /// Stored frames as a table, newest first.
 pub fn frames(list: &pb::ListFramesResponse) -> String {
     let mut out = format!(
-        "{:<16} {:<28} {:>11} {:>10} {:>9} {:>9} {:>7}\n",
-        "frame", "created", "size (px)", "range (µm)", "rate (Hz)", "time (s)", "RMS %"
+        "{:<16} {:<28} {:<11} {:>11} {:>10} {:>9} {:>9} {:>7}\n",
+        "frame", "created", "mode", "size (px)", "range (µm)", "rate (Hz)", "time (s)", "RMS %"
     );
     for f in &list.frames {
         let s = f.settings.unwrap_or_default();
         let _ = writeln!(
             out,
-            "{:<16} {:<28} {:>11} {:>10} {:>9} {:>9.2} {:>7}",
+            "{:<16} {:<28} {:<11} {:>11} {:>10} {:>9} {:>9.2} {:>7}",
             f.id,
             time(f.created_at.as_ref()),
+            drive_mode_name(f.drive_mode),
             format!("{}×{}", f.pixels, f.lines),
             opt(s.range_um),
             format!("{:.3}", f.served_line_rate_hz),

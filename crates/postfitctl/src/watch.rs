@@ -25,8 +25,8 @@ const BAR_STEPS: u64 = 1000;
 /// Which job to start.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum JobStart {
-    /// StartFrame.
-    Frame,
+    /// StartFrame, in this drive mode (`pb::DriveMode` as i32; 0 = the settings').
+    Frame(i32),
     /// StartPrescan.
     Prescan,
 }
@@ -49,10 +49,13 @@ pub async fn start_and_follow(
         .await?
         .into_inner();
     let job = match start {
-        JobStart::Frame => {
+        JobStart::Frame(drive_mode) => {
             clients
                 .scanner
-                .start_frame(pb::StartFrameRequest { lease_id })
+                .start_frame(pb::StartFrameRequest {
+                    lease_id,
+                    drive_mode,
+                })
                 .await?
         }
         JobStart::Prescan => {

@@ -386,8 +386,18 @@ async fn frames_get_png_shows_the_grating_and_gsf_files_hold_the_frame() {
             .join(format!("{id}-{name}.gsf"));
         let daemon = postfit_gsf::read_gsf(&std::fs::read(&daemon_path).unwrap()).unwrap();
         for key in [
-            "XRes", "YRes", "XReal", "YReal", "XOffset", "YOffset", "XYUnits", "ZUnits", "Title",
-            "FrameId", "FitOrder",
+            "XRes",
+            "YRes",
+            "XReal",
+            "YReal",
+            "XOffset",
+            "YOffset",
+            "XYUnits",
+            "ZUnits",
+            "Title",
+            "FrameId",
+            "FitOrder",
+            "DriveMode",
         ] {
             assert_eq!(ours.value(key), daemon.value(key), "{name} {key}");
         }

@@ -231,3 +231,25 @@ pub async fn run_job(client: &mut ScannerServiceClient<Channel>, frame: bool) ->
     let (mut events, job) = start_watched(client, frame).await;
     wait_job(&mut events, &job.id).await
 }
+
+/// Starts a frame in `mode` (StartFrame's override) and follows WatchStatus to the
+/// job's end; returns its final record.
+pub async fn run_frame_in(
+    client: &mut ScannerServiceClient<Channel>,
+    mode: pb::DriveMode,
+) -> pb::Job {
+    let mut events = client
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .expect("watch")
+        .into_inner();
+    let job = client
+        .start_frame(pb::StartFrameRequest {
+            drive_mode: mode as i32,
+            ..Default::default()
+        })
+        .await
+        .expect("start the frame")
+        .into_inner();
+    wait_job(&mut events, &job.id).await
+}

@@ -5,12 +5,14 @@
 //!
 //! Nothing here touches hardware, threads or clocks; the caller feeds samples in.
 
+pub mod fidelity;
 pub mod fit;
 pub mod prescan;
 pub mod refine;
 pub mod sequence;
 pub mod truth;
 
+pub use fidelity::ImageFidelity;
 pub use fit::{
     Fit, FitBasis, FitError, FitOptions, FitReport, OrderChoice, OrderResidual, Polynomial,
 };
