@@ -428,7 +428,9 @@ impl Device {
         let mut monitor_error_pct = Vec::new();
         let mut blind_lines = 0u32;
         let ringing_window = (self.info.sample_rate_hz / 2000.0).round() as usize;
-        let mut truth = TruthAccumulator::new(line, ringing_window);
+        // The noise over blocks of 4 lines, as `postfit-sim compare` measures 4 lines:
+        // a long frame's slow drift is distortion, not noise.
+        let mut truth = TruthAccumulator::with_noise_blocks(line, ringing_window, 4);
         let mut has_truth = true;
         let first_line_s = self.io.time_s();
         let job_id = self.job_id();

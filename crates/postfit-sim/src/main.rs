@@ -11,12 +11,15 @@
 //! - `postfit-sim slow-disk` starts the real daemon on loopback with every `fsync`
 //!   slowed and reports the device thread's lateness across a frame save
 //!   ([`crate::slow_disk`]).
+//! - `postfit-sim fig5` takes the paper's Fig. 5 through the daemon: one frame of the
+//!   same grating in each drive mode, side by side, with their figures ([`crate::fig5`]).
 //!
 //! | module | owns |
 //! |---|---|
 //! | [`report`] | the comparison as rows, its timing, and the paper's figures as PNGs |
 //! | [`load`] | the load benchmark against the in-process daemon |
 //! | [`slow_disk`] | the device's lateness across a slowed frame save |
+//! | [`fig5`] | Fig. 5 through the daemon: the three drive modes side by side |
 //!
 //! `compare`, `plant`, `params` and `refine-sweep` use only `postfit-core`; `load` and
 //! `slow-disk` run the daemon (`postfit`) and talk to it through its public API.
@@ -31,6 +34,7 @@ use postfit_core::physics::ScannerParams;
 
 use crate::report::Row;
 
+mod fig5;
 mod load;
 mod report;
 mod slow_disk;
@@ -47,6 +51,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The paper's Fig. 5 through the daemon: the same grating imaged open-loop,
+    /// closed-loop and postfit (virtual clock), side by side, with their figures.
+    Fig5(Fig5Args),
     /// Compare open loop, PID and postfit on the simulated scanner.
     Compare(CompareArgs),
     /// Play a drive waveform (CSV `t_s,drive_v`) on the simulated plant, sensor off.
@@ -64,6 +71,25 @@ enum Command {
     /// directory) with every fsync slowed, and report the device thread's lateness and
     /// a command's round trip while frames are saved.
     SlowDisk(SlowDiskArgs),
+}
+
+#[derive(Args)]
+struct Fig5Args {
+    /// Directory for fig5.png, fig5.json and the daemon's data (the frames' GSF files).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Pixels per line (the fine ridges need ≤ 15 nm a pixel: 2048 over 18 µm).
+    #[arg(long, value_name = "N", default_value_t = 2048)]
+    pixels: u32,
+    /// Lines per frame (256 at 4 lines/s: 64 s of device time, as the paper's).
+    #[arg(long, value_name = "N", default_value_t = 256)]
+    lines: u32,
+    /// Seed of the simulator's noise and drift (0 ..= 2^64 − 1).
+    #[arg(long, value_name = "N", default_value_t = 1, allow_negative_numbers = true)]
+    seed: i128,
+    /// The rows as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -335,6 +361,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::RefineSweep(args) => refine_sweep(args),
         Command::Load(args) => load(args),
         Command::SlowDisk(args) => slow_disk(args),
+        Command::Fig5(args) => fig5(args),
         Command::Params => out(&toml::to_string_pretty(&ScannerParams::default())?),
     }
 }
@@ -400,6 +427,27 @@ fn refine_sweep(args: SweepArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn fig5(args: Fig5Args) -> Result<()> {
+    let config = fig5::Fig5Config {
+        out: args.out,
+        pixels: args.pixels,
+        lines: args.lines,
+        seed: seed(args.seed)?,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the runtime")?;
+    let start = std::time::Instant::now();
+    let progress = |line: &str| eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64());
+    let rows = runtime.block_on(fig5::run(&config, &progress))?;
+    if args.json {
+        out(&format!("{}\n", serde_json::to_string_pretty(&rows)?))
+    } else {
+        out(&fig5::render_text(&rows))
+    }
 }
 
 fn slow_disk(args: SlowDiskArgs) -> Result<()> {

@@ -11,9 +11,10 @@
 //!   the fine features are what remains after subtracting a moving average over one
 //!   fine-feature period, at the pixels well inside the raised areas (where the whole
 //!   window ±1 period stands above `top_threshold_um`). The ridges run along y, so
-//!   that remainder is averaged down each column (a drive that jitters from line to
-//!   line blurs the average as it blurs the image to the eye; a distortion that is the
-//!   same on every line does not); the contrast is the RMS over the columns. Each
+//!   that remainder is averaged down each column over a few lines (a drive that
+//!   jitters from line to line blurs the average as it blurs the image to the eye; a
+//!   distortion that is the same on every line, or a slow drift, does not); the
+//!   contrast is the RMS over the columns. Each
 //!   image takes its own mask, so a shifted (distorted) image is not penalised for the
 //!   shift, only for lost sharpness. The ratio is the measured contrast over the
 //!   ideal's.
@@ -85,52 +86,58 @@ impl ImageFidelity {
     }
 }
 
+/// Lines a column average of the fine features spans: a few lines apart the drift has
+/// not moved the ridges, while a jitter from line to line has.
+pub const CONTRAST_BLOCK_LINES: usize = 4;
+
 /// The fine features' contrast: each line minus its moving average over `window`
 /// pixels, at the pixels whose ±`window` neighbourhood stands wholly above
-/// `threshold_um`; averaged down each column over the lines where it is on a raised
-/// area (the ridges run along y, so a column of the ideal image holds one value of
+/// `threshold_um`; averaged down each column over blocks of [`CONTRAST_BLOCK_LINES`]
+/// lines (the ridges run along y, so a column of the ideal image holds one value of
 /// them, and a drive that jitters from line to line blurs the average as it blurs the
-/// image), then the RMS over the columns, weighted by the lines averaged; 0 when no
-/// pixel qualifies.
+/// image to the eye; a slow drift over the frame does not), then the RMS over the
+/// columns and blocks, weighted by the lines averaged; 0 when no pixel qualifies.
 fn fine_contrast(image: &[f64], pixels: usize, window: usize, threshold_um: f64) -> f64 {
     let half = window / 2;
-    let mut column_sum = vec![0.0; pixels];
-    let mut column_n = vec![0usize; pixels];
     let mut prefix = Vec::with_capacity(pixels + 1);
     let mut run = vec![0usize; pixels];
-    for line in image.chunks_exact(pixels) {
-        // Prefix sums: the moving average in O(1) a pixel.
-        prefix.clear();
-        prefix.push(0.0);
-        let mut acc = 0.0;
-        for &h in line {
-            acc += h;
-            prefix.push(acc);
-        }
-        // Pixels above the threshold in a row, ending at each pixel.
-        for (i, &h) in line.iter().enumerate() {
-            run[i] = if h > threshold_um {
-                1 + if i > 0 { run[i - 1] } else { 0 }
-            } else {
-                0
-            };
-        }
-        for i in window..pixels.saturating_sub(window) {
-            // The whole of [i − window, i + window] above the threshold.
-            if run[i + window] < 2 * window + 1 {
-                continue;
-            }
-            let (lo, hi) = (i - half, i - half + window);
-            let average = (prefix[hi] - prefix[lo]) / window as f64;
-            column_sum[i] += line[i] - average;
-            column_n[i] += 1;
-        }
-    }
     let (mut ss, mut n) = (0.0, 0usize);
-    for (sum, &count) in column_sum.iter().zip(&column_n) {
-        if count > 0 {
-            ss += count as f64 * (sum / count as f64).powi(2);
-            n += count;
+    for block in image.chunks(pixels * CONTRAST_BLOCK_LINES) {
+        let mut column_sum = vec![0.0; pixels];
+        let mut column_n = vec![0usize; pixels];
+        for line in block.chunks_exact(pixels) {
+            // Prefix sums: the moving average in O(1) a pixel.
+            prefix.clear();
+            prefix.push(0.0);
+            let mut acc = 0.0;
+            for &h in line {
+                acc += h;
+                prefix.push(acc);
+            }
+            // Pixels above the threshold in a row, ending at each pixel.
+            for (i, &h) in line.iter().enumerate() {
+                run[i] = if h > threshold_um {
+                    1 + if i > 0 { run[i - 1] } else { 0 }
+                } else {
+                    0
+                };
+            }
+            for i in window..pixels.saturating_sub(window) {
+                // The whole of [i − window, i + window] above the threshold.
+                if run[i + window] < 2 * window + 1 {
+                    continue;
+                }
+                let (lo, hi) = (i - half, i - half + window);
+                let average = (prefix[hi] - prefix[lo]) / window as f64;
+                column_sum[i] += line[i] - average;
+                column_n[i] += 1;
+            }
+        }
+        for (sum, &count) in column_sum.iter().zip(&column_n) {
+            if count > 0 {
+                ss += count as f64 * (sum / count as f64).powi(2);
+                n += count;
+            }
         }
     }
     if n == 0 { 0.0 } else { (ss / n as f64).sqrt() }

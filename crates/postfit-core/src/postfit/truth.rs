@@ -105,6 +105,15 @@ pub struct TruthAccumulator {
     ringing_window: usize,
     /// The scan range, µm.
     range_um: f64,
+    /// Lines per noise block (0: the noise over the whole run).
+    noise_block: usize,
+    /// The block being filled: per phase Σe, Σe², Σc·e (c counted within the block).
+    block_sums: Vec<[f64; 3]>,
+    /// Whole periods in the block being filled.
+    block_cycles: usize,
+    /// Pooled noise sum of squares over the finished blocks, µm², and its degrees of
+    /// freedom.
+    pooled: (f64, f64),
 }
 
 impl TruthAccumulator {
@@ -125,7 +134,42 @@ impl TruthAccumulator {
             max_inner: 0.0,
             ringing_window: ringing_window.max(1),
             range_um: line.range_um(),
+            noise_block: 0,
+            block_sums: Vec::new(),
+            block_cycles: 0,
+            pooled: (0.0, 0.0),
         }
+    }
+
+    /// Like [`TruthAccumulator::new`], but the noise is measured over consecutive
+    /// blocks of `lines` periods (each with its own per-phase trend, as a
+    /// `lines`-period run is measured) and pooled: over a long frame the drift is
+    /// slow but not linear, and a single trend would count its curvature as noise. A
+    /// last block of fewer than 3 periods is left out of the noise.
+    pub fn with_noise_blocks(line: &ScanLine, ringing_window: usize, lines: usize) -> Self {
+        let mut acc = Self::new(line, ringing_window);
+        acc.noise_block = lines.max(3);
+        acc.block_sums = vec![[0.0; 3]; acc.reference.len()];
+        acc
+    }
+
+    /// Adds the finished block's noise to the pool and starts the next.
+    fn close_block(&mut self) {
+        let m = self.block_cycles;
+        if m >= 3 {
+            let mf = m as f64;
+            let centre = (mf - 1.0) / 2.0;
+            let scc: f64 = (0..m).map(|c| (c as f64 - centre).powi(2)).sum();
+            let mut ss = 0.0;
+            for [s, s2, sce] in &self.block_sums {
+                let trend = sce - centre * s;
+                ss += (s2 - s * s / mf - trend * trend / scc).max(0.0);
+            }
+            self.pooled.0 += ss;
+            self.pooled.1 += self.reference.len() as f64 * (mf - 2.0);
+        }
+        self.block_sums.iter_mut().for_each(|b| *b = [0.0; 3]);
+        self.block_cycles = 0;
     }
 
     /// Adds the true position of the next sample (periods start at sample 0 of a line).
@@ -140,15 +184,40 @@ impl TruthAccumulator {
         if self.inner[k] {
             self.max_inner = self.max_inner.max(e.abs());
         }
+        if self.noise_block > 0 {
+            let b = &mut self.block_sums[k];
+            b[0] += e;
+            b[1] += e * e;
+            b[2] += self.block_cycles as f64 * e;
+        }
         self.phase += 1;
         if self.phase == self.reference.len() {
             self.phase = 0;
             self.cycles += 1;
+            if self.noise_block > 0 {
+                self.block_cycles += 1;
+                if self.block_cycles == self.noise_block {
+                    self.close_block();
+                }
+            }
         }
     }
 
     /// The metrics of the whole periods pushed, or `None` with fewer than 3.
     pub fn finish(&self) -> Option<TruthMetrics> {
+        let mut metrics = self.finish_whole()?;
+        if self.noise_block > 0 {
+            let mut last = self.clone();
+            last.close_block();
+            if last.pooled.1 > 0.0 {
+                metrics.noise_rms_um = (last.pooled.0 / last.pooled.1).sqrt();
+            }
+        }
+        Some(metrics)
+    }
+
+    /// The metrics with the noise over the whole run.
+    fn finish_whole(&self) -> Option<TruthMetrics> {
         let m = self.cycles;
         if m < 3 {
             return None;
@@ -257,6 +326,41 @@ mod tests {
             "{}",
             m.noise_rms_um
         );
+    }
+
+    #[test]
+    fn blocks_keep_a_slow_curved_drift_out_of_the_noise() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let line = ScanLine::new(100_000.0, 100.0, 10.0, 18.0).unwrap(); // 1000 samples
+        let reference = line.reference_line();
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(3);
+        let noise = Normal::new(0.0, 0.002).unwrap();
+        // 64 lines drifting along a parabola by 0.2 µm, plus 2 nm of white noise.
+        let x: Vec<f64> = (0..64)
+            .flat_map(|c| {
+                let drift = 0.2 * (c as f64 / 63.0).powi(2);
+                reference.iter().map(move |r| r + drift).collect::<Vec<_>>()
+            })
+            .map(|x| x + noise.sample(&mut rng))
+            .collect();
+        let whole = TruthMetrics::measure(&line, &x, 50);
+        let mut blocks = TruthAccumulator::with_noise_blocks(&line, 50, 4);
+        for &v in &x {
+            blocks.push(v);
+        }
+        let blocks = blocks.finish().unwrap();
+        // The whole run's single trend leaves the parabola's curvature as "noise";
+        // blocks of 4 lines measure the white noise (64 000 samples: within 2 %).
+        assert!(whole.noise_rms_um > 0.005, "{}", whole.noise_rms_um);
+        assert!(
+            (blocks.noise_rms_um / 0.002 - 1.0).abs() < 0.02,
+            "{}",
+            blocks.noise_rms_um
+        );
+        // Everything else is the whole run's.
+        assert_eq!(blocks.rms_error_um, whole.rms_error_um);
+        assert_eq!(blocks.max_error_um, whole.max_error_um);
     }
 
     #[test]
