@@ -1,21 +1,26 @@
-//! The simulated world: the piezo x-scanner of eqs (1)–(2), its displacement sensor,
-//! slow drift of its parameters, and the sample it scans.
+//! The simulated world: the piezo x-scanner of eqs (1)–(2) (or, instead of eq. (2),
+//! Prandtl–Ishlinskii hysteresis, and optionally creep), its displacement sensor, slow
+//! drift of its parameters, and the sample it scans.
 //!
 //! Everything here is synchronous and deterministic: it steps on an explicit sample
 //! period, draws noise from seeded generators, and never reads a clock. Units: µm,
 //! V, s, Hz, unless a name says otherwise. The defaults are those of DESIGN §4.
 
+pub mod creep;
 pub mod drift;
 pub mod hysteresis;
 pub mod linear;
 pub mod plant;
+pub mod prandtl_ishlinskii;
 pub mod sample;
 pub mod scanner;
 pub mod sensor;
 
+pub use creep::Creep;
 pub use drift::{Drift, DriftParams, DriftState};
 pub use hysteresis::BoucWen;
-pub use plant::{Plant, PlantParams};
+pub use plant::{HysteresisModel, Plant, PlantParams};
+pub use prandtl_ishlinskii::{PrandtlIshlinskii, PrandtlIshlinskiiParams};
 pub use sample::{Grating, GratingParams};
 pub use scanner::{ScannerModel, ScannerParams, StepOutput};
 pub use sensor::{Sensor, SensorParams};

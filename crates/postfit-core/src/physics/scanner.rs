@@ -144,10 +144,12 @@ impl ScannerModel {
     }
 
     /// Lets `seconds` of device time pass with the drive held, without stepping the
-    /// plant (it is at rest at its last drive; only the drift moves).
+    /// plant sample by sample (it is at rest at its last drive; the drift moves, and
+    /// the creep when the plant has any: [`Plant::hold`]).
     pub fn idle(&mut self, seconds: f64) {
         if seconds > 0.0 {
             self.idle_s += seconds;
+            self.plant.hold(seconds);
             self.refresh_drift();
             self.true_um = self.plant.position_um() + self.drift_state.offset_um;
             self.sensor.settle_at(self.true_um);
@@ -246,5 +248,31 @@ mod tests {
         assert!((s.time_s() - 1800.0).abs() < 1e-12);
         // Creep of 0.1 µm/decade over 1800 s alone is 0.33 µm.
         assert!(s.true_um() > 0.2, "offset after 30 min: {}", s.true_um());
+    }
+
+    #[test]
+    fn idle_time_lets_the_plants_creep_go_on() {
+        // Prandtl–Ishlinskii with creep, no drift: held at 50 V for 0.5 s, then idle
+        // for 100 s, the position has crept by γ·u·(log10(1 + 100.5/τ) − log10(1 + 0.5/τ)).
+        let mut p = ScannerParams {
+            plant: PlantParams::preset(crate::physics::HysteresisModel::PrandtlIshlinskii),
+            ..ScannerParams::default()
+        };
+        p.drift.enabled = false;
+        p.plant.amplifier_noise_v = 0.0;
+        let mut s = ScannerModel::new(&p, 1).unwrap();
+        for _ in 0..50_000 {
+            s.step(50.0);
+        }
+        let before = s.true_um();
+        s.idle(100.0);
+        let u = p.plant.d_um_per_v * 50.0 - s.plant().h_um();
+        let law = |t: f64| p.plant.creep_gamma * u * (1.0 + t / p.plant.creep_tau_s).log10();
+        let want = law(100.5) - law(0.5);
+        let got = s.true_um() - before;
+        assert!(
+            (got - want).abs() < 0.01 * want,
+            "crept {got} µm while idle, log law {want} µm"
+        );
     }
 }
