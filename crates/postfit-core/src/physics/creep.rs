@@ -74,12 +74,20 @@ impl Creep {
     /// Holds `input_um` for one sample and returns the creep at its end, µm.
     #[inline]
     pub fn step(&mut self, input_um: f64) -> f64 {
-        let mut out = 0.0;
-        for lag in &mut self.lags {
-            lag.state_um = input_um + (lag.state_um - input_um) * lag.decay;
-            out += lag.weight * lag.state_um;
+        // Four partial sums: one chain of ~20 dependent adds would be the critical path.
+        let mut sums = [0.0; 4];
+        let mut chunks = self.lags.chunks_exact_mut(4);
+        for chunk in &mut chunks {
+            for (sum, lag) in sums.iter_mut().zip(chunk) {
+                lag.state_um = input_um + (lag.state_um - input_um) * lag.decay;
+                *sum += lag.weight * lag.state_um;
+            }
         }
-        out
+        for lag in chunks.into_remainder() {
+            lag.state_um = input_um + (lag.state_um - input_um) * lag.decay;
+            sums[0] += lag.weight * lag.state_um;
+        }
+        (sums[0] + sums[1]) + (sums[2] + sums[3])
     }
 
     /// Holds `input_um` for `seconds` (any length, in one exact step) and returns the

@@ -802,10 +802,10 @@ mod tests {
         assert!((wp / wb - 1.0).abs() < 0.3, "{wp} vs {wb}");
         assert!((pl - bl).abs() < 1.0 && (ph - bh).abs() < 1.0);
         // The decaying triangles (150 → 25 V): each loop's width at half its peak.
-        // The three largest agree within 30 %; below 100 V the models part (Bouc–Wen's
-        // loops near 0 V are thin and, lacking Prandtl–Ishlinskii's wiping-out
-        // property, not closed after one cycle; creep tilts the smallest), so those
-        // are printed, not checked.
+        // The four largest (peaks 150 to 75 V) agree within 30 %; below that the models
+        // part (Bouc–Wen's loops near 0 V are thin and, lacking Prandtl–Ishlinskii's
+        // wiping-out property, not closed after one cycle; creep tilts the smallest),
+        // so those are printed, not checked.
         for c in 0..6 {
             let peak = 150.0 * (1.0 - c as f64 / 6.0);
             let mut peaks = vec![150.0; 2];
@@ -821,7 +821,7 @@ mod tests {
                 peak / 2.0,
                 100.0 * (p / b - 1.0)
             );
-            if c <= 2 {
+            if c <= 3 {
                 assert!((p / b - 1.0).abs() < 0.3, "loop {c}: {p} vs {b}");
             }
         }

@@ -46,20 +46,31 @@ impl Play {
     /// Moves the input to `input_v` and returns the output, V.
     #[inline(always)]
     pub fn update(&mut self, input_v: f64) -> f64 {
-        let r = self.threshold_v;
-        self.output_v = (input_v - r).max(self.output_v.min(input_v + r));
+        // max(v − r, min(v + r, y)) as two selects (f64::max/min also order NaNs,
+        // which costs several instructions each on this per-sample path).
+        let (low, high) = (input_v - self.threshold_v, input_v + self.threshold_v);
+        let held = if self.output_v > high {
+            high
+        } else {
+            self.output_v
+        };
+        self.output_v = if held < low { low } else { held };
         self.output_v
     }
 }
 
 /// Parameters of the Prandtl–Ishlinskii hysteresis (`[plant.prandtl_ishlinskii]`).
 ///
-/// The defaults are 8 plays at 15, 30, …, 120 V with weights `aᵢ ∝ e^{−rᵢ/25 V}`,
-/// `Σaᵢ = 0.65`, rounded to 4 decimals. That family was fitted (least squares on the
-/// hysteresis state `h`, over the paper's decaying triangles 150 → 25 V and two
-/// 0 ↔ 150 V cycles) to the default Bouc–Wen loops; it leaves a 0.5 µm RMS difference
-/// in `h` (Prandtl–Ishlinskii loops are point-symmetric, Bouc–Wen's with `γ ≠ 0` are
-/// not) with a mid-drive loop width and a stroke close to Bouc–Wen's.
+/// The defaults are 24 plays at 5, 10, …, 120 V with weights `aᵢ ∝ e^{−rᵢ/30 V}`,
+/// `Σaᵢ = 0.70`, rounded to 4 decimals. The family `aᵢ ∝ e^{−rᵢ/r₀}` was fitted (least
+/// squares on the hysteresis state `h`, over the paper's decaying triangles 150 → 25 V
+/// and two 0 ↔ 150 V cycles) to the default Bouc–Wen loops: it fits to 0.52–0.53 µm
+/// RMS for `r₀` = 25–30 V and `Σ` = 0.70–0.80 (Prandtl–Ishlinskii loops are
+/// point-symmetric, Bouc–Wen's with `γ ≠ 0` are not), and `r₀ = 30 V, Σ = 0.70` keeps
+/// the major loop's width at mid-drive within 10 % of Bouc–Wen's and its stroke within
+/// 0.5 µm. Plays 5 V apart keep the loops nearly smooth, as a real piezo's are: each
+/// play adds a kink to the branches, and 8 plays 15 V apart (kinks of up to 0.3·d)
+/// cost the order-5 polynomial drive about 0.1 % of accuracy (BENCHMARKS.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PrandtlIshlinskiiParams {
@@ -73,9 +84,11 @@ pub struct PrandtlIshlinskiiParams {
 impl Default for PrandtlIshlinskiiParams {
     fn default() -> Self {
         Self {
-            thresholds_v: vec![15.0, 30.0, 45.0, 60.0, 75.0, 90.0, 105.0, 120.0],
+            thresholds_v: (1..=24).map(|i| 5.0 * f64::from(i)).collect(),
             weights: vec![
-                0.2957, 0.1623, 0.0891, 0.0489, 0.0268, 0.0147, 0.0081, 0.0044,
+                0.1095, 0.0927, 0.0784, 0.0664, 0.0562, 0.0476, 0.0403, 0.0341, 0.0289, 0.0244,
+                0.0207, 0.0175, 0.0148, 0.0125, 0.0106, 0.0090, 0.0076, 0.0064, 0.0055, 0.0046,
+                0.0039, 0.0033, 0.0028, 0.0024,
             ],
         }
     }
@@ -163,11 +176,20 @@ impl PrandtlIshlinskii {
     /// `Σ aᵢ (v − F_{rᵢ}[v])`, V (`h / d`).
     #[inline]
     pub fn update(&mut self, input_v: f64) -> f64 {
-        self.plays
-            .iter_mut()
-            .zip(&self.weights)
-            .map(|(play, a)| a * (input_v - play.update(input_v)))
-            .sum()
+        // Four partial sums, not one: a single chain of additions would be the
+        // per-sample critical path (24 dependent adds), the plays themselves are not.
+        let mut sums = [0.0; 4];
+        let mut plays = self.plays.chunks_exact_mut(4);
+        let mut weights = self.weights.chunks_exact(4);
+        for (p, a) in (&mut plays).zip(&mut weights) {
+            for k in 0..4 {
+                sums[k] += a[k] * (input_v - p[k].update(input_v));
+            }
+        }
+        for (p, a) in plays.into_remainder().iter_mut().zip(weights.remainder()) {
+            sums[0] += a * (input_v - p.update(input_v));
+        }
+        (sums[0] + sums[1]) + (sums[2] + sums[3])
     }
 
     /// The classical Prandtl–Ishlinskii output after moving to `input_v`:
@@ -263,8 +285,18 @@ mod tests {
     fn the_default_parameters_are_valid() {
         let p = PrandtlIshlinskiiParams::default();
         p.validate().unwrap();
+        assert_eq!(p.thresholds_v.len(), p.weights.len());
+        // Σ = 0.70 before rounding each weight to 4 decimals.
         let sum: f64 = p.weights.iter().sum();
-        assert!((sum - 0.65).abs() < 1e-9, "{sum}");
+        assert!((sum - 0.70).abs() < 5e-4, "{sum}");
+        // aᵢ ∝ e^{−rᵢ/30 V}, to the rounding.
+        for (r, a) in p.thresholds_v.iter().zip(&p.weights) {
+            let want = 0.70 * (-r / 30.0).exp()
+                / (1..=24)
+                    .map(|i| (-5.0 * f64::from(i) / 30.0).exp())
+                    .sum::<f64>();
+            assert!((a - want).abs() < 6e-5, "r = {r} V: {a} vs {want}");
+        }
     }
 
     #[test]
