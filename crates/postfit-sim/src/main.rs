@@ -27,7 +27,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 
 use postfit_core::experiment::{Method, Rig, Scenario};
-use postfit_core::physics::ScannerParams;
+use postfit_core::physics::{HysteresisModel, PlantParams, ScannerParams};
 
 use crate::report::Row;
 
@@ -52,7 +52,7 @@ enum Command {
     /// Play a drive waveform (CSV `t_s,drive_v`) on the simulated plant, sensor off.
     Plant(PlantArgs),
     /// Print the simulator's default parameters as TOML, a starting point for `--params`.
-    Params,
+    Params(ParamsArgs),
     /// Measure postfit accuracy against the number of learning iterations K, for
     /// continuous fits of order 4 and 5 (how the default K was chosen).
     RefineSweep(SweepArgs),
@@ -64,6 +64,34 @@ enum Command {
     /// directory) with every fsync slowed, and report the device thread's lateness and
     /// a command's round trip while frames are saved.
     SlowDisk(SlowDiskArgs),
+}
+
+#[derive(Args)]
+struct ParamsArgs {
+    /// The hysteresis model: `bouc-wen` (the paper's, the default) or
+    /// `prandtl-ishlinskii` (play operators, with 1 %/decade of creep).
+    #[arg(long, value_enum, default_value_t = Hysteresis::BoucWen)]
+    hysteresis: Hysteresis,
+}
+
+/// The simulator's hysteresis models, as `--hysteresis` names them.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Hysteresis {
+    /// Bouc–Wen, eq. (2) of the paper.
+    #[value(alias = "bouc_wen")]
+    BoucWen,
+    /// Prandtl–Ishlinskii play operators, plus logarithmic creep.
+    #[value(alias = "prandtl_ishlinskii")]
+    PrandtlIshlinskii,
+}
+
+impl From<Hysteresis> for HysteresisModel {
+    fn from(h: Hysteresis) -> Self {
+        match h {
+            Hysteresis::BoucWen => Self::BoucWen,
+            Hysteresis::PrandtlIshlinskii => Self::PrandtlIshlinskii,
+        }
+    }
 }
 
 #[derive(Args)]
@@ -142,14 +170,16 @@ struct CompareArgs {
     /// unrefined order-5 continuous fit, `postfit_order5_continuous`).
     #[arg(long, value_name = "K")]
     refinements: Option<usize>,
-    /// Simulator parameters (TOML; `postfit-sim params` prints the defaults to start from).
+    /// Simulator parameters (TOML; `postfit-sim params [--hysteresis prandtl-ishlinskii]`
+    /// prints a complete file to start from).
     #[arg(long, value_name = "FILE")]
     params: Option<PathBuf>,
     /// One JSON object a line instead of a table.
     #[arg(long)]
     json: bool,
     /// Write the paper's figures (Fig. 3, 4, 6) as PNGs into this directory (created
-    /// if missing; checked before the comparison runs).
+    /// if missing; checked before the comparison runs); Fig. 3 for both hysteresis
+    /// models.
     #[arg(long, value_name = "DIR")]
     plots: Option<PathBuf>,
     /// Leave out the timing rows (they depend on the machine).
@@ -335,7 +365,10 @@ fn run(cli: Cli) -> Result<()> {
         Command::RefineSweep(args) => refine_sweep(args),
         Command::Load(args) => load(args),
         Command::SlowDisk(args) => slow_disk(args),
-        Command::Params => out(&toml::to_string_pretty(&ScannerParams::default())?),
+        Command::Params(args) => out(&toml::to_string_pretty(&ScannerParams {
+            plant: PlantParams::preset(args.hysteresis.into()),
+            ..ScannerParams::default()
+        })?),
     }
 }
 

@@ -1,7 +1,9 @@
 //! The paper's figures as PNG files, drawn with `plotters` from the comparison's runs.
 //!
 //! - `fig3_hysteresis.png` (paper Fig. 3): decaying triangular drive waves, and the
-//!   hysteresis loops they give, sensor reading (grey) over true position (black);
+//!   hysteresis loops they give, sensor reading (grey) over true position (black), on
+//!   the Bouc–Wen plant; `fig3_hysteresis_pi.png` the same on the Prandtl–Ishlinskii
+//!   plant (with its creep), each with the other model's true position (red) for size;
 //! - `fig4_tracking.png` (paper Fig. 4): desired (black) and true (red) path over two
 //!   lines at 10 lines/s for low-gain PID, high-gain PID and postfit, each with its
 //!   position error in nm beside it (at full scale a 30 nm error is invisible);
@@ -19,8 +21,10 @@ use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
-use postfit_core::experiment::{ExperimentError, MethodResult, Scenario, decaying_triangles};
-use postfit_core::physics::ParamError;
+use postfit_core::experiment::{
+    ExperimentError, MethodResult, Scenario, Trace, decaying_triangles,
+};
+use postfit_core::physics::{HysteresisModel, ParamError, PlantParams, ScannerParams};
 use postfit_core::postfit::fit::{MAX_ORDER, MIN_ORDER};
 use postfit_core::postfit::{
     AveragedCycle, FitBasis, FitError, FitOptions, OrderChoice, Polynomial,
@@ -98,6 +102,8 @@ const LABEL_PX: u32 = 18;
 const GREY: RGBColor = RGBColor(175, 175, 175);
 /// Actual path and prescan output (the paper's red).
 const DATA_RED: RGBColor = RGBColor(210, 30, 30);
+/// Fig. 3: the other hysteresis model's loops, drawn for size under this one's.
+const REFERENCE_RED: RGBColor = RGBColor(235, 110, 110);
 /// The zero line of error and residual panels.
 const ZERO_LINE: RGBColor = RGBColor(110, 110, 110);
 
@@ -133,7 +139,10 @@ struct Axes<'s> {
 
 /// Writes the figures into `dir` (created if missing) and returns the files written.
 ///
-/// Fig. 3 is simulated afresh from `base`; Fig. 4 uses the run at 10 lines/s (else the
+/// Fig. 3 is simulated afresh, once per hysteresis model: the model `base` selects
+/// with `base`'s parameters, the other with its preset plant
+/// ([`PlantParams::preset`], what `postfit-sim params --hysteresis …` prints) and
+/// `base`'s sensor, drift and sample rate. Fig. 4 uses the run at 10 lines/s (else the
 /// fastest) and Fig. 6 the run at 4 lines/s (else the first). A figure whose data are
 /// missing from `runs` (no run, no postfit method) is left out.
 ///
@@ -152,9 +161,23 @@ pub fn write_all(
     })?;
     let mut written = Vec::new();
 
-    let path = dir.join("fig3_hysteresis.png");
-    fig3_hysteresis(&path, base).map_err(|e| PlotError::drawing(&path, e))?;
-    written.push(path);
+    let models = [
+        (HysteresisModel::BoucWen, "fig3_hysteresis.png"),
+        (HysteresisModel::PrandtlIshlinskii, "fig3_hysteresis_pi.png"),
+    ];
+    let mut loops = Vec::with_capacity(models.len());
+    for (model, file) in models {
+        let path = dir.join(file);
+        let params = fig3_params(base, model);
+        let trace = fig3_trace(&params, base.seed).map_err(|e| PlotError::drawing(&path, e))?;
+        loops.push((path, params, trace));
+    }
+    for (k, (path, params, trace)) in loops.iter().enumerate() {
+        let (_, other_params, other) = &loops[1 - k];
+        let reference = (model_label(&other_params.plant), other);
+        fig3_hysteresis(path, params, trace, reference).map_err(|e| PlotError::drawing(path, e))?;
+        written.push(path.clone());
+    }
 
     let tracking_run = runs
         .iter()
@@ -288,17 +311,64 @@ fn canvas<'a>(path: &'a Path, size: (u32, u32), title: &str) -> Result<Area<'a>,
     Ok(root.titled(title, (FONT, TITLE_PX))?)
 }
 
-/// Paper Fig. 3: (a) the decaying triangles, (b) the hysteresis loops.
-fn fig3_hysteresis(path: &Path, base: &Scenario) -> Result<(), DrawError> {
-    let peak_v = base.scanner.plant.drive_max_v;
-    let trace = decaying_triangles(&base.scanner, base.seed, peak_v, FIG3_CYCLES, FIG3_PERIOD_S)?;
-    let ms_per_sample = 1e3 / base.scanner.sample_rate_hz;
-    let noise_nm = base.scanner.sensor.noise_um * 1e3;
+/// The scanner Fig. 3 is drawn on for `model`: `base`'s own when it selects that
+/// model, else `base` with that model's preset plant.
+fn fig3_params(base: &Scenario, model: HysteresisModel) -> ScannerParams {
+    if base.scanner.plant.hysteresis == model {
+        base.scanner.clone()
+    } else {
+        ScannerParams {
+            plant: PlantParams::preset(model),
+            ..base.scanner.clone()
+        }
+    }
+}
+
+/// The decaying triangles of Fig. 3 played on `params`, from full drive.
+fn fig3_trace(params: &ScannerParams, seed: u64) -> Result<Trace, DrawError> {
+    let peak_v = params.plant.drive_max_v;
+    Ok(decaying_triangles(
+        params,
+        seed,
+        peak_v,
+        FIG3_CYCLES,
+        FIG3_PERIOD_S,
+    )?)
+}
+
+/// The plant's hysteresis (and creep) for a title or legend.
+fn model_label(plant: &PlantParams) -> String {
+    let name = match plant.hysteresis {
+        HysteresisModel::BoucWen => "Bouc–Wen",
+        HysteresisModel::PrandtlIshlinskii => "Prandtl–Ishlinskii",
+    };
+    if plant.creep_gamma > 0.0 {
+        format!("{name} + creep {:.1} %/decade", plant.creep_gamma * 100.0)
+    } else {
+        name.to_string()
+    }
+}
+
+/// Paper Fig. 3: (a) the decaying triangles, (b) the hysteresis loops of `trace`,
+/// played on `params`, over the other model's true position `reference` (its label
+/// and trace, the same drive).
+fn fig3_hysteresis(
+    path: &Path,
+    params: &ScannerParams,
+    trace: &Trace,
+    reference: (String, &Trace),
+) -> Result<(), DrawError> {
+    let peak_v = params.plant.drive_max_v;
+    let ms_per_sample = 1e3 / params.sample_rate_hz;
+    let noise_nm = params.sensor.noise_um * 1e3;
 
     let root = canvas(
         path,
         (1700, 950),
-        "Fig. 3 — hysteresis of the simulated x-scanner (open loop, sensor on)",
+        &format!(
+            "Fig. 3 — hysteresis of the simulated x-scanner: {} (open loop, sensor on)",
+            model_label(&params.plant)
+        ),
     )?;
     let (left, right) = root.split_horizontally(720);
 
@@ -324,9 +394,8 @@ fn fig3_hysteresis(path: &Path, base: &Scenario) -> Result<(), DrawError> {
     )?;
     curve(&mut a, drive, BLACK, 2, None)?;
 
-    let loop_of = |positions: &[f64]| -> Vec<(f64, f64)> {
-        trace
-            .drive_v
+    let loop_of = |drive: &[f64], positions: &[f64]| -> Vec<(f64, f64)> {
+        drive
             .iter()
             .zip(positions)
             .step_by(FIG3_DECIMATE)
@@ -338,21 +407,31 @@ fn fig3_hysteresis(path: &Path, base: &Scenario) -> Result<(), DrawError> {
         &Axes {
             caption: "(b) hysteresis loops",
             x: span(trace.drive_v.iter().copied(), 0.04),
-            y: span(trace.sensor_um.iter().copied(), 0.04),
+            y: span(
+                trace.sensor_um.iter().chain(&reference.1.true_um).copied(),
+                0.04,
+            ),
             x_desc: "drive (V)",
             y_desc: "position (µm)",
         },
     )?;
     curve(
         &mut b,
-        loop_of(&trace.sensor_um),
+        loop_of(&trace.drive_v, &trace.sensor_um),
         GREY,
         3,
         Some(&format!("sensor reading (σ = {noise_nm:.0} nm)")),
     )?;
     curve(
         &mut b,
-        loop_of(&trace.true_um),
+        loop_of(&reference.1.drive_v, &reference.1.true_um),
+        REFERENCE_RED,
+        1,
+        Some(&format!("{}: true position, for size", reference.0)),
+    )?;
+    curve(
+        &mut b,
+        loop_of(&trace.drive_v, &trace.true_um),
         BLACK,
         1,
         Some("true position (model)"),
