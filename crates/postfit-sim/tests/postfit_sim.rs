@@ -267,6 +267,129 @@ fn printed_default_params_read_back_as_the_defaults() {
     assert!(text.contains("resonance_hz = 2000.0"), "{text}");
 }
 
+#[test]
+fn printed_prandtl_ishlinskii_params_read_back_as_its_preset() {
+    use postfit_core::physics::{HysteresisModel, PlantParams, ScannerParams};
+    let out = postfit_sim()
+        .args(["params", "--hysteresis", "prandtl-ishlinskii"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).unwrap();
+    let parsed: ScannerParams = toml::from_str(&text).unwrap();
+    let preset = ScannerParams {
+        plant: PlantParams::preset(HysteresisModel::PrandtlIshlinskii),
+        ..ScannerParams::default()
+    };
+    assert_eq!(parsed, preset);
+    for line in [
+        "hysteresis = \"prandtl_ishlinskii\"",
+        "creep_gamma = 0.01",
+        "[plant.prandtl_ishlinskii]",
+    ] {
+        assert!(text.contains(line), "{line}: {text}");
+    }
+    // The kebab-case spelling is accepted in a file too.
+    let kebab: ScannerParams =
+        toml::from_str("[plant]\nhysteresis = \"prandtl-ishlinskii\"\n").unwrap();
+    assert_eq!(kebab.plant.hysteresis, HysteresisModel::PrandtlIshlinskii);
+}
+
+/// Writes the Prandtl–Ishlinskii preset, its creep set to `creep_gamma`, into `dir`.
+fn prandtl_ishlinskii_params(dir: &std::path::Path, creep_gamma: f64) -> PathBuf {
+    use postfit_core::physics::{HysteresisModel, PlantParams, ScannerParams};
+    let params = ScannerParams {
+        plant: PlantParams {
+            creep_gamma,
+            ..PlantParams::preset(HysteresisModel::PrandtlIshlinskii)
+        },
+        ..ScannerParams::default()
+    };
+    let path = dir.join(format!("pi-creep-{creep_gamma}.toml"));
+    std::fs::write(&path, toml::to_string(&params).unwrap()).unwrap();
+    path
+}
+
+/// RMS error, %, of `name` at `rate`.
+fn rms(rows: &[Value], name: &str, rate: f64) -> f64 {
+    method(rows, name, rate)["rms_error_pct"].as_f64().unwrap()
+}
+
+/// The order of the methods that holds on either hysteresis model: each postfit step
+/// (order 2, 3, continuous order 4, refined) is better than the one before, open loop
+/// is worst and the low-gain PID worse than the refined drive, and the high-gain PID
+/// is ≥ 30× noisier than every postfit drive.
+fn assert_the_methods_keep_their_order(rows: &[Value], rate: f64) {
+    let chain = [
+        "open_loop",
+        "postfit_order2",
+        "postfit_order3",
+        "postfit_order4_continuous",
+        "postfit_refined",
+    ];
+    for pair in chain.windows(2) {
+        let (a, b) = (rms(rows, pair[0], rate), rms(rows, pair[1], rate));
+        assert!(a > b, "{} {a} % ≤ {} {b} % at {rate}", pair[0], pair[1]);
+    }
+    assert!(rms(rows, "pid_low", rate) > rms(rows, "postfit_refined", rate));
+    let pid_noise = method(rows, "pid_high", rate)["noise_rms_nm"]
+        .as_f64()
+        .unwrap();
+    for name in &chain[1..] {
+        let noise = method(rows, name, rate)["noise_rms_nm"].as_f64().unwrap();
+        assert!(pid_noise >= 30.0 * noise, "{name} {noise} nm at {rate}");
+    }
+}
+
+#[test]
+fn postfit_needs_no_model_of_the_hysteresis_on_prandtl_ishlinskii() {
+    // Hysteresis alone (creep off): the methods keep their order and the refined
+    // drive meets ≤ 0.2 % RMS at both rates, as on Bouc–Wen (measured 0.166 % and
+    // 0.174 %, BENCHMARKS.md).
+    let dir = temp_dir("pi-no-creep");
+    let params = prandtl_ishlinskii_params(&dir, 0.0);
+    let (rows, stderr) = compare_json(&[std::ffi::OsStr::new("--params"), params.as_os_str()]);
+    assert!(!stderr.contains("warning"), "{stderr}");
+    for rate in [4.0, 10.0] {
+        assert_the_methods_keep_their_order(&rows, rate);
+        let refined = rms(&rows, "postfit_refined", rate);
+        assert!(refined <= 0.2, "postfit_refined {refined} % at {rate}");
+        let max = method(&rows, "open_loop", rate)["max_error_pct"]
+            .as_f64()
+            .unwrap();
+        assert!((10.0..=15.0).contains(&max), "open loop max {max} %");
+    }
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn creep_costs_the_refined_drive_its_margin_and_more_learning_wins_it_back() {
+    // The preset's creep (1 %/decade) goes on after the move from rest to the scan:
+    // with the default K = 2 the refined drive misses 0.2 % (measured 0.254 % and
+    // 0.240 %; BENCHMARKS.md says why), which is checked here only as a regression
+    // bound; K = 5 learns long enough after the move to meet it (0.178 %, 0.176 %).
+    let dir = temp_dir("pi-creep");
+    let params = prandtl_ishlinskii_params(&dir, 0.01);
+    let file = [std::ffi::OsStr::new("--params"), params.as_os_str()];
+    let (rows, _) = compare_json(&file);
+    for rate in [4.0, 10.0] {
+        assert_the_methods_keep_their_order(&rows, rate);
+        let refined = rms(&rows, "postfit_refined", rate);
+        assert!(refined <= 0.3, "postfit_refined {refined} % at {rate}");
+    }
+    let mut more = file.to_vec();
+    more.extend(os(&["--refinements", "5"]));
+    let (rows, _) = compare_json(&more);
+    for rate in [4.0, 10.0] {
+        let refined = rms(&rows, "postfit_refined", rate);
+        assert!(
+            refined <= 0.2,
+            "K = 5: postfit_refined {refined} % at {rate}"
+        );
+    }
+    std::fs::remove_dir_all(dir).ok();
+}
+
 /// Runs `plant` on the CSV text `drive` with `extra` arguments and returns its output
 /// rows, header checked.
 fn plant_rows(dir: &std::path::Path, drive: &str, extra: &[&std::ffi::OsStr]) -> Vec<Vec<f64>> {
