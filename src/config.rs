@@ -436,6 +436,39 @@ mod tests {
     }
 
     #[test]
+    fn the_simulator_can_be_a_prandtl_ishlinskii_scanner_and_its_plays_are_checked_by_key() {
+        use postfit_core::physics::HysteresisModel;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("pi.toml");
+        std::fs::write(
+            &path,
+            "[simulator.plant]\nhysteresis = \"prandtl_ishlinskii\"\ncreep_gamma = 0.01\n",
+        )
+        .unwrap();
+        let loaded = Settings::load_with_env(Some(&path), no_env()).unwrap();
+        let plant = &loaded.raw.simulator.plant;
+        assert_eq!(plant.hysteresis, HysteresisModel::PrandtlIshlinskii);
+        assert_eq!(plant.creep_gamma, 0.01);
+        std::fs::write(
+            &path,
+            "[simulator.plant]\nhysteresis = \"prandtl_ishlinskii\"\n[simulator.plant.prandtl_ishlinskii]\nthresholds_v = [10.0, 20.0]\nweights = [0.7, 0.6]\n",
+        )
+        .unwrap();
+        let err = Settings::load_with_env(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.starts_with("simulator.plant.prandtl_ishlinskii.weights"),
+            "{err}"
+        );
+        std::fs::write(&path, "[simulator.plant]\ncreep_tau_s = -1.0\n").unwrap();
+        let err = Settings::load_with_env(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("simulator.plant.creep_tau_s"), "{err}");
+    }
+
+    #[test]
     fn the_prescan_pid_is_a_setting_checked_for_stability() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("pid.toml");
