@@ -136,6 +136,9 @@ struct SweepArgs {
     /// Largest K measured.
     #[arg(long, default_value_t = 5)]
     max_k: usize,
+    /// Simulator parameters (TOML, as for `compare --params`).
+    #[arg(long, value_name = "FILE")]
+    params: Option<PathBuf>,
     /// Seed of every noise source and of the drift (0 ..= 2^64 − 1).
     #[arg(
         long,
@@ -400,11 +403,13 @@ fn line_rates(given: &[f64]) -> Result<Vec<f64>> {
 fn refine_sweep(args: SweepArgs) -> Result<()> {
     let rates = line_rates(&args.line_rates)?;
     let seed = seed(args.seed)?;
+    let scanner = load_params(args.params.as_deref())?;
     if !args.json {
         out("RMS position error (% of range) after K learning iterations, continuous fits\n")?;
     }
     for rate in rates {
         let scenario = Scenario {
+            scanner: scanner.clone(),
             line_rate_hz: rate,
             seed,
             ..Scenario::default()
