@@ -47,16 +47,6 @@ pub enum HysteresisModel {
     PrandtlIshlinskii,
 }
 
-impl HysteresisModel {
-    /// The model's name as the TOML spells it.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::BoucWen => "bouc_wen",
-            Self::PrandtlIshlinskii => "prandtl_ishlinskii",
-        }
-    }
-}
-
 /// The creep of the Prandtl–Ishlinskii preset, per decade of time (1 %: the low end
 /// of what stacked and tube piezos show, 1–2 %).
 pub const PRESET_CREEP_GAMMA: f64 = 0.01;
@@ -94,7 +84,8 @@ pub struct PlantParams {
     /// quasi-static displacement `u = d·v − h` the position goes on moving by
     /// `γ·Δu·log10(1 + t/τ)`; 0 (the default) is no creep.
     pub creep_gamma: f64,
-    /// Creep `τ`, s: the time after which the first decade of creep is counted.
+    /// Creep `τ`, s: the time scale of `log10(1 + t/τ)` (creep is linear in `t` well
+    /// before it, logarithmic after).
     pub creep_tau_s: f64,
     /// The longest time constant of the creep's lags, s: the log law holds to within
     /// 1 % up to a tenth of it, and creep saturates beyond it.
