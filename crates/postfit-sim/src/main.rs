@@ -30,7 +30,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 
 use postfit_core::experiment::{Method, Rig, Scenario};
-use postfit_core::physics::ScannerParams;
+use postfit_core::physics::{HysteresisModel, PlantParams, ScannerParams};
 
 use crate::report::Row;
 
@@ -59,7 +59,7 @@ enum Command {
     /// Play a drive waveform (CSV `t_s,drive_v`) on the simulated plant, sensor off.
     Plant(PlantArgs),
     /// Print the simulator's default parameters as TOML, a starting point for `--params`.
-    Params,
+    Params(ParamsArgs),
     /// Measure postfit accuracy against the number of learning iterations K, for
     /// continuous fits of order 4 and 5 (how the default K was chosen).
     RefineSweep(SweepArgs),
@@ -85,11 +85,44 @@ struct Fig5Args {
     #[arg(long, value_name = "N", default_value_t = 256)]
     lines: u32,
     /// Seed of the simulator's noise and drift (0 ..= 2^64 − 1).
-    #[arg(long, value_name = "N", default_value_t = 1, allow_negative_numbers = true)]
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_negative_numbers = true
+    )]
     seed: i128,
     /// The rows as JSON instead of a table.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Args)]
+struct ParamsArgs {
+    /// The hysteresis model: `bouc-wen` (the paper's, the default) or
+    /// `prandtl-ishlinskii` (play operators, with 1 %/decade of creep).
+    #[arg(long, value_enum, default_value_t = Hysteresis::BoucWen)]
+    hysteresis: Hysteresis,
+}
+
+/// The simulator's hysteresis models, as `--hysteresis` names them.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Hysteresis {
+    /// Bouc–Wen, eq. (2) of the paper.
+    #[value(alias = "bouc_wen")]
+    BoucWen,
+    /// Prandtl–Ishlinskii play operators, plus logarithmic creep.
+    #[value(alias = "prandtl_ishlinskii")]
+    PrandtlIshlinskii,
+}
+
+impl From<Hysteresis> for HysteresisModel {
+    fn from(h: Hysteresis) -> Self {
+        match h {
+            Hysteresis::BoucWen => Self::BoucWen,
+            Hysteresis::PrandtlIshlinskii => Self::PrandtlIshlinskii,
+        }
+    }
 }
 
 #[derive(Args)]
@@ -134,6 +167,9 @@ struct SweepArgs {
     /// Largest K measured.
     #[arg(long, default_value_t = 5)]
     max_k: usize,
+    /// Simulator parameters (TOML, as for `compare --params`).
+    #[arg(long, value_name = "FILE")]
+    params: Option<PathBuf>,
     /// Seed of every noise source and of the drift (0 ..= 2^64 − 1).
     #[arg(
         long,
@@ -168,14 +204,16 @@ struct CompareArgs {
     /// unrefined order-5 continuous fit, `postfit_order5_continuous`).
     #[arg(long, value_name = "K")]
     refinements: Option<usize>,
-    /// Simulator parameters (TOML; `postfit-sim params` prints the defaults to start from).
+    /// Simulator parameters (TOML; `postfit-sim params [--hysteresis prandtl-ishlinskii]`
+    /// prints a complete file to start from).
     #[arg(long, value_name = "FILE")]
     params: Option<PathBuf>,
     /// One JSON object a line instead of a table.
     #[arg(long)]
     json: bool,
     /// Write the paper's figures (Fig. 3, 4, 6) as PNGs into this directory (created
-    /// if missing; checked before the comparison runs).
+    /// if missing; checked before the comparison runs); Fig. 3 for both hysteresis
+    /// models.
     #[arg(long, value_name = "DIR")]
     plots: Option<PathBuf>,
     /// Leave out the timing rows (they depend on the machine).
@@ -362,7 +400,10 @@ fn run(cli: Cli) -> Result<()> {
         Command::Load(args) => load(args),
         Command::SlowDisk(args) => slow_disk(args),
         Command::Fig5(args) => fig5(args),
-        Command::Params => out(&toml::to_string_pretty(&ScannerParams::default())?),
+        Command::Params(args) => out(&toml::to_string_pretty(&ScannerParams {
+            plant: PlantParams::preset(args.hysteresis.into()),
+            ..ScannerParams::default()
+        })?),
     }
 }
 
@@ -394,11 +435,13 @@ fn line_rates(given: &[f64]) -> Result<Vec<f64>> {
 fn refine_sweep(args: SweepArgs) -> Result<()> {
     let rates = line_rates(&args.line_rates)?;
     let seed = seed(args.seed)?;
+    let scanner = load_params(args.params.as_deref())?;
     if !args.json {
         out("RMS position error (% of range) after K learning iterations, continuous fits\n")?;
     }
     for rate in rates {
         let scenario = Scenario {
+            scanner: scanner.clone(),
             line_rate_hz: rate,
             seed,
             ..Scenario::default()
