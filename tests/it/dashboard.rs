@@ -630,7 +630,13 @@ async fn browser_the_page_says_disconnected_and_comes_back_after_a_restart() {
 async fn browser_fifty_frames_in_one_page_keep_the_js_heap_bounded() {
     let Some(web) = web_dir("heap") else { return };
     let _one = BROWSER.lock().await;
-    let d = TestDaemon::start(small_frame).await;
+    // Open-loop frames: the page's work per frame is the same as for postfit ones, and
+    // without a prescan each takes a fraction of the device time.
+    let d = TestDaemon::start(|raw| {
+        small_frame(raw);
+        raw.scan.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
+    })
+    .await;
     let run = run_scenario(
         &web,
         d.addr,
