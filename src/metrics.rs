@@ -331,7 +331,7 @@ impl Metrics {
         );
         registry.register_with_unit(
             "frame_monitor_error_max",
-            "Last monitored frame of each drive mode: the worst line's tracking error seen by the sensor (read, not fed back), as a fraction of the scan range",
+            "Last monitored frame of each drive mode: the worst line's tracking error seen by the sensor (read, not fed back; in closed loop the loop's own), as a fraction of the scan range",
             Unit::Other("ratio".into()),
             metrics.frame_monitor_error_max.clone(),
         );

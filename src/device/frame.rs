@@ -479,7 +479,13 @@ impl Device {
         }
         let fidelity = sample.map(|g| {
             let p = g.params();
-            let period_px = p.fine_pitch_um / (settings.range_um / pixels as f64);
+            let pixel_um = settings.range_um / pixels as f64;
+            // A ridge narrower than two pixels is aliased, not resolved: no contrast.
+            let period_px = if p.fine_width_um >= 2.0 * pixel_um {
+                p.fine_pitch_um / pixel_um
+            } else {
+                0.0
+            };
             let of = |image: &[f64], ideal: &[f64]| {
                 ImageFidelity::measure(image, ideal, pixels, period_px, p.height_um / 2.0)
             };

@@ -309,9 +309,14 @@ pub fn frame(f: &pb::Frame) -> String {
     if !monitored.is_empty() {
         let worst = monitored.iter().copied().fold(0.0, f64::max);
         let mean = monitored.iter().sum::<f64>() / monitored.len() as f64;
+        let how = if f.drive_mode == pb::DriveMode::ClosedLoop as i32 {
+            "the loop's own tracking error"
+        } else {
+            "sensor read, not fed back"
+        };
         rows.push((
             "monitored error (%)",
-            format!("mean {mean:.3}, worst line {worst:.3} (sensor read, not fed back)"),
+            format!("mean {mean:.3}, worst line {worst:.3} ({how})"),
         ));
     }
     for w in &f.warnings {
