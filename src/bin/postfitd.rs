@@ -8,6 +8,7 @@
 //! ```text
 //! postfitd [--config FILE]                 serve
 //! postfitd [--config FILE] check-config    validate the configuration and exit
+//!                                          (--config may follow check-config too)
 //! ```
 
 use std::path::PathBuf;
@@ -29,7 +30,8 @@ use postfit::logging::LogFormat;
 struct Cli {
     /// Configuration file (TOML; every key is documented in deploy/postfitd.toml).
     /// Environment variables POSTFIT_<SECTION>__<KEY> override it.
-    #[arg(long, short, value_name = "FILE")]
+    /// Given before or after the subcommand (`postfitd check-config --config FILE`).
+    #[arg(long, short, value_name = "FILE", global = true)]
     config: Option<PathBuf>,
     #[command(subcommand)]
     command: Option<Command>,

@@ -17,6 +17,10 @@ use postfit_core::postfit::{
     AveragedCycle, Fit, FitReport, LearningSequence, PrescanSequence, refine,
 };
 
+/// The slowest closed-loop approach to a line's start, µm/s: the whole stroke (20 µm
+/// on the simulator) in 2 s at most, well within what the high-gain loop tracks.
+const MIN_APPROACH_UM_PER_S: f64 = 10.0;
+
 /// What the recording step hands to the fit.
 struct Recorded {
     /// The averaged controller output.
@@ -138,7 +142,10 @@ impl Device {
         let y_from = self.io.y_um;
         let from = self.reading("when switched on")?;
         let to = line.reference(0);
-        let speed_um_per_s = 2.0 * line.range_um() * line.line_rate_hz();
+        // At the scan speed, but never slower than MIN_APPROACH_UM_PER_S: a small range
+        // at a slow rate must not make the approach (device time ∝ 1/range) endless.
+        let speed_um_per_s =
+            (2.0 * line.range_um() * line.line_rate_hz()).max(MIN_APPROACH_UM_PER_S);
         let dt = 1.0 / self.info.sample_rate_hz;
         let steps = (((to - from).abs() / speed_um_per_s / dt).ceil() as usize).max(1);
         let mut pid = Pid::new(

@@ -53,7 +53,21 @@ fn table() -> Vec<(&'static str, Call, Code, &'static [&'static str])> {
             "range NaN",
             settings(|s| s.range_um = Some(f64::NAN)),
             Invalid,
-            &["range_um", "> 0"],
+            &["range_um", "≥ 0.01"],
+        ),
+        (
+            // Once accepted: the approach to the line then took 1/range of device
+            // time, and the job never ended.
+            "range tiny",
+            settings(|s| s.range_um = Some(1e-300)),
+            Invalid,
+            &["range_um", "≥ 0.01"],
+        ),
+        (
+            "range just below the minimum",
+            settings(|s| s.range_um = Some(0.0099)),
+            Invalid,
+            &["range_um", "10 nm"],
         ),
         (
             "range +inf",

@@ -262,3 +262,27 @@ async fn with_monitoring_off_the_sensor_stays_off_and_nothing_is_monitored() {
     // The documented limitation: a stuck drive then goes unnoticed by the daemon.
     d.stop().await;
 }
+
+#[tokio::test]
+async fn the_smallest_range_is_a_job_that_ends() {
+    // 10 nm (the documented minimum) at 10 lines/s: before the approach had a speed
+    // floor, its device time grew as 1/range.
+    let d = TestDaemon::start(|raw| {
+        common::small(raw);
+        raw.scan.range_um = postfit_core::scan::MIN_RANGE_UM;
+    })
+    .await;
+    let mut c = d.scanner().await;
+    for mode in [pb::DriveMode::OpenLoop, pb::DriveMode::Postfit] {
+        let job = run_frame_in(&mut c, mode).await;
+        assert!(
+            job.state == pb::JobState::Done as i32 || job.state == pb::JobState::Failed as i32,
+            "{mode:?}: {job:?}"
+        );
+        // The approach covers at most the stroke at ≥ 10 µm/s: ≤ 2 s of device time
+        // before the lines (16 of them at 10 lines/s, plus lead-in and prescan).
+        assert!(job.ended_device_s - job.started_device_s < 30.0, "{job:?}");
+        c.clear_fault(pb::ClearFaultRequest::default()).await.ok();
+    }
+    d.stop().await;
+}

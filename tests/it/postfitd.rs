@@ -38,6 +38,18 @@ fn a_bad_configuration_exits_2_with_one_line_naming_the_key() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // --config after the subcommand means the same.
+    let out = postfitd()
+        .arg("check-config")
+        .arg("--config")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/deploy/postfitd.toml"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// SIGINT stops the daemon even after its log pipe was closed (a crashed log shipper

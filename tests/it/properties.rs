@@ -391,7 +391,7 @@ fn first_outside_limits(s: &ScanSettings) -> Option<&'static str> {
     let checks: [(&str, bool); 15] = [
         (
             "range_um",
-            s.range_um.is_finite() && s.range_um > 0.0 && s.range_um <= 1000.0,
+            s.range_um.is_finite() && s.range_um >= 0.01 && s.range_um <= 1000.0,
         ),
         (
             "offset_um",

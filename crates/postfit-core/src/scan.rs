@@ -143,6 +143,10 @@ pub struct SettingError {
 
 /// Most pixels per line or lines per frame.
 pub const MAX_PIXELS: u32 = 4096;
+/// The smallest scan range, µm (10 nm): a tenth of the simulated sensor's noise, and
+/// far below what a displacement-sensed scanner resolves. Smaller ranges are refused
+/// rather than run (1e-300 µm once made the approach to the line endless).
+pub const MIN_RANGE_UM: f64 = 0.01;
 /// Memory a frame job holds per pixel while it acquires and saves: six f64 arrays
 /// (trace, retrace, their true positions and their ideal images), the f32 GSF copies,
 /// and the truth JSON text (≈ 48 bytes a pixel), bytes.
@@ -218,11 +222,12 @@ impl ScanSettings {
                 expected,
             })
         };
-        if !(self.range_um.is_finite() && self.range_um > 0.0 && self.range_um <= 1000.0) {
+        if !(self.range_um.is_finite() && self.range_um >= MIN_RANGE_UM && self.range_um <= 1000.0)
+        {
             return bad(
                 "range_um",
                 self.range_um.to_string(),
-                "a number > 0 and ≤ 1000 µm".into(),
+                format!("a number ≥ {MIN_RANGE_UM} µm (10 nm) and ≤ 1000 µm"),
             );
         }
         if !self.offset_um.is_finite() || self.offset_um.abs() > 1000.0 {
