@@ -42,8 +42,6 @@ impl LineCheck {
 pub struct LineMonitor {
     /// The segments of a line.
     binning: LineBinning,
-    /// The reference of each sample of a line, µm.
-    reference: Vec<f64>,
     /// The readings of the line being taken, µm (NaN for none).
     readings: Vec<f64>,
     /// Segment means, trace half.
@@ -69,7 +67,6 @@ impl LineMonitor {
         binning.bin(reference, &mut ref_trace, &mut ref_retrace);
         Self {
             binning,
-            reference: reference.to_vec(),
             readings: vec![f64::NAN; reference.len()],
             trace: vec![0.0; bins],
             retrace: vec![0.0; bins],
@@ -109,11 +106,6 @@ impl LineMonitor {
             span_um: high - low,
             range_um: self.range_um,
         })
-    }
-
-    /// The reference this monitor checks against, µm.
-    pub fn reference(&self) -> &[f64] {
-        &self.reference
     }
 }
 
