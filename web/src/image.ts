@@ -127,6 +127,14 @@ export function cssScale(pixels: number, lines: number, target: number): number 
   return Math.max(1, Math.floor(target / Math.max(pixels, lines)));
 }
 
+/** The side, in CSS pixels, of the square a frame is shown in: the frame is square in
+ * µm (x and y span the same range) whatever its pixels and lines, so a 128 × 4096
+ * frame is not shown 32 times as tall as wide. A whole multiple of the larger count up
+ * to `target`, at most 512 px (the canvas keeps one pixel per frame pixel). */
+export function displaySide(pixels: number, lines: number, target: number): number {
+  return Math.min(512, Math.max(pixels, lines) * cssScale(pixels, lines, target));
+}
+
 /** A "nice" length ≤ `max` (1, 2 or 5 times a power of ten). */
 export function niceLength(max: number): number {
   if (!(max > 0)) return 0;

@@ -6,7 +6,7 @@ import "./app.css";
 import { timestampDate } from "@bufbuild/protobuf/wkt";
 import { authHeaders, describe, isUnauthenticated, scanner, setToken, token, whoAmI, type WhoAmI } from "./api";
 import { $, delay, setText } from "./dom";
-import { Channel, cssScale, draw, drawColourBar, lengthText, niceLength, trim } from "./image";
+import { Channel, displaySide, draw, drawColourBar, lengthText, niceLength, trim } from "./image";
 import { FitPanel } from "./fit";
 import { Scope } from "./scope";
 import { SettingsForm } from "./settings";
@@ -349,14 +349,14 @@ class FrameView {
     this.trace = new Channel(pixels, lines);
     this.retrace = new Channel(pixels, lines);
     setText("frame-id", id);
-    const scale = cssScale(pixels, lines, 256);
+    const side = displaySide(pixels, lines, 256);
     for (const name of ["frame-trace", "frame-retrace"]) {
       const c = $(name) as HTMLCanvasElement;
       c.width = pixels;
       c.height = lines;
       c.getContext("2d")?.clearRect(0, 0, pixels, lines);
-      c.style.width = `${pixels * scale}px`;
-      c.style.height = `${lines * scale}px`;
+      c.style.width = `${side}px`;
+      c.style.height = `${side}px`;
       c.dataset.frameId = id;
     }
     this.renderLines();
@@ -434,8 +434,7 @@ function renderAxes(rangeUm: number, offsetUm: number, pixels: number, lines: nu
     $(`${ch}-xaxis`).textContent = `${trim(lo)} µm … x … ${trim(hi)} µm`;
     $(`${ch}-yaxis`).textContent = `y ${trim(lo)} … ${trim(hi)} µm`;
   }
-  const scale = cssScale(pixels, lines, 256);
-  const widthPx = pixels * scale;
+  const widthPx = displaySide(pixels, lines, 256);
   const bar = niceLength(rangeUm / 3);
   ($("scale-bar") as HTMLElement).style.width = `${Math.round((bar / rangeUm) * widthPx)}px`;
   setText("scale-label", lengthText(bar));
