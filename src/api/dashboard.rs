@@ -361,6 +361,10 @@ fn read_frame_file(
     file: &str,
 ) -> Result<(String, Vec<u8>), FileError> {
     let internal = |e: &dyn std::fmt::Display| (StatusCode::INTERNAL_SERVER_ERROR, e.to_string());
+    for (field, value) in [("frame id", id), ("file", file)] {
+        crate::api::error::id_arg(field, value)
+            .map_err(|e| (StatusCode::BAD_REQUEST, e.message().to_owned()))?;
+    }
     let value = store
         .get(id)
         .map_err(|e| internal(&e))?

@@ -32,3 +32,75 @@ impl From<crate::acquisition::StoreError> for Status {
         Status::internal(format!("frame store: {e}"))
     }
 }
+
+/// Longest id (of a frame, job, prescan or lease) a request may carry, bytes. The
+/// daemon's own ids are under 48; a longer one cannot name anything, and is refused
+/// without being echoed (a 16 000-character id once came back inside a NOT_FOUND
+/// message larger than grpcio's metadata limit).
+pub const MAX_ID_BYTES: usize = 128;
+
+/// Checks a request's id field `field`: at most [`MAX_ID_BYTES`] and no control
+/// characters; returns it.
+///
+/// # Errors
+/// INVALID_ARGUMENT naming the field, quoting at most the id's start.
+pub fn id_arg<'a>(field: &str, id: &'a str) -> Result<&'a str, Status> {
+    if id.len() > MAX_ID_BYTES {
+        return Err(Status::invalid_argument(format!(
+            "{field}: {} bytes long, where ids are at most {MAX_ID_BYTES} (it begins {})",
+            id.len(),
+            quoted(id)
+        )));
+    }
+    if id.chars().any(char::is_control) {
+        return Err(Status::invalid_argument(format!(
+            "{field}: {} holds control characters; ids are printable",
+            quoted(id)
+        )));
+    }
+    Ok(id)
+}
+
+/// Most characters of client-supplied text quoted in an error or a log line.
+pub const MAX_QUOTED_CHARS: usize = 48;
+
+/// Client-supplied `text` as it may be quoted in an error or a log line: in double
+/// quotes, control characters (and quotes and backslashes) escaped, cut after
+/// [`MAX_QUOTED_CHARS`] characters with `…` and the total length.
+pub fn quoted(text: &str) -> String {
+    let count = text.chars().count();
+    let head: String = text.chars().take(MAX_QUOTED_CHARS).collect();
+    let escaped: String = head.chars().flat_map(char::escape_debug).collect();
+    if count > MAX_QUOTED_CHARS {
+        format!("\"{escaped}…\" ({count} characters)")
+    } else {
+        format!("\"{escaped}\"")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quoted_text_is_escaped_and_cut() {
+        assert_eq!(quoted("m\nFAKE \u{1b}[2J"), r#""m\nFAKE \u{1b}[2J""#);
+        let long = "x".repeat(16_000);
+        let q = quoted(&long);
+        assert!(q.len() < 80, "{q}");
+        assert!(q.ends_with("(16000 characters)"), "{q}");
+    }
+
+    #[test]
+    fn ids_past_the_bound_or_with_control_characters_are_refused_without_an_echo() {
+        assert_eq!(id_arg("id", "frame-000001").unwrap(), "frame-000001");
+        let long = "f".repeat(16_000);
+        let e = id_arg("id", &long).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().len() < 200, "{}", e.message());
+        let e = id_arg("lease_id", "lease\n\u{1b}[2J").unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(!e.message().contains('\n'));
+        assert!(e.message().starts_with("lease_id"));
+    }
+}

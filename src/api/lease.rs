@@ -1,4 +1,4 @@
-//! The control lease (DESIGN §3): one client at a time may command the scanner while
+//! The control lease: one client at a time may command the scanner while
 //! it holds an expiring lease; with no lease held, anyone may. Expiry runs on tokio's
 //! clock, so tests can pause time.
 
@@ -7,6 +7,9 @@ use std::time::{Duration, SystemTime};
 
 use tokio::time::Instant;
 use tonic::Status;
+
+/// Longest lease holder name, characters.
+pub const MAX_HOLDER_CHARS: usize = 64;
 
 /// A lease as granted.
 #[derive(Debug, Clone, PartialEq)]
@@ -76,9 +79,17 @@ impl Leases {
     /// INVALID_ARGUMENT for a bad holder or duration.
     pub fn acquire(&self, holder: &str, seconds: f64) -> Result<LeaseInfo, Status> {
         let holder = holder.trim();
-        if holder.is_empty() || holder.len() > 128 {
+        if holder.is_empty() || holder.chars().count() > MAX_HOLDER_CHARS {
+            return Err(Status::invalid_argument(format!(
+                "holder: give who you are (1 to {MAX_HOLDER_CHARS} characters; this is {})",
+                holder.chars().count()
+            )));
+        }
+        // It is logged and shown to every client: a newline or an escape sequence
+        // would forge a log line or repaint an operator's terminal.
+        if holder.chars().any(char::is_control) {
             return Err(Status::invalid_argument(
-                "holder: give who you are (1 to 128 characters)",
+                "holder: control characters (newlines, tabs, escapes) are not allowed; give a name",
             ));
         }
         let duration = self.duration(seconds)?;
@@ -227,5 +238,17 @@ mod tests {
             l.acquire("  ", 1.0).unwrap_err().code(),
             tonic::Code::InvalidArgument
         );
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_holder_with_control_characters_or_too_long_is_refused() {
+        let l = leases();
+        for bad in ["m\nFAKE line \u{1b}[2J", "tab\there", &"x".repeat(65)] {
+            let e = l.acquire(bad, 1.0).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{bad:?}");
+            assert!(!e.message().contains(bad), "echoed: {}", e.message());
+        }
+        assert_eq!(l.holder(), None);
+        l.acquire(&"é".repeat(64), 1.0).unwrap();
     }
 }

@@ -13,6 +13,7 @@ use tonic::{Request, Response, Status};
 
 use super::auth::{Caller, role_name};
 use super::convert::{self, timestamp};
+use super::error::id_arg;
 use super::lease::{LeaseInfo, Leases};
 use super::pb;
 use super::pb::scanner_service_server::ScannerService;
@@ -301,6 +302,7 @@ impl ScannerService for ScannerApi {
         request: Request<pb::GetPrescanRequest>,
     ) -> Result<Response<pb::Prescan>, Status> {
         let id = request.into_inner().id;
+        id_arg("id", &id)?;
         let prescan = self
             .device
             .prescan((!id.is_empty()).then_some(id.as_str()))
@@ -371,6 +373,7 @@ impl ScannerService for ScannerApi {
         request: Request<pb::WatchFrameRequest>,
     ) -> Result<Response<Self::WatchFrameStream>, Status> {
         let id = request.into_inner().id;
+        id_arg("id", &id)?;
         let slot = self.stream_slot()?;
         // Subscribe first, then decide: nothing that happens from here on is missed.
         let (lines, current) = self.device.frame_lines();
@@ -443,7 +446,7 @@ impl ScannerService for ScannerApi {
         request: Request<pb::GetFrameRequest>,
     ) -> Result<Response<pb::Frame>, Status> {
         let r = request.into_inner();
-        let meta = self.frame_meta(&r.id)?;
+        let meta = self.frame_meta(id_arg("id", &r.id)?)?;
         let mut frame = pb::Frame::from(meta.as_ref());
         if r.include_pixels {
             (frame.trace_um, frame.retrace_um) = self.pixels_um(&r.id).await?;
@@ -472,7 +475,7 @@ impl ScannerService for ScannerApi {
         request: Request<pb::GetJobRequest>,
     ) -> Result<Response<pb::Job>, Status> {
         let id = request.into_inner().id;
-        let job = self.device.job(&id).ok_or_else(|| {
+        let job = self.device.job(id_arg("id", &id)?).ok_or_else(|| {
             Status::not_found(format!("no job {id} (only the most recent are kept)"))
         })?;
         Ok(Response::new((&job).into()))
@@ -483,6 +486,7 @@ impl ScannerService for ScannerApi {
         request: Request<pb::CancelJobRequest>,
     ) -> Result<Response<pb::Job>, Status> {
         let r = request.into_inner();
+        id_arg("id", &r.id)?;
         self.leases.check(&r.lease_id)?;
         let job = self
             .device
@@ -507,7 +511,8 @@ impl ScannerService for ScannerApi {
     ) -> Result<Response<pb::ControlLease>, Status> {
         let r = request.into_inner();
         Ok(Response::new(lease_message(
-            self.leases.renew(&r.lease_id, r.duration_s)?,
+            self.leases
+                .renew(id_arg("lease_id", &r.lease_id)?, r.duration_s)?,
         )))
     }
 
@@ -529,7 +534,7 @@ impl ScannerService for ScannerApi {
                 tracing::warn!(caller = %caller.name, %holder, "control lease forced free");
             }
         } else {
-            self.leases.release(&r.lease_id)?;
+            self.leases.release(id_arg("lease_id", &r.lease_id)?)?;
         }
         Ok(Response::new(pb::ReleaseControlResponse {}))
     }

@@ -79,6 +79,7 @@ impl SimulatorService for SimulatorApi {
         request: Request<pb::GetFrameTruthRequest>,
     ) -> Result<Response<pb::FrameTruth>, Status> {
         let id = request.into_inner().id;
+        super::error::id_arg("id", &id)?;
         let meta = self
             .device
             .frame_index()

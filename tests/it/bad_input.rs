@@ -48,6 +48,7 @@ fn fit(forward: &[f64], backward: &[f64]) -> Call {
 fn table() -> Vec<(&'static str, Call, Code, &'static [&'static str])> {
     use Code::{InvalidArgument as Invalid, NotFound, OutOfRange};
     let big = 1e9;
+    let long: &'static str = Box::leak("x".repeat(16_000).into_boxed_str());
     vec![
         (
             "range NaN",
@@ -442,6 +443,50 @@ fn table() -> Vec<(&'static str, Call, Code, &'static [&'static str])> {
             NotFound,
             &["lease-nope"],
         ),
+        // Ids past 128 bytes are refused without an echo (a 16 000-character id once
+        // came back in a NOT_FOUND message over grpcio's metadata limit); a lease
+        // holder with control characters would forge a log line.
+        ("long job id", Call::GetJob(long), Invalid, &["id", "128"]),
+        (
+            "cancel long job id",
+            Call::CancelJob(long),
+            Invalid,
+            &["id"],
+        ),
+        ("long frame id", Call::GetFrame(long), Invalid, &["id"]),
+        ("long prescan id", Call::GetPrescan(long), Invalid, &["id"]),
+        ("watch long id", Call::WatchFrame(long), Invalid, &["id"]),
+        ("truth of long id", Call::Truth(long), Invalid, &["id"]),
+        (
+            "renew long lease",
+            Call::Renew(long, 0.0),
+            Invalid,
+            &["lease_id"],
+        ),
+        (
+            "release long lease",
+            Call::Release(long),
+            Invalid,
+            &["lease_id"],
+        ),
+        (
+            "id with a newline",
+            Call::GetFrame("frame-1\nFAKE"),
+            Invalid,
+            &["control"],
+        ),
+        (
+            "holder with control characters",
+            Call::Acquire("m\nFAKE line \u{1b}[2J", 0.0),
+            Invalid,
+            &["holder", "control"],
+        ),
+        (
+            "holder too long",
+            Call::Acquire(long, 0.0),
+            Invalid,
+            &["holder", "64"],
+        ),
         ("fault unspecified", Call::Fault(0), Invalid, &["fault"]),
         ("fault unknown", Call::Fault(99), Invalid, &["fault"]),
         ("advance zero", Call::Advance(0.0), Invalid, &["seconds"]),
@@ -610,6 +655,10 @@ async fn every_bad_request_is_refused_by_name_and_changes_nothing() {
         match send(&d, call).await {
             Ok(()) => failures.push(format!("{name}: accepted")),
             Err(s) => {
+                // Nothing a client sent comes back whole: a message stays short.
+                if s.message().len() > 512 {
+                    failures.push(format!("{name}: a {}-byte message", s.message().len()));
+                }
                 if s.code() != code {
                     failures.push(format!(
                         "{name}: {:?} ({}) instead of {code:?}",
