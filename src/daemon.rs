@@ -134,10 +134,88 @@ pub struct RunOptions {
 }
 
 /// How the daemon stopped.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct StopReport {
     /// The drive the scanner was left at (parked: the rest drive), V.
     pub final_drive_v: f64,
+    /// The CRITICAL fault that stopped it by itself (`faults.exit_on_critical`), if
+    /// that is why it stopped; `postfitd` then exits with [`EXIT_CRITICAL`].
+    pub critical: Option<String>,
+}
+
+/// `postfitd`'s exit status after a CRITICAL fault stopped it (EX_SOFTWARE of
+/// sysexits.h): not 2 (a configuration error, which a restart cannot fix), so that
+/// systemd's `Restart=on-failure` brings the daemon back with its saved fit.
+pub const EXIT_CRITICAL: u8 = 70;
+
+/// How often the systemd watchdog is pinged, as a fraction of `WatchdogSec`.
+const WATCHDOG_PING_FRACTION: u32 = 4;
+
+/// Whether the watchdog may be told the daemon is alive: only while the device
+/// thread's heartbeat is younger than half the watchdog interval. A thread stuck in a
+/// driver call (or gone) stops the pings, and systemd restarts the daemon.
+pub fn watchdog_may_ping(heartbeat_age: Duration, watchdog: Duration) -> bool {
+    heartbeat_age < watchdog / 2
+}
+
+/// Pings the systemd watchdog (`WATCHDOG=1`) every `watchdog / 4` while the device
+/// thread's heartbeat is fresh; once it goes stale, says so, tells systemd to act
+/// now (`WATCHDOG=trigger`) and stops.
+async fn watchdog(device: device::DeviceHandle, watchdog: Duration, shutdown: CancellationToken) {
+    let mut tick = tokio::time::interval(watchdog / WATCHDOG_PING_FRACTION);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tracing::info!(
+        watchdog_s = watchdog.as_secs_f64(),
+        "systemd watchdog on: pinged while the device thread's heartbeat is fresh"
+    );
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            () = shutdown.cancelled() => return,
+        }
+        let age = device.heartbeat_age();
+        if watchdog_may_ping(age, watchdog) {
+            if let Err(e) = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]) {
+                tracing::warn!(error = %e, "could not ping the systemd watchdog");
+            }
+        } else {
+            tracing::error!(
+                heartbeat_age_s = age.as_secs_f64(),
+                "the device thread has not shown it is alive for {:.1} s: no more watchdog pings; systemd restarts the daemon",
+                age.as_secs_f64()
+            );
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::WatchdogTrigger]);
+            return;
+        }
+    }
+}
+
+/// Stops the daemon (cancels `stop`) once a CRITICAL fault is in force and the
+/// scanner is no longer moving (the supervisor has parked it, or tried); returns the
+/// fault's reason.
+async fn stop_on_critical(device: device::DeviceHandle, stop: CancellationToken) -> Option<String> {
+    let mut status = device.watch_status();
+    loop {
+        {
+            let now = status.borrow_and_update();
+            if let Some(f) = now
+                .fault
+                .as_ref()
+                .filter(|f| f.severity == device::Severity::Critical)
+                && now.state != device::ScannerState::Parking
+                && now.job.is_none()
+            {
+                let reason = f.reason.clone();
+                tracing::error!(%reason, "CRITICAL fault: postfitd stops (exit status {EXIT_CRITICAL}) so that its service manager restarts it; faults.exit_on_critical = false keeps it up");
+                stop.cancel();
+                return Some(reason);
+            }
+        }
+        tokio::select! {
+            changed = status.changed() => if changed.is_err() { return None },
+            () = stop.cancelled() => return None,
+        }
+    }
 }
 
 /// Runs the daemon on `listener` until `shutdown` is cancelled. `ready` is called once
@@ -166,6 +244,8 @@ pub async fn run_with(
     ready: impl FnOnce(&Serving),
     options: RunOptions,
 ) -> Result<StopReport, DaemonError> {
+    // The daemon's own stop: the caller's shutdown, or a CRITICAL fault.
+    let shutdown = shutdown.child_token();
     let api = api_config(&settings)?;
     let data_dir = &settings.raw.storage.data_dir;
     std::fs::create_dir_all(data_dir)?;
@@ -268,6 +348,13 @@ pub async fn run_with(
     if let Some(warning) = exposure_warning(addr, auth_on, tls_on) {
         tracing::warn!(%addr, "{warning}");
     }
+    let critical = raw
+        .faults
+        .exit_on_critical
+        .then(|| tokio::spawn(stop_on_critical(handle.clone(), shutdown.clone())));
+    if let Some(interval) = sd_notify::watchdog_enabled() {
+        tokio::spawn(watchdog(handle.clone(), interval, shutdown.clone()));
+    }
     let server = crate::api::serve(listener, handle.clone(), api, shutdown.clone(), metrics);
     ready(&Serving { addr, metrics_addr });
     let grace = Duration::from_secs_f64(raw.server.shutdown_grace_s);
@@ -306,13 +393,32 @@ pub async fn run_with(
         Err(_) => return Err(DaemonError::Device("did not stop in time".into())),
     };
     drop(lock);
+    let critical = match critical {
+        Some(task) => {
+            task.abort();
+            task.await.ok().flatten()
+        }
+        None => None,
+    };
     tracing::info!("postfitd stopped");
-    result.map(|()| StopReport { final_drive_v })
+    result.map(|()| StopReport {
+        final_drive_v,
+        critical,
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_watchdog_is_pinged_only_while_the_heartbeat_is_younger_than_half_its_interval() {
+        let w = Duration::from_secs(10);
+        assert!(watchdog_may_ping(Duration::from_millis(3), w));
+        assert!(watchdog_may_ping(Duration::from_millis(4_999), w));
+        assert!(!watchdog_may_ping(Duration::from_secs(5), w));
+        assert!(!watchdog_may_ping(Duration::from_secs(3600), w));
+    }
 
     #[test]
     fn binding_beyond_loopback_without_auth_is_warned_of_loudly() {

@@ -188,8 +188,12 @@ async fn set_health(health: &tonic_health::server::HealthReporter, serving: bool
         .await;
 }
 
-/// Health follows the scanner: NOT_SERVING while a fault is in force (whatever the
-/// state while a job runs), until ClearFault or a good prescan; and at shutdown.
+/// Health follows the scanner: NOT_SERVING while an ERROR or CRITICAL fault is in
+/// force (frames are refused; whatever the state while a job runs), until ClearFault or
+/// a good prescan; and at shutdown. A WARNING (degraded: frames go on with the last good
+/// fit) is SERVING, so that a load balancer or probe does not take a working
+/// instrument out; the degradation shows in Status (`fault.severity`) and the metrics
+/// (`postfit_scanner_fault` 1).
 async fn watch_health(
     device: DeviceHandle,
     health: tonic_health::server::HealthReporter,
@@ -198,7 +202,11 @@ async fn watch_health(
     let mut status = device.watch_status();
     let mut faulted = false;
     loop {
-        let now = status.borrow_and_update().fault.is_some();
+        let now = status
+            .borrow_and_update()
+            .fault
+            .as_ref()
+            .is_some_and(|f| f.severity >= crate::device::Severity::Error);
         if now != faulted {
             faulted = now;
             set_health(&health, !faulted).await;

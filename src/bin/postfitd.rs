@@ -63,7 +63,9 @@ fn main() -> ExitCode {
     }
     init_tracing(&settings);
     match serve(settings) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(None) => ExitCode::SUCCESS,
+        // Logged when it struck; the status tells the service manager to restart.
+        Ok(Some(_critical)) => ExitCode::from(postfit::daemon::EXIT_CRITICAL),
         Err(e) => {
             tracing::error!("{e:#}");
             ExitCode::FAILURE
@@ -88,7 +90,8 @@ fn init_tracing(settings: &Settings) {
     }
 }
 
-fn serve(settings: Settings) -> Result<()> {
+/// Serves until a signal (`Ok(None)`) or a CRITICAL fault (`Ok(Some(reason))`).
+fn serve(settings: Settings) -> Result<Option<String>> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -99,7 +102,7 @@ fn serve(settings: Settings) -> Result<()> {
         })?;
         let shutdown = CancellationToken::new();
         signals(shutdown.clone())?;
-        postfit::daemon::run(settings, listener, shutdown, |serving| {
+        let report = postfit::daemon::run(settings, listener, shutdown, |serving| {
             let status = match serving.metrics_addr {
                 Some(m) => format!("serving on {}, metrics on {m}", serving.addr),
                 None => format!("serving on {}", serving.addr),
@@ -111,7 +114,7 @@ fn serve(settings: Settings) -> Result<()> {
             tracing::info!("ready");
         })
         .await?;
-        Ok(())
+        Ok(report.critical)
     })
 }
 

@@ -23,9 +23,47 @@ pub struct FrameInProgress {
     pub lines: Vec<Arc<FrameLine>>,
 }
 
+/// When the device thread last showed it was alive: it beats between blocks, while it
+/// waits for commands and while it waits for a save, so a thread stuck in a driver
+/// call (or gone) stops beating. The systemd watchdog pings only while it is fresh.
+#[derive(Debug)]
+pub(crate) struct Heartbeat {
+    /// The origin of `beat_ms`.
+    epoch: std::time::Instant,
+    /// Milliseconds from `epoch` to the last beat.
+    beat_ms: std::sync::atomic::AtomicU64,
+}
+
+impl Default for Heartbeat {
+    fn default() -> Self {
+        Self {
+            epoch: std::time::Instant::now(),
+            beat_ms: std::sync::atomic::AtomicU64::new(0),
+        }
+    }
+}
+
+impl Heartbeat {
+    /// The thread is alive now.
+    pub fn beat(&self) {
+        let ms = self.epoch.elapsed().as_millis() as u64;
+        self.beat_ms.store(ms, std::sync::atomic::Ordering::Release);
+    }
+
+    /// Time since the last beat.
+    pub fn age(&self) -> std::time::Duration {
+        let beat = self.beat_ms.load(std::sync::atomic::Ordering::Acquire);
+        self.epoch
+            .elapsed()
+            .saturating_sub(std::time::Duration::from_millis(beat))
+    }
+}
+
 /// What handlers read without asking the device thread.
 #[derive(Debug, Default)]
 pub(crate) struct Shared {
+    /// The device thread's liveness.
+    pub heartbeat: Heartbeat,
     /// Recent jobs, oldest first.
     pub jobs: Mutex<VecDeque<JobInfo>>,
     /// Recent prescans, oldest first.

@@ -28,6 +28,12 @@ pub struct FaultSettings {
     pub max_tracking_error_pct: f64,
     /// Largest RMS residual of the fit, V, in either direction.
     pub max_fit_residual_v: f64,
+    /// After a CRITICAL fault (the device thread panicked or the device was lost) and
+    /// the park that follows it, the daemon stops and `postfitd` exits with status 70,
+    /// so that its service manager (`Restart=on-failure`) starts it again with its
+    /// saved fit. `false` keeps it up, answering UNAVAILABLE with its status readable,
+    /// until it is restarted by hand.
+    pub exit_on_critical: bool,
 }
 
 impl Default for FaultSettings {
@@ -36,6 +42,7 @@ impl Default for FaultSettings {
             prescan_failure: PrescanFailure::Abort,
             max_tracking_error_pct: 5.0,
             max_fit_residual_v: 2.0,
+            exit_on_critical: true,
         }
     }
 }

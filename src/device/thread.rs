@@ -183,6 +183,13 @@ impl DeviceHandle {
         rx.await.map_err(|_| DeviceError::Unavailable)?
     }
 
+    /// Time since the device thread last showed it was alive (between blocks, while it
+    /// waits for a command or a save): a few ms when healthy, growing without bound
+    /// when it is stuck or gone.
+    pub fn heartbeat_age(&self) -> Duration {
+        self.shared.heartbeat.age()
+    }
+
     /// The latest status.
     pub fn status(&self) -> Arc<StatusSnapshot> {
         self.status.borrow().clone()
@@ -634,6 +641,7 @@ impl Device {
             if self.shutdown.is_cancelled() {
                 break;
             }
+            self.publisher.shared.heartbeat.beat();
             match self.commands.recv_timeout(Duration::from_millis(50)) {
                 Ok(command) => {
                     self.account_idle();
@@ -1109,6 +1117,7 @@ impl Device {
                     worst_s = worst_s.max(late_s);
                 }
                 ClockKind::Virtual => {
+                    self.publisher.shared.heartbeat.beat();
                     if let Some(outcome) = pending.wait(Duration::from_millis(2)) {
                         break outcome;
                     }
@@ -1239,6 +1248,7 @@ impl Device {
 
     /// Between blocks: telemetry, commands, progress, shutdown and cancellation.
     fn end_block(&mut self) -> Result<(), Stop> {
+        self.publisher.shared.heartbeat.beat();
         self.io.next_block();
         self.idle_mark = Instant::now();
         self.flush_telemetry();

@@ -159,7 +159,8 @@ async fn under_use_last_good_fit_the_frame_is_taken_with_a_warning() {
     let s = status(&mut c).await;
     assert_eq!(s.state, pb::ScannerState::Fault as i32);
     assert_eq!(s.fault.unwrap().severity, pb::FaultSeverity::Warning as i32);
-    assert_eq!(health(d.channel().await).await, NOT_SERVING);
+    // Degraded, frames go on: a probe must not take the instrument out.
+    assert_eq!(health(d.channel().await).await, SERVING);
     // The sensor recovers: the next frame's prescan succeeds and clears the warning.
     inject(&mut sim, pb::SimFault::None, "").await;
     let job = run_job(&mut c, true).await;
@@ -227,7 +228,12 @@ async fn a_drive_that_sticks_during_refinement_is_detected() {
 
 #[tokio::test]
 async fn a_panic_in_the_device_thread_is_a_critical_fault_and_commands_answer_unavailable() {
-    let d = TestDaemon::start(small).await;
+    // Kept up after the fault (not the default): what a client sees meanwhile.
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.faults.exit_on_critical = false;
+    })
+    .await;
     let (mut c, mut sim) = (d.scanner().await, d.simulator().await);
     let mut events = c
         .watch_status(pb::WatchStatusRequest {})
@@ -273,7 +279,24 @@ async fn a_panic_in_the_device_thread_is_a_critical_fault_and_commands_answer_un
         .into_inner();
     assert_eq!(job_after.state, pb::JobState::Failed as i32);
     // The daemon still stops in order; the supervisor parked the scanner.
-    assert_eq!(d.stop().await.final_drive_v, 0.0);
+    let report = d.stop().await;
+    assert_eq!(report.final_drive_v, 0.0);
+    assert_eq!(report.critical, None, "stopped by the caller");
+}
+
+#[tokio::test]
+async fn by_default_a_critical_fault_stops_the_daemon_after_parking_so_that_it_is_restarted() {
+    let d = TestDaemon::start(small).await;
+    let (mut c, mut sim) = (d.scanner().await, d.simulator().await);
+    inject(&mut sim, pb::SimFault::DevicePanic, "line").await;
+    c.start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap();
+    // Nobody cancels it: the daemon stops by itself, the scanner parked at rest.
+    let report = d.stopped_by_itself().await;
+    assert_eq!(report.final_drive_v, 0.0);
+    let reason = report.critical.expect("stopped for the CRITICAL fault");
+    assert!(reason.contains("panicked"), "{reason}");
 }
 
 #[tokio::test]

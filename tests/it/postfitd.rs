@@ -256,3 +256,149 @@ fn systemd_is_told_ready_then_stopping() {
         .unwrap();
     assert!(exited.success(), "{exited:?}");
 }
+
+/// A `postfitd` under a fake systemd: `NOTIFY_SOCKET` a datagram socket of the test's,
+/// the watchdog at `watchdog_ms`. Returns the child, the socket, and the gRPC address
+/// (from the READY status).
+fn under_systemd(
+    dir: &std::path::Path,
+    watchdog_ms: u64,
+    env: &[(&str, &str)],
+) -> (Daemon, std::os::unix::net::UnixDatagram, String) {
+    let path = dir.join("notify.sock");
+    let socket = std::os::unix::net::UnixDatagram::bind(&path).unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    let mut command = postfitd();
+    command
+        .env("NOTIFY_SOCKET", &path)
+        .env("WATCHDOG_USEC", (watchdog_ms * 1000).to_string())
+        .env("POSTFIT_SERVER__LISTEN", "127.0.0.1:0")
+        .env("POSTFIT_METRICS__ENABLED", "false")
+        .env("POSTFIT_DEVICE__CLOCK", "virtual")
+        .env("POSTFIT_STORAGE__DATA_DIR", dir.join("data"))
+        .env("POSTFIT_SCAN__PIXELS", "32")
+        .env("POSTFIT_SCAN__LINES", "8")
+        .env("POSTFIT_SCAN__LINE_RATE_HZ", "10")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null());
+    for (key, value) in env {
+        command.env(key, value);
+    }
+    let child = Daemon(Some(command.spawn().unwrap()));
+    let ready = next_notification(&socket, |m| m.contains("READY=1"));
+    let addr = ready
+        .lines()
+        .find_map(|l| l.strip_prefix("STATUS=serving on "))
+        .and_then(|s| s.split([',', ' ']).next())
+        .unwrap_or_else(|| panic!("no address in {ready:?}"))
+        .to_string();
+    (child, socket, addr)
+}
+
+/// The next notification `want` accepts (at most 1000, each within 30 s).
+fn next_notification(
+    socket: &std::os::unix::net::UnixDatagram,
+    want: impl Fn(&str) -> bool,
+) -> String {
+    let mut buf = [0u8; 4096];
+    for _ in 0..1000 {
+        let n = socket
+            .recv(&mut buf)
+            .expect("no notification from postfitd within 30 s");
+        let message = String::from_utf8_lossy(&buf[..n]).trim_end().to_owned();
+        if want(&message) {
+            return message;
+        }
+    }
+    panic!("1000 notifications, none of them the one awaited");
+}
+
+/// Makes the device thread of the daemon at `addr` panic at its next frame's lines.
+fn panic_the_device_thread(addr: &str) {
+    use postfit::api::pb;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    runtime.block_on(async {
+        let url = format!("http://{addr}");
+        let mut sim = pb::simulator_service_client::SimulatorServiceClient::connect(url.clone())
+            .await
+            .unwrap();
+        sim.inject_fault(pb::InjectFaultRequest {
+            fault: pb::SimFault::DevicePanic as i32,
+            at_phase: "line".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+        let mut c = pb::scanner_service_client::ScannerServiceClient::connect(url)
+            .await
+            .unwrap();
+        c.start_frame(pb::StartFrameRequest::default())
+            .await
+            .unwrap();
+    });
+}
+
+/// A child `postfitd`, killed if the test fails before it exits.
+struct Daemon(Option<std::process::Child>);
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if let Some(mut child) = self.0.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// Waits (at most 60 s) for `daemon` to exit.
+fn exit_status(mut daemon: Daemon) -> std::process::ExitStatus {
+    let mut child = daemon.0.take().expect("running");
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait());
+    });
+    rx.recv_timeout(Duration::from_secs(60))
+        .expect("postfitd did not exit within 60 s")
+        .unwrap()
+}
+
+/// Under systemd's watchdog the daemon pings while its device thread is alive; when
+/// the thread is gone (kept up with `exit_on_critical = false`) it stops pinging and
+/// tells systemd to act (`WATCHDOG=trigger`).
+#[test]
+fn the_watchdog_is_pinged_only_while_the_device_thread_is_alive() {
+    let dir = tempfile::tempdir().unwrap();
+    let (child, socket, addr) = under_systemd(
+        dir.path(),
+        400,
+        &[("POSTFIT_FAULTS__EXIT_ON_CRITICAL", "false")],
+    );
+    next_notification(&socket, |m| m == "WATCHDOG=1");
+    panic_the_device_thread(&addr);
+    next_notification(&socket, |m| m.contains("WATCHDOG=trigger"));
+    let status = Command::new("kill")
+        .arg("-TERM")
+        .arg(child.0.as_ref().unwrap().id().to_string())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    assert!(exit_status(child).success());
+}
+
+/// A CRITICAL fault (here a device-thread panic) ends the process, after the park,
+/// with status 70, so that `Restart=on-failure` brings it back.
+#[test]
+fn a_critical_fault_exits_70_for_the_service_manager_to_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let (child, _socket, addr) = under_systemd(dir.path(), 10_000, &[]);
+    panic_the_device_thread(&addr);
+    assert_eq!(
+        exit_status(child).code(),
+        Some(i32::from(postfit::daemon::EXIT_CRITICAL))
+    );
+}

@@ -144,6 +144,16 @@ impl TestDaemon {
             .expect("daemon stopped cleanly")
     }
 
+    /// Waits for the daemon to stop by itself (a CRITICAL fault under
+    /// `faults.exit_on_critical`), at most a minute.
+    pub async fn stopped_by_itself(self) -> StopReport {
+        tokio::time::timeout(std::time::Duration::from_secs(60), self.task)
+            .await
+            .expect("the daemon did not stop by itself within a minute")
+            .expect("daemon task")
+            .expect("daemon stopped cleanly")
+    }
+
     /// Shuts down, keeping the data directory (returned) for a restart.
     pub async fn stop_keep(mut self) -> (StopReport, Option<tempfile::TempDir>) {
         let temp = self._temp.take();
