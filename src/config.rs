@@ -219,6 +219,41 @@ impl Settings {
                 "must be 1024 to 67108864 bytes".into(),
             ));
         }
+        if !(1..=10_000).contains(&server.max_streams_per_connection) {
+            return Err(invalid(
+                "server.max_streams_per_connection",
+                "must be 1 to 10000".into(),
+            ));
+        }
+        if !(server.idle_timeout_s.is_finite() && (1.0..=86_400.0).contains(&server.idle_timeout_s))
+        {
+            return Err(invalid(
+                "server.idle_timeout_s",
+                "must be a number of seconds from 1 to 86400".into(),
+            ));
+        }
+        // One answer of the largest frame allowed (its pixels in the message and
+        // encoded): 192 MiB at the defaults.
+        let largest_frame_pixels = ((raw.device.max_frame_mib << 20)
+            / postfit_core::scan::FRAME_BYTES_PER_PIXEL)
+            .min(crate::api::MESSAGE_PIXEL_BYTES / postfit_core::scan::MESSAGE_BYTES_PER_PIXEL);
+        let largest_mib = (2 * largest_frame_pixels * postfit_core::scan::MESSAGE_BYTES_PER_PIXEL)
+            .div_ceil(1 << 20);
+        if !(largest_mib..=1 << 20).contains(&server.max_response_mib_per_connection) {
+            return Err(invalid(
+                "server.max_response_mib_per_connection",
+                format!(
+                    "must be {largest_mib} to 1048576 MiB (one answer of the largest frame takes {largest_mib})"
+                ),
+            ));
+        }
+        if !(server.max_response_mib_per_connection..=1 << 20).contains(&server.max_response_mib) {
+            return Err(invalid(
+                "server.max_response_mib",
+                "must be at least server.max_response_mib_per_connection, at most 1048576 MiB"
+                    .into(),
+            ));
+        }
         for (i, origin) in server.cors_origins.iter().enumerate() {
             let key = format!("server.cors_origins[{i}]");
             if origin == "*" {
@@ -359,7 +394,7 @@ impl Settings {
             stroke,
             p.resonance_hz,
             raw.device.max_frame_mib << 20,
-            crate::api::MAX_MESSAGE_BYTES as u64,
+            crate::api::MESSAGE_PIXEL_BYTES,
         ))
     }
 

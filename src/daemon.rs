@@ -115,6 +115,12 @@ fn api_config(settings: &Settings) -> Result<crate::api::ApiConfig, DaemonError>
         max_streams: server.max_streams,
         stream_buffer: server.stream_buffer,
         max_request_bytes: server.max_request_bytes,
+        max_streams_per_connection: server.max_streams_per_connection,
+        connections: crate::api::connections::ConnectionLimits {
+            idle_timeout: Duration::from_secs_f64(server.idle_timeout_s),
+            max_response_bytes_per_connection: server.max_response_mib_per_connection << 20,
+            max_response_bytes: server.max_response_mib << 20,
+        },
         auth: Arc::new(crate::api::auth::Auth::new(&settings.raw.auth.tokens)),
         tls,
         cors_origins: server.cors_origins.clone(),
@@ -302,7 +308,7 @@ pub async fn run_with(
         history: 64,
         max_slew_v_per_s: raw.device.max_slew_v_per_s,
         max_frame_bytes: raw.device.max_frame_mib << 20,
-        max_message_bytes: crate::api::MAX_MESSAGE_BYTES as u64,
+        max_message_bytes: crate::api::MESSAGE_PIXEL_BYTES,
         faults: raw.faults.clone(),
         prescan_pid: raw.device.prescan_pid,
     };

@@ -34,7 +34,7 @@ except ImportError as e:
 
 # GetFrame with pixels sends 16 bytes a pixel, up to the daemon's 96 MiB message limit;
 # gRPC clients accept 4 MiB by default: a 256 x 256 frame (1 MiB), not a 512 x 512 one.
-MAX_MESSAGE_BYTES = 96 * 1024 * 1024
+MAX_MESSAGE_BYTES = 100 * 1024 * 1024
 
 
 def main() -> int:

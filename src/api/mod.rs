@@ -7,6 +7,7 @@
 //! through its [`crate::device::DeviceHandle`].
 
 pub mod auth;
+pub mod connections;
 pub mod convert;
 pub mod dashboard;
 pub mod error;
@@ -27,7 +28,11 @@ use pb::scanner_service_server::ScannerServiceServer;
 use pb::simulator_service_server::SimulatorServiceServer;
 
 pub use postfit_proto as pb;
-pub use postfit_proto::MAX_MESSAGE_BYTES;
+pub use postfit_proto::{MAX_MESSAGE_BYTES, MESSAGE_RESERVE_BYTES};
+
+/// Bytes of a GetFrame answer its pixels may take: the message limit less what the
+/// rest of the answer needs (96 MiB). Bounds a frame's pixels × lines.
+pub const MESSAGE_PIXEL_BYTES: u64 = (MAX_MESSAGE_BYTES - MESSAGE_RESERVE_BYTES) as u64;
 pub use settings::{AuthSettings, DashboardSettings, Role, ServerSettings, TokenSettings};
 
 /// How the API serves: limits, auth, TLS.
@@ -41,6 +46,10 @@ pub struct ApiConfig {
     pub stream_buffer: usize,
     /// Largest request message decoded, bytes.
     pub max_request_bytes: usize,
+    /// Most concurrent streams (calls) on one HTTP/2 connection, advertised to clients.
+    pub max_streams_per_connection: u32,
+    /// Idle connections, and the bytes of large answers in flight.
+    pub connections: connections::ConnectionLimits,
     /// Bearer tokens (off when empty).
     pub auth: Arc<auth::Auth>,
     /// PEM certificate chain and key, for TLS.
@@ -111,6 +120,7 @@ pub async fn serve(
         },
         metrics,
     );
+    let registry = connections::Connections::new(config.connections, scanner.slots());
     let (health, health_service) = tonic_health::server::health_reporter();
     set_health(&health, true).await;
     tokio::spawn(watch_health(device.clone(), health, shutdown.clone()));
@@ -134,6 +144,11 @@ pub async fn serve(
     let incoming = tonic::transport::server::TcpIncoming::from(listener)
         .with_nodelay(Some(true))
         .with_keepalive(Some(Duration::from_secs(60)));
+    // Each connection tracked: closed when idle, its large answers budgeted.
+    let tracker = registry.clone();
+    let incoming = tokio_stream::StreamExt::map(incoming, move |accepted| {
+        accepted.map(|tcp| tracker.track(tcp))
+    });
     let mut builder = tonic::transport::Server::builder();
     if let Some((cert, key)) = &config.tls {
         builder = builder.tls_config(
@@ -147,8 +162,12 @@ pub async fn serve(
         // streams closed.
         .http2_keepalive_interval(Some(Duration::from_secs(30)))
         .http2_keepalive_timeout(Some(Duration::from_secs(10)))
+        // SETTINGS_MAX_CONCURRENT_STREAMS: one connection cannot hold more calls.
+        .max_concurrent_streams(Some(config.max_streams_per_connection))
         .trace_fn(|request| tracing::info_span!("rpc", path = %request.uri().path()))
-        // Outermost: the page and its downloads are answered before CORS and gRPC-Web
+        // Outermost: every request, the dashboard's too, is tied to its connection.
+        .layer(connections::ConnectionLayer::new(registry))
+        // Then: the page and its downloads are answered before CORS and gRPC-Web
         // (same origin; their auth is the dashboard's own, over the same tokens).
         .layer(dashboard::DashboardLayer::new(
             config.dashboard,
@@ -217,4 +236,35 @@ async fn watch_health(
         }
     }
     set_health(&health, false).await;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prost::Message;
+
+    /// The largest frame allowed (2048 × 3072, the pixel bound) fits one GetFrame
+    /// answer with its pixels, with room to spare for a warning and a monitor figure
+    /// on every line (it once came to 100 663 920 bytes against a 96 MiB limit).
+    #[test]
+    fn the_largest_frame_with_pixels_fits_one_message() {
+        let (pixels, lines) = (2048_u32, 3072_u32);
+        let n = (pixels * lines) as usize;
+        assert_eq!(n as u64 * 16, MESSAGE_PIXEL_BYTES, "the bound's frame");
+        let frame = pb::Frame {
+            id: "frame-999999".into(),
+            pixels,
+            lines,
+            trace_um: vec![-12.345_678_9; n],
+            retrace_um: vec![12.345_678_9; n],
+            monitor_error_pct: vec![0.123; lines as usize],
+            warnings: vec!["w".repeat(200); lines as usize],
+            settings: Some(pb::ScanSettings::default()),
+            fit: Some(pb::Fit::default()),
+            ..Default::default()
+        };
+        let len = frame.encoded_len();
+        assert!(len <= MAX_MESSAGE_BYTES, "{len} > {MAX_MESSAGE_BYTES}");
+        assert!(len > 96 << 20, "{len}: the pixels alone are 96 MiB");
+    }
 }

@@ -3,7 +3,6 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use tokio::sync::{broadcast, mpsc};
 use tokio_stream::Stream;
@@ -12,6 +11,7 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 
 use super::auth::{Caller, role_name};
+use super::connections::{ConnectionHandle, StreamSlot, StreamSlots};
 use super::convert::{self, timestamp};
 use super::error::id_arg;
 use super::lease::{LeaseInfo, Leases};
@@ -38,16 +38,6 @@ pub struct StreamLimits {
     pub buffer: usize,
 }
 
-/// A held stream slot; the count goes down when the stream's task ends.
-#[derive(Debug)]
-struct StreamSlot(Arc<AtomicUsize>);
-
-impl Drop for StreamSlot {
-    fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::AcqRel);
-    }
-}
-
 /// The scanner service.
 #[derive(Debug, Clone)]
 pub struct ScannerApi {
@@ -59,8 +49,8 @@ pub struct ScannerApi {
     shutdown: CancellationToken,
     /// Stream bounds.
     limits: StreamLimits,
-    /// Server streams open now.
-    open_streams: Arc<AtomicUsize>,
+    /// Server streams open now (shared with health's and reflection's).
+    slots: StreamSlots,
     /// Counts open streams and lagged messages.
     metrics: Arc<Metrics>,
 }
@@ -79,30 +69,24 @@ impl ScannerApi {
             leases,
             shutdown,
             limits,
-            open_streams: Arc::new(AtomicUsize::new(0)),
+            slots: StreamSlots::new(limits.max_streams),
             metrics,
         }
     }
 
     /// Server streams open now.
     pub fn open_streams(&self) -> usize {
-        self.open_streams.load(Ordering::Acquire)
+        self.slots.open()
+    }
+
+    /// The stream slots, for the other services' streams to share.
+    pub fn slots(&self) -> StreamSlots {
+        self.slots.clone()
     }
 
     /// Takes a stream slot, or RESOURCE_EXHAUSTED when all are taken.
     fn stream_slot(&self) -> Result<StreamSlot, Status> {
-        let max = self.limits.max_streams;
-        let taken = self
-            .open_streams
-            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
-                (n < max).then_some(n + 1)
-            });
-        match taken {
-            Ok(_) => Ok(StreamSlot(self.open_streams.clone())),
-            Err(_) => Err(Status::resource_exhausted(format!(
-                "{max} streams are open, the most this daemon serves (server.max_streams); close one or try later"
-            ))),
-        }
+        self.slots.take()
     }
 
     /// The metadata of a stored frame, from the in-memory index (no file is read).
@@ -445,13 +429,24 @@ impl ScannerService for ScannerApi {
         &self,
         request: Request<pb::GetFrameRequest>,
     ) -> Result<Response<pb::Frame>, Status> {
+        let connection = ConnectionHandle::of(&request);
         let r = request.into_inner();
         let meta = self.frame_meta(id_arg("id", &r.id)?)?;
         let mut frame = pb::Frame::from(meta.as_ref());
+        // The pixels are the bulk of the answer: reserved before they are read, held
+        // until the answer is sent.
+        let reservation = match (&connection, r.include_pixels) {
+            (Some(c), true) => Some(c.reserve(pixel_answer_bytes(&meta))?),
+            _ => None,
+        };
         if r.include_pixels {
             (frame.trace_um, frame.retrace_um) = self.pixels_um(&r.id).await?;
         }
-        Ok(Response::new(frame))
+        let mut response = Response::new(frame);
+        if let Some(reservation) = reservation {
+            response.extensions_mut().insert(reservation);
+        }
+        Ok(response)
     }
 
     async fn list_frames(
@@ -588,6 +583,12 @@ impl ScannerApi {
             }
         })))
     }
+}
+
+/// Bytes a frame's pixels take in memory while answered: the trace and retrace as f64
+/// in the message, and again encoded.
+pub(super) fn pixel_answer_bytes(meta: &FrameMeta) -> u64 {
+    2 * u64::from(meta.pixels) * u64::from(meta.lines) * postfit_core::scan::MESSAGE_BYTES_PER_PIXEL
 }
 
 /// Runs `read` (file I/O) on tokio's blocking pool, off the async workers.

@@ -23,6 +23,18 @@ pub struct ServerSettings {
     /// Messages buffered per stream before its reader lags (it is told how many it
     /// missed); the device never waits for a reader.
     pub stream_buffer: usize,
+    /// Most concurrent calls on one HTTP/2 connection (its streams, advertised as
+    /// `SETTINGS_MAX_CONCURRENT_STREAMS`; a client queues the rest).
+    pub max_streams_per_connection: u32,
+    /// A connection with no call in flight that sends nothing for this long is
+    /// closed, s.
+    pub idle_timeout_s: f64,
+    /// Large answers (GetFrame with pixels, GetFrameTruth) one connection may have
+    /// in flight, not yet read by its client, MiB; past it a call answers
+    /// RESOURCE_EXHAUSTED. At least one answer of the largest frame.
+    pub max_response_mib_per_connection: u64,
+    /// Large answers all connections together may have in flight, MiB.
+    pub max_response_mib: u64,
     /// Largest request message accepted, bytes (requests are small; this bounds what
     /// a client can make the daemon decode).
     pub max_request_bytes: usize,
@@ -40,6 +52,10 @@ impl Default for ServerSettings {
             tls_key: PathBuf::new(),
             max_streams: 1024,
             stream_buffer: 64,
+            max_streams_per_connection: 128,
+            idle_timeout_s: 20.0,
+            max_response_mib_per_connection: 256,
+            max_response_mib: 1024,
             max_request_bytes: 64 * 1024,
             cors_origins: Vec::new(),
         }

@@ -78,6 +78,7 @@ impl SimulatorService for SimulatorApi {
         &self,
         request: Request<pb::GetFrameTruthRequest>,
     ) -> Result<Response<pb::FrameTruth>, Status> {
+        let connection = super::connections::ConnectionHandle::of(&request);
         let id = request.into_inner().id;
         super::error::id_arg("id", &id)?;
         let meta = self
@@ -85,6 +86,11 @@ impl SimulatorService for SimulatorApi {
             .frame_index()
             .get(&id)
             .ok_or_else(|| Status::not_found(format!("no frame {id}")))?;
+        // The true positions are as many numbers as the pixels: reserved before they
+        // are read, held until the answer is sent.
+        let reservation = connection
+            .map(|c| c.reserve(super::scanner::pixel_answer_bytes(&meta)))
+            .transpose()?;
         let store = self.device.store().clone();
         let read_id = id.clone();
         let truth =
@@ -102,7 +108,7 @@ impl SimulatorService for SimulatorApi {
         };
         let metrics: Option<postfit_core::postfit::TruthMetrics> =
             serde_json::from_value(truth["metrics"].clone()).ok();
-        Ok(Response::new(pb::FrameTruth {
+        let mut response = Response::new(pb::FrameTruth {
             frame_id: id,
             metrics: metrics
                 .as_ref()
@@ -111,6 +117,10 @@ impl SimulatorService for SimulatorApi {
             retrace_x_um: numbers("retrace_x_um"),
             pixels: meta.pixels,
             lines: meta.lines,
-        }))
+        });
+        if let Some(reservation) = reservation {
+            response.extensions_mut().insert(reservation);
+        }
+        Ok(response)
     }
 }

@@ -65,7 +65,8 @@ pub struct DeviceConfig {
     pub max_slew_v_per_s: f64,
     /// Memory a frame may hold, bytes (bounds pixels × lines).
     pub max_frame_bytes: u64,
-    /// Largest message the API sends, bytes (a frame with its pixels must fit).
+    /// Bytes of the API's largest message that a frame's pixels may take (the message
+    /// limit less what the rest of the answer needs): a frame with its pixels fits.
     pub max_message_bytes: u64,
     /// Fault gates and the prescan-failure policy.
     pub faults: FaultSettings,

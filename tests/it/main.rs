@@ -8,6 +8,7 @@ mod common;
 
 mod auth;
 mod bad_input;
+mod connections;
 mod crash;
 mod daemon;
 mod dashboard;

@@ -399,7 +399,8 @@ fn first_outside_limits(s: &ScanSettings) -> Option<&'static str> {
         ),
         ("pixels", (2..=4096).contains(&s.pixels)),
         ("lines", (1..=4096).contains(&s.lines)),
-        // 96 MiB a GetFrame message at 16 bytes a pixel (below the 1 GiB / 104 B bound).
+        // 96 MiB of pixels at 16 bytes each in the 100 MiB GetFrame message (below the
+        // 1 GiB / 104 B bound).
         (
             "pixels",
             u64::from(s.pixels) * u64::from(s.lines) <= 96 * 1024 * 1024 / 16,

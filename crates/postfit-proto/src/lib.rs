@@ -10,7 +10,13 @@ tonic::include_proto!("postfit.v1");
 pub const FILE_DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/postfit_descriptor.bin"));
 
-/// Largest message the daemon sends or accepts: a 2048 × 2048 frame's pixels as
-/// doubles fit. Part of the contract: clients reading big frames with `GetFrame`
-/// raise their own receive limit to this (or use `WatchFrame`, one line a message).
-pub const MAX_MESSAGE_BYTES: usize = 96 * 1024 * 1024;
+/// Largest message the daemon sends or accepts, 100 MiB: the largest frame's pixels as
+/// doubles (96 MiB, 2048 × 3072) and [`MESSAGE_RESERVE_BYTES`] for the rest of the
+/// answer. Part of the contract: clients reading big frames with `GetFrame` raise
+/// their own receive limit to this (or use `WatchFrame`, one line a message).
+pub const MAX_MESSAGE_BYTES: usize = 100 * 1024 * 1024;
+
+/// What a GetFrame answer may take beside its pixels (metadata, fit, warnings, the
+/// per-line monitor figures), within [`MAX_MESSAGE_BYTES`]: the frame-size bound
+/// leaves it free.
+pub const MESSAGE_RESERVE_BYTES: usize = 4 * 1024 * 1024;

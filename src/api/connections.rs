@@ -1,0 +1,648 @@
+//! What one client connection may hold: the server's bounds per connection and in
+//! total, beside HTTP/2's own (`server.max_streams_per_connection`, advertised as
+//! `SETTINGS_MAX_CONCURRENT_STREAMS`, and the keepalive pings that close a peer that
+//! stops answering).
+//!
+//! - **Idle connections close.** A connection with no request in flight that sends
+//!   nothing for `server.idle_timeout_s` is closed ([`Tracked`]). A client that keeps
+//!   a stream open is never cut (its request is in flight), and a quiet HTTP/2 client
+//!   answers the server's pings, which counts as sending.
+//! - **Large answers are budgeted.** An answer of many bytes (GetFrame with pixels,
+//!   GetFrameTruth, a download) reserves its size from its connection's budget and the
+//!   server's ([`ConnectionHandle::reserve`]) until it has been sent or dropped; past
+//!   either the call answers RESOURCE_EXHAUSTED, so a client that asks for frames and
+//!   never reads them cannot make the daemon hold them all.
+//! - **Every stream counts.** Health `Watch` and reflection streams take a slot of
+//!   `server.max_streams` like the scanner's own streams ([`StreamSlots`]).
+
+use std::collections::HashMap;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
+use std::time::Duration;
+
+use bytes::Bytes;
+use http::{Request, Response};
+use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
+use tokio::time::{Instant, Sleep};
+use tonic::Status;
+use tonic::transport::server::{Connected, TcpConnectInfo};
+
+/// How connections are bounded.
+#[derive(Debug, Clone, Copy)]
+pub struct ConnectionLimits {
+    /// A connection with nothing in flight that sends nothing for this long is closed.
+    pub idle_timeout: Duration,
+    /// Bytes of large answers one connection may have in flight.
+    pub max_response_bytes_per_connection: u64,
+    /// Bytes of large answers all connections together may have in flight.
+    pub max_response_bytes: u64,
+}
+
+/// The server's stream slots (`server.max_streams`), shared by the scanner's streams
+/// and health's and reflection's.
+#[derive(Debug, Clone)]
+pub struct StreamSlots {
+    open: Arc<AtomicUsize>,
+    max: usize,
+}
+
+/// A held stream slot; freed when dropped.
+#[derive(Debug)]
+pub struct StreamSlot(Arc<AtomicUsize>);
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl StreamSlots {
+    /// `max` slots.
+    pub fn new(max: usize) -> Self {
+        Self {
+            open: Arc::new(AtomicUsize::new(0)),
+            max,
+        }
+    }
+
+    /// Streams open now.
+    pub fn open(&self) -> usize {
+        self.open.load(Ordering::Acquire)
+    }
+
+    /// Takes a slot.
+    ///
+    /// # Errors
+    /// RESOURCE_EXHAUSTED when all are taken.
+    pub fn take(&self) -> Result<StreamSlot, Status> {
+        let max = self.max;
+        match self
+            .open
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+                (n < max).then_some(n + 1)
+            }) {
+            Ok(_) => Ok(StreamSlot(self.open.clone())),
+            Err(_) => Err(Status::resource_exhausted(format!(
+                "{max} streams are open, the most this daemon serves (server.max_streams); close one or try later"
+            ))),
+        }
+    }
+}
+
+/// One client connection's state.
+#[derive(Debug)]
+struct Conn {
+    /// Requests whose answer has not been sent (or dropped) yet.
+    in_flight: AtomicUsize,
+    /// When it last sent something or last finished an answer, ms from the epoch.
+    active_ms: AtomicU64,
+    /// Bytes of large answers reserved.
+    reserved: AtomicU64,
+}
+
+/// Every open connection, by peer address.
+#[derive(Debug)]
+pub struct Connections {
+    limits: ConnectionLimits,
+    /// The origin of the connections' times.
+    epoch: Instant,
+    open: Mutex<HashMap<SocketAddr, Arc<Conn>>>,
+    /// Bytes of large answers reserved over all connections.
+    reserved: AtomicU64,
+    /// Stream slots for the health and reflection streams.
+    slots: StreamSlots,
+}
+
+impl Connections {
+    /// An empty registry.
+    pub fn new(limits: ConnectionLimits, slots: StreamSlots) -> Arc<Self> {
+        Arc::new(Self {
+            limits,
+            epoch: Instant::now(),
+            open: Mutex::new(HashMap::new()),
+            reserved: AtomicU64::new(0),
+            slots,
+        })
+    }
+
+    fn now_ms(&self) -> u64 {
+        self.epoch.elapsed().as_millis() as u64
+    }
+
+    /// Connections open now.
+    pub fn open(&self) -> usize {
+        self.open.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
+
+    /// Bytes of large answers in flight now, over all connections.
+    pub fn reserved_bytes(&self) -> u64 {
+        self.reserved.load(Ordering::Acquire)
+    }
+
+    /// Wraps an accepted connection so that it is tracked and closed when idle.
+    pub fn track<T: Connected<ConnectInfo = TcpConnectInfo>>(
+        self: &Arc<Self>,
+        io: T,
+    ) -> Tracked<T> {
+        let conn = Arc::new(Conn {
+            in_flight: AtomicUsize::new(0),
+            active_ms: AtomicU64::new(self.now_ms()),
+            reserved: AtomicU64::new(0),
+        });
+        let peer = io.connect_info().remote_addr;
+        if let Some(peer) = peer {
+            self.open
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .insert(peer, conn.clone());
+        }
+        Tracked {
+            inner: io,
+            conn,
+            peer,
+            registry: self.clone(),
+            idle: Box::pin(tokio::time::sleep(self.limits.idle_timeout)),
+        }
+    }
+
+    fn conn(&self, peer: SocketAddr) -> Option<Arc<Conn>> {
+        self.open
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&peer)
+            .cloned()
+    }
+}
+
+/// An accepted connection, tracked by [`Connections`]: closed (its reads fail with
+/// `TimedOut`) once it has had nothing in flight and sent nothing for the idle timeout.
+#[derive(Debug)]
+pub struct Tracked<T> {
+    inner: T,
+    conn: Arc<Conn>,
+    peer: Option<SocketAddr>,
+    registry: Arc<Connections>,
+    idle: Pin<Box<Sleep>>,
+}
+
+impl<T> Drop for Tracked<T> {
+    fn drop(&mut self) {
+        if let Some(peer) = self.peer {
+            let mut open = self.registry.open.lock().unwrap_or_else(|e| e.into_inner());
+            if open.get(&peer).is_some_and(|c| Arc::ptr_eq(c, &self.conn)) {
+                open.remove(&peer);
+            }
+        }
+    }
+}
+
+impl<T> Tracked<T> {
+    /// Whether the idle timeout has passed; re-arms the timer otherwise.
+    fn idle_expired(&mut self, cx: &mut Context<'_>) -> bool {
+        let timeout = self.registry.limits.idle_timeout;
+        while self.idle.as_mut().poll(cx).is_ready() {
+            let now = Instant::now();
+            if self.conn.in_flight.load(Ordering::Acquire) > 0 {
+                self.idle.as_mut().reset(now + timeout);
+                continue;
+            }
+            let active = self.registry.epoch
+                + Duration::from_millis(self.conn.active_ms.load(Ordering::Acquire));
+            let deadline = active + timeout;
+            if deadline <= now {
+                return true;
+            }
+            self.idle.as_mut().reset(deadline);
+        }
+        false
+    }
+}
+
+impl<T: AsyncRead + Unpin> AsyncRead for Tracked<T> {
+    fn poll_read(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &mut ReadBuf<'_>,
+    ) -> Poll<std::io::Result<()>> {
+        let before = buf.filled().len();
+        match Pin::new(&mut self.inner).poll_read(cx, buf) {
+            Poll::Ready(Ok(())) => {
+                if buf.filled().len() > before {
+                    let now = self.registry.now_ms();
+                    self.conn.active_ms.store(now, Ordering::Release);
+                }
+                Poll::Ready(Ok(()))
+            }
+            Poll::Pending => {
+                if self.idle_expired(cx) {
+                    if let Some(peer) = self.peer {
+                        tracing::debug!(%peer, "closing an idle connection");
+                    }
+                    Poll::Ready(Err(std::io::Error::new(
+                        std::io::ErrorKind::TimedOut,
+                        "idle connection closed (server.idle_timeout_s)",
+                    )))
+                } else {
+                    Poll::Pending
+                }
+            }
+            ready => ready,
+        }
+    }
+}
+
+impl<T: AsyncWrite + Unpin> AsyncWrite for Tracked<T> {
+    fn poll_write(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &[u8],
+    ) -> Poll<std::io::Result<usize>> {
+        Pin::new(&mut self.inner).poll_write(cx, buf)
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.inner).poll_flush(cx)
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.inner).poll_shutdown(cx)
+    }
+
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> Poll<std::io::Result<usize>> {
+        Pin::new(&mut self.inner).poll_write_vectored(cx, bufs)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.inner.is_write_vectored()
+    }
+}
+
+impl<T: Connected<ConnectInfo = TcpConnectInfo>> Connected for Tracked<T> {
+    type ConnectInfo = TcpConnectInfo;
+
+    fn connect_info(&self) -> TcpConnectInfo {
+        self.inner.connect_info()
+    }
+}
+
+/// A request's connection, in the request's extensions for the handlers.
+#[derive(Debug, Clone)]
+pub struct ConnectionHandle {
+    conn: Arc<Conn>,
+    registry: Arc<Connections>,
+}
+
+/// Bytes of a large answer, reserved until it is dropped (with the answer's body).
+#[derive(Debug)]
+pub struct Reservation {
+    handle: ConnectionHandle,
+    bytes: u64,
+}
+
+impl Drop for Reservation {
+    fn drop(&mut self) {
+        self.handle
+            .conn
+            .reserved
+            .fetch_sub(self.bytes, Ordering::AcqRel);
+        self.handle
+            .registry
+            .reserved
+            .fetch_sub(self.bytes, Ordering::AcqRel);
+    }
+}
+
+impl ConnectionHandle {
+    /// The connection of `request` (`None` outside a tracked server, e.g. in a unit
+    /// test calling a handler directly).
+    pub fn of<T>(request: &tonic::Request<T>) -> Option<Self> {
+        request.extensions().get::<Self>().cloned()
+    }
+
+    /// Reserves `bytes` for an answer, from this connection's budget and the server's.
+    ///
+    /// # Errors
+    /// RESOURCE_EXHAUSTED when either would be exceeded: the client should read the
+    /// answers it asked for first.
+    pub fn reserve(&self, bytes: u64) -> Result<Arc<Reservation>, Status> {
+        let limits = self.registry.limits;
+        let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+        let take = |counter: &AtomicU64, max: u64| {
+            counter
+                .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+                    (n + bytes <= max).then_some(n + bytes)
+                })
+                .is_ok()
+        };
+        if !take(
+            &self.conn.reserved,
+            limits.max_response_bytes_per_connection,
+        ) {
+            return Err(Status::resource_exhausted(format!(
+                "this connection already has {:.1} MiB of answers not yet read, and this one is {:.1} MiB (at most {:.0} MiB a connection, server.max_response_mib_per_connection): read them first",
+                mib(self.conn.reserved.load(Ordering::Acquire)),
+                mib(bytes),
+                mib(limits.max_response_bytes_per_connection)
+            )));
+        }
+        if !take(&self.registry.reserved, limits.max_response_bytes) {
+            self.conn.reserved.fetch_sub(bytes, Ordering::AcqRel);
+            return Err(Status::resource_exhausted(format!(
+                "the daemon already has {:.1} MiB of answers in flight to its clients (at most {:.0} MiB, server.max_response_mib); try again shortly",
+                mib(self.registry.reserved.load(Ordering::Acquire)),
+                mib(limits.max_response_bytes)
+            )));
+        }
+        Ok(Arc::new(Reservation {
+            handle: self.clone(),
+            bytes,
+        }))
+    }
+}
+
+/// Holds a request in flight on its connection until its answer's body is done.
+#[derive(Debug)]
+struct InFlight(ConnectionHandle);
+
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        let now = self.0.registry.now_ms();
+        self.0.conn.active_ms.store(now, Ordering::Release);
+        self.0.conn.in_flight.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+/// What an answer's body holds until it is sent or dropped.
+#[derive(Debug, Default)]
+struct Held {
+    _in_flight: Option<InFlight>,
+    _reservation: Option<Arc<Reservation>>,
+    _slot: Option<StreamSlot>,
+}
+
+/// A body that keeps [`Held`] until it ends or is dropped.
+struct HeldBody {
+    inner: tonic::body::Body,
+    held: Option<Held>,
+}
+
+impl http_body::Body for HeldBody {
+    type Data = Bytes;
+    type Error = Status;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<http_body::Frame<Bytes>, Status>>> {
+        let polled = Pin::new(&mut self.inner).poll_frame(cx);
+        if let Poll::Ready(None) = polled {
+            // Sent: the budget and the slot are free again.
+            self.held = None;
+        }
+        polled
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+/// Streams of health and reflection, which take a slot of `server.max_streams`.
+fn is_foreign_stream(path: &str) -> bool {
+    path == "/grpc.health.v1.Health/Watch"
+        || path == "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo"
+        || path == "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo"
+}
+
+/// The layer that ties each request to its connection.
+#[derive(Debug, Clone)]
+pub struct ConnectionLayer {
+    registry: Arc<Connections>,
+}
+
+impl ConnectionLayer {
+    /// Over `registry`.
+    pub fn new(registry: Arc<Connections>) -> Self {
+        Self { registry }
+    }
+}
+
+impl<S> tower::Layer<S> for ConnectionLayer {
+    type Service = ConnectionService<S>;
+
+    fn layer(&self, inner: S) -> Self::Service {
+        ConnectionService {
+            inner,
+            registry: self.registry.clone(),
+        }
+    }
+}
+
+/// The service of [`ConnectionLayer`].
+#[derive(Debug, Clone)]
+pub struct ConnectionService<S> {
+    inner: S,
+    registry: Arc<Connections>,
+}
+
+type ServiceFuture<E> =
+    Pin<Box<dyn Future<Output = Result<Response<tonic::body::Body>, E>> + Send + 'static>>;
+
+/// The peer of a request, plaintext or TLS.
+fn peer<B>(request: &Request<B>) -> Option<SocketAddr> {
+    let extensions = request.extensions();
+    extensions
+        .get::<TcpConnectInfo>()
+        .and_then(TcpConnectInfo::remote_addr)
+        .or_else(|| {
+            extensions
+                .get::<tonic::transport::server::TlsConnectInfo<TcpConnectInfo>>()
+                .and_then(|tls| tls.get_ref().remote_addr())
+        })
+}
+
+impl<S, B> tower::Service<Request<B>> for ConnectionService<S>
+where
+    S: tower::Service<Request<B>, Response = Response<tonic::body::Body>>,
+    S::Future: Send + 'static,
+    S::Error: Send + 'static,
+{
+    type Response = Response<tonic::body::Body>;
+    type Error = S::Error;
+    type Future = ServiceFuture<S::Error>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, mut request: Request<B>) -> Self::Future {
+        let mut held = Held::default();
+        if let Some(conn) = peer(&request).and_then(|p| self.registry.conn(p)) {
+            conn.in_flight.fetch_add(1, Ordering::AcqRel);
+            let handle = ConnectionHandle {
+                conn,
+                registry: self.registry.clone(),
+            };
+            held._in_flight = Some(InFlight(handle.clone()));
+            request.extensions_mut().insert(handle);
+        }
+        if is_foreign_stream(request.uri().path()) {
+            match self.registry.slots.take() {
+                Ok(slot) => held._slot = Some(slot),
+                Err(status) => {
+                    return Box::pin(async move { Ok(status.into_http()) });
+                }
+            }
+        }
+        let future = self.inner.call(request);
+        Box::pin(async move {
+            let mut response = future.await?;
+            held._reservation = response.extensions_mut().remove::<Arc<Reservation>>();
+            Ok(response.map(|inner| {
+                tonic::body::Body::new(HeldBody {
+                    inner,
+                    held: Some(held),
+                })
+            }))
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+    /// A duplex pipe that says it is a TCP connection from `peer`.
+    struct Fake(tokio::io::DuplexStream, SocketAddr);
+
+    impl AsyncRead for Fake {
+        fn poll_read(
+            mut self: Pin<&mut Self>,
+            cx: &mut Context<'_>,
+            buf: &mut ReadBuf<'_>,
+        ) -> Poll<std::io::Result<()>> {
+            Pin::new(&mut self.0).poll_read(cx, buf)
+        }
+    }
+
+    impl Connected for Fake {
+        type ConnectInfo = TcpConnectInfo;
+
+        fn connect_info(&self) -> TcpConnectInfo {
+            TcpConnectInfo {
+                local_addr: None,
+                remote_addr: Some(self.1),
+            }
+        }
+    }
+
+    fn registry(idle_s: u64, per_connection: u64, total: u64) -> Arc<Connections> {
+        Connections::new(
+            ConnectionLimits {
+                idle_timeout: Duration::from_secs(idle_s),
+                max_response_bytes_per_connection: per_connection,
+                max_response_bytes: total,
+            },
+            StreamSlots::new(4),
+        )
+    }
+
+    fn connect(registry: &Arc<Connections>, port: u16) -> (Tracked<Fake>, tokio::io::DuplexStream) {
+        let (server, client) = tokio::io::duplex(64);
+        let peer = SocketAddr::from(([127, 0, 0, 1], port));
+        (registry.track(Fake(server, peer)), client)
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_connection_that_sends_nothing_is_closed_after_the_idle_timeout() {
+        let r = registry(20, 100, 100);
+        let (mut server, mut client) = connect(&r, 1);
+        assert_eq!(r.open(), 1);
+        let started = Instant::now();
+        // Something sent resets the clock.
+        tokio::time::advance(Duration::from_secs(15)).await;
+        client.write_all(b"x").await.unwrap();
+        let mut buf = [0u8; 8];
+        assert_eq!(server.read(&mut buf).await.unwrap(), 1);
+        let e = server.read(&mut buf).await.unwrap_err();
+        assert_eq!(e.kind(), std::io::ErrorKind::TimedOut);
+        assert_eq!(started.elapsed(), Duration::from_secs(35));
+        drop(server);
+        assert_eq!(r.open(), 0);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_connection_with_a_request_in_flight_is_never_idle() {
+        let r = registry(20, 100, 100);
+        let (mut server, _client) = connect(&r, 2);
+        let conn = r.conn(SocketAddr::from(([127, 0, 0, 1], 2))).unwrap();
+        let handle = ConnectionHandle {
+            conn,
+            registry: r.clone(),
+        };
+        handle.conn.in_flight.fetch_add(1, Ordering::AcqRel);
+        let in_flight = InFlight(handle);
+        let mut buf = [0u8; 8];
+        // An hour with a stream open: still readable (the read is merely pending).
+        let read = tokio::time::timeout(Duration::from_secs(3600), server.read(&mut buf)).await;
+        assert!(read.is_err(), "the read ended: {read:?}");
+        // The stream ends: 20 s later the connection is closed.
+        let ended = Instant::now();
+        drop(in_flight);
+        let e = server.read(&mut buf).await.unwrap_err();
+        assert_eq!(e.kind(), std::io::ErrorKind::TimedOut);
+        assert_eq!(ended.elapsed(), Duration::from_secs(20));
+    }
+
+    #[tokio::test]
+    async fn answers_are_budgeted_per_connection_and_in_total() {
+        let r = registry(20, 100, 150);
+        let (_a, _ca) = connect(&r, 3);
+        let (_b, _cb) = connect(&r, 4);
+        let handle = |port| ConnectionHandle {
+            conn: r.conn(SocketAddr::from(([127, 0, 0, 1], port))).unwrap(),
+            registry: r.clone(),
+        };
+        let (a, b) = (handle(3), handle(4));
+        let first = a.reserve(60).unwrap();
+        let e = a.reserve(41).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().contains("this connection"), "{}", e.message());
+        let _second = a.reserve(40).unwrap();
+        // 100 of 150 taken: the other connection gets 50, not 51.
+        let e = b.reserve(51).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().contains("the daemon"), "{}", e.message());
+        assert_eq!(r.reserved_bytes(), 100, "a refusal reserves nothing");
+        drop(first);
+        let _third = b.reserve(100).unwrap();
+        assert_eq!(r.reserved_bytes(), 140);
+    }
+
+    #[test]
+    fn slots_are_bounded_and_freed() {
+        let slots = StreamSlots::new(2);
+        let a = slots.take().unwrap();
+        let _b = slots.take().unwrap();
+        assert_eq!(
+            slots.take().unwrap_err().code(),
+            tonic::Code::ResourceExhausted
+        );
+        drop(a);
+        assert_eq!(slots.open(), 1);
+        slots.take().unwrap();
+    }
+}

@@ -1,0 +1,205 @@
+//! What one client connection may hold (issue 12.2): the streams it may open, the
+//! bytes of answers it may leave unread, and how long it may stay idle; and health's
+//! and reflection's streams counting in `server.max_streams`.
+
+use crate::common;
+
+use bytes::Bytes;
+use common::{TestDaemon, small};
+use postfit::api::pb;
+use prost::Message;
+
+/// A gRPC request body: one uncompressed message.
+fn grpc_body(message: &impl Message) -> Bytes {
+    let encoded = message.encode_to_vec();
+    let mut body = Vec::with_capacity(5 + encoded.len());
+    body.push(0);
+    body.extend_from_slice(&(encoded.len() as u32).to_be_bytes());
+    body.extend_from_slice(&encoded);
+    body.into()
+}
+
+/// Sends a unary call on a raw HTTP/2 connection; returns the answer's head and its
+/// body, unread.
+async fn call(
+    h2: &mut h2::client::SendRequest<Bytes>,
+    path: &str,
+    message: &impl Message,
+) -> http::Response<h2::RecvStream> {
+    let request = http::Request::post(format!("http://localhost{path}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap();
+    let mut ready = h2.clone().ready().await.expect("a stream slot");
+    let (response, mut send) = ready.send_request(request, false).expect("send");
+    send.send_data(grpc_body(message), true).expect("body");
+    response.await.expect("an answer")
+}
+
+/// The grpc-status of a trailers-only answer (an error), if it is one.
+fn status_in_head(response: &http::Response<h2::RecvStream>) -> Option<i32> {
+    response
+        .headers()
+        .get("grpc-status")
+        .map(|v| v.to_str().unwrap().parse().unwrap())
+}
+
+#[tokio::test]
+async fn a_connection_that_leaves_its_answers_unread_is_refused_past_its_budget() {
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        // The largest frame then takes 1 MiB to answer: the smallest budget allowed.
+        raw.device.max_frame_mib = 1;
+        raw.server.max_response_mib_per_connection = 1;
+        raw.server.max_response_mib = 2;
+        raw.server.max_streams_per_connection = 300;
+    })
+    .await;
+    let frame = common::frame(&mut d.scanner().await).await;
+    // 32 × 8 pixels: 8 KiB reserved an answer, 128 of them a MiB.
+    let per_answer = 2 * 32 * 8 * 16;
+    let tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
+    let (mut h2, connection) = h2::client::handshake(tcp).await.unwrap();
+    let driver = tokio::spawn(connection);
+    let get = pb::GetFrameRequest {
+        id: frame.id.clone(),
+        include_pixels: true,
+    };
+    let path = "/postfit.v1.ScannerService/GetFrame";
+    let mut unread = Vec::new();
+    let mut refused = None;
+    for i in 0..300 {
+        let response = call(&mut h2, path, &get).await;
+        match status_in_head(&response) {
+            None => unread.push(response),
+            Some(code) => {
+                refused = Some((i, code, response));
+                break;
+            }
+        }
+    }
+    let (i, code, response) = refused.expect("300 unread answers were all accepted");
+    assert_eq!(code, tonic::Code::ResourceExhausted as i32);
+    let message = response.headers()["grpc-message"].to_str().unwrap();
+    assert!(message.contains("connection"), "{message}");
+    // The HTTP/2 flow-control window (64 KiB) lets the first few answers (4 KiB and a
+    // little on the wire: half what is reserved) be sent whole; the rest wait,
+    // reserved, for a reader that never comes.
+    let budget = (1 << 20) / per_answer;
+    let window = 65_535 / (per_answer / 2) + 1;
+    assert!(
+        (budget..=budget + window).contains(&i),
+        "refused after {i} answers, where {budget} fit the budget"
+    );
+    // Small answers are not budgeted: GetStatus still answers on this connection.
+    let status = call(
+        &mut h2,
+        "/postfit.v1.ScannerService/GetStatus",
+        &pb::GetStatusRequest {},
+    )
+    .await;
+    assert_eq!(status_in_head(&status), None);
+    // Another connection has its own budget.
+    let other = d
+        .scanner()
+        .await
+        .max_decoding_message_size(postfit::api::MAX_MESSAGE_BYTES)
+        .get_frame(get.clone())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(other.trace_um.len(), 256);
+    // The client gives up on its answers (resets the streams): the budget is free.
+    drop(unread);
+    drop(status);
+    let mut freed = false;
+    for _ in 0..1000 {
+        let response = call(&mut h2, path, &get).await;
+        if status_in_head(&response).is_none() {
+            freed = true;
+            break;
+        }
+        tokio::task::yield_now().await;
+    }
+    assert!(
+        freed,
+        "the budget stayed taken after the answers were dropped"
+    );
+    // The server said how many calls one connection may have.
+    assert_eq!(h2.current_max_send_streams(), 300);
+    drop(h2);
+    driver.abort();
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn a_connection_that_sends_nothing_is_closed_after_the_idle_timeout() {
+    use tokio::io::AsyncReadExt;
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.server.idle_timeout_s = 1.0;
+    })
+    .await;
+    // Connected, and silent: not even the HTTP/2 preface.
+    let mut tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
+    let mut buf = [0u8; 64];
+    let read = tokio::time::timeout(std::time::Duration::from_secs(60), tcp.read(&mut buf))
+        .await
+        .expect("the idle connection was still open after a minute");
+    assert!(
+        matches!(read, Ok(0) | Err(_)),
+        "the server sent {read:?} instead of closing"
+    );
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn health_and_reflection_streams_count_in_max_streams() {
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.server.max_streams = 2;
+    })
+    .await;
+    let mut health = tonic_health::pb::health_client::HealthClient::new(d.channel().await);
+    let watch = || tonic_health::pb::HealthCheckRequest {
+        service: String::new(),
+    };
+    let first = health.watch(watch()).await.unwrap().into_inner();
+    let mut reflection =
+        tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient::new(
+            d.channel().await,
+        );
+    let (_keep_open, requests) = tokio::sync::mpsc::channel(1);
+    let second = reflection
+        .server_reflection_info(tokio_stream::wrappers::ReceiverStream::new(requests))
+        .await
+        .unwrap()
+        .into_inner();
+    // Both slots taken: the scanner's own stream and a third health watch are refused.
+    let mut c = d.scanner().await;
+    assert_eq!(
+        c.watch_status(pb::WatchStatusRequest {})
+            .await
+            .unwrap_err()
+            .code(),
+        tonic::Code::ResourceExhausted
+    );
+    assert_eq!(
+        health.watch(watch()).await.unwrap_err().code(),
+        tonic::Code::ResourceExhausted
+    );
+    // One closes: its slot is free again (once the server has seen the reset).
+    drop(first);
+    let mut opened = false;
+    for _ in 0..1000 {
+        if c.watch_status(pb::WatchStatusRequest {}).await.is_ok() {
+            opened = true;
+            break;
+        }
+        tokio::task::yield_now().await;
+    }
+    assert!(opened, "the health stream's slot was never freed");
+    drop(second);
+    d.stop().await;
+}
