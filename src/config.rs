@@ -61,11 +61,23 @@ pub struct Settings {
 }
 
 /// A configuration that cannot be used.
+///
+/// No message carries the value of a secret (a bearer token): a value that cannot be
+/// read is named by its key and where it was set (file and line, or variable), and a
+/// TOML syntax error by its line and column, without quoting the line.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    /// Reading or layering failed (unknown key, wrong type, unreadable file).
-    #[error("{0}")]
-    Load(#[from] config::ConfigError),
+    /// A file or variable cannot be read: unreadable, TOML syntax, an unknown key, a
+    /// value of the wrong type or an unknown choice.
+    #[error("{origin}: {}{message}", key.as_ref().map(|k| format!("{k}: ")).unwrap_or_default())]
+    Load {
+        /// Where: `FILE, line L, column C`, or the environment variable.
+        origin: String,
+        /// The dotted key (`auth.tokens[0].role`), when the error is about one.
+        key: Option<String>,
+        /// What is wrong and what is allowed.
+        message: String,
+    },
     /// A value is out of range.
     #[error("{key}: {message}")]
     Invalid {
@@ -76,6 +88,161 @@ pub enum ConfigError {
     },
 }
 
+/// The prefix of the environment variables postfitd reads: `POSTFIT_<SECTION>__<KEY>`.
+pub const ENV_PREFIX: &str = "POSTFIT_";
+
+/// postfitctl's variables (`--addr`, `--token`, `--lease`): not daemon keys, so a
+/// shell that exports them for postfitctl can still start postfitd.
+pub const CLIENT_ENV: [&str; 3] = ["POSTFIT_ADDR", "POSTFIT_TOKEN", "POSTFIT_LEASE"];
+
+/// `POSTFIT_AUTH__TOKENS_FILE`: a file of `[[auth.tokens]]` tables (the form of the
+/// configuration file's, and nothing else), e.g. a container secret.
+pub const TOKENS_FILE_ENV: &str = "POSTFIT_AUTH__TOKENS_FILE";
+
+/// The keys whose values are secrets, never shown in an error: everything under
+/// `[auth]` but a token's name and role.
+fn is_secret(key: &str) -> bool {
+    (key == "auth" || key.starts_with("auth."))
+        && !(key.ends_with(".name") || key.ends_with(".role"))
+}
+
+/// A serde message in plain words, without the value when `secret`.
+fn plain_message(message: &str, secret: bool) -> String {
+    // serde's wording: "unknown variant `x`, expected `a` or `b`" / "expected one of
+    // `a`, `b`, `c`"; the same for an unknown field.
+    let choices = |rest: &str| {
+        rest.trim_start_matches("one of ")
+            .replace("` or `", ", ")
+            .replace('`', "")
+    };
+    for (what, noun) in [("unknown variant `", "value"), ("unknown field `", "key")] {
+        if let Some(rest) = message.strip_prefix(what)
+            && let Some((value, expected)) = rest.split_once("`, expected ")
+        {
+            let allowed = choices(expected);
+            return if secret && noun == "value" {
+                format!("not one of the allowed values: {allowed}")
+            } else if noun == "value" {
+                format!("`{value}` is not one of the allowed values: {allowed}")
+            } else {
+                format!("unknown key `{value}`; the keys here are: {allowed}")
+            };
+        }
+    }
+    if !secret {
+        return message.to_string();
+    }
+    // "invalid type: string \"…\", expected a sequence": keep what was expected only.
+    for what in ["invalid type: ", "invalid value: "] {
+        if message.starts_with(what)
+            && let Some((_, expected)) = message.split_once(", expected ")
+        {
+            return format!("{}, expected {expected}", what.trim_end_matches(": "));
+        }
+    }
+    if message.starts_with("missing field") || message.starts_with("invalid length") {
+        return message.to_string();
+    }
+    "cannot be read (the value is not shown: it may be a secret)".into()
+}
+
+/// The 1-based line and column of byte `offset` in `text`.
+fn line_column(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let column = before.rsplit('\n').next().unwrap_or("").chars().count() + 1;
+    (line, column)
+}
+
+/// Deserializes a TOML document strictly, into `T`. `name` names the document in the
+/// error; `shift` is subtracted from the column (a prefix the caller added: the
+/// document is then one variable's value, a line); `under` is prepended to the keys.
+fn from_toml<T: serde::de::DeserializeOwned>(
+    text: &str,
+    name: &str,
+    shift: usize,
+    under: &str,
+) -> Result<T, ConfigError> {
+    let origin = |span: Option<std::ops::Range<usize>>| match span {
+        Some(span) => {
+            let (line, column) = line_column(text, span.start);
+            if shift > 0 {
+                format!("{name}, column {}", column.saturating_sub(shift).max(1))
+            } else {
+                format!("{name}, line {line}, column {column}")
+            }
+        }
+        None => name.to_string(),
+    };
+    // A syntax error: its message names what was expected, never the text.
+    let de = toml::Deserializer::parse(text).map_err(|e| ConfigError::Load {
+        origin: origin(e.span()),
+        key: None,
+        message: e.message().to_string(),
+    })?;
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let key = e.path().to_string();
+        let inner = e.into_inner();
+        let key = (key != ".").then(|| format!("{under}{key}"));
+        let secret = key.as_deref().is_some_and(is_secret);
+        ConfigError::Load {
+            origin: origin(inner.span()),
+            message: plain_message(inner.message(), secret),
+            key,
+        }
+    })
+}
+
+/// One item of a comma-separated list: a number or boolean as such, anything else
+/// (an origin) as text.
+fn list_item(item: &str) -> toml::Value {
+    match toml::from_str::<toml::Table>(&format!("v = {item}")) {
+        Ok(mut t) => match t.remove("v") {
+            Some(
+                v @ (toml::Value::Integer(_) | toml::Value::Float(_) | toml::Value::Boolean(_)),
+            ) => v,
+            _ => toml::Value::String(item.into()),
+        },
+        Err(_) => toml::Value::String(item.into()),
+    }
+}
+
+/// The value at dotted `key` in a JSON tree.
+fn lookup<'a>(tree: &'a serde_json::Value, key: &str) -> Option<&'a serde_json::Value> {
+    key.split('.').try_fold(tree, |node, part| node.get(part))
+}
+
+/// Sets dotted `key` in a JSON tree, making the tables on the way.
+fn insert(tree: &mut serde_json::Value, key: &str, value: serde_json::Value) {
+    let mut node = tree;
+    for part in key.split('.') {
+        if !node.is_object() {
+            *node = serde_json::Value::Object(Default::default());
+        }
+        node = node
+            .as_object_mut()
+            .expect("made an object")
+            .entry(part)
+            .or_insert(serde_json::Value::Null);
+    }
+    *node = value;
+}
+
+/// `[[auth.tokens]]` alone: the form of `POSTFIT_AUTH__TOKENS_FILE`.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TokensFile {
+    #[serde(default)]
+    auth: crate::api::AuthSettings,
+}
+
+/// `POSTFIT_AUTH__TOKENS`: a TOML array of inline tables.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TokensValue {
+    tokens: Vec<crate::api::TokenSettings>,
+}
+
 impl Settings {
     /// Loads defaults < `file` < the `POSTFIT_` environment, and validates.
     ///
@@ -83,30 +250,188 @@ impl Settings {
     /// An unreadable file, an unknown key, a wrong type, or a value out of range, with
     /// the key named.
     pub fn load(file: Option<&Path>) -> Result<Self, ConfigError> {
-        Self::load_with_env(file, config::Environment::with_prefix("POSTFIT"))
+        let mut env = Vec::new();
+        for (name, value) in std::env::vars_os() {
+            let Some(name) = name.to_str() else { continue };
+            if !name.starts_with(ENV_PREFIX) {
+                continue;
+            }
+            let value = value.into_string().map_err(|_| ConfigError::Load {
+                origin: name.to_string(),
+                key: None,
+                message: "is not valid UTF-8".into(),
+            })?;
+            env.push((name.to_string(), value));
+        }
+        Self::load_from(file, env)
     }
 
-    /// As [`Settings::load`] with an explicit environment source (for tests).
+    /// As [`Settings::load`] with the environment given (`POSTFIT_…` names and their
+    /// values; others are ignored).
+    ///
+    /// Every key has a variable, `POSTFIT_` + its path with `__` between levels, in any
+    /// case. A variable replaces the key's value: a string key takes the text as it is;
+    /// numbers and booleans are parsed; a list (`server.cors_origins`) is a TOML array
+    /// (`["https://a.example", "https://b.example"]`) or a comma-separated list (empty =
+    /// none). The tokens are `POSTFIT_AUTH__TOKENS`, a TOML array of inline tables
+    /// (`[{ name = "daq", role = "operator", token = "…" }]`), or
+    /// `POSTFIT_AUTH__TOKENS_FILE`, a file of `[[auth.tokens]]` tables; either replaces
+    /// the file's tokens.
     ///
     /// # Errors
     /// As [`Settings::load`].
-    pub fn load_with_env(
+    pub fn load_from(
         file: Option<&Path>,
-        env: config::Environment,
+        env: impl IntoIterator<Item = (String, String)>,
     ) -> Result<Self, ConfigError> {
+        let defaults =
+            serde_json::to_value(RawSettings::default()).expect("the defaults serialize to JSON");
         let mut builder = config::Config::builder()
-            .add_source(config::Config::try_from(&RawSettings::default())?);
+            .add_source(config::Config::try_from(&defaults).map_err(|e| Self::layering(&e))?);
         if let Some(path) = file {
-            builder = builder.add_source(
-                config::File::from(path)
-                    .format(config::FileFormat::Toml)
-                    .required(true),
-            );
+            let name = path.display().to_string();
+            let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Load {
+                origin: name.clone(),
+                key: None,
+                message: format!("cannot be read: {e}"),
+            })?;
+            // Checked alone first, strictly, so that an error names its line.
+            from_toml::<RawSettings>(&text, &name, 0, "")?;
+            builder = builder.add_source(config::File::from_str(&text, config::FileFormat::Toml));
         }
-        let builder =
-            builder.add_source(env.prefix_separator("_").separator("__").try_parsing(true));
-        let raw: RawSettings = builder.build()?.try_deserialize()?;
+        // Numbers and booleans go through the `config` crate's parsing; strings, lists
+        // and tokens are placed here, as the schema (the defaults) says they are.
+        let mut scalars = std::collections::HashMap::new();
+        let mut placed = serde_json::Value::Object(Default::default());
+        let mut from_env: Vec<(String, String)> = Vec::new();
+        let mut tokens_from: Option<String> = None;
+        for (var, value) in env {
+            let Some(rest) = var
+                .get(..ENV_PREFIX.len())
+                .filter(|p| p.eq_ignore_ascii_case(ENV_PREFIX))
+                .map(|_| &var[ENV_PREFIX.len()..])
+            else {
+                continue;
+            };
+            if CLIENT_ENV.iter().any(|c| c.eq_ignore_ascii_case(&var)) {
+                continue;
+            }
+            let key = rest.to_lowercase().replace("__", ".");
+            if key == "auth.tokens" || key == "auth.tokens_file" {
+                if let Some(other) = &tokens_from {
+                    return Err(ConfigError::Load {
+                        origin: var,
+                        key: Some("auth.tokens".into()),
+                        message: format!("{other} gives the tokens too: set one of them"),
+                    });
+                }
+                let tokens = if key == "auth.tokens" {
+                    from_toml::<TokensValue>(&format!("tokens = {value}"), &var, 9, "auth.")?.tokens
+                } else {
+                    Self::tokens_file(Path::new(&value), &var)?
+                };
+                insert(
+                    &mut placed,
+                    "auth.tokens",
+                    serde_json::to_value(tokens).expect("tokens serialize"),
+                );
+                from_env.push((var.clone(), "auth.tokens".into()));
+                tokens_from = Some(var);
+                continue;
+            }
+            match lookup(&defaults, &key) {
+                Some(serde_json::Value::String(_)) => {
+                    insert(&mut placed, &key, serde_json::Value::String(value));
+                }
+                Some(serde_json::Value::Array(_)) => {
+                    let list = if value.trim_start().starts_with('[') {
+                        from_toml::<toml::Table>(&format!("list = {value}"), &var, 7, "")?
+                            .remove("list")
+                            .expect("parsed as `list = …`")
+                    } else {
+                        toml::Value::Array(
+                            value
+                                .split(',')
+                                .map(str::trim)
+                                .filter(|s| !s.is_empty())
+                                .map(list_item)
+                                .collect(),
+                        )
+                    };
+                    insert(
+                        &mut placed,
+                        &key,
+                        serde_json::to_value(list).expect("a TOML value is JSON"),
+                    );
+                }
+                _ => {
+                    scalars.insert(var.clone(), value);
+                }
+            }
+            from_env.push((var, key));
+        }
+        let builder = builder
+            .add_source(
+                config::Environment::with_prefix(ENV_PREFIX.trim_end_matches('_'))
+                    .prefix_separator("_")
+                    .separator("__")
+                    .try_parsing(true)
+                    .source(Some(scalars)),
+            )
+            .add_source(config::Config::try_from(&placed).map_err(|e| Self::layering(&e))?);
+        let tree: serde_json::Value = builder
+            .build()
+            .and_then(config::Config::try_deserialize)
+            .map_err(|e| Self::layering(&e))?;
+        // Strict: the types and choices of the defaults' and the file's are checked
+        // above; what fails here was set by a variable.
+        let raw: RawSettings = serde_path_to_error::deserialize(tree).map_err(|e| {
+            let key = e.path().to_string();
+            let var = from_env
+                .iter()
+                .find(|(_, k)| {
+                    key == *k
+                        || key.starts_with(&format!("{k}."))
+                        || key.starts_with(&format!("{k}["))
+                })
+                .map_or_else(|| "the environment".to_string(), |(v, _)| v.clone());
+            let message = plain_message(&e.into_inner().to_string(), is_secret(&key));
+            ConfigError::Load {
+                origin: var,
+                key: Some(key),
+                message,
+            }
+        })?;
         Self::validate(raw)
+    }
+
+    /// The tokens of a `POSTFIT_AUTH__TOKENS_FILE`.
+    fn tokens_file(path: &Path, var: &str) -> Result<Vec<crate::api::TokenSettings>, ConfigError> {
+        let name = format!("{} ({var})", path.display());
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Load {
+            origin: name.clone(),
+            key: None,
+            message: format!("cannot be read: {e}"),
+        })?;
+        let tokens = from_toml::<TokensFile>(&text, &name, 0, "")?.auth.tokens;
+        if tokens.is_empty() {
+            return Err(ConfigError::Load {
+                origin: name,
+                key: Some("auth.tokens".into()),
+                message: "holds no [[auth.tokens]] table".into(),
+            });
+        }
+        Ok(tokens)
+    }
+
+    /// The `config` crate failed to layer the sources (no value of a token reaches
+    /// it: tokens are read above).
+    fn layering(e: &config::ConfigError) -> ConfigError {
+        ConfigError::Load {
+            origin: "the configuration".into(),
+            key: None,
+            message: e.to_string(),
+        }
     }
 
     /// Validates a configuration tree.
@@ -261,6 +586,7 @@ impl Settings {
                 ));
             }
         }
+        crate::logging::parse_filter("logging.filter", &raw.logging.filter)?;
         let f = &raw.faults;
         if !(f.max_tracking_error_pct.is_finite()
             && f.max_tracking_error_pct > 0.0
@@ -363,6 +689,46 @@ impl Settings {
         ))
     }
 
+    /// Checks what the daemon reads beside the configuration before it starts: the
+    /// TLS certificate and key (readable, and a PEM chain and key that make a TLS
+    /// server). `check-config` and the daemon both call it, before anything is created.
+    ///
+    /// # Errors
+    /// The file that cannot be read or used, by key (the path is named; the key
+    /// material never is).
+    pub fn check_files(&self) -> Result<(), ConfigError> {
+        let server = &self.raw.server;
+        if server.tls_cert.as_os_str().is_empty() {
+            return Ok(());
+        }
+        let read = |key: &str, path: &Path| {
+            std::fs::read(path).map_err(|e| ConfigError::Invalid {
+                key: key.into(),
+                message: format!("{}: {e}", path.display()),
+            })
+        };
+        let cert = read("server.tls_cert", &server.tls_cert)?;
+        let key = read("server.tls_key", &server.tls_key)?;
+        tonic::transport::Server::builder()
+            .tls_config(
+                tonic::transport::ServerTlsConfig::new()
+                    .identity(tonic::transport::Identity::from_pem(cert, key)),
+            )
+            .map(drop)
+            .map_err(|e| ConfigError::Invalid {
+                key: "server.tls_cert".into(),
+                message: format!(
+                    "{} and {} do not make a TLS identity (a PEM certificate chain and its PEM private key): {}",
+                    server.tls_cert.display(),
+                    server.tls_key.display(),
+                    std::iter::successors(Some(&e as &dyn std::error::Error), |e| e.source())
+                        .map(ToString::to_string)
+                        .collect::<Vec<_>>()
+                        .join(": ")
+                ),
+            })
+    }
+
     /// Samples per pacing block.
     pub fn block_samples(&self) -> usize {
         ((self.raw.device.block_ms * 1e-3 * self.raw.simulator.sample_rate_hz).round() as usize)
@@ -376,14 +742,21 @@ mod tests {
     use crate::device::ClockKind;
     use std::path::PathBuf;
 
-    fn no_env() -> config::Environment {
-        config::Environment::with_prefix("POSTFIT_TEST_NONE")
+    fn no_env() -> Vec<(String, String)> {
+        Vec::new()
+    }
+
+    fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
+        pairs
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect()
     }
 
     #[test]
     fn the_shipped_config_file_parses_and_equals_the_defaults() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/postfitd.toml");
-        let loaded = Settings::load_with_env(Some(&path), no_env()).unwrap();
+        let loaded = Settings::load_from(Some(&path), no_env()).unwrap();
         assert_eq!(loaded.raw, RawSettings::default());
         assert_eq!(loaded.listen, "127.0.0.1:50051".parse().unwrap());
         assert_eq!(
@@ -401,7 +774,7 @@ mod tests {
             "[server]\nlisten = \"127.0.0.1:1\"\nlisten_port = 3\n",
         )
         .unwrap();
-        let err = Settings::load_with_env(Some(&path), no_env())
+        let err = Settings::load_from(Some(&path), no_env())
             .unwrap_err()
             .to_string();
         assert!(err.contains("listen_port"), "{err}");
@@ -412,12 +785,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("bad.toml");
         std::fs::write(&path, "[scan]\npixels = 0\n").unwrap();
-        let err = Settings::load_with_env(Some(&path), no_env())
+        let err = Settings::load_from(Some(&path), no_env())
             .unwrap_err()
             .to_string();
         assert!(err.starts_with("scan.pixels"), "{err}");
         std::fs::write(&path, "[device]\nclock = \"sundial\"\n").unwrap();
-        let err = Settings::load_with_env(Some(&path), no_env())
+        let err = Settings::load_from(Some(&path), no_env())
             .unwrap_err()
             .to_string();
         assert!(err.contains("sundial"), "{err}");
@@ -428,7 +801,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("bad.toml");
         std::fs::write(&path, "[device]\nkind = \"nidaq\"\n").unwrap();
-        let err = Settings::load_with_env(Some(&path), no_env())
+        let err = Settings::load_from(Some(&path), no_env())
             .unwrap_err()
             .to_string();
         assert!(err.starts_with("device.kind"), "{err}");
@@ -445,7 +818,7 @@ mod tests {
             "[simulator.plant]\nhysteresis = \"prandtl_ishlinskii\"\ncreep_gamma = 0.01\n",
         )
         .unwrap();
-        let loaded = Settings::load_with_env(Some(&path), no_env()).unwrap();
+        let loaded = Settings::load_from(Some(&path), no_env()).unwrap();
         let plant = &loaded.raw.simulator.plant;
         assert_eq!(plant.hysteresis, HysteresisModel::PrandtlIshlinskii);
         assert_eq!(plant.creep_gamma, 0.01);
@@ -454,7 +827,7 @@ mod tests {
             "[simulator.plant]\nhysteresis = \"prandtl_ishlinskii\"\n[simulator.plant.prandtl_ishlinskii]\nthresholds_v = [10.0, 20.0]\nweights = [0.7, 0.6]\n",
         )
         .unwrap();
-        let err = Settings::load_with_env(Some(&path), no_env())
+        let err = Settings::load_from(Some(&path), no_env())
             .unwrap_err()
             .to_string();
         assert!(
@@ -462,7 +835,7 @@ mod tests {
             "{err}"
         );
         std::fs::write(&path, "[simulator.plant]\ncreep_tau_s = -1.0\n").unwrap();
-        let err = Settings::load_with_env(Some(&path), no_env())
+        let err = Settings::load_from(Some(&path), no_env())
             .unwrap_err()
             .to_string();
         assert!(err.starts_with("simulator.plant.creep_tau_s"), "{err}");
@@ -478,25 +851,25 @@ mod tests {
             "[device.prescan_pid]\nkp_v_per_um = 0.05\nki_v_per_um_s = 5.0e4\nkd_v_s_per_um = 3.5e-4\nderivative_filter_s = 20e-6\n",
         )
         .unwrap();
-        let s = Settings::load_with_env(Some(&path), no_env()).unwrap();
+        let s = Settings::load_from(Some(&path), no_env()).unwrap();
         assert_eq!(
             s.raw.device.prescan_pid,
             postfit_core::control::PidGains::HIGH
         );
         // Ten times the derivative gain: the loop rings up at the resonance.
         std::fs::write(&path, "[device.prescan_pid]\nkd_v_s_per_um = 3.5e-3\n").unwrap();
-        let err = Settings::load_with_env(Some(&path), no_env())
+        let err = Settings::load_from(Some(&path), no_env())
             .unwrap_err()
             .to_string();
         assert!(err.starts_with("device.prescan_pid: "), "{err}");
         assert!(err.contains("unstable"), "{err}");
         std::fs::write(&path, "[device.prescan_pid]\nkp_v_per_um = -1.0\n").unwrap();
-        let err = Settings::load_with_env(Some(&path), no_env())
+        let err = Settings::load_from(Some(&path), no_env())
             .unwrap_err()
             .to_string();
         assert!(err.starts_with("device.prescan_pid.kp_v_per_um"), "{err}");
         std::fs::write(&path, "[device.prescan_pid]\nkp = 1.0\n").unwrap();
-        let err = Settings::load_with_env(Some(&path), no_env())
+        let err = Settings::load_from(Some(&path), no_env())
             .unwrap_err()
             .to_string();
         assert!(err.contains("kp"), "{err}");
@@ -511,23 +884,13 @@ mod tests {
             "[server]\nlisten = \"127.0.0.1:1000\"\n[device]\nclock = \"realtime\"\n",
         )
         .unwrap();
-        let env = config::Environment::with_prefix("POSTFIT").source(Some(
-            [
-                (
-                    "POSTFIT_SERVER__LISTEN".to_string(),
-                    "127.0.0.1:2000".to_string(),
-                ),
-                ("POSTFIT_DEVICE__CLOCK".to_string(), "virtual".to_string()),
-                (
-                    "POSTFIT_STORAGE__DATA_DIR".to_string(),
-                    "/tmp/x".to_string(),
-                ),
-                ("POSTFIT_SCAN__PIXELS".to_string(), "64".to_string()),
-            ]
-            .into_iter()
-            .collect(),
-        ));
-        let s = Settings::load_with_env(Some(&path), env).unwrap();
+        let env = env(&[
+            ("POSTFIT_SERVER__LISTEN", "127.0.0.1:2000"),
+            ("POSTFIT_DEVICE__CLOCK", "virtual"),
+            ("POSTFIT_STORAGE__DATA_DIR", "/tmp/x"),
+            ("POSTFIT_SCAN__PIXELS", "64"),
+        ]);
+        let s = Settings::load_from(Some(&path), env).unwrap();
         assert_eq!(s.listen, "127.0.0.1:2000".parse().unwrap());
         assert_eq!(s.raw.device.clock, ClockKind::Virtual);
         assert_eq!(s.raw.storage.data_dir, PathBuf::from("/tmp/x"));
@@ -536,32 +899,76 @@ mod tests {
 
     #[test]
     fn metrics_can_be_switched_off_and_need_their_own_port() {
-        let env = |pairs: &[(&str, &str)]| {
-            config::Environment::with_prefix("POSTFIT").source(Some(
-                pairs
-                    .iter()
-                    .map(|(k, v)| (k.to_string(), v.to_string()))
-                    .collect(),
-            ))
-        };
-        let off =
-            Settings::load_with_env(None, env(&[("POSTFIT_METRICS__ENABLED", "false")])).unwrap();
+        let off = Settings::load_from(None, env(&[("POSTFIT_METRICS__ENABLED", "false")])).unwrap();
         assert_eq!(off.metrics_listen, None);
         let moved =
-            Settings::load_with_env(None, env(&[("POSTFIT_METRICS__LISTEN", "127.0.0.1:19464")]))
+            Settings::load_from(None, env(&[("POSTFIT_METRICS__LISTEN", "127.0.0.1:19464")]))
                 .unwrap();
         assert_eq!(
             moved.metrics_listen,
             Some("127.0.0.1:19464".parse().unwrap())
         );
-        let err =
-            Settings::load_with_env(None, env(&[("POSTFIT_METRICS__LISTEN", "127.0.0.1:50051")]))
-                .unwrap_err()
-                .to_string();
-        assert!(err.starts_with("metrics.listen"), "{err}");
-        let err = Settings::load_with_env(None, env(&[("POSTFIT_METRICS__LISTEN", "nowhere")]))
+        let err = Settings::load_from(None, env(&[("POSTFIT_METRICS__LISTEN", "127.0.0.1:50051")]))
             .unwrap_err()
             .to_string();
         assert!(err.starts_with("metrics.listen"), "{err}");
+        let err = Settings::load_from(None, env(&[("POSTFIT_METRICS__LISTEN", "nowhere")]))
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("metrics.listen"), "{err}");
+    }
+
+    #[test]
+    fn a_variable_is_read_as_its_key_is_typed_and_named_when_wrong() {
+        // A string key keeps digits as text; a list of numbers takes a comma list.
+        let s = Settings::load_from(
+            None,
+            env(&[
+                ("POSTFIT_STORAGE__DATA_DIR", "2024"),
+                ("POSTFIT_SIMULATOR__PLANT__HYSTERESIS", "prandtl_ishlinskii"),
+                (
+                    "POSTFIT_SIMULATOR__PLANT__PRANDTL_ISHLINSKII__THRESHOLDS_V",
+                    "10, 20",
+                ),
+                (
+                    "POSTFIT_SIMULATOR__PLANT__PRANDTL_ISHLINSKII__WEIGHTS",
+                    "[0.3, 0.2]",
+                ),
+                ("POSTFIT_SERVER__CORS_ORIGINS", ""),
+            ]),
+        )
+        .unwrap();
+        assert_eq!(s.raw.storage.data_dir, PathBuf::from("2024"));
+        let pi = &s.raw.simulator.plant.prandtl_ishlinskii;
+        assert_eq!(pi.thresholds_v, [10.0, 20.0]);
+        assert_eq!(pi.weights, [0.3, 0.2]);
+        assert!(s.raw.server.cors_origins.is_empty());
+        // The variable that set a wrong value is named, with the key.
+        let err = Settings::load_from(None, env(&[("POSTFIT_SCAN__PIXELS", "many")]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.starts_with("POSTFIT_SCAN__PIXELS: scan.pixels: "),
+            "{err}"
+        );
+        // An unknown key, listing the section's keys.
+        let err = Settings::load_from(None, env(&[("POSTFIT_SERVER__PORT", "1")]))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("`port`") && err.contains("listen"), "{err}");
+    }
+
+    #[test]
+    fn postfitctls_variables_are_not_daemon_keys() {
+        let s = Settings::load_from(
+            None,
+            env(&[
+                ("POSTFIT_TOKEN", "tok-1234567890abcdef"),
+                ("POSTFIT_ADDR", "http://127.0.0.1:1"),
+                ("POSTFIT_LEASE", "l-1"),
+            ]),
+        )
+        .unwrap();
+        assert_eq!(s.raw, RawSettings::default());
     }
 }

@@ -1,6 +1,9 @@
 //! `[logging]`: the daemon's log lines (tracing, to stderr), human or JSON.
 
 use serde::{Deserialize, Serialize};
+use tracing_subscriber::EnvFilter;
+
+use crate::config::ConfigError;
 
 /// Log output format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -28,5 +31,38 @@ impl Default for LoggingSettings {
             format: LogFormat::Human,
             filter: "info".into(),
         }
+    }
+}
+
+/// Parses a tracing filter (`info`, `postfit=debug,h2=warn`); `key` names where it
+/// was given. A filter with a directive that does not parse is refused whole, never
+/// applied in part.
+///
+/// # Errors
+/// The directive that does not parse, by `key`.
+pub fn parse_filter(key: &str, filter: &str) -> Result<EnvFilter, ConfigError> {
+    EnvFilter::builder()
+        .parse(filter)
+        .map_err(|e| ConfigError::Invalid {
+            key: key.into(),
+            message: format!(
+                "`{filter}` is not a tracing filter ({e}); e.g. info, or postfit=debug,h2=warn"
+            ),
+        })
+}
+
+/// The log filter in force: `rust_log` (the `RUST_LOG` variable) when it is set and
+/// not empty, else `logging.filter`.
+///
+/// # Errors
+/// Either filter that does not parse.
+pub fn env_filter(
+    settings: &LoggingSettings,
+    rust_log: Option<&str>,
+) -> Result<EnvFilter, ConfigError> {
+    let configured = parse_filter("logging.filter", &settings.filter)?;
+    match rust_log.filter(|s| !s.is_empty()) {
+        Some(filter) => parse_filter("RUST_LOG (it overrides logging.filter)", filter),
+        None => Ok(configured),
     }
 }

@@ -1,5 +1,5 @@
 //! `postfitd`: the postfit daemon. Owns the scanner's device thread and serves the
-//! gRPC API (DESIGN §3) until SIGINT or SIGTERM.
+//! gRPC API (README.md, "Architecture") until SIGINT or SIGTERM.
 //!
 //! Under systemd (`Type=notify`, `deploy/postfitd.service`) it sends `READY=1` once the
 //! listeners are bound and the device thread is up, and `STOPPING=1` when a signal
@@ -10,6 +10,11 @@
 //! postfitd [--config FILE] check-config    validate the configuration and exit
 //!                                          (--config may follow check-config too)
 //! ```
+//!
+//! Both check the same things before anything is created: the file and the
+//! environment (`Settings::load`), the TLS files (`Settings::check_files`) and the
+//! log filter (`logging.filter`, or `RUST_LOG` over it). A configuration error exits
+//! with status 2 and one line naming the key (never a token's value).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -19,7 +24,7 @@ use clap::{Parser, Subcommand};
 use tokio_util::sync::CancellationToken;
 use tracing_subscriber::EnvFilter;
 
-use postfit::config::Settings;
+use postfit::config::{ConfigError, Settings};
 use postfit::logging::LogFormat;
 
 #[derive(Parser)]
@@ -43,9 +48,27 @@ enum Command {
     CheckConfig,
 }
 
+/// The configuration and the log filter, checked.
+fn configure(file: Option<&std::path::Path>) -> Result<(Settings, EnvFilter), ConfigError> {
+    let settings = Settings::load(file)?;
+    settings.check_files()?;
+    let rust_log = match std::env::var("RUST_LOG") {
+        Ok(v) => Some(v),
+        Err(std::env::VarError::NotPresent) => None,
+        Err(std::env::VarError::NotUnicode(_)) => {
+            return Err(ConfigError::Invalid {
+                key: "RUST_LOG".into(),
+                message: "is not valid UTF-8".into(),
+            });
+        }
+    };
+    let filter = postfit::logging::env_filter(&settings.raw.logging, rust_log.as_deref())?;
+    Ok((settings, filter))
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let settings = match Settings::load(cli.config.as_deref()) {
+    let (settings, filter) = match configure(cli.config.as_deref()) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("postfitd: configuration: {e}");
@@ -61,7 +84,7 @@ fn main() -> ExitCode {
         );
         return ExitCode::SUCCESS;
     }
-    init_tracing(&settings);
+    init_tracing(&settings, filter);
     match serve(settings) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -71,9 +94,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn init_tracing(settings: &Settings) {
-    let filter = EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| EnvFilter::new(&settings.raw.logging.filter));
+fn init_tracing(settings: &Settings, filter: EnvFilter) {
     // A closed or full stderr must never take the daemon down: tracing would report its
     // own write errors with eprintln!, which panics on a closed pipe.
     use std::io::IsTerminal;

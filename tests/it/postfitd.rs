@@ -256,3 +256,224 @@ fn systemd_is_told_ready_then_stopping() {
         .unwrap();
     assert!(exited.success(), "{exited:?}");
 }
+
+/// `postfitd check-config` with `env` set and the configuration `file` (if any):
+/// its exit code and stderr.
+fn check_config(file: Option<&std::path::Path>, env: &[(&str, &str)]) -> (Option<i32>, String) {
+    let mut c = postfitd();
+    c.env_remove("RUST_LOG");
+    if let Some(file) = file {
+        c.arg("--config").arg(file);
+    }
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    let out = c.arg("check-config").output().unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+const SECRET: &str = "LEAKtok-1234567890abcdef";
+
+/// A configuration error names the key and the line (or the variable), and never
+/// prints a token: not from a TOML syntax error (which would quote the line), not
+/// from a value of the wrong type, not from the environment.
+#[test]
+fn configuration_errors_never_print_a_token() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("c.toml");
+    let head = "[[auth.tokens]]\nname=\"a\"\nrole=\"operator\"\n";
+    for (body, line) in [
+        // Junk after the value: a syntax error on line 4.
+        (format!("token = \"{SECRET}\" junk\n"), "line 4,"),
+        // An unterminated multi-line string: runs to the end of the file.
+        (format!("token = \"\"\"{SECRET}\n"), "line 5,"),
+        // A string where a table array was.
+        (format!("token = [\"{SECRET}\"]\n"), "line 4,"),
+    ] {
+        std::fs::write(&file, format!("{head}{body}")).unwrap();
+        let (code, err) = check_config(Some(&file), &[]);
+        assert_eq!(code, Some(2), "{err}");
+        assert!(!err.contains("LEAK"), "a token was printed: {err}");
+        assert!(err.contains("c.toml") && err.contains(line), "{err}");
+        assert_eq!(err.lines().count(), 1, "{err}");
+    }
+    std::fs::write(&file, format!("{head}token = [\"{SECRET}\"]\n")).unwrap();
+    let (_, err) = check_config(Some(&file), &[]);
+    assert!(err.contains("auth.tokens[0].token"), "{err}");
+    // From the environment: not a TOML array, a wrong type, a syntax error.
+    for value in [
+        SECRET.to_string(),
+        format!("[{{ name = \"a\", role = \"operator\", token = [\"{SECRET}\"] }}]"),
+        format!("[{{ name = \"a\", role = \"operator\", token = \"{SECRET}\" junk }}]"),
+        format!("[{{ name = \"a\", role = \"operator\", token = \"{SECRET}"),
+    ] {
+        let (code, err) = check_config(None, &[("POSTFIT_AUTH__TOKENS", &value)]);
+        assert_eq!(code, Some(2), "{err}");
+        assert!(!err.contains("LEAK"), "a token was printed: {err}");
+        assert!(err.contains("POSTFIT_AUTH__TOKENS"), "{err}");
+    }
+    // Out of range (a space in it): named by key and owner, not shown.
+    let (code, err) = check_config(
+        None,
+        &[(
+            "POSTFIT_AUTH__TOKENS",
+            &format!("[{{ name = \"daq\", role = \"operator\", token = \"{SECRET} x\" }}]"),
+        )],
+    );
+    assert_eq!(code, Some(2), "{err}");
+    assert!(!err.contains("LEAK"), "{err}");
+    assert!(
+        err.contains("auth.tokens[0].token") && err.contains("daq"),
+        "{err}"
+    );
+    // A tokens file with a syntax error: its path and line.
+    let tokens = dir.path().join("tokens.toml");
+    std::fs::write(&tokens, format!("{head}token = \"{SECRET}\" junk\n")).unwrap();
+    let (code, err) = check_config(
+        None,
+        &[("POSTFIT_AUTH__TOKENS_FILE", tokens.to_str().unwrap())],
+    );
+    assert_eq!(code, Some(2), "{err}");
+    assert!(!err.contains("LEAK"), "{err}");
+    assert!(
+        err.contains("tokens.toml") && err.contains("line 4,"),
+        "{err}"
+    );
+}
+
+/// List-valued keys from the environment: `server.cors_origins` as a comma-separated
+/// list or a TOML array, the tokens as a TOML array of tables or a file of them.
+#[test]
+fn lists_and_tokens_can_be_given_in_the_environment() {
+    // "*" is allowed only with tokens: a check that both arrived.
+    let tokens = format!("[{{ name = \"daq\", role = \"operator\", token = \"{SECRET}\" }}]");
+    for cors in ["*", "[\"*\"]", "https://a.example, *"] {
+        let (code, err) = check_config(
+            None,
+            &[
+                ("POSTFIT_SERVER__CORS_ORIGINS", cors),
+                ("POSTFIT_AUTH__TOKENS", &tokens),
+            ],
+        );
+        assert_eq!(code, Some(0), "{cors}: {err}");
+        let (code, err) = check_config(None, &[("POSTFIT_SERVER__CORS_ORIGINS", cors)]);
+        assert_eq!(code, Some(2), "{cors}: {err}");
+        assert!(err.contains("server.cors_origins["), "{err}");
+    }
+    let (code, err) = check_config(
+        None,
+        &[("POSTFIT_SERVER__CORS_ORIGINS", "https://a.example,ftp://b")],
+    );
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("server.cors_origins[1]") && err.contains("ftp://b"),
+        "{err}"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("tokens.toml");
+    std::fs::write(
+        &file,
+        format!("[[auth.tokens]]\nname = \"daq\"\nrole = \"admin\"\ntoken = \"{SECRET}\"\n"),
+    )
+    .unwrap();
+    let (code, err) = check_config(
+        None,
+        &[
+            ("POSTFIT_SERVER__CORS_ORIGINS", "*"),
+            ("POSTFIT_AUTH__TOKENS_FILE", file.to_str().unwrap()),
+        ],
+    );
+    assert_eq!(code, Some(0), "{err}");
+    // Both at once: which one wins is not guessed.
+    let (code, err) = check_config(
+        None,
+        &[
+            ("POSTFIT_AUTH__TOKENS", &tokens),
+            ("POSTFIT_AUTH__TOKENS_FILE", file.to_str().unwrap()),
+        ],
+    );
+    assert_eq!(code, Some(2), "{err}");
+    // A file without tokens is an error, not "no auth".
+    std::fs::write(&file, "# nothing yet\n").unwrap();
+    let (code, err) = check_config(
+        None,
+        &[("POSTFIT_AUTH__TOKENS_FILE", file.to_str().unwrap())],
+    );
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("auth.tokens"), "{err}");
+}
+
+/// check-config refuses what the daemon would: a log filter that does not parse
+/// (from the file, the environment or RUST_LOG), unreadable TLS files; a choice
+/// that is not one is named by its dotted key with the choices listed.
+#[test]
+fn check_config_checks_what_the_daemon_checks() {
+    let (code, err) = check_config(None, &[("POSTFIT_LOGGING__FILTER", "nonsense[")]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("logging.filter"), "{err}");
+    let (code, err) = check_config(None, &[("RUST_LOG", "nonsense[")]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("RUST_LOG"), "{err}");
+    let (code, err) = check_config(
+        None,
+        &[("POSTFIT_LOGGING__FILTER", "postfit=debug,h2=warn")],
+    );
+    assert_eq!(code, Some(0), "{err}");
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing.pem");
+    let (code, err) = check_config(
+        None,
+        &[
+            ("POSTFIT_SERVER__TLS_CERT", missing.to_str().unwrap()),
+            ("POSTFIT_SERVER__TLS_KEY", missing.to_str().unwrap()),
+        ],
+    );
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("server.tls_cert") && err.contains("missing.pem"),
+        "{err}"
+    );
+    let junk = dir.path().join("junk.pem");
+    std::fs::write(&junk, "not a certificate\n").unwrap();
+    let (code, err) = check_config(
+        None,
+        &[
+            ("POSTFIT_SERVER__TLS_CERT", junk.to_str().unwrap()),
+            ("POSTFIT_SERVER__TLS_KEY", junk.to_str().unwrap()),
+        ],
+    );
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("server.tls_cert"), "{err}");
+    // Choices: the key with its dots, the value, every allowed value.
+    let (code, err) = check_config(None, &[("POSTFIT_DEVICE__CLOCK", "sundial")]);
+    assert_eq!(code, Some(2), "{err}");
+    for want in ["device.clock", "sundial", "realtime", "virtual"] {
+        assert!(err.contains(want), "{want}: {err}");
+    }
+    let file = dir.path().join("c.toml");
+    std::fs::write(
+        &file,
+        format!("[[auth.tokens]]\nname = \"a\"\nrole = \"operater\"\ntoken = \"{SECRET}\"\n"),
+    )
+    .unwrap();
+    let (code, err) = check_config(Some(&file), &[]);
+    assert_eq!(code, Some(2), "{err}");
+    for want in [
+        "auth.tokens[0].role",
+        "line 3,",
+        "operater",
+        "observer",
+        "operator",
+        "admin",
+    ] {
+        assert!(err.contains(want), "{want}: {err}");
+    }
+    let (code, err) = check_config(None, &[("POSTFIT_LOGGING__FORMAT", "xml")]);
+    assert_eq!(code, Some(2), "{err}");
+    for want in ["logging.format", "human", "json"] {
+        assert!(err.contains(want), "{want}: {err}");
+    }
+}
