@@ -167,15 +167,8 @@ pub async fn run_with(
     options: RunOptions,
 ) -> Result<StopReport, DaemonError> {
     let api = api_config(&settings)?;
-    let data_dir = &settings.raw.storage.data_dir;
-    std::fs::create_dir_all(data_dir)?;
-    // One daemon per data directory: a second one would write the same frame ids.
-    let lock_path = data_dir.join("postfitd.lock");
-    let lock = std::fs::File::create(&lock_path)?;
-    if lock.try_lock().is_err() {
-        return Err(DaemonError::Busy(lock_path));
-    }
-    // Bound before anything starts, so a port in use is a startup error.
+    // Bound before anything starts, so a port in use is a startup error; and before
+    // the data directory is made, so a failed start leaves nothing behind.
     let metrics_listener = match settings.metrics_listen {
         Some(addr) => Some(
             TcpListener::bind(addr)
@@ -184,6 +177,16 @@ pub async fn run_with(
         ),
         None => None,
     };
+    let raw = &settings.raw;
+    let scanner = device::backend::build(&raw.device.kind, &raw.simulator, raw.device.seed)?;
+    let data_dir = &settings.raw.storage.data_dir;
+    std::fs::create_dir_all(data_dir)?;
+    // One daemon per data directory: a second one would write the same frame ids.
+    let lock_path = data_dir.join("postfitd.lock");
+    let lock = std::fs::File::create(&lock_path)?;
+    if lock.try_lock().is_err() {
+        return Err(DaemonError::Busy(lock_path));
+    }
     let durability = options
         .durability
         .unwrap_or_else(|| Arc::new(crate::acquisition::OsDurability));
@@ -208,8 +211,6 @@ pub async fn run_with(
             None
         }
     };
-    let raw = &settings.raw;
-    let scanner = device::backend::build(&raw.device.kind, &raw.simulator, raw.device.seed)?;
     let config = DeviceConfig {
         clock: raw.device.clock,
         block_samples: settings.block_samples(),

@@ -477,3 +477,64 @@ fn check_config_checks_what_the_daemon_checks() {
         assert!(err.contains(want), "{want}: {err}");
     }
 }
+
+/// A start that fails, on a port in use or a bad configuration, creates no data
+/// directory (and so no lock).
+#[test]
+fn a_failed_start_creates_no_data_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let taken = taken.local_addr().unwrap().to_string();
+    let junk = dir.path().join("junk.pem");
+    std::fs::write(&junk, "not a certificate\n").unwrap();
+    let junk = junk.to_str().unwrap();
+    for (what, env, code) in [
+        (
+            "gRPC port in use",
+            vec![("POSTFIT_SERVER__LISTEN", taken.as_str())],
+            1,
+        ),
+        (
+            "metrics port in use",
+            vec![("POSTFIT_METRICS__LISTEN", taken.as_str())],
+            1,
+        ),
+        (
+            "a value out of range",
+            vec![("POSTFIT_SCAN__PIXELS", "0")],
+            2,
+        ),
+        (
+            "a bad log filter",
+            vec![("POSTFIT_LOGGING__FILTER", "nonsense[")],
+            2,
+        ),
+        (
+            "TLS files that are no TLS identity",
+            vec![
+                ("POSTFIT_SERVER__TLS_CERT", junk),
+                ("POSTFIT_SERVER__TLS_KEY", junk),
+            ],
+            2,
+        ),
+    ] {
+        let mut c = postfitd();
+        c.env("POSTFIT_SERVER__LISTEN", "127.0.0.1:0")
+            .env("POSTFIT_METRICS__LISTEN", "127.0.0.1:0")
+            .env("POSTFIT_DEVICE__CLOCK", "virtual")
+            .env("POSTFIT_STORAGE__DATA_DIR", &data)
+            .env_remove("RUST_LOG");
+        for (k, v) in env {
+            c.env(k, v);
+        }
+        let out = c.stdin(Stdio::null()).output().unwrap();
+        assert_eq!(
+            out.status.code(),
+            Some(code),
+            "{what}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(!data.exists(), "{what}: the data directory was created");
+    }
+}
