@@ -29,7 +29,8 @@ RUN useradd --system --uid 10001 --user-group --no-create-home \
  && install -d -m 0750 -o postfit -g postfit /var/lib/postfit
 COPY --from=builder /out/postfitd /usr/local/bin/postfitd
 COPY deploy/postfitd.toml /etc/postfit/postfitd.toml
-# Environment overrides the file (POSTFIT_<SECTION>__<KEY>).
+# Environment overrides the file (POSTFIT_<SECTION>__<KEY>). Tokens: mount a file of
+# [[auth.tokens]] tables and name it in POSTFIT_AUTH__TOKENS_FILE (deploy/README.md).
 ENV POSTFIT_SERVER__LISTEN=0.0.0.0:50051 \
     POSTFIT_METRICS__LISTEN=0.0.0.0:9464 \
     POSTFIT_STORAGE__DATA_DIR=/var/lib/postfit

@@ -406,6 +406,46 @@ fn lists_and_tokens_can_be_given_in_the_environment() {
     assert!(err.contains("auth.tokens"), "{err}");
 }
 
+/// deploy/postfitd.toml's token example, uncommented as its comment says (the "…"
+/// replaced by a secret), is a valid configuration; left as "…" it is refused.
+#[test]
+fn the_shipped_token_example_can_be_uncommented() {
+    let shipped =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/deploy/postfitd.toml"))
+            .unwrap();
+    // The example: the table header alone on its line, and its three keys.
+    let mut lines: Vec<&str> = shipped.lines().collect();
+    let at = lines
+        .iter()
+        .position(|l| *l == "# [[auth.tokens]]")
+        .expect("the example's header");
+    for (line, key) in lines[at..at + 4]
+        .iter_mut()
+        .zip(["[[", "name = ", "role = ", "token = "])
+    {
+        *line = line.strip_prefix("# ").expect("commented out");
+        assert!(line.starts_with(key), "{line}");
+    }
+    let uncommented = lines.join("\n");
+    assert_eq!(uncommented.matches("\n[[auth.tokens]]\n").count(), 1);
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("postfitd.toml");
+    std::fs::write(&file, &uncommented).unwrap();
+    let (code, err) = check_config(Some(&file), &[]);
+    assert_eq!(code, Some(2), "the placeholder must not pass: {err}");
+    assert!(err.contains("auth.tokens[0].token"), "{err}");
+    std::fs::write(
+        &file,
+        uncommented.replace("token = \"…\"", &format!("token = \"{SECRET}\"")),
+    )
+    .unwrap();
+    let (code, err) = check_config(Some(&file), &[]);
+    assert_eq!(code, Some(0), "{err}");
+    // With the token, "*" is allowed: the token was read.
+    let (code, err) = check_config(Some(&file), &[("POSTFIT_SERVER__CORS_ORIGINS", "*")]);
+    assert_eq!(code, Some(0), "{err}");
+}
+
 /// check-config refuses what the daemon would: a log filter that does not parse
 /// (from the file, the environment or RUST_LOG), unreadable TLS files; a choice
 /// that is not one is named by its dotted key with the choices listed.
