@@ -1,8 +1,15 @@
 //! The daemon's configuration: one [`RawSettings`] tree (serde, strict), layered by the
 //! `config` crate — built-in defaults < `--config FILE` < `POSTFIT_…` environment
-//! variables (`__` between levels, e.g. `POSTFIT_SERVER__LISTEN=0.0.0.0:50051`) — then
-//! validated once into [`Settings`] with real types. Every key, with its default, is
-//! documented in `deploy/postfitd.toml`.
+//! variables (`__` between levels, e.g. `POSTFIT_SERVER__LISTEN=0.0.0.0:50051`; lists
+//! and tokens as [`Settings::load_from`] says) — then validated once into [`Settings`]
+//! with real types. Every key, with its default, is documented in
+//! `deploy/postfitd.toml`.
+//!
+//! The file is read strictly on its own first (`toml` with `serde_path_to_error`), so
+//! that an error names its line and dotted key; the layered tree is then read the same
+//! way, so that an error names the variable that set it. No error shows a token: TOML
+//! syntax errors give a position, never the line, and values under `[auth]` (but a
+//! token's name and role) are never quoted.
 //!
 //! Each part owns its section's type (`[server]`, `[auth]` and `[dashboard]` in
 //! [`crate::api`], `[device]` and `[faults]` in [`crate::device`], `[storage]` in
@@ -129,8 +136,9 @@ fn plain_message(message: &str, secret: bool) -> String {
             };
         }
     }
+    let message = plain_expected(message);
     if !secret {
-        return message.to_string();
+        return message;
     }
     // "invalid type: string \"…\", expected a sequence": keep what was expected only.
     for what in ["invalid type: ", "invalid value: "] {
@@ -141,9 +149,25 @@ fn plain_message(message: &str, secret: bool) -> String {
         }
     }
     if message.starts_with("missing field") || message.starts_with("invalid length") {
-        return message.to_string();
+        return message;
     }
     "cannot be read (the value is not shown: it may be a secret)".into()
+}
+
+/// serde's "expected u32" and the like in plain words.
+fn plain_expected(message: &str) -> String {
+    let Some((head, expected)) = message.rsplit_once(", expected ") else {
+        return message.to_string();
+    };
+    let plain = match expected {
+        "u8" | "u16" | "u32" | "u64" | "usize" => "a whole number ≥ 0",
+        "i8" | "i16" | "i32" | "i64" | "isize" => "a whole number",
+        "f32" | "f64" => "a number",
+        "a sequence" => "a list",
+        e if e.starts_with("struct ") => "a table",
+        e => e,
+    };
+    format!("{head}, expected {plain}")
 }
 
 /// The 1-based line and column of byte `offset` in `text`.
@@ -166,10 +190,18 @@ fn from_toml<T: serde::de::DeserializeOwned>(
     let origin = |span: Option<std::ops::Range<usize>>| match span {
         Some(span) => {
             let (line, column) = line_column(text, span.start);
+            let end = match (span.start >= text.len(), shift > 0) {
+                (false, _) => "",
+                (true, false) => " (the end of the file)",
+                (true, true) => " (the end of the value)",
+            };
             if shift > 0 {
-                format!("{name}, column {}", column.saturating_sub(shift).max(1))
+                format!(
+                    "{name}, column {}{end}",
+                    column.saturating_sub(shift).max(1)
+                )
             } else {
-                format!("{name}, line {line}, column {column}")
+                format!("{name}, line {line}, column {column}{end}")
             }
         }
         None => name.to_string(),
@@ -326,7 +358,22 @@ impl Settings {
                     });
                 }
                 let tokens = if key == "auth.tokens" {
-                    from_toml::<TokensValue>(&format!("tokens = {value}"), &var, 9, "auth.")?.tokens
+                    from_toml::<TokensValue>(&format!("tokens = {value}"), &var, 9, "auth.")
+                        .map_err(|e| match e {
+                            ConfigError::Load {
+                                origin,
+                                key: None,
+                                message,
+                            } => ConfigError::Load {
+                                origin,
+                                key: None,
+                                message: format!(
+                                    "{message} (this variable takes a TOML array of inline tables: [{{ name = \"daq\", role = \"operator\", token = \"…\" }}])"
+                                ),
+                            },
+                            other => other,
+                        })?
+                        .tokens
                 } else {
                     Self::tokens_file(Path::new(&value), &var)?
                 };
@@ -390,9 +437,11 @@ impl Settings {
             let var = from_env
                 .iter()
                 .find(|(_, k)| {
+                    // The variable set this key, one inside it, or one above it.
                     key == *k
                         || key.starts_with(&format!("{k}."))
                         || key.starts_with(&format!("{k}["))
+                        || k.starts_with(&format!("{key}."))
                 })
                 .map_or_else(|| "the environment".to_string(), |(v, _)| v.clone());
             let message = plain_message(&e.into_inner().to_string(), is_secret(&key));
@@ -691,12 +740,27 @@ impl Settings {
 
     /// Checks what the daemon reads beside the configuration before it starts: the
     /// TLS certificate and key (readable, and a PEM chain and key that make a TLS
-    /// server). `check-config` and the daemon both call it, before anything is created.
+    /// server), and that the data directory is not a file. `check-config` and the daemon both call it, before anything is created.
     ///
     /// # Errors
     /// The file that cannot be read or used, by key (the path is named; the key
     /// material never is).
     pub fn check_files(&self) -> Result<(), ConfigError> {
+        // The data directory is made at start (not here), so only what is there
+        // already is checked: it, or the nearest folder above it, must be a folder.
+        let data_dir = &self.raw.storage.data_dir;
+        if let Some(there) = data_dir.ancestors().find(|p| p.exists())
+            && !there.is_dir()
+        {
+            return Err(ConfigError::Invalid {
+                key: "storage.data_dir".into(),
+                message: format!(
+                    "{}: {} is not a directory",
+                    data_dir.display(),
+                    there.display()
+                ),
+            });
+        }
         let server = &self.raw.server;
         if server.tls_cert.as_os_str().is_empty() {
             return Ok(());

@@ -487,6 +487,13 @@ fn check_config_checks_what_the_daemon_checks() {
     );
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("server.tls_cert"), "{err}");
+    // A data directory that is a file.
+    let (code, err) = check_config(
+        None,
+        &[("POSTFIT_STORAGE__DATA_DIR", junk.to_str().unwrap())],
+    );
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("storage.data_dir"), "{err}");
     // Choices: the key with its dots, the value, every allowed value.
     let (code, err) = check_config(None, &[("POSTFIT_DEVICE__CLOCK", "sundial")]);
     assert_eq!(code, Some(2), "{err}");
