@@ -102,10 +102,6 @@ pub const ENV_PREFIX: &str = "POSTFIT_";
 /// shell that exports them for postfitctl can still start postfitd.
 pub const CLIENT_ENV: [&str; 3] = ["POSTFIT_ADDR", "POSTFIT_TOKEN", "POSTFIT_LEASE"];
 
-/// `POSTFIT_AUTH__TOKENS_FILE`: a file of `[[auth.tokens]]` tables (the form of the
-/// configuration file's, and nothing else), e.g. a container secret.
-pub const TOKENS_FILE_ENV: &str = "POSTFIT_AUTH__TOKENS_FILE";
-
 /// The keys whose values are secrets, never shown in an error: everything under
 /// `[auth]` but a token's name and role.
 fn is_secret(key: &str) -> bool {
@@ -285,7 +281,10 @@ impl Settings {
         let mut env = Vec::new();
         for (name, value) in std::env::vars_os() {
             let Some(name) = name.to_str() else { continue };
-            if !name.starts_with(ENV_PREFIX) {
+            if !name
+                .get(..ENV_PREFIX.len())
+                .is_some_and(|p| p.eq_ignore_ascii_case(ENV_PREFIX))
+            {
                 continue;
             }
             let value = value.into_string().map_err(|_| ConfigError::Load {
