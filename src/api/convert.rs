@@ -389,15 +389,55 @@ impl From<&FrameLine> for pb::FrameLine {
     }
 }
 
-/// A telemetry batch keeping every `every`-th sample.
-pub fn telemetry(b: &TelemetryBatch, every: usize, lagged: u64) -> pb::TelemetryBatch {
-    let pick = |v: &[f64]| v.iter().step_by(every.max(1)).copied().collect();
-    pb::TelemetryBatch {
-        device_time_s: pick(&b.device_time_s),
-        reference_um: pick(&b.reference_um),
-        measured_um: pick(&b.measured_um),
-        drive_v: pick(&b.drive_v),
-        lagged,
+/// Decimates a telemetry stream to a rate in device time, its phase carried from
+/// batch to batch: it keeps the first sample of each `1 / rate_hz` interval of device
+/// time, so N Hz gives N samples per device second whatever the batches' size, and a
+/// rate at or above the device's telemetry rate (or 0, the default) every sample.
+#[derive(Debug, Clone)]
+pub struct TelemetryDecimator {
+    /// Samples per device second kept; `None` keeps every sample.
+    rate_hz: Option<f64>,
+    /// The interval of the last sample kept: `floor(t · rate_hz)`.
+    last_interval: Option<f64>,
+}
+
+impl TelemetryDecimator {
+    /// `rate_hz` samples a device second (0: every sample) from a device sending
+    /// `device_rate_hz`.
+    pub fn new(rate_hz: f64, device_rate_hz: f64) -> Self {
+        let every_sample = rate_hz <= 0.0 || rate_hz >= device_rate_hz;
+        Self {
+            rate_hz: (!every_sample).then_some(rate_hz),
+            last_interval: None,
+        }
+    }
+
+    /// The samples of `b` to send, with `lagged` batches missed before it.
+    pub fn batch(&mut self, b: &TelemetryBatch, lagged: u64) -> pb::TelemetryBatch {
+        let keep: Vec<usize> = match self.rate_hz {
+            None => (0..b.device_time_s.len()).collect(),
+            Some(rate) => b
+                .device_time_s
+                .iter()
+                .enumerate()
+                .filter_map(|(i, t)| {
+                    let interval = (t * rate).floor();
+                    let new = self.last_interval.is_none_or(|last| interval > last);
+                    new.then(|| {
+                        self.last_interval = Some(interval);
+                        i
+                    })
+                })
+                .collect(),
+        };
+        let pick = |v: &[f64]| keep.iter().filter_map(|&i| v.get(i).copied()).collect();
+        pb::TelemetryBatch {
+            device_time_s: pick(&b.device_time_s),
+            reference_um: pick(&b.reference_um),
+            measured_um: pick(&b.measured_um),
+            drive_v: pick(&b.drive_v),
+            lagged,
+        }
     }
 }
 
@@ -431,5 +471,83 @@ impl From<SimFault> for pb::SimFault {
             SimFault::StuckDrive => Self::StuckDrive,
             SimFault::DevicePanic => Self::DevicePanic,
         }
+    }
+}
+
+#[cfg(test)]
+mod telemetry_tests {
+    use super::*;
+
+    /// `seconds` of telemetry at `device_hz` in batches of `batch` samples (the
+    /// device thread's 10 ms blocks are 10 samples at 1 kHz), sample k at k / device_hz.
+    fn batches(device_hz: f64, seconds: usize, batch: usize) -> Vec<TelemetryBatch> {
+        let n = (device_hz as usize) * seconds;
+        (0..n)
+            .collect::<Vec<_>>()
+            .chunks(batch)
+            .map(|ks| {
+                let t: Vec<f64> = ks.iter().map(|&k| k as f64 / device_hz).collect();
+                TelemetryBatch {
+                    reference_um: t.iter().map(|t| t * 2.0).collect(),
+                    measured_um: t.iter().map(|t| t * 3.0).collect(),
+                    drive_v: t.iter().map(|t| t * 4.0).collect(),
+                    device_time_s: t,
+                }
+            })
+            .collect()
+    }
+
+    /// Samples sent in each whole device second.
+    fn per_second(rate_hz: f64, device_hz: f64, seconds: usize, batch: usize) -> Vec<usize> {
+        let mut d = TelemetryDecimator::new(rate_hz, device_hz);
+        let mut counts = vec![0; seconds];
+        for b in batches(device_hz, seconds, batch) {
+            let out = d.batch(&b, 0);
+            assert_eq!(out.drive_v.len(), out.device_time_s.len());
+            for (i, t) in out.device_time_s.iter().enumerate() {
+                // The channels stay together.
+                assert_eq!(out.drive_v[i], t * 4.0);
+                assert_eq!(out.measured_um[i], t * 3.0);
+                counts[t.floor() as usize] += 1;
+            }
+        }
+        counts
+    }
+
+    #[test]
+    fn n_hz_gives_n_samples_per_device_second_across_batches() {
+        for (rate, batch) in [
+            (4.0, 10),
+            (50.0, 10),
+            (300.0, 10),
+            (1.0, 10),
+            (300.0, 7),
+            (999.0, 10),
+        ] {
+            let counts = per_second(rate, 1000.0, 5, batch);
+            assert_eq!(
+                counts,
+                vec![rate as usize; 5],
+                "{rate} Hz, batches of {batch}"
+            );
+        }
+        // One sample a batch (a fast backend's small blocks): still decimated.
+        assert_eq!(per_second(50.0, 1000.0, 3, 1), vec![50; 3]);
+        // Kept samples are evenly spaced: one per 1 / rate of device time.
+        let mut d = TelemetryDecimator::new(4.0, 1000.0);
+        let kept: Vec<f64> = batches(1000.0, 2, 10)
+            .iter()
+            .flat_map(|b| d.batch(b, 0).device_time_s)
+            .collect();
+        assert_eq!(kept, vec![0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75]);
+    }
+
+    #[test]
+    fn the_default_and_rates_at_or_above_the_devices_send_every_sample() {
+        for rate in [0.0, 1000.0, 5000.0] {
+            assert_eq!(per_second(rate, 1000.0, 2, 10), vec![1000; 2], "{rate} Hz");
+        }
+        let mut d = TelemetryDecimator::new(0.0, 1000.0);
+        assert_eq!(d.batch(&batches(1000.0, 1, 10)[0], 3).lagged, 3);
     }
 }

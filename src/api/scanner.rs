@@ -228,11 +228,7 @@ impl ScannerService for ScannerApi {
             )));
         }
         let device_rate = self.limits.telemetry_rate_hz;
-        let every = if rate == 0.0 || rate >= device_rate {
-            1
-        } else {
-            (device_rate / rate).round() as usize
-        };
+        let mut decimator = convert::TelemetryDecimator::new(rate, device_rate);
         let slot = self.stream_slot()?;
         let mut batches = self.device.telemetry();
         let metrics = self.metrics.clone();
@@ -241,7 +237,7 @@ impl ScannerService for ScannerApi {
             loop {
                 match batches.recv().await {
                     Ok(batch) => {
-                        let msg = convert::telemetry(&batch, every, lagged);
+                        let msg = decimator.batch(&batch, lagged);
                         lagged = 0;
                         if tx.send(Ok(msg)).await.is_err() {
                             return;
