@@ -14,6 +14,7 @@ impl From<DeviceError> for Status {
             DeviceError::InvalidFit(_) => Code::InvalidArgument,
             DeviceError::FitOutOfRange(_) => Code::OutOfRange,
             DeviceError::NoFit => Code::FailedPrecondition,
+            DeviceError::FitLocked => Code::FailedPrecondition,
             DeviceError::Faulted(_) => Code::FailedPrecondition,
             DeviceError::Critical(_) => Code::Unavailable,
             DeviceError::UnknownJob(_) => Code::NotFound,

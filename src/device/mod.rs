@@ -320,6 +320,12 @@ pub enum DeviceError {
         "no fit in force for these scan settings; run StartPrescan or set the refit policy to before_every_frame"
     )]
     NoFit,
+    /// The fit in force is locked but made for another scan line, so frames neither
+    /// use it nor refit.
+    #[error(
+        "the fit in force is locked (SetFit with lock, e.g. `postfitctl fit set --lock`) and was made for other scan settings (range, offset or line rate), so frames neither use it nor refit whatever the refit policy; unlock it: run StartPrescan (`postfitctl prescan`; its new fit is not locked), or SetFit without lock (`postfitctl fit set --file FIT.json`), or set the range, offset and line rate back to the fit's"
+    )]
+    FitLocked,
     /// The scanner is in a fault.
     #[error("scanner in fault: {0}; fix the cause, then ClearFault or run a prescan")]
     Faulted(String),

@@ -939,7 +939,11 @@ impl Device {
                 .as_ref()
                 .is_some_and(|f| f.settings.same_line_as(&self.settings))
         {
-            return Some(DeviceError::NoFit);
+            return Some(if self.fit.as_ref().is_some_and(|f| f.locked) {
+                DeviceError::FitLocked
+            } else {
+                DeviceError::NoFit
+            });
         }
         None
     }
