@@ -24,6 +24,8 @@ pub struct LeaseInfo {
 struct Held {
     info: LeaseInfo,
     expires: Instant,
+    /// Its own duration: as acquired, or as last renewed with a duration given.
+    ttl: Duration,
 }
 
 /// The lease registry.
@@ -97,19 +99,28 @@ impl Leases {
         *held = Some(Held {
             info: info.clone(),
             expires: Instant::now() + duration,
+            ttl: duration,
         });
         Ok(info)
     }
 
-    /// Extends the lease `id`.
+    /// Extends the lease `id`: it expires `seconds` from now, or with `seconds` = 0
+    /// its own duration from now (the one it was acquired with, or last renewed
+    /// with), so renewing never shortens a lease unless a shorter duration is asked
+    /// for; a duration given becomes the lease's own.
     ///
     /// # Errors
-    /// NOT_FOUND when `id` is not the lease in force (expired or released).
+    /// NOT_FOUND when `id` is not the lease in force (expired or released);
+    /// INVALID_ARGUMENT for a bad duration.
     pub fn renew(&self, id: &str, seconds: f64) -> Result<LeaseInfo, Status> {
-        let duration = self.duration(seconds)?;
+        let asked = (seconds != 0.0)
+            .then(|| self.duration(seconds))
+            .transpose()?;
         let mut held = self.current();
         match held.as_mut() {
             Some(h) if h.info.id == id => {
+                let duration = asked.unwrap_or(h.ttl);
+                h.ttl = duration;
                 h.expires = Instant::now() + duration;
                 h.info.expires_at = SystemTime::now() + duration;
                 Ok(h.info.clone())
@@ -201,6 +212,29 @@ mod tests {
         assert_ne!(a.id, b.id);
         tokio::time::advance(Duration::from_millis(2_500)).await;
         assert_eq!(l.holder(), None);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn renewing_without_a_duration_keeps_the_leases_own() {
+        let l = leases();
+        let a = l.acquire("alice", 60.0).unwrap();
+        tokio::time::advance(Duration::from_secs(1)).await;
+        // 59 s were left: renewed for its own 60 s, not the default 10 s.
+        l.renew(&a.id, 0.0).unwrap();
+        tokio::time::advance(Duration::from_millis(59_999)).await;
+        assert_eq!(l.holder().as_deref(), Some("alice"));
+        // A duration asked for is granted, shorter too, and becomes its own.
+        l.renew(&a.id, 2.0).unwrap();
+        tokio::time::advance(Duration::from_millis(1_500)).await;
+        l.renew(&a.id, 0.0).unwrap();
+        tokio::time::advance(Duration::from_millis(1_999)).await;
+        assert_eq!(l.holder().as_deref(), Some("alice"));
+        tokio::time::advance(Duration::from_millis(1)).await;
+        assert_eq!(l.holder(), None);
+        assert_eq!(
+            l.renew(&a.id, -1.0).unwrap_err().code(),
+            tonic::Code::InvalidArgument
+        );
     }
 
     #[tokio::test(start_paused = true)]
