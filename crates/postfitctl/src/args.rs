@@ -18,10 +18,13 @@ Streams (watch, telemetry, --watch) run until their end or Ctrl-C.
 Exit status:
   0      OK (also: watch/telemetry stopped with Ctrl-C)
   1..16  the gRPC status code of the call that failed, e.g. 3 INVALID_ARGUMENT,
-         5 NOT_FOUND, 9 FAILED_PRECONDITION, 14 UNAVAILABLE (daemon not there),
+         5 NOT_FOUND, 9 FAILED_PRECONDITION, 14 UNAVAILABLE (daemon not there, or
+         not spoken to: TLS on one side only, an untrusted certificate, the metrics
+         port; the message says what to do),
          16 UNAUTHENTICATED; under --watch, 1 (CANCELLED) when the job was cancelled
   10     under --watch: the job FAILED (its error is printed)
-  64     usage error (bad flag, bad --addr or --token)
+  64     usage error (bad flag or value, a missing argument, bad --addr or --token,
+         --png not naming a .png file)
   65     an input file is not what was expected (e.g. fit set --file)
   74     a local file could not be read or written
   130    Ctrl-C while a --watch followed a job: the job goes on in the daemon
@@ -40,7 +43,7 @@ Errors are one line on stderr: `postfitctl: <code name>: <message>`.";
 )]
 pub struct Cli {
     /// The daemon: http://HOST:PORT, https://HOST:PORT, or HOST:PORT (http, or https
-    /// when --ca is given).
+    /// when --ca is given); without a port, 50051.
     #[arg(
         long,
         global = true,
@@ -74,7 +77,9 @@ pub enum Command {
     Watch,
     /// Follow live samples (time, reference, measured position, drive) until Ctrl-C.
     Telemetry {
-        /// Samples per second wanted (0 = the daemon's default; capped by the daemon).
+        /// Samples per second of device time; 0 (the default), or a rate at or above
+        /// the daemon's telemetry rate (device.telemetry_rate_hz, 1 kHz by default),
+        /// gives every sample.
         #[arg(long, default_value_t = 0.0)]
         rate_hz: f64,
     },
@@ -344,9 +349,9 @@ pub struct FramesGet {
     /// into this directory (created if missing).
     #[arg(long, value_name = "DIR")]
     pub gsf: Option<PathBuf>,
-    /// Render the channel as a PNG picture: height colour map with a colour bar in nm,
-    /// axes and a scale bar in µm, one block of pixels per data pixel, line 0 at the
-    /// top (as Gwyddion shows it).
+    /// Render the channel as a PNG picture (the name must end in .png): height colour
+    /// map with a colour bar in nm, axes and a scale bar in µm, one block of pixels per
+    /// data pixel, line 0 at the top (as Gwyddion shows it).
     #[arg(long, value_name = "FILE")]
     pub png: Option<PathBuf>,
     /// The channel of the picture.
@@ -407,18 +412,19 @@ pub enum ControlCommand {
         #[arg(long, default_value_t = 0.0)]
         duration_s: f64,
     },
-    /// Extend a held lease.
+    /// Extend a held lease; without --duration-s by its own duration (as acquired or
+    /// last renewed), so a renewal never shortens it unless asked to.
     Renew {
-        /// The lease id.
-        id: String,
-        /// New duration from now, s (0 = the daemon's default).
+        /// The lease id (default: --lease / POSTFIT_LEASE).
+        id: Option<String>,
+        /// New duration from now, s, which becomes the lease's own (0 = the lease's own
+        /// duration).
         #[arg(long, default_value_t = 0.0)]
         duration_s: f64,
     },
     /// Give a lease back; with --force (admin token), free whoever's lease it is.
     Release {
-        /// The lease id (not needed with --force).
-        #[arg(required_unless_present = "force")]
+        /// The lease id (default: --lease / POSTFIT_LEASE; not needed with --force).
         id: Option<String>,
         /// Free the lease in force whoever holds it (admin role).
         #[arg(long)]
@@ -434,8 +440,9 @@ pub enum SimCommand {
         /// The fault.
         #[arg(value_enum)]
         fault: SimFaultArg,
-        /// Arm it to strike when a job next enters a phase starting with this text
-        /// ("prescan", "refine", "line", …) instead of now.
+        /// Arm it to strike when a job next enters this phase instead of now: starting,
+        /// approach, prescan, fit, refine, lead-in, line, saving or parking; `refine I`
+        /// and `line I` name the I-th (1-based), e.g. --at-phase "line 3".
         #[arg(long, value_name = "PHASE")]
         at_phase: Option<String>,
     },

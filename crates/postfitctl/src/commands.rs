@@ -21,6 +21,31 @@ use postfit_proto as pb;
 /// # Errors
 /// Whatever stopped it; [`CtlError::exit_code`] gives the exit status.
 pub async fn run(cli: Cli, out: &Out) -> Result<(), CtlError> {
+    let has_ca = cli.ca.is_some();
+    let addr = client::normalize_addr(&cli.addr, has_ca)?;
+    match run_command(cli, out).await {
+        Ok(()) => Ok(()),
+        Err(e) => Err(client::diagnose(e, &addr, has_ca).await),
+    }
+}
+
+/// [`run`] before transport failures are diagnosed.
+async fn run_command(mut cli: Cli, out: &Out) -> Result<(), CtlError> {
+    // Usage errors before any connection.
+    match &mut cli.command {
+        Command::Control(ControlCommand::Renew { id, .. }) => {
+            *id = Some(lease_arg(id.take(), cli.lease.as_deref(), "renew")?);
+        }
+        Command::Control(ControlCommand::Release { id, force: false }) => {
+            *id = Some(lease_arg(id.take(), cli.lease.as_deref(), "release")?);
+        }
+        Command::Frames(FramesCommand::Get(FramesGet {
+            png: Some(path), ..
+        })) => {
+            check_png_name(path)?;
+        }
+        _ => {}
+    }
     let mut c = client::connect(&cli.addr, cli.ca.as_deref(), cli.token.as_deref()).await?;
     let lease_id = cli.lease.clone().unwrap_or_default();
     match cli.command {
@@ -141,7 +166,7 @@ pub async fn run(cli: Cli, out: &Out) -> Result<(), CtlError> {
         }
         Command::Control(ControlCommand::Renew { id, duration_s }) => {
             let request = pb::RenewControlRequest {
-                lease_id: id,
+                lease_id: id.unwrap_or_default(),
                 duration_s,
             };
             let lease = c.scanner.renew_control(request).await?;
@@ -168,14 +193,21 @@ pub async fn run(cli: Cli, out: &Out) -> Result<(), CtlError> {
             out.message(status.get_ref(), human::status)
         }
         Command::Sim(SimCommand::Fault { fault, at_phase }) => {
+            let asked = pb::SimFault::from(fault) as i32;
             let request = pb::InjectFaultRequest {
-                fault: pb::SimFault::from(fault) as i32,
-                at_phase: at_phase.unwrap_or_default(),
+                fault: asked,
+                at_phase: at_phase.clone().unwrap_or_default(),
                 lease_id,
             };
             let r = c.simulator.inject_fault(request).await?;
-            out.message(r.get_ref(), |r| {
-                format!("fault                 {}", human::sim_fault_name(r.fault))
+            out.message(r.get_ref(), |r| match &at_phase {
+                // Armed: the answer is the fault in force now, not the one armed.
+                Some(phase) => format!(
+                    "armed                 {} when a job next enters {phase}\nfault now             {}",
+                    human::sim_fault_name(asked),
+                    human::sim_fault_name(r.fault)
+                ),
+                None => format!("fault                 {}", human::sim_fault_name(r.fault)),
             })
         }
         Command::Sim(SimCommand::Drift { state }) => {
@@ -203,6 +235,34 @@ pub async fn run(cli: Cli, out: &Out) -> Result<(), CtlError> {
                 format!("device time (s)       {:.3}", r.device_time_s)
             })
         }
+    }
+}
+
+/// The lease id of `control renew|release`: the one given, else `--lease` /
+/// `POSTFIT_LEASE` (what `control acquire` says to export).
+fn lease_arg(id: Option<String>, lease: Option<&str>, what: &str) -> Result<String, CtlError> {
+    id.or_else(|| lease.map(str::to_owned))
+        .filter(|id| !id.trim().is_empty())
+        .ok_or_else(|| {
+            CtlError::Usage(format!(
+                "control {what} needs the lease id: give it as ID, or set --lease / POSTFIT_LEASE \
+                 (`postfitctl control acquire` prints it)"
+            ))
+        })
+}
+
+/// `--png FILE`: only PNG is written, so the name must say `.png`.
+fn check_png_name(path: &Path) -> Result<(), CtlError> {
+    let png = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("png"));
+    if png {
+        Ok(())
+    } else {
+        Err(CtlError::Usage(format!(
+            "--png {}: only PNG pictures are written; give a file name ending in .png",
+            path.display()
+        )))
     }
 }
 
@@ -308,14 +368,22 @@ async fn frames_get(c: &mut Clients, args: &FramesGet, out: &Out) -> Result<(), 
             ColormapArg::Gold => Colormap::Gold,
             ColormapArg::Gray => Colormap::Gray,
         };
-        frame_png::write_png(path, &channel, colormap, args.level).map_err(|e| {
-            // No half-drawn picture is left behind under the name asked for.
-            let _ = std::fs::remove_file(path);
-            CtlError::Io {
-                path: e.path,
+        // Drawn into a temporary file beside it, then renamed: no half-drawn picture
+        // is left under the name asked for. Creating it first gives the operating
+        // system's word when the place cannot be written.
+        let file_name = path.file_name().unwrap_or_default().to_string_lossy();
+        let temp = path.with_file_name(format!(".{file_name}.tmp.png"));
+        std::fs::File::create(&temp).map_err(|e| CtlError::io(path, e))?;
+        let drawn = frame_png::write_png(&temp, &channel, colormap, args.level)
+            .map_err(|e| CtlError::Io {
+                path: path.clone(),
                 message: e.message,
-            }
-        })?;
+            })
+            .and_then(|_| std::fs::rename(&temp, path).map_err(|e| CtlError::io(path, e)));
+        if drawn.is_err() {
+            let _ = std::fs::remove_file(&temp);
+        }
+        drawn?;
         written.push(path.display().to_string());
     }
     // The pixels went to files; stdout keeps the metadata.

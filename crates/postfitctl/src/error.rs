@@ -25,16 +25,20 @@ pub enum CtlError {
     /// A call answered with an error status.
     #[error("{}: {}", code_name(.0.code()), .0.message())]
     Rpc(Box<tonic::Status>),
-    /// The daemon could not be reached at all.
-    #[error(
-        "unavailable: cannot connect to {addr} ({reason}); is postfitd running there? \
-         start it with `postfitd`, or point --addr / POSTFIT_ADDR at it"
-    )]
+    /// The daemon could not be reached at all, or what answered is not its gRPC API.
+    #[error("unavailable: cannot connect to {addr} ({reason}); {}", match hint {
+        Some(hint) => hint.as_str(),
+        None => "is postfitd running there? start it with `postfitd`, or point --addr / \
+                 POSTFIT_ADDR at it",
+    })]
     Connect {
         /// The address tried.
         addr: String,
         /// What the transport said.
         reason: String,
+        /// What to do, when the reason tells (TLS on one side only, an untrusted
+        /// certificate, the metrics port).
+        hint: Option<String>,
     },
     /// A flag's value is unusable (an address, a token).
     #[error("usage: {0}")]

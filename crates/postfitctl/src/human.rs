@@ -268,6 +268,36 @@ fn fidelity_summary(t: &pb::TruthMetrics) -> Option<String> {
     ))
 }
 
+/// When a frame's job ran, in device time: the API gives the first line's start and
+/// the duration of the whole job (prescan and lead-in included); the lines take
+/// `lines / served_line_rate_hz`, so finished − started = duration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameTimes {
+    /// The job started (its prescan, if any, first), s.
+    pub started_s: f64,
+    /// The first line started, s.
+    pub first_line_s: f64,
+    /// The last line ended, s.
+    pub finished_s: f64,
+}
+
+impl FrameTimes {
+    /// The times of `f`.
+    pub fn of(f: &pb::Frame) -> Self {
+        let lines_s = if f.served_line_rate_hz > 0.0 {
+            f64::from(f.lines) / f.served_line_rate_hz
+        } else {
+            0.0
+        };
+        let finished_s = f.started_device_s + lines_s;
+        Self {
+            started_s: finished_s - f.duration_s,
+            first_line_s: f.started_device_s,
+            finished_s,
+        }
+    }
+}
+
 /// The frame block (metadata; pixels go to files).
 pub fn frame(f: &pb::Frame) -> String {
     let s = f.settings.unwrap_or_default();
@@ -281,10 +311,18 @@ pub fn frame(f: &pb::Frame) -> String {
             format!("{} / {}", opt(s.range_um), opt(s.offset_um)),
         ),
         ("line rate (Hz)", format!("{}", f.served_line_rate_hz)),
-        ("started (device s)", format!("{:.3}", f.started_device_s)),
+    ];
+    let times = FrameTimes::of(f);
+    rows.extend([
+        ("started (device s)", format!("{:.3}", times.started_s)),
+        (
+            "first line (device s)",
+            format!("{:.3}", times.first_line_s),
+        ),
+        ("finished (device s)", format!("{:.3}", times.finished_s)),
         ("duration (s)", format!("{:.3}", f.duration_s)),
         ("prescan+fit (s)", format!("{:.3}", f.prescan_duration_s)),
-    ];
+    ]);
     if !f.prescan_id.is_empty() {
         rows.push(("prescan", f.prescan_id.clone()));
     }

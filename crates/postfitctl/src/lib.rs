@@ -20,15 +20,21 @@
 //!   frames get ID [--gsf DIR] [--png FILE] [--channel trace|retrace] [--level]
 //!       [--colormap viridis|gold|gray]
 //!   job get ID | cancel ID
-//!   control acquire [--holder NAME] [--duration-s S] | renew ID | release ID
-//!   sim fault none|dropout|saturation|stuck | drift on|off | truth FRAME_ID
-//!       | advance SECONDS
+//!   control acquire [--holder NAME] [--duration-s S] | renew [ID] [--duration-s S]
+//!       | release [ID] [--force]                  ID: default --lease / POSTFIT_LEASE
+//!   sim fault none|dropout|saturation|stuck|panic [--at-phase PHASE] | drift on|off
+//!       | truth FRAME_ID | advance SECONDS
 //! ```
 //!
 //! **Connection.** `--addr` (env `POSTFIT_ADDR`, default `http://127.0.0.1:50051`)
-//! takes a URL or a bare `HOST:PORT` (http, or https when `--ca` is given). An
-//! https address is verified against `--ca FILE` (PEM) or else the system's roots
-//! (rustls). `--token` (env `POSTFIT_TOKEN`) is sent as `authorization: Bearer
+//! takes a URL or a bare `HOST:PORT` (http, or https when `--ca` is given); without a
+//! port it is the daemon's 50051 (`localhost` is `http://localhost:50051`), and a
+//! port that is not a number is a usage error. An https address is verified against
+//! `--ca FILE` (PEM) or else the system's roots (rustls). When the connection fails
+//! below gRPC the error says what to do ([`client::diagnose`]): plaintext sent to a
+//! TLS server (use https:// and --ca), https sent to a plaintext one (use http://),
+//! a certificate no trusted CA signed (give --ca), the metrics port (the gRPC API is
+//! on another port). `--token` (env `POSTFIT_TOKEN`) is sent as `authorization: Bearer
 //! <token>` on every call; `--lease` (env `POSTFIT_LEASE`) fills the `lease_id` of
 //! the mutating calls (settings set, prescan, fit set, frame start, job cancel).
 //! Replies up to 128 MiB are accepted (a 2048 × 2048 frame's pixels).
@@ -36,7 +42,14 @@
 //! **Output.** Human: short aligned blocks, units in the labels. `--json`: one JSON
 //! document per response or per stream message (JSON lines) in canonical proto3 JSON,
 //! as grpcurl prints with `-emit-defaults` (see [`json`]). `frames get` prints the
-//! frame's metadata only; its pixels go to the files asked for.
+//! frame's metadata only; its pixels go to the files asked for. Its device times:
+//! `started` (the job, prescan first), `first line`, `finished` (the last line), and
+//! `duration` = finished − started ([`human::FrameTimes`]).
+//!
+//! **The lease.** `control renew` without `--duration-s` renews for the lease's own
+//! duration (as acquired, or as last renewed), so it never shortens a lease unless
+//! asked to; `renew` and `release` take the id from `--lease` / `POSTFIT_LEASE` when
+//! none is given, as `control acquire` prints it.
 //!
 //! **Watching a job** (`frame start --watch`, `prescan --watch`): the status stream is
 //! opened before the job is started; on a terminal a progress bar (phase, ETA, lines/s)
@@ -48,12 +61,15 @@
 //! the daemon's own GSF writer ([`postfit_gsf`]) from the API's heights
 //! (µm → m), so a remote operator gets the same files as the daemon's data directory
 //! holds. `--png FILE` draws one channel ([`crate::frame_png`]): raw heights
-//! (Gwyddion's default), or with `--level` less their mean plane.
+//! (Gwyddion's default), or with `--level` less their mean plane; the name must end
+//! in `.png` (only PNG is written), and it is written through a temporary file
+//! beside it, so a place that cannot be written is one line, exit 74.
 //!
 //! **Exit status** ([`error`]): 0 OK; 1..16 the gRPC code of the failed call (3
 //! INVALID_ARGUMENT, 5 NOT_FOUND, 9 FAILED_PRECONDITION, 14 UNAVAILABLE also when no
 //! daemon answers, 16 UNAUTHENTICATED, …); under `--watch` 10 when the job FAILED and
-//! 1 (CANCELLED) when it was cancelled; 64 usage error; 65 bad input file; 74 local
+//! 1 (CANCELLED) when it was cancelled; 64 usage error (clap's whole message on one
+//! line: the missing argument, the possible values); 65 bad input file; 74 local
 //! file error; 130 Ctrl-C while watching a job. Every error is one line on stderr,
 //! `postfitctl: <code name>: <message>`.
 //!
@@ -122,19 +138,132 @@ where
 }
 
 /// `--help` and `--version` print and exit 0; any other clap error is one line on
-/// stderr and exit 64.
+/// stderr (see [`usage_line`]) and exit 64.
 fn usage_error(e: &clap::Error) -> ExitCode {
     if !e.use_stderr() {
         let _ = e.print();
         return ExitCode::SUCCESS;
     }
-    let text = e.render().to_string();
-    let first = text
-        .lines()
-        .find(|l| !l.trim().is_empty())
-        .unwrap_or("invalid command line")
-        .trim_start_matches("error: ")
-        .trim();
-    eprintln!("postfitctl: usage: {first} (see `postfitctl --help`)");
+    eprintln!("postfitctl: usage: {}", usage_line(e));
     ExitCode::from(error::EXIT_USAGE)
+}
+
+/// A clap error as one line, keeping all it says: the message with its details
+/// (the missing argument's name, the possible values, clap's tips), then the
+/// command's usage and where its help is:
+///
+/// ```text
+/// the following required arguments were not provided: <ID> (usage: postfitctl frames get <ID> [OPTIONS]; see `postfitctl frames get --help`)
+/// ```
+///
+/// A command given without its subcommand names the subcommands instead of
+/// printing the whole help.
+pub fn usage_line(e: &clap::Error) -> String {
+    let text = e.render().to_string();
+    let usage = text
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("Usage: "))
+        .map(str::trim)
+        .map(str::to_owned);
+    // The command itself: the usage up to its first placeholder or option.
+    let command = usage.as_deref().map(|u| {
+        u.split_whitespace()
+            .take_while(|w| !w.starts_with(['[', '<', '-']))
+            .collect::<Vec<_>>()
+            .join(" ")
+    });
+    let help = format!(
+        "see `{} --help`",
+        command.as_deref().unwrap_or("postfitctl")
+    );
+    if e.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
+        // clap rendered the whole help: say what is missing, and name the choices.
+        let subcommands: Vec<&str> = text
+            .lines()
+            .skip_while(|l| l.trim() != "Commands:")
+            .skip(1)
+            .take_while(|l| !l.trim().is_empty())
+            .filter_map(|l| l.split_whitespace().next())
+            .filter(|name| *name != "help")
+            .collect();
+        let command = command.as_deref().unwrap_or("postfitctl");
+        return if subcommands.is_empty() {
+            format!("`{command}` needs more arguments ({help})")
+        } else {
+            format!(
+                "`{command}` needs a subcommand: {} ({help})",
+                subcommands.join(", ")
+            )
+        };
+    }
+    let mut message = String::new();
+    for line in text.lines() {
+        let line = line.trim();
+        if line.is_empty()
+            || line.starts_with("Usage: ")
+            || line.starts_with("For more information")
+        {
+            continue;
+        }
+        let line = line.strip_prefix("error: ").unwrap_or(line);
+        if !message.is_empty() {
+            message.push_str(if line.starts_with("tip:") { "; " } else { " " });
+        }
+        message.push_str(line);
+    }
+    if message.is_empty() {
+        message.push_str("invalid command line");
+    }
+    match usage {
+        Some(usage) => format!("{message} (usage: {usage}; {help})"),
+        None => format!("{message} ({help})"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn usage_of(args: &[&str]) -> String {
+        let e = Cli::try_parse_from(args).expect_err("a usage error");
+        usage_line(&e)
+    }
+
+    #[test]
+    fn usage_errors_name_the_missing_argument_and_the_possible_values() {
+        let line = usage_of(&["postfitctl", "frames", "get"]);
+        assert!(
+            line.starts_with("the following required arguments were not provided: <ID>"),
+            "{line}"
+        );
+        assert!(
+            line.contains("see `postfitctl frames get --help`"),
+            "{line}"
+        );
+        let line = usage_of(&[
+            "postfitctl",
+            "settings",
+            "set",
+            "--refit-policy",
+            "sometimes",
+        ]);
+        assert!(
+            line.starts_with("invalid value 'sometimes' for '--refit-policy"),
+            "{line}"
+        );
+        assert!(
+            line.contains("[possible values: before-every-frame, never, if-older-than]"),
+            "{line}"
+        );
+        let line = usage_of(&["postfitctl", "frames"]);
+        assert!(
+            line.starts_with("`postfitctl frames` needs a subcommand: list, get, watch"),
+            "{line}"
+        );
+        let line = usage_of(&["postfitctl", "sim", "fault", "gremlins"]);
+        assert!(line.contains("possible values: none, dropout"), "{line}");
+        for line in [line, usage_of(&["postfitctl", "--bogus", "status"])] {
+            assert_eq!(line.lines().count(), 1, "{line}");
+        }
+    }
 }

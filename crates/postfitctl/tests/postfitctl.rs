@@ -22,6 +22,11 @@ async fn ctl(d: &TestDaemon, args: &[&str]) -> Output {
 }
 
 async fn ctl_at(addr: &str, args: &[&str]) -> Output {
+    ctl_env(addr, args, &[]).await
+}
+
+/// [`ctl_at`] with `env` set for it.
+async fn ctl_env(addr: &str, args: &[&str], env: &[(&str, &str)]) -> Output {
     let mut command = tokio::process::Command::new(env!("CARGO_BIN_EXE_postfitctl"));
     command
         .arg("--addr")
@@ -30,6 +35,7 @@ async fn ctl_at(addr: &str, args: &[&str]) -> Output {
         .env_remove("POSTFIT_ADDR")
         .env_remove("POSTFIT_TOKEN")
         .env_remove("POSTFIT_LEASE")
+        .envs(env.iter().copied())
         .stdin(std::process::Stdio::null())
         .kill_on_drop(true);
     tokio::time::timeout(JOB_TIMEOUT, command.output())
@@ -457,6 +463,52 @@ async fn exit_codes_follow_the_grpc_code_and_errors_are_one_line() {
 }
 
 #[tokio::test]
+async fn usage_errors_name_what_is_missing_or_wrong_and_exit_64() {
+    // Refused before any connection: no daemon is needed (nothing listens on port 1).
+    let at = "127.0.0.1:1";
+    let cases: &[(&[&str], &[&str])] = &[
+        (
+            &["frames", "get"],
+            &["not provided: <ID>", "postfitctl frames get --help"],
+        ),
+        (
+            &["settings", "set", "--refit-policy", "sometimes"],
+            &["'sometimes'", "before-every-frame, never, if-older-than"],
+        ),
+        (
+            &["sim", "fault", "gremlins"],
+            &["none, dropout, saturation, stuck, panic"],
+        ),
+        (
+            &["control", "renew"],
+            &["control renew needs the lease id", "POSTFIT_LEASE"],
+        ),
+        (
+            &["control", "release"],
+            &["control release needs the lease id", "POSTFIT_LEASE"],
+        ),
+        (
+            &["frames", "get", "frame-000001", "--png", "f.jpg"],
+            &["only PNG", ".png"],
+        ),
+    ];
+    for (args, wants) in cases {
+        let out = ctl_at(at, args).await;
+        assert_error(&out, 64, "postfitctl: usage: ");
+        for want in *wants {
+            assert!(
+                stderr(&out).contains(want),
+                "{args:?}: {want:?} in {}",
+                stderr(&out)
+            );
+        }
+    }
+    // An address with a port that is not one.
+    let out = ctl_at("foo:bar", &["status"]).await;
+    assert_error(&out, 64, "postfitctl: usage: --addr foo:bar: port `bar`");
+}
+
+#[tokio::test]
 async fn fit_get_json_then_fit_set_file_round_trips() {
     let d = TestDaemon::start(small).await;
     let mut c = d.scanner().await;
@@ -524,77 +576,88 @@ async fn fit_get_json_then_fit_set_file_round_trips() {
     d.stop().await;
 }
 
-/// A TLS front for the daemon on 127.0.0.1 (the daemon itself serves plaintext): a
-/// fresh CA, a certificate for 127.0.0.1 signed by it, and a byte proxy. Returns the
-/// CA in PEM, the front's address, and the proxy task (aborted by the caller).
-async fn tls_front(daemon: std::net::SocketAddr) -> (String, String, tokio::task::JoinHandle<()>) {
+/// A lab CA and a server certificate it signed for 127.0.0.1 and localhost, written
+/// into `dir` as `ca.pem`, `server.pem` and `server.key` (what the README's openssl
+/// commands make); returns their paths.
+fn lab_certificates(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
     use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
-    use tokio_rustls::rustls;
 
     let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
     ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
     let ca = CertifiedIssuer::self_signed(ca_params, KeyPair::generate().unwrap()).unwrap();
-    let leaf_key = KeyPair::generate().unwrap();
-    let leaf = CertificateParams::new(vec!["127.0.0.1".to_owned()])
+    let key = KeyPair::generate().unwrap();
+    let cert = CertificateParams::new(vec!["127.0.0.1".to_owned(), "localhost".to_owned()])
         .unwrap()
-        .signed_by(&leaf_key, &*ca)
+        .signed_by(&key, &*ca)
         .unwrap();
-    // The ring provider, as the client's tonic `tls-ring` uses; rustls 0.23.48 deprecates
-    // it for lacking post-quantum key exchange, which a loopback test does not need.
-    #[allow(deprecated)]
-    let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
-    let mut config = rustls::ServerConfig::builder_with_provider(provider)
-        .with_safe_default_protocol_versions()
-        .unwrap()
-        .with_no_client_auth()
-        .with_single_cert(
-            vec![leaf.der().clone()],
-            rustls::pki_types::PrivatePkcs8KeyDer::from(leaf_key.serialize_der()).into(),
-        )
-        .unwrap();
-    config.alpn_protocols = vec![b"h2".to_vec()];
-    let acceptor = tokio_rustls::TlsAcceptor::from(std::sync::Arc::new(config));
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap().to_string();
-    let task = tokio::spawn(async move {
-        while let Ok((tcp, _)) = listener.accept().await {
-            let acceptor = acceptor.clone();
-            tokio::spawn(async move {
-                let Ok(mut tls) = acceptor.accept(tcp).await else {
-                    return;
-                };
-                let Ok(mut upstream) = tokio::net::TcpStream::connect(daemon).await else {
-                    return;
-                };
-                let _ = tokio::io::copy_bidirectional(&mut tls, &mut upstream).await;
-            });
-        }
-    });
-    (ca.pem(), addr, task)
+    let paths = (
+        dir.join("ca.pem"),
+        dir.join("server.pem"),
+        dir.join("server.key"),
+    );
+    std::fs::write(&paths.0, ca.pem()).unwrap();
+    std::fs::write(&paths.1, cert.pem()).unwrap();
+    std::fs::write(&paths.2, key.serialize_pem()).unwrap();
+    paths
 }
 
 #[tokio::test]
-async fn an_https_daemon_is_reached_with_its_ca_and_refused_without() {
-    let d = TestDaemon::start(small).await;
-    let (ca_pem, addr, proxy) = tls_front(d.addr).await;
+async fn a_tls_daemon_is_reached_with_its_ca_and_each_mismatch_says_what_to_do() {
     let dir = tempfile::tempdir().unwrap();
-    let ca_file = dir.path().join("ca.pem");
-    std::fs::write(&ca_file, ca_pem).unwrap();
+    let (ca_file, cert, key) = lab_certificates(dir.path());
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.server.tls_cert = cert;
+        raw.server.tls_key = key;
+    })
+    .await;
     let ca = ca_file.to_str().unwrap();
+    let addr = d.addr.to_string();
 
     // HOST:PORT with --ca means https.
     let v = json_ok(&ctl_at(&addr, &["--ca", ca, "status", "--json"]).await);
     assert_eq!(v["state"], "SCANNER_STATE_IDLE");
-    // Not trusted without the CA: the handshake fails, the daemon is unreachable.
+    // Not trusted without the CA: the daemon is unreachable, and --ca is the way.
     let out = ctl_at(&format!("https://{addr}"), &["status"]).await;
     assert_error(
         &out,
         14,
-        "postfitctl: unavailable: cannot connect to https://",
+        &format!("postfitctl: unavailable: cannot connect to https://{addr}"),
     );
-    // Plaintext to a TLS port does not get through either.
-    assert_ne!(ctl_at(&addr, &["status"]).await.status.code(), Some(0));
-    proxy.abort();
+    assert!(stderr(&out).contains("UnknownIssuer"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("give the lab CA with --ca FILE"),
+        "{}",
+        stderr(&out)
+    );
+    // Plaintext to the TLS port: told to use https:// and --ca (not a bare
+    // "transport error").
+    let out = ctl_at(&addr, &["status"]).await;
+    assert_error(&out, 14, "postfitctl: unavailable: ");
+    assert!(
+        stderr(&out).contains(&format!(
+            "the server speaks TLS: use https://{addr} and --ca"
+        )),
+        "{}",
+        stderr(&out)
+    );
+    // The metrics port serves plain HTTP: https to it is told to use http://, and
+    // plaintext gRPC to it is told it is the metrics endpoint.
+    let metrics = d.metrics_addr.expect("metrics served").to_string();
+    let out = ctl_at(&format!("https://{metrics}"), &["--ca", ca, "status"]).await;
+    assert_error(&out, 14, "postfitctl: unavailable: ");
+    assert!(
+        stderr(&out).contains(&format!("plaintext, not TLS: use http://{metrics}")),
+        "{}",
+        stderr(&out)
+    );
+    let out = ctl_at(&metrics, &["status"]).await;
+    assert_error(&out, 14, "postfitctl: unavailable: ");
+    assert!(
+        stderr(&out).contains("this looks like postfitd's metrics endpoint"),
+        "{}",
+        stderr(&out)
+    );
     d.stop().await;
 }
 
@@ -620,6 +683,224 @@ async fn the_lease_fills_the_mutating_calls() {
     assert!(ctl(&d, &["control", "release", &id]).await.status.success());
     let status = json_ok(&ctl(&d, &["status", "--json"]).await);
     assert!(status.get("controlHolder").is_none(), "{status}");
+    d.stop().await;
+}
+
+/// A lease's expiry, from its JSON.
+fn expires_at(lease: &Value) -> std::time::SystemTime {
+    let text = lease["expiresAt"].as_str().expect("expiresAt");
+    let t: prost_types::Timestamp = text.parse().unwrap_or_else(|e| panic!("{text}: {e}"));
+    t.try_into().unwrap()
+}
+
+#[tokio::test]
+async fn renew_keeps_the_leases_own_duration_and_renew_and_release_take_the_lease_from_env() {
+    let d = TestDaemon::start(small).await;
+    let addr = d.addr.to_string();
+    let acquired =
+        json_ok(&ctl(&d, &["control", "acquire", "--duration-s", "600", "--json"]).await);
+    let id = acquired["leaseId"].as_str().unwrap().to_owned();
+    // Renewed without a duration and without the id on the command line (from
+    // POSTFIT_LEASE): for its own 600 s again, so it expires no earlier than before
+    // (the daemon's default is 10 s).
+    let env = [("POSTFIT_LEASE", id.as_str())];
+    let renewed = json_ok(&ctl_env(&addr, &["control", "renew", "--json"], &env).await);
+    assert_eq!(renewed["leaseId"], id.as_str());
+    assert!(
+        expires_at(&renewed) >= expires_at(&acquired),
+        "renewing shortened the lease: {acquired} then {renewed}"
+    );
+    // A shorter duration asked for is granted.
+    let short = json_ok(
+        &ctl(
+            &d,
+            &[
+                "--lease",
+                &id,
+                "control",
+                "renew",
+                "--duration-s",
+                "30",
+                "--json",
+            ],
+        )
+        .await,
+    );
+    assert!(expires_at(&short) < expires_at(&renewed), "{short}");
+    // Released by the id in POSTFIT_LEASE.
+    let out = ctl_env(&addr, &["control", "release"], &env).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(stdout(&out).trim(), format!("released {id}"));
+    let status = json_ok(&ctl(&d, &["status", "--json"]).await);
+    assert!(status.get("controlHolder").is_none(), "{status}");
+    d.stop().await;
+}
+
+/// The value of the human output's row `label`, as a number.
+fn row(text: &str, label: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(label).filter(|rest| rest.starts_with(' ')))
+        .unwrap_or_else(|| panic!("no row {label:?} in {text}"))
+        .trim()
+        .parse()
+        .unwrap_or_else(|e| panic!("{label}: {e} in {text}"))
+}
+
+#[tokio::test]
+async fn frames_get_times_add_up_and_the_png_goes_where_it_can() {
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.scan.pixels = 16;
+    })
+    .await;
+    let out = ctl(&d, &["frame", "start", "--watch", "--json"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let last: Value = serde_json::from_str(stdout(&out).lines().last().unwrap()).unwrap();
+    let job = &last["status"]["job"];
+    let frame_id = job["frameId"].as_str().unwrap();
+    let job_started = job["startedDeviceS"].as_f64().unwrap();
+    let job_ended = job["endedDeviceS"].as_f64().unwrap();
+
+    let out = ctl(&d, &["frames", "get", frame_id]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    let started = row(&text, "started (device s)");
+    let first_line = row(&text, "first line (device s)");
+    let finished = row(&text, "finished (device s)");
+    let duration = row(&text, "duration (s)");
+    // Printed to 1 ms: the job's own start, and finished − started = duration.
+    assert!(
+        (started - job_started).abs() < 1.5e-3,
+        "{started} vs job {job_started}"
+    );
+    assert!((finished - started - duration).abs() < 2e-3, "{text}");
+    assert!(started < first_line && first_line < finished, "{text}");
+    assert!(
+        finished <= job_ended + 1e-3,
+        "{finished} after the job ended at {job_ended}"
+    );
+
+    // A picture that cannot be written there: one line, exit 74, nothing left behind.
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("no-such-dir").join("f.png");
+    let out = ctl(
+        &d,
+        &[
+            "frames",
+            "get",
+            frame_id,
+            "--png",
+            missing.to_str().unwrap(),
+        ],
+    )
+    .await;
+    assert_error(&out, 74, &format!("postfitctl: {}: ", missing.display()));
+    assert!(
+        stderr(&out).contains("No such file or directory"),
+        "{}",
+        stderr(&out)
+    );
+    let out = ctl(
+        &d,
+        &[
+            "frames",
+            "get",
+            frame_id,
+            "--png",
+            dir.path().to_str().unwrap(),
+        ],
+    )
+    .await;
+    assert_error(&out, 64, "postfitctl: usage: --png ");
+    let png = dir.path().join("F.PNG");
+    let out = ctl(
+        &d,
+        &["frames", "get", frame_id, "--png", png.to_str().unwrap()],
+    )
+    .await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let (width, _, _) = decode_png(&png);
+    assert_eq!(width, frame_png::layout(16, 8).width);
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(
+        left,
+        vec![std::ffi::OsString::from("F.PNG")],
+        "no temporary file left"
+    );
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn an_armed_fault_is_printed_as_armed_and_strikes_at_its_phase() {
+    let d = TestDaemon::start(small).await;
+    let out = ctl(&d, &["sim", "fault", "saturation", "--at-phase", "prescan"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(
+        text.lines().any(|l| l.starts_with("armed")
+            && l.contains("SENSOR_SATURATION")
+            && l.ends_with("when a job next enters prescan")),
+        "{text}"
+    );
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with("fault now") && l.ends_with("NONE")),
+        "{text}"
+    );
+    // It strikes in the prescan: the job fails with the saturation.
+    let out = ctl(&d, &["prescan", "--watch"]).await;
+    assert_error(&out, 10, "postfitctl: job job-");
+    assert!(stderr(&out).contains("saturat"), "{}", stderr(&out));
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn a_frame_refused_for_a_locked_fit_says_the_lock_is_the_cause() {
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    assert_eq!(
+        common::run_job(&mut c, false).await.state,
+        pb::JobState::Done as i32
+    );
+    let fit = json_ok(&ctl(&d, &["fit", "get", "--json"]).await);
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("fit.json");
+    std::fs::write(&file, fit.to_string()).unwrap();
+    json_ok(
+        &ctl(
+            &d,
+            &[
+                "fit",
+                "set",
+                "--file",
+                file.to_str().unwrap(),
+                "--lock",
+                "--json",
+            ],
+        )
+        .await,
+    );
+    // Another line rate: the locked fit is not for it, and the policy (before every
+    // frame) is not what stops the frame.
+    let s = json_ok(&ctl(&d, &["settings", "set", "--line-rate-hz", "8", "--json"]).await);
+    assert_eq!(s["refitPolicy"], "REFIT_POLICY_BEFORE_EVERY_FRAME");
+    let out = ctl(&d, &["frame", "start"]).await;
+    assert_error(
+        &out,
+        9,
+        "postfitctl: failed precondition: the fit in force is locked",
+    );
+    let err = stderr(&out);
+    assert!(err.contains("postfitctl prescan"), "{err}");
+    assert!(!err.contains("set the refit policy"), "{err}");
+    // As it says: a prescan replaces the locked fit, and frames go again.
+    let out = ctl(&d, &["prescan", "--watch"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let out = ctl(&d, &["frame", "start", "--watch"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
     d.stop().await;
 }
 
