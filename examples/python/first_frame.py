@@ -15,8 +15,16 @@ point POSTFIT_STUBS at another directory holding them):
 
     python examples/python/first_frame.py [--addr HOST:PORT] [--token T] [--ca CA.pem]
 
-Exit status: 0 when the frame was stored; else the gRPC code of the call that failed
-(as postfitctl), 10 when the job failed or was cancelled, 130 on Ctrl-C.
+Exit status, as postfitctl's:
+    0      the frame was stored
+    1..16  the gRPC status code of the call that failed (14 UNAVAILABLE also when the
+           status stream ended before the job did)
+    10     the job FAILED (its error is printed)
+    1      the job was CANCELLED (gRPC's CANCELLED)
+    64     usage error (a bad flag)
+    69     grpcio or the generated stubs cannot be imported (the message says how)
+    74     the --ca file cannot be read
+    130    Ctrl-C (the job goes on in the daemon)
 """
 
 import argparse
@@ -30,15 +38,26 @@ try:
     from postfit.v1 import scanner_pb2 as pb
     from postfit.v1 import scanner_pb2_grpc as pb_grpc
 except ImportError as e:
-    sys.exit(f"first_frame.py: {e}: install requirements.txt and generate the stubs (see the top of this file)")
+    print(f"first_frame.py: {e}: install requirements.txt and generate the stubs (see the top of this file)",
+          file=sys.stderr)
+    sys.exit(69)
 
 # GetFrame with pixels sends 16 bytes a pixel, up to the daemon's 96 MiB message limit;
 # gRPC clients accept 4 MiB by default: a 256 x 256 frame (1 MiB), not a 512 x 512 one.
 MAX_MESSAGE_BYTES = 96 * 1024 * 1024
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse exits 2 on a bad flag, which is gRPC's UNKNOWN: exit 64 as postfitctl."""
+
+    def error(self, message: str):
+        self.print_usage(sys.stderr)
+        print(f"first_frame.py: usage: {message}", file=sys.stderr)
+        sys.exit(64)
+
+
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--addr", default=os.environ.get("POSTFIT_ADDR", "127.0.0.1:50051"),
                     help="the daemon, HOST:PORT (default 127.0.0.1:50051)")
     ap.add_argument("--token", default=os.environ.get("POSTFIT_TOKEN"),
@@ -51,7 +70,12 @@ def main() -> int:
 
     options = [("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)]
     if args.ca:
-        creds = grpc.ssl_channel_credentials(root_certificates=Path(args.ca).read_bytes())
+        try:
+            ca = Path(args.ca).read_bytes()
+        except OSError as e:
+            print(f"first_frame.py: {args.ca}: {e.strerror}", file=sys.stderr)
+            return 74
+        creds = grpc.ssl_channel_credentials(root_certificates=ca)
         channel = grpc.secure_channel(addr, creds, options=options)
     else:
         channel = grpc.insecure_channel(addr, options=options)
@@ -91,7 +115,7 @@ def main() -> int:
         events.cancel()
         if job.state != pb.JOB_STATE_DONE:
             print(f"{job.id} {pb.JobState.Name(job.state)}: {job.error}", file=sys.stderr)
-            return 10
+            return 1 if job.state == pb.JOB_STATE_CANCELLED else 10
 
         frame = scanner.GetFrame(pb.GetFrameRequest(id=job.frame_id, include_pixels=True),
                                  metadata=metadata, timeout=60)
