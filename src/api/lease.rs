@@ -1,6 +1,7 @@
-//! The control lease (DESIGN §3): one client at a time may command the scanner while
-//! it holds an expiring lease; with no lease held, anyone may. Expiry runs on tokio's
-//! clock, so tests can pause time.
+//! The control lease (README, Security): one client at a time may command the scanner
+//! while it holds an expiring lease; with no lease held, anyone may. Renewing without
+//! a duration renews for the lease's own. Expiry runs on tokio's clock, so tests can
+//! pause time.
 
 use std::sync::Mutex;
 use std::time::{Duration, SystemTime};
