@@ -112,9 +112,10 @@ where
     I: IntoIterator<Item = T>,
     T: Into<OsString> + Clone,
 {
-    let cli = match Cli::try_parse_from(args) {
+    let args: Vec<OsString> = args.into_iter().map(Into::into).collect();
+    let cli = match Cli::try_parse_from(&args) {
         Ok(cli) => cli,
-        Err(e) => return usage_error(&e),
+        Err(e) => return usage_error(&e, &args),
     };
     let out = output::Out::new(cli.json);
     let runtime = match tokio::runtime::Builder::new_current_thread()
@@ -139,12 +140,12 @@ where
 
 /// `--help` and `--version` print and exit 0; any other clap error is one line on
 /// stderr (see [`usage_line`]) and exit 64.
-fn usage_error(e: &clap::Error) -> ExitCode {
+fn usage_error(e: &clap::Error, args: &[OsString]) -> ExitCode {
     if !e.use_stderr() {
         let _ = e.print();
         return ExitCode::SUCCESS;
     }
-    eprintln!("postfitctl: usage: {}", usage_line(e));
+    eprintln!("postfitctl: usage: {}", usage_line(e, args));
     ExitCode::from(error::EXIT_USAGE)
 }
 
@@ -157,21 +158,26 @@ fn usage_error(e: &clap::Error) -> ExitCode {
 /// ```
 ///
 /// A command given without its subcommand names the subcommands instead of
-/// printing the whole help.
-pub fn usage_line(e: &clap::Error) -> String {
+/// printing the whole help. `args`: the command line (the program name first), for
+/// the command whose help to point at when clap's message gives no usage.
+pub fn usage_line(e: &clap::Error, args: &[OsString]) -> String {
     let text = e.render().to_string();
     let usage = text
         .lines()
         .find_map(|l| l.trim().strip_prefix("Usage: "))
         .map(str::trim)
         .map(str::to_owned);
-    // The command itself: the usage up to its first placeholder or option.
-    let command = usage.as_deref().map(|u| {
-        u.split_whitespace()
-            .take_while(|w| !w.starts_with(['[', '<', '-']))
-            .collect::<Vec<_>>()
-            .join(" ")
-    });
+    // The command itself: the usage up to its first placeholder or option, else the
+    // subcommands named on the command line.
+    let command = usage
+        .as_deref()
+        .map(|u| {
+            u.split_whitespace()
+                .take_while(|w| !w.starts_with(['[', '<', '-']))
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .or_else(|| Some(command_path(args)));
     let help = format!(
         "see `{} --help`",
         command.as_deref().unwrap_or("postfitctl")
@@ -220,13 +226,31 @@ pub fn usage_line(e: &clap::Error) -> String {
     }
 }
 
+/// `postfitctl` and the subcommands named in `args` (the program name first):
+/// `postfitctl control renew`.
+fn command_path(args: &[OsString]) -> String {
+    use clap::CommandFactory;
+
+    let mut command = Cli::command();
+    let mut path = vec!["postfitctl".to_owned()];
+    for arg in args.iter().skip(1).filter_map(|a| a.to_str()) {
+        let Some(sub) = command.find_subcommand(arg).cloned() else {
+            continue;
+        };
+        path.push(arg.to_owned());
+        command = sub;
+    }
+    path.join(" ")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn usage_of(args: &[&str]) -> String {
         let e = Cli::try_parse_from(args).expect_err("a usage error");
-        usage_line(&e)
+        let args: Vec<OsString> = args.iter().map(OsString::from).collect();
+        usage_line(&e, &args)
     }
 
     #[test]
@@ -253,6 +277,10 @@ mod tests {
         );
         assert!(
             line.contains("[possible values: before-every-frame, never, if-older-than]"),
+            "{line}"
+        );
+        assert!(
+            line.contains("see `postfitctl settings set --help`"),
             "{line}"
         );
         let line = usage_of(&["postfitctl", "frames"]);
