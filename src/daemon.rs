@@ -209,6 +209,7 @@ pub async fn run_with(
         }
     };
     let raw = &settings.raw;
+    let prescans = restore_prescans(&store, raw.storage.prescans_kept.get());
     let scanner = device::backend::build(&raw.device.kind, &raw.simulator, raw.device.seed)?;
     let config = DeviceConfig {
         clock: raw.device.clock,
@@ -220,6 +221,8 @@ pub async fn run_with(
         settings: raw.scan.clone(),
         fit,
         history: 64,
+        prescans_kept: raw.storage.prescans_kept,
+        prescans,
         max_slew_v_per_s: raw.device.max_slew_v_per_s,
         max_frame_bytes: raw.device.max_frame_mib << 20,
         max_message_bytes: crate::api::MAX_MESSAGE_BYTES as u64,
@@ -308,6 +311,31 @@ pub async fn run_with(
     drop(lock);
     tracing::info!("postfitd stopped");
     result.map(|()| StopReport { final_drive_v })
+}
+
+/// The prescans saved by earlier sessions, oldest first, the newest `keep`; one that
+/// cannot be read is skipped with a warning (GetPrescan then does not find it).
+fn restore_prescans(store: &FrameStore, keep: usize) -> Vec<device::PrescanRecord> {
+    let values = match store.load_prescans(keep) {
+        Ok(values) => values,
+        Err(e) => {
+            tracing::warn!(error = %e, "the saved prescans cannot be listed; starting without them");
+            return Vec::new();
+        }
+    };
+    let prescans: Vec<device::PrescanRecord> = values
+        .into_iter()
+        .filter_map(|value| {
+            let id = value["id"].as_str().unwrap_or("?").to_owned();
+            serde_json::from_value(value)
+                .map_err(|e| tracing::warn!(prescan_id = %id, error = %e, "a saved prescan is unreadable; skipping it"))
+                .ok()
+        })
+        .collect();
+    if let Some(last) = prescans.last() {
+        tracing::info!(count = prescans.len(), last = %last.id, "restored the saved prescans");
+    }
+    prescans
 }
 
 #[cfg(test)]

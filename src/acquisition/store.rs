@@ -1,9 +1,13 @@
-//! The frame store: every frame as a directory of files under `data_dir/frames/`, and
-//! small state files (the last good fit) directly in `data_dir/` (DESIGN §5).
+//! The frame store: every frame as a directory of files under `data_dir/frames/`, the
+//! recent prescans under `data_dir/prescans/`, and small state files (the last good
+//! fit) directly in `data_dir/`.
 //!
 //! ```text
 //! data_dir/
 //!   fit.json                          state, see FrameStore::save_state
+//!   prescans/
+//!     000041-prescan-6935f0a1-0003.json   one prescan each, see FrameStore::save_prescan
+//!     .tmp-000042-….json              a prescan being written (or left by a crash)
 //!   frames/
 //!     frame-000001/
 //!       frame-000001.json             metadata: settings, fit, prescan id, timings …
@@ -18,10 +22,11 @@
 //! `frames/<id>/` and `frames/` itself synced. A crash therefore leaves either the
 //! complete frame or a `.tmp-` directory, which [`FrameStore::open`] removes; no file
 //! is ever half written under its final name. State files go the same way through a
-//! temporary file in `data_dir/`.
+//! temporary file in `data_dir/`, prescans through one in `prescans/`.
 
 use std::fs::{self, OpenOptions};
 use std::io::{self, Write};
+use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -39,6 +44,8 @@ const ID_PREFIX: &str = "frame-";
 const ID_DIGITS: usize = 6;
 /// Longest channel, extra or state name accepted.
 const MAX_NAME_LEN: usize = 64;
+/// Digits of the sequence number that orders the prescan files.
+const PRESCAN_SEQ_DIGITS: usize = 6;
 
 /// Distinguishes the temporary files of concurrent [`FrameStore::save_state`] calls.
 static STATE_TMP_SEQ: AtomicU64 = AtomicU64::new(0);
@@ -87,7 +94,7 @@ pub enum StoreError {
         "{what} name `{name}` is not allowed: use 1 to {MAX_NAME_LEN} ASCII letters, digits, `_` or `-`"
     )]
     BadName {
-        /// `channel`, `extra` or `state`.
+        /// `channel`, `extra`, `state` or `prescan`.
         what: &'static str,
         /// The name given.
         name: String,
@@ -162,17 +169,22 @@ pub struct FrameStore {
     data_dir: PathBuf,
     /// `data_dir/frames`, one directory per frame.
     frames_dir: PathBuf,
+    /// `data_dir/prescans`, one file per prescan.
+    prescans_dir: PathBuf,
+    /// Sequence number of the next prescan file: above every one on disk.
+    next_prescan_seq: AtomicU64,
     /// Number of the next id [`FrameStore::next_id`] hands out; above every frame on
     /// disk so a number is never reused, atomic so threads never get the same one.
     next_number: AtomicU64,
 }
 
 impl FrameStore {
-    /// Opens the store in `data_dir`, creating `data_dir/frames/` if needed.
+    /// Opens the store in `data_dir`, creating `data_dir/frames/` and
+    /// `data_dir/prescans/` if needed.
     ///
     /// Removes what a crash left behind (`.tmp-*` directories in `frames/`, `.tmp-*`
-    /// state files in `data_dir/`), with a warning naming them, and continues the
-    /// frame numbering after the highest frame on disk.
+    /// files in `prescans/` and state files in `data_dir/`), with a warning naming
+    /// them, and continues the frame numbering after the highest frame on disk.
     ///
     /// # Errors
     ///
@@ -206,6 +218,18 @@ impl FrameStore {
                 highest = highest.max(number);
             }
         }
+        let prescans_dir = data_dir.join("prescans");
+        fs::create_dir_all(&prescans_dir)
+            .map_err(|e| io_error("create the prescans directory", &prescans_dir, e))?;
+        let mut highest_prescan = 0;
+        for (name, path, is_dir) in entries(&prescans_dir)? {
+            if name.starts_with(TMP_PREFIX) && !is_dir {
+                remove_leftover(&path, false)?;
+                removed.push(path);
+            } else if let Some(seq) = parse_prescan_file(&name).filter(|_| !is_dir) {
+                highest_prescan = highest_prescan.max(seq);
+            }
+        }
         for (name, path, is_dir) in entries(data_dir)? {
             if name.starts_with(TMP_PREFIX) && !is_dir {
                 remove_leftover(&path, false)?;
@@ -225,6 +249,8 @@ impl FrameStore {
             durability,
             data_dir: data_dir.to_owned(),
             frames_dir,
+            prescans_dir,
+            next_prescan_seq: AtomicU64::new(highest_prescan + 1),
             next_number: AtomicU64::new(highest + 1),
         })
     }
@@ -499,6 +525,102 @@ impl FrameStore {
         read_json(&self.state_path(name)?.1)
     }
 
+    /// The directory holding one file per recent prescan (`data_dir/prescans`).
+    pub fn prescans_dir(&self) -> &Path {
+        &self.prescans_dir
+    }
+
+    /// Saves prescan `id` as `prescans/<seq>-<id>.json`, crash-safely (written and
+    /// synced under a `.tmp-` name, renamed, `prescans/` synced), `seq` a sequence
+    /// number above every prescan file on disk; then removes the oldest prescan files
+    /// (lowest numbers) beyond the newest `keep` and returns their paths.
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::BadName`] for an id that is not a plain file stem,
+    /// [`StoreError::Io`] if writing or removing fails (a prescan written but whose
+    /// older ones could not be removed stays saved).
+    pub fn save_prescan(
+        &self,
+        id: &str,
+        value: &Value,
+        keep: NonZeroUsize,
+    ) -> Result<Vec<PathBuf>, StoreError> {
+        if !valid_name(id) {
+            return Err(StoreError::BadName {
+                what: "prescan",
+                name: id.to_owned(),
+            });
+        }
+        let seq = self.next_prescan_seq.fetch_add(1, Ordering::Relaxed);
+        let name = format!("{seq:0PRESCAN_SEQ_DIGITS$}-{id}.json");
+        let path = self.prescans_dir.join(&name);
+        let tmp = self.prescans_dir.join(format!("{TMP_PREFIX}{name}"));
+        let action = format!("save prescan {id} to");
+        let result = self
+            .write_synced(&tmp, &json_bytes(value))
+            .map_err(|e| io_error(&action, &tmp, e))
+            .and_then(|()| fs::rename(&tmp, &path).map_err(|e| io_error(&action, &path, e)));
+        if let Err(e) = result {
+            // Best effort: a leftover is removed by the next open anyway.
+            let _ = fs::remove_file(&tmp);
+            return Err(e);
+        }
+        self.durability
+            .sync_dir(&self.prescans_dir)
+            .map_err(|e| io_error(&action, &self.prescans_dir, e))?;
+
+        let files = self.prescan_files()?;
+        let excess = files.len().saturating_sub(keep.get());
+        let mut removed = Vec::with_capacity(excess);
+        for (_, path) in files.into_iter().take(excess) {
+            fs::remove_file(&path).map_err(|e| io_error("remove the oldest prescan", &path, e))?;
+            removed.push(path);
+        }
+        if !removed.is_empty() {
+            self.durability
+                .sync_dir(&self.prescans_dir)
+                .map_err(|e| io_error("remove the oldest prescan", &self.prescans_dir, e))?;
+        }
+        Ok(removed)
+    }
+
+    /// The saved prescans, oldest first, at most the newest `keep`. A file that cannot
+    /// be read or is not valid JSON is skipped with a warning naming it.
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::Io`] if `prescans/` cannot be listed.
+    pub fn load_prescans(&self, keep: usize) -> Result<Vec<Value>, StoreError> {
+        let files = self.prescan_files()?;
+        let skip = files.len().saturating_sub(keep);
+        let mut prescans = Vec::with_capacity(files.len() - skip);
+        for (_, path) in files.into_iter().skip(skip) {
+            match read_json(&path) {
+                Ok(Some(value)) => prescans.push(value),
+                // Removed since it was listed.
+                Ok(None) => {}
+                Err(error) => tracing::warn!(
+                    path = %path.display(),
+                    %error,
+                    "skipping a saved prescan: it cannot be read"
+                ),
+            }
+        }
+        Ok(prescans)
+    }
+
+    /// `(sequence number, path)` of every prescan file, oldest (lowest number) first.
+    fn prescan_files(&self) -> Result<Vec<(u64, PathBuf)>, StoreError> {
+        let mut files: Vec<(u64, PathBuf)> = entries(&self.prescans_dir)?
+            .into_iter()
+            .filter(|(_, _, is_dir)| !is_dir)
+            .filter_map(|(name, path, _)| parse_prescan_file(&name).map(|seq| (seq, path)))
+            .collect();
+        files.sort_unstable_by_key(|&(seq, _)| seq);
+        Ok(files)
+    }
+
     /// `frames/<id>/<id>.json`.
     fn meta_path(&self, id: &str) -> PathBuf {
         self.frames_dir.join(id).join(format!("{id}.json"))
@@ -604,6 +726,17 @@ fn parse_id(id: &str) -> Option<u64> {
     (format_id(number) == id).then_some(number)
 }
 
+/// The sequence number of a prescan file name `<seq>-<id>.json`, if it is one.
+fn parse_prescan_file(name: &str) -> Option<u64> {
+    let stem = name.strip_suffix(".json")?;
+    let (seq, id) = stem.split_once('-')?;
+    if seq.len() < PRESCAN_SEQ_DIGITS || !seq.bytes().all(|b| b.is_ascii_digit()) || !valid_name(id)
+    {
+        return None;
+    }
+    seq.parse().ok()
+}
+
 /// Pretty JSON with a final newline; formatting a `Value` cannot fail.
 fn json_bytes(value: &Value) -> Vec<u8> {
     format!("{value:#}\n").into_bytes()
@@ -675,18 +808,27 @@ fn io_error(action: &str, path: &Path, error: io::Error) -> StoreError {
     }
 }
 
-/// `[storage]`: where frames and the last good fit live.
+/// `[storage]`: where frames, prescans and the last good fit live.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct StorageSettings {
     /// The data directory (created if missing).
     pub data_dir: PathBuf,
+    /// The most recent prescans kept, in memory for `GetPrescan` and on disk in
+    /// `data_dir/prescans/` (restored at start); the oldest beyond are dropped. At
+    /// least 1.
+    pub prescans_kept: NonZeroUsize,
 }
+
+/// Prescans kept by default: at 4 lines/s and 100 kHz a prescan file is about
+/// 0.65 MB, 64 of them about 40 MB.
+pub const DEFAULT_PRESCANS_KEPT: NonZeroUsize = NonZeroUsize::new(64).unwrap();
 
 impl Default for StorageSettings {
     fn default() -> Self {
         Self {
             data_dir: PathBuf::from("data"),
+            prescans_kept: DEFAULT_PRESCANS_KEPT,
         }
     }
 }
@@ -744,6 +886,47 @@ mod tests {
         ] {
             assert!(!valid_name(bad), "{bad:?}");
         }
+    }
+
+    #[test]
+    fn prescans_are_kept_newest_last_up_to_the_bound_across_reopening() {
+        let dir = tempfile::tempdir().unwrap();
+        let keep = NonZeroUsize::new(2).unwrap();
+        let store = FrameStore::open(dir.path()).unwrap();
+        for n in 1..=3 {
+            let removed = store
+                .save_prescan(&format!("p-{n}"), &serde_json::json!({ "n": n }), keep)
+                .unwrap();
+            assert_eq!(removed.len(), usize::from(n == 3), "after {n}");
+        }
+        let numbers = |store: &FrameStore, keep| -> Vec<i64> {
+            let loaded = store.load_prescans(keep).unwrap();
+            loaded.iter().map(|v| v["n"].as_i64().unwrap()).collect()
+        };
+        assert_eq!(numbers(&store, 10), [2, 3]);
+        // A write a crash interrupted is removed on opening; numbering goes on above
+        // the files on disk.
+        let leftover = store.prescans_dir().join(".tmp-000004-p-4.json");
+        fs::write(&leftover, b"{").unwrap();
+        drop(store);
+        let store = FrameStore::open(dir.path()).unwrap();
+        assert!(!leftover.exists());
+        store
+            .save_prescan("p-4", &serde_json::json!({ "n": 4 }), keep)
+            .unwrap();
+        assert_eq!(numbers(&store, 10), [3, 4]);
+        assert_eq!(numbers(&store, 1), [4], "the newest when fewer are kept");
+        let mut names: Vec<String> = entries(store.prescans_dir())
+            .unwrap()
+            .into_iter()
+            .map(|(name, _, _)| name)
+            .collect();
+        names.sort();
+        assert_eq!(names, ["000003-p-3.json", "000004-p-4.json"]);
+        assert!(matches!(
+            store.save_prescan("../x", &Value::Null, keep),
+            Err(StoreError::BadName { .. })
+        ));
     }
 
     #[test]

@@ -14,10 +14,16 @@
 //!   ([`FrameStore::save`]: temporary directory, every file synced, rename, directory
 //!   synced), adds it to the [`FrameIndex`], and only then reports it durable.
 //!
+//! - [`FrameWriter::save_prescan`] sends a prescan's record through the same channel;
+//!   the writer saves it in `data_dir/prescans/` and drops the oldest beyond the bound
+//!   ([`FrameStore::save_prescan`]). A failure is logged as an error naming the file:
+//!   the prescan and its fit are in force regardless, only a restart forgets it.
+//!
 //! Work is done in order: a fit handed over before a frame is on disk before it. When
 //! every [`FrameWriter`] is dropped (the device thread ended) the writer saves the
 //! fit still pending, if any, and ends; [`WriterThread::join`] waits for that.
 
+use std::num::NonZeroUsize;
 use std::path::PathBuf;
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
 use std::sync::{Arc, Mutex};
@@ -121,6 +127,8 @@ enum Message {
     Fit,
     /// Save a frame (boxed: the metadata is large beside a wake).
     Frame(Box<FrameRequest>),
+    /// Save a prescan: its id, its record, how many to keep.
+    Prescan(Box<(String, Value, NonZeroUsize)>),
 }
 
 /// A frame to save.
@@ -189,6 +197,24 @@ impl FrameWriter {
                     "could not save the fit as the last good fit: the frame writer is not running"
                 ),
             }
+        }
+    }
+
+    /// Has prescan `id` (its record `value`) saved in `data_dir/prescans/` soon,
+    /// dropping the oldest beyond the newest `keep`; never blocks. Failures (and a
+    /// full queue, which one job at a time never fills) are logged as errors.
+    pub fn save_prescan(&self, id: &str, value: Value, keep: NonZeroUsize) {
+        let message = Message::Prescan(Box::new((id.to_owned(), value, keep)));
+        match self.tx.try_send(message) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => tracing::error!(
+                prescan_id = %id,
+                "could not save the prescan: the frame writer is busy; it is in force but a restart forgets it"
+            ),
+            Err(TrySendError::Disconnected(_)) => tracing::error!(
+                prescan_id = %id,
+                "could not save the prescan: the frame writer is not running"
+            ),
         }
     }
 
@@ -312,6 +338,7 @@ impl Writer {
             match message {
                 Ok(Message::Fit) => {}
                 Ok(Message::Frame(request)) => self.frame(request),
+                Ok(Message::Prescan(prescan)) => self.prescan(*prescan),
                 Err(_) => break,
             }
         }
@@ -331,6 +358,24 @@ impl Writer {
                 "saved the last good fit"
             ),
             Err(e) => tracing::error!(error = %e, "could not save the fit as the last good fit"),
+        }
+    }
+
+    /// Saves one prescan, logging a failure as an error.
+    fn prescan(&self, (id, value, keep): (String, Value, NonZeroUsize)) {
+        let started = Instant::now();
+        match self.store.save_prescan(&id, &value, keep) {
+            Ok(removed) => tracing::debug!(
+                prescan_id = %id,
+                dropped = removed.len(),
+                save_s = started.elapsed().as_secs_f64(),
+                "saved the prescan"
+            ),
+            Err(e) => tracing::error!(
+                prescan_id = %id,
+                error = %e,
+                "could not save the prescan: it is in force but a restart forgets it"
+            ),
         }
     }
 

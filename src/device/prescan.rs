@@ -85,7 +85,7 @@ impl Device {
             ))
         })?;
         let refine_settings = self.settings.refine();
-        self.publisher.remember_prescan(PrescanRecord {
+        self.remember_prescan(PrescanRecord {
             id: prescan_id.clone(),
             average: recorded.average,
             sweep: report.sweep.clone(),

@@ -46,8 +46,10 @@ pub(super) struct Publisher {
     pub lines: broadcast::Sender<Arc<FrameLine>>,
     /// Shared state.
     pub shared: Arc<Shared>,
-    /// Jobs and prescans kept.
+    /// Jobs kept.
     pub history: usize,
+    /// Prescans kept (`storage.prescans_kept`).
+    pub prescans_kept: std::num::NonZeroUsize,
 }
 
 impl Publisher {
@@ -116,7 +118,7 @@ impl Publisher {
             .lock()
             .unwrap_or_else(|e| e.into_inner());
         prescans.push_back(Arc::new(record));
-        while prescans.len() > self.history {
+        while prescans.len() > self.prescans_kept.get() {
             prescans.pop_front();
         }
     }

@@ -5,6 +5,7 @@
 //! [`Publisher`] (status, events, the shared records), and the jobs (`prescan.rs`,
 //! `frame.rs`, `job.rs`) as functions over the [`Device`].
 
+use std::num::NonZeroUsize;
 use std::sync::Arc;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::time::{Duration, Instant, SystemTime};
@@ -59,8 +60,14 @@ pub struct DeviceConfig {
     pub settings: ScanSettings,
     /// The last good fit, restored from the data directory.
     pub fit: Option<FitRecord>,
-    /// Jobs and prescans kept in memory for GetJob / GetPrescan.
+    /// Jobs kept in memory for GetJob.
     pub history: usize,
+    /// Prescans kept for GetPrescan, in memory and in `data_dir/prescans/`
+    /// (`storage.prescans_kept`); the oldest beyond are dropped.
+    pub prescans_kept: NonZeroUsize,
+    /// The prescans saved by earlier sessions, oldest first (restored from
+    /// `data_dir/prescans/`).
+    pub prescans: Vec<PrescanRecord>,
     /// The amplifier's slew limit, enforced on every sample, V/s.
     pub max_slew_v_per_s: f64,
     /// Memory a frame may hold, bytes (bounds pixels × lines).
@@ -86,6 +93,8 @@ impl Default for DeviceConfig {
             settings: ScanSettings::default(),
             fit: None,
             history: 64,
+            prescans_kept: crate::acquisition::store::DEFAULT_PRESCANS_KEPT,
+            prescans: Vec::new(),
             max_slew_v_per_s: 1.0e6,
             max_frame_bytes: 1 << 30,
             max_message_bytes: 96 << 20,
@@ -364,7 +373,7 @@ fn check_config(
 /// backend cannot do, `frames/` cannot be listed, or the OS cannot start a thread.
 pub fn spawn(
     mut scanner: Box<dyn Scanner>,
-    config: DeviceConfig,
+    mut config: DeviceConfig,
     store: Arc<FrameStore>,
     shutdown: CancellationToken,
 ) -> Result<(DeviceHandle, DeviceThread), SpawnError> {
@@ -399,6 +408,12 @@ pub fn spawn(
     let (telemetry, _) = broadcast::channel(config.event_capacity.max(1));
     let (lines, _) = broadcast::channel(config.event_capacity.max(1));
     let shared = Arc::new(Shared::default());
+    {
+        let restored = std::mem::take(&mut config.prescans);
+        let skip = restored.len().saturating_sub(config.prescans_kept.get());
+        let mut prescans = shared.prescans.lock().unwrap_or_else(|e| e.into_inner());
+        prescans.extend(restored.into_iter().skip(skip).map(Arc::new));
+    }
     let handle = DeviceHandle {
         commands: tx,
         status: status_rx,
@@ -417,6 +432,7 @@ pub fn spawn(
         lines,
         shared,
         history: config.history,
+        prescans_kept: config.prescans_kept,
     };
     let io = Io::new(
         scanner,
@@ -437,6 +453,16 @@ pub fn spawn(
             writer: writer_thread,
         },
     ))
+}
+
+/// The number of prescan id `id` if it was made in the session of boot stamp `boot`
+/// (`prescan-<boot>-<number>`).
+fn prescan_number(id: &str, boot: &str) -> Option<u64> {
+    id.strip_prefix("prescan-")?
+        .strip_prefix(boot)?
+        .strip_prefix('-')?
+        .parse()
+        .ok()
 }
 
 /// Why a job stopped before its end.
@@ -527,6 +553,18 @@ impl Device {
             .duration_since(SystemTime::UNIX_EPOCH)
             .map(|d| d.as_secs())
             .unwrap_or(0);
+        let boot = format!("{boot:x}");
+        // A daemon restarted within the second has the same boot stamp as the one
+        // whose prescans it restored: its own continue their numbering.
+        let prescan_counter = publisher
+            .shared
+            .prescans
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .filter_map(|p| prescan_number(&p.id, &boot))
+            .max()
+            .unwrap_or(0);
         Self {
             io,
             writer,
@@ -545,8 +583,8 @@ impl Device {
             frames_completed: 0,
             progress_total: 0,
             progress_published: -1.0,
-            counters: (0, 0),
-            boot: format!("{boot:x}"),
+            counters: (0, prescan_counter),
+            boot,
             idle_mark: Instant::now(),
             limits,
             armed: None,
@@ -1134,6 +1172,20 @@ impl Device {
     pub(super) fn next_prescan_id(&mut self) -> String {
         self.counters.1 += 1;
         format!("prescan-{}-{:04}", self.boot, self.counters.1)
+    }
+
+    /// Saves `record` where GetPrescan finds it: in memory and, through the writer,
+    /// in `data_dir/prescans/` (the oldest beyond `storage.prescans_kept` dropped).
+    pub(super) fn remember_prescan(&mut self, record: PrescanRecord) {
+        match serde_json::to_value(&record) {
+            Ok(value) => self
+                .writer
+                .save_prescan(&record.id, value, self.config.prescans_kept),
+            Err(e) => {
+                tracing::error!(error = %e, prescan_id = %record.id, "could not serialise the prescan")
+            }
+        }
+        self.publisher.remember_prescan(record);
     }
 
     /// The status as it is.

@@ -16,6 +16,7 @@ mod drive_modes;
 mod faults;
 mod frame_index;
 mod gsf_store;
+mod lab_records;
 mod metrics;
 mod postfitd;
 mod properties;
