@@ -13,6 +13,7 @@
 //! | [`monitor`] | the sensor read while imaging: each line's tracking error and span (pure) |
 //! | [`gsf`] | the GSF format (the `postfit-gsf` crate): writer and reader, no file system |
 //! | [`store`] | the frame directory layout, atomic writes, listing, state files |
+//! | [`truth`] | a simulated frame's ground truth: its files, reading old and new |
 //! | [`durability`] | how writes are synced (a slowed or gated sync for tests) |
 //! | [`index`] | the metadata of every stored frame, in memory |
 //! | [`writer`] | the thread that writes fits and frames for the device |
@@ -22,6 +23,7 @@ pub mod durability;
 pub mod index;
 pub mod monitor;
 pub mod store;
+pub mod truth;
 pub mod writer;
 
 pub use binning::LineBinning;

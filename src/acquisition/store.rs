@@ -147,6 +147,12 @@ pub enum StoreError {
         /// What is wrong with it.
         error: GsfError,
     },
+    /// A file a frame's other files name is not there.
+    #[error("{} is missing: the frame is incomplete; move the frame directory out of storage.data_dir", .path.display())]
+    Missing {
+        /// The file.
+        path: PathBuf,
+    },
     /// A stored JSON file (frame metadata, extra or state) is corrupt.
     #[error("{} is not valid JSON ({error}); move it away or delete it, then retry", .path.display())]
     Corrupt {

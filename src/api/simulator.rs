@@ -86,28 +86,23 @@ impl SimulatorService for SimulatorApi {
             .ok_or_else(|| Status::not_found(format!("no frame {id}")))?;
         let store = self.device.store().clone();
         let read_id = id.clone();
-        let truth =
-            super::scanner::blocking(move || Ok(store.read_extra(&read_id, "truth")?)).await?;
+        let truth = super::scanner::blocking(move || {
+            Ok(crate::acquisition::truth::read_truth(&store, &read_id)?)
+        })
+        .await?;
         let truth = truth.ok_or_else(|| {
             Status::not_found(format!(
                 "frame {id} has no ground truth (not taken by the simulator)"
             ))
         })?;
-        let numbers = |key: &str| -> Vec<f64> {
-            truth[key]
-                .as_array()
-                .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
-                .unwrap_or_default()
-        };
-        let metrics: Option<postfit_core::postfit::TruthMetrics> =
-            serde_json::from_value(truth["metrics"].clone()).ok();
         Ok(Response::new(pb::FrameTruth {
             frame_id: id,
-            metrics: metrics
+            metrics: meta
+                .truth
                 .as_ref()
                 .map(|m| super::convert::truth(m, meta.fidelity.as_ref())),
-            trace_x_um: numbers("trace_x_um"),
-            retrace_x_um: numbers("retrace_x_um"),
+            trace_x_um: truth.trace_x_um,
+            retrace_x_um: truth.retrace_x_um,
             pixels: meta.pixels,
             lines: meta.lines,
         }))

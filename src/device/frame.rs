@@ -19,7 +19,9 @@ use super::scanner::Reading;
 use super::settings::PrescanFailure;
 use super::thread::{Device, Stop};
 use super::{EventKind, FitRecord, FrameLine, FrameMeta, ScannerState, Severity};
+use crate::acquisition::truth::{TRUTH_EXTRA, TRUTH_X_RETRACE, TRUTH_X_TRACE};
 use crate::acquisition::{LineBinning, LineCheck, LineMonitor};
+use crate::records::{Instrument, Software};
 use postfit_core::control::{Pid, ScanLine};
 use postfit_core::postfit::ImageFidelity;
 use postfit_core::postfit::truth::{TruthAccumulator, TruthMetrics};
@@ -199,11 +201,19 @@ impl Device {
         let rel = |name: &str| format!("frames/{frame_id}/{frame_id}{name}");
         let mut files = vec![rel("-trace.gsf"), rel("-retrace.gsf"), rel(".json")];
         if has_truth {
-            files.push(rel("-truth.json"));
+            files.push(rel(&format!("-{TRUTH_EXTRA}.json")));
+            files.push(rel(&format!("-{TRUTH_X_TRACE}.gsf")));
+            files.push(rel(&format!("-{TRUTH_X_RETRACE}.gsf")));
         }
         let meta = FrameMeta {
             id: frame_id.clone(),
             created_at: SystemTime::now(),
+            instrument: Some(Instrument {
+                backend: self.info.kind.clone(),
+                clock: self.config.clock,
+                simulator: self.io.scanner().simulator().map(|sim| sim.setup()),
+            }),
+            software: Some(Software::this_build()),
             settings: settings.clone(),
             fit: record,
             prescan_id,

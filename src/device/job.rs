@@ -4,7 +4,9 @@
 
 use super::thread::{Device, Stop};
 use super::{DeviceError, EventKind, FitRecord, FitSource, FrameMeta};
+use crate::acquisition::truth::{TRUTH_EXTRA, TRUTH_X_RETRACE, TRUTH_X_TRACE, truth_document};
 use crate::acquisition::{BuildFrame, ChannelImage, FrameContent};
+use crate::records::TruthJson;
 use postfit_core::control::{Half, ScanLine};
 use postfit_core::postfit::FitError;
 use postfit_core::postfit::{Fit, OrderResidual, Polynomial};
@@ -228,13 +230,19 @@ impl Device {
                     to_m(retrace),
                 ),
             ];
-            let extra_json = truth
-                .map(|(tx, rx)| {
-                    let value = serde_json::json!({ "trace_x_um": tx, "retrace_x_um": rx, "metrics": meta.truth });
-                    ("truth".to_string(), value)
-                })
-                .into_iter()
-                .collect();
+            let mut channels = channels;
+            let mut extra_json = Vec::new();
+            if let Some((tx, rx)) = truth {
+                for (name, title, x_um) in [
+                    (TRUTH_X_TRACE, "True x position (trace, simulator)", tx),
+                    (TRUTH_X_RETRACE, "True x position (retrace, simulator)", rx),
+                ] {
+                    channels.push(gsf_channel(s, name, title, &extra, to_m(x_um)));
+                }
+                let metrics = serde_json::to_value(meta.truth.as_ref().map(TruthJson::from))
+                    .map_err(|e| format!("truth metrics: {e}"))?;
+                extra_json.push((TRUTH_EXTRA.to_string(), truth_document(&meta.id, &metrics)));
+            }
             Ok(FrameContent {
                 channels,
                 extra_json,

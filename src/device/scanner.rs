@@ -178,4 +178,6 @@ pub trait SimulatorControl {
     /// How its time advances: paced to the wall clock every `pace_samples` samples,
     /// or as fast as the CPU allows.
     fn set_clock(&mut self, clock: super::ClockKind, pace_samples: usize);
+    /// Its seed, parameters and drift switch, for a frame's record.
+    fn setup(&self) -> crate::records::SimulatorSetup;
 }

@@ -65,6 +65,8 @@ pub struct SimulatedScanner {
     grating: Grating,
     /// The parameters, for rebuilding the model when drift is switched.
     params: ScannerParams,
+    /// The seed of its noise and drift.
+    seed: u64,
     /// The injected fault.
     fault: SimFault,
     /// The drive of the last sample (for a stuck drive), V.
@@ -88,6 +90,7 @@ impl SimulatedScanner {
             model: ScannerModel::new(params, seed)?,
             grating: Grating::new(&params.grating)?,
             params: params.clone(),
+            seed,
             fault: SimFault::None,
             last_drive_v: 0.0,
             sensor_full_scale_um: 30.0,
@@ -263,6 +266,15 @@ impl SimulatorControl for SimulatedScanner {
         self.clock.kind = clock;
         self.clock.pace_samples = pace_samples.max(1);
         self.clock.restart(self.model.time_s());
+    }
+
+    fn setup(&self) -> crate::records::SimulatorSetup {
+        crate::records::SimulatorSetup {
+            seed: self.seed,
+            // A struct of numbers, strings and booleans: it always serialises.
+            parameters: serde_json::to_value(&self.params).unwrap_or_default(),
+            drift: self.model.drift_enabled(),
+        }
     }
 }
 

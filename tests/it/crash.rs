@@ -211,12 +211,14 @@ fn assert_complete_frames(data_dir: &Path, ids: &[&str], pixels: usize, lines: u
         let mut expected = vec![
             format!("{id}-retrace.gsf"),
             format!("{id}-trace.gsf"),
+            format!("{id}-truth-x-retrace.gsf"),
+            format!("{id}-truth-x-trace.gsf"),
             format!("{id}-truth.json"),
             format!("{id}.json"),
         ];
         expected.sort();
         assert_eq!(names_in(&dir), expected, "{id} has all its files");
-        for channel in ["trace", "retrace"] {
+        for channel in ["trace", "retrace", "truth-x-trace", "truth-x-retrace"] {
             let bytes = std::fs::read(dir.join(format!("{id}-{channel}.gsf"))).expect("read gsf");
             let gsf = oracle_read(&bytes);
             assert_eq!(gsf.value("XRes"), pixels.to_string());

@@ -370,7 +370,7 @@ fn state_round_trips_atomically_and_survives_reopening() {
     store.save_state("fit.json", &newer).expect("overwritten");
     assert_eq!(
         names_in(dir.path()),
-        ["fit.json", "frames"],
+        ["fit.json", "frames", "prescans"],
         "one file, no temporary left"
     );
     drop(store);
@@ -523,5 +523,5 @@ fn existing_and_malformed_ids_are_refused_and_bad_frames_write_nothing() {
         ["frame-000001"],
         "nothing else was written"
     );
-    assert_eq!(names_in(dir.path()), ["frames"]);
+    assert_eq!(names_in(dir.path()), ["frames", "prescans"]);
 }
