@@ -87,7 +87,12 @@ impl SimulatorService for SimulatorApi {
         let store = self.device.store().clone();
         let read_id = id.clone();
         let truth = super::scanner::blocking(move || {
-            Ok(crate::acquisition::truth::read_truth(&store, &read_id)?)
+            crate::acquisition::truth::read_truth(&store, &read_id).map_err(|e| match e {
+                crate::acquisition::StoreError::Missing { .. } => {
+                    Status::data_loss(format!("frame {read_id}: {e}"))
+                }
+                e => e.into(),
+            })
         })
         .await?;
         let truth = truth.ok_or_else(|| {

@@ -1,7 +1,8 @@
-//! Crash safety of the real `postfitd` binary (DESIGN §5): SIGKILL in the middle of a
-//! frame never leaves a half frame under a final name, the data-directory lock is free
-//! again, the restarted daemon lists exactly the complete frames, serves the last good
-//! fit, and takes new frames. Also: a `fit.json` that cannot be saved is logged.
+//! Crash safety of the real `postfitd` binary (the frame store's renames, see
+//! `src/acquisition/store.rs`): SIGKILL in the middle of a frame never leaves a half
+//! frame under a final name, the data-directory lock is free again, the restarted
+//! daemon lists exactly the complete frames, serves the last good fit, and takes new
+//! frames. Also: a `fit.json` that cannot be saved is logged.
 //!
 //! The daemon is started with `server.listen = 127.0.0.1:0` and JSON logs; the port is
 //! read from its "postfitd serving" log line (no port is guessed, so no race).

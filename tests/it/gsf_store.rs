@@ -1,4 +1,5 @@
-//! The frame store on disk (DESIGN §5), checked from outside the crate.
+//! The frame store on disk (its layout and crash safety: `src/acquisition/store.rs`),
+//! checked from outside the crate.
 //!
 //! GSF files are checked with an oracle written here from the format's definition
 //! (magic line, `Key = Value` lines, 1..=4 NULs to a multiple of 4, little-endian

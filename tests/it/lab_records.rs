@@ -298,3 +298,24 @@ async fn truth_files_of_a_1024_square_frame() {
     eprintln!("truth now: {total} bytes; as the JSON arrays written before: {old_len} bytes");
     d.stop().await;
 }
+
+#[tokio::test]
+async fn a_missing_truth_image_is_data_loss_naming_the_file() {
+    let d = TestDaemon::start(seeded).await;
+    let f = common::frame(&mut d.scanner().await).await;
+    let data_dir = d.data_dir.clone();
+    let (_, temp) = d.stop_keep().await;
+    let file = format!("{}-truth-x-retrace.gsf", f.id);
+    std::fs::remove_file(data_dir.join("frames").join(&f.id).join(&file)).unwrap();
+    let d = TestDaemon::start_in(&data_dir, seeded).await;
+    let status = d
+        .simulator()
+        .await
+        .get_frame_truth(pb::GetFrameTruthRequest { id: f.id.clone() })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::DataLoss, "{}", status.message());
+    assert!(status.message().contains(&file), "{}", status.message());
+    d.stop().await;
+    drop(temp);
+}
