@@ -1,4 +1,5 @@
-//! The frame store on disk (DESIGN §5), checked from outside the crate.
+//! The frame store on disk (its layout and crash safety: `src/acquisition/store.rs`),
+//! checked from outside the crate.
 //!
 //! GSF files are checked with an oracle written here from the format's definition
 //! (magic line, `Key = Value` lines, 1..=4 NULs to a multiple of 4, little-endian
@@ -370,7 +371,7 @@ fn state_round_trips_atomically_and_survives_reopening() {
     store.save_state("fit.json", &newer).expect("overwritten");
     assert_eq!(
         names_in(dir.path()),
-        ["fit.json", "frames"],
+        ["fit.json", "frames", "prescans"],
         "one file, no temporary left"
     );
     drop(store);
@@ -523,5 +524,5 @@ fn existing_and_malformed_ids_are_refused_and_bad_frames_write_nothing() {
         ["frame-000001"],
         "nothing else was written"
     );
-    assert_eq!(names_in(dir.path()), ["frames"]);
+    assert_eq!(names_in(dir.path()), ["frames", "prescans"]);
 }
