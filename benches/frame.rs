@@ -1,6 +1,6 @@
 //! Wall time of one 256 × 256 frame at 4 lines/s (64 s of device time) with its
 //! prescan + fit + refinement, on the virtual clock, through the device thread
-//! (no gRPC): DESIGN §6 asks ≤ 0.5 s.
+//! (no gRPC): the target is ≤ 0.5 s (BENCHMARKS.md).
 //!
 //! `cargo bench --bench frame`.
 

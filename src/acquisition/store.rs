@@ -391,6 +391,19 @@ impl FrameStore {
         self.durability.sync_file(&file, path)
     }
 
+    /// Whether `frames/` can still be used: it is a directory this process can list
+    /// (one `opendir`, no entry read). A removed, unmounted or unreadable frames
+    /// directory is found here rather than by the next frame's save.
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::Io`] with the operating system's reason.
+    pub fn check_usable(&self) -> Result<(), StoreError> {
+        fs::read_dir(&self.frames_dir)
+            .map(drop)
+            .map_err(|e| io_error("list the frames directory", &self.frames_dir, e))
+    }
+
     /// The ids of every frame directory under a final name, newest (highest number)
     /// first, without reading any of them.
     ///

@@ -28,9 +28,59 @@ impl From<DeviceError> for Status {
     }
 }
 
+/// A stored file as a client may see it: the frame's directory and the file's name,
+/// never where the daemon keeps its data (`frame-000001/frame-000001-trace.gsf`).
+fn shown(path: &std::path::Path) -> String {
+    let mut parts: Vec<_> = path
+        .components()
+        .rev()
+        .take(2)
+        .map(|c| c.as_os_str().to_string_lossy().into_owned())
+        .collect();
+    parts.reverse();
+    parts.join("/")
+}
+
 impl From<crate::acquisition::StoreError> for Status {
+    /// A stored frame that cannot be read back is DATA_LOSS, naming the frame's file;
+    /// a data directory that cannot be used is UNAVAILABLE with the operating system's
+    /// reason. Neither shows the server's directories (the log has the full path).
     fn from(e: crate::acquisition::StoreError) -> Self {
-        Status::internal(format!("frame store: {e}"))
+        use crate::acquisition::StoreError as E;
+        tracing::warn!(error = %e, "the frame store failed a request");
+        match &e {
+            E::BadGsf { path, error } => Status::data_loss(format!(
+                "{} is damaged ({error}): the frame cannot be read; the daemon's log names the file",
+                shown(path)
+            )),
+            E::Missing { path } => Status::data_loss(format!(
+                "{} is missing: the frame is incomplete",
+                shown(path)
+            )),
+            E::Corrupt { path, error } => Status::data_loss(format!(
+                "{} is not valid JSON ({error}): the frame's record is damaged",
+                shown(path)
+            )),
+            E::Io {
+                action,
+                path,
+                error,
+            } => {
+                // `action` ends with the object ("read frame frame-000001 from").
+                Status::unavailable(format!(
+                    "the frame store cannot be used: cannot {action} {}: {error}",
+                    shown(path)
+                ))
+            }
+            E::BadId { .. }
+            | E::BadName { .. }
+            | E::ChannelNames { .. }
+            | E::Duplicate { .. }
+            | E::Encode { .. } => Status::internal(format!("frame store: {e}")),
+            E::Exists { id, .. } => {
+                Status::internal(format!("frame store: frame {id} exists already"))
+            }
+        }
     }
 }
 

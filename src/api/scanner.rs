@@ -24,6 +24,10 @@ use crate::device::{
 };
 use crate::metrics::{Metrics, StreamKind, StreamMessage};
 
+/// How long after the shutdown began a status stream may wait for the device's last
+/// events (the park takes under a second at the defaults).
+const STREAM_END_GRACE: std::time::Duration = std::time::Duration::from_secs(3);
+
 /// A server stream of `T`.
 type ServerStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
@@ -110,6 +114,34 @@ impl ScannerApi {
         .await
     }
 
+    /// As [`Self::stream`], but the daemon's shutdown does not cut it: `forward` ends
+    /// it (once the device has stopped), or the client going away, or a bound of
+    /// [`STREAM_END_GRACE`] after the shutdown began.
+    fn stream_to_the_end<T, F, Fut>(&self, slot: StreamSlot, forward: F) -> ServerStream<T>
+    where
+        T: StreamMessage + Send + 'static,
+        F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
+        Fut: std::future::Future<Output = ()> + Send + 'static,
+    {
+        let (tx, rx) = mpsc::channel(self.limits.buffer.max(1));
+        let closed = tx.clone();
+        let shutdown = self.shutdown.clone();
+        let body = forward(tx);
+        let open = self.metrics.stream_opened(T::KIND);
+        tokio::spawn(async move {
+            let _slot = slot;
+            let _open = open;
+            tokio::select! {
+                () = body => {}
+                () = closed.closed() => {}
+                () = async { shutdown.cancelled().await; tokio::time::sleep(STREAM_END_GRACE).await } => {
+                    let _ = closed.try_send(Err(Status::unavailable("the daemon is shutting down")));
+                }
+            }
+        });
+        Box::pin(ReceiverStream::new(rx))
+    }
+
     /// Spawns `forward` as the body of a stream holding `slot`; it gets the sender
     /// and stops when the client goes away or the daemon shuts down. While it runs it
     /// counts as an open stream of its message's kind in the metrics.
@@ -176,25 +208,49 @@ impl ScannerService for ScannerApi {
             frame_id: String::new(),
         };
         let (leases, metrics) = (self.leases.clone(), self.metrics.clone());
-        Ok(Response::new(self.stream(slot, move |tx| async move {
+        let (shutdown, stopped) = (self.shutdown.clone(), self.device.stopped());
+        // At shutdown a status reader sees the end: the running job's JOB_ENDED
+        // (cancelled), the park, the last state, then UNAVAILABLE; not a cut stream.
+        Ok(Response::new(self.stream_to_the_end(slot, move |tx| async move {
             if tx.send(Ok(first)).await.is_err() {
                 return;
             }
             let mut lagged = 0u64;
+            let mut stopped = std::pin::pin!(stopped);
+            let forward = |event: &DeviceEvent, lagged: &mut u64| {
+                let msg = convert::status_event(event, *lagged, leases.holder());
+                *lagged = 0;
+                msg
+            };
             loop {
-                match events.recv().await {
-                    Ok(event) => {
-                        let msg = convert::status_event(&event, lagged, leases.holder());
-                        lagged = 0;
-                        if tx.send(Ok(msg)).await.is_err() {
-                            return;
+                tokio::select! {
+                    event = events.recv() => match event {
+                        Ok(event) => {
+                            if tx.send(Ok(forward(&event, &mut lagged))).await.is_err() {
+                                return;
+                            }
                         }
+                        Err(broadcast::error::RecvError::Lagged(n)) => {
+                            metrics.lagged(StreamKind::Status, n);
+                            lagged += n;
+                        }
+                        Err(broadcast::error::RecvError::Closed) => return,
+                    },
+                    () = &mut stopped => {
+                        // What the device published last, then the end.
+                        while let Ok(event) = events.try_recv() {
+                            if tx.send(Ok(forward(&event, &mut lagged))).await.is_err() {
+                                return;
+                            }
+                        }
+                        let why = if shutdown.is_cancelled() {
+                            "the daemon is shutting down"
+                        } else {
+                            "the device thread has ended: restart postfitd"
+                        };
+                        let _ = tx.send(Err(Status::unavailable(why))).await;
+                        return;
                     }
-                    Err(broadcast::error::RecvError::Lagged(n)) => {
-                        metrics.lagged(StreamKind::Status, n);
-                        lagged += n;
-                    }
-                    Err(broadcast::error::RecvError::Closed) => return,
                 }
             }
         })))
@@ -449,7 +505,11 @@ impl ScannerService for ScannerApi {
         &self,
         request: Request<pb::ListFramesRequest>,
     ) -> Result<Response<pb::ListFramesResponse>, Status> {
-        // From memory, the limit applied first: no file is read.
+        // From memory, the limit applied first: no file is read. But a frames
+        // directory that is gone or unreadable (a disk unmounted, permissions changed)
+        // is said so, not answered with a list the store can no longer back.
+        let store = self.device.store().clone();
+        blocking(move || Ok(store.check_usable()?)).await?;
         let limit = request.into_inner().limit as usize;
         let frames = self
             .device

@@ -64,6 +64,9 @@ impl Heartbeat {
 pub(crate) struct Shared {
     /// The device thread's liveness.
     pub heartbeat: Heartbeat,
+    /// Cancelled when the device thread has ended (its last job ended, the scanner
+    /// parked, its last status published).
+    pub stopped: tokio_util::sync::CancellationToken,
     /// Recent jobs, oldest first.
     pub jobs: Mutex<VecDeque<JobInfo>>,
     /// Recent prescans, oldest first.

@@ -200,6 +200,12 @@ impl DeviceHandle {
         self.shared.heartbeat.age()
     }
 
+    /// Resolves once the device thread has ended: its last job ended, the scanner
+    /// parked and its last status and events published.
+    pub fn stopped(&self) -> tokio_util::sync::WaitForCancellationFutureOwned {
+        self.shared.stopped.clone().cancelled_owned()
+    }
+
     /// The latest status.
     pub fn status(&self) -> Arc<StatusSnapshot> {
         self.status.borrow().clone()
@@ -605,6 +611,8 @@ impl Device {
     /// final drive.
     fn run(mut self) -> f64 {
         tracing::info!(kind = %self.info.kind, sample_rate_hz = self.info.sample_rate_hz, clock = ?self.config.clock, "device thread started");
+        // However the thread ends, its readers learn that nothing more will come.
+        let _stopped = self.publisher.shared.stopped.clone().drop_guard();
         let served = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.serve()));
         if let Err(panic) = served {
             self.after_panic(&panic_message(panic.as_ref()));

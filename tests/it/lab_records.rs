@@ -319,3 +319,55 @@ async fn a_missing_truth_image_is_data_loss_naming_the_file() {
     d.stop().await;
     drop(temp);
 }
+
+/// A stored image cut short (a disk that lost its tail) answers DATA_LOSS naming the
+/// frame's file, not INTERNAL, and without the server's directories; WatchFrame of
+/// the stored frame and GetFrameTruth likewise.
+#[tokio::test]
+async fn a_truncated_image_is_data_loss_naming_the_file_but_no_server_path() {
+    let d = TestDaemon::start(seeded).await;
+    let f = common::frame(&mut d.scanner().await).await;
+    let dir = d.data_dir.join("frames").join(&f.id);
+    for name in ["retrace", "truth-x-trace"] {
+        let path = dir.join(format!("{}-{name}.gsf", f.id));
+        let file = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+        file.set_len(1000).unwrap();
+    }
+    let server_dir = d.data_dir.display().to_string();
+    let mut c = d.scanner().await;
+    let pixels = c
+        .get_frame(pb::GetFrameRequest {
+            id: f.id.clone(),
+            include_pixels: true,
+        })
+        .await
+        .unwrap_err();
+    let watched = match c
+        .watch_frame(pb::WatchFrameRequest { id: f.id.clone() })
+        .await
+    {
+        Ok(_) => panic!("WatchFrame of a damaged frame answered"),
+        Err(e) => e,
+    };
+    let truth = d
+        .simulator()
+        .await
+        .get_frame_truth(pb::GetFrameTruthRequest { id: f.id.clone() })
+        .await
+        .unwrap_err();
+    for (status, file) in [
+        (pixels, "retrace.gsf"),
+        (watched, "retrace.gsf"),
+        (truth, "truth-x-trace.gsf"),
+    ] {
+        assert_eq!(status.code(), Code::DataLoss, "{}", status.message());
+        let named = format!("{}/{}-{file}", f.id, f.id);
+        assert!(status.message().contains(&named), "{}", status.message());
+        assert!(
+            !status.message().contains(&server_dir),
+            "{}",
+            status.message()
+        );
+    }
+    d.stop().await;
+}

@@ -359,7 +359,7 @@ prop_compose! {
     }
 }
 
-/// The simulator's sample rate (DESIGN §4).
+/// The simulator's sample rate (deploy/postfitd.toml, `[simulator]`).
 const SAMPLE_RATE_HZ: f64 = 100_000.0;
 /// The stroke the validated limits below use, µm.
 const STROKE_UM: (f64, f64) = (4.1, 24.1);
@@ -511,7 +511,7 @@ fn scan_settings_are_accepted_iff_within_the_documented_limits() {
 
 /// Points of the oracle's grid on u ∈ [−1, 1].
 const GRID: usize = 20_001;
-/// Drive limits of the simulated amplifier (DESIGN §4), V.
+/// Drive limits of the simulated amplifier (deploy/postfitd.toml, `[simulator]`), V.
 const MIN_V: f64 = 0.0;
 const MAX_V: f64 = 150.0;
 

@@ -1,6 +1,7 @@
 //! A data directory the daemon cannot write to: the frame job fails with an error
 //! naming the path and the operating system's reason, the scanner is parked, and the
-//! daemon keeps serving; once the directory is back, frames succeed again.
+//! daemon keeps serving (ListFrames answering UNAVAILABLE with the cause); once the
+//! directory is back, frames succeed again.
 //!
 //! Tests run as root, so permission bits would not stop a write: `frames/` is replaced
 //! by a regular file instead, and creating a frame's temporary directory in it fails
@@ -84,14 +85,24 @@ async fn an_unwritable_frames_directory_fails_the_frame_parks_and_keeps_serving(
     let status = status.expect("the finished job leaves the status");
     assert_eq!(status.state, pb::ScannerState::Idle as i32);
     assert_eq!(status.frames_completed, 0);
-    // ListFrames answers too, from the frame index (in memory: it reads no file),
-    // and the frame that was not saved is not in it.
-    let listed = c
+    // ListFrames does not answer a list the store cannot back: UNAVAILABLE with the
+    // operating system's reason, and without the server's directories.
+    let refused = c
         .list_frames(pb::ListFramesRequest { limit: 0 })
         .await
-        .expect("ListFrames answers from memory")
-        .into_inner();
-    assert!(listed.frames.is_empty(), "{:?}", listed.frames);
+        .expect_err("ListFrames on an unusable frames/");
+    assert_eq!(refused.code(), tonic::Code::Unavailable);
+    assert!(
+        refused.message().contains("Not a directory"),
+        "{}",
+        refused.message()
+    );
+    let data_dir = d.data_dir.display().to_string();
+    assert!(
+        !refused.message().contains(&data_dir),
+        "the server's path {data_dir} in {}",
+        refused.message()
+    );
 
     // Parked: the drive ramps down to rest at no more than the park slew rate after
     // the frame's last line, and its last sample is the rest drive.

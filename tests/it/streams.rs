@@ -144,3 +144,67 @@ async fn a_client_that_never_reads_lags_and_slows_no_one() {
     drop((stalled, stalled_telemetry, events));
     d.stop().await;
 }
+
+/// At shutdown a status reader sees the end of what was running: the job's JOB_ENDED
+/// (cancelled), the scanner's last state, then UNAVAILABLE, rather than a stream cut
+/// in the middle of a frame.
+#[tokio::test]
+async fn a_status_reader_sees_the_running_job_end_and_the_park_before_the_stream_ends() {
+    // On the real-time clock: the park then takes wall time (a fraction of a
+    // second), and a stream cut at the shutdown would miss it.
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.scan.lines = 4096;
+        raw.device.clock = postfit::device::ClockKind::Realtime;
+    })
+    .await;
+    let mut c = d.scanner().await;
+    let mut events = c
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let job = c
+        .start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    // The frame's job is running when the shutdown begins.
+    tokio::time::timeout(common::JOB_TIMEOUT, async {
+        loop {
+            let e = events.message().await.unwrap().unwrap();
+            if e.status.and_then(|s| s.job).is_some_and(|j| j.id == job.id) {
+                break;
+            }
+        }
+    })
+    .await
+    .expect("the job started");
+    let stopping = tokio::spawn(d.stop());
+    let mut seen = Vec::new();
+    let end = tokio::time::timeout(common::JOB_TIMEOUT, async {
+        loop {
+            match events.message().await {
+                Ok(Some(e)) => seen.push(e),
+                Ok(None) => return None,
+                Err(status) => return Some(status),
+            }
+        }
+    })
+    .await
+    .expect("the stream ended");
+    let end = end.expect("the stream ended with a status, not silently");
+    assert_eq!(end.code(), Code::Unavailable);
+    assert!(end.message().contains("shutting down"), "{}", end.message());
+    let ended = seen
+        .iter()
+        .find(|e| e.kind == pb::EventKind::JobEnded as i32)
+        .and_then(|e| e.status.clone()?.job)
+        .expect("the job's end was sent");
+    assert_eq!(ended.id, job.id);
+    assert_eq!(ended.state, pb::JobState::Cancelled as i32);
+    let last = seen.last().unwrap().status.clone().unwrap();
+    assert_eq!(last.state, pb::ScannerState::Idle as i32, "parked, idle");
+    assert!(last.job.is_none());
+    assert_eq!(stopping.await.unwrap().final_drive_v, 0.0);
+}

@@ -1,4 +1,4 @@
-//! The comparison of DESIGN §6 as rows (for the terminal or one JSON object a line),
+//! The comparison of BENCHMARKS.md as rows (for the terminal or one JSON object a line),
 //! the speed figures that go with it, and the paper's figures as PNG files.
 //!
 //! This is the only part of the library that reads a clock ([`timing`]) or writes

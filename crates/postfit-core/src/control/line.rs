@@ -3,7 +3,7 @@
 //! A line is trace (forward) then retrace (backward), each half `samples / 2` long.
 //! Sample `j` of a half has phase `u_j = 2 j / (samples / 2) − 1`, so `u` runs from
 //! −1 at the start of the half towards +1 at its end (the coefficient convention of
-//! DESIGN §3: `u = 2τ/(T/2) − 1`, `τ` the time since the half began). In the forward
+//! the README's coefficient convention: `u = 2τ/(T/2) − 1`, `τ` the time since the half began). In the forward
 //! half the reference moves from `offset − range/2` to `offset + range/2`:
 //! `ref = offset + (range/2)·u`; in the backward half `ref = offset − (range/2)·u`.
 //!

@@ -1,6 +1,6 @@
 //! Control: the PID that tracks the scan line during a prescan, the triangle
 //! reference, and the geometry of one scan line (its samples, halves and the phase
-//! `u ∈ [−1, 1]` of the coefficient convention, DESIGN §3).
+//! `u ∈ [−1, 1]` of the coefficient convention: README, Architecture).
 
 pub mod line;
 pub mod pid;

@@ -30,7 +30,7 @@ pub struct PidGains {
 }
 
 impl PidGains {
-    /// The high-gain tuning of DESIGN §4, used for the prescan.
+    /// The high-gain tuning (`[device.prescan_pid]` defaults), used for the prescan.
     pub const HIGH: Self = Self {
         kp_v_per_um: 0.05,
         ki_v_per_um_s: 5.0e4,
@@ -38,7 +38,7 @@ impl PidGains {
         derivative_filter_s: 20e-6,
     };
 
-    /// The low-gain tuning of DESIGN §4, for comparison (the paper's Fig. 4a).
+    /// The low-gain tuning, for comparison (the paper's Fig. 4a).
     pub const LOW: Self = Self {
         kp_v_per_um: 0.05,
         ki_v_per_um_s: 2.0e3,

@@ -2,7 +2,7 @@
 //!
 //! A [`Rig`] is the simulated scanner with the sensor reading a controller would see
 //! at the start of the next sample. On it, [`Scenario`] runs each method of the
-//! comparison (DESIGN §6) the same way: settle into the periodic state for
+//! comparison (BENCHMARKS.md) the same way: settle into the periodic state for
 //! `lead_in_cycles` lines, then record `measure_cycles` lines of true position and
 //! measure them ([`TruthMetrics`]).
 //!
@@ -313,7 +313,7 @@ impl Default for Scenario {
     }
 }
 
-/// Truth metrics before and after drift (DESIGN §6 drift rows).
+/// Truth metrics before and after drift (the drift rows of BENCHMARKS.md).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DriftResult {
     /// A fresh fit used at once, t ≈ 0.

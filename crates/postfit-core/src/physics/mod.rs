@@ -4,7 +4,8 @@
 //!
 //! Everything here is synchronous and deterministic: it steps on an explicit sample
 //! period, draws noise from seeded generators, and never reads a clock. Units: µm,
-//! V, s, Hz, unless a name says otherwise. The defaults are those of DESIGN §4.
+//! V, s, Hz, unless a name says otherwise. The defaults are those listed in `[simulator]` of deploy/postfitd.toml
+//! (and printed by `postfit-sim params`).
 
 pub mod creep;
 pub mod drift;

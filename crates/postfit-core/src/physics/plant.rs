@@ -10,7 +10,7 @@
 //! noise; that voltage `v` is then held for one sample period (zero-order hold).
 //!
 //! The hysteresis `h` of eq. (2) sees the drive through a 2nd-order Butterworth low-pass
-//! (the band limit, DESIGN §4) so that the sub-volt dither a high-gain PID puts into the
+//! (the band limit) so that the sub-volt dither a high-gain PID puts into the
 //! drive does not shake the Bouc–Wen state down; a band limit of 0 drives eq. (2) with
 //! `v` itself ("literal"). The mechanics `ẍ + 2ζω ẋ + ω² x = ω² (d v − h)` see the full
 //! voltage. Per sample:
@@ -51,7 +51,7 @@ pub enum HysteresisModel {
 /// of what stacked and tube piezos show, 1–2 %).
 pub const PRESET_CREEP_GAMMA: f64 = 0.01;
 
-/// Parameters of the piezo plant (DESIGN §4 defaults).
+/// Parameters of the piezo plant (defaults: `[simulator.plant]` in deploy/postfitd.toml).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlantParams {

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{ParamError, non_negative, positive};
 
-/// Parameters of the displacement sensor (DESIGN §4 defaults).
+/// Parameters of the displacement sensor (defaults: `[simulator.sensor]` in deploy/postfitd.toml).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SensorParams {

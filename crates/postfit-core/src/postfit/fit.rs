@@ -1,4 +1,5 @@
-//! Least-squares polynomial fit of each half line, in the basis of DESIGN §3.
+//! Least-squares polynomial fit of each half line, in the basis of the coefficient
+//! convention (README, Architecture: `u ∈ [−1, 1]` over each half line).
 //!
 //! A half line has `m` samples at phases `u_j = 2j/m − 1`; the drive is
 //! `v(u) = Σ_k c_k u^k` (V, `c_0` first). The Vandermonde matrix of the highest order

@@ -1,4 +1,4 @@
-//! The postfitting scheme as plain functions (DESIGN §1): average the prescan's
+//! The postfitting scheme (docs/architecture.md) as plain functions: average the prescan's
 //! controller output phase by phase, fit one polynomial per half line, evaluate the
 //! fit into the open-loop drive, refine it with sensor-on learning cycles, and — in
 //! simulation — measure the truth.

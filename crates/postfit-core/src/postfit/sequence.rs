@@ -6,7 +6,7 @@
 //! simulation run as fast as the CPU allows and a hardware-timed device thread.
 //!
 //! - [`PrescanSequence`]: the high-gain PID tracks the triangle for `cycles` lines,
-//!   its output recorded for averaging (step 1 of DESIGN §1).
+//!   its output recorded for averaging (the scheme's first step).
 //! - [`LearningSequence`]: a fitted drive played open-loop with the sensor on, the
 //!   position error recorded for one refinement step.
 //! - [`OpenLoopSequence`]: a fitted drive played open-loop (imaging, sensor off).
