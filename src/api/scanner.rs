@@ -211,49 +211,52 @@ impl ScannerService for ScannerApi {
         let (shutdown, stopped) = (self.shutdown.clone(), self.device.stopped());
         // At shutdown a status reader sees the end: the running job's JOB_ENDED
         // (cancelled), the park, the last state, then UNAVAILABLE; not a cut stream.
-        Ok(Response::new(self.stream_to_the_end(slot, move |tx| async move {
-            if tx.send(Ok(first)).await.is_err() {
-                return;
-            }
-            let mut lagged = 0u64;
-            let mut stopped = std::pin::pin!(stopped);
-            let forward = |event: &DeviceEvent, lagged: &mut u64| {
-                let msg = convert::status_event(event, *lagged, leases.holder());
-                *lagged = 0;
-                msg
-            };
-            loop {
-                tokio::select! {
-                    event = events.recv() => match event {
-                        Ok(event) => {
-                            if tx.send(Ok(forward(&event, &mut lagged))).await.is_err() {
-                                return;
+        Ok(Response::new(self.stream_to_the_end(
+            slot,
+            move |tx| async move {
+                if tx.send(Ok(first)).await.is_err() {
+                    return;
+                }
+                let mut lagged = 0u64;
+                let mut stopped = std::pin::pin!(stopped);
+                let forward = |event: &DeviceEvent, lagged: &mut u64| {
+                    let msg = convert::status_event(event, *lagged, leases.holder());
+                    *lagged = 0;
+                    msg
+                };
+                loop {
+                    tokio::select! {
+                        event = events.recv() => match event {
+                            Ok(event) => {
+                                if tx.send(Ok(forward(&event, &mut lagged))).await.is_err() {
+                                    return;
+                                }
                             }
-                        }
-                        Err(broadcast::error::RecvError::Lagged(n)) => {
-                            metrics.lagged(StreamKind::Status, n);
-                            lagged += n;
-                        }
-                        Err(broadcast::error::RecvError::Closed) => return,
-                    },
-                    () = &mut stopped => {
-                        // What the device published last, then the end.
-                        while let Ok(event) = events.try_recv() {
-                            if tx.send(Ok(forward(&event, &mut lagged))).await.is_err() {
-                                return;
+                            Err(broadcast::error::RecvError::Lagged(n)) => {
+                                metrics.lagged(StreamKind::Status, n);
+                                lagged += n;
                             }
+                            Err(broadcast::error::RecvError::Closed) => return,
+                        },
+                        () = &mut stopped => {
+                            // What the device published last, then the end.
+                            while let Ok(event) = events.try_recv() {
+                                if tx.send(Ok(forward(&event, &mut lagged))).await.is_err() {
+                                    return;
+                                }
+                            }
+                            let why = if shutdown.is_cancelled() {
+                                "the daemon is shutting down"
+                            } else {
+                                "the device thread has ended: restart postfitd"
+                            };
+                            let _ = tx.send(Err(Status::unavailable(why))).await;
+                            return;
                         }
-                        let why = if shutdown.is_cancelled() {
-                            "the daemon is shutting down"
-                        } else {
-                            "the device thread has ended: restart postfitd"
-                        };
-                        let _ = tx.send(Err(Status::unavailable(why))).await;
-                        return;
                     }
                 }
-            }
-        })))
+            },
+        )))
     }
 
     type WatchTelemetryStream = ServerStream<pb::TelemetryBatch>;

@@ -203,3 +203,52 @@ async fn health_and_reflection_streams_count_in_max_streams() {
     drop(second);
     d.stop().await;
 }
+
+/// A request whose bytes are not its message answers INTERNAL, as gRPC's status-code
+/// table says for a request the server cannot parse, and the daemon goes on.
+#[tokio::test]
+async fn an_undecodable_request_answers_internal_as_grpc_specifies() {
+    let d = TestDaemon::start(small).await;
+    let tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
+    let (h2, connection) = h2::client::handshake(tcp).await.unwrap();
+    let driver = tokio::spawn(connection);
+    let request = http::Request::post("http://localhost/postfit.v1.ScannerService/GetJob")
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap();
+    let mut ready = h2.ready().await.unwrap();
+    let (response, mut send) = ready.send_request(request, false).unwrap();
+    // A length-delimited field (1, the id) claiming 100 bytes where 2 follow.
+    send.send_data(
+        Bytes::from_static(&[0, 0, 0, 0, 4, 0x0a, 100, b'a', b'b']),
+        true,
+    )
+    .unwrap();
+    let response = response.await.unwrap();
+    let (head, mut body) = response.into_parts();
+    let trailers = loop {
+        match body.data().await {
+            Some(Ok(_)) => continue,
+            Some(Err(e)) => panic!("{e}"),
+            None => break body.trailers().await.unwrap(),
+        }
+    };
+    let code = head
+        .headers
+        .get("grpc-status")
+        .or_else(|| trailers.as_ref().and_then(|t| t.get("grpc-status")))
+        .expect("a grpc-status")
+        .to_str()
+        .unwrap()
+        .to_owned();
+    assert_eq!(code, (tonic::Code::Internal as i32).to_string());
+    driver.abort();
+    // Still serving.
+    d.scanner()
+        .await
+        .get_status(pb::GetStatusRequest {})
+        .await
+        .unwrap();
+    d.stop().await;
+}
