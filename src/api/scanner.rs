@@ -114,34 +114,6 @@ impl ScannerApi {
         .await
     }
 
-    /// As [`Self::stream`], but the daemon's shutdown does not cut it: `forward` ends
-    /// it (once the device has stopped), or the client going away, or a bound of
-    /// [`STREAM_END_GRACE`] after the shutdown began.
-    fn stream_to_the_end<T, F, Fut>(&self, slot: StreamSlot, forward: F) -> ServerStream<T>
-    where
-        T: StreamMessage + Send + 'static,
-        F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
-        Fut: std::future::Future<Output = ()> + Send + 'static,
-    {
-        let (tx, rx) = mpsc::channel(self.limits.buffer.max(1));
-        let closed = tx.clone();
-        let shutdown = self.shutdown.clone();
-        let body = forward(tx);
-        let open = self.metrics.stream_opened(T::KIND);
-        tokio::spawn(async move {
-            let _slot = slot;
-            let _open = open;
-            tokio::select! {
-                () = body => {}
-                () = closed.closed() => {}
-                () = async { shutdown.cancelled().await; tokio::time::sleep(STREAM_END_GRACE).await } => {
-                    let _ = closed.try_send(Err(Status::unavailable("the daemon is shutting down")));
-                }
-            }
-        });
-        Box::pin(ReceiverStream::new(rx))
-    }
-
     /// Spawns `forward` as the body of a stream holding `slot`; it gets the sender
     /// and stops when the client goes away or the daemon shuts down. While it runs it
     /// counts as an open stream of its message's kind in the metrics.
@@ -151,6 +123,33 @@ impl ScannerApi {
         F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
         Fut: std::future::Future<Output = ()> + Send + 'static,
     {
+        self.spawn_stream(slot, forward, std::time::Duration::ZERO)
+    }
+
+    /// As [`Self::stream`], but the daemon's shutdown does not cut it at once:
+    /// `forward` ends it (once the device has stopped), or the client going away, or
+    /// [`STREAM_END_GRACE`] after the shutdown began.
+    fn stream_to_the_end<T, F, Fut>(&self, slot: StreamSlot, forward: F) -> ServerStream<T>
+    where
+        T: StreamMessage + Send + 'static,
+        F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
+        Fut: std::future::Future<Output = ()> + Send + 'static,
+    {
+        self.spawn_stream(slot, forward, STREAM_END_GRACE)
+    }
+
+    /// The stream of `forward`, cut `grace` after the daemon's shutdown began.
+    fn spawn_stream<T, F, Fut>(
+        &self,
+        slot: StreamSlot,
+        forward: F,
+        grace: std::time::Duration,
+    ) -> ServerStream<T>
+    where
+        T: StreamMessage + Send + 'static,
+        F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
+        Fut: std::future::Future<Output = ()> + Send + 'static,
+    {
         let (tx, rx) = mpsc::channel(self.limits.buffer.max(1));
         let closed = tx.clone();
         let shutdown = self.shutdown.clone();
@@ -162,7 +161,7 @@ impl ScannerApi {
             tokio::select! {
                 () = body => {}
                 () = closed.closed() => {}
-                () = shutdown.cancelled() => {
+                () = async { shutdown.cancelled().await; tokio::time::sleep(grace).await } => {
                     // Tell the client why the stream ends (it was not complete).
                     let _ = closed.try_send(Err(Status::unavailable("the daemon is shutting down")));
                 }

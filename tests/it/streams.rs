@@ -158,17 +158,7 @@ async fn a_status_reader_sees_the_running_job_end_and_the_park_before_the_stream
         raw.device.clock = postfit::device::ClockKind::Realtime;
     })
     .await;
-    let mut c = d.scanner().await;
-    let mut events = c
-        .watch_status(pb::WatchStatusRequest {})
-        .await
-        .unwrap()
-        .into_inner();
-    let job = c
-        .start_frame(pb::StartFrameRequest::default())
-        .await
-        .unwrap()
-        .into_inner();
+    let (mut events, job) = common::start_watched(&mut d.scanner().await, true).await;
     // The frame's job is running when the shutdown begins.
     tokio::time::timeout(common::JOB_TIMEOUT, async {
         loop {
