@@ -895,6 +895,42 @@ mod tests {
     }
 
     #[test]
+    fn connection_bounds_are_checked_by_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bad.toml");
+        for (toml, key) in [
+            ("idle_timeout_s = 0.0", "server.idle_timeout_s"),
+            ("idle_timeout_s = 1e9", "server.idle_timeout_s"),
+            (
+                "max_streams_per_connection = 0",
+                "server.max_streams_per_connection",
+            ),
+            // One answer of the largest frame at the defaults takes 192 MiB.
+            (
+                "max_response_mib_per_connection = 191",
+                "server.max_response_mib_per_connection",
+            ),
+            (
+                "max_response_mib_per_connection = 300\nmax_response_mib = 299",
+                "server.max_response_mib",
+            ),
+        ] {
+            std::fs::write(&path, format!("[server]\n{toml}\n")).unwrap();
+            let err = Settings::load_from(Some(&path), no_env())
+                .unwrap_err()
+                .to_string();
+            assert!(err.starts_with(key), "{toml}: {err}");
+        }
+        // With smaller frames (device.max_frame_mib), a smaller budget will do.
+        std::fs::write(
+            &path,
+            "[server]\nmax_response_mib_per_connection = 1\nmax_response_mib = 1\n[device]\nmax_frame_mib = 1\n[scan]\npixels = 64\nlines = 64\n",
+        )
+        .unwrap();
+        Settings::load_from(Some(&path), no_env()).unwrap();
+    }
+
+    #[test]
     fn an_unknown_backend_is_refused_listing_the_backends() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("bad.toml");

@@ -4,9 +4,11 @@
 //! stops answering).
 //!
 //! - **Idle connections close.** A connection with no request in flight that sends
-//!   nothing for `server.idle_timeout_s` is closed ([`Tracked`]). A client that keeps
-//!   a stream open is never cut (its request is in flight), and a quiet HTTP/2 client
-//!   answers the server's pings, which counts as sending.
+//!   nothing for `server.idle_timeout_s` is closed ([`Tracked`]), and so is one that
+//!   has not begun its first request that long after it was accepted, whatever it
+//!   sends (a client trickling its headers). A client that keeps a stream open is
+//!   never cut (its request is in flight), and a quiet HTTP/2 client answers the
+//!   server's pings, which counts as sending.
 //! - **Large answers are budgeted.** An answer of many bytes (GetFrame with pixels,
 //!   GetFrameTruth, a download) reserves its size from its connection's budget and the
 //!   server's ([`ConnectionHandle::reserve`]) until it has been sent or dropped; past
@@ -30,6 +32,8 @@ use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::time::{Instant, Sleep};
 use tonic::Status;
 use tonic::transport::server::{Connected, TcpConnectInfo};
+
+use super::origin::OriginPolicy;
 
 /// How connections are bounded.
 #[derive(Debug, Clone, Copy)]
@@ -98,6 +102,10 @@ impl StreamSlots {
 struct Conn {
     /// Requests whose answer has not been sent (or dropped) yet.
     in_flight: AtomicUsize,
+    /// Whether a request has ever begun on it.
+    served: std::sync::atomic::AtomicBool,
+    /// When it was accepted, ms from the epoch.
+    accepted_ms: u64,
     /// When it last sent something or last finished an answer, ms from the epoch.
     active_ms: AtomicU64,
     /// Bytes of large answers reserved.
@@ -148,9 +156,12 @@ impl Connections {
         self: &Arc<Self>,
         io: T,
     ) -> Tracked<T> {
+        let now = self.now_ms();
         let conn = Arc::new(Conn {
             in_flight: AtomicUsize::new(0),
-            active_ms: AtomicU64::new(self.now_ms()),
+            served: std::sync::atomic::AtomicBool::new(false),
+            accepted_ms: now,
+            active_ms: AtomicU64::new(now),
             reserved: AtomicU64::new(0),
         });
         let peer = io.connect_info().remote_addr;
@@ -210,8 +221,15 @@ impl<T> Tracked<T> {
                 self.idle.as_mut().reset(now + timeout);
                 continue;
             }
-            let active = self.registry.epoch
-                + Duration::from_millis(self.conn.active_ms.load(Ordering::Acquire));
+            // Until its first request has begun, what it sends does not keep it open
+            // (headers trickled a line at a time would): it has the timeout from
+            // its accept to begin one.
+            let active_ms = if self.conn.served.load(Ordering::Acquire) {
+                self.conn.active_ms.load(Ordering::Acquire)
+            } else {
+                self.conn.accepted_ms
+            };
+            let active = self.registry.epoch + Duration::from_millis(active_ms);
             let deadline = active + timeout;
             if deadline <= now {
                 return true;
@@ -426,16 +444,21 @@ fn is_foreign_stream(path: &str) -> bool {
         || path == "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo"
 }
 
-/// The layer that ties each request to its connection.
+/// The layer that ties each request to its connection, and refuses a request not
+/// addressed to this daemon or from a web page not allowed ([`OriginPolicy`]).
 #[derive(Debug, Clone)]
 pub struct ConnectionLayer {
     registry: Arc<Connections>,
+    origins: Arc<OriginPolicy>,
 }
 
 impl ConnectionLayer {
-    /// Over `registry`.
-    pub fn new(registry: Arc<Connections>) -> Self {
-        Self { registry }
+    /// Over `registry`, admitting requests by `origins`.
+    pub fn new(registry: Arc<Connections>, origins: OriginPolicy) -> Self {
+        Self {
+            registry,
+            origins: Arc::new(origins),
+        }
     }
 }
 
@@ -446,6 +469,7 @@ impl<S> tower::Layer<S> for ConnectionLayer {
         ConnectionService {
             inner,
             registry: self.registry.clone(),
+            origins: self.origins.clone(),
         }
     }
 }
@@ -455,6 +479,7 @@ impl<S> tower::Layer<S> for ConnectionLayer {
 pub struct ConnectionService<S> {
     inner: S,
     registry: Arc<Connections>,
+    origins: Arc<OriginPolicy>,
 }
 
 type ServiceFuture<E> =
@@ -473,6 +498,33 @@ fn peer<B>(request: &Request<B>) -> Option<SocketAddr> {
         })
 }
 
+impl<S> ConnectionService<S> {
+    /// Whether the request is addressed to this daemon from an allowed page; the
+    /// refusal to answer if not (PERMISSION_DENIED for gRPC, 403 otherwise).
+    fn admit<B>(&self, request: &Request<B>) -> Result<(), Response<tonic::body::Body>> {
+        let header = |name: http::header::HeaderName| {
+            request.headers().get(name).and_then(|v| v.to_str().ok())
+        };
+        let host = header(http::header::HOST)
+            .or_else(|| request.uri().authority().map(http::uri::Authority::as_str));
+        let Err(why) = self.origins.check(host, header(http::header::ORIGIN)) else {
+            return Ok(());
+        };
+        tracing::warn!(path = %request.uri().path(), peer = ?peer(request), "refused: {why}");
+        let grpc =
+            header(http::header::CONTENT_TYPE).is_some_and(|t| t.starts_with("application/grpc"));
+        Err(if grpc {
+            Status::permission_denied(why).into_http()
+        } else {
+            let mut response = Response::new(tonic::body::Body::new(http_body_util::Full::new(
+                Bytes::from(format!("{why}\n")),
+            )));
+            *response.status_mut() = http::StatusCode::FORBIDDEN;
+            response
+        })
+    }
+}
+
 impl<S, B> tower::Service<Request<B>> for ConnectionService<S>
 where
     S: tower::Service<Request<B>, Response = Response<tonic::body::Body>>,
@@ -488,9 +540,13 @@ where
     }
 
     fn call(&mut self, mut request: Request<B>) -> Self::Future {
+        if let Err(why) = self.admit(&request) {
+            return Box::pin(async move { Ok(why) });
+        }
         let mut held = Held::default();
         if let Some(conn) = peer(&request).and_then(|p| self.registry.conn(p)) {
             conn.in_flight.fetch_add(1, Ordering::AcqRel);
+            conn.served.store(true, Ordering::Release);
             let handle = ConnectionHandle {
                 conn,
                 registry: self.registry.clone(),
@@ -567,10 +623,46 @@ mod tests {
     }
 
     #[tokio::test(start_paused = true)]
+    async fn a_connection_that_begins_no_request_is_closed_whatever_it_trickles() {
+        let r = registry(20, 100, 100);
+        let (mut server, mut client) = connect(&r, 5);
+        let started = Instant::now();
+        let mut buf = [0u8; 8];
+        // A byte every 4 s, for ever: never a whole request.
+        let trickle = async {
+            loop {
+                tokio::time::sleep(Duration::from_secs(4)).await;
+                if client.write_all(b"x").await.is_err() {
+                    return;
+                }
+            }
+        };
+        let read = async {
+            loop {
+                match server.read(&mut buf).await {
+                    Ok(_) => {}
+                    Err(e) => return e,
+                }
+            }
+        };
+        let e = tokio::select! {
+            () = trickle => panic!("the trickle ended first"),
+            e = read => e,
+        };
+        assert_eq!(e.kind(), std::io::ErrorKind::TimedOut);
+        assert_eq!(started.elapsed(), Duration::from_secs(20));
+    }
+
+    #[tokio::test(start_paused = true)]
     async fn a_connection_that_sends_nothing_is_closed_after_the_idle_timeout() {
         let r = registry(20, 100, 100);
         let (mut server, mut client) = connect(&r, 1);
         assert_eq!(r.open(), 1);
+        // It has served a request: from now on what it sends keeps it open.
+        r.conn(SocketAddr::from(([127, 0, 0, 1], 1)))
+            .unwrap()
+            .served
+            .store(true, Ordering::Release);
         let started = Instant::now();
         // Something sent resets the clock.
         tokio::time::advance(Duration::from_secs(15)).await;

@@ -9,6 +9,20 @@ use std::time::{Duration, SystemTime};
 use tokio::time::Instant;
 use tonic::Status;
 
+/// Whether `c` is an invisible formatting character (Unicode's Cf category, the ones
+/// text can carry): zero-width spaces and joiners, bidirectional marks, overrides and
+/// isolates, the word joiner and invisible operators, the byte-order mark, soft hyphen.
+fn is_format(c: char) -> bool {
+    matches!(c,
+        '\u{00AD}' | '\u{061C}' | '\u{180E}'
+        | '\u{200B}'..='\u{200F}'
+        | '\u{202A}'..='\u{202E}'
+        | '\u{2060}'..='\u{2064}'
+        | '\u{2066}'..='\u{206F}'
+        | '\u{FEFF}'
+        | '\u{FFF9}'..='\u{FFFB}')
+}
+
 /// Longest lease holder name, characters.
 pub const MAX_HOLDER_CHARS: usize = 64;
 
@@ -89,8 +103,9 @@ impl Leases {
             )));
         }
         // It is logged and shown to every client: a newline or an escape sequence
-        // would forge a log line or repaint an operator's terminal.
-        if holder.chars().any(char::is_control) {
+        // would forge a log line or repaint an operator's terminal, and an invisible
+        // or bidirectional formatting character would hide or reverse the name.
+        if holder.chars().any(|c| c.is_control() || is_format(c)) {
             return Err(Status::invalid_argument(
                 "holder: control characters (newlines, tabs, escapes) are not allowed; give a name",
             ));
@@ -172,6 +187,9 @@ impl Leases {
     /// FAILED_PRECONDITION naming the holder when someone holds the lease and
     /// `lease_id` is not theirs.
     pub fn check(&self, lease_id: &str) -> Result<(), Status> {
+        // A lease id is the daemon's own: one no lease could have is refused even
+        // when no lease is held.
+        super::error::id_arg("lease_id", lease_id)?;
         match self.current().as_ref() {
             Some(h) if h.info.id != lease_id => Err(Status::failed_precondition(format!(
                 "control is held by {}; pass its lease_id, or wait until it is released or expires",
@@ -278,7 +296,14 @@ mod tests {
     #[tokio::test(start_paused = true)]
     async fn a_holder_with_control_characters_or_too_long_is_refused() {
         let l = leases();
-        for bad in ["m\nFAKE line \u{1b}[2J", "tab\there", &"x".repeat(65)] {
+        for bad in [
+            "m\nFAKE line \u{1b}[2J",
+            "tab\there",
+            &"x".repeat(65),
+            "ok\u{202e}live",
+            "\u{200b}",
+            "a\u{2066}b",
+        ] {
             let e = l.acquire(bad, 1.0).unwrap_err();
             assert_eq!(e.code(), tonic::Code::InvalidArgument, "{bad:?}");
             assert!(!e.message().contains(bad), "echoed: {}", e.message());

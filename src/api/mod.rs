@@ -12,6 +12,7 @@ pub mod convert;
 pub mod dashboard;
 pub mod error;
 pub mod lease;
+pub mod origin;
 pub mod scanner;
 pub mod settings;
 pub mod simulator;
@@ -121,6 +122,7 @@ pub async fn serve(
         metrics,
     );
     let registry = connections::Connections::new(config.connections, scanner.slots());
+    let local_addr = listener.local_addr()?;
     let (health, health_service) = tonic_health::server::health_reporter();
     set_health(&health, true).await;
     tokio::spawn(watch_health(device.clone(), health, shutdown.clone()));
@@ -166,7 +168,13 @@ pub async fn serve(
         .max_concurrent_streams(Some(config.max_streams_per_connection))
         .trace_fn(|request| tracing::info_span!("rpc", path = %request.uri().path()))
         // Outermost: every request, the dashboard's too, is tied to its connection.
-        .layer(connections::ConnectionLayer::new(registry))
+        .layer(connections::ConnectionLayer::new(
+            registry,
+            origin::OriginPolicy {
+                loopback: local_addr.ip().is_loopback(),
+                cors_origins: config.cors_origins.clone(),
+            },
+        ))
         // Then: the page and its downloads are answered before CORS and gRPC-Web
         // (same origin; their auth is the dashboard's own, over the same tokens).
         .layer(dashboard::DashboardLayer::new(

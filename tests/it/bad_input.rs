@@ -23,6 +23,7 @@ enum Call {
     Release(&'static str),
     Fault(i32),
     Advance(f64),
+    StartFrameWithLease(&'static str),
 }
 
 fn settings(edit: impl FnOnce(&mut pb::ScanSettings)) -> Call {
@@ -464,6 +465,13 @@ fn table() -> Vec<(&'static str, Call, Code, &'static [&'static str])> {
             &["lease_id"],
         ),
         (
+            // With no lease held, any lease id was accepted.
+            "start a frame with a long lease id",
+            Call::StartFrameWithLease(long),
+            Invalid,
+            &["lease_id"],
+        ),
+        (
             "release long lease",
             Call::Release(long),
             Invalid,
@@ -589,6 +597,13 @@ async fn send(d: &TestDaemon, call: Call) -> Result<(), tonic::Status> {
         Call::Advance(seconds) => sim
             .advance_clock(pb::AdvanceClockRequest {
                 seconds,
+                ..Default::default()
+            })
+            .await
+            .map(drop),
+        Call::StartFrameWithLease(lease_id) => c
+            .start_frame(pb::StartFrameRequest {
+                lease_id: lease_id.into(),
                 ..Default::default()
             })
             .await

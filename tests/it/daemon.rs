@@ -781,11 +781,51 @@ async fn browsers_reach_the_api_over_grpc_web_from_the_configured_origins_only()
         "{preflight}"
     );
     d.stop().await;
-    // By default no origin is granted.
+    // By default no origin is granted, and a call from another page is not run at
+    // all (not merely unreadable): PERMISSION_DENIED naming server.cors_origins.
     let d = TestDaemon::start(small).await;
     let text = grpc_web_status(d.addr, "http://dashboard.lab").await;
-    assert!(text.starts_with("http/1.1 200"), "{text}");
     assert!(!text.contains("access-control-allow-origin"), "{text}");
+    assert!(text.contains("grpc-status: 7"), "{text}");
+    assert!(text.contains("server.cors_origins"), "{text}");
+    d.stop().await;
+}
+
+/// A page that points its own name at 127.0.0.1 (DNS rebinding) is same-origin to its
+/// browser, so no preflight stops it: the daemon itself refuses a call addressed to
+/// another name, and the frame it asked for is never started.
+#[tokio::test]
+async fn a_call_addressed_to_another_name_is_refused_and_runs_nothing() {
+    let d = TestDaemon::start(small).await;
+    let body = [0u8, 0, 0, 0, 0];
+    for (host, origin) in [
+        ("evil.example:50051", "http://evil.example:50051"),
+        ("evil.example:50051", "https://evil.example"),
+        ("127.0.0.1", "https://evil.example"),
+    ] {
+        let request = format!(
+            "POST /postfit.v1.ScannerService/StartFrame HTTP/1.1\r\nhost: {host}\r\ncontent-type: application/grpc-web+proto\r\nx-grpc-web: 1\r\norigin: {origin}\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+            body.len()
+        );
+        let text = http1(d.addr, &request, &body).await;
+        assert!(text.contains("grpc-status: 7"), "{host} {origin}: {text}");
+    }
+    // A plain GET of the dashboard under another name: 403.
+    let text = http1(
+        d.addr,
+        "GET / HTTP/1.1\r\nhost: evil.example:50051\r\nconnection: close\r\n\r\n",
+        &[],
+    )
+    .await;
+    assert!(text.starts_with("http/1.1 403"), "{text}");
+    let mut c = d.scanner().await;
+    let status = c
+        .get_status(pb::GetStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(status.job.is_none(), "a job was started: {:?}", status.job);
+    assert_eq!(status.frames_completed, 0);
     d.stop().await;
 }
 
