@@ -141,6 +141,16 @@ pub struct SettingError {
     pub expected: String,
 }
 
+/// A number as an error quotes it: very small or very large ones in exponent form
+/// (`1e-300`, not 300 zeros), others as written.
+pub fn shown_number(x: f64) -> String {
+    if x.is_finite() && x != 0.0 && !(1e-3..1e6).contains(&x.abs()) {
+        format!("{x:e}")
+    } else {
+        x.to_string()
+    }
+}
+
 /// Most pixels per line or lines per frame.
 pub const MAX_PIXELS: u32 = 4096;
 /// The smallest scan range, µm (10 nm): a tenth of the simulated sensor's noise, and
@@ -226,14 +236,14 @@ impl ScanSettings {
         {
             return bad(
                 "range_um",
-                self.range_um.to_string(),
+                shown_number(self.range_um),
                 format!("a number ≥ {MIN_RANGE_UM} µm (10 nm) and ≤ 1000 µm"),
             );
         }
         if !self.offset_um.is_finite() || self.offset_um.abs() > 1000.0 {
             return bad(
                 "offset_um",
-                self.offset_um.to_string(),
+                shown_number(self.offset_um),
                 "a finite number within ±1000 µm".into(),
             );
         }
@@ -294,7 +304,7 @@ impl ScanSettings {
         if self.line_rate_hz > limits.max_line_rate_hz() {
             return bad(
                 "line_rate_hz",
-                self.line_rate_hz.to_string(),
+                shown_number(self.line_rate_hz),
                 format!(
                     "at most {} lines/s: a half line must last ≥ 25 periods of the {} Hz resonance",
                     limits.max_line_rate_hz(),
@@ -310,7 +320,7 @@ impl ScanSettings {
         )
         .map_err(|e| SettingError {
             field: "line_rate_hz",
-            value: self.line_rate_hz.to_string(),
+            value: shown_number(self.line_rate_hz),
             expected: e.to_string(),
         })?;
         if self.pixels as usize > line.half_samples() {
@@ -344,7 +354,7 @@ impl ScanSettings {
         if !(self.refit_max_age_s.is_finite() && self.refit_max_age_s > 0.0) {
             return bad(
                 "refit_max_age_s",
-                self.refit_max_age_s.to_string(),
+                shown_number(self.refit_max_age_s),
                 "a number of seconds > 0".into(),
             );
         }
@@ -361,7 +371,7 @@ impl ScanSettings {
         {
             return bad(
                 "monitor_max_error_pct",
-                self.monitor_max_error_pct.to_string(),
+                shown_number(self.monitor_max_error_pct),
                 "a percentage > 0 and ≤ 100".into(),
             );
         }
@@ -470,6 +480,16 @@ impl ScanSettingsPatch {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn numbers_in_errors_are_short_whatever_their_size() {
+        assert_eq!(shown_number(1e-300), "1e-300");
+        assert_eq!(shown_number(-1e308), "-1e308");
+        assert_eq!(shown_number(0.0099), "0.0099");
+        assert_eq!(shown_number(4.0), "4");
+        assert_eq!(shown_number(f64::NAN), "NaN");
+        assert_eq!(shown_number(0.0), "0");
+    }
 
     /// The simulator's limits at the defaults: 100 kHz, 4.1–24.1 µm, 2 kHz.
     fn limits() -> Limits {
