@@ -115,7 +115,7 @@ impl Auth {
             .filter(|t| !t.is_empty())
             .ok_or_else(|| {
                 Status::unauthenticated(
-                    "this daemon needs a token: send `authorization: Bearer <token>` metadata",
+                    "this daemon needs a token: send `authorization: Bearer <token>` metadata (postfitctl --token or POSTFIT_TOKEN)",
                 )
             })?;
         let presented = digest(token.as_bytes());
@@ -241,6 +241,16 @@ where
         );
         match checked {
             Ok(caller) => {
+                // An audit line for every command (a call that needs more than the
+                // observer role): who, what, from where. Reads are not logged.
+                let path = request.uri().path();
+                if required_role(path).is_some_and(|r| r > Role::Observer) {
+                    let peer = request
+                        .extensions()
+                        .get::<tonic::transport::server::TcpConnectInfo>()
+                        .and_then(tonic::transport::server::TcpConnectInfo::remote_addr);
+                    tracing::info!(caller = %caller.name, %path, ?peer, "command");
+                }
                 request.extensions_mut().insert(caller);
                 futures_util::future::Either::Left(self.inner.call(request))
             }

@@ -552,10 +552,12 @@ impl ScannerService for ScannerApi {
         &self,
         request: Request<pb::AcquireControlRequest>,
     ) -> Result<Response<pb::ControlLease>, Status> {
+        let caller = Caller::of(&request);
         let r = request.into_inner();
-        Ok(Response::new(lease_message(
-            self.leases.acquire(&r.holder, r.duration_s)?,
-        )))
+        let lease = self.leases.acquire(&r.holder, r.duration_s)?;
+        // The holder is checked printable (no control or formatting characters).
+        tracing::info!(caller = %caller.name, holder = %lease.holder, "control lease acquired");
+        Ok(Response::new(lease_message(lease)))
     }
 
     async fn renew_control(

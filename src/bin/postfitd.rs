@@ -71,7 +71,20 @@ fn main() -> ExitCode {
     let (settings, filter) = match configure(cli.config.as_deref()) {
         Ok(s) => s,
         Err(e) => {
-            eprintln!("postfitd: configuration: {e}");
+            // One line, whatever a value held: control characters (a newline, an
+            // escape sequence) are shown escaped, never written to the terminal.
+            let line: String = e
+                .to_string()
+                .chars()
+                .map(|c| {
+                    if c.is_control() {
+                        c.escape_debug().to_string()
+                    } else {
+                        c.to_string()
+                    }
+                })
+                .collect();
+            eprintln!("postfitd: configuration: {line}");
             return ExitCode::from(2);
         }
     };

@@ -600,6 +600,11 @@ fn check_config_checks_what_the_daemon_checks() {
     let (code, err) = check_config(None, &[("POSTFIT_LOGGING__FILTER", "nonsense[")]);
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("logging.filter"), "{err}");
+    // A value's control characters are shown escaped, on one line.
+    let (code, err) = check_config(None, &[("POSTFIT_DEVICE__CLOCK", "sun\u{1b}[2J\ndial")]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(!err.contains('\u{1b}'), "{err:?}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err:?}");
     let (code, err) = check_config(None, &[("RUST_LOG", "nonsense[")]);
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("RUST_LOG"), "{err}");
