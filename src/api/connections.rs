@@ -406,6 +406,18 @@ struct Held {
     _slot: Option<StreamSlot>,
 }
 
+/// A chunk of a large answer, holding its share of the budget while it is buffered.
+struct ReservedChunk {
+    bytes: Bytes,
+    _reservation: Arc<Reservation>,
+}
+
+impl AsRef<[u8]> for ReservedChunk {
+    fn as_ref(&self) -> &[u8] {
+        &self.bytes
+    }
+}
+
 /// A body that keeps [`Held`] until it ends or is dropped.
 struct HeldBody {
     inner: tonic::body::Body,
@@ -421,11 +433,29 @@ impl http_body::Body for HeldBody {
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<http_body::Frame<Bytes>, Status>>> {
         let polled = Pin::new(&mut self.inner).poll_frame(cx);
-        if let Poll::Ready(None) = polled {
-            // Sent: the budget and the slot are free again.
-            self.held = None;
+        match polled {
+            // The body has been handed over whole: the stream's slot and the request's
+            // place in flight are free. Its bytes may still wait in HTTP/2's send
+            // buffer for a client that does not read: each chunk holds the reservation
+            // until it is freed, so the budget counts them until then.
+            Poll::Ready(None) => {
+                self.held = None;
+                Poll::Ready(None)
+            }
+            Poll::Ready(Some(Ok(frame))) => {
+                let reservation = self.held.as_ref().and_then(|h| h._reservation.clone());
+                Poll::Ready(Some(Ok(match reservation {
+                    Some(reservation) => frame.map_data(|bytes| {
+                        Bytes::from_owner(ReservedChunk {
+                            bytes,
+                            _reservation: reservation,
+                        })
+                    }),
+                    None => frame,
+                })))
+            }
+            other => other,
         }
-        polled
     }
 
     fn is_end_stream(&self) -> bool {

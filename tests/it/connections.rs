@@ -252,3 +252,41 @@ async fn an_undecodable_request_answers_internal_as_grpc_specifies() {
         .unwrap();
     d.stop().await;
 }
+
+/// An answer larger than HTTP/2's window is handed whole to the connection's send
+/// buffer long before its client reads it: it stays counted until its bytes are
+/// freed, so a second one on the same unread connection is refused (each connection
+/// once escaped the budget with one answer: 12 connections held 1.1 GiB).
+#[tokio::test]
+async fn an_answer_waiting_in_the_send_buffer_still_counts_in_the_budget() {
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.scan.pixels = 192;
+        raw.scan.lines = 192;
+        // The largest frame then takes 1.23 MiB to answer: a 2 MiB budget holds one
+        // 192 × 192 answer (1.13 MiB reserved), not two.
+        raw.device.max_frame_mib = 4;
+        raw.server.max_response_mib_per_connection = 2;
+        raw.server.max_response_mib = 8;
+    })
+    .await;
+    let frame = common::frame(&mut d.scanner().await).await;
+    let tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
+    let (mut h2, connection) = h2::client::handshake(tcp).await.unwrap();
+    let driver = tokio::spawn(connection);
+    let get = pb::GetFrameRequest {
+        id: frame.id.clone(),
+        include_pixels: true,
+    };
+    let path = "/postfit.v1.ScannerService/GetFrame";
+    let first = call(&mut h2, path, &get).await;
+    assert_eq!(status_in_head(&first), None);
+    let second = call(&mut h2, path, &get).await;
+    assert_eq!(
+        status_in_head(&second),
+        Some(tonic::Code::ResourceExhausted as i32)
+    );
+    drop((first, second, h2));
+    driver.abort();
+    d.stop().await;
+}
