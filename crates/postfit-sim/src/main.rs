@@ -11,6 +11,9 @@
 //! - `postfit-sim slow-disk` starts the real daemon on loopback with every `fsync`
 //!   slowed and reports the device thread's lateness across a frame save
 //!   ([`crate::slow_disk`]).
+//! - `postfit-sim probe` plays an adversary against a running daemon on loopback
+//!   (answers with pixels never read, idle connections, the largest frame) and
+//!   reports what it answered and its memory ([`crate::probe`]).
 //! - `postfit-sim fig5` takes the paper's Fig. 5 through the daemon: one frame of the
 //!   same grating in each drive mode, side by side, with their figures ([`crate::fig5`]).
 //!
@@ -19,6 +22,7 @@
 //! | [`report`] | the comparison as rows, its timing, and the paper's figures as PNGs |
 //! | [`load`] | the load benchmark against the in-process daemon |
 //! | [`slow_disk`] | the device's lateness across a slowed frame save |
+//! | [`probe`] | an adversary against a running daemon, and the daemon's memory |
 //! | [`fig5`] | Fig. 5 through the daemon: the three drive modes side by side |
 //!
 //! `compare`, `plant`, `params` and `refine-sweep` use only `postfit-core`; `load` and
@@ -36,6 +40,7 @@ use crate::report::Row;
 
 mod fig5;
 mod load;
+mod probe;
 mod report;
 mod slow_disk;
 
@@ -71,6 +76,46 @@ enum Command {
     /// directory) with every fsync slowed, and report the device thread's lateness and
     /// a command's round trip while frames are saved.
     SlowDisk(SlowDiskArgs),
+    /// Play an adversary against a running daemon on loopback (virtual clock: the
+    /// probe takes its own frames): answers with pixels never read on one connection,
+    /// TCP connections that send nothing, and optionally the largest frame; reports
+    /// what the daemon answered and its memory (VmRSS, VmHWM).
+    Probe(ProbeArgs),
+}
+
+#[derive(Args)]
+struct ProbeArgs {
+    /// The daemon, HOST:PORT on loopback.
+    #[arg(long, value_name = "HOST:PORT")]
+    addr: std::net::SocketAddr,
+    /// The daemon's process id (default: the process listening on --addr's port).
+    #[arg(long, value_name = "PID")]
+    pid: Option<u32>,
+    /// Unread-answer cases, PIXELSxLINES:CALLS[@CONNECTIONS] (calls spread round-robin
+    /// over that many connections, default 1), comma-separated (empty: none).
+    #[arg(long, value_name = "CASES", default_value = "256x256:600,1024x1024:40")]
+    unread: String,
+    /// How long the unread answers are held before the adversary closes, s (0: at
+    /// once); its connections send nothing meanwhile.
+    #[arg(long, value_name = "S", default_value_t = 0.0)]
+    hold_s: f64,
+    /// Idle TCP connections that send nothing (0: none).
+    #[arg(long, value_name = "N", default_value_t = 500)]
+    idle: usize,
+    /// When to count the idle connections still open, s after the last connected.
+    #[arg(
+        long,
+        value_name = "S,S",
+        value_delimiter = ',',
+        default_value = "5,25"
+    )]
+    idle_check_s: Vec<f64>,
+    /// Also take the largest frame (2048 x 3072) and GetFrame it with its pixels.
+    #[arg(long)]
+    largest: bool,
+    /// Longest wait for one frame job, s.
+    #[arg(long, value_name = "S", default_value_t = 600.0)]
+    frame_timeout_s: f64,
 }
 
 #[derive(Args)]
@@ -400,6 +445,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Load(args) => load(args),
         Command::SlowDisk(args) => slow_disk(args),
         Command::Fig5(args) => fig5(args),
+        Command::Probe(args) => probe(args),
         Command::Params(args) => out(&toml::to_string_pretty(&ScannerParams {
             plant: PlantParams::preset(args.hysteresis.into()),
             ..ScannerParams::default()
@@ -491,6 +537,41 @@ fn fig5(args: Fig5Args) -> Result<()> {
     } else {
         out(&fig5::render_text(&rows))
     }
+}
+
+fn probe(args: ProbeArgs) -> Result<()> {
+    let secs = |what: &str, s: f64| -> Result<std::time::Duration> {
+        if !(s.is_finite() && s > 0.0 && s <= 3600.0) {
+            bail!("{what} {s}: give a time in (0, 3600] s");
+        }
+        Ok(std::time::Duration::from_secs_f64(s))
+    };
+    let config = probe::ProbeConfig {
+        addr: args.addr,
+        pid: args.pid,
+        unread: probe::parse_cases(&args.unread)?,
+        idle_connections: args.idle,
+        idle_checks: args
+            .idle_check_s
+            .iter()
+            .map(|&s| secs("--idle-check-s", s))
+            .collect::<Result<_>>()?,
+        hold: if args.hold_s == 0.0 {
+            std::time::Duration::ZERO
+        } else {
+            secs("--hold-s", args.hold_s)?
+        },
+        largest: args.largest,
+        frame_timeout: secs("--frame-timeout-s", args.frame_timeout_s)?,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the runtime")?;
+    let start = std::time::Instant::now();
+    let progress = |line: &str| eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64());
+    let report = runtime.block_on(probe::run(&config, &progress))?;
+    out(&probe::render_text(&report))
 }
 
 fn slow_disk(args: SlowDiskArgs) -> Result<()> {

@@ -32,7 +32,7 @@ use serde::Serialize;
 use postfit::config::{RawSettings, Settings};
 use postfit::device::ClockKind;
 
-mod client;
+pub(crate) mod client;
 mod daemon;
 mod frames;
 mod render;
