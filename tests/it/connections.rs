@@ -45,6 +45,25 @@ fn status_in_head(response: &http::Response<h2::RecvStream>) -> Option<i32> {
         .map(|v| v.to_str().unwrap().parse().unwrap())
 }
 
+/// A raw HTTP/2 connection to `d` that never reads an answer, the task driving it,
+/// and a GetFrame-with-pixels request for a fresh frame of `d`'s settings.
+async fn unread_connection(
+    d: &TestDaemon,
+) -> (
+    h2::client::SendRequest<Bytes>,
+    tokio::task::JoinHandle<Result<(), h2::Error>>,
+    pb::GetFrameRequest,
+) {
+    let frame = common::frame(&mut d.scanner().await).await;
+    let tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
+    let (h2, connection) = h2::client::handshake(tcp).await.unwrap();
+    let get = pb::GetFrameRequest {
+        id: frame.id,
+        include_pixels: true,
+    };
+    (h2, tokio::spawn(connection), get)
+}
+
 #[tokio::test]
 async fn a_connection_that_leaves_its_answers_unread_is_refused_past_its_budget() {
     let d = TestDaemon::start(|raw| {
@@ -56,16 +75,9 @@ async fn a_connection_that_leaves_its_answers_unread_is_refused_past_its_budget(
         raw.server.max_streams_per_connection = 300;
     })
     .await;
-    let frame = common::frame(&mut d.scanner().await).await;
     // 32 × 8 pixels: 8 KiB reserved an answer, 128 of them a MiB.
     let per_answer = 2 * 32 * 8 * 16;
-    let tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
-    let (mut h2, connection) = h2::client::handshake(tcp).await.unwrap();
-    let driver = tokio::spawn(connection);
-    let get = pb::GetFrameRequest {
-        id: frame.id.clone(),
-        include_pixels: true,
-    };
+    let (mut h2, driver, get) = unread_connection(&d).await;
     let path = "/postfit.v1.ScannerService/GetFrame";
     let mut unread = Vec::new();
     let mut refused = None;
@@ -270,14 +282,7 @@ async fn an_answer_waiting_in_the_send_buffer_still_counts_in_the_budget() {
         raw.server.max_response_mib = 8;
     })
     .await;
-    let frame = common::frame(&mut d.scanner().await).await;
-    let tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
-    let (mut h2, connection) = h2::client::handshake(tcp).await.unwrap();
-    let driver = tokio::spawn(connection);
-    let get = pb::GetFrameRequest {
-        id: frame.id.clone(),
-        include_pixels: true,
-    };
+    let (mut h2, driver, get) = unread_connection(&d).await;
     let path = "/postfit.v1.ScannerService/GetFrame";
     let first = call(&mut h2, path, &get).await;
     assert_eq!(status_in_head(&first), None);
