@@ -245,10 +245,7 @@ where
                 // observer role): who, what, from where. Reads are not logged.
                 let path = request.uri().path();
                 if required_role(path).is_some_and(|r| r > Role::Observer) {
-                    let peer = request
-                        .extensions()
-                        .get::<tonic::transport::server::TcpConnectInfo>()
-                        .and_then(tonic::transport::server::TcpConnectInfo::remote_addr);
+                    let peer = super::connections::peer(&request);
                     tracing::info!(caller = %caller.name, %path, ?peer, "command");
                 }
                 request.extensions_mut().insert(caller);

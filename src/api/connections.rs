@@ -402,7 +402,7 @@ impl Drop for InFlight {
 #[derive(Debug, Default)]
 struct Held {
     _in_flight: Option<InFlight>,
-    _reservation: Option<Arc<Reservation>>,
+    reservation: Option<Arc<Reservation>>,
     _slot: Option<StreamSlot>,
 }
 
@@ -443,7 +443,7 @@ impl http_body::Body for HeldBody {
                 Poll::Ready(None)
             }
             Poll::Ready(Some(Ok(frame))) => {
-                let reservation = self.held.as_ref().and_then(|h| h._reservation.clone());
+                let reservation = self.held.as_ref().and_then(|h| h.reservation.clone());
                 Poll::Ready(Some(Ok(match reservation {
                     Some(reservation) => frame.map_data(|bytes| {
                         Bytes::from_owner(ReservedChunk {
@@ -516,7 +516,7 @@ type ServiceFuture<E> =
     Pin<Box<dyn Future<Output = Result<Response<tonic::body::Body>, E>> + Send + 'static>>;
 
 /// The peer of a request, plaintext or TLS.
-fn peer<B>(request: &Request<B>) -> Option<SocketAddr> {
+pub(crate) fn peer<B>(request: &Request<B>) -> Option<SocketAddr> {
     let extensions = request.extensions();
     extensions
         .get::<TcpConnectInfo>()
@@ -595,7 +595,7 @@ where
         let future = self.inner.call(request);
         Box::pin(async move {
             let mut response = future.await?;
-            held._reservation = response.extensions_mut().remove::<Arc<Reservation>>();
+            held.reservation = response.extensions_mut().remove::<Arc<Reservation>>();
             Ok(response.map(|inner| {
                 tonic::body::Body::new(HeldBody {
                     inner,

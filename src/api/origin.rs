@@ -8,6 +8,8 @@
 
 use http::Uri;
 
+use super::error::quoted;
+
 /// What requests the daemon answers.
 #[derive(Debug, Clone)]
 pub struct OriginPolicy {
@@ -47,11 +49,6 @@ fn with_port(authority: &str, scheme_default: u16) -> String {
     }
 }
 
-/// Quoted for a refusal: short, printable.
-fn shown(text: &str) -> String {
-    super::error::quoted(text)
-}
-
 impl OriginPolicy {
     /// Whether a request addressed to `host` from a page of `origin` (either absent
     /// when the client did not send it) may be answered; the refusal's reason if not.
@@ -62,7 +59,7 @@ impl OriginPolicy {
         {
             return Err(format!(
                 "this daemon listens on loopback and answers only requests addressed to localhost, 127.0.0.1 or [::1], not {} (a web page whose name was pointed at this machine)",
-                shown(host)
+                quoted(host)
             ));
         }
         let Some(origin) = origin else {
@@ -87,7 +84,7 @@ impl OriginPolicy {
         } else {
             Err(format!(
                 "requests from web pages of {} are not allowed: only the daemon's own dashboard and the origins in server.cors_origins may call it",
-                shown(origin)
+                quoted(origin)
             ))
         }
     }

@@ -518,6 +518,19 @@ fn refine_sweep(args: SweepArgs) -> Result<()> {
     Ok(())
 }
 
+/// A runtime for a subcommand that drives a daemon, and its progress lines on stderr,
+/// timed from now.
+fn runtime_with_progress() -> Result<(tokio::runtime::Runtime, impl Fn(&str))> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the runtime")?;
+    let start = std::time::Instant::now();
+    Ok((runtime, move |line: &str| {
+        eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64())
+    }))
+}
+
 fn fig5(args: Fig5Args) -> Result<()> {
     let config = fig5::Fig5Config {
         out: args.out,
@@ -525,12 +538,7 @@ fn fig5(args: Fig5Args) -> Result<()> {
         lines: args.lines,
         seed: seed(args.seed)?,
     };
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("starting the runtime")?;
-    let start = std::time::Instant::now();
-    let progress = |line: &str| eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64());
+    let (runtime, progress) = runtime_with_progress()?;
     let rows = runtime.block_on(fig5::run(&config, &progress))?;
     if args.json {
         out(&format!("{}\n", serde_json::to_string_pretty(&rows)?))
@@ -564,12 +572,7 @@ fn probe(args: ProbeArgs) -> Result<()> {
         largest: args.largest,
         frame_timeout: secs("--frame-timeout-s", args.frame_timeout_s)?,
     };
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("starting the runtime")?;
-    let start = std::time::Instant::now();
-    let progress = |line: &str| eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64());
+    let (runtime, progress) = runtime_with_progress()?;
     let report = runtime.block_on(probe::run(&config, &progress))?;
     out(&probe::render_text(&report))
 }
@@ -592,12 +595,7 @@ fn slow_disk(args: SlowDiskArgs) -> Result<()> {
         frames: args.frames,
         timeout_s: args.timeout_s,
     };
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("starting the runtime")?;
-    let start = std::time::Instant::now();
-    let progress = |line: &str| eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64());
+    let (runtime, progress) = runtime_with_progress()?;
     let rows = runtime.block_on(slow_disk::run(&config, &progress))?;
     if args.json {
         for row in &rows {
@@ -640,12 +638,7 @@ fn load(args: LoadArgs) -> Result<()> {
         timeout_s: args.timeout_s,
     };
     config.validate()?;
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("starting the runtime")?;
-    let start = std::time::Instant::now();
-    let progress = |line: &str| eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64());
+    let (runtime, progress) = runtime_with_progress()?;
     let rows = runtime.block_on(load::run(&config, &progress))?;
     if args.json {
         for row in &rows {
