@@ -1,7 +1,7 @@
 # syntax=docker/dockerfile:1
 # postfitd in a container: one container per scanner, its data directory a volume.
 #
-#   docker build -t postfitd --build-arg POSTFIT_GIT_COMMIT=$(git rev-parse HEAD) .
+#   docker build -t postfitd --build-arg POSTFITD_GIT_COMMIT=$(git rev-parse HEAD) .
 #   docker run -d --name postfitd-a -p 127.0.0.1:50051:50051 -p 127.0.0.1:9464:9464 \
 #       -v postfit-a:/var/lib/postfit postfitd
 #
@@ -16,9 +16,9 @@ FROM rust:1.95-bookworm AS builder
 WORKDIR /src
 COPY . .
 # The commit each frame's metadata records (software.git_commit): the build context has
-# no .git/, so without `--build-arg POSTFIT_GIT_COMMIT=$(git rev-parse HEAD)` it says
+# no .git/, so without `--build-arg POSTFITD_GIT_COMMIT=$(git rev-parse HEAD)` it says
 # "unknown".
-ARG POSTFIT_GIT_COMMIT=
+ARG POSTFITD_GIT_COMMIT=
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
     --mount=type=cache,target=/usr/local/cargo/git \
     --mount=type=cache,target=/src/target \

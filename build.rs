@@ -1,5 +1,5 @@
 //! Captures the git commit the daemon is built from, for the frame files' `software`
-//! record: `POSTFIT_GIT_COMMIT` set in the environment (e.g. by a Docker build, whose
+//! record: `POSTFITD_GIT_COMMIT` set in the environment (e.g. by a Docker build, whose
 //! context has no `.git/`), else `git rev-parse HEAD`, else `unknown` (built outside a
 //! git checkout, or without git): never an error, never empty.
 
@@ -7,13 +7,13 @@ use std::path::PathBuf;
 use std::process::Command;
 
 fn main() {
-    println!("cargo:rerun-if-env-changed=POSTFIT_GIT_COMMIT");
+    println!("cargo:rerun-if-env-changed=POSTFITD_GIT_COMMIT");
     println!("cargo:rerun-if-changed=build.rs");
-    let commit = match std::env::var("POSTFIT_GIT_COMMIT") {
+    let commit = match std::env::var("POSTFITD_GIT_COMMIT") {
         Ok(given) if !given.trim().is_empty() => given.trim().to_owned(),
         _ => git_head().unwrap_or_else(|| "unknown".to_owned()),
     };
-    println!("cargo:rustc-env=POSTFIT_GIT_COMMIT={commit}");
+    println!("cargo:rustc-env=POSTFITD_GIT_COMMIT={commit}");
 }
 
 /// The commit checked out, watching the files that change with it (HEAD, the branch's

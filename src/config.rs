@@ -98,9 +98,15 @@ pub enum ConfigError {
 /// The prefix of the environment variables postfitd reads: `POSTFIT_<SECTION>__<KEY>`.
 pub const ENV_PREFIX: &str = "POSTFIT_";
 
-/// postfitctl's variables (`--addr`, `--token`, `--lease`): not daemon keys, so a
-/// shell that exports them for postfitctl can still start postfitd.
-pub const CLIENT_ENV: [&str; 3] = ["POSTFIT_ADDR", "POSTFIT_TOKEN", "POSTFIT_LEASE"];
+/// postfitctl's variables (`--addr`, `--token`, `--lease`) and the Python example's
+/// (`POSTFIT_STUBS`): not daemon keys, so a shell that exports them for a client can
+/// still start postfitd.
+pub const CLIENT_ENV: [&str; 4] = [
+    "POSTFIT_ADDR",
+    "POSTFIT_TOKEN",
+    "POSTFIT_LEASE",
+    "POSTFIT_STUBS",
+];
 
 /// The keys whose values are secrets, never shown in an error: everything under
 /// `[auth]` but a token's name and role.

@@ -146,7 +146,7 @@ pub struct Software {
     pub version: String,
     /// The git commit it was built from, or `unknown` when built outside a git
     /// checkout (e.g. the Docker build, whose context leaves `.git/` out) without
-    /// `POSTFIT_GIT_COMMIT` set.
+    /// `POSTFITD_GIT_COMMIT` set.
     pub git_commit: String,
 }
 
@@ -155,7 +155,7 @@ impl Software {
     pub fn this_build() -> Self {
         Self {
             version: env!("CARGO_PKG_VERSION").to_owned(),
-            git_commit: env!("POSTFIT_GIT_COMMIT").to_owned(),
+            git_commit: env!("POSTFITD_GIT_COMMIT").to_owned(),
         }
     }
 }

@@ -736,3 +736,23 @@ fn a_failed_start_creates_no_data_directory() {
         assert!(!data.exists(), "{what}: the data directory was created");
     }
 }
+
+/// `cargo run` hands the daemon the variables its build script set for the compiler
+/// (the git commit once went in as `POSTFIT_GIT_COMMIT`, an unknown key, and the
+/// README's first command stopped with a configuration error); and a shell set up for
+/// the clients (postfitctl's, the Python example's) must not stop the daemon either.
+#[test]
+fn what_cargo_run_and_the_clients_put_in_the_environment_is_not_configuration() {
+    let out = postfitd()
+        .env("POSTFITD_GIT_COMMIT", env!("POSTFITD_GIT_COMMIT"))
+        .env("POSTFIT_STUBS", "/tmp/stubs")
+        .env("POSTFIT_ADDR", "http://127.0.0.1:1")
+        .arg("check-config")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
