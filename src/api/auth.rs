@@ -245,8 +245,9 @@ where
                 // observer role): who, what, from where. Reads are not logged.
                 let path = request.uri().path();
                 if required_role(path).is_some_and(|r| r > Role::Observer) {
-                    let peer = super::connections::peer(&request);
-                    tracing::info!(caller = %caller.name, %path, ?peer, "command");
+                    let peer = super::connections::peer(&request)
+                        .map_or_else(|| "unknown".to_owned(), |p| p.to_string());
+                    tracing::info!(caller = %caller.name, %path, %peer, "command");
                 }
                 request.extensions_mut().insert(caller);
                 futures_util::future::Either::Left(self.inner.call(request))
