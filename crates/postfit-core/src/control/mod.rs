@@ -7,5 +7,5 @@ pub mod pid;
 pub mod stability;
 
 pub use line::{Half, LineError, ScanLine};
-pub use pid::{Pid, PidGains};
+pub use pid::{Pid, PidGains, PidSchedule, SchedulePoint};
 pub use stability::{LoopPlant, StabilityError, check_pid};

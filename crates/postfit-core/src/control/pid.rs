@@ -53,6 +53,149 @@ impl Default for PidGains {
     }
 }
 
+impl PidGains {
+    /// The gentle prescan tuning of slow lines: a tenth of [`Self::HIGH`]'s integral
+    /// gain and no derivative. Below about 3 lines/s the noise that the high-gain loop
+    /// feeds from the sensor into the drive slews faster than the scan itself, and
+    /// shakes the hysteresis thinner than the smooth fitted drive then meets
+    /// (BENCHMARKS.md, "The prescan schedule"); the gentle loop tracks a slow line
+    /// as well, with a tenth of the drive noise.
+    pub const GENTLE: Self = Self {
+        kp_v_per_um: 0.05,
+        ki_v_per_um_s: 5.0e3,
+        kd_v_s_per_um: 0.0,
+        derivative_filter_s: 20e-6,
+    };
+}
+
+/// One point of a prescan PID schedule: the gains from a line rate up to the next
+/// point's.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SchedulePoint {
+    /// The lowest line rate these gains serve, lines/s.
+    pub from_line_rate_hz: f64,
+    /// Proportional gain, V/µm.
+    pub kp_v_per_um: f64,
+    /// Integral gain, V/(µm·s).
+    pub ki_v_per_um_s: f64,
+    /// Derivative gain, V·s/µm (on the measurement).
+    pub kd_v_s_per_um: f64,
+    /// Time constant of the derivative's filter, s.
+    pub derivative_filter_s: f64,
+}
+
+impl SchedulePoint {
+    /// The point's gains from `from_line_rate_hz` on.
+    pub const fn new(from_line_rate_hz: f64, g: PidGains) -> Self {
+        Self {
+            from_line_rate_hz,
+            kp_v_per_um: g.kp_v_per_um,
+            ki_v_per_um_s: g.ki_v_per_um_s,
+            kd_v_s_per_um: g.kd_v_s_per_um,
+            derivative_filter_s: g.derivative_filter_s,
+        }
+    }
+
+    /// Its gains.
+    pub fn gains(&self) -> PidGains {
+        PidGains {
+            kp_v_per_um: self.kp_v_per_um,
+            ki_v_per_um_s: self.ki_v_per_um_s,
+            kd_v_s_per_um: self.kd_v_s_per_um,
+            derivative_filter_s: self.derivative_filter_s,
+        }
+    }
+}
+
+/// The default schedule: [`PidGains::GENTLE`] below 3 lines/s, [`PidGains::HIGH`]
+/// from 3 lines/s on (measured: BENCHMARKS.md, "The prescan schedule").
+pub const DEFAULT_SCHEDULE: [SchedulePoint; 2] = [
+    SchedulePoint::new(0.0, PidGains::GENTLE),
+    SchedulePoint::new(3.0, PidGains::HIGH),
+];
+
+/// The prescan's PID gains as a function of the line rate: the points of a schedule,
+/// or one set of gains at every rate when the operator gives them explicitly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PidSchedule {
+    /// The points, by rising `from_line_rate_hz`, the first from 0.
+    pub points: Vec<SchedulePoint>,
+    /// Explicit gains that override the points at every line rate.
+    pub fixed: Option<PidGains>,
+}
+
+impl Default for PidSchedule {
+    fn default() -> Self {
+        Self {
+            points: DEFAULT_SCHEDULE.to_vec(),
+            fixed: None,
+        }
+    }
+}
+
+impl PidSchedule {
+    /// One set of gains at every line rate.
+    pub fn fixed(gains: PidGains) -> Self {
+        Self {
+            points: DEFAULT_SCHEDULE.to_vec(),
+            fixed: Some(gains),
+        }
+    }
+
+    /// The gains for lines of `line_rate_hz`: the override, or the last point whose
+    /// `from_line_rate_hz` is at most the rate (the first point below every point).
+    pub fn gains(&self, line_rate_hz: f64) -> PidGains {
+        if let Some(g) = self.fixed {
+            return g;
+        }
+        self.points
+            .iter()
+            .rev()
+            .find(|p| p.from_line_rate_hz <= line_rate_hz)
+            .or(self.points.first())
+            .map_or(PidGains::HIGH, SchedulePoint::gains)
+    }
+
+    /// Every set of gains the schedule can give (each must close a stable loop).
+    pub fn all(&self) -> Vec<PidGains> {
+        match self.fixed {
+            Some(g) => vec![g],
+            None => self.points.iter().map(SchedulePoint::gains).collect(),
+        }
+    }
+
+    /// Checks the points' order: at least one, the first from 0 lines/s, rising.
+    ///
+    /// # Errors
+    /// A description of the first offence, naming the point (0-based).
+    pub fn check_points(&self) -> Result<(), String> {
+        let Some(first) = self.points.first() else {
+            return Err(
+                "the schedule has no point; give at least one, from_line_rate_hz = 0".into(),
+            );
+        };
+        if first.from_line_rate_hz != 0.0 {
+            return Err(format!(
+                "[0].from_line_rate_hz = {}: the first point must start at 0 lines/s",
+                first.from_line_rate_hz
+            ));
+        }
+        for (i, w) in self.points.windows(2).enumerate() {
+            if !(w[1].from_line_rate_hz.is_finite()
+                && w[1].from_line_rate_hz > w[0].from_line_rate_hz)
+            {
+                return Err(format!(
+                    "[{}].from_line_rate_hz = {}: the points must rise in from_line_rate_hz",
+                    i + 1,
+                    w[1].from_line_rate_hz
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// A PID controller in operation.
 #[derive(Debug, Clone)]
 pub struct Pid {
@@ -142,6 +285,27 @@ impl Pid {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_schedule_picks_the_last_point_at_or_below_the_rate() {
+        let s = PidSchedule::default();
+        assert_eq!(s.gains(0.25), PidGains::GENTLE);
+        assert_eq!(s.gains(2.99), PidGains::GENTLE);
+        assert_eq!(s.gains(3.0), PidGains::HIGH);
+        assert_eq!(s.gains(40.0), PidGains::HIGH);
+        assert!(s.check_points().is_ok());
+        // An override holds at every rate.
+        let f = PidSchedule::fixed(PidGains::LOW);
+        assert_eq!(f.gains(0.5), PidGains::LOW);
+        assert_eq!(f.gains(10.0), PidGains::LOW);
+        assert_eq!(f.all(), vec![PidGains::LOW]);
+        // Points that do not start at 0 or do not rise are named.
+        let mut bad = PidSchedule::default();
+        bad.points[1].from_line_rate_hz = 0.0;
+        assert!(bad.check_points().unwrap_err().starts_with("[1]."));
+        bad.points.clear();
+        assert!(bad.check_points().is_err());
+    }
     use crate::physics::{Plant, PlantParams};
 
     #[test]

@@ -247,6 +247,22 @@ mod tests {
     }
 
     #[test]
+    fn every_point_of_the_default_schedule_is_stable_on_both_plants() {
+        // Both plants share the linear dynamics the check sees; the check also runs
+        // the loop on the scanner model (ringing_rms: a stable loop settles).
+        let plant = default_plant();
+        for gains in super::super::PidSchedule::default().all() {
+            let radius = check_pid(&gains, &plant, DEFAULT_MARGIN).unwrap();
+            assert!(radius < 1.0 - DEFAULT_MARGIN, "{gains:?}: {radius}");
+            // A held loop: volts of sensor noise through the gains, not tens of volts.
+            assert!(
+                simulate(gains) < 5.0,
+                "{gains:?} does not hold on the model"
+            );
+        }
+    }
+
+    #[test]
     fn a_small_proportional_gain_alone_keeps_the_plants_own_poles() {
         // kp alone, small: the closed loop's slowest modes are the open plant's
         // (an analytic anchor). (Kp is not what limits this loop: at the resonance

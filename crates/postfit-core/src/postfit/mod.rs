@@ -5,18 +5,22 @@
 //!
 //! Nothing here touches hardware, threads or clocks; the caller feeds samples in.
 
+pub mod correction;
 pub mod fidelity;
 pub mod fit;
 pub mod prescan;
 pub mod refine;
 pub mod sequence;
+pub mod tracking;
 pub mod truth;
 
+pub use correction::Correction;
 pub use fidelity::ImageFidelity;
 pub use fit::{
     Fit, FitBasis, FitError, FitOptions, FitReport, OrderChoice, OrderResidual, Polynomial,
 };
 pub use prescan::{AveragedCycle, PrescanError, PrescanRecorder, PrescanSettings};
-pub use refine::{RefineSettings, refine, sensitivity_um_per_v};
+pub use refine::{Convergence, RefineSettings, Verdict, refine, sensitivity_um_per_v};
 pub use sequence::{LearningSequence, OpenLoopSequence, PrescanSequence};
+pub use tracking::{TrackingRecorder, TrackingReport};
 pub use truth::{TruthAccumulator, TruthMetrics};

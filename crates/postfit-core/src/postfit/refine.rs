@@ -15,15 +15,17 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::correction::{Correction, knots_for, residual_knots};
 use super::fit::{Fit, FitBasis, FitError};
 use super::prescan::AveragedCycle;
-use crate::control::Half;
+use crate::control::{Half, ScanLine};
 
 /// How the fit is refined.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RefineSettings {
-    /// Learning iterations after the fit (0 = none).
+    /// Most learning iterations after the fit (0 = none); the refinement stops
+    /// earlier once it has converged ([`Convergence`]).
     pub iterations: usize,
     /// Line periods run per iteration, the settling ones included.
     pub cycles: usize,
@@ -32,15 +34,19 @@ pub struct RefineSettings {
     pub settle_cycles: usize,
     /// Fraction of the measured error corrected per iteration.
     pub learning_gain: f64,
+    /// Smoothing window of the sampled correction, s (at least one resonance period
+    /// of the scanner: [`super::correction`]); 0 learns only the polynomials.
+    pub correction_window_s: f64,
 }
 
 impl Default for RefineSettings {
     fn default() -> Self {
         Self {
-            iterations: 2,
-            cycles: 3,
+            iterations: 8,
+            cycles: 2,
             settle_cycles: 1,
             learning_gain: 1.0,
+            correction_window_s: 5e-4,
         }
     }
 }
@@ -93,10 +99,262 @@ pub fn refine(
     })
 }
 
+/// One learning step of the whole drive: the polynomials corrected as [`refine`]
+/// does, and what they could not take up of the smoothed error added to the sampled
+/// correction ([`super::correction`]), which starts from zero when there is none.
+/// A `window` of 0 samples keeps the correction as it is.
+///
+/// # Errors
+/// As [`refine`].
+pub fn refine_drive(
+    basis: &FitBasis,
+    (fit, correction): (&Fit, Option<&Correction>),
+    error_um: &AveragedCycle,
+    line: &ScanLine,
+    learning_gain: f64,
+    window: usize,
+) -> Result<(Fit, Option<Correction>), FitError> {
+    let better = refine(basis, fit, error_um, line.range_um(), learning_gain)?;
+    if window == 0 {
+        return Ok((better, correction.cloned()));
+    }
+    let gain = learning_gain / sensitivity_um_per_v(fit, line.range_um());
+    let scaled = AveragedCycle {
+        forward: error_um.forward.iter().map(|e| gain * e).collect(),
+        backward: error_um.backward.iter().map(|e| gain * e).collect(),
+        cycles_used: error_um.cycles_used,
+    };
+    let change = Fit {
+        forward: difference(&better.forward, &fit.forward),
+        backward: difference(&better.backward, &fit.backward),
+        continuous: fit.continuous,
+    };
+    let knots = correction.map_or_else(
+        || knots_for(line.half_samples(), window),
+        |c| c.forward.len(),
+    );
+    let step = residual_knots(&scaled, &change, line, window, knots);
+    let mut next = correction
+        .cloned()
+        .unwrap_or_else(|| Correction::zero(knots));
+    for (c, d) in next.forward.iter_mut().zip(&step.forward) {
+        *c += d;
+    }
+    for (c, d) in next.backward.iter_mut().zip(&step.backward) {
+        *c += d;
+    }
+    Ok((better, Some(next)))
+}
+
+/// `a − b`, coefficient by coefficient.
+fn difference(a: &super::fit::Polynomial, b: &super::fit::Polynomial) -> super::fit::Polynomial {
+    let n = a.coefficients.len().max(b.coefficients.len());
+    let at = |p: &super::fit::Polynomial, k: usize| p.coefficients.get(k).copied().unwrap_or(0.0);
+    super::fit::Polynomial {
+        coefficients: (0..n).map(|k| at(a, k) - at(b, k)).collect(),
+    }
+}
+
+/// An error that no longer falls by at least this fraction of the best so far has
+/// stopped improving.
+pub const MIN_IMPROVEMENT: f64 = 0.15;
+
+/// What the stopping rule makes of the error measured after an iteration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Verdict {
+    /// Go on learning.
+    Continue,
+    /// Stop: the error reached the noise floor it is measured through.
+    AtNoiseFloor,
+    /// Stop: the error fell by less than [`MIN_IMPROVEMENT`] of the best.
+    StoppedImproving,
+    /// Fail: the error grew over two iterations in a row.
+    Diverged {
+        /// The iteration (1-based) whose error was the second rise.
+        iteration: usize,
+        /// The errors of the three iterations, the oldest first, µm.
+        errors_um: [f64; 3],
+    },
+}
+
+/// The stopping rule of a refinement: fed the error measured of each drive in turn
+/// (the prescan's fit first), it says when to stop; the drive to keep is the best.
+///
+/// - an error within [`super::tracking::K_FLOOR`] noise floors is as good as the
+///   sensor can tell: stop;
+/// - an error below the last one that fell by less than [`MIN_IMPROVEMENT`] of the
+///   best so far has converged: stop;
+/// - an error above the last one goes on once (one rise can be the hysteresis
+///   settling into the new drive); a second rise in a row that leaves the error more
+///   than [`MIN_IMPROVEMENT`] above where the rises began diverges: fail.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Convergence {
+    /// Every error measured, in order, µm.
+    errors_um: Vec<f64>,
+}
+
+impl Convergence {
+    /// A rule that has seen nothing.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The errors measured so far, in order, µm.
+    pub fn errors_um(&self) -> &[f64] {
+        &self.errors_um
+    }
+
+    /// The index of the lowest error measured (the best drive), if any.
+    pub fn best(&self) -> Option<usize> {
+        (0..self.errors_um.len()).min_by(|&a, &b| self.errors_um[a].total_cmp(&self.errors_um[b]))
+    }
+
+    /// Records the error of the next drive, measured through `noise_floor_um`, and
+    /// judges it.
+    pub fn push(&mut self, error_um: f64, noise_floor_um: f64) -> Verdict {
+        let best_before = self.best().map(|i| self.errors_um[i]);
+        self.errors_um.push(error_um);
+        let e = &self.errors_um;
+        let n = e.len();
+        if n >= 3 && e[n - 1] > e[n - 2] && e[n - 2] > e[n - 3] {
+            if e[n - 1] > (1.0 + MIN_IMPROVEMENT) * e[n - 3] {
+                return Verdict::Diverged {
+                    iteration: n - 1,
+                    errors_um: [e[n - 3], e[n - 2], e[n - 1]],
+                };
+            }
+            return Verdict::StoppedImproving;
+        }
+        if error_um <= super::tracking::K_FLOOR * noise_floor_um {
+            return Verdict::AtNoiseFloor;
+        }
+        if n >= 2 && error_um > e[n - 2] {
+            return Verdict::Continue;
+        }
+        match best_before {
+            Some(best) if error_um > (1.0 - MIN_IMPROVEMENT) * best => Verdict::StoppedImproving,
+            _ => Verdict::Continue,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::postfit::fit::Polynomial;
+
+    #[test]
+    fn the_stopping_rule_on_known_error_sequences() {
+        // Geometric convergence to a floor of 10 nm, measured through a 1 nm floor.
+        let mut rule = Convergence::new();
+        let seq = [1.0, 0.3, 0.1, 0.04, 0.02, 0.019];
+        let verdicts: Vec<Verdict> = seq.iter().map(|&e| rule.push(e, 0.001)).collect();
+        assert!(
+            verdicts[..5].iter().all(|v| *v == Verdict::Continue),
+            "{verdicts:?}"
+        );
+        assert_eq!(verdicts[5], Verdict::StoppedImproving);
+        assert_eq!(rule.best(), Some(5));
+        // An error within K_FLOOR noise floors stops at once.
+        let mut rule = Convergence::new();
+        assert_eq!(rule.push(0.5, 0.01), Verdict::Continue);
+        assert_eq!(rule.push(0.039, 0.01), Verdict::AtNoiseFloor);
+        // One rise goes on; a fall after it that is no better than the best stops,
+        // and the best stays the drive before the rise.
+        let mut rule = Convergence::new();
+        rule.push(0.2, 0.0);
+        assert_eq!(rule.push(0.25, 0.0), Verdict::Continue);
+        assert_eq!(rule.push(0.22, 0.0), Verdict::StoppedImproving);
+        assert_eq!(rule.best(), Some(0));
+        // Two rises in a row by more than MIN_IMPROVEMENT diverge, naming the
+        // iteration and the three errors; two small ones only stop.
+        let mut rule = Convergence::new();
+        rule.push(0.2, 0.0);
+        rule.push(0.25, 0.0);
+        assert_eq!(
+            rule.push(0.4, 0.0),
+            Verdict::Diverged {
+                iteration: 2,
+                errors_um: [0.2, 0.25, 0.4]
+            }
+        );
+        let mut rule = Convergence::new();
+        rule.push(0.2, 0.0);
+        rule.push(0.21, 0.0);
+        assert_eq!(rule.push(0.22, 0.0), Verdict::StoppedImproving);
+        // A NaN error (a blind sensor) never counts as converged.
+        let mut rule = Convergence::new();
+        assert_eq!(rule.push(f64::NAN, 0.01), Verdict::Continue);
+    }
+
+    #[test]
+    fn a_known_inverse_is_recovered_beyond_what_the_polynomial_carries() {
+        // A static linear scanner x = 0.1·v − 1 (inverse v = 10·(x + 1)), asked for a
+        // triangle with a bump after each turnaround that no order-5 polynomial
+        // carries. The exact drive is the inverse of that reference; the learning must
+        // find it to within the smoothing of its window.
+        let line = ScanLine::new(100_000.0, 20.0, 10.0, 18.0).unwrap(); // 5000 samples
+        let basis = FitBasis::for_line(&line);
+        let half = line.half_samples();
+        let bump = |u: f64| 0.3 * (-((u + 0.9) / 0.05).powi(2)).exp();
+        let wanted = |k: usize| {
+            let (h, j) = line.locate(k);
+            let u = line.phase(j);
+            line.reference_at(h, u) + bump(u)
+        };
+        let inverse: Vec<f64> = (0..line.samples())
+            .map(|k| 10.0 * (wanted(k) + 1.0))
+            .collect();
+        let fit = Fit {
+            forward: Polynomial {
+                coefficients: vec![110.0, 90.0, 0.0, 0.0, 0.0, 0.0],
+            },
+            backward: Polynomial {
+                coefficients: vec![110.0, -90.0, 0.0, 0.0, 0.0, 0.0],
+            },
+            continuous: false,
+        };
+        let window = 50;
+        let run = |window: usize| {
+            let (mut f, mut c) = (fit.clone(), None);
+            for _ in 0..6 {
+                let table = crate::postfit::correction::drive_line(&f, c.as_ref(), &line);
+                let e: Vec<f64> = (0..line.samples())
+                    .map(|k| wanted(k) - (0.1 * table[k] - 1.0))
+                    .collect();
+                let error = AveragedCycle {
+                    forward: e[..half].to_vec(),
+                    backward: e[half..].to_vec(),
+                    cycles_used: 1,
+                };
+                (f, c) =
+                    refine_drive(&basis, (&f, c.as_ref()), &error, &line, 1.0, window).unwrap();
+            }
+            let table = crate::postfit::correction::drive_line(&f, c.as_ref(), &line);
+            let rms = (table
+                .iter()
+                .zip(&inverse)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f64>()
+                / table.len() as f64)
+                .sqrt();
+            (rms, c)
+        };
+        let (polynomial_only, none) = run(0);
+        let (with_correction, some) = run(window);
+        assert!(none.is_none());
+        assert_eq!(some.unwrap().forward.len(), 2 * half / window);
+        // The polynomial leaves the bump (≈ 3 V high, 1 V RMS-ish over its width);
+        // the correction recovers the inverse to the smoothing's blur of it.
+        assert!(
+            polynomial_only > 0.3,
+            "polynomial only: {polynomial_only} V RMS"
+        );
+        assert!(
+            with_correction < 0.1 * polynomial_only,
+            "{with_correction} V RMS vs {polynomial_only}"
+        );
+    }
 
     #[test]
     fn a_linear_scanner_is_corrected_in_one_step() {
