@@ -730,6 +730,27 @@ impl Settings {
     /// thread checks again against what the scanner reports when it starts).
     fn check_prescan_pid(raw: &RawSettings) -> Result<(), ConfigError> {
         use postfit_core::control::stability::{self, StabilityError};
+        let schedule = raw.device.prescan_schedule();
+        let (section, points): (&str, Vec<(Option<usize>, _)>) = match raw.device.prescan_pid {
+            Some(g) => ("device.prescan_pid", vec![(None, g)]),
+            None => {
+                schedule
+                    .check_points()
+                    .map_err(|message| ConfigError::Invalid {
+                        key: "device.prescan_pid_schedule".into(),
+                        message,
+                    })?;
+                (
+                    "device.prescan_pid_schedule",
+                    schedule
+                        .all()
+                        .into_iter()
+                        .enumerate()
+                        .map(|(i, g)| (Some(i), g))
+                        .collect(),
+                )
+            }
+        };
         let info = crate::device::backend::expected_info(&raw.device.kind, &raw.simulator)
             .map_err(|e| ConfigError::Invalid {
                 key: "device.kind".into(),
@@ -738,24 +759,26 @@ impl Settings {
         let Some(plant) = crate::device::loop_plant(&info) else {
             return Ok(());
         };
-        stability::check_pid(&raw.device.prescan_pid, &plant, stability::DEFAULT_MARGIN)
-            .map(|_| ())
-            .map_err(|e| {
+        for (index, gains) in points {
+            let at = index.map_or(String::new(), |i| format!("[{i}]"));
+            stability::check_pid(&gains, &plant, stability::DEFAULT_MARGIN).map_err(|e| {
                 let key = match &e {
                     StabilityError::NotANumber { name, .. }
                         if !name.ends_with("_hz")
                             && *name != "damping"
                             && *name != "gain_um_per_v" =>
                     {
-                        format!("device.prescan_pid.{name}")
+                        format!("{section}{at}.{name}")
                     }
-                    _ => "device.prescan_pid".to_string(),
+                    _ => format!("{section}{at}"),
                 };
                 ConfigError::Invalid {
                     key,
                     message: e.to_string(),
                 }
-            })
+            })?;
+        }
+        Ok(())
     }
 
     /// The limits of the simulated scanner these settings describe (the device thread
@@ -985,7 +1008,13 @@ mod tests {
     fn the_prescan_pid_is_a_setting_checked_for_stability() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("pid.toml");
-        // The shipped tuning, written out, is the default.
+        // No gains given: the schedule, gentle below 3 lines/s.
+        let s = Settings::load_from(None, no_env()).unwrap();
+        assert_eq!(s.raw.device.prescan_pid, None);
+        let schedule = s.raw.device.prescan_schedule();
+        assert_eq!(schedule.gains(1.0), postfit_core::control::PidGains::GENTLE);
+        assert_eq!(schedule.gains(4.0), postfit_core::control::PidGains::HIGH);
+        // Explicit gains, written out, override it at every rate.
         std::fs::write(
             &path,
             "[device.prescan_pid]\nkp_v_per_um = 0.05\nki_v_per_um_s = 5.0e4\nkd_v_s_per_um = 3.5e-4\nderivative_filter_s = 20e-6\n",
@@ -994,6 +1023,10 @@ mod tests {
         let s = Settings::load_from(Some(&path), no_env()).unwrap();
         assert_eq!(
             s.raw.device.prescan_pid,
+            Some(postfit_core::control::PidGains::HIGH)
+        );
+        assert_eq!(
+            s.raw.device.prescan_schedule().gains(0.5),
             postfit_core::control::PidGains::HIGH
         );
         // Ten times the derivative gain: the loop rings up at the resonance.
@@ -1013,6 +1046,37 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("kp"), "{err}");
+    }
+
+    #[test]
+    fn a_schedule_in_a_file_replaces_the_built_in_one_and_each_point_is_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("schedule.toml");
+        let point = |from: f64, ki: f64, kd: f64| {
+            format!(
+                "[[device.prescan_pid_schedule]]\nfrom_line_rate_hz = {from:?}\nkp_v_per_um = 0.05\nki_v_per_um_s = {ki:?}\nkd_v_s_per_um = {kd:?}\nderivative_filter_s = 2e-5\n"
+            )
+        };
+        // One point: the whole schedule, at every rate.
+        std::fs::write(&path, point(0.0, 2.0e4, 1e-4)).unwrap();
+        let s = Settings::load_from(Some(&path), no_env()).unwrap();
+        let schedule = s.raw.device.prescan_schedule();
+        assert_eq!(schedule.points.len(), 1);
+        assert_eq!(schedule.gains(0.5).ki_v_per_um_s, 2.0e4);
+        assert_eq!(schedule.gains(20.0).ki_v_per_um_s, 2.0e4);
+        // An unstable second point is named by its index.
+        std::fs::write(&path, point(0.0, 5.0e3, 0.0) + &point(3.0, 5.0e4, 3.5e-3)).unwrap();
+        let err = Settings::load_from(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("device.prescan_pid_schedule[1]: "), "{err}");
+        assert!(err.contains("unstable"), "{err}");
+        // Points must start at 0 and rise.
+        std::fs::write(&path, point(1.0, 5.0e3, 0.0)).unwrap();
+        let err = Settings::load_from(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("device.prescan_pid_schedule: "), "{err}");
     }
 
     #[test]

@@ -314,7 +314,7 @@ pub async fn run_with(
         max_frame_bytes: raw.device.max_frame_mib << 20,
         max_message_bytes: crate::api::MESSAGE_PIXEL_BYTES,
         faults: raw.faults.clone(),
-        prescan_pid: raw.device.prescan_pid,
+        prescan_pid: raw.device.prescan_schedule(),
     };
     // Shutdown reaches the device at once: the running job is cancelled and the
     // scanner parked while the server drains.

@@ -13,7 +13,8 @@ use std::time::SystemTime;
 
 use serde::{Deserialize, Serialize};
 
-use postfit_core::postfit::{Fit, ImageFidelity, OrderResidual, TruthMetrics};
+use postfit_core::control::ScanLine;
+use postfit_core::postfit::{Correction, Fit, ImageFidelity, OrderResidual, TruthMetrics};
 use postfit_core::scan::ScanSettings;
 
 use crate::device::ClockKind;
@@ -48,12 +49,65 @@ pub struct FitRecord {
     pub residual: OrderResidual,
     /// Whether later frames keep it.
     pub locked: bool,
-    /// Learning iterations it was refined by.
+    /// Learning iterations its refinement ran (sensor-on open-loop passes).
     pub refinements: usize,
     /// Restored from disk at start: made in an earlier session, on another device
     /// clock, so its age is unknown (an `if_older_than` policy refits).
     #[serde(default, skip_serializing)]
     pub restored: bool,
+    /// The learned correction beyond the polynomials, added to their drive (`None`:
+    /// the polynomials alone).
+    #[serde(default)]
+    pub correction: Option<Correction>,
+    /// How the refinement went (`None`: none ran, or a fit saved before it was kept).
+    #[serde(default)]
+    pub refinement: Option<Refinement>,
+}
+
+impl FitRecord {
+    /// The drive over one line of `line`: the polynomials and the correction, V.
+    pub fn drive_line(&self, line: &ScanLine) -> Vec<f64> {
+        postfit_core::postfit::correction::drive_line(&self.fit, self.correction.as_ref(), line)
+    }
+}
+
+/// Why a refinement stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefinementStop {
+    /// The error reached the noise floor it is measured through.
+    AtNoiseFloor,
+    /// The error stopped improving.
+    Converged,
+    /// The most iterations allowed (`refine_iterations`) ran.
+    MaxIterations,
+}
+
+/// The record of one refinement: the error of each drive it measured, and how it
+/// began and ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Refinement {
+    /// The smoothed, cycle-averaged error `reference − reading` of each drive
+    /// measured, in order, µm: the first is the drive it started from (the prescan's
+    /// fit, or that fit with the correction carried from the previous frame).
+    pub errors_um: Vec<f64>,
+    /// Which of them is the drive kept (0-based); `None` when the last correction,
+    /// made after the last measurement, was kept (the iterations ran out while the
+    /// error still fell).
+    pub kept: Option<usize>,
+    /// Why it stopped.
+    pub stop: RefinementStop,
+    /// The noise the errors are measured through (the sensor's σ after the
+    /// averaging and smoothing), µm.
+    pub noise_floor_um: f64,
+    /// Whether it started from the correction learned on the previous frame of the
+    /// same line.
+    pub carried: bool,
+    /// A carried correction that no longer held, and was dropped for a fresh
+    /// refinement: what it measured against what the previous frame ended at.
+    pub carried_rejected: Option<String>,
+    /// Device time the refinement took, s.
+    pub duration_s: f64,
 }
 
 /// A stored frame's metadata (the frame's JSON file).

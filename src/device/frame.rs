@@ -145,12 +145,12 @@ impl Device {
             sensing
         };
         let mut drive = match (&record, mode) {
-            (Some(record), _) => Drive::Table(record.fit.drive_line(&line)),
+            (Some(record), _) => Drive::Table(record.drive_line(&line)),
             (None, DriveMode::OpenLoop) => Drive::Table(self.linear_drive(&line)?),
             (None, _) => {
                 let dt = 1.0 / self.info.sample_rate_hz;
                 let pid = Pid::new(
-                    self.config.prescan_pid,
+                    self.config.prescan_pid.gains(line.line_rate_hz()),
                     dt,
                     self.info.drive_min_v,
                     self.info.drive_max_v,

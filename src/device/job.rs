@@ -8,27 +8,43 @@ use crate::acquisition::truth::{TRUTH_EXTRA, TRUTH_X_RETRACE, TRUTH_X_TRACE, tru
 use crate::acquisition::{BuildFrame, ChannelImage, FrameContent};
 use crate::records::TruthJson;
 use postfit_core::control::{Half, ScanLine};
-use postfit_core::postfit::FitError;
 use postfit_core::postfit::{Fit, OrderResidual, Polynomial};
+use postfit_core::postfit::{FitError, TrackingReport};
 use postfit_core::scan::RefitPolicy;
 use std::time::SystemTime;
 
 impl Device {
-    /// A fault when an RMS tracking error is not a number or above
-    /// `faults.max_tracking_error_pct` of the range. A working high-gain loop tracks to
-    /// ≈ 0.3 %; the default 5 % is far outside that and far below the tens of percent
-    /// of a saturated sensor or a stuck drive.
+    /// A fault when the scanner's own tracking error (cycle-averaged and smoothed, so
+    /// that the sensor's noise is left out: [`TrackingReport`]) is not a number or
+    /// above what is allowed: `faults.max_tracking_error_pct` of the range, or
+    /// [`K_FLOOR`](postfit_core::postfit::tracking::K_FLOOR) noise floors where the
+    /// sensor's noise leaves more than that (a small range). A working loop tracks
+    /// to ≈ 0.3 %; a saturated sensor, a stuck drive or a range beyond the stroke
+    /// show tens of percent.
     pub(super) fn check_tracking(
         &self,
-        rms_um: f64,
+        report: &TrackingReport,
         line: &ScanLine,
         what: &str,
     ) -> Result<(), Stop> {
         let max_pct = self.config.faults.max_tracking_error_pct;
-        let pct = 100.0 * rms_um / line.range_um();
-        if rms_um.is_nan() || pct > max_pct {
+        let range = line.range_um();
+        let rms_um = report.averaged_rms_um;
+        if rms_um.is_nan() || !report.tracked(range, max_pct) {
+            let pct = 100.0 * rms_um / range;
+            let allowed_um = report.allowed_um(range, max_pct);
+            let by_noise = if allowed_um > max_pct / 100.0 * range {
+                format!(
+                    ", or {:.1} % left by the sensor's noise (σ ≈ {:.0} nm, {:.1} nm after averaging)",
+                    100.0 * allowed_um / range,
+                    1e3 * report.sensor_noise_um,
+                    1e3 * report.noise_floor_um
+                )
+            } else {
+                String::new()
+            };
             return Err(Stop::Fault(format!(
-                "{what}: RMS tracking error {rms_um:.3} µm ({pct:.1} % of the range, at most {max_pct} % allowed by faults.max_tracking_error_pct); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke"
+                "{what}: RMS tracking error {rms_um:.3} µm ({pct:.1} % of the range, at most {max_pct} % allowed by faults.max_tracking_error_pct{by_noise}); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke"
             )));
         }
         Ok(())
@@ -93,7 +109,7 @@ impl Device {
                 }
                 _ => DeviceError::InvalidFit(e.to_string()),
             })?;
-        self.check_slew(&fit, &line)?;
+        self.check_slew(&fit.drive_line(&line), &line)?;
         let order = fit.order();
         let record = FitRecord {
             fit,
@@ -110,6 +126,8 @@ impl Device {
             locked: lock,
             refinements: 0,
             restored: false,
+            correction: None,
+            refinement: None,
         };
         self.install_fit(record.clone());
         Ok(record)
@@ -144,8 +162,7 @@ impl Device {
     /// Refuses an override whose drive would change faster than the amplifier's slew
     /// limit anywhere on the line (within a half, or in the jump at a turnaround):
     /// the device would cut such steps, so the scan would not be the one asked for.
-    pub(super) fn check_slew(&self, fit: &Fit, line: &ScanLine) -> Result<(), DeviceError> {
-        let table = fit.drive_line(line);
+    pub(super) fn check_slew(&self, table: &[f64], line: &ScanLine) -> Result<(), DeviceError> {
         let n = table.len();
         let (k, step) = (0..n)
             .map(|k| (k, (table[(k + 1) % n] - table[k]).abs()))

@@ -201,6 +201,19 @@ pub struct PrescanRecord {
     /// device thread, s: on the real-time clock the device waits that long.
     #[serde(default)]
     pub fit_compute_s: f64,
+    /// RMS of the cycle-averaged, smoothed `reference − measured`: the scanner's own
+    /// tracking error, the sensor's noise left out, µm (`None` in older records).
+    #[serde(default)]
+    pub tracking_averaged_um: Option<f64>,
+    /// The sensor's noise σ estimated from the prescan's readings, µm.
+    #[serde(default)]
+    pub sensor_noise_um: Option<f64>,
+    /// The PID gains the prescan ran with (the schedule's, or the override).
+    #[serde(default)]
+    pub gains: Option<postfit_core::control::PidGains>,
+    /// The refinement that followed it.
+    #[serde(default)]
+    pub refinement: Option<crate::records::Refinement>,
 }
 
 /// The daemon's and scanner's state, as published after every change.

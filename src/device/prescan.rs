@@ -6,16 +6,58 @@
 //! reading sets sample `n + 1`'s drive. Refinement's drive does not depend on its
 //! readings within a cycle, but the learning sequence consumes them as they come, so
 //! it steps too.
+//!
+//! The gates judge the scanner, not its sensor ([`postfit_core::postfit::tracking`]):
+//! the sensor's noise is estimated from the prescan's readings, and the tracking error
+//! is judged cycle-averaged and smoothed. The refinement runs until its stopping rule
+//! ([`Convergence`]) says it has converged, at most `refine_iterations` times, and
+//! keeps the best drive it measured. What it learned beyond the prescan's fit is
+//! carried to the next frame of the same line ([`Learned`]), checked by the first
+//! learning pass, and dropped for a fresh refinement when it no longer holds.
 
 use std::time::SystemTime;
 
 use super::phase::Phase;
 use super::thread::{Device, Stop};
 use super::{FitRecord, FitSource, PrescanRecord, ScannerState};
-use postfit_core::control::{Pid, ScanLine};
+use crate::records::{Refinement, RefinementStop};
+use postfit_core::control::{Pid, PidGains, ScanLine};
+use postfit_core::postfit::correction::correction_window;
+use postfit_core::postfit::refine::refine_drive;
+use postfit_core::postfit::tracking::{K_FLOOR, smoothed_rms_um, smoothing_window};
 use postfit_core::postfit::{
-    AveragedCycle, Fit, FitReport, LearningSequence, PrescanSequence, refine,
+    AveragedCycle, Convergence, Correction, Fit, FitReport, LearningSequence, Polynomial,
+    PrescanSequence, TrackingRecorder, TrackingReport, Verdict,
 };
+
+/// A carried correction holds when its first pass measures at most this many times
+/// the error the previous frame's refinement ended at (plus the noise floor's
+/// allowance); past that the scanner has changed, and the refinement starts afresh.
+const CARRY_TOLERANCE: f64 = 2.0;
+
+/// What a refinement learned beyond its prescan's fit, for the next frame of the
+/// same line: its polynomials' change and its sampled correction.
+#[derive(Debug, Clone)]
+pub(crate) struct Learned {
+    /// The settings of the line it was learned on (range, offset, line rate).
+    settings: postfit_core::scan::ScanSettings,
+    /// The kept drive's polynomials less the prescan's fit, V.
+    delta: Fit,
+    /// The sampled correction kept.
+    correction: Option<Correction>,
+    /// The error the kept drive measured (or the last one measured), µm.
+    final_error_um: f64,
+}
+
+/// The drive a refinement ends with, and its record.
+struct Refined {
+    /// The polynomials.
+    fit: Fit,
+    /// The sampled correction.
+    correction: Option<Correction>,
+    /// How it went.
+    record: Option<Refinement>,
+}
 
 /// The slowest closed-loop approach to a line's start, µm/s: the whole stroke (20 µm
 /// on the simulator) in 2 s at most, well within what the high-gain loop tracks.
@@ -27,8 +69,10 @@ struct Recorded {
     average: AveragedCycle,
     /// Device time the recording took, s.
     duration_s: f64,
-    /// RMS of `reference − measured` over the recorded cycles, µm.
-    tracking_rms_um: f64,
+    /// How the loop tracked, and the sensor's noise, from the kept cycles.
+    tracking: TrackingReport,
+    /// The gains it ran with.
+    gains: PidGains,
 }
 
 impl Device {
@@ -77,14 +121,17 @@ impl Device {
         let report = self.fit_average(line, &recorded.average)?;
         let fit_compute_s = fit_clock.elapsed().as_secs_f64();
         let prescan_id = self.next_prescan_id();
-        let fit = self.refine_fit(line, report.fit.clone())?;
+        let refined = self.refine_fit(line, report.fit.clone(), &recorded.tracking)?;
+        let fit = refined.fit;
+        let table =
+            postfit_core::postfit::correction::drive_line(&fit, refined.correction.as_ref(), line);
         // A fit the amplifier cannot follow would be cut on every line of the frame.
-        self.check_slew(&fit, line).map_err(|e| {
+        self.check_slew(&table, line).map_err(|e| {
             Stop::Fault(format!(
                 "the fitted drive is too steep for the amplifier: {e}"
             ))
         })?;
-        let refine_settings = self.settings.refine();
+        let refinements = refined.record.as_ref().map_or(0, |r| r.errors_um.len());
         self.remember_prescan(PrescanRecord {
             id: prescan_id.clone(),
             average: recorded.average,
@@ -93,9 +140,13 @@ impl Device {
             duration_s: recorded.duration_s,
             started_device_s: started,
             settings: self.settings.clone(),
-            tracking_rms_um: recorded.tracking_rms_um,
+            tracking_rms_um: recorded.tracking.raw_rms_um,
             fit_duration_s: self.io.time_s() - started - recorded.duration_s,
             fit_compute_s,
+            tracking_averaged_um: Some(recorded.tracking.averaged_rms_um),
+            sensor_noise_um: Some(recorded.tracking.sensor_noise_um),
+            gains: Some(recorded.gains),
+            refinement: refined.record.clone(),
         });
         if let Some(job) = &mut self.job {
             job.prescan_id = Some(prescan_id.clone());
@@ -109,8 +160,10 @@ impl Device {
             settings: self.settings.clone(),
             residual: report.residual,
             locked: false,
-            refinements: refine_settings.iterations,
+            refinements,
             restored: false,
+            correction: refined.correction,
+            refinement: refined.record,
         });
         // The scanner tracked and fitted: whatever fault there was is gone.
         if let Some(fault) = self.fault.take() {
@@ -149,7 +202,7 @@ impl Device {
         let dt = 1.0 / self.info.sample_rate_hz;
         let steps = (((to - from).abs() / speed_um_per_s / dt).ceil() as usize).max(1);
         let mut pid = Pid::new(
-            self.config.prescan_pid,
+            self.prescan_gains(line),
             dt,
             self.info.drive_min_v,
             self.info.drive_max_v,
@@ -165,14 +218,21 @@ impl Device {
         Ok(())
     }
 
+    /// The prescan PID's gains for `line`: the schedule's point for its line rate, or
+    /// the operator's explicit gains.
+    pub(super) fn prescan_gains(&self, line: &ScanLine) -> PidGains {
+        self.config.prescan_pid.gains(line.line_rate_hz())
+    }
+
     /// The PID prescan: runs the sequence closed-loop, checks the slew limit did not
     /// cut the recorded drive and that the loop tracked, and returns the average.
     fn record_prescan(&mut self, line: &ScanLine, started: f64) -> Result<Recorded, Stop> {
         let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
         let settings = self.settings.prescan();
+        let gains = self.prescan_gains(line);
         let mut seq = PrescanSequence::new(
             line,
-            self.config.prescan_pid,
+            gains,
             settings,
             (min_v, max_v),
             self.io.drive_v,
@@ -183,17 +243,16 @@ impl Device {
         // Cuts count from the first recorded cycle: the dropped first cycle may start
         // with a step from the approach's last drive.
         let mut cut_before = self.io.slew_limited_samples;
-        let (mut k, mut tracking_ss, mut tracking_n) = (0usize, 0.0, 0usize);
+        let mut tracking = TrackingRecorder::new(line.samples(), settings.discard_cycles);
+        let mut k = 0usize;
         let record_from = settings.discard_cycles * line.samples();
         while let Some(v) = {
             let reading = self.reading("during the prescan")?;
             if k == record_from {
                 cut_before = self.io.slew_limited_samples;
             }
-            if k >= record_from {
-                let e = reference[k % reference.len()] - reading;
-                tracking_ss += e * e;
-                tracking_n += 1;
+            if k < seq.progress().1 {
+                tracking.push(reference[k % reference.len()], reading);
             }
             seq.step(reading)
         } {
@@ -204,22 +263,15 @@ impl Device {
         let average = seq
             .finish()
             .map_err(|e| Stop::Fault(format!("prescan failed: {e}")))?;
-        let tracking_rms_um = if tracking_n > 0 {
-            (tracking_ss / tracking_n as f64).sqrt()
-        } else {
-            f64::NAN
-        };
+        let tracking = tracking.finish();
         // A loop that did not track (saturated sensor, stuck drive, unstable loop, a scan
         // beyond the stroke) gives an average that is no drive: never fit it.
-        self.check_tracking(
-            tracking_rms_um,
-            line,
-            "the prescan did not track the scan line",
-        )?;
+        self.check_tracking(&tracking, line, "the prescan did not track the scan line")?;
         Ok(Recorded {
             average,
             duration_s: self.io.time_s() - started,
-            tracking_rms_um,
+            tracking,
+            gains,
         })
     }
 
@@ -247,69 +299,259 @@ impl Device {
         Ok(report)
     }
 
-    /// The learning iterations: each runs the fit open-loop with the sensor on,
-    /// checks the scanner followed it, and corrects the fit by the measured error.
-    fn refine_fit(&mut self, line: &ScanLine, mut fit: Fit) -> Result<Fit, Stop> {
-        let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
+    /// The learning iterations: each runs the drive open-loop with the sensor on,
+    /// checks the scanner followed it, and corrects it by the measured error, until
+    /// the stopping rule says it has converged (at most `refine_iterations` times).
+    /// It starts from what the last frame of the same line learned, when that still
+    /// holds, and keeps the best drive it measured.
+    fn refine_fit(
+        &mut self,
+        line: &ScanLine,
+        fit0: Fit,
+        prescan: &TrackingReport,
+    ) -> Result<Refined, Stop> {
         let refine_settings = self.settings.refine();
-        let reference = line.reference_line();
+        if refine_settings.iterations == 0 {
+            self.learned = None;
+            return Ok(Refined {
+                fit: fit0,
+                correction: None,
+                record: None,
+            });
+        }
+        let started = self.io.time_s();
+        let half = line.half_samples();
+        let window = if refine_settings.correction_window_s > 0.0 {
+            correction_window(
+                half,
+                self.info.sample_rate_hz,
+                refine_settings.correction_window_s,
+            )
+        } else {
+            0
+        };
+        // The noise the learning passes' errors are measured through.
+        let kept = refine_settings
+            .cycles
+            .saturating_sub(refine_settings.settle_cycles)
+            .max(1);
+        let noise_floor_um =
+            prescan.sensor_noise_um / ((kept * smoothing_window(half)) as f64).sqrt();
+        let carried = self
+            .learned
+            .take()
+            .filter(|l| l.settings.same_line_as(&self.settings));
+        let mut last_final_um = f64::NAN;
+        let (mut fit, mut correction) = match &carried {
+            Some(l) => {
+                last_final_um = l.final_error_um;
+                (add(&fit0, &l.delta), l.correction.clone())
+            }
+            None => (fit0.clone(), None),
+        };
+        let mut record = Refinement {
+            errors_um: Vec::new(),
+            kept: None,
+            stop: RefinementStop::MaxIterations,
+            noise_floor_um,
+            carried: carried.is_some(),
+            carried_rejected: None,
+            duration_s: 0.0,
+        };
+        let mut rule = Convergence::new();
+        let mut measured: Vec<(Fit, Option<Correction>)> = Vec::new();
         let of = refine_settings.iterations as u32;
         for i in 0..refine_settings.iterations {
             self.set_phase(Phase::Refine {
                 iteration: i as u32 + 1,
                 of,
             });
-            let mut seq = LearningSequence::new(
-                &fit,
-                line,
-                refine_settings.cycles,
-                refine_settings.settle_cycles,
-            )
-            .map_err(|e| Stop::Failed(e.to_string()))?;
-            let mut k = 0usize;
-            // From the second line on: the first settles from the last drive.
-            let mut cut_before = self.io.slew_limited_samples;
-            while let Some(v) = { seq.step(self.reading("during refinement")?) } {
-                if k == line.samples() {
-                    cut_before = self.io.slew_limited_samples;
+            let error = self.learning_pass(line, &fit, correction.as_ref(), prescan)?;
+            let error_um = smoothed_rms_um(&error);
+            if i == 0 && record.carried {
+                let holds_below_um = CARRY_TOLERANCE * last_final_um + K_FLOOR * noise_floor_um;
+                if !(error_um <= holds_below_um) {
+                    let why = format!(
+                        "the correction carried from the last frame measured {:.1} nm, above {:.1} nm ({CARRY_TOLERANCE} × the {:.1} nm it ended at, plus the noise): refined afresh",
+                        1e3 * error_um,
+                        1e3 * holds_below_um,
+                        1e3 * last_final_um
+                    );
+                    tracing::info!(%why, "a carried correction no longer holds");
+                    record.carried = false;
+                    record.carried_rejected = Some(why);
+                    (fit, correction) = (fit0.clone(), None);
+                    continue;
                 }
-                self.sample(v, reference[k % reference.len()], self.io.y_um)?;
-                k += 1;
             }
-            self.check_uncut(cut_before, k.saturating_sub(line.samples()), "refinement")?;
-            let error = seq
-                .finish()
-                .map_err(|e| Stop::Fault(format!("refinement failed: {e}")))?;
-            let n = (error.forward.len() + error.backward.len()) as f64;
-            let error_rms_um = (error
-                .forward
-                .iter()
-                .chain(&error.backward)
-                .map(|e| e * e)
-                .sum::<f64>()
-                / n)
-                .sqrt();
-            self.check_tracking(
-                error_rms_um,
-                line,
-                "the scanner did not follow the fitted drive during refinement",
-            )?;
-            let basis = self.basis(line.half_samples()).clone();
-            let better = refine(
+            measured.push((fit.clone(), correction.clone()));
+            record.errors_um.push(error_um);
+            match rule.push(error_um, noise_floor_um) {
+                Verdict::Continue => {}
+                Verdict::AtNoiseFloor => {
+                    record.stop = RefinementStop::AtNoiseFloor;
+                    break;
+                }
+                Verdict::StoppedImproving => {
+                    record.stop = RefinementStop::Converged;
+                    break;
+                }
+                Verdict::Diverged {
+                    iteration,
+                    errors_um: [a, b, c],
+                } => {
+                    return Err(Stop::Fault(format!(
+                        "the refinement diverged: the error grew over two iterations, {:.1} → {:.1} → {:.1} nm at iteration {iteration} of {of}; the scanner may have changed during the refinement, or refine settings may not suit it",
+                        1e3 * a,
+                        1e3 * b,
+                        1e3 * c
+                    )));
+                }
+            }
+            let basis = self.basis(half).clone();
+            let (better, better_correction) = refine_drive(
                 &basis,
-                &fit,
+                (&fit, correction.as_ref()),
                 &error,
-                line.range_um(),
+                line,
                 refine_settings.learning_gain,
+                window,
             )
             .map_err(|e| Stop::Failed(format!("refinement failed: {e}")))?;
-            better.check(line, min_v, max_v).map_err(|e| {
-                Stop::Failed(format!(
-                    "the refined drive leaves the amplifier's range ({e})"
-                ))
-            })?;
-            fit = better;
+            self.check_refined(line, &better, better_correction.as_ref())?;
+            (fit, correction) = (better, better_correction);
         }
-        Ok(fit)
+        if record.stop != RefinementStop::MaxIterations {
+            let best = rule.best().unwrap_or(0);
+            record.kept = Some(best);
+            (fit, correction) = measured.swap_remove(best);
+        }
+        let final_error_um = record.kept.map_or_else(
+            || record.errors_um.last().copied().unwrap_or(f64::NAN),
+            |k| record.errors_um[k],
+        );
+        record.duration_s = self.io.time_s() - started;
+        self.learned = Some(Learned {
+            settings: self.settings.clone(),
+            delta: subtract(&fit, &fit0),
+            correction: correction.clone(),
+            final_error_um,
+        });
+        Ok(Refined {
+            fit,
+            correction,
+            record: Some(record),
+        })
+    }
+
+    /// One learning pass: the drive open-loop with the sensor on for the refinement's
+    /// cycles; the scanner must follow it (the gate of [`Device::check_tracking`]).
+    /// Returns the averaged error `reference − reading`, µm.
+    fn learning_pass(
+        &mut self,
+        line: &ScanLine,
+        fit: &Fit,
+        correction: Option<&Correction>,
+        prescan: &TrackingReport,
+    ) -> Result<AveragedCycle, Stop> {
+        let refine_settings = self.settings.refine();
+        let reference = line.reference_line();
+        let table = postfit_core::postfit::correction::drive_line(fit, correction, line);
+        let mut seq = LearningSequence::from_table(
+            table,
+            line,
+            refine_settings.cycles,
+            refine_settings.settle_cycles,
+        )
+        .map_err(|e| Stop::Failed(e.to_string()))?;
+        let mut k = 0usize;
+        // From the second line on: the first settles from the last drive.
+        let mut cut_before = self.io.slew_limited_samples;
+        while let Some(v) = { seq.step(self.reading("during refinement")?) } {
+            if k == line.samples() {
+                cut_before = self.io.slew_limited_samples;
+            }
+            self.sample(v, reference[k % reference.len()], self.io.y_um)?;
+            k += 1;
+        }
+        self.check_uncut(cut_before, k.saturating_sub(line.samples()), "refinement")?;
+        let error = seq
+            .finish()
+            .map_err(|e| Stop::Fault(format!("refinement failed: {e}")))?;
+        let kept = refine_settings
+            .cycles
+            .saturating_sub(refine_settings.settle_cycles)
+            .max(1);
+        let judged = TrackingReport {
+            raw_rms_um: f64::NAN,
+            averaged_rms_um: smoothed_rms_um(&error),
+            sensor_noise_um: prescan.sensor_noise_um,
+            noise_floor_um: prescan.sensor_noise_um
+                / ((kept * smoothing_window(line.half_samples())) as f64).sqrt(),
+        };
+        self.check_tracking(
+            &judged,
+            line,
+            "the scanner did not follow the fitted drive during refinement",
+        )?;
+        Ok(error)
+    }
+
+    /// A refined drive must stay within the amplifier's range at every sample.
+    fn check_refined(
+        &self,
+        line: &ScanLine,
+        fit: &Fit,
+        correction: Option<&Correction>,
+    ) -> Result<(), Stop> {
+        let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
+        fit.check(line, min_v, max_v).map_err(|e| {
+            Stop::Failed(format!(
+                "the refined drive leaves the amplifier's range ({e})"
+            ))
+        })?;
+        if let Some(c) = correction {
+            let table = postfit_core::postfit::correction::drive_line(fit, Some(c), line);
+            if !c.is_finite() {
+                return Err(Stop::Failed(
+                    "the refined correction is not a number".into(),
+                ));
+            }
+            if let Some((k, v)) = table
+                .iter()
+                .enumerate()
+                .find(|(_, v)| !(min_v..=max_v).contains(*v))
+            {
+                return Err(Stop::Failed(format!(
+                    "the refined drive leaves the amplifier's range: {v:.3} V at sample {k} of the line, outside [{min_v}, {max_v}] V"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `a + b`, coefficient by coefficient, per half.
+fn add(a: &Fit, b: &Fit) -> Fit {
+    combine(a, b, 1.0)
+}
+
+/// `a − b`, coefficient by coefficient, per half.
+fn subtract(a: &Fit, b: &Fit) -> Fit {
+    combine(a, b, -1.0)
+}
+
+fn combine(a: &Fit, b: &Fit, sign: f64) -> Fit {
+    let one = |p: &Polynomial, q: &Polynomial| {
+        let n = p.coefficients.len().max(q.coefficients.len());
+        let at = |x: &Polynomial, k: usize| x.coefficients.get(k).copied().unwrap_or(0.0);
+        Polynomial {
+            coefficients: (0..n).map(|k| at(p, k) + sign * at(q, k)).collect(),
+        }
+    };
+    Fit {
+        forward: one(&a.forward, &b.forward),
+        backward: one(&a.backward, &b.backward),
+        continuous: a.continuous,
     }
 }

@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::ClockKind;
-use postfit_core::control::PidGains;
+use postfit_core::control::{PidGains, PidSchedule, SchedulePoint};
 
 /// What a frame does when its prescan fails.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -72,10 +72,27 @@ pub struct DeviceSettings {
     pub max_slew_v_per_s: f64,
     /// Memory a frame job may hold, MiB: bounds pixels × lines.
     pub max_frame_mib: u64,
-    /// `[device.prescan_pid]`: the PID of the prescan and the approach (kp_v_per_um,
-    /// ki_v_per_um_s, kd_v_s_per_um, derivative_filter_s), checked for a stable loop
-    /// against the scanner's resonance before use.
-    pub prescan_pid: PidGains,
+    /// `[device.prescan_pid]`: explicit gains for the PID of the prescan, the
+    /// approach and closed-loop frames at every line rate (kp_v_per_um, ki_v_per_um_s,
+    /// kd_v_s_per_um, derivative_filter_s; a key left out keeps the high-gain
+    /// tuning's). Left out (the default), the gains follow `prescan_pid_schedule`.
+    pub prescan_pid: Option<PidGains>,
+    /// `[[device.prescan_pid_schedule]]`: the gains by line rate, each point from its
+    /// `from_line_rate_hz` up to the next point's, the first from 0 (default:
+    /// [`postfit_core::control::pid::DEFAULT_SCHEDULE`], the gentle tuning below 3
+    /// lines/s, the high-gain one from 3 lines/s). Every point is checked for a stable
+    /// loop against the scanner's resonance before use.
+    pub prescan_pid_schedule: Vec<SchedulePoint>,
+}
+
+impl DeviceSettings {
+    /// The prescan PID's gains over the line rate these settings give.
+    pub fn prescan_schedule(&self) -> PidSchedule {
+        PidSchedule {
+            points: self.prescan_pid_schedule.clone(),
+            fixed: self.prescan_pid,
+        }
+    }
 }
 
 impl Default for DeviceSettings {
@@ -91,7 +108,8 @@ impl Default for DeviceSettings {
             event_capacity: 1024,
             max_slew_v_per_s: 1.0e6,
             max_frame_mib: 1024,
-            prescan_pid: PidGains::HIGH,
+            prescan_pid: None,
+            prescan_pid_schedule: postfit_core::control::pid::DEFAULT_SCHEDULE.to_vec(),
         }
     }
 }

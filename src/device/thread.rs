@@ -27,7 +27,7 @@ use crate::acquisition::{
     FrameIndex, FrameStore, FrameWriter, PendingFrame, SaveOutcome, WriterThread,
 };
 use crate::device::Scanner;
-use postfit_core::control::PidGains;
+use postfit_core::control::PidSchedule;
 use postfit_core::control::stability::{self, LoopPlant};
 use postfit_core::postfit::FitBasis;
 use postfit_core::scan::{DriveMode, Limits, ScanSettings, ScanSettingsPatch};
@@ -77,9 +77,9 @@ pub struct DeviceConfig {
     pub max_message_bytes: u64,
     /// Fault gates and the prescan-failure policy.
     pub faults: FaultSettings,
-    /// The prescan's (and the approach's) PID, checked for stability against the
-    /// scanner at start.
-    pub prescan_pid: PidGains,
+    /// The prescan's (and the approach's and closed-loop frames') PID over the line
+    /// rate, every point checked for stability against the scanner at start.
+    pub prescan_pid: PidSchedule,
 }
 
 impl Default for DeviceConfig {
@@ -100,7 +100,7 @@ impl Default for DeviceConfig {
             max_frame_bytes: 1 << 30,
             max_message_bytes: 96 << 20,
             faults: FaultSettings::default(),
-            prescan_pid: PidGains::HIGH,
+            prescan_pid: PidSchedule::default(),
         }
     }
 }
@@ -359,13 +359,15 @@ fn check_config(
     }
     match loop_plant(info) {
         Some(plant) => {
-            let radius =
-                stability::check_pid(&config.prescan_pid, &plant, stability::DEFAULT_MARGIN)
+            for gains in config.prescan_pid.all() {
+                let radius = stability::check_pid(&gains, &plant, stability::DEFAULT_MARGIN)
                     .map_err(SpawnError::UnstablePid)?;
-            tracing::info!(
-                spectral_radius = radius,
-                "the prescan PID closes a stable loop on this scanner"
-            );
+                tracing::info!(
+                    spectral_radius = radius,
+                    ki_v_per_um_s = gains.ki_v_per_um_s,
+                    "the prescan PID closes a stable loop on this scanner"
+                );
+            }
         }
         None => tracing::warn!(
             kind = %info.kind,
@@ -544,6 +546,8 @@ pub(super) struct Device {
     pub limits: Limits,
     /// A simulator fault armed for a job phase.
     armed: Option<(SimFault, PhaseTrigger)>,
+    /// What the last refinement learned, for the next frame of the same line.
+    pub learned: Option<super::prescan::Learned>,
 }
 
 impl Device {
@@ -598,6 +602,7 @@ impl Device {
             progress_total: 0,
             progress_published: -1.0,
             counters: (0, prescan_counter),
+            learned: None,
             boot,
             idle_mark: Instant::now(),
             limits,

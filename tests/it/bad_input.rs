@@ -248,7 +248,7 @@ fn table() -> Vec<(&'static str, Call, Code, &'static [&'static str])> {
         ),
         (
             "refine iterations 11",
-            settings(|s| s.refine_iterations = Some(11)),
+            settings(|s| s.refine_iterations = Some(17)),
             Invalid,
             &["refine_iterations"],
         ),

@@ -342,7 +342,7 @@ prop_compose! {
         fit_order in field(2..=5u32, any_u32()),
         fit_order_mode in any_enum(),
         fit_continuous in proptest::option::of(any::<bool>()),
-        refine_iterations in field(0..=10u32, any_u32()),
+        refine_iterations in field(0..=16u32, any_u32()),
         refit_policy in any_enum(),
         refit_max_age_s in field(0.0..1e6f64, any_f64()),
         lead_in_cycles in field(0..=100u32, any_u32()),
@@ -422,7 +422,7 @@ fn first_outside_limits(s: &ScanSettings) -> Option<&'static str> {
         ("pixels", f64::from(s.pixels) <= half),
         ("prescan_cycles", (2..=100).contains(&s.prescan_cycles)),
         ("fit_order", (2..=5).contains(&s.fit_order)),
-        ("refine_iterations", s.refine_iterations <= 10),
+        ("refine_iterations", s.refine_iterations <= 16),
         (
             "refit_max_age_s",
             s.refit_max_age_s.is_finite() && s.refit_max_age_s > 0.0,

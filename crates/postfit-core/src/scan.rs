@@ -86,7 +86,8 @@ pub struct ScanSettings {
     pub fit_order_mode: FitOrderMode,
     /// Value continuity at the turnarounds.
     pub fit_continuous: bool,
-    /// Learning iterations after the fit.
+    /// Most learning iterations after the fit: the refinement stops earlier once its
+    /// error stops improving or reaches the sensor's noise floor (0: no refinement).
     pub refine_iterations: u32,
     /// When frames refit.
     pub refit_policy: RefitPolicy,
@@ -118,7 +119,8 @@ impl Default for ScanSettings {
             fit_order: 5,
             fit_order_mode: FitOrderMode::Fixed,
             fit_continuous: true,
-            refine_iterations: 2,
+            // A maximum: most lines converge in 2 to 4 (BENCHMARKS.md, the envelope).
+            refine_iterations: 8,
             refit_policy: RefitPolicy::BeforeEveryFrame,
             refit_max_age_s: 600.0,
             lead_in_cycles: 2,
@@ -212,7 +214,7 @@ impl Limits {
     }
 }
 /// Most learning iterations.
-pub const MAX_REFINE_ITERATIONS: u32 = 10;
+pub const MAX_REFINE_ITERATIONS: u32 = 16;
 /// Most prescan or lead-in cycles.
 pub const MAX_CYCLES: u32 = 100;
 
@@ -612,7 +614,7 @@ mod tests {
             ),
             (
                 ScanSettingsPatch {
-                    refine_iterations: Some(11),
+                    refine_iterations: Some(17),
                     ..Default::default()
                 },
                 "refine_iterations",

@@ -155,6 +155,11 @@ fn difference(a: &super::fit::Polynomial, b: &super::fit::Polynomial) -> super::
     }
 }
 
+/// A refinement whose measured error is within this many noise floors has reached
+/// what the sensor can tell: the measurement is `√(error² + floor²)`, so at 1.5
+/// floors the scanner's own error is about one floor.
+pub const STOP_FLOORS: f64 = 1.5;
+
 /// An error that no longer falls by at least this fraction of the best so far has
 /// stopped improving.
 pub const MIN_IMPROVEMENT: f64 = 0.15;
@@ -168,7 +173,8 @@ pub enum Verdict {
     AtNoiseFloor,
     /// Stop: the error fell by less than [`MIN_IMPROVEMENT`] of the best.
     StoppedImproving,
-    /// Fail: the error grew over two iterations in a row.
+    /// Fail: the error grew over two iterations in a row, by more than
+    /// [`MIN_IMPROVEMENT`] in all.
     Diverged {
         /// The iteration (1-based) whose error was the second rise.
         iteration: usize,
@@ -180,8 +186,8 @@ pub enum Verdict {
 /// The stopping rule of a refinement: fed the error measured of each drive in turn
 /// (the prescan's fit first), it says when to stop; the drive to keep is the best.
 ///
-/// - an error within [`super::tracking::K_FLOOR`] noise floors is as good as the
-///   sensor can tell: stop;
+/// - an error within [`STOP_FLOORS`] noise floors is as good as the sensor can
+///   tell: stop;
 /// - an error below the last one that fell by less than [`MIN_IMPROVEMENT`] of the
 ///   best so far has converged: stop;
 /// - an error above the last one goes on once (one rise can be the hysteresis
@@ -225,7 +231,7 @@ impl Convergence {
             }
             return Verdict::StoppedImproving;
         }
-        if error_um <= super::tracking::K_FLOOR * noise_floor_um {
+        if error_um <= STOP_FLOORS * noise_floor_um {
             return Verdict::AtNoiseFloor;
         }
         if n >= 2 && error_um > e[n - 2] {
@@ -255,10 +261,11 @@ mod tests {
         );
         assert_eq!(verdicts[5], Verdict::StoppedImproving);
         assert_eq!(rule.best(), Some(5));
-        // An error within K_FLOOR noise floors stops at once.
+        // An error within STOP_FLOORS noise floors stops at once.
         let mut rule = Convergence::new();
         assert_eq!(rule.push(0.5, 0.01), Verdict::Continue);
-        assert_eq!(rule.push(0.039, 0.01), Verdict::AtNoiseFloor);
+        assert_eq!(rule.push(0.016, 0.01), Verdict::Continue);
+        assert_eq!(rule.push(0.014, 0.01), Verdict::AtNoiseFloor);
         // One rise goes on; a fall after it that is no better than the best stops,
         // and the best stays the drive before the rise.
         let mut rule = Convergence::new();

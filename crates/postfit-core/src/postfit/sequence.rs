@@ -192,13 +192,27 @@ impl LearningSequence {
         cycles: usize,
         settle_cycles: usize,
     ) -> Result<Self, PrescanError> {
+        Self::from_table(fit.drive_line(line), line, cycles, settle_cycles)
+    }
+
+    /// Plays a one-line drive table of `line` (V, forward then backward) for
+    /// `cycles` lines, the first `settle_cycles` left out of the error.
+    ///
+    /// # Errors
+    /// [`PrescanError::NothingToAverage`] when every cycle would be left out.
+    pub fn from_table(
+        table: Vec<f64>,
+        line: &ScanLine,
+        cycles: usize,
+        settle_cycles: usize,
+    ) -> Result<Self, PrescanError> {
         let settings = PrescanSettings {
             cycles,
             discard_cycles: settle_cycles,
         };
         Ok(Self {
             reference: line.reference_line(),
-            drive: OpenLoopSequence::new(fit, line, cycles),
+            drive: OpenLoopSequence::from_table(table, cycles),
             recorder: PrescanRecorder::new(line, settings)?,
         })
     }
