@@ -16,6 +16,10 @@
 //!   reports what it answered and its memory ([`crate::probe`]).
 //! - `postfit-sim fig5` takes the paper's Fig. 5 through the daemon: one frame of the
 //!   same grating in each drive mode, side by side, with their figures ([`crate::fig5`]).
+//! - `postfit-sim envelope` maps the scheme's operating envelope through the daemon: a
+//!   grid of frames over line rate × range in each drive mode, two frames a cell on a
+//!   fresh daemon (virtual clock), written as JSON, CSV and heat maps
+//!   ([`crate::envelope`]).
 //!
 //! | module | owns |
 //! |---|---|
@@ -24,9 +28,11 @@
 //! | [`slow_disk`] | the device's lateness across a slowed frame save |
 //! | [`probe`] | an adversary against a running daemon, and the daemon's memory |
 //! | [`fig5`] | Fig. 5 through the daemon: the three drive modes side by side |
+//! | [`envelope`] | the grid of frames over rate × range × mode through the daemon, its files and heat maps |
 //!
-//! `compare`, `plant`, `params` and `refine-sweep` use only `postfit-core`; `load` and
-//! `slow-disk` run the daemon (`postfit`) and talk to it through its public API.
+//! `compare`, `plant`, `params` and `refine-sweep` use only `postfit-core`; `load`,
+//! `slow-disk`, `fig5` and `envelope` run the daemon (`postfit`) and talk to it through
+//! its public API.
 
 use std::path::{Path, PathBuf};
 
@@ -38,6 +44,7 @@ use postfit_core::physics::{HysteresisModel, PlantParams, ScannerParams};
 
 use crate::report::Row;
 
+mod envelope;
 mod fig5;
 mod load;
 mod probe;
@@ -81,6 +88,66 @@ enum Command {
     /// TCP connections that send nothing, and optionally the largest frame; reports
     /// what the daemon answered and its memory (VmRSS, VmHWM).
     Probe(ProbeArgs),
+    /// Map the operating envelope through the daemon: frames over a grid of line rate
+    /// × range in each drive mode (virtual clock, drift on, a fresh daemon per cell,
+    /// two frames a cell: the first and the steady state); writes envelope.json,
+    /// envelope.csv and a heat-map PNG per mode, and prints a summary.
+    Envelope(EnvelopeArgs),
+}
+
+#[derive(Args)]
+struct EnvelopeArgs {
+    /// Directory for envelope.json, envelope.csv and envelope-<mode>.png (created if
+    /// missing).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Simulator parameters (TOML, as for `compare --params`); drift is on whatever
+    /// they say.
+    #[arg(long, value_name = "FILE")]
+    params: Option<PathBuf>,
+    /// Seed of the simulator's noise and drift (0 ..= 2^64 − 1).
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_negative_numbers = true
+    )]
+    seed: i128,
+    /// Line rates, lines/s, comma-separated, in order; a rate the daemon refuses for a
+    /// scan is skipped there, with its reason.
+    #[arg(
+        long,
+        value_name = "HZ,…",
+        value_delimiter = ',',
+        default_values_t = [0.25, 0.5, 1.0, 2.0, 4.0, 10.0, 20.0, 40.0],
+        allow_negative_numbers = true
+    )]
+    rates: Vec<f64>,
+    /// Scan ranges, µm, comma-separated (centred on the default offset); a range the
+    /// daemon refuses (beyond the stroke) is a failed cell, with its error.
+    #[arg(
+        long,
+        value_name = "UM,…",
+        value_delimiter = ',',
+        default_values_t = [0.5, 1.0, 2.0, 5.0, 10.0, 18.0],
+        allow_negative_numbers = true
+    )]
+    ranges: Vec<f64>,
+    /// Drive modes, comma-separated.
+    #[arg(
+        long,
+        value_name = "MODE,…",
+        value_delimiter = ',',
+        value_enum,
+        default_values_t = [envelope::Mode::Postfit, envelope::Mode::OpenLoop, envelope::Mode::ClosedLoop]
+    )]
+    modes: Vec<envelope::Mode>,
+    /// Lines per frame.
+    #[arg(long, value_name = "N", default_value_t = 16)]
+    lines: u32,
+    /// Pixels per line.
+    #[arg(long, value_name = "N", default_value_t = 256)]
+    pixels: u32,
 }
 
 #[derive(Args)]
@@ -446,6 +513,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::SlowDisk(args) => slow_disk(args),
         Command::Fig5(args) => fig5(args),
         Command::Probe(args) => probe(args),
+        Command::Envelope(args) => envelope(args),
         Command::Params(args) => out(&toml::to_string_pretty(&ScannerParams {
             plant: PlantParams::preset(args.hysteresis.into()),
             ..ScannerParams::default()
@@ -518,13 +586,18 @@ fn refine_sweep(args: SweepArgs) -> Result<()> {
     Ok(())
 }
 
+/// A runtime for a subcommand that drives a daemon.
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the runtime")
+}
+
 /// A runtime for a subcommand that drives a daemon, and its progress lines on stderr,
 /// timed from now.
 fn runtime_with_progress() -> Result<(tokio::runtime::Runtime, impl Fn(&str))> {
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("starting the runtime")?;
+    let runtime = runtime()?;
     let start = std::time::Instant::now();
     Ok((runtime, move |line: &str| {
         eprintln!("[{:6.1} s] {line}", start.elapsed().as_secs_f64())
@@ -545,6 +618,50 @@ fn fig5(args: Fig5Args) -> Result<()> {
     } else {
         out(&fig5::render_text(&rows))
     }
+}
+
+fn envelope(args: EnvelopeArgs) -> Result<()> {
+    let mut params = load_params(args.params.as_deref())?;
+    if !params.drift.enabled {
+        eprintln!(
+            "postfit-sim: note: the envelope runs with drift on ([drift] enabled = false in the params is overridden)"
+        );
+        params.drift.enabled = true;
+    }
+    let config = envelope::EnvelopeConfig {
+        out: args.out,
+        params,
+        params_file: args.params,
+        seed: seed(args.seed)?,
+        grid: envelope::Grid::new(
+            &args.modes,
+            &args.ranges,
+            &args.rates,
+            args.pixels,
+            args.lines,
+        )?,
+    };
+    let bar = indicatif::ProgressBar::new(config.grid.cells() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} cells {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    let runtime = runtime()?;
+    let report = runtime.block_on(envelope::run(&config, &|done, _, what| {
+        bar.set_position(done as u64);
+        bar.set_message(what.to_owned());
+    }));
+    bar.finish_and_clear();
+    let report = report?;
+    out(&envelope::render_text(&report))?;
+    eprintln!(
+        "wrote {}/envelope.json, envelope.csv and envelope-<mode>.png",
+        config.out.display()
+    );
+    Ok(())
 }
 
 fn probe(args: ProbeArgs) -> Result<()> {

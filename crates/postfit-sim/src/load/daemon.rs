@@ -1,10 +1,13 @@
-//! The real daemon ([`postfit::daemon::run`]) started in-process for one scenario:
-//! loopback on a free port, metrics on another, a fresh temporary data directory
+//! The real daemon ([`postfit::daemon::run`]) started in-process for one scenario (of
+//! the load benchmark, or with any settings, [`BenchDaemon::start_with`], for one cell
+//! of `envelope`): loopback on a free port, metrics on another (when the settings serve
+//! them), a fresh temporary data directory
 //! (`tempfile`, removed when the daemon is dropped), and its own tokio runtime on its
 //! own thread, as `postfitd` has one. Also the scrape of its Prometheus endpoint and
 //! the reading of one series from it (`prometheus-parse`).
 
 use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow, bail, ensure};
@@ -39,7 +42,7 @@ pub struct BenchDaemon {
     /// Its data directory, removed when the daemon is dropped (after its thread was
     /// asked to stop; on an error path the removal may race the daemon's last write,
     /// which then fails on its own).
-    _dir: tempfile::TempDir,
+    dir: tempfile::TempDir,
 }
 
 impl BenchDaemon {
@@ -50,11 +53,27 @@ impl BenchDaemon {
     /// No temporary directory, settings the daemon refuses, or a daemon that stops
     /// or does not serve within a minute.
     pub async fn start(config: &LoadConfig, clock: ClockKind, frame: FrameSize) -> Result<Self> {
+        Self::start_with(&format!("postfit-load-{}-", clock_name(clock)), |dir| {
+            Ok(Settings::validate(config.raw(clock, frame, dir))?)
+        })
+        .await
+    }
+
+    /// Starts a daemon with the settings `settings` makes for its fresh data
+    /// directory (a temporary directory named after `prefix`) and waits (bounded)
+    /// until it serves.
+    ///
+    /// # Errors
+    /// As [`Self::start`].
+    pub async fn start_with(
+        prefix: &str,
+        settings: impl FnOnce(PathBuf) -> Result<Settings>,
+    ) -> Result<Self> {
         let dir = tempfile::Builder::new()
-            .prefix(&format!("postfit-load-{}-", clock_name(clock)))
+            .prefix(prefix)
             .tempdir()
             .context("creating the daemon's data directory")?;
-        let settings = Settings::validate(config.raw(clock, frame, dir.path().to_path_buf()))?;
+        let settings = settings(dir.path().to_path_buf())?;
         let block_ms = settings.raw.device.block_ms;
         let shutdown = CancellationToken::new();
         let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
@@ -65,7 +84,7 @@ impl BenchDaemon {
             block_ms,
             shutdown,
             thread: Some(thread),
-            _dir: dir,
+            dir,
         };
         match tokio::time::timeout(DAEMON_TIMEOUT, ready_rx).await {
             Ok(Ok((addr, metrics_addr))) => {
@@ -108,6 +127,11 @@ impl BenchDaemon {
             Ok(Err(e)) => Err(e.to_string()),
             Err(_) => Err(format!("it did not stop within {DAEMON_TIMEOUT:?}")),
         }
+    }
+
+    /// Its data directory (the frames' files are under `frames/`).
+    pub fn data_dir(&self) -> &Path {
+        self.dir.path()
     }
 
     /// A new connection to the daemon.

@@ -33,7 +33,7 @@ use postfit::config::{RawSettings, Settings};
 use postfit::device::ClockKind;
 
 pub(crate) mod client;
-mod daemon;
+pub(crate) mod daemon;
 mod frames;
 mod render;
 mod rows;
