@@ -744,3 +744,168 @@ fn load_status_sends_every_scheduled_request_and_orders_its_percentiles() {
         .collect();
     assert!(p[0] > 0.0 && p.windows(2).all(|w| w[0] <= w[1]), "{l}");
 }
+
+#[test]
+fn envelope_keeps_every_frame_of_its_grid_with_the_daemons_refusals() {
+    let dir = temp_dir("envelope");
+    // 18 µm is the default scan; 50 µm is beyond the simulated stroke (≈ 20 µm), and
+    // 50 lines/s beyond the resonance's limit (40 lines/s at 2 kHz).
+    let out = postfit_sim()
+        .args(["envelope", "--out"])
+        .arg(&dir)
+        .args([
+            "--modes", "postfit", "--ranges", "18,50", "--rates", "20,50",
+        ])
+        .args(["--pixels", "16", "--lines", "4", "--seed", "3"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let json: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("envelope.json")).unwrap()).unwrap();
+    assert_eq!(
+        json["grid"],
+        serde_json::json!({
+            "modes": ["postfit"], "ranges_um": [18.0, 50.0], "line_rates_hz": [20.0, 50.0],
+            "pixels": 16, "lines": 4,
+        })
+    );
+    assert_eq!(json["seed"], 3);
+    assert_eq!(json["clock"], "virtual");
+    assert_eq!(json["params"]["drift"]["enabled"], true);
+    let cells = json["cells"].as_array().unwrap();
+    let grid: Vec<(f64, f64)> = cells
+        .iter()
+        .map(|c| {
+            assert_eq!(c["mode"], "postfit");
+            let frames: Vec<&Value> = c["frames"].as_array().unwrap().iter().collect();
+            assert_eq!(frames.len(), 2, "{c}");
+            assert_eq!(
+                (frames[0]["index"].as_u64(), frames[1]["index"].as_u64()),
+                (Some(1), Some(2))
+            );
+            (
+                c["range_um"].as_f64().unwrap(),
+                c["line_rate_hz"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        grid,
+        [(18.0, 20.0), (18.0, 50.0), (50.0, 20.0), (50.0, 50.0)]
+    );
+
+    // The default scan at a rate it allows: both frames taken, as asked, with the
+    // daemon's truth figures (the nm figure is the % one of the 18 µm range).
+    let ok = &cells[0];
+    assert_eq!(ok["status"], "ok", "{ok}");
+    for f in ok["frames"].as_array().unwrap() {
+        assert_eq!(f["status"], "ok", "{f}");
+        let scan = &f["scan"];
+        assert_eq!(
+            (
+                &scan["range_um"],
+                &scan["line_rate_hz"],
+                &scan["pixels"],
+                &scan["lines"]
+            ),
+            (
+                &Value::from(18.0),
+                &Value::from(20.0),
+                &Value::from(16),
+                &Value::from(4)
+            )
+        );
+        assert_eq!(scan["drive_mode"], "postfit");
+        let pct = f["rms_error_pct"].as_f64().unwrap();
+        let nm = f["rms_error_nm"].as_f64().unwrap();
+        assert!(
+            pct > 0.0 && (nm - pct / 100.0 * 18_000.0).abs() < 1e-6 * nm,
+            "{f}"
+        );
+        assert!(f["noise_rms_nm"].as_f64().unwrap() > 0.0, "{f}");
+        // A postfit frame prescans: its overhead is that time over 256 lines at 20/s.
+        let overhead_s = f["overhead_s"].as_f64().unwrap();
+        assert!(overhead_s > 0.0, "{f}");
+        let pct = f["overhead_pct"].as_f64().unwrap();
+        assert!(
+            (pct - 100.0 * overhead_s / (256.0 / 20.0)).abs() < 1e-9,
+            "{f}"
+        );
+    }
+    // Too fast for the scanner: skipped with the daemon's reason, kept.
+    let fast = &cells[1];
+    assert_eq!(fast["status"], "skipped", "{fast}");
+    assert!(
+        fast["reason"].as_str().unwrap().contains("line_rate_hz"),
+        "{fast}"
+    );
+    // Beyond the stroke: failed with the daemon's error, at either rate, kept.
+    for wide in &cells[2..] {
+        assert_eq!(wide["status"], "failed", "{wide}");
+        let why = wide["reason"].as_str().unwrap();
+        assert!(why.contains("range_um") && why.contains("stroke"), "{why}");
+        for f in wide["frames"].as_array().unwrap() {
+            assert_eq!(f["status"], "failed");
+            assert_eq!(f["error"].as_str(), Some(why));
+        }
+    }
+
+    // One CSV row per frame of the grid, agreeing with the JSON.
+    let mut csv = csv::Reader::from_path(dir.join("envelope.csv")).unwrap();
+    let header = csv.headers().unwrap().clone();
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let rows: Vec<(f64, f64, u64, String)> = csv
+        .records()
+        .map(|r| {
+            let r = r.unwrap();
+            (
+                r[col("range_um")].parse().unwrap(),
+                r[col("line_rate_hz")].parse().unwrap(),
+                r[col("frame")].parse().unwrap(),
+                r[col("cell_status")].to_owned(),
+            )
+        })
+        .collect();
+    let expected: Vec<(f64, f64, u64, String)> = cells
+        .iter()
+        .flat_map(|c| {
+            [1, 2].map(|i| {
+                (
+                    c["range_um"].as_f64().unwrap(),
+                    c["line_rate_hz"].as_f64().unwrap(),
+                    i,
+                    c["status"].as_str().unwrap().to_owned(),
+                )
+            })
+        })
+        .collect();
+    assert_eq!(rows, expected);
+
+    let png = std::fs::read(dir.join("envelope-postfit.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"));
+    assert!(!dir.join("envelope-open_loop.png").exists());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("postfit: 4 cells, 1 ok, 2 failed, 1 skipped"),
+        "{stdout}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn envelope_refuses_a_rate_that_is_not_a_number_above_zero_before_running() {
+    let dir = temp_dir("envelope-bad");
+    let (_, stderr) = failure(&os(&[
+        "envelope",
+        "--out",
+        dir.to_str().unwrap(),
+        "--rates",
+        "4,-1",
+    ]));
+    assert!(
+        stderr.contains("--rates") && stderr.contains("-1"),
+        "{stderr}"
+    );
+    assert!(!dir.join("envelope.json").exists());
+}
