@@ -71,6 +71,22 @@ impl FitRecord {
     }
 }
 
+/// The drift correction between lines a frame ended with: what its monitored lines
+/// added to the fitted drive, per half, `offset + slope·u` volts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DriftTracking {
+    /// Lines whose readings were folded in (the lead-in's included).
+    pub lines: u32,
+    /// Forward half: offset, V.
+    pub forward_offset_v: f64,
+    /// Forward half: slope over `u`, V.
+    pub forward_slope_v: f64,
+    /// Backward half: offset, V.
+    pub backward_offset_v: f64,
+    /// Backward half: slope over `u`, V.
+    pub backward_slope_v: f64,
+}
+
 /// Why a refinement stopped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -81,6 +97,9 @@ pub enum RefinementStop {
     Converged,
     /// The most iterations allowed (`refine_iterations`) ran.
     MaxIterations,
+    /// The correction carried from the last frame held at its first pass, which
+    /// also corrected its offset and slope (the drift since).
+    Carried,
 }
 
 /// The record of one refinement: the error of each drive it measured, and how it
@@ -153,6 +172,10 @@ pub struct FrameMeta {
     pub monitor_error_pct: Vec<Option<f64>>,
     /// RMS drive change between this frame's fit and the previous one, V.
     pub drift_since_previous_fit_v: Option<f64>,
+    /// The drift correction between lines at the frame's end (`scan.track_drift`;
+    /// `None` when it was off, or in frames saved before it existed).
+    #[serde(default)]
+    pub drift_tracking: Option<DriftTracking>,
     /// The frame's files.
     pub files: Vec<String>,
     /// Pixels per line.

@@ -147,6 +147,7 @@ pub fn settings(s: &ScanSettings) -> pb::ScanSettings {
             drive_mode: drive_mode(s.drive_mode) as i32,
             monitor_sensor: Some(s.monitor_sensor),
             monitor_max_error_pct: Some(s.monitor_max_error_pct),
+            track_drift: Some(s.track_drift),
         }
     }
 }
@@ -224,6 +225,7 @@ pub fn settings_patch(s: pb::ScanSettings) -> Result<ScanSettingsPatch, Status> 
             drive_mode: drive_mode_from(s.drive_mode, "settings.drive_mode")?,
             monitor_sensor: s.monitor_sensor,
             monitor_max_error_pct: s.monitor_max_error_pct,
+            track_drift: s.track_drift,
         })
     }
 }

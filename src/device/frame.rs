@@ -23,8 +23,9 @@ use crate::acquisition::truth::{TRUTH_EXTRA, TRUTH_X_RETRACE, TRUTH_X_TRACE};
 use crate::acquisition::{LineBinning, LineCheck, LineMonitor};
 use crate::records::{Instrument, Software};
 use postfit_core::control::{Pid, ScanLine};
-use postfit_core::postfit::ImageFidelity;
+use postfit_core::postfit::drift::DriftTracker;
 use postfit_core::postfit::truth::{TruthAccumulator, TruthMetrics};
+use postfit_core::postfit::{ImageFidelity, sensitivity_um_per_v};
 use postfit_core::scan::{DriveMode, ScanSettings};
 
 /// What the refit step leaves for the frame.
@@ -70,6 +71,16 @@ enum Drive {
     /// One line of drive samples, written open-loop (postfit's fitted drive, or the
     /// open-loop mode's linear triangle).
     Table(Vec<f64>),
+    /// Postfit's drive with the drift between lines corrected (`scan.track_drift`):
+    /// the fitted line, the line driven now, and what corrects it.
+    Tracked {
+        /// The fitted drive of one line, V.
+        base: Vec<f64>,
+        /// The line driven now: `base` plus the correction in force, V.
+        table: Vec<f64>,
+        /// The correction, learned from each line's monitored readings.
+        tracker: DriftTracker,
+    },
     /// The prescan PID on the sensor, sample by sample (closed-loop mode).
     Pid(Pid),
 }
@@ -145,6 +156,17 @@ impl Device {
             sensing
         };
         let mut drive = match (&record, mode) {
+            (Some(record), DriveMode::Postfit)
+                if settings.track_drift && sensing == Sensing::Monitored =>
+            {
+                let base = record.drive_line(&line);
+                let sensitivity = sensitivity_um_per_v(&record.fit, line.range_um());
+                Drive::Tracked {
+                    table: base.clone(),
+                    base,
+                    tracker: DriftTracker::new(&line, sensitivity),
+                }
+            }
             (Some(record), _) => Drive::Table(record.drive_line(&line)),
             (None, DriveMode::OpenLoop) => Drive::Table(self.linear_drive(&line)?),
             (None, _) => {
@@ -171,6 +193,22 @@ impl Device {
         let cut_before = self.io.slew_limited_samples;
         let acquired = self.acquire_lines(&line, &settings, &mut drive, sensing, &frame_id)?;
         let cut = self.io.slew_limited_samples - cut_before;
+        let drift_tracking = match &drive {
+            Drive::Tracked { tracker, .. } => {
+                let (f, b) = (
+                    tracker.correction(postfit_core::control::Half::Forward),
+                    tracker.correction(postfit_core::control::Half::Backward),
+                );
+                Some(crate::records::DriftTracking {
+                    lines: tracker.lines() as u32,
+                    forward_offset_v: f.offset_v,
+                    forward_slope_v: f.slope_v,
+                    backward_offset_v: b.offset_v,
+                    backward_slope_v: b.slope_v,
+                })
+            }
+            _ => None,
+        };
         if cut > 0 && mode != DriveMode::ClosedLoop {
             warnings.push(format!(
                 "the amplifier's slew limit cut {cut} samples of this frame's drive (device.max_slew_v_per_s): the scan was not the one asked for there"
@@ -224,6 +262,7 @@ impl Device {
             fidelity: acquired.fidelity,
             monitor_error_pct: acquired.monitor_error_pct,
             drift_since_previous_fit_v: drift_v,
+            drift_tracking,
             files,
             pixels: settings.pixels,
             lines: settings.lines,
@@ -348,7 +387,7 @@ impl Device {
         let reference = line.reference_line();
         let y0 = line_y_um(settings, 0);
         match drive {
-            Drive::Table(table) => self.ramp_to(table[0], y0)?,
+            Drive::Table(table) | Drive::Tracked { table, .. } => self.ramp_to(table[0], y0)?,
             Drive::Pid(pid) => {
                 // The first reading after switching on, then the approach.
                 self.sample(self.io.drive_v, f64::NAN, self.io.y_um)?;
@@ -382,6 +421,24 @@ impl Device {
             Drive::Table(table) => {
                 let table = &*table;
                 self.open_loop(table.len(), |k| (table[k], reference[k], y_um), each)
+            }
+            Drive::Tracked {
+                base,
+                table,
+                tracker,
+            } => {
+                let driven = &*table;
+                self.open_loop(
+                    driven.len(),
+                    |k| (driven[k], reference[k], y_um),
+                    |k, reading| {
+                        tracker.push(k, reading.sensor_um);
+                        each(k, reading);
+                    },
+                )?;
+                tracker.end_line();
+                tracker.apply(base, table);
+                Ok(())
             }
             Drive::Pid(pid) => {
                 for (k, &r) in reference.iter().enumerate() {

@@ -20,14 +20,16 @@ impl Device {
     /// [`K_FLOOR`](postfit_core::postfit::tracking::K_FLOOR) noise floors where the
     /// sensor's noise leaves more than that (a small range). A working loop tracks
     /// to ≈ 0.3 %; a saturated sensor, a stuck drive or a range beyond the stroke
-    /// show tens of percent.
+    /// show tens of percent. `factor` widens the gate (a refinement's passes, judged
+    /// by where the refinement ends).
     pub(super) fn check_tracking(
         &self,
         report: &TrackingReport,
         line: &ScanLine,
         what: &str,
+        factor: f64,
     ) -> Result<(), Stop> {
-        let max_pct = self.config.faults.max_tracking_error_pct;
+        let max_pct = factor * self.config.faults.max_tracking_error_pct;
         let range = line.range_um();
         let rms_um = report.averaged_rms_um;
         if rms_um.is_nan() || !report.tracked(range, max_pct) {
@@ -43,8 +45,13 @@ impl Device {
             } else {
                 String::new()
             };
+            let times = if factor == 1.0 {
+                String::new()
+            } else {
+                format!("{factor} × ")
+            };
             return Err(Stop::Fault(format!(
-                "{what}: RMS tracking error {rms_um:.3} µm ({pct:.1} % of the range, at most {max_pct} % allowed by faults.max_tracking_error_pct{by_noise}); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke"
+                "{what}: RMS tracking error {rms_um:.3} µm ({pct:.1} % of the range, at most {max_pct} % allowed by {times}faults.max_tracking_error_pct{by_noise}); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke"
             )));
         }
         Ok(())

@@ -24,15 +24,23 @@ use crate::records::{Refinement, RefinementStop};
 use postfit_core::control::{Pid, PidGains, ScanLine};
 use postfit_core::postfit::correction::correction_window;
 use postfit_core::postfit::refine::refine_drive;
-use postfit_core::postfit::tracking::{K_FLOOR, smoothed_rms_um, smoothing_window};
+use postfit_core::postfit::tracking::{K_FLOOR, smoothed_rms_um, smoothing_window, split_affine};
 use postfit_core::postfit::{
     AveragedCycle, Convergence, Correction, Fit, FitReport, LearningSequence, Polynomial,
     PrescanSequence, TrackingRecorder, TrackingReport, Verdict,
 };
 
-/// A carried correction holds when its first pass measures at most this many times
-/// the error the previous frame's refinement ended at (plus the noise floor's
-/// allowance); past that the scanner has changed, and the refinement starts afresh.
+/// During the refinement a pass may show this many times the error the gate allows
+/// at its end: the refinement is judged by where it ends, and its first passes start
+/// from the unrefined fit, several per cent off on a slow line. A stuck drive or a
+/// saturated sensor still shows far more (a stuck drive: 29 % of the range).
+const PASS_GATE_FACTOR: f64 = 4.0;
+
+/// A carried correction holds when its first pass measures, offset and slope left
+/// out, at most this many times what the previous frame's refinement ended at (plus
+/// the noise floor's allowance); past that the scanner has changed, and the
+/// refinement starts afresh. Offset and slope are what drift moves between frames
+/// (creep, warm-up): the same pass measures them, and corrects them.
 const CARRY_TOLERANCE: f64 = 2.0;
 
 /// What a refinement learned beyond its prescan's fit, for the next frame of the
@@ -45,8 +53,9 @@ pub(crate) struct Learned {
     delta: Fit,
     /// The sampled correction kept.
     correction: Option<Correction>,
-    /// The error the kept drive measured (or the last one measured), µm.
-    final_error_um: f64,
+    /// The error the kept drive measured with its offset and slope per half left out
+    /// (what drift between frames does not change), µm.
+    final_shape_um: f64,
 }
 
 /// The drive a refinement ends with, and its record.
@@ -266,7 +275,12 @@ impl Device {
         let tracking = tracking.finish();
         // A loop that did not track (saturated sensor, stuck drive, unstable loop, a scan
         // beyond the stroke) gives an average that is no drive: never fit it.
-        self.check_tracking(&tracking, line, "the prescan did not track the scan line")?;
+        self.check_tracking(
+            &tracking,
+            line,
+            "the prescan did not track the scan line",
+            1.0,
+        )?;
         Ok(Recorded {
             average,
             duration_s: self.io.time_s() - started,
@@ -341,10 +355,10 @@ impl Device {
             .learned
             .take()
             .filter(|l| l.settings.same_line_as(&self.settings));
-        let mut last_final_um = f64::NAN;
+        let mut last_shape_um = f64::NAN;
         let (mut fit, mut correction) = match &carried {
             Some(l) => {
-                last_final_um = l.final_error_um;
+                last_shape_um = l.final_shape_um;
                 (add(&fit0, &l.delta), l.correction.clone())
             }
             None => (fit0.clone(), None),
@@ -359,8 +373,11 @@ impl Device {
             duration_s: 0.0,
         };
         let mut rule = Convergence::new();
-        let mut measured: Vec<(Fit, Option<Correction>)> = Vec::new();
+        // Each drive measured, with its error's shape (offset and slope left out).
+        let mut measured: Vec<(Fit, Option<Correction>, f64)> = Vec::new();
+        let mut final_shape_um = f64::NAN;
         let of = refine_settings.iterations as u32;
+        let basis = self.basis(half).clone();
         for i in 0..refine_settings.iterations {
             self.set_phase(Phase::Refine {
                 iteration: i as u32 + 1,
@@ -368,24 +385,44 @@ impl Device {
             });
             let error = self.learning_pass(line, &fit, correction.as_ref(), prescan)?;
             let error_um = smoothed_rms_um(&error);
+            let (affine, shape) = split_affine(&error);
+            let shape_um = smoothed_rms_um(&shape);
             if i == 0 && record.carried {
-                let holds_below_um = CARRY_TOLERANCE * last_final_um + K_FLOOR * noise_floor_um;
-                if !(error_um <= holds_below_um) {
-                    let why = format!(
-                        "the correction carried from the last frame measured {:.1} nm, above {:.1} nm ({CARRY_TOLERANCE} × the {:.1} nm it ended at, plus the noise): refined afresh",
-                        1e3 * error_um,
-                        1e3 * holds_below_um,
-                        1e3 * last_final_um
-                    );
-                    tracing::info!(%why, "a carried correction no longer holds");
-                    record.carried = false;
-                    record.carried_rejected = Some(why);
-                    (fit, correction) = (fit0.clone(), None);
-                    continue;
+                let holds_below_um = CARRY_TOLERANCE * last_shape_um + K_FLOOR * noise_floor_um;
+                if shape_um <= holds_below_um {
+                    // It holds: its offset and slope, moved by drift since the last
+                    // frame, are corrected from this pass; the lead-in's drift
+                    // tracking checks what is left.
+                    (fit, _) = refine_drive(
+                        &basis,
+                        (&fit, None),
+                        &affine,
+                        line,
+                        refine_settings.learning_gain,
+                        0,
+                    )
+                    .map_err(|e| Stop::Failed(format!("refinement failed: {e}")))?;
+                    self.check_refined(line, &fit, correction.as_ref())?;
+                    record.errors_um.push(error_um);
+                    record.stop = RefinementStop::Carried;
+                    final_shape_um = shape_um;
+                    break;
                 }
+                let why = format!(
+                    "the correction carried from the last frame measured {:.1} nm (offset and slope left out), above {:.1} nm ({CARRY_TOLERANCE} × the {:.1} nm it ended at, plus the noise): refined afresh",
+                    1e3 * shape_um,
+                    1e3 * holds_below_um,
+                    1e3 * last_shape_um
+                );
+                tracing::info!(%why, "a carried correction no longer holds");
+                record.carried = false;
+                record.carried_rejected = Some(why);
+                (fit, correction) = (fit0.clone(), None);
+                continue;
             }
-            measured.push((fit.clone(), correction.clone()));
+            measured.push((fit.clone(), correction.clone(), shape_um));
             record.errors_um.push(error_um);
+            final_shape_um = shape_um;
             match rule.push(error_um, noise_floor_um) {
                 Verdict::Continue => {}
                 Verdict::AtNoiseFloor => {
@@ -408,7 +445,6 @@ impl Device {
                     )));
                 }
             }
-            let basis = self.basis(half).clone();
             let (better, better_correction) = refine_drive(
                 &basis,
                 (&fit, correction.as_ref()),
@@ -421,21 +457,52 @@ impl Device {
             self.check_refined(line, &better, better_correction.as_ref())?;
             (fit, correction) = (better, better_correction);
         }
-        if record.stop != RefinementStop::MaxIterations {
+        if matches!(
+            record.stop,
+            RefinementStop::AtNoiseFloor | RefinementStop::Converged
+        ) {
             let best = rule.best().unwrap_or(0);
             record.kept = Some(best);
-            (fit, correction) = measured.swap_remove(best);
+            let kept;
+            (fit, correction, kept) = measured.swap_remove(best);
+            final_shape_um = kept;
         }
-        let final_error_um = record.kept.map_or_else(
-            || record.errors_um.last().copied().unwrap_or(f64::NAN),
-            |k| record.errors_um[k],
-        );
+        let final_error_um = match record.kept {
+            Some(k) => record.errors_um[k],
+            None => record.errors_um.last().copied().unwrap_or(f64::NAN),
+        };
+        // Where it ended must pass the gate itself (a carried drive by its shape: its
+        // offset and slope were corrected after its pass).
+        let ended_um = if record.stop == RefinementStop::Carried {
+            final_shape_um
+        } else {
+            final_error_um
+        };
+        let how = match record.stop {
+            RefinementStop::MaxIterations => "with its iterations spent",
+            RefinementStop::Carried => "on the carried correction",
+            RefinementStop::AtNoiseFloor | RefinementStop::Converged => "converged",
+        };
+        self.check_tracking(
+            &TrackingReport {
+                raw_rms_um: f64::NAN,
+                averaged_rms_um: ended_um,
+                sensor_noise_um: prescan.sensor_noise_um,
+                noise_floor_um,
+            },
+            line,
+            &format!(
+                "the refinement ended {how} after {} iterations",
+                record.errors_um.len()
+            ),
+            1.0,
+        )?;
         record.duration_s = self.io.time_s() - started;
         self.learned = Some(Learned {
             settings: self.settings.clone(),
             delta: subtract(&fit, &fit0),
             correction: correction.clone(),
-            final_error_um,
+            final_shape_um,
         });
         Ok(Refined {
             fit,
@@ -493,6 +560,7 @@ impl Device {
             &judged,
             line,
             "the scanner did not follow the fitted drive during refinement",
+            PASS_GATE_FACTOR,
         )?;
         Ok(error)
     }

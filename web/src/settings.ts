@@ -28,6 +28,7 @@ const FIELDS: ReadonlyArray<{ name: string; key: keyof ScanSettings; kind: Kind;
   { name: "drive_mode", key: "driveMode", kind: "drive-mode", label: "drive mode" },
   { name: "monitor_sensor", key: "monitorSensor", kind: "bool", label: "monitor sensor" },
   { name: "monitor_max_error_pct", key: "monitorMaxErrorPct", kind: "float", label: "monitor max error, %" },
+  { name: "track_drift", key: "trackDrift", kind: "bool", label: "track drift" },
 ];
 
 const ENUMS: Record<string, [number, string][]> = {

@@ -98,12 +98,18 @@ pub struct ScanSettings {
     /// How frames drive the scanner.
     pub drive_mode: DriveMode,
     /// In the open-loop modes (postfit, open loop): read the sensor while imaging,
-    /// never feeding it back, to check each line's tracking and catch a drive that
-    /// stops following. Off: the sensor is off while imaging (the paper's scheme).
+    /// never feeding it back sample by sample, to check each line's tracking and
+    /// catch a drive that stops following (and, with `track_drift`, to correct the
+    /// drift between lines). Off: the sensor is off while imaging (the paper's scheme).
     pub monitor_sensor: bool,
     /// A frame whose monitored tracking error exceeds this on a line, % of the range,
     /// gets a warning.
     pub monitor_max_error_pct: f64,
+    /// In postfit mode with `monitor_sensor`: correct the slow drift (warm-up, creep)
+    /// between lines by each line's monitored offset and slope per half, fed forward
+    /// to the next lines ([`crate::postfit::drift`]); the drive within a line stays
+    /// the smooth fitted one.
+    pub track_drift: bool,
 }
 
 impl Default for ScanSettings {
@@ -114,7 +120,9 @@ impl Default for ScanSettings {
             pixels: 256,
             lines: 256,
             line_rate_hz: 4.0,
-            prescan_cycles: 5,
+            // The paper records 5; 3 (2 averaged) fit as well, and with refinement the
+            // drive is the same (BENCHMARKS.md, the envelope): 2 lines less a frame.
+            prescan_cycles: 3,
             // With refinement, order 5 beats the paper's 4 (BENCHMARKS.md, refine-sweep).
             fit_order: 5,
             fit_order_mode: FitOrderMode::Fixed,
@@ -127,6 +135,7 @@ impl Default for ScanSettings {
             drive_mode: DriveMode::Postfit,
             monitor_sensor: true,
             monitor_max_error_pct: 1.0,
+            track_drift: true,
         }
     }
 }
@@ -451,6 +460,8 @@ pub struct ScanSettingsPatch {
     pub monitor_sensor: Option<bool>,
     /// New `monitor_max_error_pct`.
     pub monitor_max_error_pct: Option<f64>,
+    /// New `track_drift`.
+    pub track_drift: Option<bool>,
 }
 
 impl ScanSettingsPatch {
@@ -472,6 +483,7 @@ impl ScanSettingsPatch {
             lead_in_cycles: self.lead_in_cycles.unwrap_or(base.lead_in_cycles),
             drive_mode: self.drive_mode.unwrap_or(base.drive_mode),
             monitor_sensor: self.monitor_sensor.unwrap_or(base.monitor_sensor),
+            track_drift: self.track_drift.unwrap_or(base.track_drift),
             monitor_max_error_pct: self
                 .monitor_max_error_pct
                 .unwrap_or(base.monitor_max_error_pct),

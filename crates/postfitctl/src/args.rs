@@ -178,13 +178,18 @@ pub struct SettingsSet {
     /// How frames drive the scanner (prescan, fit and refit apply to postfit only).
     #[arg(long, value_enum)]
     pub drive_mode: Option<DriveModeArg>,
-    /// Postfit and open-loop modes: read the sensor while imaging (never fed back) to
-    /// check each line; false is the paper's sensor-off.
+    /// Postfit and open-loop modes: read the sensor while imaging (never sample by
+    /// sample; with --track-drift, each line's offset and slope) to check each line;
+    /// false is the paper's sensor-off.
     #[arg(long, value_name = "BOOL")]
     pub monitor_sensor: Option<bool>,
     /// A monitored line's tracking error above this, % of the range, warns the frame.
     #[arg(long)]
     pub monitor_max_error_pct: Option<f64>,
+    /// Postfit with a monitored sensor: correct the slow drift between lines by each
+    /// line's monitored offset and slope (true or false)
+    #[arg(long, value_name = "BOOL")]
+    pub track_drift: Option<bool>,
 }
 
 impl SettingsSet {
@@ -214,6 +219,7 @@ impl SettingsSet {
                 .map_or(pb::DriveMode::Unspecified, Into::into) as i32,
             monitor_sensor: self.monitor_sensor,
             monitor_max_error_pct: self.monitor_max_error_pct,
+            track_drift: self.track_drift,
         }
     }
 }

@@ -173,6 +173,7 @@ pub fn settings(s: &pb::ScanSettings) -> String {
         ("drive mode", drive_mode_name(s.drive_mode)),
         ("monitor sensor", opt(s.monitor_sensor)),
         ("monitor max error (%)", opt(s.monitor_max_error_pct)),
+        ("track drift", opt(s.track_drift)),
     ])
 }
 

@@ -6,6 +6,7 @@
 //! Nothing here touches hardware, threads or clocks; the caller feeds samples in.
 
 pub mod correction;
+pub mod drift;
 pub mod fidelity;
 pub mod fit;
 pub mod prescan;

@@ -160,6 +160,11 @@ fn difference(a: &super::fit::Polynomial, b: &super::fit::Polynomial) -> super::
 /// floors the scanner's own error is about one floor.
 pub const STOP_FLOORS: f64 = 1.5;
 
+/// Two rises in a row diverge when they leave the error above this many times the
+/// best: a learning loop that has gone unstable grows geometrically, while one that
+/// has converged wobbles by the noise and the drift of its measurement.
+pub const DIVERGED_FACTOR: f64 = 2.0;
+
 /// An error that no longer falls by at least this fraction of the best so far has
 /// stopped improving.
 pub const MIN_IMPROVEMENT: f64 = 0.15;
@@ -173,8 +178,8 @@ pub enum Verdict {
     AtNoiseFloor,
     /// Stop: the error fell by less than [`MIN_IMPROVEMENT`] of the best.
     StoppedImproving,
-    /// Fail: the error grew over two iterations in a row, by more than
-    /// [`MIN_IMPROVEMENT`] in all.
+    /// Fail: the error grew over two iterations in a row, to more than
+    /// [`DIVERGED_FACTOR`] times the best.
     Diverged {
         /// The iteration (1-based) whose error was the second rise.
         iteration: usize,
@@ -191,8 +196,8 @@ pub enum Verdict {
 /// - an error below the last one that fell by less than [`MIN_IMPROVEMENT`] of the
 ///   best so far has converged: stop;
 /// - an error above the last one goes on once (one rise can be the hysteresis
-///   settling into the new drive); a second rise in a row that leaves the error more
-///   than [`MIN_IMPROVEMENT`] above where the rises began diverges: fail.
+///   settling into the new drive); a second rise in a row stops, and fails (it
+///   diverges) when it leaves the error more than [`DIVERGED_FACTOR`] times the best.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Convergence {
     /// Every error measured, in order, µm.
@@ -223,7 +228,7 @@ impl Convergence {
         let e = &self.errors_um;
         let n = e.len();
         if n >= 3 && e[n - 1] > e[n - 2] && e[n - 2] > e[n - 3] {
-            if e[n - 1] > (1.0 + MIN_IMPROVEMENT) * e[n - 3] {
+            if best_before.is_some_and(|best| e[n - 1] > DIVERGED_FACTOR * best) {
                 return Verdict::Diverged {
                     iteration: n - 1,
                     errors_um: [e[n - 3], e[n - 2], e[n - 1]],
@@ -273,22 +278,22 @@ mod tests {
         assert_eq!(rule.push(0.25, 0.0), Verdict::Continue);
         assert_eq!(rule.push(0.22, 0.0), Verdict::StoppedImproving);
         assert_eq!(rule.best(), Some(0));
-        // Two rises in a row by more than MIN_IMPROVEMENT diverge, naming the
-        // iteration and the three errors; two small ones only stop.
+        // Two rises in a row to more than DIVERGED_FACTOR times the best diverge,
+        // naming the iteration and the three errors; two small ones only stop.
         let mut rule = Convergence::new();
         rule.push(0.2, 0.0);
         rule.push(0.25, 0.0);
         assert_eq!(
-            rule.push(0.4, 0.0),
+            rule.push(0.41, 0.0),
             Verdict::Diverged {
                 iteration: 2,
-                errors_um: [0.2, 0.25, 0.4]
+                errors_um: [0.2, 0.25, 0.41]
             }
         );
         let mut rule = Convergence::new();
         rule.push(0.2, 0.0);
-        rule.push(0.21, 0.0);
-        assert_eq!(rule.push(0.22, 0.0), Verdict::StoppedImproving);
+        rule.push(0.3, 0.0);
+        assert_eq!(rule.push(0.39, 0.0), Verdict::StoppedImproving);
         // A NaN error (a blind sensor) never counts as converged.
         let mut rule = Convergence::new();
         assert_eq!(rule.push(f64::NAN, 0.01), Verdict::Continue);

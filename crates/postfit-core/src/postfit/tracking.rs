@@ -176,6 +176,47 @@ pub fn smoothed_rms_um(error: &AveragedCycle) -> f64 {
     (smoothed.iter().map(|e| e * e).sum::<f64>() / smoothed.len().max(1) as f64).sqrt()
 }
 
+/// An averaged error split into its affine part per half (`a + b·u` by least squares:
+/// what drift changes, an offset and a span) and the rest (its shape), in that order.
+pub fn split_affine(error: &AveragedCycle) -> (AveragedCycle, AveragedCycle) {
+    let split = |e: &[f64]| -> (Vec<f64>, Vec<f64>) {
+        let n = e.len().max(1);
+        let u = |j: usize| 2.0 * j as f64 / n as f64 - 1.0;
+        let (mut su, mut suu, mut se, mut seu) = (0.0, 0.0, 0.0, 0.0);
+        for (j, &x) in e.iter().enumerate() {
+            su += u(j);
+            suu += u(j) * u(j);
+            se += x;
+            seu += x * u(j);
+        }
+        let m = n as f64;
+        let det = m * suu - su * su;
+        let (a, b) = if det.abs() > 0.0 {
+            ((se * suu - su * seu) / det, (m * seu - su * se) / det)
+        } else {
+            (se / m, 0.0)
+        };
+        let affine: Vec<f64> = (0..e.len()).map(|j| a + b * u(j)).collect();
+        let shape = e.iter().zip(&affine).map(|(x, f)| x - f).collect();
+        (affine, shape)
+    };
+    let (fa, fs) = split(&error.forward);
+    let (ba, bs) = split(&error.backward);
+    let cycles_used = error.cycles_used;
+    (
+        AveragedCycle {
+            forward: fa,
+            backward: ba,
+            cycles_used,
+        },
+        AveragedCycle {
+            forward: fs,
+            backward: bs,
+            cycles_used,
+        },
+    )
+}
+
 /// A centred moving average of `window` samples over a periodic signal (a scan line
 /// repeats, so its end wraps to its start): `O(n)` by a running sum.
 pub fn smooth_periodic(x: &[f64], window: usize) -> Vec<f64> {
@@ -264,6 +305,24 @@ mod tests {
         let r = rec.finish();
         assert_eq!(r.sensor_noise_um, 0.0);
         assert!(!r.tracked(10.0, 5.0));
+    }
+
+    #[test]
+    fn an_offset_and_a_slope_are_split_from_a_shape() {
+        let n = 1000;
+        let u = |j: usize| 2.0 * j as f64 / n as f64 - 1.0;
+        let shape = |j: usize| (3.0 * u(j) * u(j) - 1.0) * 0.01; // orthogonal to 1 and u
+        let e = AveragedCycle {
+            forward: (0..n).map(|j| 0.5 + 0.2 * u(j) + shape(j)).collect(),
+            backward: (0..n).map(|j| -0.1 + shape(j)).collect(),
+            cycles_used: 1,
+        };
+        let (affine, rest) = split_affine(&e);
+        for j in [0, 250, 999] {
+            assert!((affine.forward[j] - (0.5 + 0.2 * u(j))).abs() < 1e-4);
+            assert!((affine.backward[j] + 0.1).abs() < 1e-4);
+            assert!((rest.forward[j] - shape(j)).abs() < 1e-4);
+        }
     }
 
     #[test]

@@ -1,0 +1,211 @@
+//! Drift tracking between lines: the slow part of the monitored error, fed forward.
+//!
+//! The prescan and fit absorb drift frame by frame, but a scanner just switched on
+//! creeps and warms up within a frame too: at 1 line/s the offset of an 18 µm scan
+//! moves by 0.2 % of the range over 16 lines. With the sensor read while imaging
+//! (`monitor_sensor`), each line's error `reference − reading` is reduced to an offset
+//! and a slope per half line by least squares over its whole half (tens of thousands
+//! of samples: the sensor's noise falls below a nanometre), and the drive of the lines
+//! that follow is corrected by `gain ×` that much, an integral action across lines.
+//! Only those four numbers a line reach the drive, once a line; the drive within a
+//! line stays the smooth fitted one, so the sensor's noise does not. The first lines
+//! (the lead-in's) are averaged as they come (weight `1/(n + 2)` on the `n`-th), so
+//! an offset left since the prescan is taken out before the image begins; then the
+//! weight is the line period over [`DRIFT_TIME_CONSTANT_S`] (at most
+//! [`MAX_DRIFT_GAIN`]).
+
+use crate::control::{Half, ScanLine};
+
+/// Most of a line's measured offset and slope corrected on the next line.
+pub const MAX_DRIFT_GAIN: f64 = 0.5;
+
+/// The time constant of the integral action across lines, s: the gain per line is
+/// the line period over it (at most [`MAX_DRIFT_GAIN`]). A second follows warm-up
+/// and creep (a few nm/s once the scanner has been on for seconds) to within
+/// nanometres, and averages each line's measurement noise (σ over √ samples a half:
+/// 2.8 nm at 40 lines/s, 0.45 nm at 1 line/s) over many lines, so that it adds
+/// a fraction of a nanometre of noise to the image.
+pub const DRIFT_TIME_CONSTANT_S: f64 = 1.0;
+
+/// The per-half offset and slope of a drive correction, V: `a + b·u`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct HalfCorrection {
+    /// Offset, V.
+    pub offset_v: f64,
+    /// Slope over `u`, V.
+    pub slope_v: f64,
+}
+
+impl HalfCorrection {
+    /// The correction at `u`, V.
+    pub fn at(&self, u: f64) -> f64 {
+        self.offset_v + self.slope_v * u
+    }
+}
+
+/// Tracks the slow drift of an open-loop drive over the lines of a frame.
+#[derive(Debug, Clone)]
+pub struct DriftTracker {
+    /// The scan line.
+    line: ScanLine,
+    /// The reference over one line, µm.
+    reference: Vec<f64>,
+    /// Least-squares sums of the line being read, per half: Σe, Σe·u, n.
+    sums: [(f64, f64, usize); 2],
+    /// Σu² over a half's phases (the same for both halves).
+    uu: f64,
+    /// The drive's sensitivity over the scan (range over drive span), µm/V.
+    sensitivity_um_per_v: f64,
+    /// The correction in force, per half.
+    correction: [HalfCorrection; 2],
+    /// Lines whose error was folded in.
+    lines: usize,
+}
+
+impl DriftTracker {
+    /// A tracker for `line` driven with `sensitivity_um_per_v` (the fit's average
+    /// slope: what a learning step corrects by).
+    pub fn new(line: &ScanLine, sensitivity_um_per_v: f64) -> Self {
+        let half = line.half_samples();
+        let uu = (0..half).map(|j| line.phase(j).powi(2)).sum();
+        Self {
+            line: line.clone(),
+            reference: line.reference_line(),
+            sums: [(0.0, 0.0, 0); 2],
+            uu,
+            sensitivity_um_per_v,
+            correction: [HalfCorrection::default(); 2],
+            lines: 0,
+        }
+    }
+
+    /// Records sample `k`'s reading of the line being driven (`None`: none).
+    #[inline]
+    pub fn push(&mut self, k: usize, reading_um: Option<f64>) {
+        let Some(r) = reading_um.filter(|r| r.is_finite()) else {
+            return;
+        };
+        let (half, j) = self.line.locate(k);
+        let u = self.line.phase(j);
+        let e = self.reference[k] - r;
+        let s = &mut self.sums[half_index(half)];
+        s.0 += e;
+        s.1 += e * u;
+        s.2 += 1;
+    }
+
+    /// Ends the line: folds its offsets and slopes into the correction (a line with
+    /// fewer than nine tenths of its readings on either half is left out: a dropout).
+    pub fn end_line(&mut self) {
+        let half = self.line.half_samples();
+        // A running mean over the first lines (the first line at half weight: it may
+        // still settle from the move to the line), then the integral action.
+        let steady = (self.line.period_s() / DRIFT_TIME_CONSTANT_S).min(MAX_DRIFT_GAIN);
+        let per_line = (1.0 / (self.lines as f64 + 2.0)).max(steady);
+        let full = |s: &(f64, f64, usize)| s.2 * 10 >= half * 9;
+        let offset = |s: &(f64, f64, usize)| s.0 / s.2 as f64;
+        // The phases are symmetric about 0 (to within one sample), so the slope
+        // decouples from the offset.
+        let slope = |s: &(f64, f64, usize)| s.1 / self.uu * half as f64 / s.2 as f64;
+        let [f, b] = &self.sums;
+        let gain = per_line / self.sensitivity_um_per_v;
+        if gain.is_finite() && full(f) && full(b) {
+            let (of, ob) = (offset(f), offset(b));
+            let (sf, sb) = (slope(f), slope(b));
+            self.correction[0].offset_v += gain * of;
+            self.correction[1].offset_v += gain * ob;
+            self.correction[0].slope_v += gain * sf;
+            self.correction[1].slope_v += gain * sb;
+            self.lines += 1;
+        }
+        self.sums = [(0.0, 0.0, 0); 2];
+    }
+
+    /// The correction in force for `half`.
+    pub fn correction(&self, half: Half) -> HalfCorrection {
+        self.correction[half_index(half)]
+    }
+
+    /// Lines folded in so far.
+    pub fn lines(&self) -> usize {
+        self.lines
+    }
+
+    /// `base` (one line of drive, V) with the correction in force added, into `out`.
+    pub fn apply(&self, base: &[f64], out: &mut [f64]) {
+        for (k, (o, b)) in out.iter_mut().zip(base).enumerate() {
+            let (half, j) = self.line.locate(k);
+            *o = b + self.correction(half).at(self.line.phase(j));
+        }
+    }
+}
+
+fn half_index(half: Half) -> usize {
+    match half {
+        Half::Forward => 0,
+        Half::Backward => 1,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_linear_scanner_that_drifts_is_followed_by_the_correction() {
+        // x = 0.1·(v + drift) with the drift growing 0.2 V a line in offset and the
+        // gain falling: the tracker's correction must follow it to within what an
+        // integral action of gain 0.5 lags behind a ramp (drift per line / gain).
+        let line = ScanLine::new(100_000.0, 2.0, 10.0, 18.0).unwrap(); // 50 000 samples
+        let reference = line.reference_line();
+        let base: Vec<f64> = reference.iter().map(|r| r / 0.1).collect();
+        let mut tracker = DriftTracker::new(&line, 0.1);
+        let mut drive = base.clone();
+        let mut last_error = f64::NAN;
+        for l in 0..40 {
+            let drift_v = -0.2 * l as f64;
+            let mut worst: f64 = 0.0;
+            for (k, v) in drive.iter().enumerate() {
+                let x = 0.1 * (v + drift_v);
+                worst = worst.max((x - reference[k]).abs());
+                tracker.push(k, Some(x));
+            }
+            tracker.end_line();
+            tracker.apply(&base, &mut drive);
+            last_error = worst;
+        }
+        // A ramp of 0.02 µm a line, followed with gain 0.5 (10 ms lines: the gain is
+        // capped): a lag of 0.02 µm·(1/0.5 − 1) after it settles, within the 0.02 µm
+        // of one line's step.
+        assert!(last_error < 0.041, "error {last_error} µm");
+        assert_eq!(tracker.lines(), 40);
+        // No drift, no correction: a tracker of an exact scanner adds nothing.
+        let mut still = DriftTracker::new(&line, 0.1);
+        for (k, v) in base.iter().enumerate() {
+            still.push(k, Some(0.1 * v));
+        }
+        still.end_line();
+        let c = still.correction(Half::Forward);
+        assert!(c.offset_v.abs() < 1e-9 && c.slope_v.abs() < 1e-9, "{c:?}");
+    }
+
+    #[test]
+    fn a_known_slope_is_measured_as_a_slope() {
+        // The scanner reads 1 % short of the reference about the line's centre: the
+        // correction is a slope, with no offset.
+        let line = ScanLine::new(100_000.0, 100.0, 10.0, 18.0).unwrap();
+        let reference = line.reference_line();
+        let mut t = DriftTracker::new(&line, 0.1);
+        for (k, r) in reference.iter().enumerate() {
+            t.push(k, Some(10.0 + 0.99 * (r - 10.0)));
+        }
+        t.end_line();
+        let f = t.correction(Half::Forward);
+        let b = t.correction(Half::Backward);
+        // Forward: the error is +0.01·9u µm, ×0.5 (the first line's weight) / 0.1 µm/V
+        // = 0.45·u V.
+        assert!((f.slope_v - 0.45).abs() < 0.01, "{f:?}");
+        assert!(f.offset_v.abs() < 0.01, "{f:?}");
+        assert!((b.slope_v + 0.45).abs() < 0.01, "{b:?}");
+    }
+}
