@@ -24,17 +24,21 @@ use crate::records::{Refinement, RefinementStop};
 use postfit_core::control::{Pid, PidGains, ScanLine};
 use postfit_core::postfit::correction::correction_window;
 use postfit_core::postfit::refine::refine_drive;
-use postfit_core::postfit::tracking::{K_FLOOR, smoothed_rms_um, smoothing_window, split_affine};
+use postfit_core::postfit::tracking::{
+    K_FLOOR, smooth_periodic, smoothed_rms_um, smoothing_window, split_affine,
+};
 use postfit_core::postfit::{
     AveragedCycle, Convergence, Correction, Fit, FitReport, LearningSequence, Polynomial,
     PrescanSequence, TrackingRecorder, TrackingReport, Verdict,
 };
 
-/// During the refinement a pass may show this many times the error the gate allows
-/// at its end: the refinement is judged by where it ends, and its first passes start
-/// from the unrefined fit, several per cent off on a slow line. A stuck drive or a
-/// saturated sensor still shows far more (a stuck drive: 29 % of the range).
-const PASS_GATE_FACTOR: f64 = 4.0;
+/// The smallest part of the line a refinement pass must see the scanner span: a pass
+/// is judged by whether the scanner followed its drive (a stuck drive, a saturated
+/// sensor span next to nothing), not by its error, since the refinement is judged by
+/// where it ends. Its first pass starts from the unrefined fit, which at 1 µm is tens
+/// of per cent off (the prescan's noisy drive shakes the hysteresis, and at a small
+/// range that is a large part of the loop).
+const PASS_MIN_SPAN_FRACTION: f64 = crate::acquisition::monitor::MIN_SPAN_FRACTION;
 
 /// A carried correction holds when its first pass measures, offset and slope left
 /// out, at most this many times what the previous frame's refinement ended at (plus
@@ -383,7 +387,7 @@ impl Device {
                 iteration: i as u32 + 1,
                 of,
             });
-            let error = self.learning_pass(line, &fit, correction.as_ref(), prescan)?;
+            let error = self.learning_pass(line, &fit, correction.as_ref())?;
             let error_um = smoothed_rms_um(&error);
             let (affine, shape) = split_affine(&error);
             let shape_um = smoothed_rms_um(&shape);
@@ -512,14 +516,13 @@ impl Device {
     }
 
     /// One learning pass: the drive open-loop with the sensor on for the refinement's
-    /// cycles; the scanner must follow it (the gate of [`Device::check_tracking`]).
-    /// Returns the averaged error `reference − reading`, µm.
+    /// cycles; the scanner must follow it (span at least [`PASS_MIN_SPAN_FRACTION`]
+    /// of the line). Returns the averaged error `reference − reading`, µm.
     fn learning_pass(
         &mut self,
         line: &ScanLine,
         fit: &Fit,
         correction: Option<&Correction>,
-        prescan: &TrackingReport,
     ) -> Result<AveragedCycle, Stop> {
         let refine_settings = self.settings.refine();
         let reference = line.reference_line();
@@ -545,23 +548,26 @@ impl Device {
         let error = seq
             .finish()
             .map_err(|e| Stop::Fault(format!("refinement failed: {e}")))?;
-        let kept = refine_settings
-            .cycles
-            .saturating_sub(refine_settings.settle_cycles)
-            .max(1);
-        let judged = TrackingReport {
-            raw_rms_um: f64::NAN,
-            averaged_rms_um: smoothed_rms_um(&error),
-            sensor_noise_um: prescan.sensor_noise_um,
-            noise_floor_um: prescan.sensor_noise_um
-                / ((kept * smoothing_window(line.half_samples())) as f64).sqrt(),
-        };
-        self.check_tracking(
-            &judged,
-            line,
-            "the scanner did not follow the fitted drive during refinement",
-            PASS_GATE_FACTOR,
-        )?;
+        // The averaged reading, smoothed: what the scanner did, the noise left out.
+        let reading: Vec<f64> = reference
+            .iter()
+            .zip(error.forward.iter().chain(&error.backward))
+            .map(|(r, e)| r - e)
+            .collect();
+        let reading = smooth_periodic(&reading, smoothing_window(line.half_samples()));
+        let (lo, hi) = reading
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
+                (lo.min(x), hi.max(x))
+            });
+        let span_um = hi - lo;
+        if !(span_um >= PASS_MIN_SPAN_FRACTION * line.range_um()) {
+            return Err(Stop::Fault(format!(
+                "the scanner did not follow the fitted drive during refinement: the sensor saw it span {span_um:.3} µm of the {:.3} µm line (RMS tracking error {:.1} % of the range); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke",
+                line.range_um(),
+                100.0 * smoothed_rms_um(&error) / line.range_um()
+            )));
+        }
         Ok(error)
     }
 

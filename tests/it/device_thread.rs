@@ -11,7 +11,7 @@ use postfit::device::{
     JobState, Phase, PhaseKind, Recorded, RecordingScanner, ScannerError, ScannerState, Script,
     Severity, SimulatedScanner, SpawnError,
 };
-use postfit_core::control::PidGains;
+use postfit_core::control::{PidGains, PidSchedule, SchedulePoint};
 use postfit_core::physics::ScannerParams;
 use postfit_core::scan::ScanSettings;
 use tokio::sync::broadcast::Receiver;
@@ -365,9 +365,19 @@ async fn an_unstable_prescan_pid_is_refused_when_the_device_starts() {
     let dir = tempfile::tempdir().unwrap();
     let store = Arc::new(FrameStore::open(dir.path()).unwrap());
     let config = DeviceConfig {
-        prescan_pid: PidGains {
-            kd_v_s_per_um: 10.0 * PidGains::HIGH.kd_v_s_per_um,
-            ..PidGains::HIGH
+        // An unstable point of the schedule is refused like an unstable override.
+        prescan_pid: PidSchedule {
+            points: vec![
+                SchedulePoint::new(0.0, PidGains::GENTLE),
+                SchedulePoint::new(
+                    3.0,
+                    PidGains {
+                        kd_v_s_per_um: 10.0 * PidGains::HIGH.kd_v_s_per_um,
+                        ..PidGains::HIGH
+                    },
+                ),
+            ],
+            fixed: None,
         },
         ..config()
     };

@@ -349,12 +349,13 @@ prop_compose! {
         drive_mode in prop_oneof![24 => 0..=3i32, 1 => any::<i32>()],
         monitor_sensor in proptest::option::of(any::<bool>()),
         monitor_max_error_pct in field(0.0..=100.0f64, any_f64()),
+        track_drift in proptest::option::of(any::<bool>()),
     ) -> pb::ScanSettings {
         pb::ScanSettings {
             range_um, offset_um, pixels, lines, line_rate_hz, prescan_cycles, fit_order,
             fit_order_mode, fit_continuous, refine_iterations, refit_policy,
             refit_max_age_s, lead_in_cycles, drive_mode, monitor_sensor,
-            monitor_max_error_pct,
+            monitor_max_error_pct, track_drift,
         }
     }
 }
