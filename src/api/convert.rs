@@ -11,6 +11,8 @@ use crate::device::{
     JobKind, JobState, PhaseTrigger, PrescanRecord, ScannerState, Severity, SimFault,
     StatusSnapshot, TelemetryBatch,
 };
+use crate::records::{DriftTracking, Refinement, RefinementStop};
+use postfit_core::control::PidGains;
 use postfit_core::postfit::{ImageFidelity, OrderResidual, TruthMetrics};
 use postfit_core::scan::{DriveMode, FitOrderMode, RefitPolicy, ScanSettings, ScanSettingsPatch};
 
@@ -263,6 +265,62 @@ impl From<&FitRecord> for pb::Fit {
             continuous: f.fit.continuous,
             refinements: f.refinements as u32,
             created_device_s: f.created_device_s,
+            refinement: f.refinement.as_ref().map(Into::into),
+            correction_knots: f.correction.as_ref().map_or(0, |c| c.forward.len() as u32),
+            correction_rms_v: f.correction.as_ref().map_or(0.0, |c| c.rms_v()),
+        }
+    }
+}
+
+/// µm as the API's nm: ×1000 exactly.
+fn nm(um: f64) -> f64 {
+    um * 1000.0
+}
+
+impl From<RefinementStop> for pb::RefinementStop {
+    fn from(s: RefinementStop) -> Self {
+        match s {
+            RefinementStop::AtNoiseFloor => Self::AtNoiseFloor,
+            RefinementStop::Converged => Self::Converged,
+            RefinementStop::MaxIterations => Self::MaxIterations,
+            RefinementStop::Carried => Self::Carried,
+        }
+    }
+}
+
+impl From<&Refinement> for pb::Refinement {
+    fn from(r: &Refinement) -> Self {
+        Self {
+            errors_nm: r.errors_um.iter().copied().map(nm).collect(),
+            kept: r.kept.map(|k| k as u32),
+            stop: pb::RefinementStop::from(r.stop) as i32,
+            noise_floor_nm: nm(r.noise_floor_um),
+            carried: r.carried,
+            carried_rejected: r.carried_rejected.clone().unwrap_or_default(),
+            duration_s: r.duration_s,
+            iterations: r.errors_um.len() as u32,
+        }
+    }
+}
+
+/// PID gains as the API shows them (a free function: both types are foreign here).
+pub fn pid_gains(g: &PidGains) -> pb::PidGains {
+    pb::PidGains {
+        kp_v_per_um: g.kp_v_per_um,
+        ki_v_per_um_s: g.ki_v_per_um_s,
+        kd_v_s_per_um: g.kd_v_s_per_um,
+        derivative_filter_s: g.derivative_filter_s,
+    }
+}
+
+impl From<&DriftTracking> for pb::DriftTracking {
+    fn from(d: &DriftTracking) -> Self {
+        Self {
+            lines: d.lines,
+            forward_offset_v: d.forward_offset_v,
+            forward_slope_v: d.forward_slope_v,
+            backward_offset_v: d.backward_offset_v,
+            backward_slope_v: d.backward_slope_v,
         }
     }
 }
@@ -330,6 +388,10 @@ impl From<&PrescanRecord> for pb::Prescan {
             started_device_s: p.started_device_s,
             settings: Some(settings(&p.settings)),
             tracking_rms_um: p.tracking_rms_um,
+            tracking_averaged_nm: p.tracking_averaged_um.map_or(0.0, nm),
+            sensor_noise_nm: p.sensor_noise_um.map_or(0.0, nm),
+            gains: p.gains.as_ref().map(pid_gains),
+            refinement: p.refinement.as_ref().map(Into::into),
         }
     }
 }
@@ -374,6 +436,7 @@ impl From<&FrameMeta> for pb::Frame {
                 .iter()
                 .map(|e| e.unwrap_or(f64::NAN))
                 .collect(),
+            drift_tracking: f.drift_tracking.as_ref().map(Into::into),
         }
     }
 }
@@ -551,5 +614,216 @@ mod telemetry_tests {
         }
         let mut d = TelemetryDecimator::new(0.0, 1000.0);
         assert_eq!(d.batch(&batches(1000.0, 1, 10)[0], 3).lagged, 3);
+    }
+}
+
+#[cfg(test)]
+mod record_tests {
+    use super::*;
+    use postfit_core::postfit::{AveragedCycle, Correction, Fit, Polynomial};
+    use std::time::{Duration, UNIX_EPOCH};
+
+    /// Errors and a floor that are exact in binary, so that ×1000 is checked exactly.
+    fn refinement() -> Refinement {
+        Refinement {
+            errors_um: vec![0.1015625, 0.03515625, 0.017578125, 0.0078125],
+            kept: Some(3),
+            stop: RefinementStop::Converged,
+            noise_floor_um: 0.00244140625,
+            carried: false,
+            carried_rejected: Some("the carried correction measured 40.0 nm".into()),
+            duration_s: 0.75,
+        }
+    }
+
+    fn fit_record(refinement: Option<Refinement>, correction: Option<Correction>) -> FitRecord {
+        let poly = |c: &[f64]| Polynomial {
+            coefficients: c.to_vec(),
+        };
+        FitRecord {
+            fit: Fit {
+                forward: poly(&[1.0, 2.0, 0.5]),
+                backward: poly(&[1.0, -2.0, 0.5]),
+                continuous: true,
+            },
+            source: FitSource::Prescan,
+            created_at: UNIX_EPOCH + Duration::from_secs(1_765_800_000),
+            created_device_s: 3.0,
+            prescan_id: Some("prescan-1-0001".into()),
+            settings: ScanSettings::default(),
+            residual: OrderResidual {
+                order: 2,
+                forward_rms_v: 0.01,
+                backward_rms_v: 0.02,
+            },
+            locked: false,
+            refinements: refinement.as_ref().map_or(0, |r| r.errors_um.len()),
+            restored: false,
+            correction,
+            refinement,
+        }
+    }
+
+    #[test]
+    fn a_refinement_is_in_nm_with_its_stop_kept_drive_and_iterations() {
+        let pb = pb::Refinement::from(&refinement());
+        assert_eq!(pb.errors_nm, vec![101.5625, 35.15625, 17.578125, 7.8125]);
+        assert_eq!(pb.iterations, 4);
+        assert_eq!(pb.kept, Some(3));
+        assert_eq!(pb.stop, pb::RefinementStop::Converged as i32);
+        assert_eq!(pb.noise_floor_nm, 2.44140625);
+        assert!(!pb.carried);
+        assert_eq!(
+            pb.carried_rejected,
+            "the carried correction measured 40.0 nm"
+        );
+        assert_eq!(pb.duration_s, 0.75);
+        // Not exact in binary: still exactly the µm value times 1000.
+        let odd = Refinement {
+            errors_um: vec![0.1021, 0.0357],
+            noise_floor_um: 0.0025,
+            ..refinement()
+        };
+        let pb = pb::Refinement::from(&odd);
+        assert_eq!(pb.errors_nm, vec![0.1021 * 1000.0, 0.0357 * 1000.0]);
+        assert_eq!(pb.noise_floor_nm, 0.0025 * 1000.0);
+        // The last correction kept (unmeasured), carried, nothing rejected.
+        let carried = Refinement {
+            kept: None,
+            stop: RefinementStop::Carried,
+            carried: true,
+            carried_rejected: None,
+            ..refinement()
+        };
+        let pb = pb::Refinement::from(&carried);
+        assert_eq!(pb.kept, None);
+        assert_eq!(pb.stop, pb::RefinementStop::Carried as i32);
+        assert!(pb.carried);
+        assert_eq!(pb.carried_rejected, "");
+        for (stop, want) in [
+            (
+                RefinementStop::AtNoiseFloor,
+                pb::RefinementStop::AtNoiseFloor,
+            ),
+            (
+                RefinementStop::MaxIterations,
+                pb::RefinementStop::MaxIterations,
+            ),
+        ] {
+            assert_eq!(pb::RefinementStop::from(stop), want);
+        }
+    }
+
+    #[test]
+    fn a_fit_carries_its_refinement_and_its_correction_summary() {
+        let correction = Correction {
+            forward: vec![0.5, -0.5, 0.5, -0.5],
+            backward: vec![0.5; 4],
+        };
+        let fit = pb::Fit::from(&fit_record(Some(refinement()), Some(correction)));
+        assert_eq!(fit.refinements, 4);
+        assert_eq!(fit.refinement, Some(pb::Refinement::from(&refinement())));
+        assert_eq!(fit.correction_knots, 4);
+        assert_eq!(fit.correction_rms_v, 0.5);
+        // A fit recorded before either was kept (or with none): unset and zero.
+        let bare = pb::Fit::from(&fit_record(None, None));
+        assert_eq!(bare.refinement, None);
+        assert_eq!((bare.correction_knots, bare.correction_rms_v), (0, 0.0));
+    }
+
+    fn prescan(new_fields: bool) -> PrescanRecord {
+        PrescanRecord {
+            id: "prescan-1-0001".into(),
+            average: AveragedCycle {
+                forward: vec![1.0; 4],
+                backward: vec![2.0; 4],
+                cycles_used: 2,
+            },
+            sweep: Vec::new(),
+            cycles_dropped: 1,
+            duration_s: 0.3,
+            started_device_s: 1.0,
+            settings: ScanSettings::default(),
+            tracking_rms_um: 0.03,
+            fit_duration_s: 0.75,
+            fit_compute_s: 0.001,
+            tracking_averaged_um: new_fields.then_some(0.0078125),
+            sensor_noise_um: new_fields.then_some(0.015625),
+            gains: new_fields.then_some(PidGains::HIGH),
+            refinement: new_fields.then(refinement),
+        }
+    }
+
+    #[test]
+    fn a_prescan_carries_its_noise_tracking_gains_and_refinement() {
+        let p = pb::Prescan::from(&prescan(true));
+        assert_eq!(p.tracking_averaged_nm, 7.8125);
+        assert_eq!(p.sensor_noise_nm, 15.625);
+        assert_eq!(
+            p.gains,
+            Some(pb::PidGains {
+                kp_v_per_um: PidGains::HIGH.kp_v_per_um,
+                ki_v_per_um_s: PidGains::HIGH.ki_v_per_um_s,
+                kd_v_s_per_um: PidGains::HIGH.kd_v_s_per_um,
+                derivative_filter_s: PidGains::HIGH.derivative_filter_s,
+            })
+        );
+        assert_eq!(p.refinement, Some(pb::Refinement::from(&refinement())));
+        assert_eq!(p.tracking_rms_um, 0.03);
+        // An older record, without them: zero and unset.
+        let old = pb::Prescan::from(&prescan(false));
+        assert_eq!((old.tracking_averaged_nm, old.sensor_noise_nm), (0.0, 0.0));
+        assert_eq!((old.gains, old.refinement), (None, None));
+    }
+
+    /// A stored frame's metadata with `drift_tracking` as given (JSON: `null` leaves
+    /// it out, as in frames stored before it existed).
+    fn frame(drift_tracking: serde_json::Value) -> FrameMeta {
+        let mut v = serde_json::json!({
+            "id": "frame-000001",
+            "created_at": "2025-12-15T12:00:00Z",
+            "settings": ScanSettings::default(),
+            "fit": fit_record(Some(refinement()), None),
+            "started_device_s": 4.0,
+            "duration_s": 2.0,
+            "prescan_duration_s": 0.5,
+            "drift_since_previous_fit_v": null,
+            "files": [],
+            "pixels": 16,
+            "lines": 8,
+            "warnings": [],
+        });
+        if !drift_tracking.is_null() {
+            v["drift_tracking"] = drift_tracking;
+        }
+        serde_json::from_value(v).expect("a frame's metadata")
+    }
+
+    #[test]
+    fn a_frame_carries_its_drift_tracking_and_its_fits_refinement() {
+        let f = pb::Frame::from(&frame(serde_json::json!({
+            "lines": 12,
+            "forward_offset_v": 0.25,
+            "forward_slope_v": -0.125,
+            "backward_offset_v": 0.5,
+            "backward_slope_v": 0.0625,
+        })));
+        assert_eq!(
+            f.drift_tracking,
+            Some(pb::DriftTracking {
+                lines: 12,
+                forward_offset_v: 0.25,
+                forward_slope_v: -0.125,
+                backward_offset_v: 0.5,
+                backward_slope_v: 0.0625,
+            })
+        );
+        assert_eq!(
+            f.fit.and_then(|f| f.refinement),
+            Some(pb::Refinement::from(&refinement()))
+        );
+        // A frame stored before it was kept, or taken without tracking: unset.
+        let old = pb::Frame::from(&frame(serde_json::Value::Null));
+        assert_eq!(old.drift_tracking, None);
     }
 }
