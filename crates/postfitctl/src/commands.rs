@@ -134,19 +134,7 @@ async fn run_command(mut cli: Cli, out: &Out) -> Result<(), CtlError> {
                     id: id.unwrap_or_default(),
                 })
                 .await?;
-            out.message(p.get_ref(), |p| {
-                let mut text = format!(
-                    "prescan               {}\ncycles                {} used, {} dropped\nduration (s)          {:.3}\ntracking RMS (µm)     {:.4}\nresidual RMS (V)      order  forward  backward",
-                    p.id, p.cycles_used, p.cycles_dropped, p.duration_s, p.tracking_rms_um
-                );
-                for r in &p.residuals {
-                    text.push_str(&format!(
-                        "\n                      {:>5}  {:7.4}  {:8.4}",
-                        r.order, r.forward_rms_v, r.backward_rms_v
-                    ));
-                }
-                text
-            })
+            out.message(p.get_ref(), human::prescan)
         }
         Command::Job(JobCommand::Get { id }) => {
             let job = c.scanner.get_job(pb::GetJobRequest { id }).await?;
@@ -280,7 +268,19 @@ async fn start_job(
             // The last event printed already says how the job ended.
             return Ok(());
         }
-        return out.text(&human::job(&job));
+        out.text(&human::job(&job))?;
+        if start == JobStart::Prescan && !job.prescan_id.is_empty() {
+            // How the prescan and its refinement went.
+            let p = c
+                .scanner
+                .get_prescan(pb::GetPrescanRequest {
+                    id: job.prescan_id.clone(),
+                })
+                .await?;
+            out.text("")?;
+            out.text(&human::prescan(p.get_ref()))?;
+        }
+        return Ok(());
     }
     let job = match start {
         JobStart::Frame(drive_mode) => {

@@ -42,6 +42,7 @@ enum_names! {
     refit_name: RefitPolicy, "REFIT_POLICY_";
     drive_mode_name: DriveMode, "DRIVE_MODE_";
     sim_fault_name: SimFault, "SIM_FAULT_";
+    refinement_stop_name: RefinementStop, "REFINEMENT_STOP_";
 }
 
 /// An optional value, or `-`.
@@ -228,6 +229,8 @@ pub fn fit(f: &pb::Fit) -> String {
         ("continuous", f.continuous.to_string()),
         ("refinements", f.refinements.to_string()),
     ];
+    rows.extend(refinement_rows(f.refinement.as_ref()));
+    rows.push(("correction", correction_summary(f)));
     if !f.prescan_id.is_empty() {
         rows.push(("prescan", f.prescan_id.clone()));
     }
@@ -247,6 +250,146 @@ pub fn fit(f: &pb::Fit) -> String {
     rows.push(("created", time(f.created_at.as_ref())));
     rows.push(("created (device s)", format!("{:.3}", f.created_device_s)));
     block(&rows)
+}
+
+/// Why a refinement stopped, in words.
+fn stop_words(stop: i32) -> String {
+    match pb::RefinementStop::try_from(stop) {
+        Ok(pb::RefinementStop::Converged) => "converged".into(),
+        Ok(pb::RefinementStop::MaxIterations) => "iteration limit reached".into(),
+        Ok(pb::RefinementStop::Carried) => "carried correction held".into(),
+        _ => refinement_stop_name(stop).to_lowercase(),
+    }
+}
+
+/// `4 iterations, errors 102.1 → 35.7 → 18.1 → 8.2 nm, kept #3, converged (noise
+/// floor 2.5 nm), carried: no`. Drives are numbered from #0, the one the refinement
+/// started from, as `Refinement.kept` numbers them.
+pub fn refinement_summary(r: &pb::Refinement) -> String {
+    let n = r.errors_nm.len();
+    let errors = if n == 0 {
+        "none measured".to_owned()
+    } else {
+        let list: Vec<String> = r.errors_nm.iter().map(|e| format!("{e:.1}")).collect();
+        format!("{} nm", list.join(" → "))
+    };
+    let kept = r.kept.map_or_else(
+        || format!("kept #{n} (the last correction, not measured)"),
+        |k| format!("kept #{k}"),
+    );
+    let carried = if r.carried {
+        "yes (from the previous frame)"
+    } else if !r.carried_rejected.is_empty() {
+        "rejected, refined afresh"
+    } else {
+        "no"
+    };
+    let stop = if r.stop == pb::RefinementStop::AtNoiseFloor as i32 {
+        format!("at the noise floor ({:.1} nm)", r.noise_floor_nm)
+    } else {
+        format!(
+            "{} (noise floor {:.1} nm)",
+            stop_words(r.stop),
+            r.noise_floor_nm
+        )
+    };
+    format!(
+        "{} iteration{}, errors {errors}, {kept}, {stop}, carried: {carried}",
+        r.iterations,
+        if r.iterations == 1 { "" } else { "s" },
+    )
+}
+
+/// The `refinement` row (`-` when none is recorded), and `carried rejected` with the
+/// reason when a carried correction was dropped.
+fn refinement_rows(r: Option<&pb::Refinement>) -> Vec<(&'static str, String)> {
+    let Some(r) = r else {
+        return vec![("refinement", "-".into())];
+    };
+    let mut rows = vec![("refinement", refinement_summary(r))];
+    if !r.carried_rejected.is_empty() {
+        rows.push(("carried rejected", r.carried_rejected.clone()));
+    }
+    rows
+}
+
+/// The learned correction beyond the polynomials: `64 knots/half, 1.234 mV RMS`.
+fn correction_summary(f: &pb::Fit) -> String {
+    if f.correction_knots == 0 {
+        "none (the polynomials alone)".into()
+    } else {
+        format!(
+            "{} knots/half, {:.3} mV RMS",
+            f.correction_knots,
+            f.correction_rms_v * 1e3
+        )
+    }
+}
+
+/// A figure the daemon gives as 0 when an older record lacks it: `-` then.
+fn recorded(v: f64, digits: usize) -> String {
+    if v == 0.0 {
+        "-".into()
+    } else {
+        format!("{v:.digits$}")
+    }
+}
+
+/// The prescan block: its cycles, tracking (with the sensor's noise, and the
+/// scanner's own: cycle-averaged and smoothed), the sensor's noise, the PID's gains, the
+/// refinement that followed, and the residual of each order.
+pub fn prescan(p: &pb::Prescan) -> String {
+    let mut rows = vec![
+        ("prescan", p.id.clone()),
+        (
+            "cycles",
+            format!("{} used, {} dropped", p.cycles_used, p.cycles_dropped),
+        ),
+        ("duration (s)", format!("{:.3}", p.duration_s)),
+        ("tracking RMS (µm)", format!("{:.4}", p.tracking_rms_um)),
+        ("scanner tracking (nm)", recorded(p.tracking_averaged_nm, 2)),
+        ("sensor noise (nm)", recorded(p.sensor_noise_nm, 2)),
+    ];
+    if let Some(g) = &p.gains {
+        rows.push((
+            "PID gains",
+            format!(
+                "kp {} V/µm, ki {} V/(µm·s), kd {} V·s/µm, filter {} µs",
+                g.kp_v_per_um,
+                g.ki_v_per_um_s,
+                g.kd_v_s_per_um,
+                g.derivative_filter_s * 1e6
+            ),
+        ));
+    }
+    rows.extend(refinement_rows(p.refinement.as_ref()));
+    let mut text = block(&rows);
+    let _ = write!(
+        text,
+        "{:<LABEL_WIDTH$}order  forward  backward",
+        "residual RMS (V)"
+    );
+    for r in &p.residuals {
+        let _ = write!(
+            text,
+            "\n{:<LABEL_WIDTH$}{:>5}  {:7.4}  {:8.4}",
+            "", r.order, r.forward_rms_v, r.backward_rms_v
+        );
+    }
+    text
+}
+
+/// The drift correction a frame ended with: `12 lines; forward offset +1.234 mV,
+/// slope -0.456 mV; backward …`.
+fn drift_tracking_summary(d: &pb::DriftTracking) -> String {
+    format!(
+        "{} lines; forward offset {:+.3} mV, slope {:+.3} mV; backward offset {:+.3} mV, slope {:+.3} mV",
+        d.lines,
+        d.forward_offset_v * 1e3,
+        d.forward_slope_v * 1e3,
+        d.backward_offset_v * 1e3,
+        d.backward_slope_v * 1e3
+    )
 }
 
 /// The truth metrics as `RMS 0.12 % (21 nm), max 0.4 %, noise 0.5 nm`.
@@ -329,9 +472,15 @@ pub fn frame(f: &pb::Frame) -> String {
     }
     if let Some(fit) = &f.fit {
         rows.push(("fit", fit_summary(fit)));
+        if let Some(r) = &fit.refinement {
+            rows.extend(refinement_rows(Some(r)));
+        }
     }
     if let Some(d) = f.drift_since_previous_fit_v {
         rows.push(("fit drift (V RMS)", format!("{d:.4}")));
+    }
+    if let Some(d) = &f.drift_tracking {
+        rows.push(("drift tracking", drift_tracking_summary(d)));
     }
     if let Some(t) = &f.truth {
         rows.push(("truth", truth_summary(t)));
@@ -454,6 +603,48 @@ mod tests {
         assert_eq!(state_name(pb::ScannerState::Scanning as i32), "SCANNING");
         assert_eq!(job_state_name(pb::JobState::Done as i32), "DONE");
         assert_eq!(state_name(99), "99");
+    }
+
+    #[test]
+    fn a_refinement_reads_as_one_line() {
+        let r = pb::Refinement {
+            errors_nm: vec![102.1, 35.7, 18.1, 8.2],
+            kept: Some(3),
+            stop: pb::RefinementStop::Converged as i32,
+            noise_floor_nm: 2.5,
+            iterations: 4,
+            ..Default::default()
+        };
+        assert_eq!(
+            refinement_summary(&r),
+            "4 iterations, errors 102.1 → 35.7 → 18.1 → 8.2 nm, kept #3, converged (noise floor 2.5 nm), carried: no"
+        );
+        let carried = pb::Refinement {
+            errors_nm: vec![9.0],
+            kept: None,
+            stop: pb::RefinementStop::Carried as i32,
+            carried: true,
+            iterations: 1,
+            ..r.clone()
+        };
+        assert_eq!(
+            refinement_summary(&carried),
+            "1 iteration, errors 9.0 nm, kept #1 (the last correction, not measured), carried correction held (noise floor 2.5 nm), carried: yes (from the previous frame)"
+        );
+        let rejected = pb::Refinement {
+            carried_rejected: "measured 40.0 nm, above 12.0 nm".into(),
+            ..r
+        };
+        let rows = refinement_rows(Some(&rejected));
+        assert!(
+            rows[0].1.ends_with("carried: rejected, refined afresh"),
+            "{rows:?}"
+        );
+        assert_eq!(
+            rows[1],
+            ("carried rejected", "measured 40.0 nm, above 12.0 nm".into())
+        );
+        assert_eq!(refinement_rows(None), vec![("refinement", "-".into())]);
     }
 
     #[test]

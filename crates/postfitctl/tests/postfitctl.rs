@@ -939,3 +939,151 @@ async fn the_token_is_sent_as_a_bearer_authorization_header() {
     shutdown.cancel();
     server.await.unwrap().unwrap();
 }
+
+/// The text after `label` on its row of the human output.
+fn row_text<'a>(text: &'a str, label: &str) -> &'a str {
+    text.lines()
+        .find_map(|l| l.strip_prefix(label).filter(|rest| rest.starts_with(' ')))
+        .unwrap_or_else(|| panic!("no row {label:?} in {text}"))
+        .trim()
+}
+
+#[tokio::test]
+async fn the_refinement_the_prescans_noise_and_the_drift_tracking_are_shown() {
+    // The defaults refine (refine_iterations 8) and track drift (monitor_sensor and
+    // track_drift on).
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    let f = frame(&mut c).await;
+    let fit = f.fit.clone().expect("a postfit frame has its fit");
+    let r = fit.refinement.clone().expect("the frame's fit was refined");
+    assert!(r.iterations >= 1, "{r:?}");
+    assert_eq!(r.iterations as usize, r.errors_nm.len());
+    assert_eq!(fit.refinements, r.iterations);
+    let errors: Vec<String> = r.errors_nm.iter().map(|e| format!("{e:.1}")).collect();
+
+    // frames get: the refinement line, as GetFrame has it, and the drift tracking.
+    let out = ctl(&d, &["frames", "get", &f.id]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    let line = row_text(&text, "refinement");
+    let n = r.iterations;
+    assert!(
+        line.starts_with(&format!(
+            "{n} iteration{}, errors {} nm, kept #",
+            if n == 1 { "" } else { "s" },
+            errors.join(" → ")
+        )),
+        "{line}"
+    );
+    let floor = format!("{:.1} nm)", r.noise_floor_nm);
+    assert!(
+        line.contains(&format!("(noise floor {floor}"))
+            || line.contains(&format!("at the noise floor ({floor}")),
+        "{line}"
+    );
+    assert!(line.ends_with("carried: no"), "the first frame: {line}");
+    let tracking = f.drift_tracking.expect("drift tracked by default");
+    assert!(
+        row_text(&text, "drift tracking")
+            .starts_with(&format!("{} lines; forward offset ", tracking.lines)),
+        "{text}"
+    );
+    // --json carries them, by their proto3 JSON names.
+    let v = json_ok(&ctl(&d, &["frames", "get", &f.id, "--json"]).await);
+    let errors_json: Vec<f64> = v["fit"]["refinement"]["errorsNm"]
+        .as_array()
+        .expect("errorsNm")
+        .iter()
+        .map(|e| e.as_f64().unwrap())
+        .collect();
+    assert_eq!(errors_json.len(), r.errors_nm.len());
+    for (a, b) in errors_json.iter().zip(&r.errors_nm) {
+        assert!((a - b).abs() <= 1e-12 * b.abs(), "{a} vs {b}");
+    }
+    assert_eq!(v["fit"]["refinement"]["iterations"], n);
+    assert!(
+        v["fit"]["refinement"]["stop"]
+            .as_str()
+            .unwrap()
+            .starts_with("REFINEMENT_STOP_")
+    );
+    assert_eq!(v["driftTracking"]["lines"], tracking.lines);
+
+    // fit get: the same refinement, and the correction's summary.
+    let out = ctl(&d, &["fit", "get"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(
+        row_text(&text, "refinement").contains(&errors.join(" → ")),
+        "{text}"
+    );
+    let in_force = c.get_fit(pb::GetFitRequest {}).await.unwrap().into_inner();
+    let correction = row_text(&text, "correction");
+    if in_force.correction_knots > 0 {
+        assert_eq!(
+            correction,
+            format!(
+                "{} knots/half, {:.3} mV RMS",
+                in_force.correction_knots,
+                in_force.correction_rms_v * 1e3
+            )
+        );
+    } else {
+        assert!(correction.starts_with("none"), "{correction}");
+    }
+
+    // fit prescan: the sensor's noise, the averaged tracking error, the gains, the
+    // refinement, as GetPrescan has them.
+    let p = c
+        .get_prescan(pb::GetPrescanRequest { id: String::new() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(
+        p.sensor_noise_nm > 0.0 && p.tracking_averaged_nm > 0.0,
+        "{p:?}"
+    );
+    assert_eq!(
+        p.refinement, fit.refinement,
+        "the prescan's refinement is its fit's"
+    );
+    let out = ctl(&d, &["fit", "prescan"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(
+        (row(&text, "sensor noise (nm)") - p.sensor_noise_nm).abs() <= 0.005 + 1e-9,
+        "{text}"
+    );
+    assert!(
+        (row(&text, "scanner tracking (nm)") - p.tracking_averaged_nm).abs() <= 0.005 + 1e-9,
+        "{text}"
+    );
+    assert!(row_text(&text, "PID gains").starts_with("kp "), "{text}");
+    assert!(
+        row_text(&text, "refinement").contains(&errors.join(" → ")),
+        "{text}"
+    );
+    assert!(
+        text.contains("residual RMS (V)      order  forward  backward"),
+        "{text}"
+    );
+    let v = json_ok(&ctl(&d, &["fit", "prescan", "--json"]).await);
+    assert_eq!(v["sensorNoiseNm"], p.sensor_noise_nm);
+    assert_eq!(v["gains"]["kpVPerUm"], p.gains.unwrap().kp_v_per_um);
+    assert_eq!(v["refinement"]["iterations"], n);
+
+    // prescan --watch ends with how the prescan went.
+    let out = ctl(&d, &["prescan", "--watch"]).await;
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(
+        row_text(&text, "sensor noise (nm)").parse::<f64>().is_ok(),
+        "{text}"
+    );
+    assert!(
+        row_text(&text, "refinement").contains(" iteration"),
+        "{text}"
+    );
+    d.stop().await;
+}
