@@ -60,6 +60,8 @@ pub(crate) struct Learned {
     /// The error the kept drive measured with its offset and slope per half left out
     /// (what drift between frames does not change), µm.
     final_shape_um: f64,
+    /// The error the kept drive measured, µm.
+    final_error_um: f64,
 }
 
 /// The drive a refinement ends with, and its record.
@@ -359,10 +361,11 @@ impl Device {
             .learned
             .take()
             .filter(|l| l.settings.same_line_as(&self.settings));
-        let mut last_shape_um = f64::NAN;
+        let (mut last_shape_um, mut last_error_um) = (f64::NAN, f64::NAN);
         let (mut fit, mut correction) = match &carried {
             Some(l) => {
                 last_shape_um = l.final_shape_um;
+                last_error_um = l.final_error_um;
                 (add(&fit0, &l.delta), l.correction.clone())
             }
             None => (fit0.clone(), None),
@@ -387,7 +390,11 @@ impl Device {
                 iteration: i as u32 + 1,
                 of,
             });
-            let error = self.learning_pass(line, &fit, correction.as_ref())?;
+            // A pass right after the prescan (or after a carried drive was dropped)
+            // settles into its drive first; a refined drive differs from the one just
+            // run by a small correction, so the next pass measures at once.
+            let settle = i == 0 || record.carried_rejected.is_some() && measured.is_empty();
+            let error = self.learning_pass(line, &fit, correction.as_ref(), settle)?;
             let error_um = smoothed_rms_um(&error);
             let (affine, shape) = split_affine(&error);
             let shape_um = smoothed_rms_um(&shape);
@@ -408,8 +415,8 @@ impl Device {
                     .map_err(|e| Stop::Failed(format!("refinement failed: {e}")))?;
                     self.check_refined(line, &fit, correction.as_ref())?;
                     record.errors_um.push(error_um);
-                    record.stop = RefinementStop::Carried;
                     final_shape_um = shape_um;
+                    record.stop = RefinementStop::Carried;
                     break;
                 }
                 let why = format!(
@@ -507,6 +514,13 @@ impl Device {
             delta: subtract(&fit, &fit0),
             correction: correction.clone(),
             final_shape_um,
+            // A carried drive's own error after its correction was not measured: the
+            // last frame's stands.
+            final_error_um: if record.stop == RefinementStop::Carried {
+                last_error_um
+            } else {
+                ended_um
+            },
         });
         Ok(Refined {
             fit,
@@ -516,15 +530,23 @@ impl Device {
     }
 
     /// One learning pass: the drive open-loop with the sensor on for the refinement's
-    /// cycles; the scanner must follow it (span at least [`PASS_MIN_SPAN_FRACTION`]
-    /// of the line). Returns the averaged error `reference − reading`, µm.
+    /// cycles (without its settling ones unless `settle`); the scanner must follow it
+    /// (span at least [`PASS_MIN_SPAN_FRACTION`] of the line). Returns the averaged
+    /// error `reference − reading`, µm.
     fn learning_pass(
         &mut self,
         line: &ScanLine,
         fit: &Fit,
         correction: Option<&Correction>,
+        settle: bool,
     ) -> Result<AveragedCycle, Stop> {
-        let refine_settings = self.settings.refine();
+        let mut refine_settings = self.settings.refine();
+        if !settle {
+            refine_settings.cycles -= refine_settings
+                .settle_cycles
+                .min(refine_settings.cycles - 1);
+            refine_settings.settle_cycles = 0;
+        }
         let reference = line.reference_line();
         let table = postfit_core::postfit::correction::drive_line(fit, correction, line);
         let mut seq = LearningSequence::from_table(
@@ -535,16 +557,18 @@ impl Device {
         )
         .map_err(|e| Stop::Failed(e.to_string()))?;
         let mut k = 0usize;
-        // From the second line on: the first settles from the last drive.
+        // Cuts count in the measured lines: a settling line may start with a step
+        // from the last drive.
+        let measure_from = refine_settings.settle_cycles * line.samples();
         let mut cut_before = self.io.slew_limited_samples;
         while let Some(v) = { seq.step(self.reading("during refinement")?) } {
-            if k == line.samples() {
+            if k == measure_from {
                 cut_before = self.io.slew_limited_samples;
             }
             self.sample(v, reference[k % reference.len()], self.io.y_um)?;
             k += 1;
         }
-        self.check_uncut(cut_before, k.saturating_sub(line.samples()), "refinement")?;
+        self.check_uncut(cut_before, k.saturating_sub(measure_from), "refinement")?;
         let error = seq
             .finish()
             .map_err(|e| Stop::Fault(format!("refinement failed: {e}")))?;
