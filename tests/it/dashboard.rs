@@ -459,6 +459,101 @@ async fn browser_start_frame_runs_to_the_end_and_the_canvas_holds_getframes_pixe
 }
 
 #[tokio::test]
+async fn browser_the_fit_panel_shows_each_frames_refinement_and_the_carried_one() {
+    let Some(web) = web_dir("refinement") else {
+        return;
+    };
+    let _one = BROWSER.lock().await;
+    // Refined as by default (refine_iterations 8), drift tracked (the defaults): the
+    // second frame of the same line starts from the first one's correction.
+    let d = TestDaemon::start(|raw| {
+        small_frame(raw);
+        raw.scan.refine_iterations = 8;
+    })
+    .await;
+    let run = run_scenario(&web, d.addr, "refinement", serde_json::json!({}), no_steps).await;
+    let shown = run.result["frames"].as_array().expect("frames");
+    assert_eq!(shown.len(), 2, "{}", run.result);
+    let mut client = d.scanner().await;
+    for (i, s) in shown.iter().enumerate() {
+        let id = s["frame_id"].as_str().expect("frame id");
+        let text = s["text"].as_str().expect("text");
+        let fit = client
+            .get_frame(pb::GetFrameRequest {
+                id: id.into(),
+                include_pixels: false,
+            })
+            .await
+            .expect("GetFrame")
+            .into_inner()
+            .fit
+            .expect("a postfit frame has its fit");
+        let r = fit.refinement.clone().expect("refined");
+        assert_eq!(s["iterations"], r.iterations, "{id}: {text}");
+        assert_eq!(s["carried"], r.carried, "{id}: {text}");
+        assert!(text.starts_with("refinement: "), "{id}: {text}");
+        // One figure per drive measured, then how it ended and the noise floor.
+        assert_eq!(
+            text.matches(" → ").count(),
+            r.errors_nm.len().saturating_sub(1),
+            "{id}: {text}"
+        );
+        assert!(text.contains("; floor "), "{id}: {text}");
+        assert!(
+            text.contains(&format!(
+                "nm ({}",
+                if r.kept.is_some() {
+                    "kept #"
+                } else {
+                    "kept the last"
+                }
+            )),
+            "{id}: {text}"
+        );
+        assert_eq!(
+            text.contains("carried from the last frame"),
+            r.carried,
+            "{id}: {text}"
+        );
+        if i == 0 {
+            assert!(!r.carried, "the first frame has nothing to carry: {text}");
+        }
+        if r.carried_rejected.is_empty() {
+            assert!(!text.contains("carried correction dropped"), "{id}: {text}");
+        } else {
+            assert!(
+                text.contains(&format!(
+                    "carried correction dropped: {}",
+                    r.carried_rejected
+                )),
+                "{id}: {text}"
+            );
+        }
+        if fit.correction_knots > 0 {
+            assert!(
+                text.contains(&format!(" mV RMS ({} knots a half)", fit.correction_knots)),
+                "{id}: {text}"
+            );
+        } else {
+            assert!(
+                text.ends_with("no correction beyond the polynomials"),
+                "{id}: {text}"
+            );
+        }
+    }
+    // The second frame's refinement began from the first one's correction (held, or
+    // dropped with its reason: either is shown).
+    let second = &shown[1];
+    let text = second["text"].as_str().unwrap();
+    assert!(
+        text.contains("carried from the last frame")
+            || text.contains("carried correction dropped: "),
+        "the second frame: {text}"
+    );
+    d.stop().await;
+}
+
+#[tokio::test]
 async fn browser_hidden_tabs_close_their_streams_so_a_fourth_tab_connects() {
     let Some(web) = web_dir("tabs") else {
         return;

@@ -1,17 +1,45 @@
 // The fit panel: each direction's averaged prescan drive and its fitted polynomial
 // (V against the phase u of a half line), the RMS residual of orders 2 to 5, the
-// coefficients, the source and age of the fit, and the drift since the previous fit.
+// coefficients, the source and age of the fit, the drift since the previous fit, and
+// how the refinement went (the error after each pass, the drive kept, why it stopped,
+// whether the learning was carried from the last frame) with the correction it left.
 import uPlot from "uplot";
 import { scanner } from "./api";
-import { setText } from "./dom";
+import { $, setText } from "./dom";
 import { trim } from "./image";
-import { type Fit, FitSource, type Prescan } from "./gen/postfit/v1/scanner_pb";
+import { type Fit, FitSource, type Prescan, type Refinement, RefinementStop } from "./gen/postfit/v1/scanner_pb";
 
 /** v(u) = Σ c_k u^k. */
 function poly(c: number[], u: number): number {
   let v = 0;
   for (let k = c.length - 1; k >= 0; k--) v = v * u + c[k];
   return v;
+}
+
+/** A figure, compact: 102, 36, 8.2, 0.45. */
+function compact(v: number): string {
+  const a = Math.abs(v);
+  return a >= 10 ? v.toFixed(0) : a >= 1 ? v.toFixed(1) : v.toFixed(2);
+}
+
+const STOPS: Record<number, string> = {
+  [RefinementStop.AT_NOISE_FLOOR]: "at the noise floor",
+  [RefinementStop.CONVERGED]: "converged",
+  [RefinementStop.MAX_ITERATIONS]: "iteration limit",
+  [RefinementStop.CARRIED]: "carried correction held",
+};
+
+/** "102 → 36 → 18 → 8.2 nm (kept #3, converged; floor 2.5 nm)", and whether it was
+ * carried or a carried correction was dropped. Drives are numbered from #0, the one
+ * the refinement started from. */
+export function refinementText(r: Refinement): string {
+  const errors = r.errorsNm.length ? `${r.errorsNm.map(compact).join(" → ")} nm` : "no error measured";
+  const kept = r.kept === undefined ? "kept the last correction" : `kept #${r.kept}`;
+  const stop = STOPS[r.stop] ?? "stopped";
+  let text = `refinement: ${errors} (${kept}, ${stop}; floor ${compact(r.noiseFloorNm)} nm)`;
+  if (r.carried) text += ", carried from the last frame";
+  if (r.carriedRejected) text += `; carried correction dropped: ${r.carriedRejected}`;
+  return text;
 }
 
 export class FitPanel {
@@ -43,8 +71,25 @@ export class FitPanel {
     this.drift = v;
   }
 
+  /** Shows the refinement of the fit in force and the correction it left. */
+  private refinement(fit: Fit | undefined): void {
+    const el = $("fit-refinement");
+    const r = fit?.refinement;
+    el.dataset.iterations = String(r?.iterations ?? 0);
+    el.dataset.carried = String(r?.carried ?? false);
+    if (!fit) {
+      el.textContent = "";
+      return;
+    }
+    const correction = fit.correctionKnots
+      ? `correction ${compact(fit.correctionRmsV * 1000)} mV RMS (${fit.correctionKnots} knots a half)`
+      : "no correction beyond the polynomials";
+    el.textContent = `${r ? refinementText(r) : "no refinement"}; ${correction}`;
+  }
+
   /** Updates the age of the fit in force. */
   age(fit: Fit | undefined, nowDeviceS: number): void {
+    this.refinement(fit);
     if (!fit) {
       setText("fit-summary", "no fit yet: run a prescan");
       return;

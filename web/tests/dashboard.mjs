@@ -219,6 +219,28 @@ const scenarios = {
     return { state, first_status_ms: firstStatusMs, frame_id: frameId, lines_text: linesText, width, height, positions: invert(rgba) };
   },
 
+  /** The fit panel shows the refinement of each frame's fit: the first frame's, then
+   * the next one's, which starts from the correction carried from the first. */
+  async refinement() {
+    const page = await open();
+    await waitConnected(page);
+    const frames = [];
+    let last = await page.evaluate(() => window.postfitDashboard.frame()?.id ?? "");
+    for (let i = 0; i < 2; i++) {
+      await page.click(byId("start-frame"));
+      last = await waitFrameComplete(page, last);
+      await waitIdle(page);
+      const shown = await page.evaluate(() => {
+        const el = document.querySelector('[data-testid="fit-refinement"]');
+        return { text: el.textContent, iterations: Number(el.dataset.iterations), carried: el.dataset.carried === "true" };
+      });
+      check(shown.iterations > 0, `frame ${last}: the fit panel shows no refinement (${shown.text})`);
+      frames.push({ frame_id: last, ...shown });
+      step("refinement shown", frames[i]);
+    }
+    return { frames };
+  },
+
   /** A second page, in a second browser (a colleague down the hall), opened mid-frame
    * shows the same lines, from line 0. (Not a second tab of the same browser: over
    * plain HTTP/1.1 a browser keeps at most 6 connections to one host, and each tab's
