@@ -190,6 +190,9 @@ impl Device {
         self.set_state(ScannerState::Scanning);
         self.set_phase(Phase::LeadIn);
         self.lead_in(&line, &settings, &mut drive, sensing)?;
+        if let Drive::Tracked { tracker, .. } = &mut drive {
+            tracker.begin_image();
+        }
         let cut_before = self.io.slew_limited_samples;
         let acquired = self.acquire_lines(&line, &settings, &mut drive, sensing, &frame_id)?;
         let cut = self.io.slew_limited_samples - cut_before;

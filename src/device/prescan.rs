@@ -40,6 +40,12 @@ use postfit_core::postfit::{
 /// range that is a large part of the loop).
 const PASS_MIN_SPAN_FRACTION: f64 = crate::acquisition::monitor::MIN_SPAN_FRACTION;
 
+/// The largest error of a carried drive's pass, as a fraction of the range, whose
+/// offset and slope are corrected from the pass and used without measuring again: a
+/// drive moved by much more changes its hysteresis loop (at a small range the loop is
+/// most of the line), and the correction is then learned, pass by pass.
+const CARRY_AFFINE_MAX_FRACTION: f64 = 0.01;
+
 /// A carried correction holds when its first pass measures, offset and slope left
 /// out, at most this many times what the previous frame's refinement ended at (plus
 /// the noise floor's allowance); past that the scanner has changed, and the
@@ -379,7 +385,15 @@ impl Device {
             carried_rejected: None,
             duration_s: 0.0,
         };
-        let mut rule = Convergence::new();
+        // Stopping short for want of improvement only where the end gate would pass.
+        let acceptable_um = TrackingReport {
+            raw_rms_um: f64::NAN,
+            averaged_rms_um: f64::NAN,
+            sensor_noise_um: prescan.sensor_noise_um,
+            noise_floor_um,
+        }
+        .allowed_um(line.range_um(), self.config.faults.max_tracking_error_pct);
+        let mut rule = Convergence::with_acceptable(acceptable_um);
         // Each drive measured, with its error's shape (offset and slope left out).
         let mut measured: Vec<(Fit, Option<Correction>, f64)> = Vec::new();
         let mut final_shape_um = f64::NAN;
@@ -398,9 +412,10 @@ impl Device {
             let error_um = smoothed_rms_um(&error);
             let (affine, shape) = split_affine(&error);
             let shape_um = smoothed_rms_um(&shape);
+            let holds_below_um = CARRY_TOLERANCE * last_shape_um + K_FLOOR * noise_floor_um;
+            let holds = shape_um <= holds_below_um;
             if i == 0 && record.carried {
-                let holds_below_um = CARRY_TOLERANCE * last_shape_um + K_FLOOR * noise_floor_um;
-                if shape_um <= holds_below_um {
+                if holds && error_um <= CARRY_AFFINE_MAX_FRACTION * line.range_um() {
                     // It holds: its offset and slope, moved by drift since the last
                     // frame, are corrected from this pass; the lead-in's drift
                     // tracking checks what is left.
@@ -419,6 +434,16 @@ impl Device {
                     record.stop = RefinementStop::Carried;
                     break;
                 }
+                if holds {
+                    // It holds, but drift moved it by a large part of the line: it is
+                    // refined from here, pass by pass.
+                    tracing::info!(
+                        error_nm = 1e3 * error_um,
+                        "the carried correction holds; the drift since the last frame is refined"
+                    );
+                }
+            }
+            if i == 0 && record.carried && !holds {
                 let why = format!(
                     "the correction carried from the last frame measured {:.1} nm (offset and slope left out), above {:.1} nm ({CARRY_TOLERANCE} × the {:.1} nm it ended at, plus the noise): refined afresh",
                     1e3 * shape_um,
@@ -585,7 +610,8 @@ impl Device {
                 (lo.min(x), hi.max(x))
             });
         let span_um = hi - lo;
-        if !(span_um >= PASS_MIN_SPAN_FRACTION * line.range_um()) {
+        // NaN (no reading at all) fails too.
+        if span_um.is_nan() || span_um < PASS_MIN_SPAN_FRACTION * line.range_um() {
             return Err(Stop::Fault(format!(
                 "the scanner did not follow the fitted drive during refinement: the sensor saw it span {span_um:.3} µm of the {:.3} µm line (RMS tracking error {:.1} % of the range); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke",
                 line.range_um(),

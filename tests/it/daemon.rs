@@ -85,7 +85,8 @@ async fn every_rpc_answers_and_reflection_and_health_are_served() {
             .collect::<Vec<_>>(),
         [2, 3, 4, 5]
     );
-    assert_eq!(prescan.cycles_used, 4);
+    // The default prescan records 3 lines and drops the first.
+    assert_eq!(prescan.cycles_used, 2);
     let fit = c.get_fit(pb::GetFitRequest {}).await.unwrap().into_inner();
     assert_eq!(fit.prescan_id, done.prescan_id);
     assert_eq!(fit.source, pb::FitSource::Prescan as i32);

@@ -116,33 +116,29 @@ async fn a_prescan_then_a_frame_pass_their_phases_in_order() {
     let (phases, end) = follow(&mut events, &job.id).await;
     assert_eq!(end.status.job.as_ref().unwrap().state, JobState::Done);
     let kinds: Vec<PhaseKind> = phases.iter().map(|p| p.kind()).collect();
-    assert_eq!(
-        kinds,
-        [
-            PhaseKind::Starting,
-            PhaseKind::Approach,
-            PhaseKind::Prescan,
-            PhaseKind::Fit,
-            PhaseKind::Refine,
-            PhaseKind::Refine,
-            PhaseKind::Done
-        ],
-        "{phases:?}"
-    );
-    assert_eq!(
-        phases[4],
-        Phase::Refine {
-            iteration: 1,
-            of: 2
-        }
-    );
-    assert_eq!(
-        phases[5],
-        Phase::Refine {
-            iteration: 2,
-            of: 2
-        }
-    );
+    // The refinement runs until it converges: at least one iteration, at most the
+    // settings' maximum, numbered 1, 2, … of that maximum, then the job is done.
+    let refines = kinds.iter().filter(|k| **k == PhaseKind::Refine).count();
+    let max = config().settings.refine_iterations;
+    assert!((1..=max as usize).contains(&refines), "{phases:?}");
+    let mut want = vec![
+        PhaseKind::Starting,
+        PhaseKind::Approach,
+        PhaseKind::Prescan,
+        PhaseKind::Fit,
+    ];
+    want.extend(std::iter::repeat_n(PhaseKind::Refine, refines));
+    want.push(PhaseKind::Done);
+    assert_eq!(kinds, want, "{phases:?}");
+    for (i, phase) in phases[4..4 + refines].iter().enumerate() {
+        assert_eq!(
+            *phase,
+            Phase::Refine {
+                iteration: i as u32 + 1,
+                of: max
+            }
+        );
+    }
     // A frame on the fit just made (lock it, so the frame does not prescan again).
     let fit = r.handle.status().fit.clone().unwrap().fit;
     r.handle

@@ -8,11 +8,12 @@
 //! of samples: the sensor's noise falls below a nanometre), and the drive of the lines
 //! that follow is corrected by `gain ×` that much, an integral action across lines.
 //! Only those four numbers a line reach the drive, once a line; the drive within a
-//! line stays the smooth fitted one, so the sensor's noise does not. The first lines
-//! (the lead-in's) are averaged as they come (weight `1/(n + 2)` on the `n`-th), so
-//! an offset left since the prescan is taken out before the image begins; then the
-//! weight is the line period over [`DRIFT_TIME_CONSTANT_S`] (at most
-//! [`MAX_DRIFT_GAIN`]).
+//! line stays the smooth fitted one, so the sensor's noise does not. The lines before
+//! the image (the lead-in's) are averaged as they come (weight `1/(n + 2)` on the
+//! `n`-th), so an offset left since the prescan is taken out before the image begins;
+//! in the image ([`DriftTracker::begin_image`]) the weight is the line period over
+//! [`DRIFT_TIME_CONSTANT_S`] (at most [`MAX_DRIFT_GAIN`]), so that the image's lines
+//! move by no more than the drift does.
 
 use crate::control::{Half, ScanLine};
 
@@ -20,12 +21,13 @@ use crate::control::{Half, ScanLine};
 pub const MAX_DRIFT_GAIN: f64 = 0.5;
 
 /// The time constant of the integral action across lines, s: the gain per line is
-/// the line period over it (at most [`MAX_DRIFT_GAIN`]). A second follows warm-up
-/// and creep (a few nm/s once the scanner has been on for seconds) to within
-/// nanometres, and averages each line's measurement noise (σ over √ samples a half:
-/// 2.8 nm at 40 lines/s, 0.45 nm at 1 line/s) over many lines, so that it adds
-/// a fraction of a nanometre of noise to the image.
-pub const DRIFT_TIME_CONSTANT_S: f64 = 1.0;
+/// the line period over it (at most [`MAX_DRIFT_GAIN`]). Two seconds follow warm-up
+/// and creep (a few nm/s once the scanner has been on for seconds) to within ten
+/// nanometres, and average each line's measurement noise (σ over √ samples a half:
+/// 2.8 nm at 40 lines/s, 0.45 nm at 1 line/s) and the scanner's own line-to-line
+/// motion over many lines, so that it adds a fraction of a nanometre of noise to the
+/// image (1 s doubled the noise at 4 lines/s: 0.55 → 1.1 nm).
+pub const DRIFT_TIME_CONSTANT_S: f64 = 2.0;
 
 /// The per-half offset and slope of a drive correction, V: `a + b·u`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -60,6 +62,9 @@ pub struct DriftTracker {
     correction: [HalfCorrection; 2],
     /// Lines whose error was folded in.
     lines: usize,
+    /// Whether the image has begun: from then on only the steady gain, so that the
+    /// image's lines are not moved by the running mean's large first steps.
+    imaging: bool,
 }
 
 impl DriftTracker {
@@ -69,13 +74,14 @@ impl DriftTracker {
         let half = line.half_samples();
         let uu = (0..half).map(|j| line.phase(j).powi(2)).sum();
         Self {
-            line: line.clone(),
+            line: *line,
             reference: line.reference_line(),
             sums: [(0.0, 0.0, 0); 2],
             uu,
             sensitivity_um_per_v,
             correction: [HalfCorrection::default(); 2],
             lines: 0,
+            imaging: false,
         }
     }
 
@@ -101,7 +107,11 @@ impl DriftTracker {
         // A running mean over the first lines (the first line at half weight: it may
         // still settle from the move to the line), then the integral action.
         let steady = (self.line.period_s() / DRIFT_TIME_CONSTANT_S).min(MAX_DRIFT_GAIN);
-        let per_line = (1.0 / (self.lines as f64 + 2.0)).max(steady);
+        let per_line = if self.imaging {
+            steady
+        } else {
+            (1.0 / (self.lines as f64 + 2.0)).max(steady)
+        };
         let full = |s: &(f64, f64, usize)| s.2 * 10 >= half * 9;
         let offset = |s: &(f64, f64, usize)| s.0 / s.2 as f64;
         // The phases are symmetric about 0 (to within one sample), so the slope
@@ -119,6 +129,12 @@ impl DriftTracker {
             self.lines += 1;
         }
         self.sums = [(0.0, 0.0, 0); 2];
+    }
+
+    /// The image begins: from now on the steady gain only (the running mean is for
+    /// the lines before it).
+    pub fn begin_image(&mut self) {
+        self.imaging = true;
     }
 
     /// The correction in force for `half`.
@@ -156,7 +172,7 @@ mod tests {
         // x = 0.1·(v + drift) with the drift growing 0.2 V a line in offset and the
         // gain falling: the tracker's correction must follow it to within what an
         // integral action of gain 0.5 lags behind a ramp (drift per line / gain).
-        let line = ScanLine::new(100_000.0, 2.0, 10.0, 18.0).unwrap(); // 50 000 samples
+        let line = ScanLine::new(100_000.0, 1.0, 10.0, 18.0).unwrap(); // 100 000 samples
         let reference = line.reference_line();
         let base: Vec<f64> = reference.iter().map(|r| r / 0.1).collect();
         let mut tracker = DriftTracker::new(&line, 0.1);
@@ -174,7 +190,7 @@ mod tests {
             tracker.apply(&base, &mut drive);
             last_error = worst;
         }
-        // A ramp of 0.02 µm a line, followed with gain 0.5 (10 ms lines: the gain is
+        // A ramp of 0.02 µm a line, followed with gain 0.5 (1 s lines: the gain is
         // capped): a lag of 0.02 µm·(1/0.5 − 1) after it settles, within the 0.02 µm
         // of one line's step.
         assert!(last_error < 0.041, "error {last_error} µm");

@@ -198,16 +198,36 @@ pub enum Verdict {
 /// - an error above the last one goes on once (one rise can be the hysteresis
 ///   settling into the new drive); a second rise in a row stops, and fails (it
 ///   diverges) when it leaves the error more than [`DIVERGED_FACTOR`] times the best.
-#[derive(Debug, Clone, Default, PartialEq)]
+///
+/// An error that stopped improving above `acceptable_um` (the gate the refinement's
+/// end must pass) goes on learning instead, until the iterations run out: a slow
+/// start is not a reason to stop short.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Convergence {
     /// Every error measured, in order, µm.
     errors_um: Vec<f64>,
+    /// Below this error, stopping for want of improvement is allowed, µm.
+    acceptable_um: f64,
+}
+
+impl Default for Convergence {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 impl Convergence {
-    /// A rule that has seen nothing.
+    /// A rule that has seen nothing, and stops for want of improvement at any error.
     pub fn new() -> Self {
-        Self::default()
+        Self::with_acceptable(f64::INFINITY)
+    }
+
+    /// A rule that stops for want of improvement only at or below `acceptable_um`.
+    pub fn with_acceptable(acceptable_um: f64) -> Self {
+        Self {
+            errors_um: Vec::new(),
+            acceptable_um,
+        }
     }
 
     /// The errors measured so far, in order, µm.
@@ -234,7 +254,10 @@ impl Convergence {
                     errors_um: [e[n - 3], e[n - 2], e[n - 1]],
                 };
             }
-            return Verdict::StoppedImproving;
+            if error_um <= self.acceptable_um {
+                return Verdict::StoppedImproving;
+            }
+            return Verdict::Continue;
         }
         if error_um <= STOP_FLOORS * noise_floor_um {
             return Verdict::AtNoiseFloor;
@@ -243,7 +266,11 @@ impl Convergence {
             return Verdict::Continue;
         }
         match best_before {
-            Some(best) if error_um > (1.0 - MIN_IMPROVEMENT) * best => Verdict::StoppedImproving,
+            Some(best)
+                if error_um > (1.0 - MIN_IMPROVEMENT) * best && error_um <= self.acceptable_um =>
+            {
+                Verdict::StoppedImproving
+            }
             _ => Verdict::Continue,
         }
     }
@@ -294,6 +321,12 @@ mod tests {
         rule.push(0.2, 0.0);
         rule.push(0.3, 0.0);
         assert_eq!(rule.push(0.39, 0.0), Verdict::StoppedImproving);
+        // Above what is acceptable, a plateau goes on learning.
+        let mut rule = Convergence::with_acceptable(0.05);
+        rule.push(0.2, 0.0);
+        assert_eq!(rule.push(0.19, 0.0), Verdict::Continue);
+        assert_eq!(rule.push(0.04, 0.0), Verdict::Continue);
+        assert_eq!(rule.push(0.039, 0.0), Verdict::StoppedImproving);
         // A NaN error (a blind sensor) never counts as converged.
         let mut rule = Convergence::new();
         assert_eq!(rule.push(f64::NAN, 0.01), Verdict::Continue);
