@@ -331,6 +331,35 @@ struct CompareArgs {
     /// Leave out the timing rows (they depend on the machine).
     #[arg(long)]
     no_timing: bool,
+    /// The gains of the prescan and of the `pid_high` row: `high` (the paper's
+    /// high-gain tuning, the default), `gentle` (a tenth of its integral gain, no
+    /// derivative) or `schedule` (the daemon's default schedule: gentle below 3
+    /// lines/s, high from 3 lines/s).
+    #[arg(long, value_enum, default_value_t = PrescanGains::High)]
+    prescan_gains: PrescanGains,
+}
+
+/// Which PID gains `compare` prescans with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum PrescanGains {
+    /// The paper's high-gain tuning at every rate.
+    High,
+    /// The gentle tuning at every rate.
+    Gentle,
+    /// The daemon's default schedule over the line rate.
+    Schedule,
+}
+
+impl PrescanGains {
+    /// The gains at `line_rate_hz`.
+    fn at(self, line_rate_hz: f64) -> postfit_core::control::PidGains {
+        use postfit_core::control::{PidGains, PidSchedule};
+        match self {
+            Self::High => PidGains::HIGH,
+            Self::Gentle => PidGains::GENTLE,
+            Self::Schedule => PidSchedule::default().gains(line_rate_hz),
+        }
+    }
 }
 
 #[derive(Args)]
@@ -837,6 +866,7 @@ fn compare(args: CompareArgs) -> Result<()> {
     for &rate in &rates {
         let scenario = Scenario {
             line_rate_hz: rate,
+            prescan_gains: args.prescan_gains.at(rate),
             ..base.clone()
         };
         let results = scenario

@@ -305,8 +305,15 @@ impl Default for Scenario {
             range_um: 18.0,
             offset_um: 14.1,
             prescan_gains: PidGains::HIGH,
+            // The paper's comparison as it was measured (BENCHMARKS.md): a prescan of
+            // 5 lines and K = 2 learning iterations of 3 lines, not the daemon's
+            // adaptive refinement.
             prescan: PrescanSettings::default(),
-            refine: RefineSettings::default(),
+            refine: RefineSettings {
+                iterations: 2,
+                cycles: 3,
+                ..RefineSettings::default()
+            },
             lead_in_cycles: 2,
             measure_cycles: 4,
         }

@@ -21,13 +21,13 @@ use crate::control::{Half, ScanLine};
 pub const MAX_DRIFT_GAIN: f64 = 0.5;
 
 /// The time constant of the integral action across lines, s: the gain per line is
-/// the line period over it (at most [`MAX_DRIFT_GAIN`]). Two seconds follow warm-up
-/// and creep (a few nm/s once the scanner has been on for seconds) to within ten
-/// nanometres, and average each line's measurement noise (σ over √ samples a half:
-/// 2.8 nm at 40 lines/s, 0.45 nm at 1 line/s) and the scanner's own line-to-line
-/// motion over many lines, so that it adds a fraction of a nanometre of noise to the
-/// image (1 s doubled the noise at 4 lines/s: 0.55 → 1.1 nm).
-pub const DRIFT_TIME_CONSTANT_S: f64 = 2.0;
+/// the line period over it (at most [`MAX_DRIFT_GAIN`]). A second follows warm-up and
+/// creep (a few nm/s once the scanner has been on for seconds) to within nanometres,
+/// and averages each line's measurement noise (σ over √ samples a half: 2.8 nm at 40
+/// lines/s, 0.45 nm at 1 line/s) and the scanner's own line-to-line motion over many
+/// lines, so that it adds a fraction of a nanometre of noise to the image (2 s lost
+/// 0.02 % of an 18 µm range at 10 lines/s to the warm-up, BENCHMARKS.md).
+pub const DRIFT_TIME_CONSTANT_S: f64 = 1.0;
 
 /// The per-half offset and slope of a drive correction, V: `a + b·u`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
