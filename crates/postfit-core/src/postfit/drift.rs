@@ -60,6 +60,10 @@ pub struct DriftTracker {
     sensitivity_um_per_v: f64,
     /// The correction in force, per half.
     correction: [HalfCorrection; 2],
+    /// Its rate of change, per line, per half: creep and warm-up drift at a rate
+    /// that changes slowly, so a tracker of the rate follows them without the lag of
+    /// a plain integral action (an alpha-beta tracker).
+    rate: [HalfCorrection; 2],
     /// Lines whose error was folded in.
     lines: usize,
     /// Whether the image has begun: from then on only the steady gain, so that the
@@ -80,6 +84,7 @@ impl DriftTracker {
             uu,
             sensitivity_um_per_v,
             correction: [HalfCorrection::default(); 2],
+            rate: [HalfCorrection::default(); 2],
             lines: 0,
             imaging: false,
         }
@@ -122,10 +127,20 @@ impl DriftTracker {
         if gain.is_finite() && full(f) && full(b) {
             let (of, ob) = (offset(f), offset(b));
             let (sf, sb) = (slope(f), slope(b));
-            self.correction[0].offset_v += gain * of;
-            self.correction[1].offset_v += gain * ob;
-            self.correction[0].slope_v += gain * sf;
-            self.correction[1].slope_v += gain * sb;
+            // The rate follows at the critically damped alpha-beta gain, in the image
+            // only (the lead-in's running mean takes out a constant offset).
+            let beta = if self.imaging {
+                per_line * per_line / (2.0 - per_line)
+            } else {
+                0.0
+            };
+            let k = beta / self.sensitivity_um_per_v;
+            for (i, (o, s)) in [(of, sf), (ob, sb)].into_iter().enumerate() {
+                self.rate[i].offset_v += k * o;
+                self.rate[i].slope_v += k * s;
+                self.correction[i].offset_v += gain * o + self.rate[i].offset_v;
+                self.correction[i].slope_v += gain * s + self.rate[i].slope_v;
+            }
             self.lines += 1;
         }
         self.sums = [(0.0, 0.0, 0); 2];
@@ -176,6 +191,7 @@ mod tests {
         let reference = line.reference_line();
         let base: Vec<f64> = reference.iter().map(|r| r / 0.1).collect();
         let mut tracker = DriftTracker::new(&line, 0.1);
+        tracker.begin_image();
         let mut drive = base.clone();
         let mut last_error = f64::NAN;
         for l in 0..40 {
@@ -191,9 +207,10 @@ mod tests {
             last_error = worst;
         }
         // A ramp of 0.02 µm a line, followed with gain 0.5 (1 s lines: the gain is
-        // capped): a lag of 0.02 µm·(1/0.5 − 1) after it settles, within the 0.02 µm
-        // of one line's step.
-        assert!(last_error < 0.041, "error {last_error} µm");
+        // capped) and its rate: after it settles the correction keeps up with the
+        // ramp, within a tenth of one line's step (a plain integral action lags by
+        // 0.02 µm·(1/0.5 − 1)).
+        assert!(last_error < 0.002, "error {last_error} µm");
         assert_eq!(tracker.lines(), 40);
         // No drift, no correction: a tracker of an exact scanner adds nothing.
         let mut still = DriftTracker::new(&line, 0.1);
