@@ -197,7 +197,9 @@ pub enum Verdict {
 ///   best so far has converged: stop;
 /// - an error above the last one goes on once (one rise can be the hysteresis
 ///   settling into the new drive); a second rise in a row stops, and fails (it
-///   diverges) when it leaves the error more than [`DIVERGED_FACTOR`] times the best.
+///   diverges) when it leaves the error more than [`DIVERGED_FACTOR`] times the best
+///   and above what is acceptable (an error the gate would pass that wobbles with
+///   the drift of its measurement is not a learning loop gone unstable).
 ///
 /// An error that stopped improving above `acceptable_um` (the gate the refinement's
 /// end must pass) goes on learning instead, until the iterations run out: a slow
@@ -248,7 +250,9 @@ impl Convergence {
         let e = &self.errors_um;
         let n = e.len();
         if n >= 3 && e[n - 1] > e[n - 2] && e[n - 2] > e[n - 3] {
-            if best_before.is_some_and(|best| e[n - 1] > DIVERGED_FACTOR * best) {
+            if best_before.is_some_and(|best| e[n - 1] > DIVERGED_FACTOR * best)
+                && e[n - 1] > self.acceptable_um
+            {
                 return Verdict::Diverged {
                     iteration: n - 1,
                     errors_um: [e[n - 3], e[n - 2], e[n - 1]],
@@ -305,9 +309,10 @@ mod tests {
         assert_eq!(rule.push(0.25, 0.0), Verdict::Continue);
         assert_eq!(rule.push(0.22, 0.0), Verdict::StoppedImproving);
         assert_eq!(rule.best(), Some(0));
-        // Two rises in a row to more than DIVERGED_FACTOR times the best diverge,
-        // naming the iteration and the three errors; two small ones only stop.
-        let mut rule = Convergence::new();
+        // Two rises in a row to more than DIVERGED_FACTOR times the best, above what
+        // is acceptable, diverge, naming the iteration and the three errors; two
+        // small ones only stop, and so do two large ones within what is acceptable.
+        let mut rule = Convergence::with_acceptable(0.1);
         rule.push(0.2, 0.0);
         rule.push(0.25, 0.0);
         assert_eq!(
@@ -321,6 +326,10 @@ mod tests {
         rule.push(0.2, 0.0);
         rule.push(0.3, 0.0);
         assert_eq!(rule.push(0.39, 0.0), Verdict::StoppedImproving);
+        let mut rule = Convergence::with_acceptable(1.0);
+        rule.push(0.2, 0.0);
+        rule.push(0.25, 0.0);
+        assert_eq!(rule.push(0.41, 0.0), Verdict::StoppedImproving);
         // Above what is acceptable, a plateau goes on learning.
         let mut rule = Convergence::with_acceptable(0.05);
         rule.push(0.2, 0.0);
