@@ -1072,6 +1072,8 @@ async fn a_second_daemon_on_the_same_data_directory_refuses_to_start() {
     let d = TestDaemon::start(small).await;
     let mut raw = postfit::config::RawSettings::default();
     raw.server.listen = "127.0.0.1:0".into();
+    // Not the default metrics port: a developer's own postfitd may hold it.
+    raw.metrics.listen = "127.0.0.1:0".into();
     raw.device.clock = postfit::device::ClockKind::Virtual;
     raw.storage.data_dir = d.data_dir.clone();
     let settings = postfit::config::Settings::validate(raw).unwrap();
