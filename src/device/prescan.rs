@@ -25,7 +25,7 @@ use postfit_core::control::{Pid, PidGains, ScanLine};
 use postfit_core::postfit::correction::correction_window;
 use postfit_core::postfit::refine::refine_drive;
 use postfit_core::postfit::tracking::{
-    K_FLOOR, smooth_periodic, smoothed_rms_um, smoothing_window, split_affine,
+    K_FLOOR, allowed_um, smooth_periodic, smoothed_rms_um, smoothing_window, split_affine,
 };
 use postfit_core::postfit::{
     AveragedCycle, Convergence, Correction, Fit, FitReport, LearningSequence, Polynomial,
@@ -66,8 +66,6 @@ pub(crate) struct Learned {
     /// The error the kept drive measured with its offset and slope per half left out
     /// (what drift between frames does not change), µm.
     final_shape_um: f64,
-    /// The error the kept drive measured, µm.
-    final_error_um: f64,
 }
 
 /// The drive a refinement ends with, and its record.
@@ -367,13 +365,9 @@ impl Device {
             .learned
             .take()
             .filter(|l| l.settings.same_line_as(&self.settings));
-        let (mut last_shape_um, mut last_error_um) = (f64::NAN, f64::NAN);
+        let last_shape_um = carried.as_ref().map_or(f64::NAN, |l| l.final_shape_um);
         let (mut fit, mut correction) = match &carried {
-            Some(l) => {
-                last_shape_um = l.final_shape_um;
-                last_error_um = l.final_error_um;
-                (add(&fit0, &l.delta), l.correction.clone())
-            }
+            Some(l) => (add(&fit0, &l.delta), l.correction.clone()),
             None => (fit0.clone(), None),
         };
         let mut record = Refinement {
@@ -386,13 +380,11 @@ impl Device {
             duration_s: 0.0,
         };
         // Stopping short for want of improvement only where the end gate would pass.
-        let acceptable_um = TrackingReport {
-            raw_rms_um: f64::NAN,
-            averaged_rms_um: f64::NAN,
-            sensor_noise_um: prescan.sensor_noise_um,
+        let acceptable_um = allowed_um(
+            line.range_um(),
+            self.config.faults.max_tracking_error_pct,
             noise_floor_um,
-        }
-        .allowed_um(line.range_um(), self.config.faults.max_tracking_error_pct);
+        );
         let mut rule = Convergence::with_acceptable(acceptable_um);
         // Each drive measured, with its error's shape (offset and slope left out).
         let mut measured: Vec<(Fit, Option<Correction>, f64)> = Vec::new();
@@ -412,10 +404,23 @@ impl Device {
             let error_um = smoothed_rms_um(&error);
             let (affine, shape) = split_affine(&error);
             let shape_um = smoothed_rms_um(&shape);
-            let holds_below_um = CARRY_TOLERANCE * last_shape_um + K_FLOOR * noise_floor_um;
-            let holds = shape_um <= holds_below_um;
             if i == 0 && record.carried {
-                if holds && error_um <= CARRY_AFFINE_MAX_FRACTION * line.range_um() {
+                let holds_below_um = CARRY_TOLERANCE * last_shape_um + K_FLOOR * noise_floor_um;
+                let holds = shape_um <= holds_below_um; // a NaN shape does not hold
+                if !holds {
+                    let why = format!(
+                        "the correction carried from the last frame measured {:.1} nm (offset and slope left out), above {:.1} nm ({CARRY_TOLERANCE} × the {:.1} nm it ended at, plus the noise): refined afresh",
+                        1e3 * shape_um,
+                        1e3 * holds_below_um,
+                        1e3 * last_shape_um
+                    );
+                    tracing::info!(%why, "a carried correction no longer holds");
+                    record.carried = false;
+                    record.carried_rejected = Some(why);
+                    (fit, correction) = (fit0.clone(), None);
+                    continue;
+                }
+                if error_um <= CARRY_AFFINE_MAX_FRACTION * line.range_um() {
                     // It holds: its offset and slope, moved by drift since the last
                     // frame, are corrected from this pass; the lead-in's drift
                     // tracking checks what is left.
@@ -434,27 +439,12 @@ impl Device {
                     record.stop = RefinementStop::Carried;
                     break;
                 }
-                if holds {
-                    // It holds, but drift moved it by a large part of the line: it is
-                    // refined from here, pass by pass.
-                    tracing::info!(
-                        error_nm = 1e3 * error_um,
-                        "the carried correction holds; the drift since the last frame is refined"
-                    );
-                }
-            }
-            if i == 0 && record.carried && !holds {
-                let why = format!(
-                    "the correction carried from the last frame measured {:.1} nm (offset and slope left out), above {:.1} nm ({CARRY_TOLERANCE} × the {:.1} nm it ended at, plus the noise): refined afresh",
-                    1e3 * shape_um,
-                    1e3 * holds_below_um,
-                    1e3 * last_shape_um
+                // It holds, but drift moved it by a large part of the line: it is
+                // refined from here, pass by pass.
+                tracing::info!(
+                    error_nm = 1e3 * error_um,
+                    "the carried correction holds; the drift since the last frame is refined"
                 );
-                tracing::info!(%why, "a carried correction no longer holds");
-                record.carried = false;
-                record.carried_rejected = Some(why);
-                (fit, correction) = (fit0.clone(), None);
-                continue;
             }
             measured.push((fit.clone(), correction.clone(), shape_um));
             record.errors_um.push(error_um);
@@ -539,13 +529,6 @@ impl Device {
             delta: subtract(&fit, &fit0),
             correction: correction.clone(),
             final_shape_um,
-            // A carried drive's own error after its correction was not measured: the
-            // last frame's stands.
-            final_error_um: if record.stop == RefinementStop::Carried {
-                last_error_um
-            } else {
-                ended_um
-            },
         });
         Ok(Refined {
             fit,

@@ -46,11 +46,16 @@ pub struct TrackingReport {
     pub noise_floor_um: f64,
 }
 
+/// The largest smoothed error allowed: `max_pct` of `range_um`, or [`K_FLOOR`] noise
+/// floors when the sensor's noise leaves more than that, µm.
+pub fn allowed_um(range_um: f64, max_pct: f64, noise_floor_um: f64) -> f64 {
+    (max_pct / 100.0 * range_um).max(K_FLOOR * noise_floor_um)
+}
+
 impl TrackingReport {
-    /// The largest smoothed error allowed: `max_pct` of `range_um`, or [`K_FLOOR`]
-    /// noise floors when the sensor's noise leaves more than that, µm.
+    /// [`allowed_um`] for this report's noise floor, µm.
     pub fn allowed_um(&self, range_um: f64, max_pct: f64) -> f64 {
-        (max_pct / 100.0 * range_um).max(K_FLOOR * self.noise_floor_um)
+        allowed_um(range_um, max_pct, self.noise_floor_um)
     }
 
     /// Whether the scanner tracked within [`Self::allowed_um`] (a NaN never does).
