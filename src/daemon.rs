@@ -5,7 +5,9 @@
 //! joined once it has saved the last fit.
 //! Prometheus metrics ([`crate::metrics`]) are served on their own port alongside.
 
+use std::future::Future;
 use std::net::SocketAddr;
+use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -232,24 +234,52 @@ async fn stop_on_critical(device: device::DeviceHandle, stop: CancellationToken)
 ///
 /// # Errors
 /// A data directory, simulator, metrics port or server that fails.
-pub async fn run(
+pub fn run<'a>(
     settings: Settings,
     listener: TcpListener,
     shutdown: CancellationToken,
-    ready: impl FnOnce(&Serving),
-) -> Result<StopReport, DaemonError> {
-    run_with(settings, listener, shutdown, ready, RunOptions::default()).await
+    ready: impl FnOnce(&Serving) + Send + 'a,
+) -> Daemon<'a> {
+    run_with(settings, listener, shutdown, ready, RunOptions::default())
 }
 
 /// [`run`] with `options` (a test's or benchmark's hooks).
 ///
 /// # Errors
 /// As [`run`].
-pub async fn run_with(
+pub fn run_with<'a>(
     settings: Settings,
     listener: TcpListener,
     shutdown: CancellationToken,
-    ready: impl FnOnce(&Serving),
+    ready: impl FnOnce(&Serving) + Send + 'a,
+    options: RunOptions,
+) -> Daemon<'a> {
+    start(settings, listener, shutdown, Box::new(ready), options)
+}
+
+/// A running daemon, as [`run`] returns it: it ends when the daemon stops.
+pub type Daemon<'a> = Pin<Box<dyn Future<Output = Result<StopReport, DaemonError>> + Send + 'a>>;
+
+/// Boxes the daemon's future here, in a function that is not generic: the daemon's body
+/// (an async tree over the server's whole generic stack) is then compiled once, in this
+/// crate, and not again in every crate (and for every closure) that starts a daemon, as
+/// an async body polled from another crate would be.
+fn start<'a>(
+    settings: Settings,
+    listener: TcpListener,
+    shutdown: CancellationToken,
+    ready: Box<dyn FnOnce(&Serving) + Send + 'a>,
+    options: RunOptions,
+) -> Daemon<'a> {
+    Box::pin(run_boxed(settings, listener, shutdown, ready, options))
+}
+
+/// The daemon's body.
+async fn run_boxed(
+    settings: Settings,
+    listener: TcpListener,
+    shutdown: CancellationToken,
+    ready: Box<dyn FnOnce(&Serving) + Send + '_>,
     options: RunOptions,
 ) -> Result<StopReport, DaemonError> {
     // The daemon's own stop: the caller's shutdown, or a CRITICAL fault.

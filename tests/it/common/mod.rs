@@ -47,48 +47,65 @@ pub fn small(raw: &mut RawSettings) {
     raw.scan.line_rate_hz = 10.0;
 }
 
+/// The test settings: loopback, port 0, the virtual clock and `data_dir`, then `tweak`.
+///
+/// The only generic step of a start. The starts below are plain functions that return
+/// [`TestDaemon::launch`]'s one future: an `async fn` generic over `tweak` would be
+/// compiled once for every closure a test passes (a hundred copies of the start).
+fn test_settings(data_dir: &Path, tweak: impl FnOnce(&mut RawSettings)) -> Settings {
+    let mut raw = RawSettings::default();
+    raw.server.listen = "127.0.0.1:0".into();
+    raw.device.clock = postfit::device::ClockKind::Virtual;
+    raw.storage.data_dir = data_dir.to_path_buf();
+    raw.logging.filter = "warn".into();
+    raw.metrics.listen = "127.0.0.1:0".into();
+    tweak(&mut raw);
+    Settings::validate(raw).expect("valid test settings")
+}
+
 impl TestDaemon {
     /// Starts a daemon in a fresh temporary data directory; `tweak` edits the settings.
-    pub async fn start(tweak: impl FnOnce(&mut RawSettings)) -> Self {
-        let temp = tempfile::tempdir().expect("temp dir");
-        let dir = temp.path().to_path_buf();
-        let mut d = Self::start_in(&dir, tweak).await;
-        d._temp = Some(temp);
-        d
+    pub fn start(tweak: impl FnOnce(&mut RawSettings)) -> impl Future<Output = Self> {
+        Self::start_with(postfit::daemon::RunOptions::default(), tweak)
     }
 
     /// Starts a daemon in a fresh temporary data directory with `options` (test hooks
     /// such as a gated sync); `tweak` edits the settings.
-    pub async fn start_with(
+    pub fn start_with(
         options: postfit::daemon::RunOptions,
         tweak: impl FnOnce(&mut RawSettings),
-    ) -> Self {
+    ) -> impl Future<Output = Self> {
         let temp = tempfile::tempdir().expect("temp dir");
-        let dir = temp.path().to_path_buf();
-        let mut d = Self::start_in_with(&dir, options, tweak).await;
-        d._temp = Some(temp);
-        d
+        let settings = test_settings(temp.path(), tweak);
+        Self::launch(temp.path().to_path_buf(), settings, options, Some(temp))
     }
 
     /// Starts a daemon on `data_dir` (kept after stop, for restart tests).
-    pub async fn start_in(data_dir: &Path, tweak: impl FnOnce(&mut RawSettings)) -> Self {
-        Self::start_in_with(data_dir, postfit::daemon::RunOptions::default(), tweak).await
+    pub fn start_in(
+        data_dir: &Path,
+        tweak: impl FnOnce(&mut RawSettings),
+    ) -> impl Future<Output = Self> {
+        Self::start_in_with(data_dir, postfit::daemon::RunOptions::default(), tweak)
     }
 
     /// Starts a daemon on `data_dir` with `options`.
-    pub async fn start_in_with(
+    pub fn start_in_with(
         data_dir: &Path,
         options: postfit::daemon::RunOptions,
         tweak: impl FnOnce(&mut RawSettings),
+    ) -> impl Future<Output = Self> {
+        let settings = test_settings(data_dir, tweak);
+        Self::launch(data_dir.to_path_buf(), settings, options, None)
+    }
+
+    /// Starts the daemon with `settings` on `data_dir`; `temp` is the temporary data
+    /// directory it keeps alive, if any.
+    async fn launch(
+        data_dir: PathBuf,
+        settings: Settings,
+        options: postfit::daemon::RunOptions,
+        temp: Option<tempfile::TempDir>,
     ) -> Self {
-        let mut raw = RawSettings::default();
-        raw.server.listen = "127.0.0.1:0".into();
-        raw.device.clock = postfit::device::ClockKind::Virtual;
-        raw.storage.data_dir = data_dir.to_path_buf();
-        raw.logging.filter = "warn".into();
-        raw.metrics.listen = "127.0.0.1:0".into();
-        tweak(&mut raw);
-        let settings = Settings::validate(raw).expect("valid test settings");
         // Bind first: the port is known and the server is ready when `run` starts.
         let listener = tokio::net::TcpListener::bind(settings.listen)
             .await
@@ -109,8 +126,8 @@ impl TestDaemon {
         Self {
             addr,
             metrics_addr,
-            data_dir: data_dir.to_path_buf(),
-            _temp: None,
+            data_dir,
+            _temp: temp,
             shutdown,
             task,
         }
