@@ -25,7 +25,7 @@
 //! temporary file in `data_dir/`, prescans through one in `prescans/`.
 
 use std::fs::{self, OpenOptions};
-use std::io::{self, Read, Write};
+use std::io::{self, Read, Seek, Write};
 use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -497,6 +497,29 @@ impl FrameStore {
         Ok(Some(data.data.into_iter().map(f64::from).collect()))
     }
 
+    /// Opens channel `channel` of frame `id` to be read line by line, after checking
+    /// the whole file as [`Self::read_channel`] does (a damaged file is an error
+    /// before any line is read), holding one chunk of it at a time: the lines of a
+    /// frame of any size with bounded memory. `None` if the frame or the channel does
+    /// not exist (or either name is invalid).
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::BadGsf`] if it does not read back as GSF,
+    /// [`StoreError::NotAFile`] for a link or directory, [`StoreError::Io`] if it
+    /// cannot be read.
+    pub fn open_channel(&self, id: &str, channel: &str) -> Result<Option<ChannelFile>, StoreError> {
+        if parse_id(id).is_none() || !valid_name(channel) {
+            return Ok(None);
+        }
+        let path = self.frame_dir(id)?.join(format!("{id}-{channel}.gsf"));
+        let Some((file, len)) = open_regular(&path)? else {
+            return Ok(None);
+        };
+        let layout = gsf::check_gsf(&mut (&file).take(len)).map_err(|e| gsf_error(&path, e))?;
+        Ok(Some(ChannelFile { path, file, layout }))
+    }
+
     /// Returns the extra JSON document `name` of frame `id`, or `None` if the frame
     /// or the extra does not exist (or either name is invalid).
     ///
@@ -850,34 +873,77 @@ impl FrameFile {
         self.len == 0
     }
 
-    /// Its bytes (as long as it was when opened), checked as a reader of the frame
-    /// checks them: a GSF file must read back as GSF, a JSON file must parse. A
-    /// damaged file is an error, never its bytes.
+    /// Checks it whole (as long as it was when opened) as a reader of the frame checks
+    /// it, holding one chunk of it at a time, and returns the file (at its start) and
+    /// that length, to be streamed: a GSF file must read back as GSF, a JSON file must
+    /// parse. A damaged file is an error, never its bytes.
     ///
     /// # Errors
     ///
     /// [`StoreError::BadGsf`], [`StoreError::Corrupt`], or [`StoreError::Io`] if it
     /// cannot be read.
-    pub fn read_checked(self) -> Result<Vec<u8>, StoreError> {
-        let mut bytes = Vec::with_capacity(self.len as usize);
-        (&self.file)
-            .take(self.len)
-            .read_to_end(&mut bytes)
-            .map_err(|e| io_error("read", &self.path, e))?;
+    pub fn checked(self) -> Result<(fs::File, u64), StoreError> {
+        let mut whole = (&self.file).take(self.len);
         if self.path.extension().is_some_and(|e| e == "gsf") {
-            gsf::read_gsf(&bytes).map_err(|error| StoreError::BadGsf {
-                path: self.path.clone(),
-                error,
-            })?;
+            gsf::check_gsf(&mut whole).map_err(|e| gsf_error(&self.path, e))?;
         } else {
-            serde_json::from_slice::<serde::de::IgnoredAny>(&bytes).map_err(|error| {
-                StoreError::Corrupt {
-                    path: self.path.clone(),
-                    error,
-                }
-            })?;
+            // Parsed as it is read (white space only after the document, as from_slice
+            // has it), strings and all discarded.
+            let reader = io::BufReader::with_capacity(64 * 1024, whole);
+            serde_json::from_reader::<_, serde::de::IgnoredAny>(reader).map_err(
+                |error| match error.io_error_kind() {
+                    Some(kind) => io_error("read", &self.path, io::Error::new(kind, error)),
+                    None => StoreError::Corrupt {
+                        path: self.path.clone(),
+                        error,
+                    },
+                },
+            )?;
         }
-        Ok(bytes)
+        (&self.file)
+            .seek(io::SeekFrom::Start(0))
+            .map_err(|e| io_error("read", &self.path, e))?;
+        Ok((self.file, self.len))
+    }
+}
+
+/// A channel of a stored frame opened by [`FrameStore::open_channel`], checked whole,
+/// read a line at a time.
+#[derive(Debug)]
+pub struct ChannelFile {
+    path: PathBuf,
+    file: fs::File,
+    layout: gsf::GsfLayout,
+}
+
+impl ChannelFile {
+    /// Pixels per line and lines, from its header.
+    pub fn size(&self) -> (usize, usize) {
+        (self.layout.x_res, self.layout.y_res)
+    }
+
+    /// Line `line`, in the file's unit (m for a height).
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::BadGsf`] for a line past the last or a file damaged since it was
+    /// checked, [`StoreError::Io`] if it cannot be read.
+    pub fn line(&mut self, line: usize) -> Result<Vec<f64>, StoreError> {
+        let row = gsf::read_row(&mut self.file, &self.layout, line)
+            .map_err(|e| gsf_error(&self.path, e))?;
+        Ok(row.into_iter().map(f64::from).collect())
+    }
+}
+
+/// A GSF error reading `path` as the store reports it: the reader's own failure is
+/// I/O, anything else a damaged file.
+fn gsf_error(path: &Path, error: gsf::GsfError) -> StoreError {
+    match error {
+        gsf::GsfError::Read(e) => io_error("read", path, e),
+        error => StoreError::BadGsf {
+            path: path.to_owned(),
+            error,
+        },
     }
 }
 

@@ -142,6 +142,12 @@ pub struct Connections {
 /// Least time between two log lines about refused connections, ms.
 const REFUSED_LOG_EVERY_MS: u64 = 10_000;
 
+/// What HTTP holds of one streamed answer that its client does not read, at most:
+/// hyper's send buffer for an HTTP/2 stream and its write queue for an HTTP/1
+/// connection (about 400 KiB each, by hyper's defaults), with room to spare. A
+/// streamed answer (a replay, a download) reserves it besides what it holds itself.
+pub const SEND_BUFFER_BYTES: u64 = 1 << 20;
+
 impl Connections {
     /// An empty registry.
     pub fn new(limits: ConnectionLimits, slots: StreamSlots) -> Arc<Self> {

@@ -208,7 +208,20 @@ where
 
 /// An answer with `body`, its content type and the security headers.
 fn respond(status: StatusCode, content_type: &str, body: Bytes) -> Response<tonic::body::Body> {
-    let mut response = Response::new(tonic::body::Body::new(Full::<Bytes>::new(body)));
+    respond_with(
+        status,
+        content_type,
+        tonic::body::Body::new(Full::<Bytes>::new(body)),
+    )
+}
+
+/// [`respond`] with a body of any kind (a download's stream).
+fn respond_with(
+    status: StatusCode,
+    content_type: &str,
+    body: tonic::body::Body,
+) -> Response<tonic::body::Body> {
+    let mut response = Response::new(body);
     *response.status_mut() = status;
     let headers = response.headers_mut();
     if let Ok(value) = HeaderValue::from_str(content_type) {
@@ -316,9 +329,9 @@ impl Dashboard {
                 } else {
                     "application/octet-stream"
                 };
-                let mut response =
-                    respond(StatusCode::OK, content_type, Bytes::from(download.bytes));
+                let mut response = respond_with(StatusCode::OK, content_type, download.body);
                 let headers = response.headers_mut();
+                headers.insert(header::CONTENT_LENGTH, HeaderValue::from(download.len));
                 // The name is one the store makes (checked by the store): plain
                 // ASCII, no quotes.
                 if let Ok(value) =
@@ -380,20 +393,31 @@ enum FileError {
     Busy(String),
 }
 
-/// A frame file read for a download, with its share of the answers' budget.
+/// Bytes a download reads from its file at a time.
+const DOWNLOAD_CHUNK: usize = 64 * 1024;
+
+/// What one download holds in memory, at most, while its client does not read: the
+/// chunk being read and HTTP's send buffer. A download reserves this from the budgets
+/// (or its file's length, if less), whatever the file's size.
+pub const DOWNLOAD_HELD_BYTES: u64 = DOWNLOAD_CHUNK as u64 + super::connections::SEND_BUFFER_BYTES;
+
+/// A frame file checked for a download: its body streams it from the file, with its
+/// share of the answers' budget.
 struct Download {
     name: String,
-    bytes: Vec<u8>,
+    len: u64,
+    body: tonic::body::Body,
     reservation: Option<Arc<Reservation>>,
 }
 
-/// Reads file `file` of frame `id` for a download (blocking I/O). The id is validated
+/// Opens file `file` of frame `id` for a download (blocking I/O). The id is validated
 /// as GetFrame validates it; the file must be one the metadata lists and a name the
 /// store itself makes (so no path leaves the frame's directory, whatever the metadata
-/// says), a regular file (not a link), and read back whole as GetFrame reads it: a
-/// damaged file is refused with GetFrame's message, never served. Its bytes are
-/// reserved from the connection's and the daemon's budgets before they are read, as
-/// GetFrame's pixels are.
+/// says), a regular file (not a link), and it is checked whole as GetFrame reads it
+/// before a byte is sent: a damaged file is refused with GetFrame's message, never
+/// served. It is then streamed from the file a chunk at a time, so one download holds
+/// at most [`DOWNLOAD_HELD_BYTES`], reserved from the connection's and the daemon's
+/// budgets before the file is read.
 fn read_frame_file(
     store: &crate::acquisition::FrameStore,
     connection: Option<&ConnectionHandle>,
@@ -441,13 +465,19 @@ fn read_frame_file(
         return Err(no_file());
     };
     let reservation = connection
-        .map(|c| c.reserve(opened.len()))
+        .map(|c| c.reserve(opened.len().min(DOWNLOAD_HELD_BYTES)))
         .transpose()
         .map_err(|status| FileError::Busy(status.message().to_owned()))?;
-    let bytes = opened.read_checked().map_err(failed)?;
+    let (opened, len) = opened.checked().map_err(failed)?;
+    // As long as it was when checked: a file that shrinks since is cut short, and
+    // the Content-Length tells the client so.
+    let reader = tokio::io::AsyncReadExt::take(tokio::fs::File::from_std(opened), len);
+    let chunks = tokio_util::io::ReaderStream::with_capacity(reader, DOWNLOAD_CHUNK);
+    let frames = futures_util::StreamExt::map(chunks, |chunk| chunk.map(http_body::Frame::data));
     Ok(Download {
         name: file.to_owned(),
-        bytes,
+        len,
+        body: tonic::body::Body::new(http_body_util::StreamBody::new(frames)),
         reservation,
     })
 }

@@ -124,7 +124,7 @@ impl ScannerApi {
         F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
         Fut: std::future::Future<Output = ()> + Send + 'static,
     {
-        self.spawn_stream(slot, forward, std::time::Duration::ZERO)
+        self.spawn_stream(slot, self.limits.buffer, forward, std::time::Duration::ZERO)
     }
 
     /// As [`Self::stream`], but the daemon's shutdown does not cut it at once:
@@ -136,13 +136,15 @@ impl ScannerApi {
         F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
         Fut: std::future::Future<Output = ()> + Send + 'static,
     {
-        self.spawn_stream(slot, forward, STREAM_END_GRACE)
+        self.spawn_stream(slot, self.limits.buffer, forward, STREAM_END_GRACE)
     }
 
-    /// The stream of `forward`, cut `grace` after the daemon's shutdown began.
+    /// The stream of `forward`, through a channel of `buffer` messages, cut `grace`
+    /// after the daemon's shutdown began.
     fn spawn_stream<T, F, Fut>(
         &self,
         slot: StreamSlot,
+        buffer: usize,
         forward: F,
         grace: std::time::Duration,
     ) -> ServerStream<T>
@@ -151,7 +153,7 @@ impl ScannerApi {
         F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
         Fut: std::future::Future<Output = ()> + Send + 'static,
     {
-        let (tx, rx) = mpsc::channel(self.limits.buffer.max(1));
+        let (tx, rx) = mpsc::channel(buffer.max(1));
         let closed = tx.clone();
         let shutdown = self.shutdown.clone();
         let body = forward(tx);
@@ -628,12 +630,14 @@ impl ScannerService for ScannerApi {
 }
 
 impl ScannerApi {
-    /// Every line of a stored frame, from its files (read on a blocking thread).
+    /// Every line of a stored frame, read from its files a line at a time (on the
+    /// blocking pool), after both files were checked whole.
     ///
-    /// The frame is held in memory while the stream runs, so a replay reserves its
-    /// bytes from the connection's and the daemon's budgets as GetFrame does, before
-    /// a file is read, until the stream has ended and its messages are freed: many
-    /// replays that a client never reads are refused, not held.
+    /// A replay holds a few lines, not the frame: those in its channel
+    /// ([`REPLAY_BUFFER`] of them), the one being encoded, and HTTP/2's send buffer.
+    /// That much ([`replay_held_bytes`]) is reserved from the connection's and the
+    /// daemon's budgets until the stream has ended, so many replays that a client
+    /// never reads are bounded, and refused past the budgets, whatever the frame's size.
     async fn stored_frame_lines(
         &self,
         slot: StreamSlot,
@@ -642,40 +646,87 @@ impl ScannerApi {
     ) -> Result<Response<ServerStream<pb::FrameLine>>, Status> {
         let meta = self.frame_meta(id)?;
         let reservation = connection
-            .map(|c| c.reserve(pixel_answer_bytes(&meta)))
+            .map(|c| c.reserve(replay_held_bytes(&meta)))
             .transpose()?;
-        let (trace, retrace) = self.pixels_um(id).await?;
         let (pixels, lines) = (meta.pixels as usize, meta.lines);
-        let want = pixels * lines as usize;
-        if trace.len() != want || retrace.len() != want {
-            return Err(Status::data_loss(format!(
-                "frame {id}: its files hold {} and {} pixels where its metadata says {pixels} × {lines}",
-                trace.len(),
-                retrace.len()
-            )));
+        let store = self.device.store().clone();
+        let read_id = id.to_owned();
+        let files = blocking(move || {
+            let open = |channel: &str| {
+                store.open_channel(&read_id, channel)?.ok_or_else(|| {
+                    Status::data_loss(format!("frame {read_id}: the {channel} file is missing"))
+                })
+            };
+            Ok((open("trace")?, open("retrace")?))
+        })
+        .await?;
+        for (channel, file) in [("trace", &files.0), ("retrace", &files.1)] {
+            let (x, y) = file.size();
+            if (x, y) != (pixels, lines as usize) {
+                return Err(Status::data_loss(format!(
+                    "frame {id}: its {channel} file holds {x} × {y} pixels where its metadata says {pixels} × {lines}"
+                )));
+            }
         }
         let id = id.to_string();
         let monitored = meta.monitor_error_pct.clone();
-        let mut response = Response::new(self.stream(slot, move |tx| async move {
-            for l in 0..lines as usize {
-                let line = pb::FrameLine {
-                    frame_id: id.clone(),
-                    line: l as u32,
-                    lines,
-                    trace_um: trace[l * pixels..(l + 1) * pixels].to_vec(),
-                    retrace_um: retrace[l * pixels..(l + 1) * pixels].to_vec(),
-                    monitor_error_pct: monitored.get(l).copied().flatten(),
-                };
-                if tx.send(Ok(line)).await.is_err() {
-                    return;
+        let mut response = Response::new(self.spawn_stream(
+            slot,
+            REPLAY_BUFFER,
+            move |tx| async move {
+                let mut files = Some(files);
+                for l in 0..lines {
+                    let Some((mut trace, mut retrace)) = files.take() else {
+                        return;
+                    };
+                    let read = blocking(move || {
+                        let line = (trace.line(l as usize)?, retrace.line(l as usize)?);
+                        Ok(((trace, retrace), line))
+                    })
+                    .await;
+                    let (trace_m, retrace_m) = match read {
+                        Ok((opened, line)) => {
+                            files = Some(opened);
+                            line
+                        }
+                        Err(status) => {
+                            let _ = tx.send(Err(status)).await;
+                            return;
+                        }
+                    };
+                    let line = pb::FrameLine {
+                        frame_id: id.clone(),
+                        line: l,
+                        lines,
+                        trace_um: trace_m.into_iter().map(|m| m * 1e6).collect(),
+                        retrace_um: retrace_m.into_iter().map(|m| m * 1e6).collect(),
+                        monitor_error_pct: monitored.get(l as usize).copied().flatten(),
+                    };
+                    if tx.send(Ok(line)).await.is_err() {
+                        return;
+                    }
                 }
-            }
-        }));
+            },
+            std::time::Duration::ZERO,
+        ));
         if let Some(reservation) = reservation {
             response.extensions_mut().insert(reservation);
         }
         Ok(response)
     }
+}
+
+/// Lines a replay of a stored frame reads ahead of its reader: it reads from disk, so
+/// it never lags; a few lines keep the stream flowing.
+const REPLAY_BUFFER: usize = 4;
+
+/// Bytes a replay of a stored frame holds at most while its reader does not read:
+/// the lines in its channel, one being read and one being encoded (as f64 and
+/// encoded), and HTTP/2's send buffer; or the whole frame's answer, if less.
+pub(super) fn replay_held_bytes(meta: &FrameMeta) -> u64 {
+    let line = 2 * u64::from(meta.pixels) * postfit_core::scan::MESSAGE_BYTES_PER_PIXEL;
+    let held = (REPLAY_BUFFER as u64 + 2) * line + super::connections::SEND_BUFFER_BYTES;
+    held.min(pixel_answer_bytes(meta))
 }
 
 /// Bytes a frame's pixels take in memory while answered: the trace and retrace as f64

@@ -293,40 +293,88 @@ async fn get(
     response.await.expect("an answer")
 }
 
-/// A replay of a stored frame (WatchFrame) holds the frame in memory while it is sent,
-/// and a download holds its file: both count in the budget as GetFrame does (64
-/// unread replays of a 1024² frame once took the daemon from 29 MB to 1.47 GB, and
-/// 128 unread downloads 525 MB a connection).
+/// A replay of a stored frame (WatchFrame) and a download stream from the frame's
+/// files: each holds, and reserves, a few lines or one chunk and HTTP/2's send buffer,
+/// not the frame (64 unread replays of a 1024² frame once took the daemon from 29 MB
+/// to 1.47 GB, and 128 unread downloads 525 MB a connection). Many more fit a
+/// connection's budget than whole frames would, they are refused past it, and read to
+/// the end they are exactly the frame's files.
 #[tokio::test]
-async fn replays_and_downloads_left_unread_count_in_the_budget() {
+async fn replays_and_downloads_stream_and_count_in_the_budget_by_what_they_hold() {
+    const MIB: u64 = 1 << 20;
+    let (pixels, lines) = (800u64, 800u64);
     let d = TestDaemon::start(|raw| {
         small(raw);
-        raw.scan.pixels = 192;
-        raw.scan.lines = 192;
-        raw.device.max_frame_mib = 4;
-        raw.server.max_response_mib_per_connection = 2;
-        raw.server.max_response_mib = 8;
+        raw.scan.pixels = pixels as u32;
+        raw.scan.lines = lines as u32;
+        raw.scan.refine_iterations = 0;
+        // The largest frame's answer (64 MiB at 104 B a pixel, answered at 32 B a
+        // pixel) must fit a connection's budget: 20 MiB.
+        raw.device.max_frame_mib = 64;
+        raw.server.max_response_mib_per_connection = 20;
+        raw.server.max_response_mib = 100;
         raw.server.max_streams_per_connection = 300;
     })
     .await;
     let (mut h2, driver, get_frame) = unread_connection(&d).await;
     let id = get_frame.id.clone();
-    // A replay reserves what GetFrame's pixels do (1.13 MiB): one fits in 2 MiB.
+    let budget = 20 * MIB;
+    let whole = 2 * pixels * lines * 16; // GetFrame's pixels, 19.5 MiB
+    // The spec'd bound of a replay: 4 lines buffered, one read, one encoded, as f64
+    // and encoded (2 × 16 B a pixel of a line), and the 1 MiB send buffer.
+    let replay_held = 6 * 2 * pixels * 16 + MIB;
+    assert!(replay_held < whole / 10);
+
     let path = "/postfit.v1.ScannerService/WatchFrame";
     let replay = pb::WatchFrameRequest { id: id.clone() };
-    let first = call(&mut h2, path, &replay).await;
-    assert_eq!(status_in_head(&first), None, "the first replay is served");
-    let second = call(&mut h2, path, &replay).await;
+    let mut unread = Vec::new();
+    let mut refused = None;
+    for i in 0..100 {
+        let response = call(&mut h2, path, &replay).await;
+        match status_in_head(&response) {
+            None => unread.push(response),
+            Some(code) => {
+                refused = Some((i, code));
+                break;
+            }
+        }
+    }
+    let (i, code) = refused.expect("100 unread replays were all served");
+    assert_eq!(code, tonic::Code::ResourceExhausted as i32);
     assert_eq!(
-        status_in_head(&second),
-        Some(tonic::Code::ResourceExhausted as i32),
-        "a second unread replay of a 1.13 MiB frame within a 2 MiB budget"
+        i as u64,
+        budget / replay_held,
+        "unread replays of a 19.5 MiB frame served in a 20 MiB budget"
     );
-    // The client gives up on it: the budget is free again, and a GetFrame fits.
-    drop((first, second));
+    // Read to the end by a client that reads, it is the frame's files, line by line.
+    let trace = gsf_of(&d, &id, "trace");
+    let retrace = gsf_of(&d, &id, "retrace");
+    let mut stream = d
+        .scanner()
+        .await
+        .watch_frame(replay)
+        .await
+        .unwrap()
+        .into_inner();
+    let mut n = 0usize;
+    while let Some(line) = stream.message().await.unwrap() {
+        let row = |g: &common::gsf::OracleGsf| -> Vec<f64> {
+            g.data[n * pixels as usize..(n + 1) * pixels as usize]
+                .iter()
+                .map(|&v| f64::from(v) * 1e6)
+                .collect()
+        };
+        assert_eq!((line.line as usize, line.lines as u64), (n, lines));
+        assert_eq!(line.trace_um, row(&trace), "trace line {n}");
+        assert_eq!(line.retrace_um, row(&retrace), "retrace line {n}");
+        n += 1;
+    }
+    assert_eq!(n as u64, lines);
+    // The client gives up on its unread replays: the budget is free again.
+    drop(unread);
     let mut freed = false;
     for _ in 0..1000 {
-        let response = call(&mut h2, "/postfit.v1.ScannerService/GetFrame", &get_frame).await;
+        let response = call(&mut h2, path, &pb::WatchFrameRequest { id: id.clone() }).await;
         if status_in_head(&response).is_none() {
             freed = true;
             break;
@@ -338,23 +386,22 @@ async fn replays_and_downloads_left_unread_count_in_the_budget() {
         "the budget stayed taken after the replays were dropped"
     );
 
-    // Downloads: each reserves its file (the trace GSF, 144 KiB and its header), so an
-    // unread connection is answered 503 with Retry-After once the budget is spent,
-    // after at most (2 MiB − the GetFrame above) / 144 KiB downloads and those that
-    // HTTP/2's 64 KiB window let through whole.
-    let (h2_down, down_driver) = {
+    // Downloads: a 2.4 MiB GSF reserves its 64 KiB chunk and the send buffer, so an
+    // unread connection is answered 503 with Retry-After once those fill the budget
+    // (HTTP/2's 64 KiB window lets none of them through whole).
+    let (mut h2_down, down_driver) = {
         let tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
         let (h2, connection) = h2::client::handshake(tcp).await.unwrap();
         (h2, tokio::spawn(connection))
     };
-    let mut h2_down = h2_down;
-    let file = format!("/frames/{id}/{id}-trace.gsf");
-    let gsf_bytes = std::fs::metadata(d.data_dir.join(format!("frames/{id}/{id}-trace.gsf")))
-        .unwrap()
-        .len();
+    let name = format!("{id}-trace.gsf");
+    let file = format!("/frames/{id}/{name}");
+    let on_disk = std::fs::read(d.data_dir.join(format!("frames/{id}/{name}"))).unwrap();
+    let download_held = 64 * 1024 + MIB;
+    assert!(on_disk.len() as u64 > 2 * download_held);
     let mut unread = Vec::new();
     let mut refused = None;
-    for i in 0..200 {
+    for i in 0..100 {
         let response = get(&mut h2_down, &file).await;
         if response.status() == 200 {
             unread.push(response);
@@ -363,18 +410,61 @@ async fn replays_and_downloads_left_unread_count_in_the_budget() {
             break;
         }
     }
-    let (i, response) = refused.expect("200 unread downloads were all served");
+    let (i, response) = refused.expect("100 unread downloads were all served");
     assert_eq!(response.status(), 503);
     assert_eq!(response.headers()["retry-after"], "1");
-    let budget = (2u64 << 20) / gsf_bytes;
-    assert!(
-        (budget..=budget + 2).contains(&(i as u64)),
-        "refused after {i} downloads of {gsf_bytes} bytes, where {budget} fit the budget"
+    assert_eq!(
+        i as u64,
+        budget / download_held,
+        "unread downloads of a {} byte file served in a 20 MiB budget",
+        on_disk.len()
     );
-    drop((unread, response, h2, h2_down));
-    driver.abort();
+    drop((unread, response, h2_down));
     down_driver.abort();
+    // Read whole, a download is the file, with its length announced.
+    let response = http1_get(&d, &file).await;
+    assert_eq!(response.0, 200);
+    assert_eq!(response.1, Some(on_disk.len() as u64));
+    assert!(response.2 == on_disk, "the downloaded bytes are the file's");
+    drop(h2);
+    driver.abort();
     d.stop().await;
+}
+
+/// Channel `channel` of frame `id`, read from its GSF file by the tests' own reader.
+fn gsf_of(d: &TestDaemon, id: &str, channel: &str) -> common::gsf::OracleGsf {
+    let path = d.data_dir.join(format!("frames/{id}/{id}-{channel}.gsf"));
+    common::gsf::oracle_read(&std::fs::read(path).unwrap())
+}
+
+/// GET `path` over HTTP/1.1, read whole: the status, the Content-Length, the body.
+async fn http1_get(d: &TestDaemon, path: &str) -> (u16, Option<u64>, Vec<u8>) {
+    use http_body_util::BodyExt;
+    let tcp = tokio::net::TcpStream::connect(d.addr).await.unwrap();
+    let (mut send, connection) =
+        hyper::client::conn::http1::handshake(hyper_util::rt::TokioIo::new(tcp))
+            .await
+            .unwrap();
+    let driver = tokio::spawn(connection);
+    let request = http::Request::get(path)
+        .header(http::header::HOST, d.addr.to_string())
+        .body(http_body_util::Empty::<Bytes>::new())
+        .unwrap();
+    let response = send.send_request(request).await.unwrap();
+    let status = response.status().as_u16();
+    let length = response
+        .headers()
+        .get(http::header::CONTENT_LENGTH)
+        .map(|v| v.to_str().unwrap().parse().unwrap());
+    let body = response
+        .into_body()
+        .collect()
+        .await
+        .unwrap()
+        .to_bytes()
+        .to_vec();
+    driver.abort();
+    (status, length, body)
 }
 
 /// The trailers' (or a trailers-only head's) grpc-status of a raw HTTP/2 answer.

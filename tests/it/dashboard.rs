@@ -311,6 +311,26 @@ async fn downloads_serve_only_the_frames_own_regular_undamaged_files() {
     assert_eq!(e.code(), tonic::Code::DataLoss, "{}", e.message());
     assert_eq!(answer.status, 500, "{body}");
     assert_eq!(body.trim_end(), e.message());
+    let replay = pb::WatchFrameRequest { id: id.clone() };
+    let e = replay_error(&mut client, replay.clone()).await;
+    assert_eq!(e.code(), tonic::Code::DataLoss, "{}", e.message());
+    // A NaN in the middle of a GSF of the right length: found by the check before a
+    // byte is streamed, as GetFrame finds it.
+    let n = common::gsf::oracle_read(&good).data.len();
+    let middle = good.len() - 4 * n + 4 * (n / 2);
+    let mut nan = good.clone();
+    nan[middle..middle + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::remove_file(&gsf).unwrap();
+    std::fs::write(&gsf, &nan).unwrap();
+    let answer = get(d.addr, &trace, None).await;
+    let body = String::from_utf8_lossy(&answer.body).into_owned();
+    let e = client.get_frame(pixels.clone()).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::DataLoss, "{}", e.message());
+    assert!(e.message().contains("NaN"), "{}", e.message());
+    assert_eq!((answer.status, body.trim_end()), (500, e.message()));
+    let e = replay_error(&mut client, replay).await;
+    assert_eq!(e.code(), tonic::Code::DataLoss, "{}", e.message());
+    assert!(e.message().contains("NaN"), "{}", e.message());
     // A directory in place of the GSF: this frame's DATA_LOSS, the store still usable.
     std::fs::remove_file(&gsf).unwrap();
     std::fs::create_dir(&gsf).unwrap();
@@ -326,6 +346,22 @@ async fn downloads_serve_only_the_frames_own_regular_undamaged_files() {
     let json = get(d.addr, &format!("/frames/{id}/{id}-retrace.gsf"), None).await;
     assert_eq!(json.status, 200);
     d.stop().await;
+}
+
+/// The error a replay (WatchFrame of a stored frame) ends with, before any line.
+async fn replay_error(
+    client: &mut postfit::api::pb::scanner_service_client::ScannerServiceClient<
+        tonic::transport::Channel,
+    >,
+    request: pb::WatchFrameRequest,
+) -> tonic::Status {
+    match client.watch_frame(request).await {
+        Err(e) => e,
+        Ok(stream) => match stream.into_inner().message().await {
+            Err(e) => e,
+            Ok(line) => panic!("a damaged frame replayed a line: {line:?}"),
+        },
+    }
 }
 
 // ---------------------------------------------------------------- in a browser

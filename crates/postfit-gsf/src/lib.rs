@@ -127,6 +127,9 @@ pub enum GsfError {
     /// The writer failed.
     #[error("cannot write GSF data: {0}")]
     Io(#[from] std::io::Error),
+    /// The reader failed.
+    #[error("cannot read GSF data: {0}")]
+    Read(std::io::Error),
 }
 
 /// Writes `image` as a GSF file to `w`, with `XYUnits = m`.
@@ -280,6 +283,31 @@ fn check_value(key: &str, value: &str) -> Result<(), GsfError> {
     Ok(())
 }
 
+/// Where the pixels of a GSF file are, from its header: what [`check_gsf`] found in a
+/// file whose every pixel it read and checked, and what [`read_row`] reads rows by.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GsfLayout {
+    /// Pixels per line (columns).
+    pub x_res: usize,
+    /// Lines (rows).
+    pub y_res: usize,
+    /// Every `key = value` line of the header, as in [`GsfData::header`].
+    pub header: Vec<(String, String)>,
+    /// The offset of the first pixel: the header and its padding.
+    pub data_start: u64,
+}
+
+impl GsfLayout {
+    /// Bytes of the pixel block, `4·XRes·YRes`.
+    pub fn data_len(&self) -> u64 {
+        (self.x_res * self.y_res * 4) as u64
+    }
+}
+
+/// The longest header [`check_gsf`] reads; a longer one is refused as malformed. The
+/// writer's headers are a few hundred bytes.
+pub const MAX_HEADER_BYTES: usize = 1 << 20;
+
 /// Reads a GSF file from its bytes.
 ///
 /// Lenient where Gwyddion is (blank header lines, spaces around `=`), strict where a
@@ -294,6 +322,153 @@ fn check_value(key: &str, value: &str) -> Result<(), GsfError> {
 /// [`GsfError::PixelBytes`] for a pixel block of the wrong size, and
 /// [`GsfError::NonFinite`] for a NaN or infinite pixel.
 pub fn read_gsf(bytes: &[u8]) -> Result<GsfData, GsfError> {
+    let layout = parse_header(bytes)?;
+    let (x_res, expected) = (layout.x_res, layout.data_len() as usize);
+    let block = &bytes[layout.data_start as usize..];
+    if block.len() != expected {
+        return Err(GsfError::PixelBytes {
+            expected,
+            got: block.len(),
+        });
+    }
+    let mut data = Vec::with_capacity(expected / 4);
+    for (index, chunk) in block.chunks_exact(4).enumerate() {
+        data.push(pixel(chunk, index, x_res)?);
+    }
+    Ok(GsfData {
+        x_res,
+        y_res: layout.y_res,
+        header: layout.header,
+        data,
+    })
+}
+
+/// Checks a GSF file read from `r` exactly as [`read_gsf`] checks its bytes, with the
+/// same errors, holding only its header and one chunk of pixels at a time: the check
+/// of a file of any size before it is streamed.
+///
+/// # Errors
+///
+/// As [`read_gsf`]; [`GsfError::Malformed`] for a header longer than
+/// [`MAX_HEADER_BYTES`], [`GsfError::Read`] if `r` fails.
+pub fn check_gsf(r: &mut impl std::io::Read) -> Result<GsfLayout, GsfError> {
+    const CHUNK: usize = 64 * 1024;
+    let mut buf = Vec::with_capacity(4096);
+    let mut chunk = vec![0u8; CHUNK];
+    // The header, its NUL and its padding (at most 4 bytes after the NUL).
+    let mut eof = false;
+    loop {
+        let complete = buf
+            .iter()
+            .position(|&b| b == 0)
+            .is_some_and(|nul| buf.len() >= nul + padding_len(nul));
+        if complete || eof {
+            break;
+        }
+        if buf.len() > MAX_HEADER_BYTES {
+            return Err(GsfError::Malformed("header longer than 1 MiB"));
+        }
+        let n = read_some(r, &mut chunk)?;
+        eof = n == 0;
+        buf.extend_from_slice(&chunk[..n]);
+    }
+    let layout = parse_header(&buf)?;
+    let expected = layout.data_len() as usize;
+    // The pixels: counted to the end (a wrong length is the error to report first, as
+    // read_gsf reports it), each one checked on the way.
+    let mut got = 0usize;
+    let mut first_bad: Option<GsfError> = None;
+    let mut carry: Vec<u8> = buf.split_off(layout.data_start as usize);
+    loop {
+        let whole = carry.len() / 4 * 4;
+        for (i, bytes) in carry[..whole].chunks_exact(4).enumerate() {
+            if first_bad.is_none()
+                && let Err(e) = pixel(bytes, got / 4 + i, layout.x_res)
+            {
+                first_bad = Some(e);
+            }
+        }
+        got += whole;
+        carry.drain(..whole);
+        let n = read_some(r, &mut chunk)?;
+        if n == 0 {
+            got += carry.len();
+            break;
+        }
+        carry.extend_from_slice(&chunk[..n]);
+    }
+    if got != expected {
+        return Err(GsfError::PixelBytes { expected, got });
+    }
+    match first_bad {
+        Some(e) => Err(e),
+        None => Ok(layout),
+    }
+}
+
+/// Row `row` of a GSF file laid out as `layout` (from [`check_gsf`]), read from `r`.
+///
+/// # Errors
+///
+/// [`GsfError::BadHeader`] for a row past `YRes`, [`GsfError::PixelBytes`] if the file
+/// ends inside the row, [`GsfError::NonFinite`] for a NaN or infinite pixel (the file
+/// changed since it was checked), [`GsfError::Read`] if `r` fails.
+pub fn read_row(
+    r: &mut (impl std::io::Read + std::io::Seek),
+    layout: &GsfLayout,
+    row: usize,
+) -> Result<Vec<f32>, GsfError> {
+    if row >= layout.y_res {
+        return Err(bad("YRes", "row past the last line"));
+    }
+    let row_bytes = layout.x_res * 4;
+    r.seek(std::io::SeekFrom::Start(
+        layout.data_start + (row * row_bytes) as u64,
+    ))
+    .map_err(GsfError::Read)?;
+    let mut bytes = vec![0u8; row_bytes];
+    r.read_exact(&mut bytes).map_err(|e| match e.kind() {
+        std::io::ErrorKind::UnexpectedEof => GsfError::PixelBytes {
+            expected: layout.data_len() as usize,
+            got: row * row_bytes,
+        },
+        _ => GsfError::Read(e),
+    })?;
+    bytes
+        .chunks_exact(4)
+        .enumerate()
+        .map(|(i, b)| pixel(b, row * layout.x_res + i, layout.x_res))
+        .collect()
+}
+
+/// Reads into `buf`, retrying on an interruption; 0 at the end.
+fn read_some(r: &mut impl std::io::Read, buf: &mut [u8]) -> Result<usize, GsfError> {
+    loop {
+        match r.read(buf) {
+            Ok(n) => return Ok(n),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(GsfError::Read(e)),
+        }
+    }
+}
+
+/// Pixel number `index` from its 4 little-endian bytes, if finite.
+fn pixel(bytes: &[u8], index: usize, x_res: usize) -> Result<f32, GsfError> {
+    let value = f32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
+    if value.is_finite() {
+        Ok(value)
+    } else {
+        Err(GsfError::NonFinite {
+            row: index / x_res,
+            column: index % x_res,
+            value: f64::from(value),
+        })
+    }
+}
+
+/// The header of a GSF file from its first bytes (at least the header and its
+/// padding): everything [`read_gsf`] checks but the pixels.
+fn parse_header(bytes: &[u8]) -> Result<GsfLayout, GsfError> {
     let magic_line = format!("{MAGIC}\n");
     if !bytes.starts_with(magic_line.as_bytes()) {
         return Err(GsfError::NotGsf);
@@ -342,35 +517,15 @@ pub fn read_gsf(bytes: &[u8]) -> Result<GsfData, GsfError> {
     };
     let x_res = resolution("XRes")?;
     let y_res = resolution("YRes")?;
-
-    let block = &bytes[data_start..];
-    let expected = x_res
+    x_res
         .checked_mul(y_res)
         .and_then(|n| n.checked_mul(4))
         .ok_or_else(|| bad("XRes", "XRes·YRes overflows"))?;
-    if block.len() != expected {
-        return Err(GsfError::PixelBytes {
-            expected,
-            got: block.len(),
-        });
-    }
-    let mut data = Vec::with_capacity(expected / 4);
-    for (index, chunk) in block.chunks_exact(4).enumerate() {
-        let value = f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]);
-        if !value.is_finite() {
-            return Err(GsfError::NonFinite {
-                row: index / x_res,
-                column: index % x_res,
-                value: f64::from(value),
-            });
-        }
-        data.push(value);
-    }
-    Ok(GsfData {
+    Ok(GsfLayout {
         x_res,
         y_res,
         header,
-        data,
+        data_start: data_start as u64,
     })
 }
 
@@ -593,5 +748,122 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    /// A reader that hands out at most `step` bytes a call: chunk boundaries anywhere.
+    struct Trickle<'a> {
+        bytes: &'a [u8],
+        step: usize,
+    }
+
+    impl std::io::Read for Trickle<'_> {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            let n = self.step.min(buf.len()).min(self.bytes.len());
+            buf[..n].copy_from_slice(&self.bytes[..n]);
+            self.bytes = &self.bytes[n..];
+            Ok(n)
+        }
+    }
+
+    /// The streaming check against the whole-file reader, as the oracle: the same
+    /// answer (the layout, or the same error) for every damaged variant of a file,
+    /// read in chunks of every awkward size.
+    #[test]
+    fn the_streaming_check_agrees_with_the_reader_on_every_damage() {
+        // Not starting at 0.0: the padding's NULs are counted up to the first pixel.
+        let data: Vec<f64> = (1..=40 * 7).map(|i| f64::from(i) * 1e-9).collect();
+        let mut img = image(&data, &[], "Trace");
+        img.x_res = 40;
+        img.y_res = 7;
+        let good = encode(&img).expect("valid image");
+        let (header, nuls) = header_and_padding(&good);
+        let mut variants: Vec<Vec<u8>> = vec![good.clone(), Vec::new(), b"P5\n".to_vec()];
+        for cut in [
+            1,
+            header - 1,
+            header,
+            header + nuls - 1,
+            header + nuls + 5,
+            good.len() - 1,
+        ] {
+            variants.push(good[..cut].to_vec());
+        }
+        let mut longer = good.clone();
+        longer.extend_from_slice(&[0; 9]);
+        variants.push(longer);
+        for (at, value) in [
+            (0usize, f32::NAN),
+            (40 * 3 + 17, f32::INFINITY),
+            (279, f32::NEG_INFINITY),
+        ] {
+            let mut bad = good.clone();
+            let i = header + nuls + 4 * at;
+            bad[i..i + 4].copy_from_slice(&value.to_le_bytes());
+            variants.push(bad.clone());
+            bad.pop();
+            variants.push(bad); // non-finite and short: the length is reported
+        }
+        let mut no_nul = good[..header].to_vec();
+        no_nul.extend_from_slice(b"more");
+        variants.push(no_nul);
+        for bytes in &variants {
+            let whole = read_gsf(bytes);
+            for step in [1, 3, 4, 7, 64, 1 << 20] {
+                let streamed = check_gsf(&mut Trickle { bytes, step });
+                match (&whole, &streamed) {
+                    (Ok(w), Ok(s)) => {
+                        assert_eq!((s.x_res, s.y_res, &s.header), (w.x_res, w.y_res, &w.header));
+                        assert_eq!(s.data_start as usize + 4 * w.data.len(), bytes.len());
+                    }
+                    (Err(w), Err(s)) => assert_eq!(s.to_string(), w.to_string(), "step {step}"),
+                    _ => panic!("read_gsf {whole:?} but check_gsf {streamed:?} (step {step})"),
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_header_without_end_is_refused_after_a_mebibyte() {
+        let mut bytes = format!("{MAGIC}\n").into_bytes();
+        bytes.resize(MAX_HEADER_BYTES + 100_000, b'x');
+        let err = check_gsf(&mut Trickle {
+            bytes: &bytes,
+            step: 4096,
+        })
+        .unwrap_err();
+        assert!(
+            matches!(err, GsfError::Malformed(m) if m.contains("1 MiB")),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn rows_read_back_as_the_whole_image_has_them() {
+        let data: Vec<f64> = (0..5 * 4).map(|i| f64::from(i) * 0.5 - 3.0).collect();
+        let mut img = image(&data, &[], "Retrace");
+        img.x_res = 5;
+        img.y_res = 4;
+        let bytes = encode(&img).expect("valid image");
+        let whole = read_gsf(&bytes).expect("reads");
+        let mut file = std::io::Cursor::new(bytes.clone());
+        let layout = check_gsf(&mut file).expect("checks");
+        for row in [2, 0, 3, 1] {
+            let got = read_row(&mut file, &layout, row).expect("row");
+            assert_eq!(got, whole.data[row * 5..(row + 1) * 5]);
+        }
+        assert!(matches!(
+            read_row(&mut file, &layout, 4),
+            Err(GsfError::BadHeader { .. })
+        ));
+        // The file shortened after its check: the row inside the cut is an error.
+        let mut short = std::io::Cursor::new(bytes[..bytes.len() - 3].to_vec());
+        assert!(matches!(
+            read_row(&mut short, &layout, 3),
+            Err(GsfError::PixelBytes { .. })
+        ));
+        assert_eq!(
+            read_row(&mut short, &layout, 2).expect("row 2"),
+            whole.data[10..15]
+        );
     }
 }
