@@ -25,7 +25,7 @@
 //! temporary file in `data_dir/`, prescans through one in `prescans/`.
 
 use std::fs::{self, OpenOptions};
-use std::io::{self, Read, Seek, Write};
+use std::io::{self, Read, Write};
 use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -162,6 +162,13 @@ pub enum StoreError {
         path: PathBuf,
         /// What it is instead: `a symbolic link`, `a directory`, ….
         what: &'static str,
+    },
+    /// A stored file was replaced or shortened after it was checked, while an answer
+    /// was streaming it.
+    #[error("{} changed while it was being read (replaced or shortened); read it again", .path.display())]
+    Changed {
+        /// The file.
+        path: PathBuf,
     },
     /// A stored JSON file (frame metadata, extra or state) is corrupt.
     #[error("{} is not valid JSON ({error}); move it away or delete it, then retry", .path.display())]
@@ -517,7 +524,10 @@ impl FrameStore {
             return Ok(None);
         };
         let layout = gsf::check_gsf(&mut (&file).take(len)).map_err(|e| gsf_error(&path, e))?;
-        Ok(Some(ChannelFile { path, file, layout }))
+        Ok(Some(ChannelFile {
+            file: CheckedFile::of(path, &file, len)?,
+            layout,
+        }))
     }
 
     /// Returns the extra JSON document `name` of frame `id`, or `None` if the frame
@@ -874,15 +884,15 @@ impl FrameFile {
     }
 
     /// Checks it whole (as long as it was when opened) as a reader of the frame checks
-    /// it, holding one chunk of it at a time, and returns the file (at its start) and
-    /// that length, to be streamed: a GSF file must read back as GSF, a JSON file must
-    /// parse. A damaged file is an error, never its bytes.
+    /// it, holding one chunk of it at a time, and returns it to be streamed: a GSF
+    /// file must read back as GSF, a JSON file must parse. A damaged file is an error,
+    /// never its bytes.
     ///
     /// # Errors
     ///
     /// [`StoreError::BadGsf`], [`StoreError::Corrupt`], or [`StoreError::Io`] if it
     /// cannot be read.
-    pub fn checked(self) -> Result<(fs::File, u64), StoreError> {
+    pub fn checked(self) -> Result<CheckedFile, StoreError> {
         let mut whole = (&self.file).take(self.len);
         if self.path.extension().is_some_and(|e| e == "gsf") {
             gsf::check_gsf(&mut whole).map_err(|e| gsf_error(&self.path, e))?;
@@ -900,19 +910,94 @@ impl FrameFile {
                 },
             )?;
         }
-        (&self.file)
-            .seek(io::SeekFrom::Start(0))
+        CheckedFile::of(self.path, &self.file, self.len)
+    }
+}
+
+/// A stored file checked whole, read again by position without being held open: an
+/// answer that streams it holds no file descriptor between two reads (a thousand
+/// unread replays would otherwise hold two thousand, and the daemon's descriptors are
+/// shared with its clients' connections and the frames it saves). Each read opens
+/// the file as the store opens every file (no link, only a regular file) and refuses
+/// one that is not the file checked.
+#[derive(Debug, Clone)]
+pub struct CheckedFile {
+    path: PathBuf,
+    /// The device and inode of the file checked.
+    id: (u64, u64),
+    len: u64,
+}
+
+impl CheckedFile {
+    /// `file`, open at `path` and checked `len` bytes long.
+    fn of(path: PathBuf, file: &fs::File, len: u64) -> Result<Self, StoreError> {
+        use std::os::unix::fs::MetadataExt;
+        let meta = file.metadata().map_err(|e| io_error("read", &path, e))?;
+        Ok(Self {
+            path,
+            id: (meta.dev(), meta.ino()),
+            len,
+        })
+    }
+
+    /// Its length when it was checked.
+    pub fn len(&self) -> u64 {
+        self.len
+    }
+
+    /// True if it was empty when it was checked.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// The file checked, opened again.
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::Changed`] if another file (or none) is at its path now, as the
+    /// store's other opens fail.
+    fn reopen(&self) -> Result<fs::File, StoreError> {
+        use std::os::unix::fs::MetadataExt;
+        let changed = || StoreError::Changed {
+            path: self.path.clone(),
+        };
+        let (file, len) = open_regular(&self.path)?.ok_or_else(changed)?;
+        let meta = file
+            .metadata()
             .map_err(|e| io_error("read", &self.path, e))?;
-        Ok((self.file, self.len))
+        if (meta.dev(), meta.ino()) != self.id || len < self.len {
+            return Err(changed());
+        }
+        Ok(file)
+    }
+
+    /// Up to `max` bytes from `offset`, fewer only at the end of the length checked.
+    ///
+    /// # Errors
+    ///
+    /// [`StoreError::Changed`] for a file replaced or shortened since its check,
+    /// [`StoreError::Io`] if it cannot be read.
+    pub fn read_at(&self, offset: u64, max: usize) -> Result<Vec<u8>, StoreError> {
+        use std::os::unix::fs::FileExt;
+        let file = self.reopen()?;
+        let want = (self.len.saturating_sub(offset)).min(max as u64) as usize;
+        let mut bytes = vec![0; want];
+        file.read_exact_at(&mut bytes, offset)
+            .map_err(|e| match e.kind() {
+                io::ErrorKind::UnexpectedEof => StoreError::Changed {
+                    path: self.path.clone(),
+                },
+                _ => io_error("read", &self.path, e),
+            })?;
+        Ok(bytes)
     }
 }
 
 /// A channel of a stored frame opened by [`FrameStore::open_channel`], checked whole,
 /// read a line at a time.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct ChannelFile {
-    path: PathBuf,
-    file: fs::File,
+    file: CheckedFile,
     layout: gsf::GsfLayout,
 }
 
@@ -926,11 +1011,13 @@ impl ChannelFile {
     ///
     /// # Errors
     ///
-    /// [`StoreError::BadGsf`] for a line past the last or a file damaged since it was
-    /// checked, [`StoreError::Io`] if it cannot be read.
-    pub fn line(&mut self, line: usize) -> Result<Vec<f64>, StoreError> {
-        let row = gsf::read_row(&mut self.file, &self.layout, line)
-            .map_err(|e| gsf_error(&self.path, e))?;
+    /// [`StoreError::BadGsf`] for a line past the last or a pixel damaged since the
+    /// check, [`StoreError::Changed`] for a file replaced or shortened since,
+    /// [`StoreError::Io`] if it cannot be read.
+    pub fn line(&self, line: usize) -> Result<Vec<f64>, StoreError> {
+        let mut file = self.file.reopen()?;
+        let row = gsf::read_row(&mut file, &self.layout, line)
+            .map_err(|e| gsf_error(&self.file.path, e))?;
         Ok(row.into_iter().map(f64::from).collect())
     }
 }
@@ -1079,6 +1166,64 @@ impl Default for StorageSettings {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A checked file is read again by position from its path, and refused once the
+    /// path holds another file or a shorter one.
+    #[test]
+    fn a_checked_file_refuses_a_replaced_or_shortened_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.json");
+        fs::write(&path, b"[1, 2, 3]").unwrap();
+        let (file, len) = open_regular(&path).unwrap().unwrap();
+        let checked = FrameFile {
+            path: path.clone(),
+            file,
+            len,
+        }
+        .checked()
+        .unwrap();
+        assert_eq!(checked.read_at(0, 4).unwrap(), b"[1, ");
+        assert_eq!(checked.read_at(4, 100).unwrap(), b"2, 3]");
+        assert_eq!(checked.read_at(9, 100).unwrap(), b"");
+        // Replaced by a file of the same bytes: another inode, refused.
+        let copy = dir.path().join("copy");
+        fs::write(&copy, b"[1, 2, 3]").unwrap();
+        fs::rename(&copy, &path).unwrap();
+        assert!(matches!(
+            checked.read_at(0, 4),
+            Err(StoreError::Changed { .. })
+        ));
+        // The same file shortened.
+        let (file, len) = open_regular(&path).unwrap().unwrap();
+        let checked = FrameFile {
+            path: path.clone(),
+            file,
+            len,
+        }
+        .checked()
+        .unwrap();
+        fs::OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_len(5)
+            .unwrap();
+        assert!(matches!(
+            checked.read_at(0, 4),
+            Err(StoreError::Changed { .. })
+        ));
+        // A file that is not JSON is refused at the check.
+        fs::write(&path, b"[1, 2,").unwrap();
+        let (file, len) = open_regular(&path).unwrap().unwrap();
+        let err = FrameFile {
+            path: path.clone(),
+            file,
+            len,
+        }
+        .checked()
+        .unwrap_err();
+        assert!(matches!(err, StoreError::Corrupt { .. }), "{err}");
+    }
 
     #[test]
     fn messages_name_paths_relative_to_the_data_directory() {

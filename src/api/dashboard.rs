@@ -468,16 +468,38 @@ fn read_frame_file(
         .map(|c| c.reserve(opened.len().min(DOWNLOAD_HELD_BYTES)))
         .transpose()
         .map_err(|status| FileError::Busy(status.message().to_owned()))?;
-    let (opened, len) = opened.checked().map_err(failed)?;
-    // As long as it was when checked: a file that shrinks since is cut short, and
-    // the Content-Length tells the client so.
-    let reader = tokio::io::AsyncReadExt::take(tokio::fs::File::from_std(opened), len);
-    let chunks = tokio_util::io::ReaderStream::with_capacity(reader, DOWNLOAD_CHUNK);
-    let frames = futures_util::StreamExt::map(chunks, |chunk| chunk.map(http_body::Frame::data));
+    let checked = opened.checked().map_err(failed)?;
+    let len = checked.len();
+    // Read a chunk at a time, the file opened for each (no descriptor held while the
+    // client does not read), as long as it was when checked: a file replaced or
+    // shortened since ends the body early, and the Content-Length tells the client.
+    let chunks = futures_util::stream::unfold(Some((checked, 0u64)), |state| async move {
+        let (checked, offset) = state?;
+        if offset >= checked.len() {
+            return None;
+        }
+        let read = tokio::task::spawn_blocking(move || {
+            let chunk = checked.read_at(offset, DOWNLOAD_CHUNK);
+            (checked, chunk)
+        })
+        .await;
+        match read {
+            Ok((checked, Ok(chunk))) => {
+                let next = offset + chunk.len() as u64;
+                let frame = http_body::Frame::data(Bytes::from(chunk));
+                Some((Ok(frame), Some((checked, next))))
+            }
+            Ok((_, Err(e))) => {
+                tracing::warn!(error = %e, "a download stopped");
+                Some((Err(std::io::Error::other(e.to_string())), None))
+            }
+            Err(e) => Some((Err(std::io::Error::other(e.to_string())), None)),
+        }
+    });
     Ok(Download {
         name: file.to_owned(),
         len,
-        body: tonic::body::Body::new(http_body_util::StreamBody::new(frames)),
+        body: tonic::body::Body::new(http_body_util::StreamBody::new(chunks)),
         reservation,
     })
 }

@@ -61,6 +61,10 @@ impl From<crate::acquisition::StoreError> for Status {
                 "{} is {what}, not a file the store wrote: the frame cannot be read; the daemon's log names the path",
                 shown(path)
             )),
+            E::Changed { path } => Status::data_loss(format!(
+                "{} changed while it was being read (replaced or shortened): read it again",
+                shown(path)
+            )),
             E::Corrupt { path, error } => Status::data_loss(format!(
                 "{} is not valid JSON ({error}): the frame's record is damaged",
                 shown(path)

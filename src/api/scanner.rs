@@ -674,21 +674,16 @@ impl ScannerApi {
             slot,
             REPLAY_BUFFER,
             move |tx| async move {
-                let mut files = Some(files);
+                let files = Arc::new(files);
                 for l in 0..lines {
-                    let Some((mut trace, mut retrace)) = files.take() else {
-                        return;
-                    };
+                    let opened = files.clone();
                     let read = blocking(move || {
-                        let line = (trace.line(l as usize)?, retrace.line(l as usize)?);
-                        Ok(((trace, retrace), line))
+                        let (trace, retrace) = &*opened;
+                        Ok((trace.line(l as usize)?, retrace.line(l as usize)?))
                     })
                     .await;
                     let (trace_m, retrace_m) = match read {
-                        Ok((opened, line)) => {
-                            files = Some(opened);
-                            line
-                        }
+                        Ok(line) => line,
                         Err(status) => {
                             let _ = tx.send(Err(status)).await;
                             return;
@@ -744,12 +739,19 @@ pub(super) async fn blocking<T: Send + 'static>(
         .map_err(|e| Status::internal(format!("reading the frame store failed: {e}")))?
 }
 
-/// One channel of a stored frame, µm (blocking file I/O).
+/// One channel of a stored frame, µm (blocking file I/O): checked whole, then read a
+/// line at a time straight into the answer's numbers, so that reading it holds no
+/// copy of the file besides them.
 fn channel_um(store: &FrameStore, id: &str, channel: &str) -> Result<Vec<f64>, Status> {
-    let data = store
-        .read_channel(id, channel)?
+    let file = store
+        .open_channel(id, channel)?
         .ok_or_else(|| Status::data_loss(format!("frame {id}: the {channel} file is missing")))?;
-    Ok(data.into_iter().map(|m| m * 1e6).collect())
+    let (pixels, lines) = file.size();
+    let mut um = Vec::with_capacity(pixels * lines);
+    for line in 0..lines {
+        um.extend(file.line(line)?.into_iter().map(|m| m * 1e6));
+    }
+    Ok(um)
 }
 
 /// Sends the lines of frame job `job_id`: `so_far` first, then live ones in order,
