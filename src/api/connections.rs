@@ -14,10 +14,12 @@
 //!   IP address and `server.max_connections` in all: one more is closed as it is
 //!   accepted, and the refusals are logged, at most every 10 s with their count, so a
 //!   single client cannot take every file descriptor and lock the others out.
-//! - **Large answers are budgeted.** An answer of many bytes (GetFrame with pixels,
-//!   GetFrameTruth, a download) reserves its size from its connection's budget and the
-//!   server's ([`ConnectionHandle::reserve`]) until it has been sent or dropped; past
-//!   either the call answers RESOURCE_EXHAUSTED, so a client that asks for frames and
+//! - **Large answers are budgeted.** An answer of many bytes reserves what it holds
+//!   from its connection's budget and the server's ([`ConnectionHandle::reserve`])
+//!   until it has been sent or dropped: GetFrame with pixels and GetFrameTruth their
+//!   size; a replay of a stored frame and a download, which stream from the files, a
+//!   few lines or a chunk and [`SEND_BUFFER_BYTES`]. Past either budget the call
+//!   answers RESOURCE_EXHAUSTED (a download 503), so a client that asks for frames and
 //!   never reads them cannot make the daemon hold them all.
 //! - **The metrics port is guarded alike.** [`serve_http`] serves a plain HTTP app
 //!   (the metrics) with the same idle timeout, caps (over its own connections) and
