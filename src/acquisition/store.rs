@@ -923,19 +923,18 @@ impl FrameFile {
 #[derive(Debug, Clone)]
 pub struct CheckedFile {
     path: PathBuf,
-    /// The device and inode of the file checked.
-    id: (u64, u64),
+    /// The file checked: see [`identity`].
+    id: FileIdentity,
     len: u64,
 }
 
 impl CheckedFile {
     /// `file`, open at `path` and checked `len` bytes long.
     fn of(path: PathBuf, file: &fs::File, len: u64) -> Result<Self, StoreError> {
-        use std::os::unix::fs::MetadataExt;
         let meta = file.metadata().map_err(|e| io_error("read", &path, e))?;
         Ok(Self {
             path,
-            id: (meta.dev(), meta.ino()),
+            id: identity(&meta),
             len,
         })
     }
@@ -957,7 +956,6 @@ impl CheckedFile {
     /// [`StoreError::Changed`] if another file (or none) is at its path now, as the
     /// store's other opens fail.
     fn reopen(&self) -> Result<fs::File, StoreError> {
-        use std::os::unix::fs::MetadataExt;
         let changed = || StoreError::Changed {
             path: self.path.clone(),
         };
@@ -965,7 +963,7 @@ impl CheckedFile {
         let meta = file
             .metadata()
             .map_err(|e| io_error("read", &self.path, e))?;
-        if (meta.dev(), meta.ino()) != self.id || len < self.len {
+        if identity(&meta) != self.id || len < self.len {
             return Err(changed());
         }
         Ok(file)
@@ -991,6 +989,20 @@ impl CheckedFile {
             })?;
         Ok(bytes)
     }
+}
+
+/// What tells the file checked from another at its path: its device and inode, and
+/// its status-change time, which any write, truncation or replacement under a reused
+/// inode number moves, to the file system's clock granularity (the store never writes
+/// a saved file again). On a network or
+/// FUSE file system that does not keep inode numbers from one open to the next, a
+/// streamed answer would end with [`StoreError::Changed`].
+type FileIdentity = (u64, u64, i64, i64);
+
+/// The [`FileIdentity`] of `meta`.
+fn identity(meta: &fs::Metadata) -> FileIdentity {
+    use std::os::unix::fs::MetadataExt;
+    (meta.dev(), meta.ino(), meta.ctime(), meta.ctime_nsec())
 }
 
 /// A channel of a stored frame opened by [`FrameStore::open_channel`], checked whole,

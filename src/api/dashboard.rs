@@ -401,6 +401,12 @@ const DOWNLOAD_CHUNK: usize = 64 * 1024;
 /// (or its file's length, if less), whatever the file's size.
 pub const DOWNLOAD_HELD_BYTES: u64 = DOWNLOAD_CHUNK as u64 + super::connections::SEND_BUFFER_BYTES;
 
+/// What the check of a download's file holds while it reads the file: a 64 KiB
+/// chunk, the header and what follows it in the same read, and the pixels carried
+/// over (postfit-gsf's `check_gsf`; a JSON file's 64 KiB reader buffer). A small file
+/// reserves this much, for its check.
+const CHECK_HELD_BYTES: u64 = 3 * 64 * 1024;
+
 /// A frame file checked for a download: its body streams it from the file, with its
 /// share of the answers' budget.
 struct Download {
@@ -465,7 +471,7 @@ fn read_frame_file(
         return Err(no_file());
     };
     let reservation = connection
-        .map(|c| c.reserve(opened.len().min(DOWNLOAD_HELD_BYTES)))
+        .map(|c| c.reserve(opened.len().clamp(CHECK_HELD_BYTES, DOWNLOAD_HELD_BYTES)))
         .transpose()
         .map_err(|status| FileError::Busy(status.message().to_owned()))?;
     let checked = opened.checked().map_err(failed)?;

@@ -102,14 +102,17 @@ impl ScannerApi {
             .ok_or_else(|| Status::not_found(format!("no frame {id}")))
     }
 
-    /// The trace and retrace of a stored frame, µm, read on a blocking thread.
-    async fn pixels_um(&self, id: &str) -> Result<(Vec<f64>, Vec<f64>), Status> {
+    /// The trace and retrace of a stored frame, µm, read on a blocking thread: files of
+    /// another size than `meta` says (what the answer reserved) are DATA_LOSS before
+    /// anything is read.
+    async fn pixels_um(&self, meta: &FrameMeta) -> Result<(Vec<f64>, Vec<f64>), Status> {
         let store = self.device.store().clone();
-        let id = id.to_owned();
+        let id = meta.id.clone();
+        let size = (meta.pixels as usize, meta.lines as usize);
         blocking(move || {
             Ok((
-                channel_um(&store, &id, "trace")?,
-                channel_um(&store, &id, "retrace")?,
+                channel_um(&store, &id, "trace", size)?,
+                channel_um(&store, &id, "retrace", size)?,
             ))
         })
         .await
@@ -503,7 +506,7 @@ impl ScannerService for ScannerApi {
             _ => None,
         };
         if r.include_pixels {
-            (frame.trace_um, frame.retrace_um) = self.pixels_um(&r.id).await?;
+            (frame.trace_um, frame.retrace_um) = self.pixels_um(&meta).await?;
         }
         let mut response = Response::new(frame);
         if let Some(reservation) = reservation {
@@ -741,12 +744,23 @@ pub(super) async fn blocking<T: Send + 'static>(
 
 /// One channel of a stored frame, µm (blocking file I/O): checked whole, then read a
 /// line at a time straight into the answer's numbers, so that reading it holds no
-/// copy of the file besides them.
-fn channel_um(store: &FrameStore, id: &str, channel: &str) -> Result<Vec<f64>, Status> {
+/// copy of the file besides them; DATA_LOSS unless it is `size` (pixels, lines).
+fn channel_um(
+    store: &FrameStore,
+    id: &str,
+    channel: &str,
+    size: (usize, usize),
+) -> Result<Vec<f64>, Status> {
     let file = store
         .open_channel(id, channel)?
         .ok_or_else(|| Status::data_loss(format!("frame {id}: the {channel} file is missing")))?;
     let (pixels, lines) = file.size();
+    if (pixels, lines) != size {
+        return Err(Status::data_loss(format!(
+            "frame {id}: its {channel} file holds {pixels} × {lines} pixels where its metadata says {} × {}",
+            size.0, size.1
+        )));
+    }
     let mut um = Vec::with_capacity(pixels * lines);
     for line in 0..lines {
         um.extend(file.line(line)?.into_iter().map(|m| m * 1e6));

@@ -370,11 +370,12 @@ async fn replays_and_downloads_stream_and_count_in_the_budget_by_what_they_hold(
         n += 1;
     }
     assert_eq!(n as u64, lines);
-    // The client gives up on its unread replays: the budget is free again.
+    // The client gives up on its unread replays: the budget is free again, all of it
+    // (the frame's whole answer, 19.5 of the 20 MiB, fits only then).
     drop(unread);
     let mut freed = false;
     for _ in 0..1000 {
-        let response = call(&mut h2, path, &pb::WatchFrameRequest { id: id.clone() }).await;
+        let response = call(&mut h2, "/postfit.v1.ScannerService/GetFrame", &get_frame).await;
         if status_in_head(&response).is_none() {
             freed = true;
             break;

@@ -355,18 +355,31 @@ pub fn check_gsf(r: &mut impl std::io::Read) -> Result<GsfLayout, GsfError> {
     const CHUNK: usize = 64 * 1024;
     let mut buf = Vec::with_capacity(4096);
     let mut chunk = vec![0u8; CHUNK];
-    // The header, its NUL and its padding (at most 4 bytes after the NUL).
+    // The header, its NUL and its padding (at most 4 bytes after the NUL), refused
+    // as soon as it cannot be one: no magic line (as read_gsf refuses it first), or
+    // no NUL within MAX_HEADER_BYTES.
+    let magic = format!("{MAGIC}\n");
     let mut eof = false;
+    let mut nul: Option<usize> = None;
+    // Bytes of `buf` already searched for the NUL: each byte is looked at once.
+    let mut searched = 0;
     loop {
-        let complete = buf
-            .iter()
-            .position(|&b| b == 0)
-            .is_some_and(|nul| buf.len() >= nul + padding_len(nul));
-        if complete || eof {
-            break;
+        if nul.is_none() {
+            nul = buf[searched..]
+                .iter()
+                .position(|&b| b == 0)
+                .map(|p| p + searched);
+            searched = buf.len();
         }
-        if buf.len() > MAX_HEADER_BYTES {
+        let prefix = buf.len().min(magic.len());
+        if buf[..prefix] != magic.as_bytes()[..prefix] {
+            return Err(GsfError::NotGsf);
+        }
+        if nul.map_or(buf.len(), |n| n) > MAX_HEADER_BYTES {
             return Err(GsfError::Malformed("header longer than 1 MiB"));
+        }
+        if nul.is_some_and(|n| buf.len() >= n + padding_len(n)) || eof {
+            break;
         }
         let n = read_some(r, &mut chunk)?;
         eof = n == 0;
@@ -379,6 +392,7 @@ pub fn check_gsf(r: &mut impl std::io::Read) -> Result<GsfLayout, GsfError> {
     let mut got = 0usize;
     let mut first_bad: Option<GsfError> = None;
     let mut carry: Vec<u8> = buf.split_off(layout.data_start as usize);
+    drop(buf);
     loop {
         let whole = carry.len() / 4 * 4;
         for (i, bytes) in carry[..whole].chunks_exact(4).enumerate() {
@@ -410,7 +424,7 @@ pub fn check_gsf(r: &mut impl std::io::Read) -> Result<GsfLayout, GsfError> {
 ///
 /// # Errors
 ///
-/// [`GsfError::BadHeader`] for a row past `YRes`, [`GsfError::PixelBytes`] if the file
+/// [`GsfError::BadHeader`] for a row past `YRes`, [`GsfError::Malformed`] if the file
 /// ends inside the row, [`GsfError::NonFinite`] for a NaN or infinite pixel (the file
 /// changed since it was checked), [`GsfError::Read`] if `r` fails.
 pub fn read_row(
@@ -428,10 +442,9 @@ pub fn read_row(
     .map_err(GsfError::Read)?;
     let mut bytes = vec![0u8; row_bytes];
     r.read_exact(&mut bytes).map_err(|e| match e.kind() {
-        std::io::ErrorKind::UnexpectedEof => GsfError::PixelBytes {
-            expected: layout.data_len() as usize,
-            got: row * row_bytes,
-        },
+        std::io::ErrorKind::UnexpectedEof => {
+            GsfError::Malformed("the file ends inside a line: it is shorter than its header says")
+        }
         _ => GsfError::Read(e),
     })?;
     bytes
@@ -806,6 +819,21 @@ mod tests {
         let mut no_nul = good[..header].to_vec();
         no_nul.extend_from_slice(b"more");
         variants.push(no_nul);
+        // A padding byte that is not NUL.
+        let mut padded = good.clone();
+        if nuls > 1 {
+            padded[header + 1] = b'x';
+            variants.push(padded);
+        }
+        // Two bad pixels: the first is the one reported.
+        let mut two = good.clone();
+        for at in [100, 7] {
+            let i = header + nuls + 4 * at;
+            two[i..i + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+        }
+        variants.push(two);
+        // A large file that is not GSF at all, with no NUL: not GSF, whatever its size.
+        variants.push(vec![b'a'; MAX_HEADER_BYTES + 10]);
         for bytes in &variants {
             let whole = read_gsf(bytes);
             for step in [1, 3, 4, 7, 64, 1 << 20] {
@@ -859,7 +887,7 @@ mod tests {
         let mut short = std::io::Cursor::new(bytes[..bytes.len() - 3].to_vec());
         assert!(matches!(
             read_row(&mut short, &layout, 3),
-            Err(GsfError::PixelBytes { .. })
+            Err(GsfError::Malformed(m)) if m.contains("inside a line")
         ));
         assert_eq!(
             read_row(&mut short, &layout, 2).expect("row 2"),
