@@ -1181,19 +1181,23 @@ mod tests {
 
     /// A checked file is read again by position from its path, and refused once the
     /// path holds another file or a shorter one.
+    /// `path` opened and checked as a download opens and checks it.
+    fn check(path: &Path) -> Result<CheckedFile, StoreError> {
+        let (file, len) = open_regular(path).unwrap().unwrap();
+        FrameFile {
+            path: path.to_owned(),
+            file,
+            len,
+        }
+        .checked()
+    }
+
     #[test]
     fn a_checked_file_refuses_a_replaced_or_shortened_file() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("f.json");
         fs::write(&path, b"[1, 2, 3]").unwrap();
-        let (file, len) = open_regular(&path).unwrap().unwrap();
-        let checked = FrameFile {
-            path: path.clone(),
-            file,
-            len,
-        }
-        .checked()
-        .unwrap();
+        let checked = check(&path).unwrap();
         assert_eq!(checked.read_at(0, 4).unwrap(), b"[1, ");
         assert_eq!(checked.read_at(4, 100).unwrap(), b"2, 3]");
         assert_eq!(checked.read_at(9, 100).unwrap(), b"");
@@ -1206,14 +1210,7 @@ mod tests {
             Err(StoreError::Changed { .. })
         ));
         // The same file shortened.
-        let (file, len) = open_regular(&path).unwrap().unwrap();
-        let checked = FrameFile {
-            path: path.clone(),
-            file,
-            len,
-        }
-        .checked()
-        .unwrap();
+        let checked = check(&path).unwrap();
         fs::OpenOptions::new()
             .write(true)
             .open(&path)
@@ -1226,14 +1223,7 @@ mod tests {
         ));
         // A file that is not JSON is refused at the check.
         fs::write(&path, b"[1, 2,").unwrap();
-        let (file, len) = open_regular(&path).unwrap().unwrap();
-        let err = FrameFile {
-            path: path.clone(),
-            file,
-            len,
-        }
-        .checked()
-        .unwrap_err();
+        let err = check(&path).unwrap_err();
         assert!(matches!(err, StoreError::Corrupt { .. }), "{err}");
     }
 
