@@ -11,9 +11,11 @@
 //! the sensor's noise is estimated from the prescan's readings, and the tracking error
 //! is judged cycle-averaged and smoothed. The refinement runs until its stopping rule
 //! ([`Convergence`]) says it has converged, at most `refine_iterations` times, and
-//! keeps the best drive it measured. What it learned beyond the prescan's fit is
-//! carried to the next frame of the same line ([`Learned`]), checked by the first
-//! learning pass, and dropped for a fresh refinement when it no longer holds.
+//! keeps the best drive it measured. That drive is carried to the next frame of the
+//! same line ([`Learned`]): the next prescan and fit still run (they check the scanner
+//! and the sensor, and are where a fresh refinement starts), the first learning pass
+//! checks the carried drive and corrects its offset and slope, and a drive that no
+//! longer holds is dropped for a fresh refinement.
 
 use std::time::SystemTime;
 
@@ -29,7 +31,7 @@ use postfit_core::postfit::tracking::{
 };
 use postfit_core::postfit::{
     AveragedCycle, Convergence, Correction, Fit, FitReport, LearningSequence, OrderResidual,
-    Polynomial, PrescanSequence, TrackingRecorder, TrackingReport, Verdict,
+    PrescanSequence, TrackingRecorder, TrackingReport, Verdict,
 };
 
 /// The smallest part of the line a refinement pass must see the scanner span: a pass
@@ -53,14 +55,14 @@ const CARRY_AFFINE_MAX_FRACTION: f64 = 0.01;
 /// (creep, warm-up): the same pass measures them, and corrects them.
 const CARRY_TOLERANCE: f64 = 2.0;
 
-/// What a refinement learned beyond its prescan's fit, for the next frame of the
-/// same line: its polynomials' change and its sampled correction.
+/// The drive a refinement kept, for the next frame of the same line: its polynomials
+/// and its sampled correction.
 #[derive(Debug, Clone)]
 pub(crate) struct Learned {
     /// The settings of the line it was learned on (range, offset, line rate).
     settings: postfit_core::scan::ScanSettings,
-    /// The kept drive's polynomials less the prescan's fit, V.
-    delta: Fit,
+    /// The kept drive's polynomials, V.
+    fit: Fit,
     /// The sampled correction kept.
     correction: Option<Correction>,
     /// The error the kept drive measured with its offset and slope per half left out
@@ -528,7 +530,15 @@ impl Device {
             .filter(|l| l.settings.same_line_as(&self.settings));
         let last_shape_um = carried.as_ref().map_or(f64::NAN, |l| l.final_shape_um);
         let (mut fit, mut correction) = match &carried {
-            Some(l) => (add(&fit0, &l.delta), l.correction.clone()),
+            // The drive the last frame kept, as it was: its first pass measures what
+            // drift did since, and corrects its offset and slope. Adding what the last
+            // frame learned to this prescan's fit instead measured worse on both
+            // plants, at every range but 18 µm on Bouc–Wen's slowest lines: the
+            // prescan's fit changes from frame to frame by more than the drift does
+            // (its noisy drive shakes the hysteresis loop, and the scanner comes back
+            // from the park each time), and its change is mostly offset and slope,
+            // which the first pass measures anyway (BENCHMARKS.md).
+            Some(l) => (l.fit.clone(), l.correction.clone()),
             None => (fit0.clone(), None),
         };
         // The caller's: a refinement that fails keeps its passes in the prescan's record.
@@ -694,7 +704,7 @@ impl Device {
         record.duration_s = self.io.time_s() - started;
         self.learned = Some(Learned {
             settings: self.settings.clone(),
-            delta: subtract(&fit, &fit0),
+            fit: fit.clone(),
             correction: correction.clone(),
             final_shape_um,
         });
@@ -810,30 +820,5 @@ impl Device {
             }
         }
         Ok(())
-    }
-}
-
-/// `a + b`, coefficient by coefficient, per half.
-fn add(a: &Fit, b: &Fit) -> Fit {
-    combine(a, b, 1.0)
-}
-
-/// `a − b`, coefficient by coefficient, per half.
-fn subtract(a: &Fit, b: &Fit) -> Fit {
-    combine(a, b, -1.0)
-}
-
-fn combine(a: &Fit, b: &Fit, sign: f64) -> Fit {
-    let one = |p: &Polynomial, q: &Polynomial| {
-        let n = p.coefficients.len().max(q.coefficients.len());
-        let at = |x: &Polynomial, k: usize| x.coefficients.get(k).copied().unwrap_or(0.0);
-        Polynomial {
-            coefficients: (0..n).map(|k| at(p, k) + sign * at(q, k)).collect(),
-        }
-    };
-    Fit {
-        forward: one(&a.forward, &b.forward),
-        backward: one(&a.backward, &b.backward),
-        continuous: a.continuous,
     }
 }
