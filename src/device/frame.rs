@@ -199,8 +199,8 @@ impl Device {
         let drift_tracking = match &drive {
             Drive::Tracked { tracker, .. } => {
                 let (f, b) = (
-                    tracker.correction(postfit_core::control::Half::Forward),
-                    tracker.correction(postfit_core::control::Half::Backward),
+                    tracker.total_correction(postfit_core::control::Half::Forward),
+                    tracker.total_correction(postfit_core::control::Half::Backward),
                 );
                 Some(crate::records::DriftTracking {
                     lines: tracker.lines() as u32,
@@ -432,11 +432,18 @@ impl Device {
                 tracker,
             } => {
                 let driven = &*table;
+                // The live offset (slow lines only) reaches the samples not yet written.
+                let live = std::cell::Cell::new(tracker.live_v());
+                let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
                 self.open_loop(
                     driven.len(),
-                    |k| (driven[k], reference[k], y_um),
+                    |k| {
+                        let v = (driven[k] + live.get()).clamp(min_v, max_v);
+                        (v, reference[k], y_um)
+                    },
                     |k, reading| {
                         tracker.push(k, reading.sensor_um);
+                        live.set(tracker.live_v());
                         each(k, reading);
                     },
                 )?;

@@ -14,6 +14,15 @@
 //! in the image ([`DriftTracker::begin_image`]) the weight is the line period over
 //! [`DRIFT_TIME_CONSTANT_S`] (at most [`MAX_DRIFT_GAIN`]), so that the image's lines
 //! move by no more than the drift does.
+//!
+//! On a slow line that alone leaves the scanner's offset wander within the line: a
+//! line-to-line step of the wander (σ·√(2T/τ) for an Ornstein–Uhlenbeck offset) blurs
+//! the image as noise would. On lines of at least [`LIVE_MIN_PERIODS`] ×
+//! [`LIVE_TIME_CONSTANT_S`], the common offset of both halves is also corrected live,
+//! sample by sample: an integral action of time constant [`LIVE_TIME_CONSTANT_S`] on
+//! the error read, added to the drive of the block after next. It passes the sensor's
+//! noise only below about a hertz, averaged over `τ·f_s` readings (0.6 nm of a 100 nm
+//! sensor at 100 kHz), and, as a first-order loop, it only ever shrinks what it sees.
 
 use crate::control::{Half, ScanLine};
 
@@ -28,6 +37,17 @@ pub const MAX_DRIFT_GAIN: f64 = 0.5;
 /// lines, so that it adds a fraction of a nanometre of noise to the image (2 s lost
 /// 0.02 % of an 18 µm range at 10 lines/s to the warm-up, BENCHMARKS.md).
 pub const DRIFT_TIME_CONSTANT_S: f64 = 1.0;
+
+/// The time constant of the live correction of the offset within a line, s: the
+/// sensor's noise averaged over this long, against the wander that moves the scanner
+/// meanwhile. An eighth of a second averages 12 500 readings at 100 kHz (0.6 nm of a
+/// 100 nm sensor) while the default wander moves the scanner by about 0.6 nm.
+pub const LIVE_TIME_CONSTANT_S: f64 = 0.125;
+
+/// The live correction runs on lines at least this many [`LIVE_TIME_CONSTANT_S`] long
+/// (0.5 s: 2 lines/s and slower). On faster lines the correction between lines is
+/// already closer to the scanner than the live one's own noise (BENCHMARKS.md).
+pub const LIVE_MIN_PERIODS: f64 = 4.0;
 
 /// The per-half offset and slope of a drive correction, V: `a + b·u`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -69,6 +89,10 @@ pub struct DriftTracker {
     /// Whether the image has begun: from then on only the steady gain, so that the
     /// image's lines are not moved by the running mean's large first steps.
     imaging: bool,
+    /// The live correction's gain per reading, V/µm (0: none on this line).
+    live_gain: f64,
+    /// The live correction in force, V: common to both halves.
+    live_v: f64,
 }
 
 impl DriftTracker {
@@ -87,6 +111,12 @@ impl DriftTracker {
             rate: [HalfCorrection::default(); 2],
             lines: 0,
             imaging: false,
+            live_gain: if line.period_s() >= LIVE_MIN_PERIODS * LIVE_TIME_CONSTANT_S {
+                1.0 / (line.sample_rate_hz() * LIVE_TIME_CONSTANT_S * sensitivity_um_per_v)
+            } else {
+                0.0
+            },
+            live_v: 0.0,
         }
     }
 
@@ -99,6 +129,14 @@ impl DriftTracker {
         let (half, j) = self.line.locate(k);
         let u = self.line.phase(j);
         let e = self.reference[k] - r;
+        // Between lines, the error as it would have been without the live offset:
+        // the correction between lines learns the whole drift, the live one's share
+        // included, and takes it over from the live one at the line's end.
+        let before_live = e + self.sensitivity_um_per_v * self.live_v;
+        if self.live_gain.is_finite() {
+            self.live_v += self.live_gain * e;
+        }
+        let e = before_live;
         let s = &mut self.sums[half_index(half)];
         s.0 += e;
         s.1 += e * u;
@@ -135,11 +173,21 @@ impl DriftTracker {
                 0.0
             };
             let k = beta / self.sensitivity_um_per_v;
+            let mut taken_over = 0.0;
             for (i, (o, s)) in [(of, sf), (ob, sb)].into_iter().enumerate() {
                 self.rate[i].offset_v += k * o;
                 self.rate[i].slope_v += k * s;
                 self.correction[i].offset_v += gain * o + self.rate[i].offset_v;
                 self.correction[i].slope_v += gain * s + self.rate[i].slope_v;
+                taken_over += 0.5 * gain * o;
+            }
+            // The live offset is an estimate of what the correction between lines
+            // had left (it measures the error as it would have been without it): the
+            // share of it that correction now takes over, the live one gives up. The
+            // rate's share is what drift will add on the next line, which the live
+            // offset has not seen.
+            if self.is_live() {
+                self.live_v -= taken_over;
             }
             self.lines += 1;
         }
@@ -155,6 +203,26 @@ impl DriftTracker {
     /// The correction in force for `half`.
     pub fn correction(&self, half: Half) -> HalfCorrection {
         self.correction[half_index(half)]
+    }
+
+    /// The live correction in force, V, added to every sample driven from now on
+    /// (0 on lines too short for it).
+    pub fn live_v(&self) -> f64 {
+        self.live_v
+    }
+
+    /// Whether this line is corrected live as well as between lines.
+    pub fn is_live(&self) -> bool {
+        self.live_gain > 0.0 && self.live_gain.is_finite()
+    }
+
+    /// The whole correction in force for `half`, the live offset included.
+    pub fn total_correction(&self, half: Half) -> HalfCorrection {
+        let c = self.correction(half);
+        HalfCorrection {
+            offset_v: c.offset_v + self.live_v,
+            slope_v: c.slope_v,
+        }
     }
 
     /// Lines folded in so far.
@@ -198,7 +266,9 @@ mod tests {
             let drift_v = -0.2 * l as f64;
             let mut worst: f64 = 0.0;
             for (k, v) in drive.iter().enumerate() {
-                let x = 0.1 * (v + drift_v);
+                // The live offset (a 1 s line has one) rides on the table, as the
+                // device drives it.
+                let x = 0.1 * (v + tracker.live_v() + drift_v);
                 worst = worst.max((x - reference[k]).abs());
                 tracker.push(k, Some(x));
             }
@@ -240,5 +310,96 @@ mod tests {
         assert!((f.slope_v - 0.45).abs() < 0.01, "{f:?}");
         assert!(f.offset_v.abs() < 0.01, "{f:?}");
         assert!((b.slope_v + 0.45).abs() < 0.01, "{b:?}");
+    }
+
+    /// Drives `lines` lines of `line` on a linear scanner `x = gain·(v + offset(t))`
+    /// through `tracker` as the device does: each sample's drive is the line's table
+    /// plus the live offset in force (written a sample at a time), and the table is
+    /// rebuilt at each line's end. Returns each sample's position error, µm.
+    fn drive(
+        tracker: &mut DriftTracker,
+        line: &ScanLine,
+        lines: usize,
+        gain: f64,
+        offset_v: impl Fn(f64) -> f64,
+    ) -> Vec<f64> {
+        let reference = line.reference_line();
+        let base: Vec<f64> = reference.iter().map(|r| r / 0.1).collect();
+        let mut table = base.clone();
+        let dt = 1.0 / line.sample_rate_hz();
+        let mut errors = Vec::with_capacity(lines * reference.len());
+        for l in 0..lines {
+            for (k, r) in reference.iter().enumerate() {
+                let t = (l * reference.len() + k) as f64 * dt;
+                let x = gain * (table[k] + tracker.live_v() + offset_v(t));
+                errors.push(x - r);
+                tracker.push(k, Some(x));
+            }
+            tracker.end_line();
+            tracker.apply(&base, &mut table);
+        }
+        errors
+    }
+
+    #[test]
+    fn a_slow_line_follows_an_offset_step_at_the_live_time_constant() {
+        // A 1 s line (live) on an exact scanner whose offset steps by 0.1 V (10 nm)
+        // 0.3 s into the line: a first-order loop of time constant τ leaves the step
+        // times e^(−t/τ) after t.
+        let line = ScanLine::new(100_000.0, 1.0, 10.0, 18.0).unwrap();
+        let mut tracker = DriftTracker::new(&line, 0.1);
+        assert!(tracker.is_live());
+        tracker.begin_image();
+        let step_at = 0.3;
+        let errors = drive(&mut tracker, &line, 1, 0.1, |t| {
+            if t >= step_at { 0.1 } else { 0.0 }
+        });
+        let at = |t: f64| errors[((step_at + t) * 100_000.0).round() as usize];
+        assert!(errors[..30_000].iter().all(|e| e.abs() < 1e-12));
+        for n in [0.5_f64, 1.0, 2.0, 3.0] {
+            let expected = 0.01 * (-n).exp();
+            let got = at(n * LIVE_TIME_CONSTANT_S);
+            assert!(
+                (got - expected).abs() < 0.01 * 0.01,
+                "after {n} τ: {got} µm, expected {expected}"
+            );
+        }
+        // A fast line (0.1 s) has no live correction: the step stays until the line
+        // ends.
+        let fast = ScanLine::new(100_000.0, 10.0, 10.0, 18.0).unwrap();
+        let mut tracker = DriftTracker::new(&fast, 0.1);
+        assert!(!tracker.is_live());
+        let errors = drive(&mut tracker, &fast, 1, 0.1, |t| {
+            if t >= 0.03 { 0.1 } else { 0.0 }
+        });
+        assert!((errors[9_999] - 0.01).abs() < 1e-12);
+        assert_eq!(tracker.live_v(), 0.0);
+    }
+
+    #[test]
+    fn on_slow_lines_the_correction_between_lines_still_learns_the_slope() {
+        // A scanner 1 % less sensitive than the drive assumes: it needs a slope and an
+        // offset per half, c = r·(1/0.099 − 10) V for the reference r = 14.1 ± 9u µm.
+        // The live offset alone would chase the triangle within each line; the
+        // correction between lines must learn it, and take it over from the live one.
+        let line = ScanLine::new(100_000.0, 1.0, 14.1, 18.0).unwrap();
+        let mut tracker = DriftTracker::new(&line, 0.1);
+        tracker.begin_image();
+        let errors = drive(&mut tracker, &line, 40, 0.099, |_| 0.0);
+        let k = 1.0 / 0.099 - 10.0;
+        let f = tracker.total_correction(Half::Forward);
+        let b = tracker.total_correction(Half::Backward);
+        assert!((f.slope_v - 9.0 * k).abs() < 0.002 * 9.0 * k, "{f:?}");
+        assert!((b.slope_v + 9.0 * k).abs() < 0.002 * 9.0 * k, "{b:?}");
+        assert!((f.offset_v - 14.1 * k).abs() < 0.002 * 14.1 * k, "{f:?}");
+        assert!(
+            tracker.live_v().abs() < 0.01 * 14.1 * k,
+            "live {} V",
+            tracker.live_v()
+        );
+        // The last line follows to within a nanometre.
+        let last = &errors[39 * line.samples()..];
+        let worst = last.iter().fold(0.0_f64, |m, e| m.max(e.abs()));
+        assert!(worst < 1e-3, "worst {worst} µm");
     }
 }
