@@ -111,8 +111,9 @@ pub struct ScanSettings {
     pub monitor_max_error_pct: f64,
     /// In postfit mode with `monitor_sensor`: correct the slow drift (warm-up, creep)
     /// between lines by each line's monitored offset and slope per half, fed forward
-    /// to the next lines ([`crate::postfit::drift`]); the drive within a line stays
-    /// the smooth fitted one.
+    /// to the next lines, and on lines of 0.5 s and longer their common offset live
+    /// within the line too ([`crate::postfit::drift`]); the drive's shape within a
+    /// line stays the smooth fitted one.
     pub track_drift: bool,
 }
 
