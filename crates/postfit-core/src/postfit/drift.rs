@@ -20,7 +20,7 @@
 //! the image as noise would. On lines of at least [`LIVE_MIN_PERIODS`] ×
 //! [`LIVE_TIME_CONSTANT_S`], the common offset of both halves is also corrected live,
 //! sample by sample: an integral action of time constant [`LIVE_TIME_CONSTANT_S`] on
-//! the error read, added to the drive of the block after next. It passes the sensor's
+//! the error read, added to the drive of the samples not yet written. It passes the sensor's
 //! noise only below about a hertz, averaged over `τ·f_s` readings (0.6 nm of a 100 nm
 //! sensor at 100 kHz), and, as a first-order loop, it only ever shrinks what it sees.
 
@@ -89,7 +89,8 @@ pub struct DriftTracker {
     /// Whether the image has begun: from then on only the steady gain, so that the
     /// image's lines are not moved by the running mean's large first steps.
     imaging: bool,
-    /// The live correction's gain per reading, V/µm (0: none on this line).
+    /// The live correction's gain per reading, V/µm (0: none on this line; always
+    /// finite).
     live_gain: f64,
     /// The live correction in force, V: common to both halves.
     live_v: f64,
@@ -111,11 +112,11 @@ impl DriftTracker {
             rate: [HalfCorrection::default(); 2],
             lines: 0,
             imaging: false,
-            live_gain: if line.period_s() >= LIVE_MIN_PERIODS * LIVE_TIME_CONSTANT_S {
-                1.0 / (line.sample_rate_hz() * LIVE_TIME_CONSTANT_S * sensitivity_um_per_v)
-            } else {
-                0.0
-            },
+            live_gain: Some(
+                1.0 / (line.sample_rate_hz() * LIVE_TIME_CONSTANT_S * sensitivity_um_per_v),
+            )
+            .filter(|g| g.is_finite() && line.period_s() >= LIVE_MIN_PERIODS * LIVE_TIME_CONSTANT_S)
+            .unwrap_or(0.0),
             live_v: 0.0,
         }
     }
@@ -133,9 +134,7 @@ impl DriftTracker {
         // the correction between lines learns the whole drift, the live one's share
         // included, and takes it over from the live one at the line's end.
         let before_live = e + self.sensitivity_um_per_v * self.live_v;
-        if self.live_gain.is_finite() {
-            self.live_v += self.live_gain * e;
-        }
+        self.live_v += self.live_gain * e;
         let e = before_live;
         let s = &mut self.sums[half_index(half)];
         s.0 += e;
@@ -213,7 +212,7 @@ impl DriftTracker {
 
     /// Whether this line is corrected live as well as between lines.
     pub fn is_live(&self) -> bool {
-        self.live_gain > 0.0 && self.live_gain.is_finite()
+        self.live_gain > 0.0
     }
 
     /// The whole correction in force for `half`, the live offset included.
