@@ -19,6 +19,29 @@ fn grpc_body(message: &impl Message) -> Bytes {
     body.into()
 }
 
+/// Calls `path` with `message` on `h2`, at most `max` times, until an answer's head
+/// carries a status: the answers left unread, and the first refusal (its index, its
+/// code and the answer).
+async fn call_until_refused(
+    h2: &mut h2::client::SendRequest<Bytes>,
+    path: &str,
+    message: &impl Message,
+    max: usize,
+) -> (
+    Vec<http::Response<h2::RecvStream>>,
+    Option<(usize, i32, http::Response<h2::RecvStream>)>,
+) {
+    let mut unread = Vec::new();
+    for i in 0..max {
+        let response = call(h2, path, message).await;
+        match status_in_head(&response) {
+            None => unread.push(response),
+            Some(code) => return (unread, Some((i, code, response))),
+        }
+    }
+    (unread, None)
+}
+
 /// Sends a unary call on a raw HTTP/2 connection; returns the answer's head and its
 /// body, unread.
 async fn call(
@@ -79,18 +102,7 @@ async fn a_connection_that_leaves_its_answers_unread_is_refused_past_its_budget(
     let per_answer = 2 * 32 * 8 * 16;
     let (mut h2, driver, get) = unread_connection(&d).await;
     let path = "/postfit.v1.ScannerService/GetFrame";
-    let mut unread = Vec::new();
-    let mut refused = None;
-    for i in 0..300 {
-        let response = call(&mut h2, path, &get).await;
-        match status_in_head(&response) {
-            None => unread.push(response),
-            Some(code) => {
-                refused = Some((i, code, response));
-                break;
-            }
-        }
-    }
+    let (unread, refused) = call_until_refused(&mut h2, path, &get, 300).await;
     let (i, code, response) = refused.expect("300 unread answers were all accepted");
     assert_eq!(code, tonic::Code::ResourceExhausted as i32);
     let message = response.headers()["grpc-message"].to_str().unwrap();
@@ -327,19 +339,8 @@ async fn replays_and_downloads_stream_and_count_in_the_budget_by_what_they_hold(
 
     let path = "/postfit.v1.ScannerService/WatchFrame";
     let replay = pb::WatchFrameRequest { id: id.clone() };
-    let mut unread = Vec::new();
-    let mut refused = None;
-    for i in 0..100 {
-        let response = call(&mut h2, path, &replay).await;
-        match status_in_head(&response) {
-            None => unread.push(response),
-            Some(code) => {
-                refused = Some((i, code));
-                break;
-            }
-        }
-    }
-    let (i, code) = refused.expect("100 unread replays were all served");
+    let (unread, refused) = call_until_refused(&mut h2, path, &replay, 100).await;
+    let (i, code, _) = refused.expect("100 unread replays were all served");
     assert_eq!(code, tonic::Code::ResourceExhausted as i32);
     assert_eq!(
         i as u64,

@@ -105,17 +105,18 @@ async fn settings_a_y_offset_off_the_y_stroke_is_invalid_argument_naming_y_offse
 
 #[test]
 fn settings_a_y_offset_off_the_y_stroke_in_the_scan_section_stops_the_start() {
-    let mut raw = postfit::config::RawSettings::default();
-    raw.metrics.listen = "127.0.0.1:0".into();
-    raw.scan.y_offset_um = 12.0;
-    let err = postfit::config::Settings::validate(raw)
-        .expect_err("refused")
-        .to_string();
+    // Validated only, never served; the listeners are port 0 all the same.
+    let at = |y_offset_um: f64| {
+        let mut raw = postfit::config::RawSettings::default();
+        raw.server.listen = "127.0.0.1:0".into();
+        raw.metrics.listen = "127.0.0.1:0".into();
+        raw.scan.y_offset_um = y_offset_um;
+        postfit::config::Settings::validate(raw)
+    };
+    let err = at(12.0).expect_err("refused").to_string();
     assert!(err.starts_with("scan.y_offset_um: 12"), "{err}");
     assert!(err.contains("y stroke"), "{err}");
-    let mut raw = postfit::config::RawSettings::default();
-    raw.scan.y_offset_um = -0.5;
-    postfit::config::Settings::validate(raw).expect("inside the y stroke");
+    at(-0.5).expect("inside the y stroke");
 }
 
 #[tokio::test]
