@@ -270,6 +270,7 @@ impl From<&FitRecord> for pb::Fit {
             refinement: f.refinement.as_ref().map(Into::into),
             correction_knots: f.correction.as_ref().map_or(0, |c| c.forward.len() as u32),
             correction_rms_v: f.correction.as_ref().map_or(0.0, |c| c.rms_v()),
+            restored: f.restored,
         }
     }
 }

@@ -6,6 +6,7 @@
 use std::sync::Mutex;
 use std::time::{Duration, SystemTime};
 
+use tokio::sync::watch;
 use tokio::time::Instant;
 use tonic::Status;
 
@@ -41,6 +42,9 @@ pub struct Leases {
     default: Duration,
     /// Longest lease granted.
     max: Duration,
+    /// Who holds it, for whoever follows the status: sent on every change (acquired,
+    /// released, freed, expired as seen by [`Leases::current`]).
+    holders: watch::Sender<Option<String>>,
 }
 
 impl Leases {
@@ -50,6 +54,7 @@ impl Leases {
             held: Mutex::new(None),
             default,
             max,
+            holders: watch::Sender::new(None),
         }
     }
 
@@ -71,8 +76,29 @@ impl Leases {
         let mut held = self.held.lock().unwrap_or_else(|e| e.into_inner());
         if held.as_ref().is_some_and(|h| h.expires <= Instant::now()) {
             *held = None;
+            self.tell(None);
         }
         held
+    }
+
+    /// Tells the followers who holds the lease now (only when that changed).
+    fn tell(&self, holder: Option<String>) {
+        self.holders.send_if_modified(|h| {
+            let changed = *h != holder;
+            *h = holder;
+            changed
+        });
+    }
+
+    /// Follows who holds the lease: the receiver sees each change. An expiry is seen
+    /// once something looks at the lease; [`Leases::expires`] says when to look.
+    pub fn follow(&self) -> watch::Receiver<Option<String>> {
+        self.holders.subscribe()
+    }
+
+    /// When the lease in force expires, if one is held.
+    pub fn expires(&self) -> Option<Instant> {
+        self.current().as_ref().map(|h| h.expires)
     }
 
     /// Grants the lease to `holder`.
@@ -114,6 +140,7 @@ impl Leases {
             expires: Instant::now() + duration,
             ttl: duration,
         });
+        self.tell(Some(info.holder.clone()));
         Ok(info)
     }
 
@@ -153,6 +180,7 @@ impl Leases {
         match held.as_ref() {
             Some(h) if h.info.id == id => {
                 *held = None;
+                self.tell(None);
                 Ok(())
             }
             _ => Err(Status::not_found(format!(
@@ -164,7 +192,9 @@ impl Leases {
     /// Frees the lease in force, whoever holds it (an admin's override); returns who
     /// held it.
     pub fn force_release(&self) -> Option<String> {
-        self.current().take().map(|h| h.info.holder)
+        let freed = self.current().take().map(|h| h.info.holder);
+        self.tell(None);
+        freed
     }
 
     /// Whether a mutating call carrying `lease_id` may proceed.
@@ -251,6 +281,33 @@ mod tests {
             l.renew(&a.id, -1.0).unwrap_err().code(),
             tonic::Code::InvalidArgument
         );
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_follower_sees_every_change_of_holder_and_no_renewal() {
+        let l = leases();
+        let mut seen = l.follow();
+        assert_eq!(*seen.borrow_and_update(), None);
+        let a = l.acquire("alice", 5.0).unwrap();
+        assert!(seen.has_changed().unwrap());
+        assert_eq!(seen.borrow_and_update().as_deref(), Some("alice"));
+        l.renew(&a.id, 0.0).unwrap();
+        assert!(!seen.has_changed().unwrap(), "a renewal changes no holder");
+        l.release(&a.id).unwrap();
+        assert_eq!(*seen.borrow_and_update(), None);
+        l.acquire("bob", 5.0).unwrap();
+        assert_eq!(seen.borrow_and_update().as_deref(), Some("bob"));
+        assert_eq!(l.force_release().as_deref(), Some("bob"));
+        assert_eq!(*seen.borrow_and_update(), None);
+        // An expiry: told when the lease is looked at, at or after `expires`.
+        l.acquire("carol", 2.0).unwrap();
+        assert_eq!(seen.borrow_and_update().as_deref(), Some("carol"));
+        let at = l.expires().unwrap();
+        tokio::time::sleep_until(at).await;
+        assert!(!seen.has_changed().unwrap(), "not looked at yet");
+        assert_eq!(l.expires(), None);
+        assert!(seen.has_changed().unwrap());
+        assert_eq!(*seen.borrow_and_update(), None);
     }
 
     #[tokio::test(start_paused = true)]

@@ -5,6 +5,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 
 use tokio::sync::{broadcast, mpsc};
+use tokio::time::Instant;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
@@ -28,6 +29,10 @@ use crate::metrics::{Metrics, StreamKind, StreamMessage};
 /// How long after the shutdown began a status stream may wait for the device's last
 /// events (the park takes under a second at the defaults).
 const STREAM_END_GRACE: std::time::Duration = std::time::Duration::from_secs(3);
+
+/// A placeholder wake for a status stream with no lease to watch expire (its branch
+/// is disabled then; the time is never waited for).
+const LEASE_LOOK_IDLE: std::time::Duration = std::time::Duration::from_secs(3600);
 
 /// A server stream of `T`.
 type ServerStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
@@ -212,6 +217,10 @@ impl ScannerService for ScannerApi {
             lagged: 0,
             frame_id: String::new(),
         };
+        // Who holds the lease: the snapshot has it, each change after it is an event.
+        let mut holders = self.leases.follow();
+        holders.mark_unchanged();
+        let device = self.device.clone();
         let (leases, metrics) = (self.leases.clone(), self.metrics.clone());
         let (shutdown, stopped) = (self.shutdown.clone(), self.device.stopped());
         // At shutdown a status reader sees the end: the running job's JOB_ENDED
@@ -230,6 +239,9 @@ impl ScannerService for ScannerApi {
                     msg
                 };
                 loop {
+                    // A lease expires unseen unless something looks at it then.
+                    let expires = leases.expires();
+                    let expiry = expires.unwrap_or_else(|| Instant::now() + LEASE_LOOK_IDLE);
                     tokio::select! {
                         event = events.recv() => match event {
                             Ok(event) => {
@@ -243,6 +255,26 @@ impl ScannerService for ScannerApi {
                             }
                             Err(broadcast::error::RecvError::Closed) => return,
                         },
+                        changed = holders.changed() => {
+                            if changed.is_err() {
+                                return;
+                            }
+                            let holder = holders.borrow_and_update().clone();
+                            let msg = pb::StatusEvent {
+                                status: Some(convert::status(&device.status(), holder)),
+                                kind: pb::EventKind::ControlChanged as i32,
+                                lagged,
+                                frame_id: String::new(),
+                            };
+                            lagged = 0;
+                            if tx.send(Ok(msg)).await.is_err() {
+                                return;
+                            }
+                        }
+                        // Looking at it clears an expired lease and tells every follower.
+                        () = tokio::time::sleep_until(expiry), if expires.is_some() => {
+                            let _ = leases.holder();
+                        }
                         () = &mut stopped => {
                             // What the device published last, then the end.
                             while let Ok(event) = events.try_recv() {

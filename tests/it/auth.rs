@@ -340,3 +340,87 @@ async fn tls_serves_with_the_configured_certificate_and_refuses_plaintext() {
     );
     d.stop().await;
 }
+
+/// The next CONTROL_CHANGED event on `events` (others, a frame's progress, are
+/// skipped), within a bound: the holder it reports.
+async fn next_control_change(events: &mut tonic::Streaming<pb::StatusEvent>) -> Option<String> {
+    let wait = async {
+        loop {
+            let event = events.message().await.unwrap().expect("the stream ended");
+            if event.kind == pb::EventKind::ControlChanged as i32 {
+                return event.status.unwrap().control_holder;
+            }
+        }
+    };
+    tokio::time::timeout(std::time::Duration::from_secs(30), wait)
+        .await
+        .expect("no CONTROL_CHANGED event within 30 s")
+}
+
+#[tokio::test]
+async fn every_status_follower_is_told_who_holds_control_as_it_changes() {
+    let d = TestDaemon::start(tokens).await;
+    let (mut obs, mut op, mut admin) = (
+        client(&d, Some(OBSERVER)).await,
+        client(&d, Some(OPERATOR)).await,
+        client(&d, Some(ADMIN)).await,
+    );
+    let mut events = obs
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let first = events.message().await.unwrap().unwrap();
+    assert_eq!(first.kind, pb::EventKind::Snapshot as i32);
+    assert_eq!(first.status.unwrap().control_holder, None);
+    let acquire = |holder: &str, duration_s| pb::AcquireControlRequest {
+        holder: holder.into(),
+        duration_s,
+    };
+    // Acquired, renewed (no event), released.
+    let lease = op
+        .acquire_control(acquire("afm-a", 60.0))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        next_control_change(&mut events).await.as_deref(),
+        Some("afm-a")
+    );
+    op.renew_control(pb::RenewControlRequest {
+        lease_id: lease.lease_id.clone(),
+        duration_s: 0.0,
+    })
+    .await
+    .unwrap();
+    op.release_control(pb::ReleaseControlRequest {
+        lease_id: lease.lease_id,
+        force: false,
+    })
+    .await
+    .unwrap();
+    assert_eq!(next_control_change(&mut events).await, None);
+    // Freed by an admin.
+    op.acquire_control(acquire("afm-b", 60.0)).await.unwrap();
+    assert_eq!(
+        next_control_change(&mut events).await.as_deref(),
+        Some("afm-b")
+    );
+    admin
+        .release_control(pb::ReleaseControlRequest {
+            lease_id: String::new(),
+            force: true,
+        })
+        .await
+        .unwrap();
+    assert_eq!(next_control_change(&mut events).await, None);
+    // Expired, with nobody calling: the stream is told when it lapses.
+    op.acquire_control(acquire("afm-c", 0.2)).await.unwrap();
+    assert_eq!(
+        next_control_change(&mut events).await.as_deref(),
+        Some("afm-c")
+    );
+    assert_eq!(next_control_change(&mut events).await, None);
+    drop(events);
+    d.stop().await;
+}

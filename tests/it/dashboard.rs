@@ -519,7 +519,7 @@ async fn browser_start_frame_runs_to_the_end_and_the_canvas_holds_getframes_pixe
     let r = &run.result;
     assert_eq!(r["state"], "idle", "{r}");
     let id = r["frame_id"].as_str().expect("frame id").to_owned();
-    assert_eq!(r["lines_text"], "line 16 of 16");
+    assert_eq!(r["lines_text"], "16 of 16 lines");
     let mut client = d.scanner().await;
     let frame = client
         .get_frame(pb::GetFrameRequest {
@@ -701,6 +701,36 @@ async fn browser_a_second_page_opened_mid_frame_shows_the_same_lines() {
 }
 
 #[tokio::test]
+async fn browser_a_page_that_acquires_control_runs_a_frame_with_it_and_every_page_shows_the_holder()
+{
+    let Some(web) = web_dir("lease") else { return };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(small_frame).await;
+    let run = run_scenario(&web, d.addr, "lease", serde_json::json!({}), no_steps).await;
+    let r = &run.result;
+    // The page calls itself "dashboard <tab id>" (its holder name).
+    let holder = r["holder_two"].as_str().unwrap_or("");
+    assert!(holder.starts_with("dashboard "), "{r}");
+    let mut client = d.scanner().await;
+    let status = client
+        .get_status(pb::GetStatusRequest {})
+        .await
+        .expect("status")
+        .into_inner();
+    assert_eq!(status.control_holder, None, "released: {r}");
+    assert_eq!(status.frames_completed, 1, "{r}");
+    let frame = client
+        .get_frame(pb::GetFrameRequest {
+            id: r["frame_id"].as_str().unwrap_or("").into(),
+            include_pixels: false,
+        })
+        .await
+        .expect("the frame the holding page ran is stored");
+    assert_eq!(frame.into_inner().lines, 16);
+    d.stop().await;
+}
+
+#[tokio::test]
 async fn browser_an_observer_sees_disabled_controls_and_a_forced_call_is_refused() {
     let Some(web) = web_dir("observer") else {
         return;
@@ -769,7 +799,14 @@ async fn browser_a_refused_setting_is_shown_at_its_field_and_changes_nothing() {
     let r = &run.result;
     let error = r["error"].as_str().unwrap_or("");
     assert!(error.contains("pixels"), "{r}");
+    assert!(error.ends_with("(in force: 32)"), "{r}");
     assert_eq!(r["before"], "32");
+    assert_eq!(r["marked"], true, "the refused value is marked: {r}");
+    assert_eq!(
+        r["cleared"],
+        serde_json::json!({ "error": "", "marked": false }),
+        "an edit clears the refusal: {r}"
+    );
     let settings = d
         .scanner()
         .await

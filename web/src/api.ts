@@ -38,6 +38,17 @@ const transport = createGrpcWebTransport({
 /** The ScannerService client. */
 export const scanner = createClient(ScannerService, transport);
 
+/** A client whose calls outlive the page (fetch's keepalive): what a tab says as it
+ * closes, such as giving its lease back. */
+export const lastWords = createClient(
+  ScannerService,
+  createGrpcWebTransport({
+    baseUrl: location.origin,
+    interceptors: [auth],
+    fetch: (input, init) => fetch(input, { ...init, keepalive: true }),
+  }),
+);
+
 /** A call's error as the page shows it: the gRPC code's name and the message. */
 export function describe(e: unknown): string {
   if (e instanceof ConnectError) return `${codeName(e.code)}: ${e.rawMessage}`;

@@ -3,6 +3,7 @@
 // coefficients, the source and age of the fit, the drift since the previous fit, and
 // how the refinement went (the error after each pass, the drive kept, why it stopped,
 // whether the learning was carried from the last frame) with the correction it left.
+import { timestampDate } from "@bufbuild/protobuf/wkt";
 import uPlot from "uplot";
 import { scanner } from "./api";
 import { $, setText } from "./dom";
@@ -17,6 +18,11 @@ function poly(c: number[], u: number): number {
 }
 
 /** A figure, compact: 102, 36, 8.2, 0.45. */
+/** A voltage to three significant figures, in V from 1 V up and in mV below. */
+export function volts(v: number): string {
+  return Math.abs(v) >= 1 ? `${v.toPrecision(3)} V` : `${(v * 1000).toPrecision(3)} mV`;
+}
+
 function compact(v: number): string {
   const a = Math.abs(v);
   return a >= 10 ? v.toFixed(0) : a >= 1 ? v.toFixed(1) : v.toFixed(2);
@@ -96,11 +102,16 @@ export class FitPanel {
       return;
     }
     const source = fit.source === FitSource.OVERRIDE ? "override" : "prescan";
-    const age = Math.max(0, nowDeviceS - fit.createdDeviceS);
-    const drift = this.drift === undefined ? "" : `, drift since previous fit ${trim(this.drift * 1000)} mV RMS`;
+    // A fit restored at start was made on another device clock: its wall-clock time
+    // is all that is known of its age.
+    const made = fit.createdAt ? timestampDate(fit.createdAt) : undefined;
+    const age = fit.restored
+      ? `made ${made ? made.toLocaleString() : "in an earlier session"} (restored at start)`
+      : `age ${trim(Math.max(0, nowDeviceS - fit.createdDeviceS))} s (device)`;
+    const drift = this.drift === undefined ? "" : `, drift since previous fit ${volts(this.drift)} RMS`;
     setText(
       "fit-summary",
-      `order ${fit.order}, ${source}${fit.locked ? ", locked" : ""}, ${fit.refinements} refinements, age ${trim(age)} s (device)${drift}`,
+      `order ${fit.order}, ${source}${fit.locked ? ", locked" : ""}, ${fit.refinements} refinements, ${age}${drift}`,
     );
   }
 

@@ -4,7 +4,7 @@ import "uplot/dist/uPlot.min.css";
 import "./app.css";
 
 import { timestampDate } from "@bufbuild/protobuf/wkt";
-import { authHeaders, describe, isUnauthenticated, scanner, setToken, token, whoAmI, type WhoAmI } from "./api";
+import { authHeaders, describe, isUnauthenticated, lastWords, scanner, setToken, token, whoAmI, type WhoAmI } from "./api";
 import { $, delay, setText } from "./dom";
 import { barLabels, Channel, displaySide, draw, drawColourBar, lengthText, niceLength, trim } from "./image";
 import { FitPanel } from "./fit";
@@ -86,10 +86,9 @@ function say(text: string, error = false): void {
 }
 
 /** Runs a mutating call from a button, showing its refusal next to the controls. */
-async function command(what: string, call: () => Promise<unknown>): Promise<void> {
+async function command<T>(what: string, call: () => Promise<T>, said: (answer: T) => string = () => "done"): Promise<void> {
   try {
-    await call();
-    say(`${what}: done`);
+    say(`${what}: ${said(await call())}`);
   } catch (e) {
     say(`${what} refused: ${describe(e)}`, true);
   }
@@ -266,8 +265,10 @@ async function release(): Promise<void> {
 }
 
 function wireControls(): void {
-  $("start-prescan").addEventListener("click", () => void command("Start prescan", () => scanner.startPrescan({ leaseId: leaseId() })));
-  $("start-frame").addEventListener("click", () => void command("Start frame", () => scanner.startFrame({ leaseId: leaseId() })));
+  // A start is answered when the job is queued, not when it ends: the status follows it.
+  const started = (job: { id: string }) => `job ${job.id} started`;
+  $("start-prescan").addEventListener("click", () => void command("Start prescan", () => scanner.startPrescan({ leaseId: leaseId() }), started));
+  $("start-frame").addEventListener("click", () => void command("Start frame", () => scanner.startFrame({ leaseId: leaseId() }), started));
   $("cancel-job").addEventListener("click", () => {
     const id = tab.status?.job?.id ?? "";
     void command("Cancel", () => scanner.cancelJob({ id, leaseId: leaseId() }));
@@ -277,8 +278,9 @@ function wireControls(): void {
   $("renew-control").addEventListener("click", () => void renew(true));
   $("release-control").addEventListener("click", () => void release());
   window.addEventListener("pagehide", () => {
-    // A tab that goes away gives its lease back (best effort; it would lapse anyway).
-    if (tab.lease && ownsLease()) void scanner.releaseControl({ leaseId: tab.lease.id }).catch(() => undefined);
+    // A tab that goes away gives its lease back (best effort, on a call that outlives
+    // the page; it would lapse anyway).
+    if (tab.lease && ownsLease()) void lastWords.releaseControl({ leaseId: tab.lease.id }).catch(() => undefined);
   });
 }
 
@@ -314,7 +316,10 @@ function wireToken(): void {
 async function refreshWho(): Promise<boolean> {
   try {
     tab.who = await whoAmI();
-  } catch {
+  } catch (e) {
+    // Not a refusal (that is a null answer): the daemon could not say. The page goes
+    // on with what it knew, and says so.
+    say(`could not ask the daemon who this tab is: ${describe(e)}`, true);
     return true;
   }
   const role = $("role");
@@ -409,7 +414,8 @@ class FrameView {
       left = `, ≈ ${trim((this.lines - n) / rate)} s left (device time)`;
     }
     const el = $("frame-lines");
-    el.textContent = `line ${n} of ${this.lines}${left}`;
+    // Lines received (the phase names the line being imaged: one more while scanning).
+    el.textContent = `${n} of ${this.lines} lines${left}`;
     el.dataset.count = String(n);
     el.dataset.lines = String(this.lines);
     const lo = Math.min(this.trace.min, this.retrace.min);
@@ -550,12 +556,19 @@ function showFrameMeta(frame: Frame): void {
 /** Downloads a frame file through the authenticated HTTP route (a plain link could
  * not carry the token). */
 async function download(id: string, name: string): Promise<void> {
-  const response = await fetch(`/frames/${encodeURIComponent(id)}/${encodeURIComponent(name)}`, { headers: authHeaders() });
-  if (!response.ok) {
-    say(`download ${name}: HTTP ${response.status} ${await response.text()}`, true);
+  let blob: Blob;
+  try {
+    const response = await fetch(`/frames/${encodeURIComponent(id)}/${encodeURIComponent(name)}`, { headers: authHeaders() });
+    if (!response.ok) {
+      say(`download ${name}: HTTP ${response.status} ${await response.text()}`, true);
+      return;
+    }
+    blob = await response.blob();
+  } catch (e) {
+    say(`download ${name} failed: ${describe(e)}`, true);
     return;
   }
-  const url = URL.createObjectURL(await response.blob());
+  const url = URL.createObjectURL(blob);
   const a = document.createElement("a");
   a.href = url;
   a.download = name;
@@ -577,7 +590,8 @@ async function refreshFrames(): Promise<void> {
     const page = await scanner.listFrames({ pageSize: GALLERY });
     frames = page.frames;
     older = page.nextPageToken !== "";
-  } catch {
+  } catch (e) {
+    say(`the frame list could not be loaded: ${describe(e)}`, true);
     return;
   }
   const more = $("frames-more");

@@ -84,6 +84,12 @@ export class SettingsForm {
       error.setAttribute("role", "alert");
       label.append(input, error);
       form.append(label);
+      // An edit answers the field's refusal: its message goes, and the field is no
+      // longer marked as holding a value that is not in force.
+      input.addEventListener("input", () => {
+        error.textContent = "";
+        input.classList.remove("refused");
+      });
       this.inputs.set(f.name, input);
       this.errors.set(f.name, error);
     }
@@ -105,7 +111,8 @@ export class SettingsForm {
   async load(): Promise<void> {
     try {
       this.current = await scanner.getScanSettings({});
-    } catch {
+    } catch (e) {
+      this.note.textContent = `the settings in force could not be read: ${describe(e)}`;
       return;
     }
     for (const f of FIELDS) {
@@ -116,6 +123,7 @@ export class SettingsForm {
       else input.value = v === undefined ? "" : String(v);
     }
     for (const e of this.errors.values()) e.textContent = "";
+    for (const i of this.inputs.values()) i.classList.remove("refused");
     this.changed(this.current);
   }
 
@@ -154,8 +162,12 @@ export class SettingsForm {
     } catch (e) {
       const field = e instanceof ConnectError && e.code === Code.InvalidArgument ? /settings\.([a-z_]+)/.exec(e.rawMessage)?.[1] : undefined;
       const at = field ? this.errors.get(field) : undefined;
-      if (at) {
-        at.textContent = (e as ConnectError).rawMessage;
+      if (at && field) {
+        // The refused value stays for the user to correct, marked, with what is in force.
+        const f = FIELDS.find((f) => f.name === field);
+        const inForce = f ? this.current?.[f.key] : undefined;
+        at.textContent = `${(e as ConnectError).rawMessage}${inForce === undefined ? "" : ` (in force: ${String(inForce)})`}`;
+        this.inputs.get(field)?.classList.add("refused");
         this.note.textContent = "refused: nothing was changed";
       } else this.note.textContent = `refused: ${describe(e)}`;
     }

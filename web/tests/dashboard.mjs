@@ -241,6 +241,45 @@ const scenarios = {
     return { frames };
   },
 
+  /** Control across pages: a page acquires the lease, both pages show who holds it
+   * (the other with its controls disabled), the holding page starts a frame with it,
+   * then releases it and both show control free again. */
+  async lease() {
+    const holderText = () => document.querySelector('[data-testid="lease-holder"]').textContent;
+    const holderIs = (page, test, value) =>
+      until(page, ([test, value]) => {
+        const text = document.querySelector('[data-testid="lease-holder"]').textContent;
+        return test === "ends" ? text.endsWith(value) : test === "is" ? text === value : text !== value;
+      }, [test, value]);
+    const one = await open();
+    await waitConnected(one);
+    const two = await open(await launch());
+    await waitConnected(two);
+    await one.click(byId("acquire-control"));
+    await holderIs(one, "ends", "(this tab)");
+    const holderOne = await one.evaluate(holderText);
+    await holderIs(two, "not", "free");
+    const holderTwo = await two.evaluate(holderText);
+    check(holderOne === `${holderTwo} (this tab)`, `the pages show one holder: ${holderOne} / ${holderTwo}`);
+    const gates = (page) =>
+      page.evaluate(() =>
+        Object.fromEntries(["start-frame", "renew-control", "release-control"].map((id) => [id, document.querySelector(`[data-testid="${id}"]`).disabled])),
+      );
+    const [gatesOne, gatesTwo] = [await gates(one), await gates(two)];
+    check(!gatesOne["start-frame"] && !gatesOne["renew-control"] && !gatesOne["release-control"], `the holding page may start, renew and release: ${JSON.stringify(gatesOne)}`);
+    check(gatesTwo["start-frame"], "the other page may not start a frame");
+    step("lease shown", { holder_one: holderOne, holder_two: holderTwo });
+    const before = await one.evaluate(() => window.postfitDashboard.frame()?.id ?? "");
+    await one.click(byId("start-frame"));
+    const frameId = await waitFrameComplete(one, before);
+    await waitIdle(one);
+    const message = await one.textContent(byId("message"));
+    check(!/refused/.test(message), `the holding page's frame was not refused: ${message}`);
+    await one.click(byId("release-control"));
+    for (const page of [one, two]) await holderIs(page, "is", "free");
+    return { holder_one: holderOne, holder_two: holderTwo, frame_id: frameId, gates_one: gatesOne, gates_two: gatesTwo };
+  },
+
   /** A second page, in a second browser (a colleague down the hall), opened mid-frame
    * shows the same lines, from line 0. (Not a second tab of the same browser: over
    * plain HTTP/1.1 a browser keeps at most 6 connections to one host, and each tab's
@@ -362,7 +401,12 @@ const scenarios = {
     );
     check(others === 0, "no other field is marked");
     const note = await page.textContent(byId("settings-note"));
-    return { before, error, note };
+    const refusedField = () => document.querySelector('[name="pixels"]').classList.contains("refused");
+    const marked = await page.evaluate(refusedField);
+    // Corrected by hand: the refusal's message and mark go.
+    await page.fill(`${form} [name="pixels"]`, before);
+    const cleared = { error: await page.textContent(byId("error-pixels")), marked: await page.evaluate(refusedField) };
+    return { before, error, note, marked, cleared };
   },
 
   /** A frame whose heights are all the same (the caller's settings image between the

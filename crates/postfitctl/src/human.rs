@@ -150,6 +150,14 @@ pub fn event_line(e: &pb::StatusEvent) -> String {
     if !e.frame_id.is_empty() {
         let _ = write!(s, "  frame {}", e.frame_id);
     }
+    if e.kind == pb::EventKind::ControlChanged as i32 {
+        match &status.control_holder {
+            Some(holder) => {
+                let _ = write!(s, "  control held by {holder}");
+            }
+            None => s.push_str("  control free"),
+        }
+    }
     if let Some(f) = &status.fault {
         let _ = write!(s, "  fault: {}", f.reason);
     }
@@ -668,6 +676,24 @@ pub fn telemetry_rows(b: &pb::TelemetryBatch) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_control_change_names_the_holder_or_says_control_is_free() {
+        let mut e = pb::StatusEvent {
+            kind: pb::EventKind::ControlChanged as i32,
+            status: Some(pb::Status {
+                control_holder: Some("afm-a".into()),
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let line = event_line(&e);
+        assert!(line.contains("CONTROL_CHANGED"), "{line}");
+        assert!(line.ends_with("control held by afm-a"), "{line}");
+        e.status.as_mut().unwrap().control_holder = None;
+        let line = event_line(&e);
+        assert!(line.ends_with("control free"), "{line}");
+    }
 
     #[test]
     fn enum_names_lose_their_prefix() {
