@@ -5,6 +5,7 @@ use std::time::SystemTime;
 
 use tonic::Status;
 
+use super::lease::Control;
 use super::pb;
 use crate::device::{
     ClockKind, DeviceEvent, EventKind, FitRecord, FitSource, FrameLine, FrameMeta, JobInfo,
@@ -329,8 +330,12 @@ impl From<&DriftTracking> for pb::DriftTracking {
     }
 }
 
-/// The status message, with the lease holder (the API's, not the device's, state).
-pub fn status(s: &StatusSnapshot, control_holder: Option<String>) -> pb::Status {
+/// The status message, with who holds the lease (the API's, not the device's, state).
+pub fn status(s: &StatusSnapshot, control: Option<Control>) -> pb::Status {
+    let (control_holder, control_expires_at) = match control {
+        Some(c) => (Some(c.holder), Some(timestamp(c.expires_at))),
+        None => (None, None),
+    };
     pb::Status {
         state: pb::ScannerState::from(s.state) as i32,
         job: s.job.as_ref().map(Into::into),
@@ -362,17 +367,14 @@ pub fn status(s: &StatusSnapshot, control_holder: Option<String>) -> pb::Status 
         frames_completed: s.frames_completed,
         slew_limited_samples: s.slew_limited_samples,
         control_holder,
+        control_expires_at,
     }
 }
 
 /// One WatchStatus message.
-pub fn status_event(
-    e: &DeviceEvent,
-    lagged: u64,
-    control_holder: Option<String>,
-) -> pb::StatusEvent {
+pub fn status_event(e: &DeviceEvent, lagged: u64, control: Option<Control>) -> pb::StatusEvent {
     pb::StatusEvent {
-        status: Some(status(&e.status, control_holder)),
+        status: Some(status(&e.status, control)),
         kind: pb::EventKind::from(e.kind) as i32,
         lagged,
         frame_id: e.frame_id.clone().unwrap_or_default(),

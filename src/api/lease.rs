@@ -24,6 +24,24 @@ pub struct LeaseInfo {
     pub expires_at: SystemTime,
 }
 
+/// Who holds control, as every client is shown it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Control {
+    /// The holder's name.
+    pub holder: String,
+    /// When the lease expires unless renewed (wall clock).
+    pub expires_at: SystemTime,
+}
+
+impl LeaseInfo {
+    fn control(&self) -> Control {
+        Control {
+            holder: self.holder.clone(),
+            expires_at: self.expires_at,
+        }
+    }
+}
+
 /// The lease in force, if any.
 #[derive(Debug)]
 struct Held {
@@ -42,9 +60,10 @@ pub struct Leases {
     default: Duration,
     /// Longest lease granted.
     max: Duration,
-    /// Who holds it, for whoever follows the status: sent on every change (acquired,
-    /// released, freed, expired as seen by [`Leases::current`]).
-    holders: watch::Sender<Option<String>>,
+    /// Who holds it and until when, for whoever follows the status: sent on every
+    /// change (acquired, renewed, released, freed, expired as seen by
+    /// [`Leases::current`]).
+    holders: watch::Sender<Option<Control>>,
 }
 
 impl Leases {
@@ -82,7 +101,7 @@ impl Leases {
     }
 
     /// Tells the followers who holds the lease now (only when that changed).
-    fn tell(&self, holder: Option<String>) {
+    fn tell(&self, holder: Option<Control>) {
         self.holders.send_if_modified(|h| {
             let changed = *h != holder;
             *h = holder;
@@ -92,7 +111,7 @@ impl Leases {
 
     /// Follows who holds the lease: the receiver sees each change. An expiry is seen
     /// once something looks at the lease; [`Leases::expires`] says when to look.
-    pub fn follow(&self) -> watch::Receiver<Option<String>> {
+    pub fn follow(&self) -> watch::Receiver<Option<Control>> {
         self.holders.subscribe()
     }
 
@@ -140,7 +159,7 @@ impl Leases {
             expires: Instant::now() + duration,
             ttl: duration,
         });
-        self.tell(Some(info.holder.clone()));
+        self.tell(Some(info.control()));
         Ok(info)
     }
 
@@ -163,6 +182,7 @@ impl Leases {
                 h.ttl = duration;
                 h.expires = Instant::now() + duration;
                 h.info.expires_at = SystemTime::now() + duration;
+                self.tell(Some(h.info.control()));
                 Ok(h.info.clone())
             }
             _ => Err(Status::not_found(format!(
@@ -218,6 +238,11 @@ impl Leases {
     /// Who holds the lease now.
     pub fn holder(&self) -> Option<String> {
         self.current().as_ref().map(|h| h.info.holder.clone())
+    }
+
+    /// Who holds the lease now, and until when.
+    pub fn control(&self) -> Option<Control> {
+        self.current().as_ref().map(|h| h.info.control())
     }
 }
 
@@ -284,24 +309,39 @@ mod tests {
     }
 
     #[tokio::test(start_paused = true)]
-    async fn a_follower_sees_every_change_of_holder_and_no_renewal() {
+    async fn a_follower_sees_every_change_of_holder_and_expiry() {
         let l = leases();
         let mut seen = l.follow();
         assert_eq!(*seen.borrow_and_update(), None);
+        let holder = |seen: &mut watch::Receiver<Option<Control>>| {
+            seen.borrow_and_update().as_ref().map(|c| c.holder.clone())
+        };
         let a = l.acquire("alice", 5.0).unwrap();
         assert!(seen.has_changed().unwrap());
-        assert_eq!(seen.borrow_and_update().as_deref(), Some("alice"));
-        l.renew(&a.id, 0.0).unwrap();
-        assert!(!seen.has_changed().unwrap(), "a renewal changes no holder");
+        assert_eq!(
+            *seen.borrow_and_update(),
+            Some(Control {
+                holder: "alice".into(),
+                expires_at: a.expires_at
+            })
+        );
+        // A renewal moves the expiry: told too.
+        let renewed = l.renew(&a.id, 60.0).unwrap();
+        assert!(seen.has_changed().unwrap());
+        assert_eq!(
+            seen.borrow_and_update().as_ref().map(|c| c.expires_at),
+            Some(renewed.expires_at)
+        );
+        assert!(renewed.expires_at > a.expires_at);
         l.release(&a.id).unwrap();
         assert_eq!(*seen.borrow_and_update(), None);
         l.acquire("bob", 5.0).unwrap();
-        assert_eq!(seen.borrow_and_update().as_deref(), Some("bob"));
+        assert_eq!(holder(&mut seen).as_deref(), Some("bob"));
         assert_eq!(l.force_release().as_deref(), Some("bob"));
         assert_eq!(*seen.borrow_and_update(), None);
         // An expiry: told when the lease is looked at, at or after `expires`.
         l.acquire("carol", 2.0).unwrap();
-        assert_eq!(seen.borrow_and_update().as_deref(), Some("carol"));
+        assert_eq!(holder(&mut seen).as_deref(), Some("carol"));
         let at = l.expires().unwrap();
         tokio::time::sleep_until(at).await;
         assert!(!seen.has_changed().unwrap(), "not looked at yet");

@@ -198,7 +198,7 @@ impl ScannerService for ScannerApi {
     ) -> Result<Response<pb::Status>, Status> {
         Ok(Response::new(convert::status(
             &self.device.status(),
-            self.leases.holder(),
+            self.leases.control(),
         )))
     }
 
@@ -212,12 +212,16 @@ impl ScannerService for ScannerApi {
         // Subscribe before taking the snapshot, so nothing falls between them.
         let mut events = self.device.events();
         let first = pb::StatusEvent {
-            status: Some(convert::status(&self.device.status(), self.leases.holder())),
+            status: Some(convert::status(
+                &self.device.status(),
+                self.leases.control(),
+            )),
             kind: pb::EventKind::Snapshot as i32,
             lagged: 0,
             frame_id: String::new(),
         };
-        // Who holds the lease: the snapshot has it, each change after it is an event.
+        // Who holds the lease, until when: the snapshot has it, each change after it
+        // is an event.
         let mut holders = self.leases.follow();
         holders.mark_unchanged();
         let device = self.device.clone();
@@ -234,7 +238,7 @@ impl ScannerService for ScannerApi {
                 let mut lagged = 0u64;
                 let mut stopped = std::pin::pin!(stopped);
                 let forward = |event: &DeviceEvent, lagged: &mut u64| {
-                    let msg = convert::status_event(event, *lagged, leases.holder());
+                    let msg = convert::status_event(event, *lagged, leases.control());
                     *lagged = 0;
                     msg
                 };
@@ -259,9 +263,9 @@ impl ScannerService for ScannerApi {
                             if changed.is_err() {
                                 return;
                             }
-                            let holder = holders.borrow_and_update().clone();
+                            let control = holders.borrow_and_update().clone();
                             let msg = pb::StatusEvent {
-                                status: Some(convert::status(&device.status(), holder)),
+                                status: Some(convert::status(&device.status(), control)),
                                 kind: pb::EventKind::ControlChanged as i32,
                                 lagged,
                                 frame_id: String::new(),
@@ -273,7 +277,7 @@ impl ScannerService for ScannerApi {
                         }
                         // Looking at it clears an expired lease and tells every follower.
                         () = tokio::time::sleep_until(expiry), if expires.is_some() => {
-                            let _ = leases.holder();
+                            let _ = leases.control();
                         }
                         () = &mut stopped => {
                             // What the device published last, then the end.
@@ -659,7 +663,7 @@ impl ScannerService for ScannerApi {
         self.device.request(Command::ClearFault).await?;
         Ok(Response::new(convert::status(
             &self.device.status(),
-            self.leases.holder(),
+            self.leases.control(),
         )))
     }
 }

@@ -341,20 +341,31 @@ async fn tls_serves_with_the_configured_certificate_and_refuses_plaintext() {
     d.stop().await;
 }
 
-/// The next CONTROL_CHANGED event on `events` (others, a frame's progress, are
-/// skipped), within a bound: the holder it reports.
-async fn next_control_change(events: &mut tonic::Streaming<pb::StatusEvent>) -> Option<String> {
+/// The status of the next CONTROL_CHANGED event on `events` (others, a frame's
+/// progress, are skipped), within a bound.
+async fn next_control_event(events: &mut tonic::Streaming<pb::StatusEvent>) -> pb::Status {
     let wait = async {
         loop {
             let event = events.message().await.unwrap().expect("the stream ended");
             if event.kind == pb::EventKind::ControlChanged as i32 {
-                return event.status.unwrap().control_holder;
+                return event.status.unwrap();
             }
         }
     };
     tokio::time::timeout(std::time::Duration::from_secs(30), wait)
         .await
         .expect("no CONTROL_CHANGED event within 30 s")
+}
+
+/// The holder the next CONTROL_CHANGED event reports; an unset holder has no expiry.
+async fn next_control_change(events: &mut tonic::Streaming<pb::StatusEvent>) -> Option<String> {
+    let status = next_control_event(events).await;
+    assert_eq!(
+        status.control_holder.is_some(),
+        status.control_expires_at.is_some(),
+        "{status:?}"
+    );
+    status.control_holder
 }
 
 #[tokio::test]
@@ -377,7 +388,7 @@ async fn every_status_follower_is_told_who_holds_control_as_it_changes() {
         holder: holder.into(),
         duration_s,
     };
-    // Acquired, renewed (no event), released.
+    // Acquired, renewed, released.
     let lease = op
         .acquire_control(acquire("afm-a", 60.0))
         .await
@@ -387,12 +398,18 @@ async fn every_status_follower_is_told_who_holds_control_as_it_changes() {
         next_control_change(&mut events).await.as_deref(),
         Some("afm-a")
     );
-    op.renew_control(pb::RenewControlRequest {
-        lease_id: lease.lease_id.clone(),
-        duration_s: 0.0,
-    })
-    .await
-    .unwrap();
+    // A renewal: the same holder, told with its new expiry.
+    let renewed = op
+        .renew_control(pb::RenewControlRequest {
+            lease_id: lease.lease_id.clone(),
+            duration_s: 120.0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let event = next_control_event(&mut events).await;
+    assert_eq!(event.control_holder.as_deref(), Some("afm-a"));
+    assert_eq!(event.control_expires_at, renewed.expires_at);
     op.release_control(pb::ReleaseControlRequest {
         lease_id: lease.lease_id,
         force: false,

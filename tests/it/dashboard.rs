@@ -701,8 +701,8 @@ async fn browser_a_second_page_opened_mid_frame_shows_the_same_lines() {
 }
 
 #[tokio::test]
-async fn browser_a_page_that_acquires_control_runs_a_frame_with_it_and_every_page_shows_the_holder()
-{
+async fn browser_a_page_that_acquires_control_runs_a_frame_with_it_every_page_shows_the_holder_and_a_closed_page_gives_it_back()
+ {
     let Some(web) = web_dir("lease") else { return };
     let _one = BROWSER.lock().await;
     let d = TestDaemon::start(small_frame).await;
@@ -711,6 +711,19 @@ async fn browser_a_page_that_acquires_control_runs_a_frame_with_it_and_every_pag
     // The page calls itself "dashboard <tab id>" (its holder name).
     let holder = r["holder_two"].as_str().unwrap_or("");
     assert!(holder.starts_with("dashboard "), "{r}");
+    // The second page's lease: the first page showed its expiry, and closing the
+    // second page gave it back before it would have lapsed.
+    assert!(
+        r["expiry_on_one"]
+            .as_str()
+            .unwrap_or("")
+            .starts_with("expires "),
+        "{r}"
+    );
+    assert!(
+        r["freed_before_lapse_ms"].as_f64().unwrap_or(0.0) > 0.0,
+        "{r}"
+    );
     let mut client = d.scanner().await;
     let status = client
         .get_status(pb::GetStatusRequest {})

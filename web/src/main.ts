@@ -153,10 +153,8 @@ function renderStatus(): void {
   }
   const holder = s.controlHolder;
   setText("lease-holder", holder === undefined ? "free" : ownsLease() ? `${holder} (this tab)` : holder);
-  setText(
-    "lease-expiry",
-    ownsLease() && tab.lease ? `expires ${new Date(tab.lease.expiresMs).toLocaleTimeString()}` : "",
-  );
+  // Every page shows when the lease expires (the daemon's, renewals included).
+  setText("lease-expiry", s.controlExpiresAt ? `expires ${timestampDate(s.controlExpiresAt).toLocaleTimeString()}` : "");
   setText("frames-completed", `${s.framesCompleted} since start`);
   const clock = s.device?.clock === ClockKind.VIRTUAL ? "virtual clock" : s.device?.clock === ClockKind.REALTIME ? "real-time clock" : "";
   setText("clock", `${s.device?.kind ?? ""} · ${clock}`);

@@ -277,7 +277,27 @@ const scenarios = {
     check(!/refused/.test(message), `the holding page's frame was not refused: ${message}`);
     await one.click(byId("release-control"));
     for (const page of [one, two]) await holderIs(page, "is", "free");
-    return { holder_one: holderOne, holder_two: holderTwo, frame_id: frameId, gates_one: gatesOne, gates_two: gatesTwo };
+    // The other page takes control (the first shows until when), then is closed: its
+    // lease is given back, not left to lapse.
+    await two.click(byId("acquire-control"));
+    await holderIs(two, "ends", "(this tab)");
+    await holderIs(one, "not", "free");
+    const expiryOnOne = await one.textContent("#lease-expiry");
+    check(/^expires /.test(expiryOnOne), `the other page shows when the lease expires: "${expiryOnOne}"`);
+    const lapsesAtMs = await two.evaluate(() => JSON.parse(sessionStorage.getItem("postfit.lease")).expiresMs);
+    await two.close({ runBeforeUnload: true });
+    await holderIs(one, "is", "free");
+    const freedBeforeLapseMs = lapsesAtMs - Date.now();
+    check(freedBeforeLapseMs > 0, `the closed page's lease lapsed instead of being given back`);
+    return {
+      holder_one: holderOne,
+      holder_two: holderTwo,
+      frame_id: frameId,
+      gates_one: gatesOne,
+      gates_two: gatesTwo,
+      expiry_on_one: expiryOnOne,
+      freed_before_lapse_ms: freedBeforeLapseMs,
+    };
   },
 
   /** A second page, in a second browser (a colleague down the hall), opened mid-frame

@@ -97,9 +97,10 @@ pub fn status(s: &pb::Status) -> String {
     rows.push(("frames completed", s.frames_completed.to_string()));
     rows.push((
         "control lease",
-        s.control_holder
-            .as_ref()
-            .map_or_else(|| "free".to_owned(), |h| format!("held by {h}")),
+        s.control_holder.as_ref().map_or_else(
+            || "free".to_owned(),
+            |h| format!("held by {h} until {}", time(s.control_expires_at.as_ref())),
+        ),
     ));
     rows.push(("job", s.job.as_ref().map_or("-".into(), job_summary)));
     rows.push(("fit", s.fit.as_ref().map_or("none".into(), fit_summary)));
@@ -153,7 +154,8 @@ pub fn event_line(e: &pb::StatusEvent) -> String {
     if e.kind == pb::EventKind::ControlChanged as i32 {
         match &status.control_holder {
             Some(holder) => {
-                let _ = write!(s, "  control held by {holder}");
+                let until = time(status.control_expires_at.as_ref());
+                let _ = write!(s, "  control held by {holder} until {until}");
             }
             None => s.push_str("  control free"),
         }
@@ -689,7 +691,7 @@ mod tests {
         };
         let line = event_line(&e);
         assert!(line.contains("CONTROL_CHANGED"), "{line}");
-        assert!(line.ends_with("control held by afm-a"), "{line}");
+        assert!(line.contains("control held by afm-a until "), "{line}");
         e.status.as_mut().unwrap().control_holder = None;
         let line = event_line(&e);
         assert!(line.ends_with("control free"), "{line}");
