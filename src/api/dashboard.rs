@@ -4,14 +4,12 @@
 //! The page (`web/`, built by esbuild into `web/dist/`) is embedded in the binary with
 //! `include_bytes!`: nothing is read from disk to serve it and nothing needs installing
 //! beside `postfitd`. The page talks to the daemon only through the public gRPC-Web API.
-//! Two small HTTP routes sit beside it, under the same bearer-token auth as the API:
-//!
-//! - `GET /frames/<id>/<file>`: a stored frame's GSF or JSON file, as a download. The id
-//!   is validated as GetFrame validates it (not a frame id, or no such frame: 404), and
-//!   the file must be one the frame's metadata lists, by a name the store makes, a
-//!   regular file (not a link) that reads back undamaged.
-//! - `GET /dashboard/whoami`: the caller's token name and role (the gRPC API has no
-//!   call that says it), so the page can show the role its token was given.
+//! One HTTP route sits beside it, under the same bearer-token auth as the API:
+//! `GET /frames/<id>/<file>`, a stored frame's GSF or JSON file, as a download. The id
+//! is validated as GetFrame validates it (not a frame id, or no such frame: 404), and
+//! the file must be one the frame's metadata lists, by a name the store makes, a
+//! regular file (not a link) that reads back undamaged. (Who the caller is, the page
+//! asks the API: GetIdentity.)
 //!
 //! This is a tower layer in front of the gRPC services: a GET or HEAD for one of these
 //! paths is answered here; everything else (every gRPC call is a POST) goes on.
@@ -26,11 +24,11 @@ use http::{HeaderValue, Method, Request, Response, StatusCode, header};
 use http_body_util::Full;
 use sha2::{Digest, Sha256};
 
-use super::auth::{Auth, role_name};
+use super::auth::Auth;
 use super::connections::{ConnectionHandle, Reservation};
 use crate::device::{DeviceHandle, FrameMeta};
 
-/// The method whose role a download and whoami need: what reading a frame needs.
+/// The method whose role a download needs: what reading a frame needs.
 const READ_FRAME_PATH: &str = "/postfit.v1.ScannerService/GetFrame";
 
 /// One embedded file of the page.
@@ -78,8 +76,6 @@ static ETAG: LazyLock<HeaderValue> = LazyLock::new(|| {
 enum Route {
     /// An embedded asset.
     Asset(&'static str),
-    /// The caller's name and role.
-    WhoAmI,
     /// A file of a stored frame: its id and the file name.
     FrameFile { id: String, file: String },
 }
@@ -91,7 +87,6 @@ impl Route {
             "/" | "/index.html" => Some(Route::Asset("index.html")),
             "/app.js" => Some(Route::Asset("app.js")),
             "/app.css" => Some(Route::Asset("app.css")),
-            "/dashboard/whoami" => Some(Route::WhoAmI),
             _ => {
                 let rest = path.strip_prefix("/frames/")?;
                 let (id, file) = rest.split_once('/')?;
@@ -264,7 +259,6 @@ impl Dashboard {
     ) -> Response<tonic::body::Body> {
         match route {
             Route::Asset(name) => asset(name, headers),
-            Route::WhoAmI => self.who_am_i(headers),
             Route::FrameFile { id, file } => self.frame_file(headers, connection, id, file).await,
         }
     }
@@ -284,27 +278,6 @@ impl Dashboard {
                 };
                 error(code, status.message())
             })
-    }
-
-    fn who_am_i(&self, headers: &http::HeaderMap) -> Response<tonic::body::Body> {
-        let caller = match self.caller(headers) {
-            Ok(caller) => caller,
-            Err(response) => return response,
-        };
-        let body = serde_json::json!({
-            "auth": self.auth.enabled(),
-            "name": caller.name,
-            "role": role_name(caller.role),
-        });
-        let mut response = respond(
-            StatusCode::OK,
-            "application/json",
-            Bytes::from(body.to_string()),
-        );
-        response
-            .headers_mut()
-            .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
-        response
     }
 
     async fn frame_file(
@@ -524,7 +497,7 @@ mod tests {
     fn paths_route_to_assets_downloads_or_nothing() {
         assert_eq!(Route::parse("/"), Some(Route::Asset("index.html")));
         assert_eq!(Route::parse("/app.js"), Some(Route::Asset("app.js")));
-        assert_eq!(Route::parse("/dashboard/whoami"), Some(Route::WhoAmI));
+        assert_eq!(Route::parse("/dashboard/whoami"), None);
         assert_eq!(
             Route::parse("/frames/frame-000001/frame-000001-trace.gsf"),
             Some(Route::FrameFile {

@@ -123,6 +123,7 @@ pub async fn serve(
             buffer: config.stream_buffer,
         },
         metrics,
+        config.auth.enabled(),
     );
     let registry = connections::Connections::new(config.connections, scanner.slots());
     let local_addr = listener.local_addr()?;

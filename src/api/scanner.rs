@@ -63,6 +63,8 @@ pub struct ScannerApi {
     slots: StreamSlots,
     /// Counts open streams and lagged messages.
     metrics: Arc<Metrics>,
+    /// Whether tokens are checked ([auth] has tokens).
+    auth: bool,
 }
 
 impl ScannerApi {
@@ -73,6 +75,7 @@ impl ScannerApi {
         shutdown: CancellationToken,
         limits: StreamLimits,
         metrics: Arc<Metrics>,
+        auth: bool,
     ) -> Self {
         Self {
             device,
@@ -81,6 +84,7 @@ impl ScannerApi {
             limits,
             slots: StreamSlots::new(limits.max_streams),
             metrics,
+            auth,
         }
     }
 
@@ -200,6 +204,22 @@ impl ScannerService for ScannerApi {
             &self.device.status(),
             self.leases.control(),
         )))
+    }
+
+    async fn get_identity(
+        &self,
+        request: Request<pb::GetIdentityRequest>,
+    ) -> Result<Response<pb::Identity>, Status> {
+        let caller = Caller::of(&request);
+        Ok(Response::new(pb::Identity {
+            auth: self.auth,
+            name: caller.name,
+            role: match caller.role {
+                Role::Observer => pb::Role::Observer,
+                Role::Operator => pb::Role::Operator,
+                Role::Admin => pb::Role::Admin,
+            } as i32,
+        }))
     }
 
     type WatchStatusStream = ServerStream<pb::StatusEvent>;

@@ -249,11 +249,37 @@ async fn frame_files_download_under_the_apis_auth_with_ids_validated() {
     ] {
         assert_eq!(get(d.addr, &bad, Some(OBSERVER)).await.status, 404, "{bad}");
     }
-    let who = get(d.addr, "/dashboard/whoami", Some(OBSERVER)).await;
-    let who: serde_json::Value = serde_json::from_slice(&who.body).expect("whoami");
-    assert_eq!(who["role"], "observer");
-    assert_eq!(who["name"], "wall-screen");
-    assert_eq!(get(d.addr, "/dashboard/whoami", None).await.status, 401);
+    // Who the caller is, as the page asks it: GetIdentity.
+    let mut as_observer = pb::scanner_service_client::ScannerServiceClient::with_interceptor(
+        d.channel().await,
+        |mut r: tonic::Request<()>| {
+            r.metadata_mut().insert(
+                "authorization",
+                format!("Bearer {OBSERVER}").parse().expect("header"),
+            );
+            Ok(r)
+        },
+    );
+    let who = as_observer
+        .get_identity(pb::GetIdentityRequest {})
+        .await
+        .expect("GetIdentity")
+        .into_inner();
+    assert_eq!(
+        who,
+        pb::Identity {
+            auth: true,
+            name: "wall-screen".into(),
+            role: pb::Role::Observer as i32,
+        }
+    );
+    let anonymous = d
+        .scanner()
+        .await
+        .get_identity(pb::GetIdentityRequest {})
+        .await
+        .expect_err("no token");
+    assert_eq!(anonymous.code(), tonic::Code::Unauthenticated);
     // The page itself is open: it is what asks for the token.
     assert_eq!(get(d.addr, "/", None).await.status, 200);
     d.stop().await;

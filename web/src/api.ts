@@ -3,7 +3,7 @@
 // The token lives in sessionStorage only: never in the URL, never logged.
 import { Code, ConnectError, createClient, type Interceptor } from "@connectrpc/connect";
 import { createGrpcWebTransport } from "@connectrpc/connect-web";
-import { ScannerService } from "./gen/postfit/v1/scanner_pb";
+import { Role, ScannerService } from "./gen/postfit/v1/scanner_pb";
 
 const TOKEN_KEY = "postfit.token";
 
@@ -65,17 +65,28 @@ export function isUnauthenticated(e: unknown): boolean {
   return e instanceof ConnectError && e.code === Code.Unauthenticated;
 }
 
-/** Who this tab is to the daemon, from the dashboard's whoami route. */
+/** Who this tab is to the daemon (GetIdentity). */
 export interface WhoAmI {
   auth: boolean;
   name: string;
   role: "observer" | "operator" | "admin";
 }
 
+const ROLES: Record<number, WhoAmI["role"]> = {
+  [Role.OBSERVER]: "observer",
+  [Role.OPERATOR]: "operator",
+  [Role.ADMIN]: "admin",
+};
+
 /** Asks the daemon who this tab's token is; `null` when it is refused. */
 export async function whoAmI(): Promise<WhoAmI | null> {
-  const response = await fetch("/dashboard/whoami", { headers: authHeaders(), cache: "no-store" });
-  if (response.status === 401 || response.status === 403) return null;
-  if (!response.ok) throw new Error(`whoami: HTTP ${response.status}`);
-  return (await response.json()) as WhoAmI;
+  try {
+    const id = await scanner.getIdentity({});
+    const role = ROLES[id.role];
+    if (!role) throw new Error(`GetIdentity: a role this page does not know (${id.role})`);
+    return { auth: id.auth, name: id.name, role };
+  } catch (e) {
+    if (e instanceof ConnectError && (e.code === Code.Unauthenticated || e.code === Code.PermissionDenied)) return null;
+    throw e;
+  }
 }

@@ -73,6 +73,8 @@ pub struct Cli {
 pub enum Command {
     /// The daemon's and scanner's state now.
     Status,
+    /// Who this client is to the daemon: its token's name and role (GetIdentity).
+    Whoami,
     /// Follow status events (one line each) until Ctrl-C.
     Watch,
     /// Follow live samples (time, reference, measured position, drive) until Ctrl-C.

@@ -53,6 +53,10 @@ async fn run_command(mut cli: Cli, out: &Out) -> Result<(), CtlError> {
             let status = c.scanner.get_status(pb::GetStatusRequest {}).await?;
             out.message(status.get_ref(), human::status)
         }
+        Command::Whoami => {
+            let identity = c.scanner.get_identity(pb::GetIdentityRequest {}).await?;
+            out.message(identity.get_ref(), human::identity)
+        }
         Command::Watch => watch::watch_status(&mut c, out).await,
         Command::Telemetry { rate_hz } => watch::watch_telemetry(&mut c, rate_hz, out).await,
         Command::Settings(SettingsCommand::Get) => {

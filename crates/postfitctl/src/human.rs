@@ -45,6 +45,7 @@ enum_names! {
     refinement_stop_name: RefinementStop, "REFINEMENT_STOP_";
     prescan_state_name: PrescanState, "PRESCAN_STATE_";
     prescan_check_name: PrescanCheck, "PRESCAN_CHECK_";
+    role_name: Role, "ROLE_";
 }
 
 /// An optional value, or `-`.
@@ -119,6 +120,16 @@ pub fn status(s: &pb::Status) -> String {
         ));
     }
     block(&rows)
+}
+
+/// Who the caller is: its token's name and role.
+pub fn identity(i: &pb::Identity) -> String {
+    let name = if i.auth {
+        i.name.clone()
+    } else {
+        format!("{} (the daemon checks no tokens)", i.name)
+    };
+    block(&[("name", name), ("role", role_name(i.role))])
 }
 
 /// `order 5 PRESCAN prescan-2, 4 coefficients/half, locked`.

@@ -27,6 +27,7 @@ macro_rules! proto_names {
 
 proto_names!(
     Status,
+    Identity,
     StatusEvent,
     TelemetryBatch,
     ScanSettings,

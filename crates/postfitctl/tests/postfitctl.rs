@@ -67,6 +67,28 @@ fn assert_error(o: &Output, code: i32, prefix: &str) {
 }
 
 #[tokio::test]
+async fn whoami_says_the_callers_name_and_role() {
+    // Without tokens: anonymous, with every right, and it says the daemon checks none.
+    let d = TestDaemon::start(small).await;
+    let text = stdout(&ctl(&d, &["whoami"]).await);
+    assert!(
+        text.lines().any(
+            |l| l.starts_with("name") && l.ends_with("anonymous (the daemon checks no tokens)")
+        ),
+        "{text}"
+    );
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with("role") && l.ends_with("ADMIN")),
+        "{text}"
+    );
+    let v = json_ok(&ctl(&d, &["whoami", "--json"]).await);
+    assert_eq!(v["role"], "ROLE_ADMIN", "{v}");
+    assert_eq!(v["name"], "anonymous", "{v}");
+    d.stop().await;
+}
+
+#[tokio::test]
 async fn status_json_has_the_fields_of_the_status_message() {
     let d = TestDaemon::start(small).await;
     let mut c = d.scanner().await;
