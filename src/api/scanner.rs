@@ -571,6 +571,28 @@ impl ScannerService for ScannerApi {
         Ok(response)
     }
 
+    async fn get_frame_preview(
+        &self,
+        request: Request<pb::GetFramePreviewRequest>,
+    ) -> Result<Response<pb::FramePreview>, Status> {
+        let r = request.into_inner();
+        let side = match r.max_side {
+            0 => DEFAULT_PREVIEW_SIDE,
+            s if s <= MAX_PREVIEW_SIDE => s as usize,
+            s => {
+                return Err(Status::invalid_argument(format!(
+                    "max_side = {s}: give 0 (for {DEFAULT_PREVIEW_SIDE}) or 1 to {MAX_PREVIEW_SIDE}"
+                )));
+            }
+        };
+        let meta = self.frame_meta(id_arg("id", &r.id)?)?;
+        let store = self.device.store().clone();
+        let id = meta.id.clone();
+        let size = (meta.pixels as usize, meta.lines as usize);
+        let preview = blocking(move || preview(&store, &id, size, side)).await?;
+        Ok(Response::new(preview))
+    }
+
     async fn list_frames(
         &self,
         request: Request<pb::ListFramesRequest>,
@@ -824,6 +846,93 @@ fn channel_um(
     Ok(um)
 }
 
+/// The preview's longest side when none is asked for, pixels.
+const DEFAULT_PREVIEW_SIDE: usize = 128;
+/// The longest preview side granted, pixels (256 KiB of answer).
+const MAX_PREVIEW_SIDE: u32 = 512;
+
+/// The trace of frame `id` (`size`: its pixels and lines) block-averaged to at most
+/// `side` × `side`, read line by line, and scaled to 8 bits.
+fn preview(
+    store: &FrameStore,
+    id: &str,
+    size: (usize, usize),
+    side: usize,
+) -> Result<pb::FramePreview, Status> {
+    let file = store
+        .open_channel(id, "trace")?
+        .ok_or_else(|| Status::data_loss(format!("frame {id}: the trace file is missing")))?;
+    let (pixels, lines) = file.size();
+    if (pixels, lines) != size {
+        return Err(Status::data_loss(format!(
+            "frame {id}: its trace file holds {pixels} × {lines} pixels where its metadata says {} × {}",
+            size.0, size.1
+        )));
+    }
+    let blocks = block_means(pixels, lines, side, |line| {
+        Ok(file.line(line)?.into_iter().map(|m| m * 1e6).collect())
+    })?;
+    Ok(quantized(id, blocks))
+}
+
+/// Block means of a `pixels` × `lines` image read one line at a time, at most `side`
+/// blocks a side (`w` × `h`): pixel `p` of line `l` goes to block `(⌊p·w/pixels⌋,
+/// ⌊l·h/lines⌋)`. Returns `(w, h, means)`; a block with no finite pixel is NaN.
+fn block_means(
+    pixels: usize,
+    lines: usize,
+    side: usize,
+    mut line: impl FnMut(usize) -> Result<Vec<f64>, Status>,
+) -> Result<(usize, usize, Vec<f64>), Status> {
+    let (w, h) = (pixels.min(side).max(1), lines.min(side).max(1));
+    let mut sums = vec![(0.0, 0u32); w * h];
+    for l in 0..lines {
+        let row = l * h / lines.max(1);
+        for (p, v) in line(l)?.into_iter().enumerate().take(pixels) {
+            if v.is_finite() {
+                let cell = &mut sums[row * w + p * w / pixels];
+                cell.0 += v;
+                cell.1 += 1;
+            }
+        }
+    }
+    let means = sums
+        .into_iter()
+        .map(|(sum, n)| if n > 0 { sum / f64::from(n) } else { f64::NAN })
+        .collect();
+    Ok((w, h, means))
+}
+
+/// Block means scaled to 0..=255 between their lowest and highest (NaN: 0).
+fn quantized(id: &str, (w, h, means): (usize, usize, Vec<f64>)) -> pb::FramePreview {
+    let (lo, hi) = means
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
+    let (lo, hi) = if lo <= hi { (lo, hi) } else { (0.0, 0.0) };
+    let span = hi - lo;
+    let trace = means
+        .iter()
+        .map(|&v| {
+            if v.is_finite() && span > 0.0 {
+                (255.0 * (v - lo) / span).round().clamp(0.0, 255.0) as u8
+            } else {
+                0
+            }
+        })
+        .collect();
+    pb::FramePreview {
+        id: id.to_owned(),
+        pixels: w as u32,
+        lines: h as u32,
+        trace,
+        min_um: lo,
+        max_um: hi,
+    }
+}
+
 /// Sends the lines of frame job `job_id`: `so_far` first, then live ones in order,
 /// until the last line; an error when the job ends without completing its frame.
 async fn follow_frame(
@@ -904,5 +1013,59 @@ async fn follow_frame(
                 }
             },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 6 × 6 image `v = x + 10·y`, read line by line.
+    fn ramp(line: usize) -> Result<Vec<f64>, Status> {
+        Ok((0..6).map(|x| x as f64 + 10.0 * line as f64).collect())
+    }
+
+    #[test]
+    fn block_means_average_each_block_of_a_known_image() {
+        // 3 × 3 blocks of 2 × 2: the mean of x + 10·y over x ∈ {2i, 2i+1}, y ∈ {2j, 2j+1}.
+        let (w, h, means) = block_means(6, 6, 3, ramp).unwrap();
+        assert_eq!((w, h), (3, 3));
+        for j in 0..3 {
+            for i in 0..3 {
+                let want = (2 * i) as f64 + 0.5 + 10.0 * ((2 * j) as f64 + 0.5);
+                assert_eq!(means[j * 3 + i], want, "block ({i}, {j})");
+            }
+        }
+        // A side beyond the image keeps it as it is.
+        let (w, h, means) = block_means(6, 6, 128, ramp).unwrap();
+        assert_eq!((w, h), (6, 6));
+        assert_eq!(
+            means,
+            (0..6).flat_map(|l| ramp(l).unwrap()).collect::<Vec<_>>()
+        );
+        // Uneven blocks: 6 pixels into 4 take 2, 1, 2, 1 (pixel p to block ⌊4p/6⌋).
+        let (w, _, means) = block_means(6, 1, 4, ramp).unwrap();
+        assert_eq!(w, 4);
+        assert_eq!(&means[..4], &[0.5, 2.0, 3.5, 5.0]);
+    }
+
+    #[test]
+    fn a_block_without_finite_pixels_is_nan_and_scales_to_zero() {
+        let line = |_| Ok(vec![f64::NAN, f64::NAN, 1.0, 3.0]);
+        let (w, h, means) = block_means(4, 1, 2, line).unwrap();
+        assert_eq!((w, h), (2, 1));
+        assert!(means[0].is_nan());
+        assert_eq!(means[1], 2.0);
+        let p = quantized("f", (w, h, means));
+        assert_eq!(p.trace, vec![0, 0]);
+        assert_eq!((p.min_um, p.max_um), (2.0, 2.0), "flat: min = max");
+    }
+
+    #[test]
+    fn the_lowest_block_is_0_the_highest_255_linear_between() {
+        let p = quantized("f", (4, 1, vec![-1.0, 0.0, 0.5, 1.0]));
+        assert_eq!(p.trace, vec![0, 128, 191, 255]);
+        assert_eq!((p.min_um, p.max_um), (-1.0, 1.0));
+        assert_eq!((p.pixels, p.lines), (4, 1));
     }
 }

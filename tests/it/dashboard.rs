@@ -546,6 +546,13 @@ async fn browser_start_frame_runs_to_the_end_and_the_canvas_holds_getframes_pixe
     assert_eq!(r["state"], "idle", "{r}");
     let id = r["frame_id"].as_str().expect("frame id").to_owned();
     assert_eq!(r["lines_text"], "16 of 16 lines");
+    // The gallery's thumbnail: the daemon's preview of a 32 × 16 frame is the frame's
+    // size, and its label gives the range, the rate and the mode.
+    assert_eq!(r["thumb"]["width"], 32, "{}", r["thumb"]);
+    assert_eq!(r["thumb"]["height"], 16, "{}", r["thumb"]);
+    assert_eq!(r["thumb"]["title"], "", "no preview error: {}", r["thumb"]);
+    let label = r["thumb"]["label"].as_str().unwrap_or("");
+    assert!(label.contains("18 µm · 10 lines/s · postfit"), "{label}");
     let mut client = d.scanner().await;
     let frame = client
         .get_frame(pb::GetFrameRequest {

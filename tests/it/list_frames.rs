@@ -248,3 +248,72 @@ async fn the_deprecated_limit_is_the_page_size_when_page_size_is_not_given() {
     assert_eq!(list(3, 1, "").await.0, frame_ids([3]));
     d.stop().await;
 }
+
+/// A preview is the frame's trace averaged over blocks, scaled to 8 bits: checked
+/// against GetFrame's own pixels, averaged here over the same blocks (pixel `p` of
+/// line `l` into block `⌊p·w/pixels⌋, ⌊l·h/lines⌋`).
+#[tokio::test]
+async fn a_preview_is_the_trace_block_averaged_to_8_bits_and_bounded_in_size() {
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.scan.pixels = 50;
+        raw.scan.lines = 12;
+    })
+    .await;
+    let mut c = d.scanner().await;
+    let id = frame(&mut c).await.id;
+    let f = c
+        .get_frame(pb::GetFrameRequest {
+            id,
+            include_pixels: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((f.pixels, f.lines), (50, 12));
+    let preview = |max_side| pb::GetFramePreviewRequest {
+        id: f.id.clone(),
+        max_side,
+    };
+    let p = c.get_frame_preview(preview(8)).await.unwrap().into_inner();
+    assert_eq!((p.pixels, p.lines), (8, 8));
+    assert_eq!(p.trace.len(), 64);
+    let (w, h) = (8usize, 8usize);
+    let (px, ln) = (f.pixels as usize, f.lines as usize);
+    let mut want = vec![(0.0, 0.0); w * h];
+    for l in 0..ln {
+        for x in 0..px {
+            let cell = &mut want[(l * h / ln) * w + x * w / px];
+            cell.0 += f.trace_um[l * px + x];
+            cell.1 += 1.0;
+        }
+    }
+    let means: Vec<f64> = want.iter().map(|(s, n)| s / n).collect();
+    let lo = means.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = means.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    assert!((p.min_um - lo).abs() < 1e-9 && (p.max_um - hi).abs() < 1e-9);
+    assert!(hi > lo, "the test frame has contrast");
+    for (k, (&v, m)) in p.trace.iter().zip(&means).enumerate() {
+        let back = p.min_um + f64::from(v) / 255.0 * (p.max_um - p.min_um);
+        assert!(
+            (back - m).abs() <= 0.5 / 255.0 * (hi - lo) + 1e-12,
+            "block {k}: {back} µm from the preview, {m} µm averaged here"
+        );
+    }
+    // The default side (128) keeps a frame smaller than it as it is.
+    let whole = c.get_frame_preview(preview(0)).await.unwrap().into_inner();
+    assert_eq!((whole.pixels, whole.lines), (50, 12));
+    // Out of bounds: refused, as an unknown frame is.
+    let too_big = c.get_frame_preview(preview(513)).await.unwrap_err();
+    assert_eq!(too_big.code(), Code::InvalidArgument);
+    assert!(too_big.message().contains("512"), "{}", too_big.message());
+    let none = c
+        .get_frame_preview(pb::GetFramePreviewRequest {
+            id: "frame-999999".into(),
+            max_side: 0,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(none.code(), Code::NotFound);
+    d.stop().await;
+}

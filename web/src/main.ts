@@ -534,6 +534,8 @@ function showFrameMeta(frame: Frame): void {
       dt.textContent = k;
       const dd = document.createElement("dd");
       dd.textContent = v;
+      // A frame's warnings are what a person must not miss.
+      if (k === "warning") for (const el of [dt, dd]) el.classList.add("warning");
       return [dt, dd];
     }),
   );
@@ -578,6 +580,8 @@ async function download(id: string, name: string): Promise<void> {
 
 const thumbs = new Map<string, HTMLCanvasElement>();
 const GALLERY = 12;
+/** The longest side of a thumbnail the daemon makes, pixels (the canvas is 96 px). */
+const THUMB_SIDE = 128;
 
 // The gallery is the first page of ListFrames: the newest GALLERY frames (without
 // their per-line arrays, which it does not need). Older ones are said to exist.
@@ -609,9 +613,7 @@ async function refreshFrames(): Promise<void> {
       thumbs.set(f.id, thumb);
       void loadThumb(f.id, thumb);
     }
-    const label = document.createElement("span");
-    label.textContent = `${f.id} · ${f.pixels}×${f.lines}`;
-    b.append(thumb, label);
+    b.append(thumb, thumbLabel(f));
     b.addEventListener("click", () => void showStoredFrame(f.id));
     li.append(b);
     return li;
@@ -624,14 +626,47 @@ async function refreshFrames(): Promise<void> {
   fitPanel?.setDrift(frames[0]?.driftSincePreviousFitV);
 }
 
+/** What tells frames apart: id, size, range, rate, mode, error, warnings. */
+function thumbLabel(f: Frame): HTMLElement {
+  const label = document.createElement("span");
+  label.className = "thumb-label";
+  const mode = DriveMode[f.driveMode]?.toLowerCase().replace("_", " ") ?? "";
+  const rate = f.servedLineRateHz || f.settings?.lineRateHz || 0;
+  const error = f.truth ? ` · ${trim(f.truth.rmsErrorNm)} nm RMS` : "";
+  const lines = [
+    `${f.id} · ${f.pixels}×${f.lines}`,
+    `${lengthText(f.settings?.rangeUm ?? 0)} · ${trim(rate)} lines/s · ${mode}${error}`,
+  ];
+  for (const text of lines) {
+    const line = document.createElement("span");
+    line.textContent = text;
+    label.append(line);
+  }
+  if (f.warnings.length) {
+    const warn = document.createElement("span");
+    warn.className = "warning";
+    warn.dataset.testid = "thumb-warnings";
+    warn.textContent = `⚠ ${f.warnings.length} warning${f.warnings.length > 1 ? "s" : ""}`;
+    warn.title = f.warnings.join("\n");
+    label.append(warn);
+  }
+  return label;
+}
+
+/** Draws a frame's preview (the daemon's block averages, 8 bits) into `canvas`. */
 async function loadThumb(id: string, canvas: HTMLCanvasElement): Promise<void> {
   try {
-    const f = await scanner.getFrame({ id, includePixels: true });
-    const ch = new Channel(f.pixels, f.lines);
-    for (let l = 0; l < f.lines; l++) ch.setLine(l, f.traceUm.slice(l * f.pixels, (l + 1) * f.pixels));
+    const p = await scanner.getFramePreview({ id, maxSide: THUMB_SIDE });
+    const ch = new Channel(p.pixels, p.lines);
+    const step = p.pixels && p.maxUm > p.minUm ? (p.maxUm - p.minUm) / 255 : 0;
+    for (let l = 0; l < p.lines; l++) {
+      const row = Array.from(p.trace.subarray(l * p.pixels, (l + 1) * p.pixels), (v) => p.minUm + v * step);
+      ch.setLine(l, row);
+    }
     draw(canvas, ch);
-  } catch {
-    // Left blank: the gallery still lists it.
+  } catch (e) {
+    // Left blank, and said where it would be seen: the gallery still lists the frame.
+    canvas.title = `no preview: ${describe(e)}`;
   }
 }
 

@@ -210,13 +210,20 @@ const scenarios = {
     await waitIdle(page);
     await until(page, (id) => document.querySelector('[data-testid="frame-id"]').textContent === id, frameId);
     await page.waitForSelector(`${byId("frames-list")} li[data-frame-id="${frameId}"]`);
+    // Its thumbnail is the daemon's preview, drawn at the preview's size (the frame's
+    // own, below 128 pixels a side), and its label tells it apart.
+    await until(page, (id) => document.querySelector(`li[data-frame-id="${id}"] canvas`)?.width > 0, frameId);
+    const thumb = await page.evaluate((id) => {
+      const c = document.querySelector(`li[data-frame-id="${id}"] canvas`);
+      return { width: c.width, height: c.height, title: c.title, label: document.querySelector(`li[data-frame-id="${id}"] .thumb-label`).textContent };
+    }, frameId);
     const linesText = await page.textContent(byId("frame-lines"));
     const { width, height, rgba } = await canvasPositions(page);
     if (options.screenshot) {
       mkdirSync(dirname(options.screenshot), { recursive: true });
       await page.screenshot({ path: options.screenshot, fullPage: true });
     }
-    return { state, first_status_ms: firstStatusMs, frame_id: frameId, lines_text: linesText, width, height, positions: invert(rgba) };
+    return { state, first_status_ms: firstStatusMs, frame_id: frameId, lines_text: linesText, width, height, positions: invert(rgba), thumb };
   },
 
   /** The fit panel shows the refinement of each frame's fit: the first frame's, then
