@@ -54,6 +54,15 @@ const APP_CSS: Asset = Asset {
     content_type: "text/css; charset=utf-8",
     bytes: include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/web/dist/app.css")),
 };
+/// The licences of the third-party code in the bundle (made by the build from the
+/// packages' own files).
+const LICENSES: Asset = Asset {
+    content_type: "text/plain; charset=utf-8",
+    bytes: include_bytes!(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/web/dist/licenses.txt"
+    )),
+};
 
 /// The content security policy of every answer: the page loads only its own assets
 /// and talks only to its own origin (gRPC-Web and the routes above).
@@ -63,7 +72,7 @@ const CSP: &str = "default-src 'self'; img-src 'self' data: blob:; connect-src '
 /// One ETag for all assets: they change together, with the binary.
 static ETAG: LazyLock<HeaderValue> = LazyLock::new(|| {
     let mut hash = Sha256::new();
-    for asset in [&INDEX, &APP_JS, &APP_CSS] {
+    for asset in [&INDEX, &APP_JS, &APP_CSS, &LICENSES] {
         hash.update(asset.bytes);
     }
     let digest = hash.finalize();
@@ -87,6 +96,7 @@ impl Route {
             "/" | "/index.html" => Some(Route::Asset("index.html")),
             "/app.js" => Some(Route::Asset("app.js")),
             "/app.css" => Some(Route::Asset("app.css")),
+            "/licenses.txt" => Some(Route::Asset("licenses.txt")),
             _ => {
                 let rest = path.strip_prefix("/frames/")?;
                 let (id, file) = rest.split_once('/')?;
@@ -336,6 +346,7 @@ fn asset(name: &str, headers: &http::HeaderMap) -> Response<tonic::body::Body> {
     let asset = match name {
         "app.js" => &APP_JS,
         "app.css" => &APP_CSS,
+        "licenses.txt" => &LICENSES,
         _ => &INDEX,
     };
     let etag = ETAG.clone();
@@ -497,6 +508,10 @@ mod tests {
     fn paths_route_to_assets_downloads_or_nothing() {
         assert_eq!(Route::parse("/"), Some(Route::Asset("index.html")));
         assert_eq!(Route::parse("/app.js"), Some(Route::Asset("app.js")));
+        assert_eq!(
+            Route::parse("/licenses.txt"),
+            Some(Route::Asset("licenses.txt"))
+        );
         assert_eq!(Route::parse("/dashboard/whoami"), None);
         assert_eq!(
             Route::parse("/frames/frame-000001/frame-000001-trace.gsf"),

@@ -280,8 +280,17 @@ async fn frame_files_download_under_the_apis_auth_with_ids_validated() {
         .await
         .expect_err("no token");
     assert_eq!(anonymous.code(), tonic::Code::Unauthenticated);
-    // The page itself is open: it is what asks for the token.
+    // The page itself is open: it is what asks for the token. So are the licences
+    // of what it bundles.
     assert_eq!(get(d.addr, "/", None).await.status, 200);
+    let licenses = get(d.addr, "/licenses.txt", None).await;
+    assert_eq!(licenses.status, 200);
+    assert_eq!(licenses.header("content-type"), "text/plain; charset=utf-8");
+    let text = String::from_utf8_lossy(&licenses.body);
+    for package in ["@bufbuild/protobuf", "@connectrpc/connect-web", "uplot"] {
+        assert!(text.contains(package), "{package} in licenses.txt");
+    }
+    assert!(text.contains("Apache License"), "the Apache text is there");
     d.stop().await;
 }
 
