@@ -43,11 +43,12 @@ export class Scope {
           { scale: "um", label: "x, µm" },
           { scale: "v", side: 1, label: "drive, V", grid: { show: false } },
         ],
+        // The reference is drawn last, dashed: on top of the others without hiding them.
         series: [
           { label: "t" },
-          { label: "reference", scale: "um", stroke: "#555", width: 1 },
           { label: "measured", scale: "um", stroke: "#2a7", width: 1 },
           { label: "drive", scale: "v", stroke: "#c44", width: 1 },
+          { label: "reference", scale: "um", stroke: "#111", width: 1.5, dash: [6, 4] },
         ],
       },
       [[], [], [], []],
@@ -120,7 +121,9 @@ export class Scope {
       }
       return out;
     };
-    this.plot.setData([pick(this.t) as number[], pick(this.ref), pick(this.meas), pick(this.drive)]);
+    this.plot.setData([pick(this.t) as number[], pick(this.meas), pick(this.drive), pick(this.ref)]);
+    // The legend shows the newest sample unless the pointer is over the plot.
+    if (this.size > 0 && this.plot.cursor.idx == null) this.plot.setLegend({ idx: this.size - 1 });
     setText(
       "tracking",
       this.n > 0 ? `tracking error (reference − measured) this prescan: ${trim(Math.sqrt(this.sq / this.n) * 1000)} nm RMS over ${this.n} samples` : "",
