@@ -766,6 +766,10 @@ async fn browser_a_page_that_acquires_control_runs_a_frame_with_it_every_page_sh
         r["freed_before_lapse_ms"].as_f64().unwrap_or(0.0) > 0.0,
         "{r}"
     );
+    eprintln!(
+        "dashboard: the lease seen by the second page {} ms after the first clicked Acquire (polled every 50 ms)",
+        r["seen_by_two_ms"]
+    );
     let mut client = d.scanner().await;
     let status = client
         .get_status(pb::GetStatusRequest {})

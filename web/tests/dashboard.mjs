@@ -262,10 +262,13 @@ const scenarios = {
     await waitConnected(one);
     const two = await open(await launch());
     await waitConnected(two);
+    const clicked = Date.now();
     await one.click(byId("acquire-control"));
     await holderIs(one, "ends", "(this tab)");
     const holderOne = await one.evaluate(holderText);
     await holderIs(two, "not", "free");
+    // A figure for BENCHMARKS (polled every 50 ms), not a check.
+    const seenByTwoMs = Date.now() - clicked;
     const holderTwo = await two.evaluate(holderText);
     check(holderOne === `${holderTwo} (this tab)`, `the pages show one holder: ${holderOne} / ${holderTwo}`);
     const gates = (page) =>
@@ -304,6 +307,7 @@ const scenarios = {
       gates_two: gatesTwo,
       expiry_on_one: expiryOnOne,
       freed_before_lapse_ms: freedBeforeLapseMs,
+      seen_by_two_ms: seenByTwoMs,
     };
   },
 
