@@ -5,7 +5,8 @@
 // whether the learning was carried from the last frame) with the correction it left.
 import { timestampDate } from "@bufbuild/protobuf/wkt";
 import uPlot from "uplot";
-import { scanner } from "./api";
+import { Code, ConnectError } from "@connectrpc/connect";
+import { describe, scanner } from "./api";
 import { $, setText } from "./dom";
 import { trim } from "./image";
 import { type Fit, FitSource, type Prescan, PrescanState, type Refinement, RefinementStop } from "./gen/postfit/v1/scanner_pb";
@@ -58,17 +59,26 @@ export class FitPanel {
       {
         width: Math.max(320, Math.min(640, el.clientWidth || 560)),
         height: 220,
-        scales: { x: { time: false } },
-        axes: [{ label: "phase u" }, { label: "drive, V" }],
+        // At order 5 the average and the fit lie on one another: what they differ by,
+        // per direction, is on its own axis (mV, right).
+        scales: { x: { time: false }, v: {}, mv: {} },
+        axes: [
+          { label: "phase u" },
+          { scale: "v", label: "drive, V" },
+          { scale: "mv", side: 1, label: "average − fit, mV", grid: { show: false } },
+        ],
+        // The residuals first, so that the drives are drawn over them.
         series: [
           { label: "u" },
-          { label: "forward avg", stroke: "#3b6fb6", width: 1 },
-          { label: "forward fit", stroke: "#0b2c5e", width: 2, dash: [6, 3] },
-          { label: "backward avg", stroke: "#d9822b", width: 1 },
-          { label: "backward fit", stroke: "#7a3c00", width: 2, dash: [6, 3] },
+          { label: "forward residual", scale: "mv", stroke: "#9dbbe3", width: 1 },
+          { label: "backward residual", scale: "mv", stroke: "#f3c39b", width: 1 },
+          { label: "forward avg", scale: "v", stroke: "#3b6fb6", width: 1 },
+          { label: "forward fit", scale: "v", stroke: "#0b2c5e", width: 2, dash: [6, 3] },
+          { label: "backward avg", scale: "v", stroke: "#d9822b", width: 1 },
+          { label: "backward fit", scale: "v", stroke: "#7a3c00", width: 2, dash: [6, 3] },
         ],
       },
-      [[], [], [], [], []],
+      [[], [], [], [], [], [], []],
       el,
     );
   }
@@ -118,9 +128,15 @@ export class FitPanel {
   /** Reloads the prescan behind the fit in force and draws both. */
   async refresh(fit: Fit | undefined, nowDeviceS: number): Promise<void> {
     let prescan: Prescan | null = null;
+    // NOT_FOUND is no fit or no prescan yet; anything else is said in the panel.
+    const failures: string[] = [];
+    const failed = (what: string, e: unknown) => {
+      if (!(e instanceof ConnectError && e.code === Code.NotFound)) failures.push(`${what} could not be read: ${describe(e)}`);
+    };
     try {
       if (!fit) fit = await scanner.getFit({});
-    } catch {
+    } catch (e) {
+      failed("the fit", e);
       fit = undefined;
     }
     try {
@@ -128,20 +144,26 @@ export class FitPanel {
       // The last prescan (asked for when the fit is an override) may be one that
       // failed: no fit was made from it, so it is not drawn against the fit.
       if (prescan.state === PrescanState.FAILED) prescan = null;
-    } catch {
+    } catch (e) {
+      failed("its prescan", e);
       prescan = null;
     }
     this.age(fit, nowDeviceS);
+    if (failures.length) setText("fit-summary", `${$("fit-summary").textContent}; ${failures.join("; ")}`);
     const u = prescan?.phaseU.length ? prescan.phaseU : Array.from({ length: 101 }, (_, i) => -1 + i / 50);
     const fwd = fit?.forward?.coefficients ?? [];
     const bwd = fit?.backward?.coefficients ?? [];
     const nan = () => u.map(() => null);
+    const fitF = fwd.length ? u.map((x) => poly(fwd, x)) : nan();
+    const fitB = bwd.length ? u.map((x) => poly(bwd, x)) : nan();
     this.plot.setData([
       [...u],
+      residual(prescan?.forwardV, fitF),
+      residual(prescan?.backwardV, fitB),
       prescan ? [...prescan.forwardV] : nan(),
-      fwd.length ? u.map((x) => poly(fwd, x)) : nan(),
+      fitF,
       prescan ? [...prescan.backwardV] : nan(),
-      bwd.length ? u.map((x) => poly(bwd, x)) : nan(),
+      fitB,
     ] as uPlot.AlignedData);
     const residuals = document.querySelector("#residuals tbody");
     residuals?.replaceChildren(
@@ -152,6 +174,30 @@ export class FitPanel {
       ...fwd.map((c, k) => row(`c${k}`, c.toPrecision(6), (bwd[k] ?? NaN).toPrecision(6))),
     );
   }
+}
+
+/** Samples a residual is smoothed over: the prescan's average still carries the
+ * controller's noise (hundreds of mV), and what the fit leaves is the slow part. */
+const RESIDUAL_WINDOW_FRACTION = 1 / 50;
+
+/** (average − fit) in mV, smoothed by a centred moving average of a fiftieth of the
+ * half line; all null when there is no average to compare. */
+function residual(avg: ArrayLike<number> | undefined, fitted: (number | null)[]): (number | null)[] {
+  if (!avg || avg.length !== fitted.length || fitted.some((f) => f === null)) return fitted.map(() => null);
+  const d = fitted.map((f, i) => (avg[i] - (f as number)) * 1000);
+  const half = Math.max(0, Math.floor((d.length * RESIDUAL_WINDOW_FRACTION) / 2));
+  const out: number[] = [];
+  let sum = 0;
+  let lo = 0;
+  let hi = -1;
+  for (let i = 0; i < d.length; i++) {
+    const a = Math.max(0, i - half);
+    const b = Math.min(d.length - 1, i + half);
+    while (hi < b) sum += d[++hi];
+    while (lo < a) sum -= d[lo++];
+    out.push(sum / (hi - lo + 1));
+  }
+  return out;
 }
 
 function row(...cells: string[]): HTMLTableRowElement {
