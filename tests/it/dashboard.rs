@@ -1024,6 +1024,11 @@ async fn browser_fifty_frames_in_one_page_keep_the_js_heap_bounded() {
         after50 < after5 + 1e6,
         "the heap grew from {after5} to {after50} bytes over 45 frames"
     );
+    // The gallery's second page: the 12 frames before the newest 12, and back.
+    let gallery = &run.result["gallery"];
+    let want: Vec<String> = (27..=38).rev().map(|n| format!("frame-{n:06}")).collect();
+    assert_eq!(gallery["second_page"], serde_json::json!(want), "{gallery}");
+    assert_eq!(gallery["back_on_first"], true, "{gallery}");
     d.stop().await;
 }
 

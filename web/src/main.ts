@@ -275,6 +275,8 @@ function wireControls(): void {
   $("acquire-control").addEventListener("click", () => void acquire());
   $("renew-control").addEventListener("click", () => void renew(true));
   $("release-control").addEventListener("click", () => void release());
+  $("frames-older").addEventListener("click", () => void showPage(nextToken, false));
+  $("frames-newer").addEventListener("click", () => void showPage("", true));
   window.addEventListener("pagehide", () => {
     // A tab that goes away gives its lease back (best effort, on a call that outlives
     // the page; it would lapse anyway).
@@ -585,20 +587,41 @@ const THUMB_SIDE = 128;
 
 // The gallery is the first page of ListFrames: the newest GALLERY frames (without
 // their per-line arrays, which it does not need). Older ones are said to exist.
+/** The gallery's place in ListFrames' pages: the token of each page shown before
+ * the current one (empty: the first page), newest first. */
+const pagesBack: string[] = [];
+let pageToken = "";
+let nextToken = "";
+
+/** Shows the page of stored frames at `token` ("" the newest), remembering the way back. */
+async function showPage(token: string, back: boolean): Promise<void> {
+  if (back) pageToken = pagesBack.pop() ?? "";
+  else {
+    pagesBack.push(pageToken);
+    pageToken = token;
+  }
+  await refreshFrames();
+}
+
 async function refreshFrames(): Promise<void> {
   let frames: Frame[];
-  let older: boolean;
   try {
-    const page = await scanner.listFrames({ pageSize: GALLERY });
+    const page = await scanner.listFrames({ pageSize: GALLERY, pageToken });
     frames = page.frames;
-    older = page.nextPageToken !== "";
+    nextToken = page.nextPageToken;
   } catch (e) {
     say(`the frame list could not be loaded: ${describe(e)}`, true);
     return;
   }
-  const more = $("frames-more");
-  more.hidden = !older;
-  more.textContent = older ? `The newest ${frames.length} are shown; older frames are stored (postfitctl frames list lists them all).` : "";
+  // A page's frames are the 12 after its token, whatever is saved meanwhile: the first
+  // page follows new frames, an older one stays put (AIP-158).
+  const page = pagesBack.length + 1;
+  ($("frames-older") as HTMLButtonElement).hidden = nextToken === "";
+  ($("frames-newer") as HTMLButtonElement).hidden = pagesBack.length === 0;
+  setText(
+    "frames-more",
+    page === 1 && nextToken === "" ? "" : `page ${page}${page === 1 ? " (the newest)" : ""}${nextToken === "" ? " (the oldest)" : ""}`,
+  );
   const list = $("frames-list");
   const items = frames.map((f) => {
     const li = document.createElement("li");
@@ -623,7 +646,7 @@ async function refreshFrames(): Promise<void> {
   const shown = new Set(frames.map((f) => f.id));
   for (const id of [...thumbs.keys()]) if (!shown.has(id)) thumbs.delete(id);
   // Drift since the previous fit, from the newest frame.
-  fitPanel?.setDrift(frames[0]?.driftSincePreviousFitV);
+  if (pagesBack.length === 0) fitPanel?.setDrift(frames[0]?.driftSincePreviousFitV);
 }
 
 /** What tells frames apart: id, size, range, rate, mode, error, warnings. */

@@ -553,15 +553,27 @@ const scenarios = {
       grew.sort((a, b) => b[1] - a[1]);
       console.log("GREW " + JSON.stringify(grew.slice(0, 25)));
     }
-    // The gallery is ListFrames' first page: the newest 12, and a note that older
-    // frames are stored when there are more.
+    // The gallery is ListFrames' first page: the newest 12, with a way to the older
+    // pages when there are more; it pages back and forth by ListFrames' tokens.
     await page.waitForSelector(`${byId("frames-list")} li:first-child[data-frame-id="${last}"]`);
-    const gallery = await page.evaluate(() => ({
-      shown: document.querySelectorAll('[data-testid="frames-list"] li').length,
-      more: !document.querySelector('[data-testid="frames-more"]').hidden,
-    }));
+    const shownIds = () => page.evaluate(() => [...document.querySelectorAll('[data-testid="frames-list"] li')].map((li) => li.dataset.frameId));
+    const olderShown = () => page.evaluate(() => !document.querySelector('[data-testid="frames-older"]').hidden);
+    const first = await shownIds();
+    const gallery = { shown: first.length, more: await olderShown() };
     check(gallery.shown === Math.min(frames, 12), `the gallery shows ${gallery.shown} of ${frames} frames`);
-    check(gallery.more === frames > 12, `the note of older frames is ${gallery.more ? "shown" : "hidden"} for ${frames} frames`);
+    check(gallery.more === frames > 12, `the way to older frames is ${gallery.more ? "shown" : "hidden"} for ${frames} frames`);
+    if (gallery.more) {
+      const n = (id) => Number(id.replace("frame-", ""));
+      await page.click(byId("frames-older"));
+      await until(page, (id) => document.querySelector('[data-testid="frames-list"] li')?.dataset.frameId !== id, first[0]);
+      const second = await shownIds();
+      const want = Array.from({ length: Math.min(12, frames - 12) }, (_, i) => n(last) - 12 - i);
+      check(JSON.stringify(second.map(n)) === JSON.stringify(want), `page 2 holds ${second} (want ${want})`);
+      await page.click(byId("frames-newer"));
+      await page.waitForSelector(`${byId("frames-list")} li:first-child[data-frame-id="${last}"]`);
+      gallery.second_page = second;
+      gallery.back_on_first = (await shownIds())[0] === last;
+    }
     return { frames, heap, gallery };
   },
 };
