@@ -235,11 +235,6 @@ impl Leases {
         }
     }
 
-    /// Who holds the lease now.
-    pub fn holder(&self) -> Option<String> {
-        self.current().as_ref().map(|h| h.info.holder.clone())
-    }
-
     /// Who holds the lease now, and until when.
     pub fn control(&self) -> Option<Control> {
         self.current().as_ref().map(|h| h.info.control())
@@ -249,6 +244,10 @@ impl Leases {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn holder(l: &Leases) -> Option<String> {
+        l.control().map(|c| c.holder)
+    }
 
     fn leases() -> Leases {
         Leases::new(Duration::from_secs(10), Duration::from_secs(3600))
@@ -267,13 +266,13 @@ mod tests {
         assert!(l.check("").is_err());
         assert!(l.check(&a.id).is_ok());
         tokio::time::advance(Duration::from_millis(9_999)).await;
-        assert_eq!(l.holder().as_deref(), Some("alice"));
+        assert_eq!(holder(&l).as_deref(), Some("alice"));
         // Renewed at 9.999 s for another 10 s: held at 19.998 s, free at 19.999 s.
         l.renew(&a.id, 0.0).unwrap();
         tokio::time::advance(Duration::from_millis(9_999)).await;
-        assert_eq!(l.holder().as_deref(), Some("alice"));
+        assert_eq!(holder(&l).as_deref(), Some("alice"));
         tokio::time::advance(Duration::from_millis(1)).await;
-        assert_eq!(l.holder(), None);
+        assert_eq!(holder(&l), None);
         assert!(l.check("").is_ok(), "anyone may command once it expired");
         assert_eq!(
             l.renew(&a.id, 0.0).unwrap_err().code(),
@@ -282,7 +281,7 @@ mod tests {
         let b = l.acquire("bob", 2.5).unwrap();
         assert_ne!(a.id, b.id);
         tokio::time::advance(Duration::from_millis(2_500)).await;
-        assert_eq!(l.holder(), None);
+        assert_eq!(holder(&l), None);
     }
 
     #[tokio::test(start_paused = true)]
@@ -293,15 +292,15 @@ mod tests {
         // 59 s were left: renewed for its own 60 s, not the default 10 s.
         l.renew(&a.id, 0.0).unwrap();
         tokio::time::advance(Duration::from_millis(59_999)).await;
-        assert_eq!(l.holder().as_deref(), Some("alice"));
+        assert_eq!(holder(&l).as_deref(), Some("alice"));
         // A duration asked for is granted, shorter too, and becomes its own.
         l.renew(&a.id, 2.0).unwrap();
         tokio::time::advance(Duration::from_millis(1_500)).await;
         l.renew(&a.id, 0.0).unwrap();
         tokio::time::advance(Duration::from_millis(1_999)).await;
-        assert_eq!(l.holder().as_deref(), Some("alice"));
+        assert_eq!(holder(&l).as_deref(), Some("alice"));
         tokio::time::advance(Duration::from_millis(1)).await;
-        assert_eq!(l.holder(), None);
+        assert_eq!(holder(&l), None);
         assert_eq!(
             l.renew(&a.id, -1.0).unwrap_err().code(),
             tonic::Code::InvalidArgument
@@ -313,7 +312,7 @@ mod tests {
         let l = leases();
         let mut seen = l.follow();
         assert_eq!(*seen.borrow_and_update(), None);
-        let holder = |seen: &mut watch::Receiver<Option<Control>>| {
+        let told = |seen: &mut watch::Receiver<Option<Control>>| {
             seen.borrow_and_update().as_ref().map(|c| c.holder.clone())
         };
         let a = l.acquire("alice", 5.0).unwrap();
@@ -336,12 +335,12 @@ mod tests {
         l.release(&a.id).unwrap();
         assert_eq!(*seen.borrow_and_update(), None);
         l.acquire("bob", 5.0).unwrap();
-        assert_eq!(holder(&mut seen).as_deref(), Some("bob"));
+        assert_eq!(told(&mut seen).as_deref(), Some("bob"));
         assert_eq!(l.force_release().as_deref(), Some("bob"));
         assert_eq!(*seen.borrow_and_update(), None);
         // An expiry: told when the lease is looked at, at or after `expires`.
         l.acquire("carol", 2.0).unwrap();
-        assert_eq!(holder(&mut seen).as_deref(), Some("carol"));
+        assert_eq!(told(&mut seen).as_deref(), Some("carol"));
         let at = l.expires().unwrap();
         tokio::time::sleep_until(at).await;
         assert!(!seen.has_changed().unwrap(), "not looked at yet");
@@ -359,7 +358,7 @@ mod tests {
             tonic::Code::NotFound
         );
         l.release(&a.id).unwrap();
-        assert_eq!(l.holder(), None);
+        assert_eq!(holder(&l), None);
         l.acquire("carol", 3600.0).unwrap();
         assert_eq!(l.force_release().as_deref(), Some("carol"));
         assert_eq!(l.force_release(), None);
@@ -402,7 +401,7 @@ mod tests {
             assert_eq!(e.code(), tonic::Code::InvalidArgument, "{bad:?}");
             assert!(!e.message().contains(bad), "echoed: {}", e.message());
         }
-        assert_eq!(l.holder(), None);
+        assert_eq!(holder(&l), None);
         l.acquire(&"é".repeat(64), 1.0).unwrap();
     }
 }

@@ -5,7 +5,6 @@ use std::pin::Pin;
 use std::sync::Arc;
 
 use tokio::sync::{broadcast, mpsc};
-use tokio::time::Instant;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
@@ -20,6 +19,7 @@ use super::pages;
 use super::pb;
 use super::pb::scanner_service_server::ScannerService;
 use crate::acquisition::FrameStore;
+use crate::acquisition::store::ChannelFile;
 use crate::api::Role;
 use crate::device::{
     Command, DeviceEvent, DeviceHandle, EventKind, FrameLine, FrameMeta, JobKind, JobState,
@@ -29,10 +29,6 @@ use crate::metrics::{Metrics, StreamKind, StreamMessage};
 /// How long after the shutdown began a status stream may wait for the device's last
 /// events (the park takes under a second at the defaults).
 const STREAM_END_GRACE: std::time::Duration = std::time::Duration::from_secs(3);
-
-/// A placeholder wake for a status stream with no lease to watch expire (its branch
-/// is disabled then; the time is never waited for).
-const LEASE_LOOK_IDLE: std::time::Duration = std::time::Duration::from_secs(3600);
 
 /// A server stream of `T`.
 type ServerStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
@@ -265,7 +261,12 @@ impl ScannerService for ScannerApi {
                 loop {
                     // A lease expires unseen unless something looks at it then.
                     let expires = leases.expires();
-                    let expiry = expires.unwrap_or_else(|| Instant::now() + LEASE_LOOK_IDLE);
+                    let lapse = async move {
+                        match expires {
+                            Some(at) => tokio::time::sleep_until(at).await,
+                            None => std::future::pending().await,
+                        }
+                    };
                     tokio::select! {
                         event = events.recv() => match event {
                             Ok(event) => {
@@ -296,7 +297,7 @@ impl ScannerService for ScannerApi {
                             }
                         }
                         // Looking at it clears an expired lease and tells every follower.
-                        () = tokio::time::sleep_until(expiry), if expires.is_some() => {
+                        () = lapse => {
                             let _ = leases.control();
                         }
                         () = &mut stopped => {
@@ -829,6 +830,23 @@ fn channel_um(
     channel: &str,
     size: (usize, usize),
 ) -> Result<Vec<f64>, Status> {
+    let file = open_channel(store, id, channel, size)?;
+    let (pixels, lines) = size;
+    let mut um = Vec::with_capacity(pixels * lines);
+    for line in 0..lines {
+        um.extend(file.line(line)?.into_iter().map(|m| m * 1e6));
+    }
+    Ok(um)
+}
+
+/// One channel file of a stored frame, checked whole; DATA_LOSS when it is missing or
+/// not `size` (pixels, lines).
+fn open_channel(
+    store: &FrameStore,
+    id: &str,
+    channel: &str,
+    size: (usize, usize),
+) -> Result<ChannelFile, Status> {
     let file = store
         .open_channel(id, channel)?
         .ok_or_else(|| Status::data_loss(format!("frame {id}: the {channel} file is missing")))?;
@@ -839,11 +857,7 @@ fn channel_um(
             size.0, size.1
         )));
     }
-    let mut um = Vec::with_capacity(pixels * lines);
-    for line in 0..lines {
-        um.extend(file.line(line)?.into_iter().map(|m| m * 1e6));
-    }
-    Ok(um)
+    Ok(file)
 }
 
 /// The preview's longest side when none is asked for, pixels.
@@ -859,16 +873,8 @@ fn preview(
     size: (usize, usize),
     side: usize,
 ) -> Result<pb::FramePreview, Status> {
-    let file = store
-        .open_channel(id, "trace")?
-        .ok_or_else(|| Status::data_loss(format!("frame {id}: the trace file is missing")))?;
-    let (pixels, lines) = file.size();
-    if (pixels, lines) != size {
-        return Err(Status::data_loss(format!(
-            "frame {id}: its trace file holds {pixels} × {lines} pixels where its metadata says {} × {}",
-            size.0, size.1
-        )));
-    }
+    let file = open_channel(store, id, "trace", size)?;
+    let (pixels, lines) = size;
     let blocks = block_means(pixels, lines, side, |line| {
         Ok(file.line(line)?.into_iter().map(|m| m * 1e6).collect())
     })?;

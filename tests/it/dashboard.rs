@@ -112,6 +112,30 @@ fn tokens(raw: &mut RawSettings) {
 }
 
 /// 32 × 16 pixels at 10 lines/s: a frame takes milliseconds on the virtual clock.
+/// Adds the observer's bearer token to a call.
+fn observer_token(mut r: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+    r.metadata_mut().insert(
+        "authorization",
+        format!("Bearer {OBSERVER}").parse().expect("header"),
+    );
+    Ok(r)
+}
+
+/// A client of `d` that calls with the observer's token.
+async fn observer_client(
+    d: &TestDaemon,
+) -> pb::scanner_service_client::ScannerServiceClient<
+    tonic::service::interceptor::InterceptedService<
+        tonic::transport::Channel,
+        fn(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status>,
+    >,
+> {
+    pb::scanner_service_client::ScannerServiceClient::with_interceptor(
+        d.channel().await,
+        observer_token as fn(_) -> _,
+    )
+}
+
 fn small_frame(raw: &mut RawSettings) {
     raw.scan.pixels = 32;
     raw.scan.lines = 16;
@@ -250,16 +274,7 @@ async fn frame_files_download_under_the_apis_auth_with_ids_validated() {
         assert_eq!(get(d.addr, &bad, Some(OBSERVER)).await.status, 404, "{bad}");
     }
     // Who the caller is, as the page asks it: GetIdentity.
-    let mut as_observer = pb::scanner_service_client::ScannerServiceClient::with_interceptor(
-        d.channel().await,
-        |mut r: tonic::Request<()>| {
-            r.metadata_mut().insert(
-                "authorization",
-                format!("Bearer {OBSERVER}").parse().expect("header"),
-            );
-            Ok(r)
-        },
-    );
+    let mut as_observer = observer_client(&d).await;
     let who = as_observer
         .get_identity(pb::GetIdentityRequest {})
         .await
@@ -818,17 +833,7 @@ async fn browser_an_observer_sees_disabled_controls_and_a_forced_call_is_refused
         "{r}"
     );
     // The refused call changed nothing: no job ran.
-    let channel = d.channel().await;
-    let mut client = pb::scanner_service_client::ScannerServiceClient::with_interceptor(
-        channel,
-        |mut r: tonic::Request<()>| {
-            r.metadata_mut().insert(
-                "authorization",
-                format!("Bearer {OBSERVER}").parse().expect("header"),
-            );
-            Ok(r)
-        },
-    );
+    let mut client = observer_client(&d).await;
     let status = client
         .get_status(pb::GetStatusRequest {})
         .await

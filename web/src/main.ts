@@ -275,8 +275,8 @@ function wireControls(): void {
   $("acquire-control").addEventListener("click", () => void acquire());
   $("renew-control").addEventListener("click", () => void renew(true));
   $("release-control").addEventListener("click", () => void release());
-  $("frames-older").addEventListener("click", () => void showPage(nextToken, false));
-  $("frames-newer").addEventListener("click", () => void showPage("", true));
+  $("frames-older").addEventListener("click", () => void olderPage());
+  $("frames-newer").addEventListener("click", () => void newerPage());
   window.addEventListener("pagehide", () => {
     // A tab that goes away gives its lease back (best effort, on a call that outlives
     // the page; it would lapse anyway).
@@ -514,7 +514,7 @@ function showFrameMeta(frame: Frame): void {
     ["centre", `x ${trim(frame.settings?.offsetUm ?? 0)} µm, y ${trim(frame.settings?.yOffsetUm ?? 0)} µm`],
     ["line rate", `${trim(frame.servedLineRateHz)} Hz`],
     ["duration", `${trim(frame.durationS)} s (prescan ${trim(frame.prescanDurationS)} s)`],
-    ["drive mode", DriveMode[frame.driveMode]?.toLowerCase().replace("_", " ") ?? "–"],
+    ["drive mode", modeName(frame.driveMode) || "–"],
     ["fit", frame.fit ? `order ${frame.fit.order}${frame.fit.locked ? ", locked" : ""}` : "none (not a postfit frame)"],
   ];
   if (frame.driftSincePreviousFitV !== undefined) rows.push(["drift since previous fit", `${trim(frame.driftSincePreviousFitV * 1000)} mV RMS`]);
@@ -593,14 +593,17 @@ const pagesBack: string[] = [];
 let pageToken = "";
 let nextToken = "";
 
-/** Shows the page of stored frames at `token` ("" the newest), remembering the way back. */
-async function showPage(token: string, back: boolean): Promise<void> {
-  if (back) pageToken = pagesBack.pop() ?? "";
-  else {
-    pagesBack.push(pageToken);
-    pageToken = token;
-  }
-  await refreshFrames();
+/** The next older page of stored frames, remembering the way back. */
+function olderPage(): Promise<void> {
+  pagesBack.push(pageToken);
+  pageToken = nextToken;
+  return refreshFrames();
+}
+
+/** The page before this one (the newest at the end of the way back). */
+function newerPage(): Promise<void> {
+  pageToken = pagesBack.pop() ?? "";
+  return refreshFrames();
 }
 
 async function refreshFrames(): Promise<void> {
@@ -649,11 +652,16 @@ async function refreshFrames(): Promise<void> {
   if (pagesBack.length === 0) fitPanel?.setDrift(frames[0]?.driftSincePreviousFitV);
 }
 
+/** "postfit", "open loop", "closed loop" ("" for a value this page does not know). */
+function modeName(mode: DriveMode): string {
+  return DriveMode[mode]?.toLowerCase().replace("_", " ") ?? "";
+}
+
 /** What tells frames apart: id, size, range, rate, mode, error, warnings. */
 function thumbLabel(f: Frame): HTMLElement {
   const label = document.createElement("span");
   label.className = "thumb-label";
-  const mode = DriveMode[f.driveMode]?.toLowerCase().replace("_", " ") ?? "";
+  const mode = modeName(f.driveMode);
   const rate = f.servedLineRateHz || f.settings?.lineRateHz || 0;
   const error = f.truth ? ` · ${trim(f.truth.rmsErrorNm)} nm RMS` : "";
   const lines = [
