@@ -105,8 +105,14 @@ impl FrameIndex {
     /// frames for `before` = `None`, else those numbered below `before`. The second
     /// value is whether older frames remain after the page: then the next page is the
     /// one before the last frame's number. A frame added between two pages is newer
-    /// than every frame listed so far, so it changes no later page.
-    pub fn page(&self, before: Option<u64>, size: usize) -> (Vec<Arc<FrameMeta>>, bool) {
+    /// than every frame listed so far, so it changes no later page. Only frames that
+    /// `keep` accepts are listed (and counted for `more`).
+    pub fn page(
+        &self,
+        before: Option<u64>,
+        size: usize,
+        keep: impl Fn(&FrameMeta) -> bool,
+    ) -> (Vec<Arc<FrameMeta>>, bool) {
         let frames = self.read();
         let older = match before {
             Some(number) => frames.range(..number),
@@ -114,6 +120,7 @@ impl FrameIndex {
         };
         let mut page: Vec<_> = older
             .rev()
+            .filter(|(_, meta)| keep(meta))
             .take(size.saturating_add(1))
             .map(|(_, meta)| meta.clone())
             .collect();

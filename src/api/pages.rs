@@ -6,10 +6,16 @@
 //! them. The token is that frame's id behind a version, hex-encoded: opaque to
 //! clients, checked strictly when it comes back, and never echoed in full.
 
+use std::time::SystemTime;
+
+use postfit_core::scan::DriveMode;
 use tonic::Status;
 
+use super::convert;
 use super::error::quoted;
+use super::pb;
 use crate::acquisition::store::frame_number;
+use crate::records::FrameMeta;
 
 /// Frames in a page when the request gives no size.
 pub const DEFAULT_PAGE_SIZE: usize = 50;
@@ -78,6 +84,63 @@ pub fn page_start(token: &str) -> Result<Option<u64>, Status> {
             quoted(token)
         ))
     })
+}
+
+/// Which frames a listing holds: ListFramesRequest's drive mode and time window.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Filter {
+    mode: Option<DriveMode>,
+    after: Option<SystemTime>,
+    before: Option<SystemTime>,
+}
+
+impl Filter {
+    /// The filter a request asks for.
+    ///
+    /// # Errors
+    /// INVALID_ARGUMENT for a drive mode that is not one, a timestamp out of range,
+    /// or `created_before` not after `created_after`.
+    pub fn of(r: &pb::ListFramesRequest) -> Result<Self, Status> {
+        // google.protobuf.Timestamp's own range: 0001-01-01 to 9999-12-31, with
+        // nanos in [0, 10⁹).
+        let time = |t: &Option<prost_types::Timestamp>, field: &str| {
+            t.map(|t| {
+                let valid = (-62_135_596_800..=253_402_300_799).contains(&t.seconds)
+                    && (0..1_000_000_000).contains(&t.nanos);
+                valid
+                    .then(|| SystemTime::try_from(t).ok())
+                    .flatten()
+                    .ok_or_else(|| {
+                        Status::invalid_argument(format!(
+                            "{field}: seconds {} and nanos {} are not a timestamp (years 1 to 9999, nanos 0 to 999999999)",
+                            t.seconds, t.nanos
+                        ))
+                    })
+            })
+            .transpose()
+        };
+        let filter = Self {
+            mode: convert::drive_mode_from(r.drive_mode, "drive_mode")?,
+            after: time(&r.created_after, "created_after")?,
+            before: time(&r.created_before, "created_before")?,
+        };
+        if let (Some(after), Some(before)) = (&r.created_after, &r.created_before)
+            && filter.before <= filter.after
+        {
+            return Err(Status::invalid_argument(format!(
+                "created_before ({before}) is not after created_after ({after}): no frame could match"
+            )));
+        }
+        Ok(filter)
+    }
+
+    /// Whether the listing holds this frame.
+    pub fn keeps(&self, meta: &FrameMeta) -> bool {
+        self.mode
+            .is_none_or(|mode| meta.settings.drive_mode == mode)
+            && self.after.is_none_or(|after| meta.created_at >= after)
+            && self.before.is_none_or(|before| meta.created_at < before)
+    }
 }
 
 /// The frame number in a token, if it is exactly what [`next_page_token`] makes.

@@ -606,9 +606,13 @@ impl ScannerService for ScannerApi {
         #[allow(deprecated)] // `limit`: still honoured for clients that predate pages.
         let size = pages::page_size(r.page_size, r.limit)?;
         let before = pages::page_start(&r.page_token)?;
+        let keep = pages::Filter::of(&r)?;
         let store = self.device.store().clone();
         blocking(move || Ok(store.check_usable()?)).await?;
-        let (page, more) = self.device.frame_index().page(before, size);
+        let (page, more) = self
+            .device
+            .frame_index()
+            .page(before, size, |meta| keep.keeps(meta));
         let next_page_token = match page.last() {
             Some(last) if more => pages::next_page_token(&last.id),
             _ => String::new(),

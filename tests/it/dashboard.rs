@@ -1037,6 +1037,72 @@ async fn browser_fifty_frames_in_one_page_keep_the_js_heap_bounded() {
     d.stop().await;
 }
 
+#[tokio::test]
+async fn browser_the_gallery_filters_by_drive_mode_and_date_through_the_daemon() {
+    let Some(web) = web_dir("filter") else { return };
+    let _one = BROWSER.lock().await;
+    // Thirty stored frames: frame n on 2026-01-(1 + n / 10) at noon UTC (the same
+    // date in any time zone within 11 hours of it), in the modes postfit, closed
+    // loop, open loop by n % 3 (1, 2, 0).
+    let d = TestDaemon::start(small_frame).await;
+    let mut c = d.scanner().await;
+    common::frame(&mut c).await;
+    let dir = d.data_dir.clone();
+    let (_, temp) = d.stop_keep().await;
+    let edit = |meta: &mut serde_json::Value| {
+        let n: u64 = meta["id"].as_str().unwrap()[6..].parse().unwrap();
+        let mode = ["open_loop", "postfit", "closed_loop"][(n % 3) as usize];
+        meta["settings"]["drive_mode"] = mode.into();
+        meta["created_at"] = format!("2026-01-{:02}T12:{:02}:00Z", 1 + n / 10, n % 60).into();
+        if mode != "postfit" {
+            meta["fit"] = serde_json::Value::Null;
+        }
+    };
+    let first = dir.join("frames/frame-000001/frame-000001.json");
+    let mut meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&first).unwrap()).unwrap();
+    edit(&mut meta);
+    std::fs::write(&first, meta.to_string()).unwrap();
+    common::store_copies(&dir, "frame-000001", 2..=30, edit);
+    let d = TestDaemon::start_in(&dir, small_frame).await;
+    let run = run_scenario(
+        &web,
+        d.addr,
+        "filter",
+        serde_json::json!({ "day": "2026-01-02", "empty_day": "2026-02-01" }),
+        no_steps,
+    )
+    .await;
+    let ids = |numbers: &[u64]| -> serde_json::Value {
+        numbers.iter().map(|n| format!("frame-{n:06}")).collect()
+    };
+    let shown = &run.result;
+    // Every frame: the newest twelve.
+    let newest: Vec<u64> = (19..=30).rev().collect();
+    assert_eq!(shown["all"], ids(&newest), "{shown}");
+    // Open loop: the ten frames with n % 3 = 0.
+    let open: Vec<u64> = (1..=30_u64).rev().filter(|n| n.is_multiple_of(3)).collect();
+    assert_eq!(shown["open_loop"], ids(&open), "{shown}");
+    // 2 January: frames 10 to 19; of them open loop, 18, 15, 12.
+    let day: Vec<u64> = (10..=19).rev().collect();
+    assert_eq!(shown["day"], ids(&day), "{shown}");
+    assert_eq!(shown["open_loop_that_day"], ids(&[18, 15, 12]), "{shown}");
+    // "From" after "to" is said; a day with no frame says so; "every frame" brings
+    // the newest back.
+    assert_eq!(
+        shown["reversed_text"], "the “to” date is before the “from” date",
+        "{shown}"
+    );
+    assert_eq!(shown["empty_day"], ids(&[]), "{shown}");
+    assert_eq!(
+        shown["empty_text"], "no frame matches the filter",
+        "{shown}"
+    );
+    assert_eq!(shown["cleared"], ids(&newest), "{shown}");
+    d.stop().await;
+    drop(temp);
+}
+
 /// Figures for BENCHMARKS.md and the README's screenshot (by hand, not in CI):
 ///
 /// ```sh

@@ -230,6 +230,7 @@ async fn the_deprecated_limit_is_the_page_size_when_page_size_is_not_given() {
                 limit,
                 page_size,
                 page_token: page_token.into(),
+                ..Default::default()
             })
             .await
             .expect("list frames")
@@ -315,5 +316,130 @@ async fn a_preview_is_the_trace_block_averaged_to_8_bits_and_bounded_in_size() {
         .await
         .unwrap_err();
     assert_eq!(none.code(), Code::NotFound);
+    d.stop().await;
+}
+
+/// Every page of a filtered listing, walked one frame a page by its tokens.
+async fn walk(c: &mut Client, filter: pb::ListFramesRequest) -> Vec<pb::Frame> {
+    let mut frames = Vec::new();
+    let mut token = String::new();
+    for _ in 0..20 {
+        let r = c
+            .list_frames(pb::ListFramesRequest {
+                page_size: 1,
+                page_token: token.clone(),
+                ..filter.clone()
+            })
+            .await
+            .expect("list frames")
+            .into_inner();
+        frames.extend(r.frames);
+        if r.next_page_token.is_empty() {
+            return frames;
+        }
+        token = r.next_page_token;
+    }
+    panic!("a listing of five frames did not end in twenty pages");
+}
+
+#[tokio::test]
+async fn a_filter_by_drive_mode_and_time_lists_only_its_frames_page_by_page() {
+    use common::run_frame_in;
+    use pb::DriveMode::{ClosedLoop, OpenLoop, Postfit};
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    let modes = [OpenLoop, ClosedLoop, OpenLoop, Postfit, OpenLoop];
+    for mode in modes {
+        let job = run_frame_in(&mut c, mode).await;
+        assert_eq!(job.state, pb::JobState::Done as i32, "{}", job.error);
+    }
+    let all = walk(&mut c, pb::ListFramesRequest::default()).await;
+    assert_eq!(ids(&all), frame_ids([5, 4, 3, 2, 1]));
+    let when = |f: &pb::Frame| f.created_at.expect("created_at");
+
+    // One mode: only its frames, page by page.
+    let open = walk(
+        &mut c,
+        pb::ListFramesRequest {
+            drive_mode: OpenLoop as i32,
+            ..Default::default()
+        },
+    )
+    .await;
+    assert_eq!(ids(&open), frame_ids([5, 3, 1]));
+    let closed = walk(
+        &mut c,
+        pb::ListFramesRequest {
+            drive_mode: ClosedLoop as i32,
+            ..Default::default()
+        },
+    )
+    .await;
+    assert_eq!(ids(&closed), frame_ids([2]));
+
+    // A time window, half open: [created_at of frame 2, created_at of frame 5).
+    let window = pb::ListFramesRequest {
+        created_after: Some(when(&all[3])),
+        created_before: Some(when(&all[0])),
+        ..Default::default()
+    };
+    let expected: Vec<String> = all
+        .iter()
+        .filter(|f| {
+            let t = std::time::SystemTime::try_from(when(f)).unwrap();
+            t >= std::time::SystemTime::try_from(when(&all[3])).unwrap()
+                && t < std::time::SystemTime::try_from(when(&all[0])).unwrap()
+        })
+        .map(|f| f.id.clone())
+        .collect();
+    assert_eq!(
+        expected,
+        frame_ids([4, 3, 2]),
+        "frames complete one after another"
+    );
+    assert_eq!(ids(&walk(&mut c, window.clone()).await), expected);
+    // Both at once.
+    let both = walk(
+        &mut c,
+        pb::ListFramesRequest {
+            drive_mode: OpenLoop as i32,
+            ..window
+        },
+    )
+    .await;
+    assert_eq!(ids(&both), frame_ids([3]));
+
+    // Refused: a mode that is not one, and a window that holds no time.
+    for (bad, field) in [
+        (
+            pb::ListFramesRequest {
+                drive_mode: 9,
+                ..Default::default()
+            },
+            "drive_mode",
+        ),
+        (
+            pb::ListFramesRequest {
+                created_after: Some(when(&all[0])),
+                created_before: Some(when(&all[0])),
+                ..Default::default()
+            },
+            "created_before",
+        ),
+        (
+            pb::ListFramesRequest {
+                created_after: Some(prost_types::Timestamp {
+                    seconds: 1,
+                    nanos: -5,
+                }),
+                ..Default::default()
+            },
+            "created_after",
+        ),
+    ] {
+        let e = c.list_frames(bad).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{field}: {}", e.message());
+        assert!(e.message().starts_with(field), "{}", e.message());
+    }
     d.stop().await;
 }

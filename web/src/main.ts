@@ -3,7 +3,7 @@
 import "uplot/dist/uPlot.min.css";
 import "./app.css";
 
-import { timestampDate } from "@bufbuild/protobuf/wkt";
+import { timestampDate, timestampFromDate } from "@bufbuild/protobuf/wkt";
 import { authHeaders, describe, isUnauthenticated, lastWords, scanner, setToken, token, whoAmI, type WhoAmI } from "./api";
 import { $, delay, setText } from "./dom";
 import { barLabels, Channel, displaySide, draw, drawColourBar, lengthText, niceLength, trim } from "./image";
@@ -23,6 +23,7 @@ import {
   type Status,
   type StatusEvent,
 } from "./gen/postfit/v1/scanner_pb";
+import type { Timestamp } from "@bufbuild/protobuf/wkt";
 
 // ------------------------------------------------------------------ state of the tab
 
@@ -276,6 +277,11 @@ function wireControls(): void {
   $("renew-control").addEventListener("click", () => void renew(true));
   $("release-control").addEventListener("click", () => void release());
   $("frames-older").addEventListener("click", () => void olderPage());
+  const filter = $("frames-filter") as HTMLFormElement;
+  filter.addEventListener("change", () => void firstPage());
+  // After the reset has cleared the fields.
+  filter.addEventListener("reset", () => setTimeout(() => void firstPage()));
+  filter.addEventListener("submit", (e) => e.preventDefault());
   $("frames-newer").addEventListener("click", () => void newerPage());
   window.addEventListener("pagehide", () => {
     // A tab that goes away gives its lease back (best effort, on a call that outlives
@@ -585,8 +591,38 @@ const GALLERY = 12;
 /** The longest side of a thumbnail the daemon makes, pixels (the canvas is 96 px). */
 const THUMB_SIDE = 128;
 
-// The gallery is the first page of ListFrames: the newest GALLERY frames (without
-// their per-line arrays, which it does not need). Older ones are said to exist.
+// The gallery is a page of ListFrames, GALLERY frames without their per-line arrays
+// (it does not need them), filtered by the daemon by drive mode and date.
+
+/** The gallery's filter, from its form: the drive mode, and the days from and to
+ * (local dates, both included). */
+function galleryFilter(): { driveMode: DriveMode; createdAfter?: Timestamp; createdBefore?: Timestamp } {
+  const day = (id: string, after: number) => {
+    const value = ($(id) as HTMLInputElement).value;
+    if (!value) return undefined;
+    const [y, m, d] = value.split("-").map(Number);
+    return timestampFromDate(new Date(y, m - 1, d + after));
+  };
+  return {
+    driveMode: Number(($("filter-mode") as HTMLSelectElement).value) as DriveMode,
+    createdAfter: day("filter-from", 0),
+    createdBefore: day("filter-to", 1),
+  };
+}
+
+/** Whether the gallery shows every frame. */
+function unfiltered(): boolean {
+  const f = galleryFilter();
+  return f.driveMode === DriveMode.UNSPECIFIED && !f.createdAfter && !f.createdBefore;
+}
+
+/** The first page of the filter as it is now. */
+function firstPage(): Promise<void> {
+  pagesBack.length = 0;
+  pageToken = "";
+  return refreshFrames();
+}
+
 /** The gallery's place in ListFrames' pages: the token of each page shown before
  * the current one (empty: the first page), newest first. */
 const pagesBack: string[] = [];
@@ -606,16 +642,41 @@ function newerPage(): Promise<void> {
   return refreshFrames();
 }
 
+/** The form's filter as text: what the gallery's `data-filter` says it shows. */
+function filterText(): string {
+  return ["filter-mode", "filter-from", "filter-to"].map((id) => ($(id) as HTMLInputElement).value).join("|");
+}
+
+/** Counts the gallery's requests: only the newest one's answer is shown. */
+let framesAsked = 0;
+
 async function refreshFrames(): Promise<void> {
-  let frames: Frame[];
-  try {
-    const page = await scanner.listFrames({ pageSize: GALLERY, pageToken });
-    frames = page.frames;
-    nextToken = page.nextPageToken;
-  } catch (e) {
-    say(`the frame list could not be loaded: ${describe(e)}`, true);
+  const asked = ++framesAsked;
+  const list = $("frames-list");
+  const filter = galleryFilter();
+  const shows = filterText();
+  if (filter.createdAfter && filter.createdBefore && timestampDate(filter.createdBefore) <= timestampDate(filter.createdAfter)) {
+    list.replaceChildren();
+    list.dataset.filter = shows;
+    setText("frames-more", "the “to” date is before the “from” date");
+    for (const id of ["frames-older", "frames-newer"]) ($(id) as HTMLButtonElement).hidden = true;
     return;
   }
+  let frames: Frame[];
+  let next: string;
+  try {
+    const page = await scanner.listFrames({ pageSize: GALLERY, pageToken, ...filter });
+    frames = page.frames;
+    next = page.nextPageToken;
+  } catch (e) {
+    if (asked === framesAsked) say(`the frame list could not be loaded: ${describe(e)}`, true);
+    return;
+  }
+  // A filter changed or a page turned while this one was asked for: the newer
+  // request's answer is the one to show.
+  if (asked !== framesAsked) return;
+  nextToken = next;
+  const all = unfiltered();
   // A page's frames are the 12 after its token, whatever is saved meanwhile: the first
   // page follows new frames, an older one stays put (AIP-158).
   const page = pagesBack.length + 1;
@@ -623,9 +684,14 @@ async function refreshFrames(): Promise<void> {
   ($("frames-newer") as HTMLButtonElement).hidden = pagesBack.length === 0;
   setText(
     "frames-more",
-    page === 1 && nextToken === "" ? "" : `page ${page}${page === 1 ? " (the newest)" : ""}${nextToken === "" ? " (the oldest)" : ""}`,
+    frames.length === 0
+      ? all
+        ? "no frames stored"
+        : "no frame matches the filter"
+      : page === 1 && nextToken === ""
+        ? ""
+        : `page ${page}${page === 1 ? " (the newest)" : ""}${nextToken === "" ? " (the oldest)" : ""}`,
   );
-  const list = $("frames-list");
   const items = frames.map((f) => {
     const li = document.createElement("li");
     li.dataset.frameId = f.id;
@@ -645,11 +711,12 @@ async function refreshFrames(): Promise<void> {
     return li;
   });
   list.replaceChildren(...items);
+  list.dataset.filter = shows;
   // Bounded: thumbnails of frames no longer listed are dropped.
   const shown = new Set(frames.map((f) => f.id));
   for (const id of [...thumbs.keys()]) if (!shown.has(id)) thumbs.delete(id);
   // Drift since the previous fit, from the newest frame.
-  if (pagesBack.length === 0) fitPanel?.setDrift(frames[0]?.driftSincePreviousFitV);
+  if (pagesBack.length === 0 && all) fitPanel?.setDrift(frames[0]?.driftSincePreviousFitV);
 }
 
 /** "postfit", "open loop", "closed loop" ("" for a value this page does not know). */
@@ -664,8 +731,9 @@ function thumbLabel(f: Frame): HTMLElement {
   const mode = modeName(f.driveMode);
   const rate = f.servedLineRateHz || f.settings?.lineRateHz || 0;
   const error = f.truth ? ` · ${trim(f.truth.rmsErrorNm)} nm RMS` : "";
+  const when = f.createdAt ? timestampDate(f.createdAt) : undefined;
   const lines = [
-    `${f.id} · ${f.pixels}×${f.lines}`,
+    `${f.id} · ${f.pixels}×${f.lines}${when ? ` · ${when.toLocaleDateString()} ${when.toLocaleTimeString([], { hour: "2-digit", minute: "2-digit" })}` : ""}`,
     `${lengthText(f.settings?.rangeUm ?? 0)} · ${trim(rate)} lines/s · ${mode}${error}`,
   ];
   for (const text of lines) {

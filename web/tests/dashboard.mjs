@@ -576,6 +576,48 @@ const scenarios = {
     }
     return { frames, heap, gallery };
   },
+
+  /** The gallery filtered by drive mode and by date, by the daemon: what each
+   * filter shows, and every frame again after "every frame". */
+  async filter() {
+    const page = await open();
+    await waitConnected(page);
+    const shownIds = () => page.evaluate(() => [...document.querySelectorAll('[data-testid="frames-list"] li')].map((li) => li.dataset.frameId));
+    const more = () => page.evaluate(() => document.querySelector('[data-testid="frames-more"]').textContent);
+    // Waits until the gallery shows the answer to the filter the form holds now
+    // (the page marks its list with the filter it was asked for).
+    const settled = () =>
+      until(page, () => {
+        const form = ["filter-mode", "filter-from", "filter-to"].map((id) => document.querySelector(`[data-testid="${id}"]`).value).join("|");
+        return document.querySelector('[data-testid="frames-list"]').dataset.filter === form;
+      });
+    await page.waitForSelector(`${byId("frames-list")} li`);
+    await settled();
+    const shown = { all: await shownIds() };
+    await page.selectOption(byId("filter-mode"), "2");
+    await settled();
+    shown.open_loop = await shownIds();
+    await page.selectOption(byId("filter-mode"), "0");
+    await page.fill(byId("filter-from"), options.day);
+    await page.fill(byId("filter-to"), options.day);
+    await settled();
+    shown.day = await shownIds();
+    await page.selectOption(byId("filter-mode"), "2");
+    await settled();
+    shown.open_loop_that_day = await shownIds();
+    // "From" after "to" for a moment: said in the page, not asked of the daemon.
+    await page.fill(byId("filter-from"), options.empty_day);
+    await settled();
+    shown.reversed_text = await more();
+    await page.fill(byId("filter-to"), options.empty_day);
+    await settled();
+    shown.empty_day = await shownIds();
+    shown.empty_text = await more();
+    await page.click(byId("filter-clear"));
+    await settled();
+    shown.cleared = await shownIds();
+    return shown;
+  },
 };
 
 let code = 0;

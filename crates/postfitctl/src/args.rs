@@ -333,15 +333,38 @@ pub enum FrameCommand {
     },
 }
 
+/// `frames list`: which frames, and how many.
+#[derive(Debug, Args)]
+pub struct FramesList {
+    /// At most this many, the newest (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub limit: u32,
+    /// Only frames taken in this drive mode.
+    #[arg(long, value_enum)]
+    pub drive_mode: Option<DriveModeArg>,
+    /// Only frames completed at or after this time: RFC 3339
+    /// (`2026-12-24T09:00:00Z`) or a date (`2026-12-24`, its start in UTC).
+    #[arg(long, value_parser = parse_time)]
+    pub since: Option<prost_types::Timestamp>,
+    /// Only frames completed before this time, as `--since`.
+    #[arg(long, value_parser = parse_time)]
+    pub until: Option<prost_types::Timestamp>,
+}
+
+/// A time as `--since` takes it.
+fn parse_time(text: &str) -> Result<prost_types::Timestamp, String> {
+    text.parse().map_err(|_| {
+        format!(
+            "{text:?} is not a time: give RFC 3339 (2026-12-24T09:00:00Z) or a date (2026-12-24)"
+        )
+    })
+}
+
 /// `frames …`
 #[derive(Debug, Subcommand)]
 pub enum FramesCommand {
     /// Stored frames, newest first (fetched a page of ListFrames at a time).
-    List {
-        /// At most this many, the newest (0 = all).
-        #[arg(long, default_value_t = 0)]
-        limit: u32,
-    },
+    List(FramesList),
     /// One stored frame; optionally its channels as GSF files and a PNG picture.
     Get(FramesGet),
     /// Follow a frame's lines as they are acquired (the lines so far first), one line

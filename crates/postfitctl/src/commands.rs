@@ -100,8 +100,17 @@ async fn run_command(mut cli: Cli, out: &Out) -> Result<(), CtlError> {
             let fit = c.scanner.set_fit(request).await?;
             out.message(fit.get_ref(), human::fit)
         }
-        Command::Frames(FramesCommand::List { limit }) => {
-            let list = list_frames(&mut c, limit).await?;
+        Command::Frames(FramesCommand::List(args)) => {
+            let filter = pb::ListFramesRequest {
+                drive_mode: args
+                    .drive_mode
+                    .map_or(pb::DriveMode::Unspecified, Into::into)
+                    as i32,
+                created_after: args.since,
+                created_before: args.until,
+                ..Default::default()
+            };
+            let list = list_frames(&mut c, args.limit, &filter).await?;
             out.message(&list, human::frames)
         }
         Command::Frames(FramesCommand::Get(args)) => frames_get(&mut c, &args, out).await,
@@ -323,10 +332,14 @@ fn read_fit_file(path: &Path) -> Result<fit_file::FitFile, CtlError> {
 /// smaller one gives fewer, and the pages go on).
 const FRAMES_PAGE: u32 = 1000;
 
-/// The newest `limit` stored frames (0: every one), fetched page by page, as one
-/// answer: every page's frames, newest first, and the token of the page after the
-/// last one fetched (empty when no older frame is left).
-async fn list_frames(c: &mut Clients, limit: u32) -> Result<pb::ListFramesResponse, CtlError> {
+/// The newest `limit` stored frames that `filter` keeps (0: every one), fetched page
+/// by page, as one answer: every page's frames, newest first, and the token of the
+/// page after the last one fetched (empty when no older frame is left).
+async fn list_frames(
+    c: &mut Clients,
+    limit: u32,
+    filter: &pb::ListFramesRequest,
+) -> Result<pb::ListFramesResponse, CtlError> {
     let mut list = pb::ListFramesResponse::default();
     loop {
         let left = match limit {
@@ -338,7 +351,7 @@ async fn list_frames(c: &mut Clients, limit: u32) -> Result<pb::ListFramesRespon
             .list_frames(pb::ListFramesRequest {
                 page_size: left as i32,
                 page_token: list.next_page_token.clone(),
-                ..Default::default()
+                ..filter.clone()
             })
             .await?
             .into_inner();

@@ -416,6 +416,117 @@ async fn frames_list_follows_the_pages_up_to_the_limit() {
     drop(temp);
 }
 
+/// `frames list --drive-mode M --since T --until T` lists only the frames of that
+/// mode completed in [since, until), following the pages as without a filter.
+#[tokio::test]
+async fn frames_list_filters_by_drive_mode_and_time() {
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    frame(&mut c).await;
+    let dir = d.data_dir.clone();
+    let (_, temp) = d.stop_keep().await;
+    // Frame n completed at minute n of 2026 (frame 1 too, rewritten); every third
+    // one open loop.
+    let total = 1205_u64;
+    let edit = |meta: &mut Value| {
+        let n: u64 = meta["id"].as_str().unwrap()[6..].parse().unwrap();
+        let open = n.is_multiple_of(3);
+        meta["settings"]["drive_mode"] = if open { "open_loop" } else { "postfit" }.into();
+        meta["created_at"] = format!("2026-01-01T{:02}:{:02}:00Z", n / 60, n % 60).into();
+        if open {
+            meta["fit"] = Value::Null;
+        }
+    };
+    let first = dir.join("frames/frame-000001/frame-000001.json");
+    let mut meta: Value = serde_json::from_slice(&std::fs::read(&first).unwrap()).unwrap();
+    edit(&mut meta);
+    std::fs::write(&first, meta.to_string()).unwrap();
+    common::store_copies(&dir, "frame-000001", 2..=total, edit);
+    let d = TestDaemon::start_in(&dir, small).await;
+    let ids = |out: &Output| -> Vec<String> {
+        json_ok(out)["frames"]
+            .as_array()
+            .map(|frames| {
+                frames
+                    .iter()
+                    .map(|f| f["id"].as_str().expect("id").to_owned())
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let frames = |numbers: &mut dyn Iterator<Item = u64>| -> Vec<String> {
+        numbers.map(|n| format!("frame-{n:06}")).collect()
+    };
+    // One mode, across two pages of a thousand.
+    let open = ctl(
+        &d,
+        &["frames", "list", "--drive-mode", "open-loop", "--json"],
+    )
+    .await;
+    assert_eq!(
+        ids(&open),
+        frames(&mut (1..=total).rev().filter(|n: &u64| n.is_multiple_of(3)))
+    );
+    // A window: minutes 10 to 19, as RFC 3339.
+    let args = [
+        "frames",
+        "list",
+        "--since",
+        "2026-01-01T00:10:00Z",
+        "--until",
+        "2026-01-01T00:20:00Z",
+        "--json",
+    ];
+    assert_eq!(ids(&ctl(&d, &args).await), frames(&mut (10..20).rev()));
+    let with_mode = [&args[..6], &["--drive-mode", "open-loop", "--json"]].concat();
+    assert_eq!(
+        ids(&ctl(&d, &with_mode).await),
+        frames(&mut [18, 15, 12].into_iter())
+    );
+    // A date is its start in UTC: every frame of 2026-01-01, none after.
+    let day = ctl(
+        &d,
+        &[
+            "frames",
+            "list",
+            "--since",
+            "2026-01-01",
+            "--limit",
+            "3",
+            "--json",
+        ],
+    )
+    .await;
+    assert_eq!(ids(&day), frames(&mut [1205, 1204, 1203].into_iter()));
+    let after = ctl(&d, &["frames", "list", "--since", "2026-01-02", "--json"]).await;
+    assert_eq!(ids(&after), Vec::<String>::new());
+    // A window that holds no time is the daemon's INVALID_ARGUMENT; a time that is
+    // not one is refused before any call.
+    let empty = ctl(
+        &d,
+        &[
+            "frames",
+            "list",
+            "--since",
+            "2026-01-02",
+            "--until",
+            "2026-01-01",
+        ],
+    )
+    .await;
+    assert!(!empty.status.success());
+    assert!(
+        stderr(&empty).contains("created_before"),
+        "{}",
+        stderr(&empty)
+    );
+    let bad = ctl(&d, &["frames", "list", "--since", "yesterday"]).await;
+    assert!(!bad.status.success());
+    assert!(stderr(&bad).contains("is not a time"), "{}", stderr(&bad));
+    d.stop().await;
+    drop(temp);
+}
+
 /// The ids of the ListFrames page after `token`, from the daemon itself.
 async fn next_page_ids(d: &TestDaemon, token: &str) -> Vec<String> {
     assert!(!token.is_empty(), "older frames remain");
