@@ -8,7 +8,10 @@ use std::path::PathBuf;
 use protox::prost::Message;
 
 const PROTO_ROOT: &str = "../../proto";
-const PROTOS: &[&str] = &["../../proto/postfit/v1/scanner.proto"];
+const PROTOS: &[&str] = &[
+    "../../proto/postfit/v1/scanner.proto",
+    "../../proto/postfit/v1/simulator.proto",
+];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     for proto in PROTOS {

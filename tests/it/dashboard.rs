@@ -199,6 +199,68 @@ async fn the_page_is_served_at_the_root_beside_grpc_and_grpc_web() {
     d.stop().await;
 }
 
+/// The page's client knows only ScannerService, as the daemon has it: the descriptors
+/// its bundle embeds (protobuf-es `fileDesc("…")`, a base64 string literal whose name
+/// the minifier changes) hold no SimulatorService,
+/// which a daemon of real hardware does not serve, and their ScannerService has the
+/// daemon's methods.
+#[tokio::test]
+async fn the_bundle_embeds_only_the_service_every_daemon_serves() {
+    use base64::Engine as _;
+    use prost::Message as _;
+    let d = TestDaemon::start(small_frame).await;
+    let js = String::from_utf8(get(d.addr, "/app.js", None).await.body).expect("utf-8");
+    d.stop().await;
+    // Every string literal that is base64 of a FileDescriptorProto naming a .proto
+    // file (a descriptor begins with its name, field 1: base64 "C").
+    let embedded: Vec<prost_types::FileDescriptorProto> = js
+        .split('"')
+        .filter(|text| {
+            text.len() > 16
+                && text.starts_with('C')
+                && text
+                    .bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b"+/=".contains(&b))
+        })
+        .filter_map(|text| {
+            let bytes = base64::engine::general_purpose::STANDARD_NO_PAD
+                .decode(text.trim_end_matches('='))
+                .ok()?;
+            let file = prost_types::FileDescriptorProto::decode(&bytes[..]).ok()?;
+            file.name().ends_with(".proto").then_some(file)
+        })
+        .collect();
+    assert!(
+        embedded
+            .iter()
+            .any(|f| f.name() == "postfit/v1/scanner.proto"),
+        "{:?}",
+        embedded.iter().map(|f| f.name()).collect::<Vec<_>>()
+    );
+    let services: Vec<String> = embedded
+        .iter()
+        .flat_map(|f| {
+            f.service
+                .iter()
+                .map(|s| format!("{}.{}", f.package(), s.name()))
+        })
+        .collect();
+    assert_eq!(services, ["postfit.v1.ScannerService"]);
+    let methods = |s: &prost_types::ServiceDescriptorProto| -> Vec<String> {
+        s.method.iter().map(|m| m.name().to_owned()).collect()
+    };
+    let daemon = prost_types::FileDescriptorSet::decode(postfit::api::pb::FILE_DESCRIPTOR_SET)
+        .expect("the daemon's descriptor set");
+    let scanner = |files: &[prost_types::FileDescriptorProto]| {
+        files
+            .iter()
+            .flat_map(|f| &f.service)
+            .find(|s| s.name() == "ScannerService")
+            .map(methods)
+    };
+    assert_eq!(scanner(&embedded), scanner(&daemon.file));
+}
+
 #[tokio::test]
 async fn with_the_dashboard_disabled_the_root_serves_no_page() {
     let d = TestDaemon::start(|raw| raw.dashboard.enabled = false).await;

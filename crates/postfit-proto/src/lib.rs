@@ -1,4 +1,5 @@
-//! The generated gRPC code of `proto/postfit/v1/scanner.proto` (package `postfit.v1`),
+//! The generated gRPC code of `proto/postfit/v1/` (`scanner.proto`, `simulator.proto`;
+//! package `postfit.v1`),
 //! quarantined in its own crate: the daemon, `postfitctl` and `postfit-sim` share it,
 //! and nothing here has logic of its own.
 #![allow(missing_docs, clippy::all, clippy::pedantic)]
