@@ -41,6 +41,9 @@ pub enum DaemonError {
         "the data directory is in use by another postfitd (lock {0:?} is held); give each daemon its own storage.data_dir"
     )]
     Busy(std::path::PathBuf),
+    /// `device.envelope_map` cannot be used.
+    #[error("{0}")]
+    EnvelopeMap(String),
     /// The device thread did not stop cleanly.
     #[error("device thread: {0}")]
     Device(String),
@@ -129,6 +132,7 @@ fn api_config(settings: &Settings) -> Result<crate::api::ApiConfig, DaemonError>
         tls,
         cors_origins: server.cors_origins.clone(),
         dashboard: settings.raw.dashboard.enabled,
+        envelope: None,
     })
 }
 
@@ -284,7 +288,8 @@ async fn run_boxed(
 ) -> Result<StopReport, DaemonError> {
     // The daemon's own stop: the caller's shutdown, or a CRITICAL fault.
     let shutdown = shutdown.child_token();
-    let api = api_config(&settings)?;
+    let mut api = api_config(&settings)?;
+    api.envelope = load_envelope_map(&settings).await?;
     // Bound before anything starts, so a port in use is a startup error; and before
     // the data directory is made, so a failed start leaves nothing behind.
     let metrics_listener = match settings.metrics_listen {
@@ -456,6 +461,28 @@ async fn run_boxed(
         final_drive_v,
         critical,
     })
+}
+
+/// `device.envelope_map`, read off the async workers; `None` when none is set.
+async fn load_envelope_map(
+    settings: &Settings,
+) -> Result<Option<Arc<crate::envelope_map::EnvelopeMap>>, DaemonError> {
+    let Some(path) = settings.raw.device.envelope_map.clone() else {
+        return Ok(None);
+    };
+    // The map is this scanner's when it was measured on the simulator with these
+    // parameters.
+    let simulator = (settings.raw.device.kind == "simulator")
+        .then(|| serde_json::to_value(&settings.raw.simulator).ok())
+        .flatten();
+    let map = tokio::task::spawn_blocking(move || {
+        crate::envelope_map::EnvelopeMap::load(&path, simulator.as_ref())
+    })
+    .await
+    .map_err(|e| DaemonError::EnvelopeMap(format!("device.envelope_map: {e}")))?
+    .map_err(DaemonError::EnvelopeMap)?;
+    tracing::info!(map = %map.describe(), cells = map.cells.len(), "envelope map loaded");
+    Ok(Some(Arc::new(map)))
 }
 
 /// The prescans saved by earlier sessions, oldest first, the newest `keep`; one that

@@ -28,6 +28,7 @@ pub mod clock;
 pub mod config;
 pub mod daemon;
 pub mod device;
+pub mod envelope_map;
 pub mod logging;
 pub mod metrics;
 pub mod records;

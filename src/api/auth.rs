@@ -164,9 +164,19 @@ pub fn required_role(path: &str) -> Option<Role> {
     };
     match service {
         "postfit.v1.ScannerService" => Some(match method {
-            "GetStatus" | "GetIdentity" | "WatchStatus" | "WatchTelemetry" | "GetScanSettings"
-            | "GetPrescan" | "GetFit" | "WatchFrame" | "GetFrame" | "GetFramePreview"
-            | "ListFrames" | "GetJob" => Role::Observer,
+            "GetStatus"
+            | "GetIdentity"
+            | "WatchStatus"
+            | "WatchTelemetry"
+            | "GetScanSettings"
+            | "PreviewScanSettings"
+            | "GetPrescan"
+            | "GetFit"
+            | "WatchFrame"
+            | "GetFrame"
+            | "GetFramePreview"
+            | "ListFrames"
+            | "GetJob" => Role::Observer,
             "StartPrescan" | "SetFit" | "StartFrame" | "CancelJob" | "AcquireControl"
             | "RenewControl" | "ReleaseControl" | "ClearFault" => Role::Operator,
             _ => Role::Admin,

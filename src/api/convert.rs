@@ -885,3 +885,77 @@ mod record_tests {
         assert_eq!(old.drift_tracking, None);
     }
 }
+
+/// PreviewScanSettings' answer: the device's preview, this daemon's frames at the
+/// line (`here`, newest first) and the envelope map's nearest cell.
+pub fn settings_preview(
+    p: &crate::device::preview::SettingsPreview,
+    here: &[std::sync::Arc<FrameMeta>],
+    cell: Option<(
+        &crate::envelope_map::EnvelopeMap,
+        &crate::envelope_map::Cell,
+    )>,
+) -> pb::ScanSettingsPreview {
+    let pct = |overhead_s: f64| 100.0 * overhead_s / p.imaging_s;
+    let nm = |um: f64| um * 1e3;
+    let measured_here = here
+        .iter()
+        .map(|meta| pb::ExpectedFrame {
+            label: meta.id.clone(),
+            refinements: meta.fit.as_ref().map_or(0, |f| f.refinements as u32),
+            overhead_pct: pct(meta.prescan_duration_s),
+            overhead_s: meta.prescan_duration_s,
+            rms_error_nm: meta.truth.map(|t| nm(t.rms_error_um)),
+            noise_rms_nm: meta.truth.map(|t| nm(t.noise_rms_um)),
+            error: String::new(),
+        })
+        .collect();
+    let (envelope, envelope_source) = match cell {
+        Some((map, cell)) => (
+            cell.frames
+                .iter()
+                .map(|f| pb::ExpectedFrame {
+                    label: f.label.clone(),
+                    refinements: f.refinements.unwrap_or(0),
+                    overhead_pct: f.overhead_s.map_or(0.0, pct),
+                    overhead_s: f.overhead_s.unwrap_or(0.0),
+                    rms_error_nm: f.rms_error_nm,
+                    noise_rms_nm: f.noise_rms_nm,
+                    error: f.error.clone().unwrap_or_default(),
+                })
+                .collect(),
+            format!(
+                "{}; the cell at {} lines/s over {} µm",
+                map.describe(),
+                cell.line_rate_hz,
+                cell.range_um
+            ),
+        ),
+        None => (Vec::new(), String::new()),
+    };
+    pb::ScanSettingsPreview {
+        settings: Some(settings(&p.settings)),
+        prescan_gains: Some(pid_gains(&p.gains)),
+        prescan_gains_source: p.gains_source.clone(),
+        line_period_s: p.line_period_s,
+        imaging_s: p.imaging_s,
+        prescan_lines: p.prescan_lines,
+        refinement_pass_lines: p.pass_lines,
+        max_refinements: p.max_refinements,
+        overhead_min_pct: p.overhead_min_pct,
+        overhead_max_pct: p.overhead_max_pct,
+        sensor_noise_nm: p.noise.as_ref().map(|n| nm(n.sigma_um)),
+        sensor_noise_prescan_id: p
+            .noise
+            .as_ref()
+            .map(|n| n.prescan_id.clone())
+            .unwrap_or_default(),
+        tracking_allowed_nm: p.tracking_allowed_um.map(nm),
+        refinement_noise_floor_nm: p.refinement_floor_um.map(nm),
+        noise_limited_below_um: p.noise_limited_below_um,
+        measured_here,
+        envelope,
+        envelope_source,
+        warnings: p.warnings.clone(),
+    }
+}

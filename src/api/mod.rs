@@ -63,6 +63,8 @@ pub struct ApiConfig {
     pub cors_origins: Vec<String>,
     /// Serve the lab dashboard at `/` (`dashboard.enabled`).
     pub dashboard: bool,
+    /// The measured envelope PreviewScanSettings quotes (`device.envelope_map`).
+    pub envelope: Option<Arc<crate::envelope_map::EnvelopeMap>>,
 }
 
 /// CORS for browser dashboards: only the configured origins get the headers that let
@@ -124,7 +126,8 @@ pub async fn serve(
         },
         metrics,
         config.auth.enabled(),
-    );
+    )
+    .with_envelope(config.envelope.clone());
     let registry = connections::Connections::new(config.connections, scanner.slots());
     let local_addr = listener.local_addr()?;
     let (health, health_service) = tonic_health::server::health_reporter();

@@ -61,6 +61,8 @@ pub struct ScannerApi {
     metrics: Arc<Metrics>,
     /// Whether tokens are checked ([auth] has tokens).
     auth: bool,
+    /// The measured envelope that previews quote (`device.envelope_map`).
+    envelope: Option<Arc<crate::envelope_map::EnvelopeMap>>,
 }
 
 impl ScannerApi {
@@ -81,7 +83,18 @@ impl ScannerApi {
             slots: StreamSlots::new(limits.max_streams),
             metrics,
             auth,
+            envelope: None,
         }
+    }
+
+    /// The service, quoting `envelope` in its previews.
+    #[must_use]
+    pub fn with_envelope(
+        mut self,
+        envelope: Option<Arc<crate::envelope_map::EnvelopeMap>>,
+    ) -> Self {
+        self.envelope = envelope;
+        self
     }
 
     /// Server streams open now.
@@ -387,6 +400,37 @@ impl ScannerService for ScannerApi {
                 other => Status::from(other),
             })?;
         Ok(Response::new(convert::settings(&settings)))
+    }
+
+    async fn preview_scan_settings(
+        &self,
+        request: Request<pb::PreviewScanSettingsRequest>,
+    ) -> Result<Response<pb::ScanSettingsPreview>, Status> {
+        let patch = convert::settings_patch(request.into_inner().settings.unwrap_or_default())?;
+        let preview = self
+            .device
+            .request(|reply| Command::PreviewSettings(patch, reply))
+            .await
+            .map_err(|e| match e {
+                // As UpdateScanSettings names it.
+                crate::device::DeviceError::Setting(e) => {
+                    Status::invalid_argument(format!("settings.{e}"))
+                }
+                other => Status::from(other),
+            })?;
+        let next = &preview.settings;
+        let (here, _) = self.device.frame_index().page(None, 3, |meta| {
+            meta.settings.drive_mode == next.drive_mode && meta.settings.same_line_as(next)
+        });
+        let cell = self.envelope.as_deref().and_then(|map| {
+            Some((
+                map,
+                map.nearest(next.drive_mode, next.range_um, next.line_rate_hz)?,
+            ))
+        });
+        Ok(Response::new(convert::settings_preview(
+            &preview, &here, cell,
+        )))
     }
 
     async fn start_prescan(

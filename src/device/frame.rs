@@ -172,7 +172,7 @@ impl Device {
             (None, _) => {
                 let dt = 1.0 / self.info.sample_rate_hz;
                 let pid = Pid::new(
-                    self.config.prescan_pid.gains(line.line_rate_hz()),
+                    self.prescan_gains(),
                     dt,
                     self.info.drive_min_v,
                     self.info.drive_max_v,

@@ -25,6 +25,7 @@ mod io;
 mod job;
 pub mod phase;
 mod prescan;
+pub mod preview;
 mod publish;
 pub mod recording;
 pub mod scanner;

@@ -351,7 +351,7 @@ impl Device {
         let dt = 1.0 / self.info.sample_rate_hz;
         let steps = (((to - from).abs() / speed_um_per_s / dt).ceil() as usize).max(1);
         let mut pid = Pid::new(
-            self.prescan_gains(line),
+            self.prescan_gains(),
             dt,
             self.info.drive_min_v,
             self.info.drive_max_v,
@@ -367,10 +367,12 @@ impl Device {
         Ok(())
     }
 
-    /// The prescan PID's gains for `line`: the schedule's point for its line rate, or
-    /// the operator's explicit gains.
-    pub(super) fn prescan_gains(&self, line: &ScanLine) -> PidGains {
-        self.config.prescan_pid.gains(line.line_rate_hz())
+    /// The prescan PID's gains for the line in force: the schedule's point for the
+    /// line rate asked for, or the operator's explicit gains. The rate asked, not the
+    /// one served: a line is a whole number of samples, so 3 lines/s at 100 kHz is
+    /// served at 2.99994, and a point "from 3 lines/s" serves it.
+    pub(super) fn prescan_gains(&self) -> PidGains {
+        self.config.prescan_pid.gains(self.settings.line_rate_hz)
     }
 
     /// The PID prescan: runs the sequence closed-loop, checks the slew limit did not
@@ -378,7 +380,7 @@ impl Device {
     fn record_prescan(&mut self, line: &ScanLine, started: f64) -> Result<Recorded, Stop> {
         let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
         let settings = self.settings.prescan();
-        let gains = self.prescan_gains(line);
+        let gains = self.prescan_gains();
         let mut seq = PrescanSequence::new(
             line,
             gains,

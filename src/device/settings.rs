@@ -83,6 +83,12 @@ pub struct DeviceSettings {
     /// lines/s, the high-gain one from 3 lines/s). Every point is checked for a stable
     /// loop against the scanner's resonance before use.
     pub prescan_pid_schedule: Vec<SchedulePoint>,
+    /// An `envelope.json` written by `postfit-sim envelope`: the measured map that
+    /// PreviewScanSettings (and the dashboard's settings form) quotes for the line
+    /// rate and range being typed. Read once at start; a file that cannot be read
+    /// stops the start. Left out (the default), previews quote only this daemon's
+    /// own frames.
+    pub envelope_map: Option<std::path::PathBuf>,
 }
 
 impl DeviceSettings {
@@ -110,6 +116,7 @@ impl Default for DeviceSettings {
             max_frame_mib: 1024,
             prescan_pid: None,
             prescan_pid_schedule: postfit_core::control::pid::DEFAULT_SCHEDULE.to_vec(),
+            envelope_map: None,
         }
     }
 }

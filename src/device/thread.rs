@@ -132,6 +132,11 @@ pub enum Command {
         ScanSettingsPatch,
         oneshot::Sender<Result<ScanSettings, DeviceError>>,
     ),
+    /// What the daemon expects of settings changed by a patch (nothing changes).
+    PreviewSettings(
+        ScanSettingsPatch,
+        oneshot::Sender<Result<super::preview::SettingsPreview, DeviceError>>,
+    ),
     /// Simulator: inject (or clear) a fault now, or arm it for when a job enters a
     /// phase; answers the fault in force.
     InjectFault {
@@ -769,6 +774,9 @@ impl Device {
             Command::UpdateSettings(patch, reply) => {
                 let _ = reply.send(self.update_settings(&patch));
             }
+            Command::PreviewSettings(patch, reply) => {
+                let _ = reply.send(self.preview_settings(&patch));
+            }
             Command::InjectFault { fault, at, reply } => {
                 let _ = reply.send(self.inject_fault(fault, at));
             }
@@ -823,6 +831,9 @@ impl Device {
             }
             Command::UpdateSettings(_, reply) => {
                 let _ = reply.send(Err(busy()));
+            }
+            Command::PreviewSettings(patch, reply) => {
+                let _ = reply.send(self.preview_settings(&patch));
             }
             Command::InjectFault { fault, at, reply } => {
                 let _ = reply.send(self.inject_fault(fault, at));
@@ -924,6 +935,24 @@ impl Device {
             self.publish(EventKind::SettingsChanged, None);
         }
         Ok(self.settings.clone())
+    }
+
+    /// PreviewScanSettings: the settings a patch would give, validated as an update
+    /// is, and what the daemon expects of them; nothing changes.
+    fn preview_settings(
+        &self,
+        patch: &ScanSettingsPatch,
+    ) -> Result<super::preview::SettingsPreview, DeviceError> {
+        let next = patch.apply(&self.settings);
+        next.validate(&self.limits)?;
+        let noise = self.publisher.last_noise_estimate();
+        Ok(super::preview::preview(
+            &next,
+            &self.config.prescan_pid,
+            self.info.sample_rate_hz,
+            self.config.faults.max_tracking_error_pct,
+            noise,
+        ))
     }
 
     /// `NotSimulator` unless the scanner is one.

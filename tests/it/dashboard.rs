@@ -1165,6 +1165,101 @@ async fn browser_the_gallery_filters_by_drive_mode_and_date_through_the_daemon()
     drop(temp);
 }
 
+#[tokio::test]
+async fn browser_the_settings_form_previews_the_values_typed_as_the_daemon_expects_them() {
+    let Some(web) = web_dir("preview") else {
+        return;
+    };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(small_frame).await;
+    let mut c = d.scanner().await;
+    // A frame first: the noise is measured, and the line in force has a frame.
+    let frame = common::frame(&mut c).await;
+    let before = c
+        .get_scan_settings(pb::GetScanSettingsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let run = run_scenario(
+        &web,
+        d.addr,
+        "preview",
+        serde_json::json!({ "range_um": 0.5, "line_rate_hz": 40,
+                            "head": "Expected at 40 lines/s over 500 nm, postfit:" }),
+        no_steps,
+    )
+    .await;
+    let r = &run.result;
+    let preview = |range_um: Option<f64>, line_rate_hz: Option<f64>| {
+        let mut c = c.clone();
+        async move {
+            c.preview_scan_settings(pb::PreviewScanSettingsRequest {
+                settings: Some(pb::ScanSettings {
+                    range_um,
+                    line_rate_hz,
+                    ..Default::default()
+                }),
+            })
+            .await
+            .unwrap()
+            .into_inner()
+        }
+    };
+    let warnings = |p: &pb::ScanSettingsPreview| -> serde_json::Value {
+        p.warnings.iter().map(|w| format!("⚠ {w}")).collect()
+    };
+    // The settings in force: the frame just taken is listed, and the daemon's own
+    // words are shown.
+    let here = preview(None, None).await;
+    assert_eq!(
+        r["in_force"]["here"][0].as_str().unwrap().split(':').next(),
+        Some(frame.id.as_str()),
+        "{r}"
+    );
+    assert_eq!(r["in_force"]["warnings"], warnings(&here), "{r}");
+    let gains = r["in_force"]["gains"][0].as_str().unwrap();
+    assert!(gains.contains(&here.prescan_gains_source), "{gains}");
+    // Typed, before Apply: what the daemon says of 0.5 µm at 40 lines/s, its
+    // warnings included (the noise sets the check there).
+    let typed = preview(Some(0.5), Some(40.0)).await;
+    assert!(!typed.warnings.is_empty());
+    assert_eq!(r["typed"]["warnings"], warnings(&typed), "{r}");
+    assert_eq!(
+        r["typed"]["here"],
+        serde_json::json!([]),
+        "no frame at that line"
+    );
+    let noise = r["typed"]["noise"][0].as_str().unwrap();
+    assert!(noise.contains(&typed.sensor_noise_prescan_id), "{noise}");
+    // A value the daemon refuses: said in the preview and at its field, in the
+    // words UpdateScanSettings uses.
+    let refused = c
+        .update_scan_settings(pb::UpdateScanSettingsRequest {
+            settings: Some(pb::ScanSettings {
+                range_um: Some(-1.0),
+                line_rate_hz: Some(40.0),
+                ..Default::default()
+            }),
+            lease_id: String::new(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(r["refused"]["field"], refused.message(), "{r}");
+    assert_eq!(
+        r["refused"]["preview"],
+        format!("the daemon would refuse this: {}", refused.message()),
+        "{r}"
+    );
+    // Nothing was applied.
+    let after = c
+        .get_scan_settings(pb::GetScanSettingsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(after, before);
+    d.stop().await;
+}
+
 /// Figures for BENCHMARKS.md and the README's screenshot (by hand, not in CI):
 ///
 /// ```sh

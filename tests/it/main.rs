@@ -23,6 +23,7 @@ mod layers;
 mod list_frames;
 mod metrics;
 mod postfitd;
+mod preview;
 mod properties;
 mod slew;
 mod slow_save;

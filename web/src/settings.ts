@@ -1,9 +1,13 @@
 // The scan settings form: GetScanSettings fills it, Apply sends the changed fields in
 // one UpdateScanSettings. An INVALID_ARGUMENT names its field (`settings.pixels = …`):
-// the message is shown next to that field, and the daemon changed nothing.
+// the message is shown next to that field, and the daemon changed nothing. While the
+// fields are edited, PreviewScanSettings says what the daemon expects of them (the
+// prescan's gains, the learning's time, what the sensor's noise allows, the frames
+// measured there), before Apply.
 import { Code, ConnectError } from "@connectrpc/connect";
 import { describe, scanner } from "./api";
-import { DriveMode, FitOrderMode, RefitPolicy, type ScanSettings } from "./gen/postfit/v1/scanner_pb";
+import { DriveMode, FitOrderMode, RefitPolicy, type ExpectedFrame, type ScanSettings, type ScanSettingsPreview } from "./gen/postfit/v1/scanner_pb";
+import { lengthText, trim } from "./image";
 
 type Kind = "float" | "uint" | "bool" | "order-mode" | "refit" | "drive-mode";
 
@@ -56,6 +60,10 @@ export class SettingsForm {
   private errors = new Map<string, HTMLElement>();
   private submit: HTMLButtonElement;
   private note: HTMLElement;
+  private preview: HTMLElement;
+  /** Counts previews asked for: only the newest answer is shown. */
+  private previews = 0;
+  private previewTimer: ReturnType<typeof setTimeout> | undefined;
 
   constructor(
     form: HTMLFormElement,
@@ -86,10 +94,15 @@ export class SettingsForm {
       form.append(label);
       // An edit answers the field's refusal: its message goes, and the field is no
       // longer marked as holding a value that is not in force.
-      input.addEventListener("input", () => {
+      const edited = () => {
         error.textContent = "";
         input.classList.remove("refused");
-      });
+        this.schedulePreview();
+      };
+      input.addEventListener("input", edited);
+      if (input instanceof HTMLSelectElement || (input instanceof HTMLInputElement && input.type === "checkbox")) {
+        input.addEventListener("change", edited);
+      }
       this.inputs.set(f.name, input);
       this.errors.set(f.name, error);
     }
@@ -100,7 +113,10 @@ export class SettingsForm {
     this.note = document.createElement("p");
     this.note.className = "form-note";
     this.note.dataset.testid = "settings-note";
-    form.append(this.submit, this.note);
+    this.preview = document.createElement("div");
+    this.preview.className = "preview";
+    this.preview.dataset.testid = "settings-preview";
+    form.append(this.submit, this.note, this.preview);
     form.addEventListener("submit", (ev) => {
       ev.preventDefault();
       void this.apply();
@@ -125,12 +141,12 @@ export class SettingsForm {
     for (const e of this.errors.values()) e.textContent = "";
     for (const i of this.inputs.values()) i.classList.remove("refused");
     this.changed(this.current);
+    void this.showPreview();
   }
 
-  /** Sends the changed fields; a refusal is shown at its field. */
-  async apply(): Promise<void> {
-    for (const e of this.errors.values()) e.textContent = "";
-    this.note.textContent = "";
+  /** The fields as a patch of the settings in force (only what differs), or the
+   * first field that is not a value of its kind. */
+  private patch(): { patch: Record<string, unknown> } | { field: string; message: string } {
     const patch: Record<string, unknown> = {};
     for (const f of FIELDS) {
       const input = this.inputs.get(f.name);
@@ -143,14 +159,26 @@ export class SettingsForm {
         const text = input.value.trim();
         const n = Number(text);
         if (text === "" || !Number.isFinite(n) || (f.kind === "uint" && (!Number.isInteger(n) || n < 0))) {
-          this.errors.get(f.name)!.textContent = f.kind === "uint" ? "a whole number ≥ 0" : "a number";
-          this.note.textContent = "not sent: fix the marked field";
-          return;
+          return { field: f.name, message: f.kind === "uint" ? "a whole number ≥ 0" : "a number" };
         }
         value = n;
       }
       if (value !== was) patch[f.key] = value;
     }
+    return { patch };
+  }
+
+  /** Sends the changed fields; a refusal is shown at its field. */
+  async apply(): Promise<void> {
+    for (const e of this.errors.values()) e.textContent = "";
+    this.note.textContent = "";
+    const made = this.patch();
+    if ("field" in made) {
+      this.errors.get(made.field)!.textContent = made.message;
+      this.note.textContent = "not sent: fix the marked field";
+      return;
+    }
+    const patch = made.patch;
     if (Object.keys(patch).length === 0) {
       this.note.textContent = "nothing changed";
       return;
@@ -172,4 +200,109 @@ export class SettingsForm {
       } else this.note.textContent = `refused: ${describe(e)}`;
     }
   }
+
+  /** A preview a moment after the last keystroke (one call per pause, not per key). */
+  private schedulePreview(): void {
+    // An answer still on its way is for values no longer in the fields.
+    this.previews++;
+    clearTimeout(this.previewTimer);
+    this.previewTimer = setTimeout(() => void this.showPreview(), 250);
+  }
+
+  /** Asks the daemon what it expects of the fields as they are, and shows it. */
+  async showPreview(): Promise<void> {
+    const asked = ++this.previews;
+    const made = this.patch();
+    if ("field" in made) {
+      this.preview.dataset.state = "invalid";
+      this.preview.replaceChildren(line(`no preview: ${made.field} is not ${made.message}`, "muted"));
+      return;
+    }
+    let p: ScanSettingsPreview;
+    try {
+      p = await scanner.previewScanSettings({ settings: made.patch as ScanSettings });
+    } catch (e) {
+      if (asked !== this.previews) return;
+      const message = e instanceof ConnectError ? e.rawMessage : describe(e);
+      const field = e instanceof ConnectError && e.code === Code.InvalidArgument ? /settings\.([a-z_]+)/.exec(e.rawMessage)?.[1] : undefined;
+      const at = field ? this.errors.get(field) : undefined;
+      if (at) at.textContent = message;
+      this.preview.dataset.state = "refused";
+      this.preview.replaceChildren(line(`the daemon would refuse this: ${message}`, "warning"));
+      return;
+    }
+    if (asked !== this.previews) return;
+    this.preview.dataset.state = "shown";
+    this.preview.replaceChildren(...previewLines(p));
+  }
+}
+
+/** Three significant digits (gains span 10⁻⁵ to 10⁵). */
+function sig(v: number): string {
+  return Number(v.toPrecision(3)).toString();
+}
+
+/** A paragraph of the preview. */
+function line(text: string, className = "", testid = ""): HTMLElement {
+  const el = document.createElement("p");
+  el.textContent = text;
+  if (className) el.className = className;
+  if (testid) el.dataset.testid = testid;
+  return el;
+}
+
+/** "3 passes, 4.1 % (2.6 s), 5.9 nm RMS, 0.8 nm noise" for a frame measured. */
+function expectedText(f: ExpectedFrame): string {
+  if (f.error) return `${f.label}: failed: ${f.error}`;
+  const parts = [`${f.refinements} pass${f.refinements === 1 ? "" : "es"}`, `${sig(f.overheadPct)} % (${sig(f.overheadS)} s)`];
+  if (f.rmsErrorNm !== undefined) parts.push(`${sig(f.rmsErrorNm)} nm RMS`);
+  if (f.noiseRmsNm !== undefined) parts.push(`${sig(f.noiseRmsNm)} nm noise`);
+  return `${f.label}: ${parts.join(", ")}`;
+}
+
+/** What the preview says, a line each, as a person reads it. */
+function previewLines(p: ScanSettingsPreview): HTMLElement[] {
+  const s = p.settings;
+  const mode = s?.driveMode === DriveMode.OPEN_LOOP ? "open loop" : s?.driveMode === DriveMode.CLOSED_LOOP ? "closed loop" : "postfit";
+  const out = [line(`Expected at ${trim(s?.lineRateHz ?? 0)} lines/s over ${lengthText(s?.rangeUm ?? 0)}, ${mode}:`, "preview-head")];
+  const g = p.prescanGains;
+  if (g && mode !== "open loop") {
+    out.push(
+      line(
+        `prescan PID: kp ${sig(g.kpVPerUm)} V/µm, ki ${sig(g.kiVPerUmS)} V/(µm·s), kd ${sig(g.kdVSPerUm)} V·s/µm (${p.prescanGainsSource})`,
+        "",
+        "preview-gains",
+      ),
+    );
+  }
+  if (mode === "postfit") {
+    const passes = p.maxRefinements === 0 ? "no refinement" : `1 to ${p.maxRefinements} refinement passes of ${p.refinementPassLines} lines`;
+    out.push(
+      line(
+        `learning before the image: a prescan of ${p.prescanLines} lines and ${passes}: ${sig(p.overheadMinPct)}–${sig(p.overheadMaxPct)} % of this frame's ${sig(p.imagingS)} s (the approach to the line start on top)`,
+        "",
+        "preview-overhead",
+      ),
+    );
+    if (p.sensorNoiseNm !== undefined) {
+      out.push(
+        line(
+          `sensor noise σ = ${sig(p.sensorNoiseNm)} nm (${p.sensorNoisePrescanId}): the prescan's check allows ${sig(p.trackingAllowedNm ?? 0)} nm; each refinement pass sees through ${sig(p.refinementNoiseFloorNm ?? 0)} nm of it`,
+          "",
+          "preview-noise",
+        ),
+      );
+    }
+  }
+  if (p.measuredHere.length) {
+    out.push(line("measured here:", "preview-head"));
+    for (const f of p.measuredHere) out.push(line(expectedText(f), "", "preview-here"));
+  }
+  if (p.envelope.length) {
+    out.push(line("the envelope map:", "preview-head"));
+    for (const f of p.envelope) out.push(line(expectedText(f), "", "preview-envelope"));
+    out.push(line(p.envelopeSource, "muted"));
+  }
+  for (const w of p.warnings) out.push(line(`⚠ ${w}`, "warning", "preview-warning"));
+  return out;
 }

@@ -440,6 +440,37 @@ const scenarios = {
     return { before, error, note, marked, cleared };
   },
 
+  /** The settings form's preview of the values being typed: the daemon's answer
+   * for them before Apply, a refusal said at its field, nothing applied. */
+  async preview() {
+    const page = await open();
+    await waitConnected(page);
+    const form = byId("settings-form");
+    const head = () => page.evaluate(() => document.querySelector('[data-testid="settings-preview"] .preview-head')?.textContent ?? "");
+    await until(page, () => document.querySelector('[data-testid="settings-preview"]').dataset.state === "shown");
+    const texts = (id) => page.evaluate((id) => [...document.querySelectorAll(`[data-testid="${id}"]`)].map((e) => e.textContent), id);
+    const shown = async () => ({
+      head: await head(),
+      gains: await texts("preview-gains"),
+      overhead: await texts("preview-overhead"),
+      noise: await texts("preview-noise"),
+      here: await texts("preview-here"),
+      warnings: await texts("preview-warning"),
+    });
+    const result = { in_force: await shown() };
+    await page.fill(`${form} [name="range_um"]`, String(options.range_um));
+    await page.fill(`${form} [name="line_rate_hz"]`, String(options.line_rate_hz));
+    await until(page, (want) => document.querySelector('[data-testid="settings-preview"] .preview-head')?.textContent === want, options.head);
+    result.typed = await shown();
+    await page.fill(`${form} [name="range_um"]`, "-1");
+    await until(page, () => document.querySelector('[data-testid="settings-preview"]').dataset.state === "refused");
+    result.refused = {
+      preview: await page.textContent(byId("settings-preview")),
+      field: await page.textContent(byId("error-range_um")),
+    };
+    return result;
+  },
+
   /** A frame whose heights are all the same (the caller's settings image between the
    * grating's squares): one colour, a bar that says "flat: …" in that colour, the y
    * axis from the y offset; then the y offset in the settings form: a value off the y

@@ -132,6 +132,10 @@ pub enum SettingsCommand {
     Get,
     /// Change some settings; the ones not given keep their values.
     Set(SettingsSet),
+    /// What the daemon expects of settings changed as `set` would change them (the
+    /// prescan's gains, the learning's time, what the sensor's noise allows, frames
+    /// measured there); applies nothing.
+    Preview(SettingsSet),
 }
 
 /// Every field of ScanSettings, each optional.

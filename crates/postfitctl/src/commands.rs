@@ -74,6 +74,13 @@ async fn run_command(mut cli: Cli, out: &Out) -> Result<(), CtlError> {
             let s = c.scanner.update_scan_settings(request).await?;
             out.message(s.get_ref(), human::settings)
         }
+        Command::Settings(SettingsCommand::Preview(set)) => {
+            let request = pb::PreviewScanSettingsRequest {
+                settings: Some(set.to_pb()),
+            };
+            let p = c.scanner.preview_scan_settings(request).await?;
+            out.message(p.get_ref(), human::settings_preview)
+        }
         Command::Prescan { watch } => {
             start_job(&mut c, JobStart::Prescan, watch, lease_id, out).await
         }

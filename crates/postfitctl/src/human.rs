@@ -204,6 +204,81 @@ pub fn settings(s: &pb::ScanSettings) -> String {
     ])
 }
 
+/// What the daemon expects of scan settings (PreviewScanSettings).
+pub fn settings_preview(p: &pb::ScanSettingsPreview) -> String {
+    let s = p.settings.unwrap_or_default();
+    let g = p.prescan_gains.unwrap_or_default();
+    let nm = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.3} nm"));
+    let mut out = block(&[
+        ("range (µm)", opt(s.range_um)),
+        ("line rate (Hz)", opt(s.line_rate_hz)),
+        ("drive mode", drive_mode_name(s.drive_mode)),
+        (
+            "prescan gains",
+            format!(
+                "kp {} V/µm, ki {} V/(µm·s), kd {} V·s/µm ({})",
+                g.kp_v_per_um, g.ki_v_per_um_s, g.kd_v_s_per_um, p.prescan_gains_source
+            ),
+        ),
+        ("line period (s)", format!("{:.6}", p.line_period_s)),
+        ("imaging (s)", format!("{:.3}", p.imaging_s)),
+        (
+            "learning",
+            format!(
+                "prescan {} lines + up to {} passes of {} lines: {:.2}–{:.2} % of the imaging",
+                p.prescan_lines,
+                p.max_refinements,
+                p.refinement_pass_lines,
+                p.overhead_min_pct,
+                p.overhead_max_pct
+            ),
+        ),
+        (
+            "sensor noise",
+            match p.sensor_noise_nm {
+                Some(v) => format!("σ {v:.1} nm ({})", p.sensor_noise_prescan_id),
+                None => "- (no prescan yet)".into(),
+            },
+        ),
+        ("tracking allowed", nm(p.tracking_allowed_nm)),
+        ("refinement floor", nm(p.refinement_noise_floor_nm)),
+        (
+            "noise-limited below",
+            p.noise_limited_below_um
+                .map_or_else(|| "-".to_owned(), |v| format!("{v:.3} µm")),
+        ),
+    ]);
+    let expected = |f: &pb::ExpectedFrame| {
+        if !f.error.is_empty() {
+            return format!("{}: failed: {}", f.label, f.error);
+        }
+        let mut text = format!(
+            "{}: {} passes, {:.2} % ({:.2} s)",
+            f.label, f.refinements, f.overhead_pct, f.overhead_s
+        );
+        if let Some(e) = f.rms_error_nm {
+            let _ = write!(text, ", {e:.2} nm RMS");
+        }
+        if let Some(n) = f.noise_rms_nm {
+            let _ = write!(text, ", {n:.2} nm noise");
+        }
+        text
+    };
+    for f in &p.measured_here {
+        let _ = writeln!(out, "{:<LABEL_WIDTH$}{}", "measured here", expected(f));
+    }
+    for f in &p.envelope {
+        let _ = writeln!(out, "{:<LABEL_WIDTH$}{}", "envelope map", expected(f));
+    }
+    if !p.envelope_source.is_empty() {
+        let _ = writeln!(out, "{:<LABEL_WIDTH$}{}", "map", p.envelope_source);
+    }
+    for w in &p.warnings {
+        let _ = writeln!(out, "{:<LABEL_WIDTH$}{w}", "warning");
+    }
+    out
+}
+
 /// The job block.
 pub fn job(j: &pb::Job) -> String {
     let mut rows = vec![

@@ -31,6 +31,7 @@ proto_names!(
     StatusEvent,
     TelemetryBatch,
     ScanSettings,
+    ScanSettingsPreview,
     Job,
     Fit,
     Prescan,

@@ -698,6 +698,66 @@ fn human_row<'a>(text: &'a str, label: &str) -> Option<&'a str> {
         .map(|l| l[label.len()..].trim())
 }
 
+/// `settings preview` answers what PreviewScanSettings says, in the table and as
+/// JSON, and applies nothing; a refused value is the daemon's INVALID_ARGUMENT.
+#[tokio::test]
+async fn settings_preview_shows_what_the_daemon_expects_and_applies_nothing() {
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    frame(&mut c).await;
+    let before = stdout(&ctl(&d, &["settings", "get"]).await);
+    let args = [
+        "settings",
+        "preview",
+        "--range-um",
+        "0.5",
+        "--line-rate-hz",
+        "40",
+    ];
+    let v = json_ok(&ctl(&d, &[&args[..], &["--json"]].concat()).await);
+    let want = c
+        .preview_scan_settings(pb::PreviewScanSettingsRequest {
+            settings: Some(pb::ScanSettings {
+                range_um: Some(0.5),
+                line_rate_hz: Some(40.0),
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(v["settings"]["rangeUm"], 0.5);
+    assert_eq!(v["prescanGainsSource"], want.prescan_gains_source);
+    assert_eq!(
+        v["sensorNoiseNm"],
+        serde_json::json!(want.sensor_noise_nm.unwrap())
+    );
+    assert_eq!(v["warnings"], serde_json::json!(want.warnings));
+    let text = stdout(&ctl(&d, &args).await);
+    assert_eq!(human_row(&text, "range (µm)"), Some("0.5"), "{text}");
+    let gains = human_row(&text, "prescan gains").unwrap_or_default();
+    assert!(
+        gains.ends_with(&format!("({})", want.prescan_gains_source)),
+        "{text}"
+    );
+    let warnings: Vec<&str> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("warning").map(str::trim))
+        .collect();
+    assert_eq!(warnings, want.warnings, "{text}");
+    assert_eq!(
+        stdout(&ctl(&d, &["settings", "get"]).await),
+        before,
+        "nothing applied"
+    );
+    assert_error(
+        &ctl(&d, &["settings", "preview", "--pixels", "0"]).await,
+        3,
+        "postfitctl: invalid argument: settings.pixels",
+    );
+    d.stop().await;
+}
+
 #[tokio::test]
 async fn a_y_offset_is_set_and_shown_and_a_flat_frame_draws_a_bar_that_says_flat() {
     // 1 µm at the default x centre, 14.1 µm, lies between the grating's squares: a

@@ -1,0 +1,243 @@
+//! PreviewScanSettings: what the daemon expects of scan settings before they are
+//! applied. Oracles: the schedule's documented points, the prescan's own noise
+//! estimate (GetPrescan), the frame the daemon stored (GetFrame), UpdateScanSettings'
+//! refusal of the same field, and an envelope map written by the test.
+
+use crate::common::{self, TestDaemon, small};
+use postfit::api::pb;
+use tonic::Code;
+
+fn patch(range_um: f64, line_rate_hz: f64) -> pb::PreviewScanSettingsRequest {
+    pb::PreviewScanSettingsRequest {
+        settings: Some(pb::ScanSettings {
+            range_um: Some(range_um),
+            line_rate_hz: Some(line_rate_hz),
+            ..Default::default()
+        }),
+    }
+}
+
+#[tokio::test]
+async fn a_preview_says_the_gains_the_learning_and_the_noise_and_changes_nothing() {
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    let before = c
+        .get_scan_settings(pb::GetScanSettingsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+
+    // Before any prescan: the schedule's gentle point at 1 line/s, the noise unknown.
+    let p = c
+        .preview_scan_settings(patch(0.5, 1.0))
+        .await
+        .unwrap()
+        .into_inner();
+    let s = p.settings.unwrap();
+    assert_eq!((s.range_um, s.line_rate_hz), (Some(0.5), Some(1.0)));
+    assert_eq!(s.pixels, before.pixels, "unset fields keep their value");
+    assert_eq!(p.prescan_gains_source, "schedule: the point from 0 lines/s");
+    // The gentle tuning (README, "The operating envelope"): ki 5000, no derivative.
+    let g = p.prescan_gains.unwrap();
+    assert_eq!((g.ki_v_per_um_s, g.kd_v_s_per_um), (5000.0, 0.0));
+    assert!((p.line_period_s - 1.0).abs() < 1e-9);
+    let lines = f64::from(before.lines.unwrap());
+    assert!((p.imaging_s - lines).abs() < 1e-9);
+    let pct = |n: u32| 100.0 * f64::from(n) / lines;
+    assert!((p.overhead_min_pct - pct(p.prescan_lines + p.refinement_pass_lines)).abs() < 1e-9);
+    assert!(
+        (p.overhead_max_pct - pct(p.prescan_lines + p.refinement_pass_lines * p.max_refinements))
+            .abs()
+            < 1e-9
+    );
+    assert_eq!(p.sensor_noise_nm, None);
+    assert!(
+        p.warnings[0].starts_with("No prescan has run yet"),
+        "{:?}",
+        p.warnings
+    );
+    assert!(p.measured_here.is_empty() && p.envelope.is_empty());
+    // The high-gain point from 3 lines/s.
+    let fast = c
+        .preview_scan_settings(patch(18.0, 10.0))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        fast.prescan_gains_source,
+        "schedule: the point from 3 lines/s"
+    );
+
+    // A refused field: refused as UpdateScanSettings refuses it, word for word.
+    let bad = patch(-1.0, 1.0);
+    let previewed = c.preview_scan_settings(bad).await.unwrap_err();
+    let updated = c
+        .update_scan_settings(pb::UpdateScanSettingsRequest {
+            settings: bad.settings,
+            lease_id: String::new(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(previewed.code(), Code::InvalidArgument);
+    assert_eq!(previewed.message(), updated.message());
+
+    // Nothing was applied.
+    let after = c
+        .get_scan_settings(pb::GetScanSettingsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(after, before);
+
+    // After a frame: the noise as its prescan estimated it, and the frame itself.
+    let frame = common::frame(&mut c).await;
+    let prescan = c
+        .get_prescan(pb::GetPrescanRequest { id: String::new() })
+        .await
+        .unwrap()
+        .into_inner();
+    let here = c
+        .preview_scan_settings(pb::PreviewScanSettingsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(here.sensor_noise_nm, Some(prescan.sensor_noise_nm));
+    assert_eq!(here.sensor_noise_prescan_id, prescan.id);
+    let sigma_nm = prescan.sensor_noise_nm;
+    assert!(
+        (50.0..200.0).contains(&sigma_nm),
+        "σ {sigma_nm} nm (the simulator's: 100)"
+    );
+    let listed: Vec<&str> = here
+        .measured_here
+        .iter()
+        .map(|f| f.label.as_str())
+        .collect();
+    assert_eq!(listed, [frame.id.as_str()]);
+    let m = &here.measured_here[0];
+    let fit = frame.fit.as_ref().unwrap();
+    assert_eq!(m.refinements, fit.refinements);
+    assert_eq!(m.overhead_s, frame.prescan_duration_s);
+    assert!((m.overhead_pct - 100.0 * frame.prescan_duration_s / here.imaging_s).abs() < 1e-9);
+    assert_eq!(m.rms_error_nm, frame.truth.map(|t| t.rms_error_nm));
+    // Another line has no frame yet.
+    let other = c
+        .preview_scan_settings(patch(5.0, 10.0))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(other.measured_here.is_empty());
+    // What the noise allows, from the documented rule: max(5 % of the range, 4
+    // floors), the floor σ / √(kept lines × the smoothing window).
+    let small = c
+        .preview_scan_settings(patch(0.5, 40.0))
+        .await
+        .unwrap()
+        .into_inner();
+    let half = 100_000 / 40 / 2;
+    let floor = sigma_nm / ((2 * (half / 32)) as f64).sqrt();
+    let allowed = small.tracking_allowed_nm.unwrap();
+    assert!(
+        (allowed - (0.05 * 500.0_f64).max(4.0 * floor)).abs() < 1e-6,
+        "{allowed} nm"
+    );
+    let below = small.noise_limited_below_um.unwrap();
+    assert!((below - 4.0 * floor / 1e3 / 0.05).abs() < 1e-9);
+    assert_eq!(
+        small
+            .warnings
+            .iter()
+            .any(|w| w.starts_with("The range is below")),
+        0.5 < below,
+        "{:?}",
+        small.warnings
+    );
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn a_preview_quotes_the_envelope_maps_nearest_cell_and_says_whose_it_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("envelope.json");
+    // A map of two postfit cells, measured (as far as it says) on this very
+    // simulator: its parameters are the daemon's defaults.
+    let params = serde_json::to_value(postfit::config::RawSettings::default().simulator).unwrap();
+    let frame = |role: &str, passes: u32, nm: f64| {
+        serde_json::json!({"role": role, "status": "ok", "error": null,
+            "rms_error_nm": nm, "noise_rms_nm": 0.8, "overhead_s": 2.5,
+            "refinement": {"iterations": passes}})
+    };
+    let map = serde_json::json!({
+        "tool": "postfit-sim envelope", "seed": 1, "params": params,
+        "software": {"daemon_git_commit": "abcdef0123"},
+        "cells": [
+            {"mode": "postfit", "range_um": 1.0, "line_rate_hz": 4.0,
+             "frames": [frame("first_frame", 3, 8.3), frame("steady_state", 1, 5.9)]},
+            {"mode": "postfit", "range_um": 18.0, "line_rate_hz": 4.0,
+             "frames": [frame("first_frame", 4, 9.3), frame("steady_state", 1, 8.9)]},
+        ]
+    });
+    std::fs::write(&path, map.to_string()).unwrap();
+    let at = path.clone();
+    let d = TestDaemon::start(move |raw| {
+        small(raw);
+        raw.device.envelope_map = Some(at);
+    })
+    .await;
+    let mut c = d.scanner().await;
+    let p = c
+        .preview_scan_settings(patch(2.0, 5.0))
+        .await
+        .unwrap()
+        .into_inner();
+    let labels: Vec<&str> = p.envelope.iter().map(|f| f.label.as_str()).collect();
+    assert_eq!(labels, ["first frame", "steady state"]);
+    assert_eq!(p.envelope[0].refinements, 3);
+    assert_eq!(p.envelope[0].rms_error_nm, Some(8.3));
+    assert_eq!(p.envelope[1].rms_error_nm, Some(5.9));
+    assert!((p.envelope[0].overhead_pct - 100.0 * 2.5 / p.imaging_s).abs() < 1e-9);
+    assert!(
+        p.envelope_source
+            .contains("measured on this simulated scanner"),
+        "{}",
+        p.envelope_source
+    );
+    assert!(
+        p.envelope_source
+            .contains("the cell at 4 lines/s over 1 µm"),
+        "{}",
+        p.envelope_source
+    );
+    // Another drive mode: the map has none.
+    let mut closed = patch(2.0, 5.0);
+    closed.settings.as_mut().unwrap().drive_mode = pb::DriveMode::ClosedLoop as i32;
+    let p = c.preview_scan_settings(closed).await.unwrap().into_inner();
+    assert!(p.envelope.is_empty() && p.envelope_source.is_empty());
+    d.stop().await;
+
+    // A map that cannot be read stops the start, naming the setting and the file.
+    let mut raw = postfit::config::RawSettings::default();
+    raw.server.listen = "127.0.0.1:0".into();
+    raw.metrics.listen = "127.0.0.1:0".into();
+    raw.device.clock = postfit::device::ClockKind::Virtual;
+    raw.storage.data_dir = dir.path().join("data");
+    raw.device.envelope_map = Some(dir.path().join("missing.json"));
+    let settings = postfit::config::Settings::validate(raw).unwrap();
+    let listener = tokio::net::TcpListener::bind(settings.listen)
+        .await
+        .unwrap();
+    let err = postfit::daemon::run(
+        settings,
+        listener,
+        tokio_util::sync::CancellationToken::new(),
+        |_| {},
+    )
+    .await
+    .unwrap_err();
+    let text = err.to_string();
+    assert!(
+        text.starts_with("device.envelope_map: cannot read"),
+        "{text}"
+    );
+    assert!(text.contains("missing.json"), "{text}");
+}
