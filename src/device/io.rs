@@ -10,6 +10,10 @@
 use super::TelemetryBatch;
 use super::scanner::{DeviceInfo, DriveSample, Reading, Scanner, ScannerError};
 
+/// Device time between two telemetry samples while idle, s: 20 samples a second,
+/// a live reading for the scope that costs nothing.
+pub const IDLE_TELEMETRY_PERIOD_S: f64 = 0.05;
+
 /// The scanner, the slew limit, telemetry and block counting.
 pub(super) struct Io {
     /// The hardware.
@@ -32,6 +36,8 @@ pub(super) struct Io {
     telemetry_every: usize,
     /// Samples since the last telemetry sample.
     telemetry_count: usize,
+    /// Device time of the last idle telemetry sample, s.
+    idle_sampled_s: f64,
     /// Samples per block.
     block_samples: usize,
     /// Samples left in the current block.
@@ -73,6 +79,7 @@ impl Io {
             telemetry: TelemetryBatch::default(),
             telemetry_every,
             telemetry_count: 0,
+            idle_sampled_s: f64::NEG_INFINITY,
             block_samples,
             block_left: block_samples,
             samples_done: 0,
@@ -119,6 +126,26 @@ impl Io {
     /// The hardware failed.
     pub fn idle(&mut self, seconds: f64) -> Result<(), ScannerError> {
         self.scanner.idle(seconds)
+    }
+
+    /// While the scanner sits idle (no block is written): one telemetry sample about
+    /// every [`IDLE_TELEMETRY_PERIOD_S`] of device time (once 90 % of it has passed,
+    /// so that a caller woken every period, give or take a sample's rounding of the
+    /// time, samples every time), of the drive it holds and the sensor's reading (NaN
+    /// while the sensor is off, as it is between jobs), with no reference, for no
+    /// line is scanned. Whether one was taken.
+    pub fn idle_telemetry(&mut self) -> bool {
+        let now = self.scanner.time_s();
+        if now - self.idle_sampled_s < 0.9 * IDLE_TELEMETRY_PERIOD_S {
+            return false;
+        }
+        self.idle_sampled_s = now;
+        let t = &mut self.telemetry;
+        t.device_time_s.push(now);
+        t.reference_um.push(f64::NAN);
+        t.measured_um.push(self.reading_um);
+        t.drive_v.push(self.drive_v);
+        true
     }
 
     /// Whether the current block is full: the caller serves commands now.
@@ -242,5 +269,49 @@ impl Io {
     /// The telemetry collected since the last call, if any.
     pub fn take_telemetry(&mut self) -> Option<TelemetryBatch> {
         (!self.telemetry.drive_v.is_empty()).then(|| std::mem::take(&mut self.telemetry))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::device::SimulatedScanner;
+
+    fn io(rest_v: f64) -> Io {
+        let scanner = SimulatedScanner::new(&Default::default(), 3).expect("the default simulator");
+        let info = scanner.info();
+        Io::new(Box::new(scanner), info, rest_v, 1e6, 1000.0, 1000)
+    }
+
+    #[test]
+    fn idle_telemetry_is_the_held_drive_at_most_every_period_without_a_reference() {
+        let mut io = io(12.5);
+        assert!(io.idle_telemetry(), "the first idle moment is sampled");
+        // Not again before (most of) a period of device time has passed.
+        io.idle(IDLE_TELEMETRY_PERIOD_S / 2.0).unwrap();
+        assert!(!io.idle_telemetry());
+        io.idle(IDLE_TELEMETRY_PERIOD_S / 2.0).unwrap();
+        assert!(io.idle_telemetry());
+        for _ in 0..3 {
+            io.idle(IDLE_TELEMETRY_PERIOD_S).unwrap();
+            assert!(io.idle_telemetry());
+        }
+        let b = io.take_telemetry().expect("a batch");
+        assert_eq!(b.drive_v, [12.5; 5]);
+        assert!(
+            b.reference_um.iter().all(|r| r.is_nan()),
+            "no line, no reference"
+        );
+        assert!(
+            b.measured_um.iter().all(|m| m.is_nan()),
+            "the sensor is off"
+        );
+        let t = &b.device_time_s;
+        assert!(
+            t.windows(2)
+                .all(|w| w[1] - w[0] >= 0.9 * IDLE_TELEMETRY_PERIOD_S),
+            "{t:?}"
+        );
+        assert!(io.take_telemetry().is_none(), "taken once");
     }
 }

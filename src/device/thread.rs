@@ -715,13 +715,19 @@ impl Device {
     }
 
     /// Real-time clock: idle wall time is device time too (the scanner sits at its
-    /// drive while it passes; drift goes on).
+    /// drive while it passes; drift goes on), and the scope gets a live reading of
+    /// the drive (and of the sensor, were it on) at a low rate.
     fn account_idle(&mut self) {
         let now = Instant::now();
         if self.config.clock == ClockKind::Realtime {
             let elapsed = now.duration_since(self.idle_mark).as_secs_f64();
-            if let Err(e) = self.io.idle(elapsed) {
-                self.hardware_fault_idle(&e);
+            match self.io.idle(elapsed) {
+                Ok(()) => {
+                    if self.io.idle_telemetry() {
+                        self.flush_telemetry();
+                    }
+                }
+                Err(e) => self.hardware_fault_idle(&e),
             }
             self.publish_quiet();
         }

@@ -1260,6 +1260,107 @@ async fn browser_the_settings_form_previews_the_values_typed_as_the_daemon_expec
     d.stop().await;
 }
 
+#[tokio::test]
+async fn browser_the_scope_triggered_on_the_line_start_draws_one_whole_line_from_its_start() {
+    let Some(web) = web_dir("scope") else { return };
+    let _one = BROWSER.lock().await;
+    // Open loop at 1 line/s: the page asks 20 samples a device second on the
+    // virtual clock, 20 a line.
+    let d = TestDaemon::start(|raw| {
+        small_frame(raw);
+        raw.scan.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
+        raw.scan.line_rate_hz = 1.0;
+        raw.scan.lines = 8;
+    })
+    .await;
+    let run = run_scenario(&web, d.addr, "scope", serde_json::json!({}), no_steps).await;
+    let line = &run.result["line"];
+    let xs: Vec<f64> = line["x"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let reference: Vec<f64> = line["reference"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().expect("a reference at every sample of a line"))
+        .collect();
+    // From the line's start: x begins at 0 and spans one line period (1 s) to
+    // within a telemetry sample (1/20 s) at each end.
+    assert_eq!(xs[0], 0.0, "{line}");
+    let span = xs[xs.len() - 1];
+    assert!(
+        (0.9 - 1e-9..=1.0 + 1e-9).contains(&span),
+        "a line of {span} s: {line}"
+    );
+    // It starts and ends at the left turnaround, the reference's minimum over the
+    // line, offset − range / 2 (14.1 − 9 µm), to within a sample's travel
+    // (18 µm · 2 per line / 20 samples).
+    let low = reference.iter().copied().fold(f64::INFINITY, f64::min);
+    let high = reference.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    assert!(
+        (reference[0] - low).abs() < 1e-9
+            && (reference[reference.len() - 1] - low).abs() < 1.8 + 1e-9,
+        "{reference:?}"
+    );
+    assert!(
+        (low - 5.1).abs() <= 1.8 && (high - 23.1).abs() <= 1.8,
+        "{low} to {high} µm"
+    );
+    assert_eq!(
+        run.result["state"],
+        format!("line of {} s", trim3(span)),
+        "the page says the span it draws"
+    );
+    d.stop().await;
+}
+
+#[tokio::test]
+async fn browser_the_scope_shows_the_held_drive_of_an_idle_scanner_on_the_real_time_clock() {
+    let Some(web) = web_dir("scope idle") else {
+        return;
+    };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(|raw| {
+        small_frame(raw);
+        raw.device.clock = postfit::device::ClockKind::Realtime;
+        raw.device.rest_v = 7.5;
+    })
+    .await;
+    let run = run_scenario(
+        &web,
+        d.addr,
+        "scope",
+        serde_json::json!({ "idle": true }),
+        no_steps,
+    )
+    .await;
+    let idle = &run.result["idle"];
+    let drive = idle["drive"].as_array().unwrap();
+    assert!(drive.len() >= 5, "{idle}");
+    assert!(drive.iter().all(|v| v.as_f64() == Some(7.5)), "{idle}");
+    // No line, no reference; the sensor off: no reading and no error.
+    for series in ["reference", "measured", "errorNm"] {
+        assert!(
+            idle[series]
+                .as_array()
+                .unwrap()
+                .iter()
+                .all(serde_json::Value::is_null),
+            "{series}: {idle}"
+        );
+    }
+    d.stop().await;
+}
+
+/// As the page's `trim`: at most 3 decimals, no trailing zeros.
+fn trim3(v: f64) -> String {
+    let text = format!("{v:.3}");
+    text.trim_end_matches('0').trim_end_matches('.').to_owned()
+}
+
 /// Figures for BENCHMARKS.md and the README's screenshot (by hand, not in CI):
 ///
 /// ```sh

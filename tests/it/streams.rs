@@ -198,3 +198,57 @@ async fn a_status_reader_sees_the_running_job_end_and_the_park_before_the_stream
     assert!(last.job.is_none());
     assert_eq!(stopping.await.unwrap().final_drive_v, 0.0);
 }
+
+/// On the real-time clock an idle scanner is still sampled for the scope: telemetry
+/// flows with no job, the drive it holds at rest (`device.rest_v`), no reference
+/// (no line is scanned), and no reading (the sensor is off between jobs), at about
+/// 20 samples a second of device time.
+#[tokio::test]
+async fn an_idle_scanner_on_the_real_time_clock_sends_its_held_drive_as_telemetry() {
+    let d = TestDaemon::start(|raw| {
+        small(raw);
+        raw.device.clock = postfit::device::ClockKind::Realtime;
+        raw.device.rest_v = 7.5;
+    })
+    .await;
+    let mut c = d.scanner().await;
+    let mut stream = c
+        .watch_telemetry(pb::WatchTelemetryRequest { rate_hz: 0.0 })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut samples = Vec::new();
+    tokio::time::timeout(common::JOB_TIMEOUT, async {
+        while samples.len() < 5 {
+            let b = stream.message().await.unwrap().expect("a batch");
+            for i in 0..b.device_time_s.len() {
+                samples.push((
+                    b.device_time_s[i],
+                    b.reference_um[i],
+                    b.measured_um[i],
+                    b.drive_v[i],
+                ));
+            }
+        }
+    })
+    .await
+    .expect("idle telemetry within the job timeout");
+    let status = c
+        .get_status(pb::GetStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(status.state, pb::ScannerState::Idle as i32);
+    assert!(status.job.is_none(), "no job ran");
+    for &(_, reference, measured, drive) in &samples {
+        assert_eq!(drive, 7.5, "{samples:?}");
+        assert!(reference.is_nan() && measured.is_nan(), "{samples:?}");
+    }
+    let gaps: Vec<f64> = samples.windows(2).map(|w| w[1].0 - w[0].0).collect();
+    assert!(
+        gaps.iter().all(|g| *g >= 0.045),
+        "at most ~20 a second: {gaps:?}"
+    );
+    drop(stream);
+    d.stop().await;
+}

@@ -897,7 +897,7 @@ function start(): void {
     if (view && st) renderAxes(st.rangeUm ?? 0, st.offsetUm ?? 0, st.yOffsetUm ?? 0, view.pixels, view.lines);
   });
   fitPanel = new FitPanel($("fit-plot"));
-  scope = new Scope($("scope"));
+  scope = new Scope($("scope"), $("scope-trigger") as HTMLInputElement);
   // For tests and lab scripts: what the page holds, read-only.
   (window as unknown as { postfitDashboard: unknown }).postfitDashboard = {
     frame: () =>
@@ -910,6 +910,7 @@ function start(): void {
         have: Array.from(view.trace.have),
       },
     latency: () => view && { arrivedMs: view.arrivedMs, paintedMs: view.paintedMs, timeOrigin: performance.timeOrigin },
+    scope: () => scope?.drawn(),
   };
   void statusLoop();
 }

@@ -1,7 +1,12 @@
 // The scope: reference, measured position and drive against device time, from
-// WatchTelemetry, in a bounded ring buffer; the tracking error (reference − measured)
-// while the sensor is on (the prescan). The rate asked for is fitted to the window:
-// about one sample per plot pixel over the window's span of device time.
+// WatchTelemetry, in a bounded ring buffer, and the error (measured − reference, nm)
+// on its own axis while the sensor reads; the RMS tracking error of a running
+// prescan. The rate asked for is fitted to the window: about one sample per plot
+// pixel over the window's span of device time. While idle on the real-time clock
+// the daemon still samples the held drive (20 a second). Triggered on the line
+// start, the scope draws the last whole line (trace and retrace, from one left
+// turnaround of the reference to the next) against the time in the line, so that a
+// line stands still.
 import uPlot from "uplot";
 import { describe, scanner } from "./api";
 import { delay, setText } from "./dom";
@@ -30,28 +35,40 @@ export class Scope {
   private n = 0;
   /** Whether the device runs on the virtual clock (set from the status). */
   virtual = false;
+  /** Draw the last whole line from its start (the trigger), not the window. */
+  private triggered = false;
 
-  constructor(el: HTMLElement) {
+  constructor(el: HTMLElement, trigger?: HTMLInputElement) {
+    if (trigger) {
+      this.triggered = trigger.checked;
+      trigger.addEventListener("change", () => {
+        this.triggered = trigger.checked;
+        this.dirty = true;
+      });
+    }
     const width = Math.max(320, Math.min(900, el.clientWidth || 720));
     this.plot = new uPlot(
       {
         width,
         height: 200,
-        scales: { x: { time: false }, um: {}, v: {} },
+        scales: { x: { time: false }, um: {}, v: {}, nm: {} },
         axes: [
-          { label: "device time, s" },
+          // Drawn with the plot, so it follows the trigger.
+          { label: () => (this.triggered ? "time in the line, s (from its start)" : "device time, s") },
           { scale: "um", label: "x, µm" },
           { scale: "v", side: 1, label: "drive, V", grid: { show: false } },
+          { scale: "nm", side: 1, label: "error, nm", grid: { show: false }, stroke: "#76b" },
         ],
         // The reference is drawn last, dashed: on top of the others without hiding them.
         series: [
           { label: "t" },
           { label: "measured", scale: "um", stroke: "#2a7", width: 1 },
           { label: "drive", scale: "v", stroke: "#c44", width: 1 },
+          { label: "error", scale: "nm", stroke: "#76b", width: 1 },
           { label: "reference", scale: "um", stroke: "#111", width: 1.5, dash: [6, 4] },
         ],
       },
-      [[], [], [], []],
+      [[], [], [], [], []],
       el,
     );
     setInterval(() => this.redraw(), 100);
@@ -109,21 +126,61 @@ export class Scope {
     }
   }
 
+  /** What the plot holds now (for tests): x, reference, measured, drive, error. */
+  drawn(): { x: number[]; reference: (number | null)[]; measured: (number | null)[]; drive: (number | null)[]; errorNm: (number | null)[] } {
+    const [x, measured, drive, errorNm, reference] = this.plot.data as unknown as [number[], (number | null)[], (number | null)[], (number | null)[], (number | null)[]];
+    return { x: [...x], reference: [...reference], measured: [...measured], drive: [...drive], errorNm: [...errorNm] };
+  }
+
+  /** The samples drawn, oldest first, as ring indices: the window, or with the
+   * trigger the last whole line (between the last two left turnarounds of the
+   * reference); `null` when the trigger finds no whole line. */
+  private shown(): { from: number; count: number; t0: number } | null {
+    const start = (this.head - this.size + CAPACITY) % CAPACITY;
+    if (!this.triggered) return { from: start, count: this.size, t0: 0 };
+    const at = (i: number) => this.ref[(start + i) % CAPACITY];
+    // A line starts at a left turnaround: the reference stops falling and rises.
+    const starts: number[] = [];
+    for (let i = this.size - 2; i >= 1 && starts.length < 2; i--) {
+      const [a, b, c] = [at(i - 1), at(i), at(i + 1)];
+      if (Number.isFinite(a) && Number.isFinite(b) && Number.isFinite(c) && b <= a && b < c) starts.push(i);
+    }
+    if (starts.length < 2) return null;
+    const [last, before] = starts;
+    const from = (start + before) % CAPACITY;
+    return { from, count: last - before + 1, t0: this.t[from] };
+  }
+
   private redraw(): void {
     if (!this.dirty) return;
     this.dirty = false;
-    const start = (this.head - this.size + CAPACITY) % CAPACITY;
-    const pick = (a: Float64Array) => {
-      const out = new Array<number | null>(this.size);
-      for (let i = 0; i < this.size; i++) {
-        const v = a[(start + i) % CAPACITY];
+    const shown = this.shown();
+    const count = shown?.count ?? 0;
+    const from = shown?.from ?? 0;
+    const pick = (a: Float64Array, f: (v: number, i: number) => number = (v) => v) => {
+      const out = new Array<number | null>(count);
+      for (let i = 0; i < count; i++) {
+        const k = (from + i) % CAPACITY;
+        const v = f(a[k], k);
         out[i] = Number.isFinite(v) ? v : null;
       }
       return out;
     };
-    this.plot.setData([pick(this.t) as number[], pick(this.meas), pick(this.drive), pick(this.ref)]);
+    const t0 = shown?.t0 ?? 0;
+    const errorNm = (m: number, k: number) => (m - this.ref[k]) * 1000;
+    this.plot.setData([
+      pick(this.t, (v) => v - t0) as number[],
+      pick(this.meas),
+      pick(this.drive),
+      pick(this.meas, errorNm),
+      pick(this.ref),
+    ]);
+    setText(
+      "scope-trigger-state",
+      this.triggered ? (shown ? `line of ${trim(count > 1 ? this.t[(from + count - 1) % CAPACITY] - t0 : 0)} s` : "waiting for a whole line") : "",
+    );
     // The legend shows the newest sample unless the pointer is over the plot.
-    if (this.size > 0 && this.plot.cursor.idx == null) this.plot.setLegend({ idx: this.size - 1 });
+    if (count > 0 && this.plot.cursor.idx == null) this.plot.setLegend({ idx: count - 1 });
     setText(
       "tracking",
       this.n > 0 ? `tracking error (reference − measured) this prescan: ${trim(Math.sqrt(this.sq / this.n) * 1000)} nm RMS over ${this.n} samples` : "",

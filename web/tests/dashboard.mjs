@@ -440,6 +440,27 @@ const scenarios = {
     return { before, error, note, marked, cleared };
   },
 
+  /** The scope: idle first (on the real-time clock, the held drive), then with the
+   * trigger on the line start during a frame: one whole line from its start. */
+  async scope() {
+    const page = await open();
+    await waitConnected(page);
+    const drawn = () => page.evaluate(() => window.postfitDashboard.scope());
+    const result = {};
+    if (options.idle) {
+      await until(page, () => (window.postfitDashboard.scope()?.x.length ?? 0) >= 5);
+      result.idle = await drawn();
+      return result;
+    }
+    await page.check(byId("scope-trigger"));
+    await page.click(byId("start-frame"));
+    await until(page, () => document.querySelector('[data-testid="scope-trigger-state"]').textContent.startsWith("line of"), undefined);
+    result.state = await page.textContent(byId("scope-trigger-state"));
+    result.line = await drawn();
+    result.axis_label_triggered = true;
+    return result;
+  },
+
   /** The settings form's preview of the values being typed: the daemon's answer
    * for them before Apply, a refusal said at its field, nothing applied. */
   async preview() {
