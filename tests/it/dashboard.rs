@@ -674,6 +674,31 @@ async fn browser_start_frame_runs_to_the_end_and_the_canvas_holds_getframes_pixe
     }
     let corr = correlation(&canvas, &frame.trace_um);
     assert!(corr >= 0.99, "trace canvas against GetFrame: r = {corr}");
+    // The colour bar's ticks: heights in nm within the trace's range, each at its
+    // share of the bar from the bottom (the lowest height).
+    let lo = frame.trace_um.iter().copied().fold(f64::INFINITY, f64::min) * 1e3;
+    let hi = frame
+        .trace_um
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max)
+        * 1e3;
+    let bar = r["bar_ticks"].as_array().expect("bar ticks");
+    assert!(bar.len() >= 2, "a ticked bar: {bar:?}");
+    for tick in bar {
+        let v = tick[0].as_f64().unwrap();
+        let at: f64 = tick[1]
+            .as_str()
+            .unwrap()
+            .trim_end_matches('%')
+            .parse()
+            .unwrap();
+        assert!((lo..=hi).contains(&v), "{v} nm outside {lo}…{hi}");
+        assert!(
+            (at - (v - lo) / (hi - lo) * 100.0).abs() < 1e-3,
+            "{v} nm at {at} %"
+        );
+    }
     let _ = writeln!(
         std::io::stderr().lock(),
         "dashboard: first status painted {} ms after navigation; trace canvas r = {corr:.5}",
@@ -991,9 +1016,31 @@ async fn browser_a_flat_frame_at_a_y_offset_shows_a_flat_colour_bar_and_its_y_ax
     assert_eq!(r["bar_min"], "", "{r}");
     assert_eq!(r["bar_colours"], serde_json::json!([r["middle"]]), "{r}");
     assert_eq!(r["trace_colours"], serde_json::json!([r["middle"]]), "{r}");
-    // The axes: x around the x offset, y around the y offset.
-    assert_eq!(r["xaxis"], "13.6 µm … x … 14.6 µm", "{r}");
-    assert_eq!(r["yaxis"], "y 1.75 … 2.75 µm", "{r}");
+    // The axes, ticked: x over 13.6 … 14.6 µm (1 µm around the x offset) at the
+    // multiples of 0.2 µm, at their share of the width from the left; y over 1.75 …
+    // 2.75 µm (around the y offset) at the multiples of 0.2 µm, line 0 (the lowest
+    // y) at the top. A flat bar has no ticks: there is no range to tick.
+    let ticks = |axis: &str, lo: f64, want: &[f64]| {
+        let got = r[axis].as_array().unwrap_or_else(|| panic!("{axis}: {r}"));
+        assert_eq!(got.len(), want.len(), "{axis}: {r}");
+        for (tick, &v) in got.iter().zip(want) {
+            assert!((tick[0].as_f64().unwrap() - v).abs() < 1e-9, "{axis}: {r}");
+            let at: f64 = tick[1]
+                .as_str()
+                .unwrap()
+                .trim_end_matches('%')
+                .parse()
+                .unwrap();
+            assert!(
+                (at - (v - lo) * 100.0).abs() < 1e-3,
+                "{axis} {v} at {at} %: {r}"
+            );
+            assert_eq!(tick[2], format!("{v}"), "{axis}: {r}");
+        }
+    };
+    ticks("xticks", 13.6, &[13.6, 13.8, 14.0, 14.2, 14.4, 14.6]);
+    ticks("yticks", 1.75, &[1.8, 2.0, 2.2, 2.4, 2.6]);
+    assert_eq!(r["bar_ticks"], "", "{r}");
     // The settings form's y offset: shown, refused at its field off the y stroke,
     // applied inside it.
     assert_eq!(r["y_field"], "2.25", "{r}");

@@ -169,3 +169,35 @@ export function lengthText(um: number): string {
 export function trim(v: number): string {
   return Number(v.toFixed(3)).toString();
 }
+
+/** Ticks for an axis over [lo, hi]: the multiples of a nice step (1, 2 or 5 times a
+ * power of ten) within it, at most `most` of them. */
+export function niceTicks(lo: number, hi: number, most = 6): number[] {
+  if (!(hi > lo) || !Number.isFinite(lo) || !Number.isFinite(hi)) return [];
+  const raw = (hi - lo) / Math.max(1, most - 1);
+  const p = 10 ** Math.floor(Math.log10(raw));
+  const step = [1, 2, 5, 10].map((m) => m * p).find((s) => Math.floor(hi / s + 1e-9) - Math.ceil(lo / s - 1e-9) + 1 <= most) ?? 10 * p;
+  const out: number[] = [];
+  for (let k = Math.ceil(lo / step - 1e-9); k * step <= hi + step * 1e-9; k++) out.push(Number((k * step).toPrecision(12)));
+  return out;
+}
+
+/** Fills `axis` with ticks over [lo, hi]: each a `.tick` at its value's share of the
+ * axis, `data-value` its value; along x from the left, along y from the top
+ * (`from_top`), or from the bottom. The axis's `data-ticks` lists the values. */
+export function renderTicks(axis: HTMLElement, lo: number, hi: number, along: "x" | "from-top" | "from-bottom", label: (v: number) => string = trim, most = 6): void {
+  const ticks = niceTicks(lo, hi, most);
+  const items = ticks.map((v) => {
+    const el = document.createElement("span");
+    el.className = "tick";
+    el.dataset.value = String(v);
+    const share = `${(((v - lo) / (hi - lo)) * 100).toFixed(3)}%`;
+    if (along === "x") el.style.left = share;
+    else if (along === "from-top") el.style.top = share;
+    else el.style.bottom = share;
+    el.textContent = label(v);
+    return el;
+  });
+  axis.replaceChildren(...items);
+  axis.dataset.ticks = ticks.join(" ");
+}

@@ -6,7 +6,7 @@ import "./app.css";
 import { timestampDate, timestampFromDate } from "@bufbuild/protobuf/wkt";
 import { authHeaders, describe, isUnauthenticated, lastWords, scanner, setToken, token, whoAmI, type WhoAmI } from "./api";
 import { $, delay, setText } from "./dom";
-import { barLabels, Channel, displaySide, draw, drawColourBar, lengthText, niceLength, trim } from "./image";
+import { barLabels, Channel, displaySide, draw, drawColourBar, lengthText, niceLength, renderTicks, trim } from "./image";
 import { FitPanel } from "./fit";
 import { Scope } from "./scope";
 import { SettingsForm } from "./settings";
@@ -434,6 +434,8 @@ class FrameView {
       setText("bar-min", bar.bottom);
       const canvas = $("colour-bar") as HTMLCanvasElement;
       if (canvas.dataset.flat !== String(bar.flat)) drawColourBar(canvas, bar.flat);
+      // Ticked in nm from the trace's lowest height (bottom) to its highest (top).
+      renderTicks($("bar-ticks"), this.trace.min * 1000, this.trace.max * 1000, "from-bottom", trim, 5);
       $("colour-bar").title = `trace ${trim(this.trace.min * 1000)}…${trim(this.trace.max * 1000)} nm; retrace ${trim(this.retrace.min * 1000)}…${trim(this.retrace.max * 1000)} nm`;
     }
   }
@@ -448,8 +450,8 @@ function renderAxes(rangeUm: number, offsetUm: number, yOffsetUm: number, pixels
   const [x0, x1] = [offsetUm - rangeUm / 2, offsetUm + rangeUm / 2];
   const [y0, y1] = [yOffsetUm - rangeUm / 2, yOffsetUm + rangeUm / 2];
   for (const ch of ["trace", "retrace"]) {
-    $(`${ch}-xaxis`).textContent = `${trim(x0)} µm … x … ${trim(x1)} µm`;
-    $(`${ch}-yaxis`).textContent = `y ${trim(y0)} … ${trim(y1)} µm`;
+    renderTicks($(`${ch}-xaxis`), x0, x1, "x");
+    renderTicks($(`${ch}-yaxis`), y0, y1, "from-top", trim, 5);
   }
   const widthPx = displaySide(pixels, lines, 256);
   const bar = niceLength(rangeUm / 3);

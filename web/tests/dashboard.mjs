@@ -223,7 +223,8 @@ const scenarios = {
       mkdirSync(dirname(options.screenshot), { recursive: true });
       await page.screenshot({ path: options.screenshot, fullPage: true });
     }
-    return { state, first_status_ms: firstStatusMs, frame_id: frameId, lines_text: linesText, width, height, positions: invert(rgba), thumb };
+    const barTicks = await page.evaluate(() => [...document.querySelectorAll('[data-testid="bar-ticks"] .tick')].map((t) => [Number(t.dataset.value), t.style.bottom]));
+    return { state, first_status_ms: firstStatusMs, frame_id: frameId, lines_text: linesText, width, height, positions: invert(rgba), thumb, bar_ticks: barTicks };
   },
 
   /** The fit panel shows the refinement of each frame's fit: the first frame's, then
@@ -519,8 +520,10 @@ const scenarios = {
       bar_colours: colours(bar),
       trace_colours: colours(rgba),
       middle: LUT[128].join(","),
-      yaxis: await text("trace-yaxis"),
-      xaxis: await text("trace-xaxis"),
+      // The ticks: their values, and where each sits along its axis.
+      xticks: await page.evaluate(() => [...document.querySelectorAll('[data-testid="trace-xaxis"] .tick')].map((t) => [Number(t.dataset.value), t.style.left, t.textContent])),
+      yticks: await page.evaluate(() => [...document.querySelectorAll('[data-testid="trace-yaxis"] .tick')].map((t) => [Number(t.dataset.value), t.style.top, t.textContent])),
+      bar_ticks: await page.evaluate(() => document.querySelector('[data-testid="bar-ticks"]').dataset.ticks ?? ""),
     };
     if (options.screenshot) {
       mkdirSync(dirname(options.screenshot), { recursive: true });
