@@ -14,8 +14,9 @@
 //!   than the high-gain loop's ≈ 30 nm of jitter can keep sharp (the default ridges,
 //!   80 nm every 300 nm, lose less of their contrast to it).
 //!
-//! Writes `fig5.png` (each mode's trace image, and below it a zoom onto one square's
-//! top near the right edge, where the open-loop distortion is largest) and `fig5.json`
+//! Writes `fig5.png` (each mode's trace image, and below it a square zoom onto one
+//! square's top near the right edge, where the open-loop distortion is largest; each
+//! with axes in µm, a scale bar, and the colour bars at the right) and `fig5.json`
 //! (the rows), and returns the rows for the table.
 
 use std::path::{Path, PathBuf};
@@ -269,30 +270,138 @@ pub fn render_text(rows: &[Fig5Row]) -> String {
     out
 }
 
-/// Side by side: each mode's trace image (top) and the zoom onto one square's top.
+/// The whole images' colour scale, µm: the grating's floor to just above its top.
+const WHOLE_UM: (f64, f64) = (0.0, 0.115);
+/// The zooms' colour scale, µm: the squares' tops, so that the ridges show.
+const ZOOM_UM: (f64, f64) = (0.095, 0.115);
+/// The zoom: one square's top near the right edge, where the open-loop distortion is
+/// largest, 1.5 × 1.5 µm (x, then y).
+const ZOOM_X_UM: (f64, f64) = (18.0, 19.5);
+const ZOOM_Y_UM: (f64, f64) = (3.0, 4.5);
+
+/// A tick label: at most three decimals, trailing zeros dropped.
+fn tick(v: &f64) -> String {
+    let text = format!("{v:.3}");
+    let text = text.trim_end_matches('0').trim_end_matches('.');
+    if text == "-0" {
+        "0".into()
+    } else {
+        text.into()
+    }
+}
+
+/// Side by side: each mode's trace image (top) and the zoom onto one square's top
+/// (below), each with axes in µm, a scale bar, and the colour bars of both scales at
+/// the right. y grows upward (line 0, the lowest y, at the bottom), as on the axes.
 fn draw(path: &Path, taken: &[Taken]) -> Result<(), Box<dyn std::error::Error>> {
-    const PANEL: u32 = 512;
-    const ZOOM: u32 = 256;
-    const MARGIN: u32 = 16;
-    const TITLE: u32 = 44;
-    let width = MARGIN + taken.len() as u32 * (PANEL + MARGIN);
-    let height = TITLE + PANEL + MARGIN + 22 + ZOOM + MARGIN + 40;
+    // Plot areas, px: the whole image and the zoom are square.
+    const IMAGE: u32 = 512;
+    const ZOOM: u32 = 300;
+    const Y_AXIS: u32 = 58;
+    const X_AXIS: u32 = 46;
+    const GAP: u32 = 28;
+    const HEAD: u32 = 56;
+    const BAR_COLUMN: u32 = 150;
+    const FOOT: u32 = 40;
+    let column = Y_AXIS + IMAGE + GAP;
+    let width = 12 + taken.len() as u32 * column + BAR_COLUMN;
+    let zoom_head = HEAD + IMAGE + X_AXIS + 24;
+    let height = zoom_head + 26 + ZOOM + X_AXIS + FOOT;
     let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
     root.fill(&WHITE)?;
     let style = TextStyle::from(("sans-serif", 17).into_font());
     let small = TextStyle::from(("sans-serif", 14).into_font());
+    let label_font = ("sans-serif", 14);
+    // One image of a frame's trace in a square chart over `x` × `y` µm, coloured over
+    // `scale` µm, with ticked axes and a scale bar of `bar_um`.
+    let image = |area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+                 f: &pb::Frame,
+                 x: (f64, f64),
+                 y: (f64, f64),
+                 scale: (f64, f64),
+                 bar_um: f64|
+     -> Result<(), Box<dyn std::error::Error>> {
+        let (pixels, lines) = (f.pixels as usize, f.lines as usize);
+        let s = f.settings.unwrap_or_default();
+        let range = s.range_um.unwrap_or(18.0);
+        let (fx0, fy0) = (
+            s.offset_um.unwrap_or(0.0) - range / 2.0,
+            s.y_offset_um.unwrap_or(0.0) - range / 2.0,
+        );
+        let mut chart = ChartBuilder::on(area)
+            .x_label_area_size(X_AXIS)
+            .y_label_area_size(Y_AXIS)
+            .build_cartesian_2d(x.0..x.1, y.0..y.1)?;
+        let plot = chart.plotting_area().strip_coord_spec();
+        let (w, h) = plot.dim_in_pixel();
+        for py in 0..h {
+            // Row py from the top: y falls from y.1 to y.0.
+            let yv = y.1 - (y.1 - y.0) * (py as f64 + 0.5) / h as f64;
+            let line = ((yv - fy0) / range * lines as f64).floor();
+            for px in 0..w {
+                let xv = x.0 + (x.1 - x.0) * (px as f64 + 0.5) / w as f64;
+                let pixel = ((xv - fx0) / range * pixels as f64).floor();
+                let inside =
+                    (0.0..lines as f64).contains(&line) && (0.0..pixels as f64).contains(&pixel);
+                let colour = if inside {
+                    let h = f.trace_um[line as usize * pixels + pixel as usize];
+                    ViridisRGB::get_color(((h - scale.0) / (scale.1 - scale.0)).clamp(0.0, 1.0))
+                } else {
+                    RGBColor(220, 220, 220)
+                };
+                plot.draw_pixel((px as i32, py as i32), &colour)?;
+            }
+        }
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("x (µm)")
+            .y_desc("y (µm)")
+            .label_style(label_font)
+            .axis_desc_style(label_font)
+            .x_labels(7)
+            .y_labels(7)
+            .x_label_formatter(&tick)
+            .y_label_formatter(&tick)
+            .draw()?;
+        // The scale bar: white with a black edge, lower left, its length above it.
+        let (sx, sy) = (x.0 + 0.06 * (x.1 - x.0), y.0 + 0.06 * (y.1 - y.0));
+        let thick = 0.015 * (y.1 - y.0);
+        chart.draw_series(std::iter::once(Rectangle::new(
+            [(sx, sy), (sx + bar_um, sy + thick)],
+            WHITE.filled(),
+        )))?;
+        chart.draw_series(std::iter::once(Rectangle::new(
+            [(sx, sy), (sx + bar_um, sy + thick)],
+            BLACK.stroke_width(1),
+        )))?;
+        let text = if bar_um >= 1.0 {
+            format!("{} µm", tick(&bar_um))
+        } else {
+            format!("{} nm", tick(&(bar_um * 1e3)))
+        };
+        chart.draw_series(std::iter::once(Text::new(
+            text,
+            (sx, sy + thick),
+            TextStyle::from(("sans-serif", 15).into_font())
+                .color(&WHITE)
+                .pos(plotters::style::text_anchor::Pos::new(
+                    plotters::style::text_anchor::HPos::Left,
+                    plotters::style::text_anchor::VPos::Bottom,
+                )),
+        )))?;
+        Ok(())
+    };
     for (n, t) in taken.iter().enumerate() {
         let f = &t.frame;
-        let (pixels, lines) = (f.pixels as usize, f.lines as usize);
         let s = f.settings.unwrap_or_default();
         let range = s.range_um.unwrap_or(18.0);
         let (x0, y0) = (
             s.offset_um.unwrap_or(0.0) - range / 2.0,
             s.y_offset_um.unwrap_or(0.0) - range / 2.0,
         );
-        let left = MARGIN + n as u32 * (PANEL + MARGIN);
-        let label = MODES[n].2;
-        root.draw_text(label, &style, (left as i32, 6))?;
+        let left = 12 + n as u32 * column;
+        root.draw_text(MODES[n].2, &style, (left as i32, 6))?;
         root.draw_text(
             &format!(
                 "RMS {:.2} %, max {:.2} %, noise {:.1} nm, contrast {:.2}",
@@ -302,63 +411,81 @@ fn draw(path: &Path, taken: &[Taken]) -> Result<(), Box<dyn std::error::Error>> 
                 t.row.fine_contrast_ratio
             ),
             &small,
-            (left as i32, 26),
+            (left as i32, 28),
         )?;
-        // The whole image: 0 to 115 nm, each panel pixel the mean of its data pixels.
-        let (lo, hi) = (0.0, 0.115);
-        for py in 0..PANEL {
-            let line = (py as usize * lines / PANEL as usize).min(lines - 1);
-            for px in 0..PANEL {
-                let a = px as usize * pixels / PANEL as usize;
-                let b = ((px as usize + 1) * pixels / PANEL as usize).max(a + 1);
-                let row = &f.trace_um[line * pixels..(line + 1) * pixels];
-                let h = row[a..b.min(pixels)].iter().sum::<f64>() / (b - a) as f64;
-                let colour = ViridisRGB::get_color(((h - lo) / (hi - lo)).clamp(0.0, 1.0));
-                root.draw_pixel(((left + px) as i32, (TITLE + py) as i32), &colour)?;
-            }
-        }
-        // The zoom: 1.5 µm of x and of y on the top of the square at x = 18–19.5 µm,
-        // y = 3–4.5 µm (the one at y = 18–19.5 µm before, five periods up), coloured
-        // over the top's heights (95–115 nm) so the ridges show.
-        let zoom_top = TITLE + PANEL + MARGIN + 22;
+        let whole = root
+            .clone()
+            .shrink((left, HEAD), (Y_AXIS + IMAGE, IMAGE + X_AXIS));
+        image(&whole, f, (x0, x0 + range), (y0, y0 + range), WHOLE_UM, 5.0)?;
         root.draw_text(
-            "zoom: x = 18–19.5 µm, y = 3–4.5 µm (one square's top), 95–115 nm",
+            &format!(
+                "zoom: one square's top, {}–{} × {}–{} µm",
+                ZOOM_X_UM.0, ZOOM_X_UM.1, ZOOM_Y_UM.0, ZOOM_Y_UM.1
+            ),
             &small,
-            (left as i32, (zoom_top - 18) as i32),
+            (left as i32, zoom_head as i32),
         )?;
-        let to_px = |x: f64| ((x - x0) / range * pixels as f64).round() as isize;
-        let to_line = |y: f64| ((y - y0) / range * lines as f64).round() as isize;
-        let (ax, bx) = (to_px(18.0), to_px(19.5));
-        let (ay, by) = (to_line(3.0), to_line(4.5));
-        let zoom_w = PANEL;
-        for py in 0..ZOOM {
-            let line = ay + ((by - ay) as f64 * py as f64 / ZOOM as f64) as isize;
-            for px in 0..zoom_w {
-                let pixel = ax + ((bx - ax) as f64 * px as f64 / zoom_w as f64) as isize;
-                let colour = if (0..lines as isize).contains(&line)
-                    && (0..pixels as isize).contains(&pixel)
-                {
-                    let h = f.trace_um[line as usize * pixels + pixel as usize];
-                    ViridisRGB::get_color(((h - 0.095) / 0.020).clamp(0.0, 1.0))
-                } else {
-                    RGBColor(220, 220, 220)
-                };
-                root.draw_pixel(((left + px) as i32, (zoom_top + py) as i32), &colour)?;
-            }
+        let zoom = root
+            .clone()
+            .shrink((left, zoom_head + 26), (Y_AXIS + ZOOM, ZOOM + X_AXIS));
+        image(&zoom, f, ZOOM_X_UM, ZOOM_Y_UM, ZOOM_UM, 0.5)?;
+    }
+    // The colour bars, beside the images they colour: the bar in the left third,
+    // ticks and their heights in nm to its right.
+    let bars = 12 + taken.len() as u32 * column;
+    for (top, size, scale, step) in [
+        (HEAD, IMAGE, WHOLE_UM, 20.0),
+        (zoom_head + 26, ZOOM, ZOOM_UM, 5.0),
+    ] {
+        root.draw_text("height (nm)", &small, (bars as i32, top as i32 - 18))?;
+        let area = root.clone().shrink((bars, top), (BAR_COLUMN - 20, size));
+        let nm = (scale.0 * 1e3, scale.1 * 1e3);
+        let chart = ChartBuilder::on(&area).build_cartesian_2d(0.0..1.0, nm.0..nm.1)?;
+        let steps = 200;
+        let plot = chart.plotting_area();
+        plot.draw(&Rectangle::new(
+            [(0.0, nm.0), (0.25, nm.1)],
+            BLACK.stroke_width(1),
+        ))?;
+        for k in 0..steps {
+            let (a, b) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
+            let v = |u: f64| nm.0 + (nm.1 - nm.0) * u;
+            plot.draw(&Rectangle::new(
+                [(0.0, v(a)), (0.25, v(b))],
+                ViridisRGB::get_color((a + b) / 2.0).filled(),
+            ))?;
+        }
+        let mut v = (nm.0 / step).ceil() * step;
+        while v <= nm.1 + 1e-9 {
+            plot.draw(&PathElement::new(
+                [(0.25, v), (0.32, v)],
+                BLACK.stroke_width(1),
+            ))?;
+            plot.draw(&Text::new(
+                tick(&v),
+                (0.36, v),
+                TextStyle::from(label_font.into_font()).pos(
+                    plotters::style::text_anchor::Pos::new(
+                        plotters::style::text_anchor::HPos::Left,
+                        plotters::style::text_anchor::VPos::Center,
+                    ),
+                ),
+            ))?;
+            v += step;
         }
     }
     if let Some(first) = taken.first() {
         let f = &first.frame;
         root.draw_text(
             &format!(
-                "postfit-sim fig5: trace images of one grating through the daemon, {} µm, {} × {} at {} lines/s, virtual clock; colour 0–115 nm",
+                "postfit-sim fig5: trace images of one grating through the daemon, {} µm, {} × {} at {} lines/s, virtual clock",
                 f.settings.unwrap_or_default().range_um.unwrap_or(0.0),
                 f.pixels,
                 f.lines,
                 f.served_line_rate_hz
             ),
             &small,
-            (MARGIN as i32, (height - 30) as i32),
+            (12, (height - 28) as i32),
         )?;
     }
     root.present()?;

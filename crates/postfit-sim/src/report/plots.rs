@@ -255,7 +255,8 @@ fn tick(v: &f64) -> String {
     }
 }
 
-/// Draws one curve, with an entry in the legend when `label` is given.
+/// Draws one curve, with an entry in the legend when `label` is given, drawn in the
+/// curve's own colour and width.
 fn curve(
     chart: &mut Chart,
     points: Vec<(f64, f64)>,
@@ -268,7 +269,7 @@ fn curve(
     if let Some(label) = label {
         series
             .label(label)
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3)));
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 24, y)], style));
     }
     Ok(())
 }
@@ -426,7 +427,9 @@ fn fig3_hysteresis(
         &mut b,
         loop_of(&reference.1.drive_v, &reference.1.true_um),
         REFERENCE_RED,
-        1,
+        // 2 px: a 1 px line of many short segments reads as dotted against the
+        // legend's solid stroke.
+        2,
         Some(&format!("{}: true position, for size", reference.0)),
     )?;
     curve(
