@@ -748,6 +748,9 @@ async fn browser_the_fit_panel_shows_each_frames_refinement_and_the_carried_one(
             "{id}: {text}"
         );
         assert!(text.contains("; floor "), "{id}: {text}");
+        // The plot of the passes: one point a drive measured, GetFrame's errors.
+        assert_eq!(s["plotted"], serde_json::json!(r.errors_nm), "{id}");
+        assert_eq!(s["plot_drawn"], true, "{id}");
         assert!(
             text.contains(&format!(
                 "nm ({}",
@@ -1408,6 +1411,62 @@ fn trim3(v: f64) -> String {
     text.trim_end_matches('0').trim_end_matches('.').to_owned()
 }
 
+/// The PNG text chunk that lists the settings fields a screenshot shows.
+const SCREENSHOT_FIELDS_KEY: &str = "postfit:settings-fields";
+
+/// Rewrites the PNG at `path` with [`SCREENSHOT_FIELDS_KEY`] = `fields`.
+fn mark_screenshot_fields(path: &Path, fields: &str) {
+    let bytes = std::fs::read(path).expect("the screenshot");
+    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
+        .read_info()
+        .expect("a PNG");
+    let mut pixels = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut pixels).expect("its pixels");
+    let file = std::fs::File::create(path).expect("rewrite the screenshot");
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), info.width, info.height);
+    encoder.set_color(info.color_type);
+    encoder.set_depth(info.bit_depth);
+    encoder
+        .add_text_chunk(SCREENSHOT_FIELDS_KEY.into(), fields.into())
+        .expect("a text chunk");
+    let mut writer = encoder.write_header().expect("a header");
+    writer
+        .write_image_data(&pixels[..info.buffer_size()])
+        .expect("the pixels");
+}
+
+/// The README's screenshot shows every field of the settings form: a field added to
+/// the form without retaking it (the command on [`bench_first_status_and_line_latency_with_a_screenshot`])
+/// fails here. Reads the fields from `web/src/settings.ts` and from the picture's
+/// text chunk; needs no browser.
+#[test]
+fn the_readmes_screenshot_shows_every_settings_field() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let source = std::fs::read_to_string(root.join("web/src/settings.ts")).expect("settings.ts");
+    let form: std::collections::BTreeSet<&str> = source
+        .split("{ name: \"")
+        .skip(1)
+        .filter_map(|rest| rest.split('"').next())
+        .collect();
+    assert!(form.contains("range_um") && form.len() >= 10, "{form:?}");
+    let png = std::fs::read(root.join("docs/dashboard.png")).expect("docs/dashboard.png");
+    let reader = png::Decoder::new(std::io::Cursor::new(png))
+        .read_info()
+        .expect("a PNG");
+    let shown: std::collections::BTreeSet<&str> = reader
+        .info()
+        .uncompressed_latin1_text
+        .iter()
+        .find(|t| t.keyword == SCREENSHOT_FIELDS_KEY)
+        .map(|t| t.text.split(' ').collect())
+        .unwrap_or_default();
+    let missing: Vec<_> = form.difference(&shown).collect();
+    assert!(
+        missing.is_empty(),
+        "docs/dashboard.png lacks the settings fields {missing:?}: retake it with\n  POSTFIT_DASHBOARD_SCREENSHOT=$PWD/docs/dashboard.png cargo test --test it dashboard::bench -- --ignored --nocapture"
+    );
+}
+
 /// Figures for BENCHMARKS.md and the README's screenshot (by hand, not in CI):
 ///
 /// ```sh
@@ -1476,6 +1535,17 @@ async fn bench_first_status_and_line_latency_with_a_screenshot() {
     .await;
     if let Some(task) = watcher.lock().await.take() {
         let _ = task.await;
+    }
+    if let Some(path) = &screenshot {
+        // The settings fields it shows, kept in the picture itself (a PNG text chunk)
+        // for `the_readmes_screenshot_shows_every_settings_field`.
+        let fields: Vec<&str> = run.result["shown_fields"]
+            .as_array()
+            .expect("the fields shown")
+            .iter()
+            .filter_map(serde_json::Value::as_str)
+            .collect();
+        mark_screenshot_fields(Path::new(path), &fields.join(" "));
     }
     let painted: Vec<Option<f64>> = run.result["painted_epoch_ms"]
         .as_array()

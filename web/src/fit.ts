@@ -52,9 +52,32 @@ export function refinementText(r: Refinement): string {
 
 export class FitPanel {
   private plot: uPlot;
+  private passes: uPlot | null = null;
   private drift: number | undefined;
 
-  constructor(el: HTMLElement) {
+  constructor(el: HTMLElement, passesEl?: HTMLElement) {
+    if (passesEl) {
+      // The refinement's error after each pass (#0: the drive it started from), on a
+      // log axis, with the noise floor the passes measure through.
+      this.passes = new uPlot(
+        {
+          width: Math.max(320, Math.min(640, passesEl.clientWidth || 560)),
+          height: 150,
+          scales: { x: { time: false }, nm: { distr: 3 } },
+          axes: [
+            { label: "drive #", incrs: [1], values: (_u, ticks) => ticks.map((t) => `#${t}`) },
+            { scale: "nm", label: "error, nm RMS" },
+          ],
+          series: [
+            { label: "pass" },
+            { label: "error", scale: "nm", stroke: "#3b6fb6", width: 2, points: { show: true, size: 7 } },
+            { label: "noise floor", scale: "nm", stroke: "#888", width: 1, dash: [5, 4], points: { show: false } },
+          ],
+        },
+        [[], [], []],
+        passesEl,
+      );
+    }
     this.plot = new uPlot(
       {
         width: Math.max(320, Math.min(640, el.clientWidth || 560)),
@@ -94,6 +117,15 @@ export class FitPanel {
     const r = fit?.refinement;
     el.dataset.iterations = String(r?.iterations ?? 0);
     el.dataset.carried = String(r?.carried ?? false);
+    if (this.passes) {
+      const errors = r?.errorsNm ?? [];
+      const floor = r?.noiseFloorNm ?? 0;
+      this.passes.setData([errors.map((_, i) => i), errors.map((e) => (e > 0 ? e : null)), errors.map(() => (floor > 0 ? floor : null))]);
+      const holder = this.passes.root.parentElement as HTMLElement;
+      holder.dataset.errors = errors.join(" ");
+      // Shown when there is a pass to show.
+      holder.hidden = errors.length === 0;
+    }
     if (!fit) {
       el.textContent = "";
       return;

@@ -788,11 +788,14 @@ function onEvent(ev: StatusEvent): void {
   switch (ev.kind) {
     case EventKind.FRAME_COMPLETED:
       void refreshFrames();
+      // What the preview quotes changed: a frame measured here, the noise of its prescan.
+      void settingsForm?.showPreview();
       // A frame whose lines this page never followed (it ran between two events).
       if (!watching && view?.id !== ev.frameId) void showStoredFrame(ev.frameId);
       break;
     case EventKind.FIT_UPDATED:
       void fitPanel?.refresh(s?.fit, s?.deviceTimeS ?? 0);
+      void settingsForm?.showPreview();
       break;
     case EventKind.SETTINGS_CHANGED:
       void settingsForm?.load();
@@ -898,7 +901,7 @@ function start(): void {
   settingsForm = new SettingsForm($("settings-form") as HTMLFormElement, leaseId, (st) => {
     if (view && st) renderAxes(st.rangeUm ?? 0, st.offsetUm ?? 0, st.yOffsetUm ?? 0, view.pixels, view.lines);
   });
-  fitPanel = new FitPanel($("fit-plot"));
+  fitPanel = new FitPanel($("fit-plot"), $("fit-passes"));
   scope = new Scope($("scope"), $("scope-trigger") as HTMLInputElement);
   // For tests and lab scripts: what the page holds, read-only.
   (window as unknown as { postfitDashboard: unknown }).postfitDashboard = {

@@ -57,14 +57,16 @@ export class Scope {
           { label: () => (this.triggered ? "time in the line, s (from its start)" : "device time, s") },
           { scale: "um", label: "x, µm" },
           { scale: "v", side: 1, label: "drive, V", grid: { show: false } },
-          { scale: "nm", side: 1, label: "error, nm", grid: { show: false }, stroke: "#76b" },
+          { scale: "nm", side: 1, label: "error, nm", grid: { show: false }, stroke: "#76b", size: 60 },
         ],
         // The reference is drawn last, dashed: on top of the others without hiding them.
+        // The error first and light: the sensor's noise fills its axis while the
+        // sensor reads, and the traces are drawn over it.
         series: [
           { label: "t" },
+          { label: "error", scale: "nm", stroke: "rgba(118, 102, 187, 0.45)", width: 1 },
           { label: "measured", scale: "um", stroke: "#2a7", width: 1 },
           { label: "drive", scale: "v", stroke: "#c44", width: 1 },
-          { label: "error", scale: "nm", stroke: "#76b", width: 1 },
           { label: "reference", scale: "um", stroke: "#111", width: 1.5, dash: [6, 4] },
         ],
       },
@@ -128,7 +130,7 @@ export class Scope {
 
   /** What the plot holds now (for tests): x, reference, measured, drive, error. */
   drawn(): { x: number[]; reference: (number | null)[]; measured: (number | null)[]; drive: (number | null)[]; errorNm: (number | null)[] } {
-    const [x, measured, drive, errorNm, reference] = this.plot.data as unknown as [number[], (number | null)[], (number | null)[], (number | null)[], (number | null)[]];
+    const [x, errorNm, measured, drive, reference] = this.plot.data as unknown as [number[], (number | null)[], (number | null)[], (number | null)[], (number | null)[]];
     return { x: [...x], reference: [...reference], measured: [...measured], drive: [...drive], errorNm: [...errorNm] };
   }
 
@@ -170,9 +172,9 @@ export class Scope {
     const errorNm = (m: number, k: number) => (m - this.ref[k]) * 1000;
     this.plot.setData([
       pick(this.t, (v) => v - t0) as number[],
+      pick(this.meas, errorNm),
       pick(this.meas),
       pick(this.drive),
-      pick(this.meas, errorNm),
       pick(this.ref),
     ]);
     setText(

@@ -279,7 +279,7 @@ function previewLines(p: ScanSettingsPreview): HTMLElement[] {
     const passes = p.maxRefinements === 0 ? "no refinement" : `1 to ${p.maxRefinements} refinement passes of ${p.refinementPassLines} lines`;
     out.push(
       line(
-        `learning before the image: a prescan of ${p.prescanLines} lines and ${passes}: ${sig(p.overheadMinPct)}–${sig(p.overheadMaxPct)} % of this frame's ${sig(p.imagingS)} s (the approach to the line start on top)`,
+        `learning before the image: a prescan of ${p.prescanLines} lines and ${passes}: ${p.overheadMinPct === p.overheadMaxPct ? sig(p.overheadMinPct) : `${sig(p.overheadMinPct)}–${sig(p.overheadMaxPct)}`} % of this frame's ${sig(p.imagingS)} s (the approach to the line start on top)`,
         "",
         "preview-overhead",
       ),

@@ -240,7 +240,14 @@ const scenarios = {
       await waitIdle(page);
       const shown = await page.evaluate(() => {
         const el = document.querySelector('[data-testid="fit-refinement"]');
-        return { text: el.textContent, iterations: Number(el.dataset.iterations), carried: el.dataset.carried === "true" };
+        const passes = document.querySelector('[data-testid="fit-passes"]');
+        return {
+          text: el.textContent,
+          iterations: Number(el.dataset.iterations),
+          carried: el.dataset.carried === "true",
+          plotted: (passes.dataset.errors ?? "").split(" ").filter((e) => e !== "").map(Number),
+          plot_drawn: !!passes.querySelector("canvas"),
+        };
       });
       check(shown.iterations > 0, `frame ${last}: the fit panel shows no refinement (${shown.text})`);
       frames.push({ frame_id: last, ...shown });
@@ -574,16 +581,19 @@ const scenarios = {
     step("ready");
     await waitForStdin("GO");
     await until(page, (n) => (window.postfitDashboard.frame()?.count ?? 0) >= n && document.querySelector('[data-testid="state"]').dataset.state === "scanning", options.at_line ?? 32);
+    // The settings fields the screenshot shows, for the check that it has them all.
+    let shownFields = [];
     if (options.screenshot) {
       mkdirSync(dirname(options.screenshot), { recursive: true });
       await page.screenshot({ path: options.screenshot, fullPage: true });
+      shownFields = await page.evaluate(() => [...document.querySelectorAll('[data-testid="settings-form"] [data-field]')].map((e) => e.dataset.field));
     }
     const frameId = await waitFrameComplete(page);
     const painted = await page.evaluate(() => {
       const l = window.postfitDashboard.latency();
       return l.paintedMs.map((t) => (t === undefined ? null : l.timeOrigin + t));
     });
-    return { first_status_ms: firstStatusMs, frame_id: frameId, painted_epoch_ms: painted };
+    return { first_status_ms: firstStatusMs, frame_id: frameId, painted_epoch_ms: painted, shown_fields: shownFields };
   },
 
   /** 50 frames in a row in one page: the JS heap stays bounded. */
