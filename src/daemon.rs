@@ -145,6 +145,31 @@ pub struct RunOptions {
     /// gated sync shows that the device thread keeps its schedule while frames are
     /// written. There is no configuration key for it.
     pub durability: Option<Arc<dyn crate::acquisition::Durability>>,
+    /// The scanner backend instead of the one `device.kind` names (taken once). A
+    /// testing knob: a recording backend that fails or hangs on cue.
+    pub scanner: Option<ScannerOverride>,
+}
+
+/// A scanner backend handed to [`run_with`] ([`RunOptions::scanner`]).
+#[derive(Clone)]
+pub struct ScannerOverride(Arc<std::sync::Mutex<Option<Box<dyn crate::device::Scanner>>>>);
+
+impl ScannerOverride {
+    /// `scanner`, for one daemon start.
+    pub fn new(scanner: Box<dyn crate::device::Scanner>) -> Self {
+        Self(Arc::new(std::sync::Mutex::new(Some(scanner))))
+    }
+
+    /// The scanner, once.
+    fn take(&self) -> Option<Box<dyn crate::device::Scanner>> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).take()
+    }
+}
+
+impl std::fmt::Debug for ScannerOverride {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ScannerOverride")
+    }
 }
 
 /// How the daemon stopped.
@@ -288,7 +313,13 @@ async fn run_boxed(
 ) -> Result<StopReport, DaemonError> {
     // The daemon's own stop: the caller's shutdown, or a CRITICAL fault.
     let shutdown = shutdown.child_token();
-    let mut api = api_config(&settings)?;
+    // Reads the TLS files: off the async workers too.
+    let mut api = {
+        let settings = settings.clone();
+        tokio::task::spawn_blocking(move || api_config(&settings))
+            .await
+            .map_err(|e| DaemonError::Server(format!("the start failed: {e}")))??
+    };
     api.envelope = load_envelope_map(&settings).await?;
     // Bound before anything starts, so a port in use is a startup error; and before
     // the data directory is made, so a failed start leaves nothing behind.
@@ -301,62 +332,28 @@ async fn run_boxed(
         None => None,
     };
     let raw = &settings.raw;
-    let scanner = device::backend::build(&raw.device.kind, &raw.simulator, raw.device.seed)?;
-    let data_dir = &settings.raw.storage.data_dir;
-    std::fs::create_dir_all(data_dir)?;
-    // One daemon per data directory: a second one would write the same frame ids.
-    let lock_path = data_dir.join("postfitd.lock");
-    let lock = std::fs::File::create(&lock_path)?;
-    if lock.try_lock().is_err() {
-        return Err(DaemonError::Busy(lock_path));
-    }
-    let durability = options
-        .durability
-        .unwrap_or_else(|| Arc::new(crate::acquisition::OsDurability));
-    let store = Arc::new(FrameStore::open_with(data_dir, durability)?);
-    let fit = match store.load_state("fit") {
-        Ok(Some(value)) => match serde_json::from_value::<FitRecord>(value) {
-            Ok(fit) => {
-                tracing::info!(order = fit.fit.order(), source = ?fit.source, locked = fit.locked, "restored the last good fit");
-                Some(FitRecord {
-                    restored: true,
-                    ..fit
-                })
-            }
-            Err(e) => {
-                tracing::warn!(error = %e, "the saved fit is unreadable; starting without a fit");
-                None
-            }
-        },
-        Ok(None) => None,
-        Err(e) => {
-            tracing::warn!(error = %e, "the saved fit cannot be read; starting without a fit");
-            None
-        }
-    };
-    let prescans = restore_prescans(&store, raw.storage.prescans_kept.get());
-    let config = DeviceConfig {
-        clock: raw.device.clock,
-        block_samples: settings.block_samples(),
-        park_slew_v_per_s: raw.device.park_slew_v_per_s,
-        rest_v: raw.device.rest_v,
-        telemetry_rate_hz: raw.device.telemetry_rate_hz,
-        event_capacity: raw.device.event_capacity,
-        settings: raw.scan.clone(),
-        fit,
-        history: 64,
-        prescans_kept: raw.storage.prescans_kept,
-        prescans,
-        max_slew_v_per_s: raw.device.max_slew_v_per_s,
-        max_frame_bytes: raw.device.max_frame_mib << 20,
-        max_message_bytes: crate::api::MESSAGE_PIXEL_BYTES,
-        faults: raw.faults.clone(),
-        prescan_pid: raw.device.prescan_schedule(),
-    };
     // Shutdown reaches the device at once: the running job is cancelled and the
     // scanner parked while the server drains.
     let device_shutdown = shutdown.child_token();
-    let (handle, thread) = device::spawn(scanner, config, store, device_shutdown.clone())?;
+    // The start's file I/O (the data directory, its lock, the saved fit and prescans,
+    // the frame index's scan) and the backend's opening run off the async workers.
+    let Started {
+        handle,
+        thread,
+        lock,
+    } = {
+        let (settings, scanner, durability, device_shutdown) = (
+            settings.clone(),
+            options.scanner.clone(),
+            options.durability.clone(),
+            device_shutdown.clone(),
+        );
+        tokio::task::spawn_blocking(move || {
+            start_device(&settings, scanner, durability, device_shutdown)
+        })
+        .await
+        .map_err(|e| DaemonError::Device(format!("the start failed: {e}")))??
+    };
     let addr = listener.local_addr()?;
     // One registry whether or not it is served: the API's stream hooks need no branch.
     let metrics = Arc::new(crate::metrics::Metrics::new());
@@ -414,6 +411,15 @@ async fn run_boxed(
     let server = crate::api::serve(listener, handle.clone(), api, shutdown.clone(), metrics);
     ready(&Serving { addr, metrics_addr });
     let grace = Duration::from_secs_f64(raw.server.shutdown_grace_s);
+    // When the shutdown began: the device thread gets until then + grace + 1 s.
+    let began = Arc::new(std::sync::OnceLock::new());
+    {
+        let (began, shutdown) = (began.clone(), shutdown.clone());
+        tokio::spawn(async move {
+            shutdown.cancelled().await;
+            let _ = began.set(tokio::time::Instant::now());
+        });
+    }
     let result = tokio::select! {
         result = server => result.map_err(|e| DaemonError::Server(e.to_string())),
         () = async { shutdown.cancelled().await; tokio::time::sleep(grace).await } => {
@@ -437,16 +443,40 @@ async fn run_boxed(
         tracing::warn!("the metrics endpoint did not stop in time; closing it");
         metrics_tasks.abort_all();
     }
-    let joined = tokio::time::timeout(
-        grace + Duration::from_secs(30),
-        tokio::task::spawn_blocking(move || thread.join()),
-    )
-    .await;
-    let final_drive_v = match joined {
+    // Joined on a thread of its own, not the runtime's blocking pool: a device
+    // thread stuck in a hardware call would hold the pool, and the runtime's drop,
+    // without limit. At the deadline the daemon gives up on it, says so, and fails.
+    let deadline = began
+        .get()
+        .copied()
+        .unwrap_or_else(tokio::time::Instant::now)
+        + grace
+        + Duration::from_secs(1);
+    let (joined_tx, joined_rx) = tokio::sync::oneshot::channel();
+    std::thread::Builder::new()
+        .name("postfit-join".into())
+        .spawn(move || {
+            let _ = joined_tx.send(thread.join());
+        })?;
+    let final_drive_v = match tokio::time::timeout_at(deadline, joined_rx).await {
         Ok(Ok(Ok(drive))) => drive,
         Ok(Ok(Err(panic))) => return Err(DaemonError::Device(panic)),
-        Ok(Err(e)) => return Err(DaemonError::Device(e.to_string())),
-        Err(_) => return Err(DaemonError::Device("did not stop in time".into())),
+        Ok(Err(_)) => {
+            return Err(DaemonError::Device(
+                "the join thread ended without an answer".into(),
+            ));
+        }
+        Err(_) => {
+            let waited = grace + Duration::from_secs(1);
+            tracing::error!(
+                waited_s = waited.as_secs_f64(),
+                "the device thread did not stop in time (stuck in a scanner call?); the scanner may not be parked"
+            );
+            return Err(DaemonError::Device(format!(
+                "did not stop within shutdown_grace_s + 1 s ({} s): it is stuck, likely in a call to the scanner backend, and the scanner may not be parked",
+                waited.as_secs_f64()
+            )));
+        }
     };
     drop(lock);
     let critical = match critical {
@@ -460,6 +490,84 @@ async fn run_boxed(
     result.map(|()| StopReport {
         final_drive_v,
         critical,
+    })
+}
+
+/// What [`start_device`] made: the device, its thread, the data directory's lock.
+struct Started {
+    handle: device::DeviceHandle,
+    thread: device::DeviceThread,
+    lock: std::fs::File,
+}
+
+/// The blocking part of the start: the backend, the data directory and its lock, the
+/// store with the saved fit and prescans, and the device thread (whose frame index
+/// scans the store). Run on `spawn_blocking`.
+fn start_device(
+    settings: &Settings,
+    scanner: Option<ScannerOverride>,
+    durability: Option<Arc<dyn crate::acquisition::Durability>>,
+    device_shutdown: CancellationToken,
+) -> Result<Started, DaemonError> {
+    let raw = &settings.raw;
+    let scanner = match scanner.as_ref().and_then(ScannerOverride::take) {
+        Some(scanner) => scanner,
+        None => device::backend::build(&raw.device.kind, &raw.simulator, raw.device.seed)?,
+    };
+    let data_dir = &settings.raw.storage.data_dir;
+    std::fs::create_dir_all(data_dir)?;
+    // One daemon per data directory: a second one would write the same frame ids.
+    let lock_path = data_dir.join("postfitd.lock");
+    let lock = std::fs::File::create(&lock_path)?;
+    if lock.try_lock().is_err() {
+        return Err(DaemonError::Busy(lock_path));
+    }
+    let durability = durability.unwrap_or_else(|| Arc::new(crate::acquisition::OsDurability));
+    let store = Arc::new(FrameStore::open_with(data_dir, durability)?);
+    let fit = match store.load_state("fit") {
+        Ok(Some(value)) => match serde_json::from_value::<FitRecord>(value) {
+            Ok(fit) => {
+                tracing::info!(order = fit.fit.order(), source = ?fit.source, locked = fit.locked, "restored the last good fit");
+                Some(FitRecord {
+                    restored: true,
+                    ..fit
+                })
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "the saved fit is unreadable; starting without a fit");
+                None
+            }
+        },
+        Ok(None) => None,
+        Err(e) => {
+            tracing::warn!(error = %e, "the saved fit cannot be read; starting without a fit");
+            None
+        }
+    };
+    let prescans = restore_prescans(&store, raw.storage.prescans_kept.get());
+    let config = DeviceConfig {
+        clock: raw.device.clock,
+        block_samples: settings.block_samples(),
+        park_slew_v_per_s: raw.device.park_slew_v_per_s,
+        rest_v: raw.device.rest_v,
+        telemetry_rate_hz: raw.device.telemetry_rate_hz,
+        event_capacity: raw.device.event_capacity,
+        settings: raw.scan.clone(),
+        fit,
+        history: 64,
+        prescans_kept: raw.storage.prescans_kept,
+        prescans,
+        max_slew_v_per_s: raw.device.max_slew_v_per_s,
+        max_frame_bytes: raw.device.max_frame_mib << 20,
+        max_message_bytes: crate::api::MESSAGE_PIXEL_BYTES,
+        faults: raw.faults.clone(),
+        prescan_pid: raw.device.prescan_schedule(),
+    };
+    let (handle, thread) = device::spawn(scanner, config, store, device_shutdown)?;
+    Ok(Started {
+        handle,
+        thread,
+        lock,
     })
 }
 

@@ -130,7 +130,7 @@ fn serve(settings: Settings) -> Result<Option<String>> {
         .enable_all()
         .build()
         .context("starting the runtime")?;
-    runtime.block_on(async move {
+    let served = runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(settings.listen).await.with_context(|| {
             format!("cannot listen on {} (is another postfitd running? set server.listen or POSTFIT_SERVER__LISTEN)", settings.listen)
         })?;
@@ -149,7 +149,10 @@ fn serve(settings: Settings) -> Result<Option<String>> {
         })
         .await?;
         Ok(report.critical)
-    })
+    });
+    // Blocking tasks still running (a stuck call) are not waited for without limit.
+    runtime.shutdown_timeout(std::time::Duration::from_secs(1));
+    served
 }
 
 /// Cancels `shutdown` on SIGINT or SIGTERM. The handlers are installed before this

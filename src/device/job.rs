@@ -283,8 +283,16 @@ impl Device {
             ))
         };
         let pending = self.writer.save_frame(meta, build).map_err(failed)?;
-        self.hold_until_durable(&id, &pending).map_err(failed)?;
-        Ok(())
+        let (outcome, stopped) = self.hold_until_durable(&id, &pending);
+        outcome.map_err(failed)?;
+        // Saved, but the scanner failed while its drive was held: the frame is stored
+        // and listed, and the job fails with the scanner's error (a fault, a park). A
+        // shutdown that stopped the held drive leaves the job done: its frame is
+        // saved, and the daemon parks on its way out.
+        match stopped {
+            Some(Stop::Shutdown) | None => Ok(()),
+            Some(stop) => Err(stop),
+        }
     }
 }
 

@@ -41,7 +41,7 @@ use serde::{Deserialize, Serialize};
 pub use crate::records::{FitRecord, FitSource, FrameMeta};
 pub use phase::{Phase, PhaseKind, PhaseTrigger, UnknownPhase};
 pub use publish::FrameInProgress;
-pub use recording::{Recorded, RecordingScanner, Script};
+pub use recording::{FailureWatch, Recorded, RecordingScanner, Script};
 pub use scanner::{
     DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimFault, SimulatorControl,
 };

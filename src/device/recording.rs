@@ -7,7 +7,8 @@
 //! scanner it wraps. The record is shared ([`RecordingScanner::record`]), so a test
 //! reads it, or arms a [`Script`], while the device thread runs.
 
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::Duration;
 
 use super::scanner::{DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimulatorControl};
 
@@ -51,6 +52,12 @@ pub struct Recorded {
     sensor_on: bool,
     /// A lost device stays lost.
     lost: Option<ScannerError>,
+    /// Hang the next transfer (a call that never returns) until released.
+    hang_armed: bool,
+    /// A transfer is hung now.
+    pub hung: bool,
+    /// The hung transfer may return.
+    released: bool,
 }
 
 impl Recorded {
@@ -58,6 +65,14 @@ impl Recorded {
     pub fn arm(&mut self, script: Script) {
         self.script = Some(script);
         self.open_loop_since_armed = 0;
+    }
+
+    /// Hangs the next transfer, as a driver stuck in a call does, until
+    /// [`FailureWatch::release`] (or a minute, so that a test that never releases it
+    /// ends); it then fails as a lost device.
+    pub fn arm_hang(&mut self) {
+        self.hang_armed = true;
+        self.released = false;
     }
 
     /// Whether the device was lost.
@@ -111,6 +126,48 @@ pub struct RecordingScanner {
     inner: Box<dyn Scanner>,
     /// The record, shared with the test.
     record: Arc<Mutex<Recorded>>,
+    /// Told of every failure returned.
+    failed: Arc<Condvar>,
+}
+
+/// Waits for the recording scanner's failures, from another thread.
+#[derive(Clone)]
+pub struct FailureWatch {
+    record: Arc<Mutex<Recorded>>,
+    failed: Arc<Condvar>,
+}
+
+impl FailureWatch {
+    /// Blocks until the backend has returned at least `n` errors, or `timeout`
+    /// passes; whether it had.
+    pub fn wait(&self, n: usize, timeout: Duration) -> bool {
+        let record = self.record.lock().unwrap_or_else(|e| e.into_inner());
+        let (record, _) = self
+            .failed
+            .wait_timeout_while(record, timeout, |r| r.failures.len() < n)
+            .unwrap_or_else(|e| e.into_inner());
+        record.failures.len() >= n
+    }
+
+    /// Blocks until a transfer hangs ([`Recorded::arm_hang`]), or `timeout` passes;
+    /// whether one did.
+    pub fn wait_hung(&self, timeout: Duration) -> bool {
+        let record = self.record.lock().unwrap_or_else(|e| e.into_inner());
+        let (record, _) = self
+            .failed
+            .wait_timeout_while(record, timeout, |r| !r.hung)
+            .unwrap_or_else(|e| e.into_inner());
+        record.hung
+    }
+
+    /// Lets a hung transfer return (failing as a lost device).
+    pub fn release(&self) {
+        self.record
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .released = true;
+        self.failed.notify_all();
+    }
 }
 
 impl RecordingScanner {
@@ -119,12 +176,21 @@ impl RecordingScanner {
         Self {
             inner,
             record: Arc::new(Mutex::new(Recorded::default())),
+            failed: Arc::new(Condvar::new()),
         }
     }
 
     /// The record, to read or arm while the device runs.
     pub fn record(&self) -> Arc<Mutex<Recorded>> {
         self.record.clone()
+    }
+
+    /// A way to wait for the failures it returns.
+    pub fn failures(&self) -> FailureWatch {
+        FailureWatch {
+            record: self.record.clone(),
+            failed: self.failed.clone(),
+        }
     }
 
     /// The record, locked (a poisoned lock still holds the record).
@@ -158,9 +224,23 @@ impl Scanner for RecordingScanner {
     ) -> Result<(), ScannerError> {
         {
             let mut record = self.lock();
+            if record.hang_armed {
+                record.hang_armed = false;
+                record.hung = true;
+                self.failed.notify_all();
+                let (mut record, _) = self
+                    .failed
+                    .wait_timeout_while(record, Duration::from_secs(60), |r| !r.released)
+                    .unwrap_or_else(|e| e.into_inner());
+                record.hung = false;
+                let lost = ScannerError::DeviceLost("the hung call was released".into());
+                record.lost = Some(lost.clone());
+                return Err(lost);
+            }
             if let Some(error) = record.scripted_failure(drive.len()) {
                 let at = record.drives_v.len();
                 record.failures.push((at, error.clone()));
+                self.failed.notify_all();
                 return Err(error);
             }
             record.book(drive);

@@ -1247,8 +1247,13 @@ impl Device {
         &mut self,
         frame_id: &str,
         pending: &PendingFrame,
-    ) -> SaveOutcome {
+    ) -> (SaveOutcome, Option<Stop>) {
         self.saving = Some(frame_id.to_owned());
+        // What stopped the held drive on the real-time clock (a scanner error, a
+        // shutdown): kept for the job's end, and from then on the save is waited for
+        // as on the virtual clock, the scanner no longer driven (a failed backend is
+        // not called again; a shutdown parks after the save).
+        let mut stopped: Option<Stop> = None;
         // The lateness the save adds: wall time running ahead of device time, counted
         // from the end of the first held block. The scanner paces each block to its own
         // sample clock, so at a block's end the two agree; mid-block (where the save
@@ -1261,19 +1266,25 @@ impl Device {
                 break outcome;
             }
             match self.config.clock {
-                ClockKind::Realtime => {
-                    // One block of the held drive. Only Shutdown can stop it here (a
-                    // cancel is not taken while saving), and the save is waited for
-                    // regardless; a backend error shows in the job's end.
+                ClockKind::Realtime if stopped.is_none() => {
+                    // One block of the held drive. A cancel is not taken while
+                    // saving; a shutdown or a backend error stops the drive here (the
+                    // save is waited for regardless), and the job ends with it.
                     let (drive_v, y_um) = (self.io.drive_v, self.io.y_um);
                     let n = self.io.block_room();
-                    let _ = self.open_loop(n, |_| (drive_v, f64::NAN, y_um), |_, _| {});
+                    if let Err(stop) = self.open_loop(n, |_| (drive_v, f64::NAN, y_um), |_, _| {}) {
+                        if let Stop::Hardware(e) = &stop {
+                            tracing::error!(frame = %frame_id, error = %e, "the scanner failed while the frame was being saved; the save goes on, the job fails");
+                        }
+                        stopped = Some(stop);
+                        continue;
+                    }
                     let (wall0, device0) =
                         *origin.get_or_insert_with(|| (Instant::now(), self.io.time_s()));
                     let late_s = wall0.elapsed().as_secs_f64() - (self.io.time_s() - device0);
                     worst_s = worst_s.max(late_s);
                 }
-                ClockKind::Virtual => {
+                _ => {
                     self.publisher.shared.heartbeat.beat();
                     if let Some(outcome) = pending.wait(Duration::from_millis(2)) {
                         break outcome;
@@ -1286,7 +1297,7 @@ impl Device {
         };
         self.saving = None;
         self.last_save_max_lateness_s = worst_s;
-        outcome
+        (outcome, stopped)
     }
 
     /// Stores the running job's record where handlers find it.

@@ -1166,3 +1166,81 @@ async fn a_frame_that_may_not_prescan_and_has_no_fit_is_refused_up_front() {
     );
     d.stop().await;
 }
+
+/// A device thread stuck in a scanner call (a driver that never returns) cannot hold
+/// the shutdown: the daemon waits shutdown_grace_s + 1 s for it, says so, and `run`
+/// fails (postfitd exits non-zero) instead of hanging. Before, the join ran on the
+/// runtime's blocking pool, whose drop waited without limit.
+#[tokio::test]
+async fn shutdown_with_a_device_thread_stuck_in_a_scanner_call_ends_and_says_why() {
+    use postfit::device::{RecordingScanner, SimulatedScanner};
+    let scanner = RecordingScanner::new(Box::new(
+        SimulatedScanner::new(&Default::default(), 1).unwrap(),
+    ));
+    let (record, watch) = (scanner.record(), scanner.failures());
+    record.lock().unwrap().arm_hang();
+    let dir = tempfile::tempdir().unwrap();
+    let mut raw = postfit::config::RawSettings::default();
+    raw.server.listen = "127.0.0.1:0".into();
+    raw.metrics.listen = "127.0.0.1:0".into();
+    raw.device.clock = postfit::device::ClockKind::Virtual;
+    raw.storage.data_dir = dir.path().to_path_buf();
+    raw.server.shutdown_grace_s = 0.5;
+    raw.scan.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
+    let settings = postfit::config::Settings::validate(raw).unwrap();
+    let listener = tokio::net::TcpListener::bind(settings.listen)
+        .await
+        .unwrap();
+    let addr = listener.local_addr().unwrap();
+    let shutdown = tokio_util::sync::CancellationToken::new();
+    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+    let options = postfit::daemon::RunOptions {
+        scanner: Some(postfit::daemon::ScannerOverride::new(Box::new(scanner))),
+        ..Default::default()
+    };
+    let daemon = tokio::spawn(postfit::daemon::run_with(
+        settings,
+        listener,
+        shutdown.clone(),
+        move |_| {
+            let _ = ready_tx.send(());
+        },
+        options,
+    ));
+    ready_rx.await.unwrap();
+    let mut c = pb::scanner_service_client::ScannerServiceClient::connect(format!("http://{addr}"))
+        .await
+        .unwrap();
+    // The frame's first transfer hangs.
+    c.start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap();
+    let hung = {
+        let watch = watch.clone();
+        tokio::task::spawn_blocking(move || watch.wait_hung(common::JOB_TIMEOUT))
+            .await
+            .unwrap()
+    };
+    assert!(hung, "the backend call hung");
+    let asked = std::time::Instant::now();
+    shutdown.cancel();
+    let err = tokio::time::timeout(common::JOB_TIMEOUT, daemon)
+        .await
+        .expect("the shutdown ended")
+        .unwrap()
+        .expect_err("a stuck device thread is an error");
+    let _ = std::io::Write::write_fmt(
+        &mut std::io::stderr().lock(),
+        format_args!(
+            "shutdown with a stuck device thread: returned {:.2} s after the signal (grace 0.5 s + 1 s)\n",
+            asked.elapsed().as_secs_f64()
+        ),
+    );
+    let text = err.to_string();
+    assert!(
+        text.contains("did not stop within shutdown_grace_s + 1 s") && text.contains("stuck"),
+        "{text}"
+    );
+    // The call returns at last, and the thread with it.
+    watch.release();
+}

@@ -1117,11 +1117,16 @@ async fn browser_fifty_frames_in_one_page_keep_the_js_heap_bounded() {
         raw.scan.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
     })
     .await;
+    // 50 in the suite; more for BENCHMARKS (`POSTFIT_HEAP_FRAMES=300`).
+    let frames: u64 = std::env::var("POSTFIT_HEAP_FRAMES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(50);
     let run = run_scenario(
         &web,
         d.addr,
         "heap",
-        serde_json::json!({ "frames": 50, "snapshot": std::env::var("POSTFIT_HEAP_SNAPSHOT").is_ok() }),
+        serde_json::json!({ "frames": frames, "snapshot": std::env::var("POSTFIT_HEAP_SNAPSHOT").is_ok() }),
         no_steps,
     )
     .await;
@@ -1130,7 +1135,7 @@ async fn browser_fifty_frames_in_one_page_keep_the_js_heap_bounded() {
     let (after5, after50) = (bytes(0), bytes(heap.len() - 1));
     let _ = writeln!(
         std::io::stderr().lock(),
-        "dashboard: JS heap after 5 frames {:.2} MB, after 50 {:.2} MB ({heap:?})",
+        "dashboard: JS heap after 5 frames {:.2} MB, after {frames} {:.2} MB ({heap:?})",
         after5 / 1e6,
         after50 / 1e6
     );
@@ -1139,11 +1144,15 @@ async fn browser_fifty_frames_in_one_page_keep_the_js_heap_bounded() {
     // message of a stream alive until the stream ends, it grew by 13 MB).
     assert!(
         after50 < after5 + 1e6,
-        "the heap grew from {after5} to {after50} bytes over 45 frames"
+        "the heap grew from {after5} to {after50} bytes over {} frames",
+        frames - 5
     );
     // The gallery's second page: the 12 frames before the newest 12, and back.
     let gallery = &run.result["gallery"];
-    let want: Vec<String> = (27..=38).rev().map(|n| format!("frame-{n:06}")).collect();
+    let want: Vec<String> = (frames - 23..=frames - 12)
+        .rev()
+        .map(|n| format!("frame-{n:06}"))
+        .collect();
     assert_eq!(gallery["second_page"], serde_json::json!(want), "{gallery}");
     assert_eq!(gallery["back_on_first"], true, "{gallery}");
     d.stop().await;

@@ -460,3 +460,70 @@ async fn an_unstable_prescan_pid_is_refused_when_the_device_starts() {
     assert!(text.starts_with("device.prescan_pid: "), "{text}");
     assert!(text.contains("unstable"), "{text}");
 }
+
+/// On the real-time clock the scanner's drive is held, block by block, while a frame
+/// is saved. A scanner error then (here a tripped limit, the backend's answer to a
+/// held block) is kept: the job fails naming it, the scanner faults and is parked,
+/// and the frame, saved all the same, is listed. Before, the error was dropped, the
+/// hold spun unpaced until the save ended, and the job ended DONE.
+#[tokio::test]
+async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the_job_and_parks() {
+    use crate::common::{JOB_TIMEOUT, SyncGate};
+    let gate = Arc::new(SyncGate::default());
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(FrameStore::open_with(dir.path(), gate.clone()).unwrap());
+    let scanner = recording();
+    let (record, failures) = (scanner.record(), scanner.failures());
+    let shutdown = CancellationToken::new();
+    let mut config = config();
+    config.clock = ClockKind::Realtime;
+    // Open loop: no prescan, 6 lines at 10 lines/s of real time.
+    config.settings.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
+    let (handle, thread) =
+        device::spawn(Box::new(scanner), config, store.clone(), shutdown.clone()).unwrap();
+    let mut events = handle.events();
+    let job = handle.request(Command::StartFrame).await.unwrap();
+
+    // The frame's files are held at their first sync: the drive is being held.
+    let held = {
+        let gate = gate.clone();
+        tokio::task::spawn_blocking(move || gate.wait_held(JOB_TIMEOUT))
+            .await
+            .unwrap()
+    };
+    assert!(held, "the save reached its first sync");
+    assert_eq!(handle.status().job.as_ref().unwrap().phase, Phase::Saving);
+    // The next held block trips a limit; then the save is let through.
+    record.lock().unwrap().arm(Script {
+        after_open_loop_samples: 1,
+        error: ScannerError::LimitHit("end stop (test)".into()),
+    });
+    let failed = tokio::task::spawn_blocking(move || failures.wait(1, JOB_TIMEOUT))
+        .await
+        .unwrap();
+    assert!(failed, "a held block met the armed failure");
+    gate.open();
+
+    let (_, end) = follow(&mut events, &job.id).await;
+    let ended = end.status.job.clone().unwrap();
+    assert_eq!(ended.state, JobState::Failed, "{ended:?}");
+    let error = ended.error.clone().unwrap_or_default();
+    assert!(error.contains("limit hit: end stop (test)"), "{error}");
+    let fault = end.status.fault.clone().expect("a fault");
+    assert_eq!(fault.severity, Severity::Error);
+    assert_eq!(end.status.state, ScannerState::Fault);
+    // Parked: the last drive written is the rest drive.
+    let last = *record.lock().unwrap().drives_v.last().unwrap();
+    assert!(last.abs() < 1e-9, "parked at {last} V");
+    // The frame was saved and is listed.
+    let index = handle.frame_index();
+    assert_eq!(index.len(), 1);
+    assert!(index.get("frame-000001").is_some());
+    shutdown.cancel();
+    drop(handle);
+    tokio::task::spawn_blocking(move || thread.join())
+        .await
+        .unwrap()
+        .unwrap();
+    drop(store);
+}

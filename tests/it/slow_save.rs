@@ -7,73 +7,15 @@
 //! with the frame id) is published only after the frame is under its final name.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
-use std::time::Duration;
 
 use tonic::Code;
 
 use crate::common;
 
-use common::{JOB_TIMEOUT, TestDaemon, small, start_watched};
-use postfit::acquisition::{Durability, OsDurability};
+use common::{JOB_TIMEOUT, SyncGate as Gate, TestDaemon, small, start_watched};
 use postfit::api::pb;
-
-/// Holds every sync of a file in a frame's temporary directory until opened; other
-/// syncs (the fit, directories) pass.
-#[derive(Debug, Default)]
-struct Gate {
-    /// (syncs that reached the gate, open).
-    state: Mutex<(u32, bool)>,
-    changed: Condvar,
-}
-
-impl Gate {
-    /// Whether `path` is a file being written into a frame's temporary directory.
-    fn holds(path: &Path) -> bool {
-        path.parent()
-            .and_then(Path::file_name)
-            .and_then(|n| n.to_str())
-            .is_some_and(|n| n.starts_with(".tmp-frame-"))
-    }
-
-    /// Waits (bounded) until a sync is held at the gate.
-    fn wait_held(&self, timeout: Duration) -> bool {
-        let state = self.state.lock().unwrap();
-        let (state, _) = self
-            .changed
-            .wait_timeout_while(state, timeout, |(held, _)| *held == 0)
-            .unwrap();
-        state.0 > 0
-    }
-
-    fn open(&self) {
-        self.state.lock().unwrap().1 = true;
-        self.changed.notify_all();
-    }
-}
-
-impl Durability for Gate {
-    fn sync_file(&self, file: &std::fs::File, path: &Path) -> std::io::Result<()> {
-        if Self::holds(path) {
-            let mut state = self.state.lock().unwrap();
-            state.0 += 1;
-            self.changed.notify_all();
-            // Bounded: a test that never opens fails instead of hanging.
-            let (state, timeout) = self
-                .changed
-                .wait_timeout_while(state, JOB_TIMEOUT, |(_, open)| !*open)
-                .unwrap();
-            drop(state);
-            assert!(!timeout.timed_out(), "the test never opened the gate");
-        }
-        OsDurability.sync_file(file, path)
-    }
-
-    fn sync_dir(&self, dir: &Path) -> std::io::Result<()> {
-        OsDurability.sync_dir(dir)
-    }
-}
 
 fn frame_dir(data_dir: &Path, id: &str) -> PathBuf {
     data_dir.join("frames").join(id)
@@ -84,6 +26,7 @@ async fn a_held_save_publishes_job_ended_only_once_durable_and_the_device_keeps_
     let gate = Arc::new(Gate::default());
     let options = postfit::daemon::RunOptions {
         durability: Some(gate.clone()),
+        ..Default::default()
     };
     let d = TestDaemon::start_with(options, small).await;
     let mut c = d.scanner().await;

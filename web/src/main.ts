@@ -787,6 +787,9 @@ function onEvent(ev: StatusEvent): void {
   if (job && job.kind === JobKind.FRAME && jobRunning(s) && s?.state === ScannerState.SCANNING) void watchFrame(job.id);
   switch (ev.kind) {
     case EventKind.FRAME_COMPLETED:
+      // The browser keeps a timing entry for every call (up to 250 a page), which the
+      // page never reads: dropped, so a page left open keeps a flat heap.
+      performance.clearResourceTimings();
       void refreshFrames();
       // What the preview quotes changed: a frame measured here, the noise of its prescan.
       void settingsForm?.showPreview();

@@ -106,6 +106,7 @@ pub async fn run(config: &SlowDiskConfig, progress: &dyn Fn(&str)) -> Result<Vec
         durability: Some(Arc::new(SlowDurability {
             delay: Duration::from_millis(config.sync_delay_ms),
         })),
+        ..Default::default()
     };
     let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
     let daemon = tokio::spawn(postfit::daemon::run_with(

@@ -305,3 +305,59 @@ pub fn store_copies(
         std::fs::write(dir.join(format!("{id}.json")), meta.to_string()).expect("metadata");
     }
 }
+
+/// Holds every sync of a file in a frame's temporary directory until opened; other
+/// syncs (the fit, directories) pass.
+#[derive(Debug, Default)]
+pub struct SyncGate {
+    /// (syncs that reached the gate, open).
+    state: std::sync::Mutex<(u32, bool)>,
+    changed: std::sync::Condvar,
+}
+
+impl SyncGate {
+    /// Whether `path` is a file being written into a frame's temporary directory.
+    fn holds(path: &Path) -> bool {
+        path.parent()
+            .and_then(Path::file_name)
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with(".tmp-frame-"))
+    }
+
+    /// Waits (bounded) until a sync is held at the gate.
+    pub fn wait_held(&self, timeout: std::time::Duration) -> bool {
+        let state = self.state.lock().unwrap();
+        let (state, _) = self
+            .changed
+            .wait_timeout_while(state, timeout, |(held, _)| *held == 0)
+            .unwrap();
+        state.0 > 0
+    }
+
+    pub fn open(&self) {
+        self.state.lock().unwrap().1 = true;
+        self.changed.notify_all();
+    }
+}
+
+impl postfit::acquisition::Durability for SyncGate {
+    fn sync_file(&self, file: &std::fs::File, path: &Path) -> std::io::Result<()> {
+        if Self::holds(path) {
+            let mut state = self.state.lock().unwrap();
+            state.0 += 1;
+            self.changed.notify_all();
+            // Bounded: a test that never opens fails instead of hanging.
+            let (state, timeout) = self
+                .changed
+                .wait_timeout_while(state, JOB_TIMEOUT, |(_, open)| !*open)
+                .unwrap();
+            drop(state);
+            assert!(!timeout.timed_out(), "the test never opened the gate");
+        }
+        postfit::acquisition::OsDurability.sync_file(file, path)
+    }
+
+    fn sync_dir(&self, dir: &Path) -> std::io::Result<()> {
+        postfit::acquisition::OsDurability.sync_dir(dir)
+    }
+}
