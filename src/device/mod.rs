@@ -43,7 +43,8 @@ pub use phase::{Phase, PhaseKind, PhaseTrigger, UnknownPhase};
 pub use publish::FrameInProgress;
 pub use recording::{FailureWatch, Recorded, RecordingScanner, Script};
 pub use scanner::{
-    DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimFault, SimulatorControl,
+    DeviceInfo, DriveSample, InvalidDeviceInfo, Reading, Scanner, ScannerError, SimFault,
+    SimulatorControl,
 };
 pub use settings::{DeviceSettings, FaultSettings, PrescanFailure};
 pub use simulator::SimulatedScanner;

@@ -128,6 +128,8 @@ pub struct RecordingScanner {
     record: Arc<Mutex<Recorded>>,
     /// Told of every failure returned.
     failed: Arc<Condvar>,
+    /// What it reports instead of `inner`'s DeviceInfo, if set.
+    info: Option<DeviceInfo>,
 }
 
 /// Waits for the recording scanner's failures, from another thread.
@@ -177,7 +179,16 @@ impl RecordingScanner {
             inner,
             record: Arc::new(Mutex::new(Recorded::default())),
             failed: Arc::new(Condvar::new()),
+            info: None,
         }
+    }
+
+    /// Reports `info` instead of the wrapped scanner's (a backend that describes
+    /// itself wrongly).
+    #[must_use]
+    pub fn with_info(mut self, info: DeviceInfo) -> Self {
+        self.info = Some(info);
+        self
     }
 
     /// The record, to read or arm while the device runs.
@@ -201,7 +212,7 @@ impl RecordingScanner {
 
 impl Scanner for RecordingScanner {
     fn info(&self) -> DeviceInfo {
-        self.inner.info()
+        self.info.clone().unwrap_or_else(|| self.inner.info())
     }
 
     fn set_sensor(&mut self, on: bool) -> Result<(), ScannerError> {

@@ -43,6 +43,92 @@ pub struct DeviceInfo {
     pub closed_loop: bool,
 }
 
+/// A backend's [`DeviceInfo`] that the device cannot work with: each bad field, named.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("the {kind:?} backend reports a DeviceInfo the device cannot use: {}", problems.join("; "))]
+pub struct InvalidDeviceInfo {
+    /// The backend's `kind`.
+    pub kind: String,
+    /// One sentence per bad field, each starting with the field's name.
+    pub problems: Vec<String>,
+}
+
+impl DeviceInfo {
+    /// Checks what the device relies on: a positive sample rate, a drive range and
+    /// strokes in order, figures that are numbers (0 where unknown, never negative),
+    /// and block bounds of at least one sample with the least at most the most.
+    ///
+    /// # Errors
+    /// [`InvalidDeviceInfo`] naming every bad field.
+    pub fn validate(&self) -> Result<(), InvalidDeviceInfo> {
+        let mut problems = Vec::new();
+        let mut bad = |field: &str, why: String| problems.push(format!("{field} {why}"));
+        if self.kind.trim().is_empty() {
+            bad("kind", "is empty: a backend names itself".into());
+        }
+        if !(self.sample_rate_hz.is_finite() && self.sample_rate_hz > 0.0) {
+            bad(
+                "sample_rate_hz",
+                format!("= {}: not a positive rate", self.sample_rate_hz),
+            );
+        }
+        let finite = |v: f64| v.is_finite();
+        if !(finite(self.drive_min_v)
+            && finite(self.drive_max_v)
+            && self.drive_min_v < self.drive_max_v)
+        {
+            bad(
+                "drive_min_v",
+                format!(
+                    "= {} and drive_max_v = {}: not a drive range (both numbers, the least below the most)",
+                    self.drive_min_v, self.drive_max_v
+                ),
+            );
+        }
+        for (field, (lo, hi)) in [
+            ("stroke_um", self.stroke_um),
+            ("y_stroke_um", self.y_stroke_um),
+        ] {
+            if !(finite(lo) && finite(hi) && lo <= hi) {
+                bad(field, format!("= ({lo}, {hi}): not a range, lowest first"));
+            }
+        }
+        for (field, v) in [
+            ("resonance_hz", self.resonance_hz),
+            ("damping", self.damping),
+            ("gain_um_per_v", self.gain_um_per_v),
+            ("sensor_bandwidth_hz", self.sensor_bandwidth_hz),
+        ] {
+            if !(finite(v) && v >= 0.0) {
+                bad(field, format!("= {v}: give a figure ≥ 0 (0 when unknown)"));
+            }
+        }
+        if self.min_block_samples == 0 {
+            bad(
+                "min_block_samples",
+                "= 0: a transfer carries at least one sample".into(),
+            );
+        }
+        if self.max_block_samples < self.min_block_samples.max(1) {
+            bad(
+                "max_block_samples",
+                format!(
+                    "= {} is below min_block_samples = {}",
+                    self.max_block_samples, self.min_block_samples
+                ),
+            );
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(InvalidDeviceInfo {
+                kind: self.kind.clone(),
+                problems,
+            })
+        }
+    }
+}
+
 /// One sample written: the x drive and the y position it is taken at.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DriveSample {
@@ -183,4 +269,162 @@ pub trait SimulatorControl {
     fn set_clock(&mut self, clock: super::ClockKind, pace_samples: usize);
     /// Its seed, parameters and drift switch, for a frame's record.
     fn setup(&self) -> crate::records::SimulatorSetup;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn good() -> DeviceInfo {
+        DeviceInfo {
+            kind: "test".into(),
+            sample_rate_hz: 1e5,
+            drive_min_v: 0.0,
+            drive_max_v: 150.0,
+            stroke_um: (0.0, 25.0),
+            y_stroke_um: (-10.0, 10.0),
+            resonance_hz: 2000.0,
+            damping: 0.05,
+            gain_um_per_v: 0.19,
+            sensor_bandwidth_hz: 2e4,
+            min_block_samples: 1,
+            max_block_samples: 10_000,
+            closed_loop: true,
+        }
+    }
+
+    #[test]
+    fn a_device_info_is_checked_field_by_field_and_every_bad_one_is_named() {
+        assert_eq!(good().validate(), Ok(()));
+        // Unknown dynamics (0) are allowed.
+        let unknown = DeviceInfo {
+            resonance_hz: 0.0,
+            damping: 0.0,
+            gain_um_per_v: 0.0,
+            sensor_bandwidth_hz: 0.0,
+            stroke_um: (0.0, 0.0),
+            ..good()
+        };
+        assert_eq!(unknown.validate(), Ok(()));
+        let table: Vec<(DeviceInfo, &str)> = vec![
+            (
+                DeviceInfo {
+                    kind: " ".into(),
+                    ..good()
+                },
+                "kind is empty",
+            ),
+            (
+                DeviceInfo {
+                    sample_rate_hz: 0.0,
+                    ..good()
+                },
+                "sample_rate_hz = 0: not a positive rate",
+            ),
+            (
+                DeviceInfo {
+                    sample_rate_hz: f64::NAN,
+                    ..good()
+                },
+                "sample_rate_hz = NaN",
+            ),
+            (
+                DeviceInfo {
+                    sample_rate_hz: -1.0,
+                    ..good()
+                },
+                "sample_rate_hz = -1",
+            ),
+            (
+                DeviceInfo {
+                    drive_min_v: 10.0,
+                    drive_max_v: 5.0,
+                    ..good()
+                },
+                "drive_min_v = 10 and drive_max_v = 5",
+            ),
+            (
+                DeviceInfo {
+                    drive_max_v: f64::INFINITY,
+                    ..good()
+                },
+                "drive_max_v = inf",
+            ),
+            (
+                DeviceInfo {
+                    stroke_um: (5.0, 1.0),
+                    ..good()
+                },
+                "stroke_um = (5, 1)",
+            ),
+            (
+                DeviceInfo {
+                    y_stroke_um: (f64::NAN, 1.0),
+                    ..good()
+                },
+                "y_stroke_um = (NaN, 1)",
+            ),
+            (
+                DeviceInfo {
+                    resonance_hz: -1.0,
+                    ..good()
+                },
+                "resonance_hz = -1",
+            ),
+            (
+                DeviceInfo {
+                    damping: f64::NAN,
+                    ..good()
+                },
+                "damping = NaN",
+            ),
+            (
+                DeviceInfo {
+                    gain_um_per_v: -0.1,
+                    ..good()
+                },
+                "gain_um_per_v = -0.1",
+            ),
+            (
+                DeviceInfo {
+                    sensor_bandwidth_hz: f64::NEG_INFINITY,
+                    ..good()
+                },
+                "sensor_bandwidth_hz = -inf",
+            ),
+            (
+                DeviceInfo {
+                    min_block_samples: 0,
+                    ..good()
+                },
+                "min_block_samples = 0",
+            ),
+            (
+                DeviceInfo {
+                    min_block_samples: 64,
+                    max_block_samples: 32,
+                    ..good()
+                },
+                "max_block_samples = 32 is below min_block_samples = 64",
+            ),
+        ];
+        for (info, says) in table {
+            let e = info.validate().expect_err(says);
+            assert_eq!(e.problems.len(), 1, "{e}");
+            assert!(e.to_string().contains(says), "{e} (want {says:?})");
+            assert!(
+                e.to_string().starts_with("the \"test\" backend") || info.kind.trim().is_empty(),
+                "{e}"
+            );
+        }
+        // Several at once: each named.
+        let many = DeviceInfo {
+            sample_rate_hz: 0.0,
+            min_block_samples: 0,
+            max_block_samples: 0,
+            ..good()
+        };
+        let e = many.validate().unwrap_err();
+        assert_eq!(e.problems.len(), 3, "{e}");
+    }
 }

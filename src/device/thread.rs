@@ -314,6 +314,9 @@ pub enum SpawnError {
     /// The prescan PID would not close a stable loop on this scanner.
     #[error("device.prescan_pid: {0}")]
     UnstablePid(stability::StabilityError),
+    /// The backend's DeviceInfo cannot be used.
+    #[error(transparent)]
+    DeviceInfo(#[from] super::scanner::InvalidDeviceInfo),
     /// The configuration asks what this backend cannot do.
     #[error("{key}: {message}")]
     Unsupported {
@@ -398,10 +401,13 @@ pub fn spawn(
     store: Arc<FrameStore>,
     shutdown: CancellationToken,
 ) -> Result<(DeviceHandle, DeviceThread), SpawnError> {
+    // The backend's own account, checked before anything relies on it (a sample rate
+    // of 0 would make every duration infinite; block bounds out of order would panic).
+    let info = scanner.info();
+    info.validate()?;
     let index = Arc::new(FrameIndex::scan(&store).map_err(std::io::Error::other)?);
     let (writer, writer_thread) = crate::acquisition::writer::spawn(store.clone(), index.clone())?;
     let (tx, rx) = std::sync::mpsc::sync_channel(256);
-    let info = scanner.info();
     let simulator = match scanner.simulator() {
         Some(sim) => {
             sim.set_clock(config.clock, config.block_samples);

@@ -527,3 +527,37 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
         .unwrap();
     drop(store);
 }
+
+/// A backend whose DeviceInfo cannot be used is refused at start, naming each bad
+/// field, before anything relies on it: block bounds out of order used to panic in
+/// `Io::new`, and a sample rate of 0 made every duration infinite.
+#[test]
+fn a_backend_that_describes_itself_wrongly_is_refused_at_start_naming_the_fields() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(FrameStore::open(dir.path()).unwrap());
+    let sim = SimulatedScanner::new(&ScannerParams::default(), 3).unwrap();
+    let info = device::DeviceInfo {
+        sample_rate_hz: 0.0,
+        min_block_samples: 512,
+        max_block_samples: 64,
+        ..postfit::device::Scanner::info(&sim)
+    };
+    let scanner = RecordingScanner::new(Box::new(sim)).with_info(info);
+    let Err(e) = device::spawn(Box::new(scanner), config(), store, CancellationToken::new()) else {
+        panic!("a backend with a sample rate of 0 was started");
+    };
+    let SpawnError::DeviceInfo(e) = &e else {
+        panic!("not a DeviceInfo refusal: {e}");
+    };
+    assert_eq!(e.kind, "simulator");
+    assert_eq!(e.problems.len(), 2, "{e}");
+    let text = e.to_string();
+    assert!(
+        text.contains("sample_rate_hz = 0: not a positive rate"),
+        "{text}"
+    );
+    assert!(
+        text.contains("max_block_samples = 64 is below min_block_samples = 512"),
+        "{text}"
+    );
+}
