@@ -579,6 +579,14 @@ impl Settings {
                 ),
             ));
         }
+        let deadline = raw.device.call_deadline_s;
+        let least = (2.0 * raw.device.block_ms * 1e-3).max(0.1);
+        if !(deadline.is_finite() && deadline >= least && deadline <= 600.0) {
+            return Err(invalid(
+                "device.call_deadline_s",
+                format!("= {deadline}: give {least} s (two blocks, at least 0.1 s) to 600 s"),
+            ));
+        }
         if !(raw.device.block_ms.is_finite() && (0.1..=1000.0).contains(&raw.device.block_ms)) {
             return Err(invalid("device.block_ms", "must be 0.1 to 1000 ms".into()));
         }

@@ -562,6 +562,7 @@ fn start_device(
         max_message_bytes: crate::api::MESSAGE_PIXEL_BYTES,
         faults: raw.faults.clone(),
         prescan_pid: raw.device.prescan_schedule(),
+        call_deadline: Duration::from_secs_f64(raw.device.call_deadline_s),
     };
     let (handle, thread) = device::spawn(scanner, config, store, device_shutdown)?;
     Ok(Started {

@@ -23,6 +23,7 @@ impl From<DeviceError> for Status {
             DeviceError::NotVirtualClock => Code::FailedPrecondition,
             DeviceError::Argument { .. } => Code::InvalidArgument,
             DeviceError::Unavailable => Code::Unavailable,
+            DeviceError::Stalled(_) => Code::Unavailable,
         };
         Status::new(code, e.to_string())
     }

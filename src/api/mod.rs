@@ -241,18 +241,37 @@ async fn watch_health(
 ) {
     let mut status = device.watch_status();
     let mut faulted = false;
+    let mut stalled = false;
+    // A stuck device thread publishes nothing: its heartbeat is looked at a few times
+    // per deadline, and the stall told to every status reader when it begins.
+    let mut look =
+        tokio::time::interval((device.call_deadline() / 4).max(Duration::from_millis(50)));
+    look.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
-        let now = status
-            .borrow_and_update()
-            .fault
-            .as_ref()
-            .is_some_and(|f| f.severity >= crate::device::Severity::Error);
+        let stall = device.stalled();
+        if stall.is_some() != stalled {
+            stalled = stall.is_some();
+            match &stall {
+                Some(why) => {
+                    tracing::error!(reason = %why, "the device thread is stuck");
+                    device.publish_stall();
+                }
+                None => tracing::warn!("the device thread answers again after a stall"),
+            }
+        }
+        let now = stalled
+            || status
+                .borrow_and_update()
+                .fault
+                .as_ref()
+                .is_some_and(|f| f.severity >= crate::device::Severity::Error);
         if now != faulted {
             faulted = now;
             set_health(&health, !faulted).await;
         }
         tokio::select! {
             changed = status.changed() => if changed.is_err() { break },
+            _ = look.tick() => {}
             () = shutdown.cancelled() => break,
         }
     }

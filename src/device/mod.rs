@@ -457,4 +457,8 @@ pub enum DeviceError {
     /// The device thread is gone.
     #[error("the device thread is not running")]
     Unavailable,
+    /// The device thread has not shown it is alive past `device.call_deadline_s`:
+    /// stuck, most likely in a call to the scanner backend.
+    #[error("{0}")]
+    Stalled(String),
 }

@@ -89,6 +89,11 @@ pub struct DeviceSettings {
     /// stops the start. Left out (the default), previews quote only this daemon's
     /// own frames.
     pub envelope_map: Option<std::path::PathBuf>,
+    /// How long the device thread may go without a sign of life (it shows one between
+    /// blocks and every 50 ms while idle) before it is taken as stuck in a call to the
+    /// scanner backend, s: its status then shows a CRITICAL fault, health goes
+    /// NOT_SERVING and commands are refused, while GetStatus and the streams go on.
+    pub call_deadline_s: f64,
 }
 
 impl DeviceSettings {
@@ -117,6 +122,7 @@ impl Default for DeviceSettings {
             prescan_pid: None,
             prescan_pid_schedule: postfit_core::control::pid::DEFAULT_SCHEDULE.to_vec(),
             envelope_map: None,
+            call_deadline_s: 5.0,
         }
     }
 }

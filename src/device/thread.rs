@@ -80,6 +80,10 @@ pub struct DeviceConfig {
     /// The prescan's (and the approach's and closed-loop frames') PID over the line
     /// rate, every point checked for stability against the scanner at start.
     pub prescan_pid: PidSchedule,
+    /// How long the device thread may go without showing it is alive (between
+    /// blocks, while idle) before it is taken as stuck in a scanner call: its status
+    /// then shows a CRITICAL fault and commands are refused (`device.call_deadline_s`).
+    pub call_deadline: Duration,
 }
 
 impl Default for DeviceConfig {
@@ -101,6 +105,7 @@ impl Default for DeviceConfig {
             max_message_bytes: 96 << 20,
             faults: FaultSettings::default(),
             prescan_pid: PidSchedule::default(),
+            call_deadline: Duration::from_secs(2),
         }
     }
 }
@@ -176,9 +181,24 @@ pub struct DeviceHandle {
     index: Arc<FrameIndex>,
     /// Whether the device is a simulator.
     simulator: bool,
+    /// The heartbeat's age past which the thread is taken as stuck.
+    call_deadline: Duration,
 }
 
 impl DeviceHandle {
+    /// Why the device thread is taken as stuck, when its heartbeat is older than
+    /// `device.call_deadline_s` and it has not ended.
+    pub fn stalled(&self) -> Option<String> {
+        let age = self.heartbeat_age();
+        (age > self.call_deadline && !self.shared.stopped.is_cancelled()).then(|| {
+            format!(
+                "the device thread has not answered for {:.1} s (device.call_deadline_s = {}): it is stuck, most likely in a call to the scanner backend, and the scanner may not be parked; make the hardware safe, then restart postfitd",
+                age.as_secs_f64(),
+                self.call_deadline.as_secs_f64()
+            )
+        })
+    }
+
     /// Sends a command built around a fresh oneshot and awaits the answer.
     ///
     /// # Errors
@@ -188,6 +208,9 @@ impl DeviceHandle {
         &self,
         make: impl FnOnce(oneshot::Sender<Result<T, DeviceError>>) -> Command,
     ) -> Result<T, DeviceError> {
+        if let Some(why) = self.stalled() {
+            return Err(DeviceError::Stalled(why));
+        }
         let (tx, rx) = oneshot::channel();
         match self.commands.try_send(make(tx)) {
             Ok(()) => {}
@@ -195,7 +218,19 @@ impl DeviceHandle {
                 return Err(DeviceError::Unavailable);
             }
         }
-        rx.await.map_err(|_| DeviceError::Unavailable)?
+        // Answered between two blocks when the thread is alive; a thread that sticks
+        // meanwhile is said so once past its deadline, not waited for without end.
+        let mut rx = rx;
+        loop {
+            match tokio::time::timeout(self.call_deadline, &mut rx).await {
+                Ok(answer) => return answer.map_err(|_| DeviceError::Unavailable)?,
+                Err(_) => {
+                    if let Some(why) = self.stalled() {
+                        return Err(DeviceError::Stalled(why));
+                    }
+                }
+            }
+        }
     }
 
     /// Time since the device thread last showed it was alive (between blocks, while it
@@ -211,9 +246,32 @@ impl DeviceHandle {
         self.shared.stopped.clone().cancelled_owned()
     }
 
-    /// The latest status.
+    /// The latest status; while the thread is stuck ([`DeviceHandle::stalled`]), in
+    /// FAULT with a CRITICAL fault that says so (the thread cannot publish it).
     pub fn status(&self) -> Arc<StatusSnapshot> {
-        self.status.borrow().clone()
+        let status = self.status.borrow().clone();
+        match self.stalled() {
+            Some(why) => Arc::new(stalled_status(&status, why)),
+            None => status,
+        }
+    }
+
+    /// Tells every status reader that the thread is stuck: a FAULT event with
+    /// [`DeviceHandle::status`]'s snapshot. For the daemon's watcher, once a stall
+    /// begins.
+    pub fn publish_stall(&self) {
+        if self.stalled().is_some() {
+            let _ = self.events.send(DeviceEvent {
+                kind: EventKind::Fault,
+                status: self.status(),
+                frame_id: None,
+            });
+        }
+    }
+
+    /// The deadline past which the thread is taken as stuck.
+    pub fn call_deadline(&self) -> Duration {
+        self.call_deadline
     }
 
     /// A receiver of the latest status.
@@ -302,6 +360,20 @@ impl DeviceThread {
         let written = self.writer.join();
         let drive = drive?;
         written.map(|()| drive)
+    }
+}
+
+/// `status` with the stall said: FAULT, a CRITICAL fault naming why.
+fn stalled_status(status: &StatusSnapshot, why: String) -> StatusSnapshot {
+    StatusSnapshot {
+        state: ScannerState::Fault,
+        fault: Some(super::Fault {
+            severity: Severity::Critical,
+            reason: why,
+            at_device_s: status.device_time_s,
+            job_id: status.job.as_ref().map(|j| j.id.clone()),
+        }),
+        ..status.clone()
     }
 }
 
@@ -451,6 +523,7 @@ pub fn spawn(
         store,
         index,
         simulator,
+        call_deadline: config.call_deadline,
     };
     let publisher = Publisher {
         status: status_tx,

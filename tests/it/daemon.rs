@@ -1244,3 +1244,135 @@ async fn shutdown_with_a_device_thread_stuck_in_a_scanner_call_ends_and_says_why
     // The call returns at last, and the thread with it.
     watch.release();
 }
+
+/// A scanner call that hangs becomes a fault within `device.call_deadline_s`, not a
+/// hang: the status (GetStatus and the WatchStatus streams) shows a CRITICAL fault
+/// saying the device thread is stuck, health goes NOT_SERVING, a command is refused
+/// with UNAVAILABLE at once, and the daemon keeps answering meanwhile.
+#[tokio::test]
+async fn a_hung_scanner_call_is_a_critical_fault_within_its_deadline_and_the_daemon_answers() {
+    use postfit::device::{RecordingScanner, SimulatedScanner};
+    let scanner = RecordingScanner::new(Box::new(
+        SimulatedScanner::new(&Default::default(), 1).unwrap(),
+    ));
+    let (record, watch) = (scanner.record(), scanner.failures());
+    record.lock().unwrap().arm_hang();
+    let dir = tempfile::tempdir().unwrap();
+    let mut raw = postfit::config::RawSettings::default();
+    raw.server.listen = "127.0.0.1:0".into();
+    raw.metrics.listen = "127.0.0.1:0".into();
+    raw.device.clock = postfit::device::ClockKind::Virtual;
+    raw.device.call_deadline_s = 0.3;
+    raw.storage.data_dir = dir.path().to_path_buf();
+    raw.scan.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
+    let settings = postfit::config::Settings::validate(raw).unwrap();
+    let listener = tokio::net::TcpListener::bind(settings.listen)
+        .await
+        .unwrap();
+    let addr = listener.local_addr().unwrap();
+    let shutdown = tokio_util::sync::CancellationToken::new();
+    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+    let options = postfit::daemon::RunOptions {
+        scanner: Some(postfit::daemon::ScannerOverride::new(Box::new(scanner))),
+        ..Default::default()
+    };
+    let daemon = tokio::spawn(postfit::daemon::run_with(
+        settings,
+        listener,
+        shutdown.clone(),
+        move |_| {
+            let _ = ready_tx.send(());
+        },
+        options,
+    ));
+    ready_rx.await.unwrap();
+    let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut c = pb::scanner_service_client::ScannerServiceClient::new(channel.clone());
+    let mut events = c
+        .watch_status(pb::WatchStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    c.start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap();
+    let hung = {
+        let watch = watch.clone();
+        tokio::task::spawn_blocking(move || watch.wait_hung(common::JOB_TIMEOUT))
+            .await
+            .unwrap()
+    };
+    assert!(hung, "the backend call hung");
+    // Every status reader is told.
+    let fault = tokio::time::timeout(common::JOB_TIMEOUT, async {
+        loop {
+            let e = events.message().await.unwrap().expect("an event");
+            if let Some(f) = e.status.and_then(|s| s.fault)
+                && f.severity == pb::FaultSeverity::Critical as i32
+            {
+                return (e.kind, f);
+            }
+        }
+    })
+    .await
+    .expect("a critical fault within the deadline");
+    assert_eq!(fault.0, pb::EventKind::Fault as i32);
+    assert!(
+        fault.1.reason.contains("has not answered"),
+        "{}",
+        fault.1.reason
+    );
+    assert!(
+        fault.1.reason.contains("device.call_deadline_s = 0.3"),
+        "{}",
+        fault.1.reason
+    );
+    // GetStatus answers, and says the same.
+    let status = c
+        .get_status(pb::GetStatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(status.state, pb::ScannerState::Fault as i32);
+    assert!(status.fault.unwrap().reason.contains("stuck"));
+    // A command is refused at once, naming why.
+    let refused = c
+        .start_frame(pb::StartFrameRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(
+        refused.code(),
+        tonic::Code::Unavailable,
+        "{}",
+        refused.message()
+    );
+    assert!(
+        refused.message().contains("has not answered"),
+        "{}",
+        refused.message()
+    );
+    // Health says the scanner is not served.
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let answer = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        answer.status,
+        tonic_health::pb::health_check_response::ServingStatus::NotServing as i32
+    );
+    // Released, the call fails as a lost device; the daemon stops (by itself on the
+    // critical fault, or at the shutdown) and the test's threads end.
+    watch.release();
+    shutdown.cancel();
+    let _ = tokio::time::timeout(common::JOB_TIMEOUT, daemon)
+        .await
+        .expect("the daemon stopped");
+}
