@@ -110,10 +110,15 @@ impl EnvelopeMap {
 
     /// What the map is, as a person reads it.
     pub fn describe(&self) -> String {
-        let short = &self.commit[..self.commit.len().min(7)];
+        let short: String = self.commit.chars().take(7).collect();
+        // The file's name, not where it lies on the server: observers see this.
+        let name = self.path.file_name().map_or_else(
+            || self.path.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
         format!(
             "{} (postfit-sim envelope, seed {}, daemon {}){}",
-            self.path.display(),
+            name,
             self.seed,
             short,
             if self.this_scanner {

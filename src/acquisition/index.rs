@@ -14,6 +14,18 @@ use std::sync::{Arc, RwLock};
 use super::store::{FrameStore, StoreError, frame_number};
 use crate::records::FrameMeta;
 
+/// Most frames one [`FrameIndex::page`] looks at.
+pub const MAX_EXAMINED: usize = 10_000;
+
+/// A page of the index.
+#[derive(Debug, Default)]
+pub struct Page {
+    /// The frames, newest first.
+    pub frames: Vec<Arc<FrameMeta>>,
+    /// The id of the frame the next page continues below; `None` on the last page.
+    pub next: Option<String>,
+}
+
 /// The metadata of every stored frame, by frame number. Shareable between threads.
 #[derive(Debug, Default)]
 pub struct FrameIndex {
@@ -101,32 +113,42 @@ impl FrameIndex {
         self.read().get(&number).cloned()
     }
 
-    /// A page of at most `size` frames, newest (highest number) first: the newest
-    /// frames for `before` = `None`, else those numbered below `before`. The second
-    /// value is whether older frames remain after the page: then the next page is the
-    /// one before the last frame's number. A frame added between two pages is newer
-    /// than every frame listed so far, so it changes no later page. Only frames that
-    /// `keep` accepts are listed (and counted for `more`).
+    /// A page of at most `size` frames that `keep` accepts, newest (highest number)
+    /// first: the newest for `before` = `None`, else those numbered below `before`.
+    /// At most [`MAX_EXAMINED`] frames are looked at: a filter that matches few of
+    /// many frames gets a short page (or none) and a way on, not a walk over the
+    /// whole index under its lock. [`Page::next`] names the frame the next page
+    /// continues below: the last one listed when more match, or the last one looked
+    /// at when the look stopped at the bound; `None` when no older frame is left. A
+    /// frame added between two pages is newer than every frame listed so far, so it
+    /// changes no later page.
     pub fn page(
         &self,
         before: Option<u64>,
         size: usize,
         keep: impl Fn(&FrameMeta) -> bool,
-    ) -> (Vec<Arc<FrameMeta>>, bool) {
+    ) -> Page {
         let frames = self.read();
         let older = match before {
             Some(number) => frames.range(..number),
             None => frames.range(..),
         };
-        let mut page: Vec<_> = older
-            .rev()
-            .filter(|(_, meta)| keep(meta))
-            .take(size.saturating_add(1))
-            .map(|(_, meta)| meta.clone())
-            .collect();
-        let more = page.len() > size;
-        page.truncate(size);
-        (page, more)
+        let mut page = Page::default();
+        for (examined, (_, meta)) in older.rev().enumerate() {
+            if examined == MAX_EXAMINED {
+                return page;
+            }
+            if keep(meta) {
+                if page.frames.len() == size {
+                    page.next = page.frames.last().map(|m| m.id.clone());
+                    return page;
+                }
+                page.frames.push(meta.clone());
+            }
+            page.next = Some(meta.id.clone());
+        }
+        page.next = None;
+        page
     }
 
     /// How many frames are indexed.
@@ -153,5 +175,79 @@ impl FrameIndex {
     /// The map for writing.
     fn write(&self) -> std::sync::RwLockWriteGuard<'_, BTreeMap<u64, Arc<FrameMeta>>> {
         self.frames.write().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use postfit_core::scan::DriveMode;
+
+    /// Frame `n`'s metadata, in `mode`.
+    fn meta(n: u64, mode: DriveMode) -> Arc<FrameMeta> {
+        let settings = postfit_core::scan::ScanSettings {
+            drive_mode: mode,
+            ..Default::default()
+        };
+        Arc::new(
+            serde_json::from_value(serde_json::json!({
+                "id": format!("frame-{n:06}"),
+                "created_at": "2026-01-01T00:00:00Z",
+                "settings": settings,
+                "prescan_id": null,
+                "started_device_s": 0.0,
+                "duration_s": 1.0,
+                "prescan_duration_s": 0.0,
+                "drift_since_previous_fit_v": null,
+                "files": [],
+                "pixels": 8,
+                "lines": 8,
+                "warnings": [],
+            }))
+            .expect("a frame's metadata"),
+        )
+    }
+
+    fn ids(page: &Page) -> Vec<&str> {
+        page.frames.iter().map(|m| m.id.as_str()).collect()
+    }
+
+    #[test]
+    fn a_page_looks_at_a_bounded_number_of_frames_and_goes_on_where_it_stopped() {
+        // Only the oldest of MAX_EXAMINED + 5 frames is open loop.
+        let index = FrameIndex::new();
+        let total = MAX_EXAMINED as u64 + 5;
+        for n in 1..=total {
+            let mode = if n == 1 {
+                DriveMode::OpenLoop
+            } else {
+                DriveMode::Postfit
+            };
+            index.insert(meta(n, mode));
+        }
+        let open = |m: &FrameMeta| m.settings.drive_mode == DriveMode::OpenLoop;
+        // The first look stops at the bound: no frame, and the next page begins below
+        // the last one looked at (frame total − MAX_EXAMINED + 1).
+        let first = index.page(None, 10, open);
+        assert!(first.frames.is_empty());
+        let stopped = total - MAX_EXAMINED as u64 + 1;
+        assert_eq!(
+            first.next.as_deref(),
+            Some(format!("frame-{stopped:06}").as_str())
+        );
+        let second = index.page(Some(stopped), 10, open);
+        assert_eq!(ids(&second), ["frame-000001"]);
+        assert_eq!(second.next, None, "the oldest: the end");
+        // Unfiltered: full pages, the next below the last listed.
+        let all = index.page(None, 3, |_| true);
+        assert_eq!(
+            ids(&all),
+            [total, total - 1, total - 2].map(|n| format!("frame-{n:06}"))
+        );
+        assert_eq!(all.next, Some(format!("frame-{:06}", total - 2)));
+        // A page that ends exactly at the oldest frame has no next.
+        let last = index.page(Some(3), 2, |_| true);
+        assert_eq!(ids(&last), ["frame-000002", "frame-000001"]);
+        assert_eq!(last.next, None);
     }
 }

@@ -910,6 +910,9 @@ pub fn settings_preview(
             error: String::new(),
         })
         .collect();
+    // A cell's learning took its seconds at the cell's line rate: as lines, it takes
+    // cell rate / previewed rate times as long here.
+    let rate = p.settings.line_rate_hz;
     let (envelope, envelope_source) = match cell {
         Some((map, cell)) => (
             cell.frames
@@ -917,7 +920,9 @@ pub fn settings_preview(
                 .map(|f| pb::ExpectedFrame {
                     label: f.label.clone(),
                     refinements: f.refinements.unwrap_or(0),
-                    overhead_pct: f.overhead_s.map_or(0.0, pct),
+                    overhead_pct: f
+                        .overhead_s
+                        .map_or(0.0, |s| pct(s * cell.line_rate_hz / rate)),
                     overhead_s: f.overhead_s.unwrap_or(0.0),
                     rms_error_nm: f.rms_error_nm,
                     noise_rms_nm: f.noise_rms_nm,
@@ -944,6 +949,7 @@ pub fn settings_preview(
         max_refinements: p.max_refinements,
         overhead_min_pct: p.overhead_min_pct,
         overhead_max_pct: p.overhead_max_pct,
+        refits: p.refits,
         sensor_noise_nm: p.noise.as_ref().map(|n| nm(n.sigma_um)),
         sensor_noise_prescan_id: p
             .noise

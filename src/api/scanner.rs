@@ -407,21 +407,22 @@ impl ScannerService for ScannerApi {
         request: Request<pb::PreviewScanSettingsRequest>,
     ) -> Result<Response<pb::ScanSettingsPreview>, Status> {
         let patch = convert::settings_patch(request.into_inner().settings.unwrap_or_default())?;
-        let preview = self
-            .device
-            .request(|reply| Command::PreviewSettings(patch, reply))
-            .await
-            .map_err(|e| match e {
-                // As UpdateScanSettings names it.
-                crate::device::DeviceError::Setting(e) => {
-                    Status::invalid_argument(format!("settings.{e}"))
-                }
-                other => Status::from(other),
-            })?;
+        let preview = self.device.preview_settings(&patch).map_err(|e| match e {
+            // As UpdateScanSettings names it.
+            crate::device::DeviceError::Setting(e) => {
+                Status::invalid_argument(format!("settings.{e}"))
+            }
+            other => Status::from(other),
+        })?;
         let next = &preview.settings;
-        let (here, _) = self.device.frame_index().page(None, 3, |meta| {
-            meta.settings.drive_mode == next.drive_mode && meta.settings.same_line_as(next)
-        });
+        // The newest three at this line among the newest MAX_EXAMINED frames.
+        let here = self
+            .device
+            .frame_index()
+            .page(None, 3, |meta| {
+                meta.settings.drive_mode == next.drive_mode && meta.settings.same_line_as(next)
+            })
+            .frames;
         let cell = self.envelope.as_deref().and_then(|map| {
             Some((
                 map,
@@ -653,15 +654,17 @@ impl ScannerService for ScannerApi {
         let keep = pages::Filter::of(&r)?;
         let store = self.device.store().clone();
         blocking(move || Ok(store.check_usable()?)).await?;
-        let (page, more) = self
+        let page = self
             .device
             .frame_index()
             .page(before, size, |meta| keep.keeps(meta));
-        let next_page_token = match page.last() {
-            Some(last) if more => pages::next_page_token(&last.id),
-            _ => String::new(),
-        };
+        let next_page_token = page
+            .next
+            .as_deref()
+            .map(pages::next_page_token)
+            .unwrap_or_default();
         let frames = page
+            .frames
             .iter()
             .map(|meta| convert::listed_frame(meta))
             .collect();

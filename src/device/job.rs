@@ -194,23 +194,7 @@ impl Device {
 
     /// Whether a frame must first refit, by policy and lock.
     pub(super) fn needs_refit(&self) -> bool {
-        let Some(fit) = &self.fit else {
-            return self.settings.refit_policy != RefitPolicy::Never;
-        };
-        if fit.locked {
-            return false;
-        }
-        if !fit.settings.same_line_as(&self.settings) {
-            return self.settings.refit_policy != RefitPolicy::Never;
-        }
-        match self.settings.refit_policy {
-            RefitPolicy::BeforeEveryFrame => true,
-            RefitPolicy::Never => false,
-            RefitPolicy::IfOlderThan => {
-                fit.restored
-                    || self.io.time_s() - fit.created_device_s > self.settings.refit_max_age_s
-            }
-        }
+        refit_needed(self.fit.as_ref(), &self.settings, self.io.time_s())
     }
 
     /// Hands the frame to the writer and holds the scanner until it is durable (see
@@ -320,5 +304,30 @@ fn gsf_channel(
         title: title.to_owned(),
         extra: extra.to_vec(),
         data_m,
+    }
+}
+
+/// Whether a frame at `settings` must first refit (prescan, fit, refine), with `fit`
+/// in force at device time `now_s`: by the refit policy and the fit's lock.
+pub(super) fn refit_needed(
+    fit: Option<&crate::records::FitRecord>,
+    settings: &postfit_core::scan::ScanSettings,
+    now_s: f64,
+) -> bool {
+    let Some(fit) = fit else {
+        return settings.refit_policy != RefitPolicy::Never;
+    };
+    if fit.locked {
+        return false;
+    }
+    if !fit.settings.same_line_as(settings) {
+        return settings.refit_policy != RefitPolicy::Never;
+    }
+    match settings.refit_policy {
+        RefitPolicy::BeforeEveryFrame => true,
+        RefitPolicy::Never => false,
+        RefitPolicy::IfOlderThan => {
+            fit.restored || now_s - fit.created_device_s > settings.refit_max_age_s
+        }
     }
 }

@@ -41,6 +41,9 @@ pub struct SettingsPreview {
     pub overhead_min_pct: f64,
     /// The prescan and every pass, % of the imaging time.
     pub overhead_max_pct: f64,
+    /// Whether a frame at these settings prescans and refines first (postfit, and
+    /// the fit in force not kept by its lock or the refit policy).
+    pub refits: bool,
     /// The last prescan's noise estimate.
     pub noise: Option<NoiseEstimate>,
     /// What the prescan's tracking check allows at these settings, µm.
@@ -62,6 +65,7 @@ pub fn preview(
     sample_rate_hz: f64,
     max_tracking_error_pct: f64,
     noise: Option<NoiseEstimate>,
+    refits: bool,
 ) -> SettingsPreview {
     let line = ScanLine::new(
         sample_rate_hz,
@@ -102,13 +106,19 @@ pub fn preview(
     let pass_lines = refine.cycles as u32;
     let max_refinements = refine.iterations as u32;
     let pct = |lines: u32| 100.0 * f64::from(lines) * period / imaging_s;
-    let (overhead_min_pct, overhead_max_pct) = if postfit {
-        (
-            pct(prescan_lines + pass_lines.min(pass_lines * max_refinements)),
-            pct(prescan_lines + pass_lines * max_refinements),
-        )
-    } else {
-        (0.0, 0.0)
+    // The first pass runs its settling line; the passes after it start from the last
+    // one's periodic state and leave it out (`Device::learning_pass`).
+    let later_pass_lines = pass_lines
+        .saturating_sub(refine.settle_cycles as u32)
+        .max(1);
+    let refits = postfit && refits;
+    let (overhead_min_pct, overhead_max_pct) = match (refits, max_refinements) {
+        (false, _) => (0.0, 0.0),
+        (true, 0) => (pct(prescan_lines), pct(prescan_lines)),
+        (true, most) => (
+            pct(prescan_lines + pass_lines),
+            pct(prescan_lines + pass_lines + (most - 1) * later_pass_lines),
+        ),
     };
     // The noise floors, as the prescan's check and the refinement compute them.
     let window = smoothing_window(half) as f64;
@@ -126,7 +136,10 @@ pub fn preview(
         floors.map(|(floor, _)| K_FLOOR * floor / (max_tracking_error_pct / 100.0));
 
     let mut warnings = Vec::new();
-    if postfit {
+    if postfit && !refits {
+        warnings.push("The fit in force is kept (it is locked, or the refit policy keeps it for this line): a frame here neither prescans nor refines.".to_owned());
+    }
+    if refits {
         match (&noise, floors, noise_limited_below_um) {
             (None, _, _) => warnings.push(
                 "No prescan has run yet, so the sensor's noise is not known: what it allows is said after the first prescan.".to_owned(),
@@ -174,6 +187,7 @@ pub fn preview(
         max_refinements,
         overhead_min_pct,
         overhead_max_pct,
+        refits,
         noise,
         tracking_allowed_um,
         refinement_floor_um: floors.map(|(_, pass)| pass),
@@ -200,6 +214,17 @@ fn trim(x: f64) -> String {
 mod tests {
     use super::*;
 
+    /// A preview of a frame that refits (prescans and refines first).
+    fn learning(
+        s: &ScanSettings,
+        schedule: &PidSchedule,
+        rate: f64,
+        pct: f64,
+        noise: Option<NoiseEstimate>,
+    ) -> SettingsPreview {
+        preview(s, schedule, rate, pct, noise, true)
+    }
+
     fn settings(range_um: f64, line_rate_hz: f64) -> ScanSettings {
         ScanSettings {
             range_um,
@@ -220,7 +245,7 @@ mod tests {
     fn the_gains_are_the_schedules_point_for_the_rate_or_the_override() {
         let schedule = PidSchedule::default();
         for rate in [0.25, 1.0, 2.5, 4.0, 40.0] {
-            let p = preview(&settings(18.0, rate), &schedule, 1e5, 5.0, None);
+            let p = learning(&settings(18.0, rate), &schedule, 1e5, 5.0, None);
             assert_eq!(p.gains, schedule.gains(rate), "{rate} lines/s");
             let from = if rate < 3.0 { "0" } else { "3" };
             assert_eq!(
@@ -231,7 +256,7 @@ mod tests {
         // The line rate asked decides, as in the prescan: 3 lines/s at 100 kHz is a
         // line of 33 334 samples, served at 2.99994 lines/s, and the point from 3
         // serves it.
-        let p = preview(&settings(18.0, 3.0), &schedule, 1e5, 5.0, None);
+        let p = learning(&settings(18.0, 3.0), &schedule, 1e5, 5.0, None);
         let served = ScanLine::new(1e5, 3.0, 0.0, 18.0).unwrap().line_rate_hz();
         assert!(served < 3.0);
         assert_eq!(p.gains, PidGains::HIGH);
@@ -240,7 +265,7 @@ mod tests {
             fixed: Some(PidGains::GENTLE),
             ..PidSchedule::default()
         };
-        let p = preview(&settings(18.0, 10.0), &fixed, 1e5, 5.0, None);
+        let p = learning(&settings(18.0, 10.0), &fixed, 1e5, 5.0, None);
         assert_eq!(p.gains, PidGains::GENTLE);
         assert_eq!(p.gains_source, "device.prescan_pid: explicit gains");
     }
@@ -249,7 +274,7 @@ mod tests {
     fn the_overhead_is_the_prescan_and_the_passes_over_the_imaging_time() {
         // 4 lines/s at 100 kHz: 25 000 samples a line, exactly 0.25 s.
         let s = settings(18.0, 4.0);
-        let p = preview(&s, &PidSchedule::default(), 1e5, 5.0, None);
+        let p = learning(&s, &PidSchedule::default(), 1e5, 5.0, None);
         assert!((p.line_period_s - 0.25).abs() < 1e-12);
         assert!((p.imaging_s - 64.0).abs() < 1e-9);
         let (pre, pass, most) = (s.prescan_cycles, 2, s.refine_iterations);
@@ -257,15 +282,25 @@ mod tests {
             (p.prescan_lines, p.pass_lines, p.max_refinements),
             (pre, pass, most)
         );
+        // The first pass 2 lines (its settling one too), each later one 1.
         let pct = |lines: u32| 100.0 * f64::from(lines) / 256.0;
         assert!((p.overhead_min_pct - pct(pre + pass)).abs() < 1e-9);
-        assert!((p.overhead_max_pct - pct(pre + pass * most)).abs() < 1e-9);
+        assert!((p.overhead_max_pct - pct(pre + pass + (most - 1))).abs() < 1e-9);
+        // A fit kept by its lock or the policy: nothing learnt before the image.
+        let kept = preview(&s, &PidSchedule::default(), 1e5, 5.0, None, false);
+        assert!(!kept.refits);
+        assert_eq!((kept.overhead_min_pct, kept.overhead_max_pct), (0.0, 0.0));
+        assert!(
+            kept.warnings[0].starts_with("The fit in force is kept"),
+            "{:?}",
+            kept.warnings
+        );
         // Other modes do not learn.
         let open = ScanSettings {
             drive_mode: DriveMode::OpenLoop,
             ..s
         };
-        let p = preview(&open, &PidSchedule::default(), 1e5, 5.0, None);
+        let p = learning(&open, &PidSchedule::default(), 1e5, 5.0, None);
         assert_eq!((p.overhead_min_pct, p.overhead_max_pct), (0.0, 0.0));
         assert!(p.warnings.is_empty(), "{:?}", p.warnings);
     }
@@ -276,7 +311,7 @@ mod tests {
         // 39; the prescan keeps 2 of its 3 lines, a pass 1 of its 2.
         let sigma = 0.1;
         let s = settings(0.5, 40.0);
-        let p = preview(&s, &PidSchedule::default(), 1e5, 5.0, noise(sigma));
+        let p = learning(&s, &PidSchedule::default(), 1e5, 5.0, noise(sigma));
         let floor = sigma / (2.0 * 39.0_f64).sqrt();
         let pass_floor = sigma / 39.0_f64.sqrt();
         assert!((p.refinement_floor_um.unwrap() - pass_floor).abs() < 1e-12);
@@ -297,7 +332,7 @@ mod tests {
             p.warnings
         );
         // 18 µm at 4 lines/s: far above what the noise allows, no warning.
-        let p = preview(
+        let p = learning(
             &settings(18.0, 4.0),
             &PidSchedule::default(),
             1e5,
@@ -310,7 +345,7 @@ mod tests {
             "5 % of 18 µm"
         );
         // Before any prescan: said, and no floor is made up.
-        let p = preview(&s, &PidSchedule::default(), 1e5, 5.0, None);
+        let p = learning(&s, &PidSchedule::default(), 1e5, 5.0, None);
         assert_eq!(p.refinement_floor_um, None);
         assert!(
             p.warnings[0].starts_with("No prescan has run yet"),

@@ -164,22 +164,6 @@ impl Publisher {
         }
     }
 
-    /// The sensor's noise as the newest prescan that estimated it said.
-    pub fn last_noise_estimate(&self) -> Option<super::preview::NoiseEstimate> {
-        let prescans = self
-            .shared
-            .prescans
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
-        prescans.iter().rev().find_map(|p| {
-            let sigma_um = p.sensor_noise_um.filter(|s| s.is_finite() && *s > 0.0)?;
-            Some(super::preview::NoiseEstimate {
-                sigma_um,
-                prescan_id: p.id.clone(),
-            })
-        })
-    }
-
     /// A frame gets its id: from now on WatchFrame follows it.
     pub fn begin_frame(&self, frame_id: &str, job_id: &str) {
         let mut frame = self.shared.frame.lock().unwrap_or_else(|e| e.into_inner());

@@ -137,11 +137,6 @@ pub enum Command {
         ScanSettingsPatch,
         oneshot::Sender<Result<ScanSettings, DeviceError>>,
     ),
-    /// What the daemon expects of settings changed by a patch (nothing changes).
-    PreviewSettings(
-        ScanSettingsPatch,
-        oneshot::Sender<Result<super::preview::SettingsPreview, DeviceError>>,
-    ),
     /// Simulator: inject (or clear) a fault now, or arm it for when a job enters a
     /// phase; answers the fault in force.
     InjectFault {
@@ -183,6 +178,18 @@ pub struct DeviceHandle {
     simulator: bool,
     /// The heartbeat's age past which the thread is taken as stuck.
     call_deadline: Duration,
+    /// What previews need, fixed at start: the scan bounds, the prescan schedule,
+    /// the tracking check's setting, the sample rate.
+    preview: PreviewBasis,
+}
+
+/// What [`DeviceHandle::preview_settings`] needs beside the status, fixed at start.
+#[derive(Debug, Clone)]
+struct PreviewBasis {
+    limits: Limits,
+    schedule: PidSchedule,
+    max_tracking_error_pct: f64,
+    sample_rate_hz: f64,
 }
 
 impl DeviceHandle {
@@ -272,6 +279,48 @@ impl DeviceHandle {
     /// The deadline past which the thread is taken as stuck.
     pub fn call_deadline(&self) -> Duration {
         self.call_deadline
+    }
+
+    /// PreviewScanSettings: the settings a patch of those in force would give,
+    /// validated as UpdateScanSettings validates them, and what the daemon expects of
+    /// them. Made here, from the status and what was fixed at start, without a
+    /// command to the device thread: any number of readers may ask, and none delays
+    /// the scanner's commands.
+    ///
+    /// # Errors
+    /// [`DeviceError::Setting`] for a field UpdateScanSettings would refuse.
+    pub fn preview_settings(
+        &self,
+        patch: &ScanSettingsPatch,
+    ) -> Result<super::preview::SettingsPreview, DeviceError> {
+        let status = self.status();
+        let next = patch.apply(&status.settings);
+        next.validate(&self.preview.limits)?;
+        let refits = super::job::refit_needed(status.fit.as_ref(), &next, status.device_time_s);
+        Ok(super::preview::preview(
+            &next,
+            &self.preview.schedule,
+            self.preview.sample_rate_hz,
+            self.preview.max_tracking_error_pct,
+            self.last_noise_estimate(),
+            refits,
+        ))
+    }
+
+    /// The sensor's noise as the newest prescan that estimated it said.
+    fn last_noise_estimate(&self) -> Option<super::preview::NoiseEstimate> {
+        let prescans = self
+            .shared
+            .prescans
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        prescans.iter().rev().find_map(|p| {
+            let sigma_um = p.sensor_noise_um.filter(|s| s.is_finite() && *s > 0.0)?;
+            Some(super::preview::NoiseEstimate {
+                sigma_um,
+                prescan_id: p.id.clone(),
+            })
+        })
     }
 
     /// A receiver of the latest status.
@@ -524,6 +573,19 @@ pub fn spawn(
         index,
         simulator,
         call_deadline: config.call_deadline,
+        preview: PreviewBasis {
+            limits: Limits::new(
+                info.sample_rate_hz,
+                info.stroke_um,
+                info.y_stroke_um,
+                info.resonance_hz,
+                config.max_frame_bytes,
+                config.max_message_bytes,
+            ),
+            schedule: config.prescan_pid.clone(),
+            max_tracking_error_pct: config.faults.max_tracking_error_pct,
+            sample_rate_hz: info.sample_rate_hz,
+        },
     };
     let publisher = Publisher {
         status: status_tx,
@@ -859,9 +921,6 @@ impl Device {
             Command::UpdateSettings(patch, reply) => {
                 let _ = reply.send(self.update_settings(&patch));
             }
-            Command::PreviewSettings(patch, reply) => {
-                let _ = reply.send(self.preview_settings(&patch));
-            }
             Command::InjectFault { fault, at, reply } => {
                 let _ = reply.send(self.inject_fault(fault, at));
             }
@@ -916,9 +975,6 @@ impl Device {
             }
             Command::UpdateSettings(_, reply) => {
                 let _ = reply.send(Err(busy()));
-            }
-            Command::PreviewSettings(patch, reply) => {
-                let _ = reply.send(self.preview_settings(&patch));
             }
             Command::InjectFault { fault, at, reply } => {
                 let _ = reply.send(self.inject_fault(fault, at));
@@ -1020,24 +1076,6 @@ impl Device {
             self.publish(EventKind::SettingsChanged, None);
         }
         Ok(self.settings.clone())
-    }
-
-    /// PreviewScanSettings: the settings a patch would give, validated as an update
-    /// is, and what the daemon expects of them; nothing changes.
-    fn preview_settings(
-        &self,
-        patch: &ScanSettingsPatch,
-    ) -> Result<super::preview::SettingsPreview, DeviceError> {
-        let next = patch.apply(&self.settings);
-        next.validate(&self.limits)?;
-        let noise = self.publisher.last_noise_estimate();
-        Ok(super::preview::preview(
-            &next,
-            &self.config.prescan_pid,
-            self.info.sample_rate_hz,
-            self.config.faults.max_tracking_error_pct,
-            noise,
-        ))
     }
 
     /// `NotSimulator` unless the scanner is one.

@@ -43,13 +43,14 @@ async fn a_preview_says_the_gains_the_learning_and_the_noise_and_changes_nothing
     assert!((p.line_period_s - 1.0).abs() < 1e-9);
     let lines = f64::from(before.lines.unwrap());
     assert!((p.imaging_s - lines).abs() < 1e-9);
+    // The bounds as the proto states them (the frame below checks them against what
+    // a frame took): the prescan and a first pass; each later pass a line shorter.
     let pct = |n: u32| 100.0 * f64::from(n) / lines;
-    assert!((p.overhead_min_pct - pct(p.prescan_lines + p.refinement_pass_lines)).abs() < 1e-9);
-    assert!(
-        (p.overhead_max_pct - pct(p.prescan_lines + p.refinement_pass_lines * p.max_refinements))
-            .abs()
-            < 1e-9
-    );
+    let first = p.prescan_lines + p.refinement_pass_lines;
+    assert!((p.overhead_min_pct - pct(first)).abs() < 1e-9);
+    let most = first + (p.max_refinements - 1) * (p.refinement_pass_lines - 1);
+    assert!((p.overhead_max_pct - pct(most)).abs() < 1e-9);
+    assert!(p.refits);
     assert_eq!(p.sensor_noise_nm, None);
     assert!(
         p.warnings[0].starts_with("No prescan has run yet"),
@@ -120,6 +121,31 @@ async fn a_preview_says_the_gains_the_learning_and_the_noise_and_changes_nothing
     assert_eq!(m.overhead_s, frame.prescan_duration_s);
     assert!((m.overhead_pct - 100.0 * frame.prescan_duration_s / here.imaging_s).abs() < 1e-9);
     assert_eq!(m.rms_error_nm, frame.truth.map(|t| t.rms_error_nm));
+    // The learning the preview promised is the learning the frame had: its device
+    // time is the prescan, a first pass of refinement_pass_lines and each later pass
+    // one line shorter (no settling line), plus the approach to the line start (a
+    // ramp and a closed-loop settle, a small fraction of a line here).
+    let k = fit.refinements;
+    assert!(k >= 1 && k <= here.max_refinements, "{k} passes");
+    let lines = here.prescan_lines
+        + here.refinement_pass_lines
+        + (k - 1) * (here.refinement_pass_lines - 1);
+    let learnt_s = f64::from(lines) * here.line_period_s;
+    let approach_s = frame.prescan_duration_s - learnt_s;
+    assert!(
+        (0.0..0.5 * here.line_period_s).contains(&approach_s),
+        "{} s of prescan and refinement for {lines} lines of {} s",
+        frame.prescan_duration_s,
+        here.line_period_s
+    );
+    let pct = 100.0 * frame.prescan_duration_s / here.imaging_s;
+    assert!(
+        here.overhead_min_pct <= pct
+            && pct <= here.overhead_max_pct + 100.0 * approach_s / here.imaging_s + 1e-9,
+        "{pct} % outside {}–{} %",
+        here.overhead_min_pct,
+        here.overhead_max_pct
+    );
     // Another line has no frame yet.
     let other = c
         .preview_scan_settings(patch(5.0, 10.0))
@@ -195,7 +221,17 @@ async fn a_preview_quotes_the_envelope_maps_nearest_cell_and_says_whose_it_is() 
     assert_eq!(p.envelope[0].refinements, 3);
     assert_eq!(p.envelope[0].rms_error_nm, Some(8.3));
     assert_eq!(p.envelope[1].rms_error_nm, Some(5.9));
-    assert!((p.envelope[0].overhead_pct - 100.0 * 2.5 / p.imaging_s).abs() < 1e-9);
+    // The cell's 2.5 s of learning at 4 lines/s is 10 line periods: at 5 lines/s
+    // 2 s, against this frame's imaging.
+    assert_eq!(p.envelope[0].overhead_s, 2.5);
+    assert!((p.envelope[0].overhead_pct - 100.0 * 2.0 / p.imaging_s).abs() < 1e-9);
+    // Observers see the map's file name, not where it lies on the server.
+    assert!(
+        p.envelope_source.starts_with("envelope.json ("),
+        "{}",
+        p.envelope_source
+    );
+    assert!(!p.envelope_source.contains(dir.path().to_str().unwrap()));
     assert!(
         p.envelope_source
             .contains("measured on this simulated scanner"),

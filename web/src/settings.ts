@@ -275,8 +275,14 @@ function previewLines(p: ScanSettingsPreview): HTMLElement[] {
       ),
     );
   }
-  if (mode === "postfit") {
-    const passes = p.maxRefinements === 0 ? "no refinement" : `1 to ${p.maxRefinements} refinement passes of ${p.refinementPassLines} lines`;
+  if (mode === "postfit" && p.refits) {
+    const later = Math.max(1, p.refinementPassLines - 1);
+    const passes =
+      p.maxRefinements === 0
+        ? "no refinement"
+        : p.maxRefinements === 1
+          ? `one refinement pass of ${p.refinementPassLines} lines`
+          : `a refinement pass of ${p.refinementPassLines} lines and up to ${p.maxRefinements - 1} more of ${later}`;
     out.push(
       line(
         `learning before the image: a prescan of ${p.prescanLines} lines and ${passes}: ${p.overheadMinPct === p.overheadMaxPct ? sig(p.overheadMinPct) : `${sig(p.overheadMinPct)}–${sig(p.overheadMaxPct)}`} % of this frame's ${sig(p.imagingS)} s (the approach to the line start on top)`,
@@ -284,6 +290,8 @@ function previewLines(p: ScanSettingsPreview): HTMLElement[] {
         "preview-overhead",
       ),
     );
+  }
+  if (mode === "postfit") {
     if (p.sensorNoiseNm !== undefined) {
       out.push(
         line(

@@ -224,14 +224,19 @@ pub fn settings_preview(p: &pb::ScanSettingsPreview) -> String {
         ("imaging (s)", format!("{:.3}", p.imaging_s)),
         (
             "learning",
-            format!(
-                "prescan {} lines + up to {} passes of {} lines: {:.2}–{:.2} % of the imaging",
-                p.prescan_lines,
-                p.max_refinements,
-                p.refinement_pass_lines,
-                p.overhead_min_pct,
-                p.overhead_max_pct
-            ),
+            if p.refits {
+                format!(
+                    "prescan {} lines + a first pass of {} lines + up to {} more of {}: {:.2}–{:.2} % of the imaging",
+                    p.prescan_lines,
+                    p.refinement_pass_lines,
+                    p.max_refinements.saturating_sub(1),
+                    p.refinement_pass_lines.saturating_sub(1).max(1),
+                    p.overhead_min_pct,
+                    p.overhead_max_pct
+                )
+            } else {
+                "none: the fit in force is kept (or the mode does not learn)".to_owned()
+            },
         ),
         (
             "sensor noise",
