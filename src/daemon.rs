@@ -411,15 +411,6 @@ async fn run_boxed(
     let server = crate::api::serve(listener, handle.clone(), api, shutdown.clone(), metrics);
     ready(&Serving { addr, metrics_addr });
     let grace = Duration::from_secs_f64(raw.server.shutdown_grace_s);
-    // When the shutdown began: the device thread gets until then + grace + 1 s.
-    let began = Arc::new(std::sync::OnceLock::new());
-    {
-        let (began, shutdown) = (began.clone(), shutdown.clone());
-        tokio::spawn(async move {
-            shutdown.cancelled().await;
-            let _ = began.set(tokio::time::Instant::now());
-        });
-    }
     let result = tokio::select! {
         result = server => result.map_err(|e| DaemonError::Server(e.to_string())),
         () = async { shutdown.cancelled().await; tokio::time::sleep(grace).await } => {
@@ -427,11 +418,15 @@ async fn run_boxed(
             Ok(())
         }
     };
+    // However the server ended (a signal, or a failure of its own), everything stops
+    // now: the watchdog, the metrics, the device.
+    shutdown.cancel();
     // The device saw the shutdown at once (child token): its job is cancelled and the
     // scanner parked or parking; the server has drained. Wait for the thread.
     tracing::info!("shutting down: cancelling the running job and parking the scanner");
     device_shutdown.cancel();
-    drop(handle);
+    // Kept to see whether the thread still shows signs of life while it stops.
+    let device = handle;
     // They saw the shutdown when the server did and have drained alongside it (a
     // scrape takes milliseconds); a scraper that holds its connection open gets one
     // more second, then is cut off.
@@ -445,40 +440,52 @@ async fn run_boxed(
     }
     // Joined on a thread of its own, not the runtime's blocking pool: a device
     // thread stuck in a hardware call would hold the pool, and the runtime's drop,
-    // without limit. At the deadline the daemon gives up on it, says so, and fails.
-    let deadline = began
-        .get()
-        .copied()
-        .unwrap_or_else(tokio::time::Instant::now)
-        + grace
-        + Duration::from_secs(1);
-    let (joined_tx, joined_rx) = tokio::sync::oneshot::channel();
+    // without limit. The data directory's lock goes with the join, so it is released
+    // only when the device thread has really ended (an embedding program may not
+    // start another daemon on it before). The thread shows a sign of life between
+    // blocks, while it parks and while it waits for a frame's save: one that shows
+    // none for STOP_STALL is given up on, said so, and the daemon fails; one still busy
+    // after the grace and a minute more is given up on too.
+    let (joined_tx, mut joined_rx) = tokio::sync::oneshot::channel();
     std::thread::Builder::new()
         .name("postfit-join".into())
         .spawn(move || {
-            let _ = joined_tx.send(thread.join());
+            let joined = thread.join();
+            drop(lock);
+            let _ = joined_tx.send(joined);
         })?;
-    let final_drive_v = match tokio::time::timeout_at(deadline, joined_rx).await {
-        Ok(Ok(Ok(drive))) => drive,
-        Ok(Ok(Err(panic))) => return Err(DaemonError::Device(panic)),
-        Ok(Err(_)) => {
-            return Err(DaemonError::Device(
-                "the join thread ended without an answer".into(),
-            ));
-        }
-        Err(_) => {
-            let waited = grace + Duration::from_secs(1);
-            tracing::error!(
-                waited_s = waited.as_secs_f64(),
-                "the device thread did not stop in time (stuck in a scanner call?); the scanner may not be parked"
-            );
-            return Err(DaemonError::Device(format!(
-                "did not stop within shutdown_grace_s + 1 s ({} s): it is stuck, likely in a call to the scanner backend, and the scanner may not be parked",
-                waited.as_secs_f64()
-            )));
+    let cap = grace + Duration::from_secs(60);
+    let stopping = tokio::time::Instant::now();
+    let final_drive_v = loop {
+        match tokio::time::timeout(Duration::from_millis(50), &mut joined_rx).await {
+            Ok(Ok(Ok(drive))) => break drive,
+            Ok(Ok(Err(panic))) => return Err(DaemonError::Device(panic)),
+            Ok(Err(_)) => {
+                return Err(DaemonError::Device(
+                    "the join thread ended without an answer".into(),
+                ));
+            }
+            Err(_) => {
+                let age = device.heartbeat_age();
+                let doing = what_it_was_doing(&device);
+                let why = if age > STOP_STALL {
+                    format!(
+                        "it shows no sign of life for {:.1} s while stopping ({doing}): it is stuck, likely in a call to the scanner backend, and the scanner may not be parked",
+                        age.as_secs_f64()
+                    )
+                } else if stopping.elapsed() > cap {
+                    format!(
+                        "it is still busy {:.0} s into the shutdown ({doing}); the scanner may not be parked",
+                        stopping.elapsed().as_secs_f64()
+                    )
+                } else {
+                    continue;
+                };
+                tracing::error!(reason = %why, "the device thread did not stop");
+                return Err(DaemonError::Device(format!("did not stop: {why}")));
+            }
         }
     };
-    drop(lock);
     let critical = match critical {
         Some(task) => {
             task.abort();
@@ -491,6 +498,21 @@ async fn run_boxed(
         final_drive_v,
         critical,
     })
+}
+
+/// How long a stopping device thread may show no sign of life before the shutdown
+/// gives up on it: a healthy one shows one every block (10 ms) while it parks or
+/// waits for a save.
+const STOP_STALL: Duration = Duration::from_secs(1);
+
+/// What the device thread was doing, from its last status: its job's phase, or its
+/// state.
+fn what_it_was_doing(device: &device::DeviceHandle) -> String {
+    let status = device.status();
+    match &status.job {
+        Some(job) => format!("job {} in phase {}", job.id, job.phase),
+        None => format!("{:?}", status.state).to_lowercase(),
+    }
 }
 
 /// What [`start_device`] made: the device, its thread, the data directory's lock.

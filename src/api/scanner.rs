@@ -357,6 +357,12 @@ impl ScannerService for ScannerApi {
                 match batches.recv().await {
                     Ok(batch) => {
                         let msg = decimator.batch(&batch, lagged);
+                        // Nothing kept at this reader's rate, nothing to tell: no
+                        // message (a slow reader would get empty ones many times a
+                        // second).
+                        if msg.device_time_s.is_empty() && lagged == 0 {
+                            continue;
+                        }
                         lagged = 0;
                         if tx.send(Ok(msg)).await.is_err() {
                             return;

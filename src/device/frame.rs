@@ -280,16 +280,20 @@ impl Device {
             ..
         } = acquired;
         self.set_phase(Phase::Saving);
-        self.save_frame(
+        let after = self.save_frame(
             meta,
             trace,
             retrace,
             has_truth.then_some((trace_x, retrace_x)),
         )?;
-        self.check_after_save();
+        // Saved: counted and told, even when the scanner failed on the way (the
+        // frame's lines were all taken before), and then the job fails.
+        if after.is_none() {
+            self.check_after_save();
+        }
         self.frames_completed += 1;
         self.publish(EventKind::FrameCompleted, Some(frame_id));
-        Ok(())
+        after.map_or(Ok(()), Err)
     }
 
     /// The open-loop mode's drive: the linear triangle, each position divided by the

@@ -199,13 +199,17 @@ impl Device {
 
     /// Hands the frame to the writer and holds the scanner until it is durable (see
     /// [`Device::hold_until_durable`]); the files are built on the writer thread.
+    /// `Ok(None)`: saved. `Ok(Some(stop))`: saved, but the scanner failed while its
+    /// drive was held, and the job is to end with `stop` (whose message says the
+    /// frame was saved). `Err`: not saved (with the scanner's error, if it failed
+    /// too, as the job's end).
     pub(super) fn save_frame(
         &mut self,
         meta: FrameMeta,
         trace: Vec<f64>,
         retrace: Vec<f64>,
         truth: Option<(Vec<f64>, Vec<f64>)>,
-    ) -> Result<(), Stop> {
+    ) -> Result<Option<Stop>, Stop> {
         let id = meta.id.clone();
         let build: BuildFrame = Box::new(move |meta: &FrameMeta| {
             let to_m = |v: Vec<f64>| v.into_iter().map(|h| h * 1e-6).collect::<Vec<f64>>();
@@ -259,23 +263,30 @@ impl Device {
         // The job's error is shown to every observer: the files it names are given
         // relative to the data directory (the log has the full paths).
         let data_dir = self.writer.store().data_dir().to_owned();
-        let failed = |e: crate::acquisition::SaveError| {
+        let why = |e: crate::acquisition::SaveError| {
             tracing::warn!(frame = %id, error = %e, "the frame could not be saved");
-            Stop::Failed(format!(
+            format!(
                 "could not save frame {id}: {}",
                 crate::acquisition::relative_to(&e.to_string(), &data_dir)
-            ))
+            )
         };
+        let failed = |e| Stop::Failed(why(e));
         let pending = self.writer.save_frame(meta, build).map_err(failed)?;
         let (outcome, stopped) = self.hold_until_durable(&id, &pending);
-        outcome.map_err(failed)?;
-        // Saved, but the scanner failed while its drive was held: the frame is stored
-        // and listed, and the job fails with the scanner's error (a fault, a park). A
-        // shutdown that stopped the held drive leaves the job done: its frame is
-        // saved, and the daemon parks on its way out.
-        match stopped {
-            Some(Stop::Shutdown) | None => Ok(()),
-            Some(stop) => Err(stop),
+        // A shutdown that stopped the held drive leaves the job done: its frame is
+        // saved, and the daemon parks on its way out. A scanner error fails the job
+        // (a fault, a park) whether or not the frame was saved, and says which.
+        let stopped = stopped.filter(|s| !matches!(s, Stop::Shutdown));
+        match (outcome, stopped) {
+            (Ok(_), None) => Ok(None),
+            (Ok(_), Some(Stop::Hardware(e))) => Ok(Some(Stop::Hardware(e.with_context(
+                &format!("it failed after the frame's lines were taken, while {id} was being saved: {id} is saved"),
+            )))),
+            (Ok(_), Some(stop)) => Ok(Some(stop)),
+            (Err(save), Some(Stop::Hardware(e))) => {
+                Err(Stop::Hardware(e.with_context(&format!("and {}", why(save)))))
+            }
+            (Err(save), _) => Err(failed(save)),
         }
     }
 }

@@ -109,7 +109,18 @@ impl DeviceInfo {
                 "= 0: a transfer carries at least one sample".into(),
             );
         }
-        if self.max_block_samples < self.min_block_samples.max(1) {
+        // A block is held in memory a few times over: 10 M samples (10 s at 1 MHz)
+        // is far beyond any DAQ's, and keeps a wrong figure from a huge allocation.
+        const MOST_BLOCK: usize = 10_000_000;
+        if self.min_block_samples > MOST_BLOCK || self.max_block_samples > MOST_BLOCK {
+            bad(
+                "max_block_samples",
+                format!(
+                    "= {} (min_block_samples = {}): at most {MOST_BLOCK} samples a block",
+                    self.max_block_samples, self.min_block_samples
+                ),
+            );
+        } else if self.max_block_samples < self.min_block_samples.max(1) {
             bad(
                 "max_block_samples",
                 format!(
@@ -179,6 +190,19 @@ pub enum ScannerError {
 }
 
 impl ScannerError {
+    /// The same error, its message followed by `context` (its kind, and so its
+    /// severity, kept).
+    #[must_use]
+    pub fn with_context(self, context: &str) -> Self {
+        let add = |m: String| format!("{m}; {context}");
+        match self {
+            Self::Underrun(m) => Self::Underrun(add(m)),
+            Self::DeviceLost(m) => Self::DeviceLost(add(m)),
+            Self::LimitHit(m) => Self::LimitHit(add(m)),
+            Self::Refused(m) => Self::Refused(add(m)),
+        }
+    }
+
     /// How bad a fault the error makes: an underrun, a limit or a refused call is an
     /// ERROR (the job stops, the scanner parks, a client clears it or a prescan does);
     /// a lost device is CRITICAL (nothing drives the scanner until a restart).
@@ -406,6 +430,13 @@ mod tests {
                     ..good()
                 },
                 "max_block_samples = 32 is below min_block_samples = 64",
+            ),
+            (
+                DeviceInfo {
+                    max_block_samples: usize::MAX,
+                    ..good()
+                },
+                "at most 10000000 samples a block",
             ),
         ];
         for (info, says) in table {

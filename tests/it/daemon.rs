@@ -1168,9 +1168,10 @@ async fn a_frame_that_may_not_prescan_and_has_no_fit_is_refused_up_front() {
 }
 
 /// A device thread stuck in a scanner call (a driver that never returns) cannot hold
-/// the shutdown: the daemon waits shutdown_grace_s + 1 s for it, says so, and `run`
-/// fails (postfitd exits non-zero) instead of hanging. Before, the join ran on the
-/// runtime's blocking pool, whose drop waited without limit.
+/// the shutdown: once the server has drained (at most shutdown_grace_s), a thread that
+/// has shown no sign of life for a second is given up on, said so with what it was
+/// doing, and `run` fails (postfitd exits non-zero) instead of hanging. Before, the
+/// join ran on the runtime's blocking pool, whose drop waited without limit.
 #[tokio::test]
 async fn shutdown_with_a_device_thread_stuck_in_a_scanner_call_ends_and_says_why() {
     use postfit::device::{RecordingScanner, SimulatedScanner};
@@ -1238,8 +1239,12 @@ async fn shutdown_with_a_device_thread_stuck_in_a_scanner_call_ends_and_says_why
     );
     let text = err.to_string();
     assert!(
-        text.contains("did not stop within shutdown_grace_s + 1 s") && text.contains("stuck"),
+        text.contains("did not stop: it shows no sign of life") && text.contains("stuck"),
         "{text}"
+    );
+    assert!(
+        text.contains("in phase"),
+        "it says what the thread was doing: {text}"
     );
     // The call returns at last, and the thread with it.
     watch.release();

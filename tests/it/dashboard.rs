@@ -1320,6 +1320,59 @@ async fn browser_the_settings_form_previews_the_values_typed_as_the_daemon_expec
 }
 
 #[tokio::test]
+async fn browser_a_cancelled_frame_is_said_not_kept_and_the_panel_shows_the_newest_stored_one() {
+    let Some(web) = web_dir("cancel") else { return };
+    let _one = BROWSER.lock().await;
+    let d = TestDaemon::start(small_frame).await;
+    let mut c = d.scanner().await;
+    let stored = common::frame(&mut c).await.id;
+    // The next frame long enough to be cancelled mid-way.
+    c.update_scan_settings(pb::UpdateScanSettingsRequest {
+        settings: Some(pb::ScanSettings {
+            lines: Some(4096),
+            ..Default::default()
+        }),
+        lease_id: String::new(),
+    })
+    .await
+    .unwrap();
+    let run = run_scenario(
+        &web,
+        d.addr,
+        "cancel",
+        serde_json::json!({ "stored": stored }),
+        no_steps,
+    )
+    .await;
+    let r = &run.result;
+    let live = r["live"].as_str().unwrap_or("");
+    assert_ne!(live, stored, "the live frame was shown: {r}");
+    assert_eq!(
+        r["shown"],
+        stored.as_str(),
+        "back to the newest stored frame: {r}"
+    );
+    // Said as what happened, and nothing in red as a refused call.
+    let messages = r["messages"].as_array().expect("messages");
+    assert!(
+        messages.iter().any(|m| {
+            let text = m["text"].as_str().unwrap_or("");
+            text.contains("not kept") && text.contains("cancelled")
+        }),
+        "{r}"
+    );
+    assert!(messages.iter().all(|m| m["kind"] != "error"), "{r}");
+    // And it is not stored.
+    let listed = c
+        .list_frames(pb::ListFramesRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(listed.frames.len(), 1);
+    d.stop().await;
+}
+
+#[tokio::test]
 async fn browser_the_scope_triggered_on_the_line_start_draws_one_whole_line_from_its_start() {
     let Some(web) = web_dir("scope") else { return };
     let _one = BROWSER.lock().await;

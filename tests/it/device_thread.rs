@@ -509,6 +509,12 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
     assert_eq!(ended.state, JobState::Failed, "{ended:?}");
     let error = ended.error.clone().unwrap_or_default();
     assert!(error.contains("limit hit: end stop (test)"), "{error}");
+    assert!(
+        error.contains("frame-000001 is saved"),
+        "the job says its frame was kept: {error}"
+    );
+    // The frame was told as completed, as any saved frame is.
+    assert_eq!(end.status.frames_completed, 1);
     let fault = end.status.fault.clone().expect("a fault");
     assert_eq!(fault.severity, Severity::Error);
     assert_eq!(end.status.state, ScannerState::Fault);

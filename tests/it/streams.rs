@@ -249,6 +249,9 @@ async fn an_idle_scanner_on_the_real_time_clock_sends_its_held_drive_as_telemetr
         gaps.iter().all(|g| *g >= 0.045),
         "at most ~20 a second: {gaps:?}"
     );
+    // And at least one a second: a live reading, however loaded the machine (the
+    // device thread wakes every 50 ms).
+    assert!(gaps.iter().all(|g| *g <= 1.0), "a live reading: {gaps:?}");
     drop(stream);
     d.stop().await;
 }

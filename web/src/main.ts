@@ -4,6 +4,7 @@ import "uplot/dist/uPlot.min.css";
 import "./app.css";
 
 import { timestampDate, timestampFromDate } from "@bufbuild/protobuf/wkt";
+import { Code, ConnectError } from "@connectrpc/connect";
 import { authHeaders, describe, isUnauthenticated, lastWords, scanner, setToken, token, whoAmI, type WhoAmI } from "./api";
 import { $, delay, setText } from "./dom";
 import { barLabels, Channel, displaySide, draw, drawColourBar, lengthText, niceLength, renderTicks, trim } from "./image";
@@ -479,7 +480,11 @@ async function watchFrame(job: string): Promise<void> {
     }
   } catch (e) {
     if (abort.signal.aborted) return;
-    say(`frame lines: ${describe(e)}`, true);
+    // A job that ends without its frame (cancelled, failed) ends the stream so, as
+    // documented: said as what happened, not as a refused call.
+    const ended = e instanceof ConnectError && (e.code === Code.Aborted || e.code === Code.FailedPrecondition);
+    if (ended) say(`${frameId || job}: not kept (${(e as ConnectError).rawMessage})`);
+    else say(`frame lines: ${describe(e)}`, true);
   } finally {
     if (watching?.abort === abort) watching = null;
   }
@@ -490,9 +495,27 @@ async function watchFrame(job: string): Promise<void> {
       if (frame.traceUm.length) view.fill(frame);
       showFrameMeta(frame);
     } catch {
-      // A cancelled frame is never stored: nothing more to show.
+      // A cancelled frame is never stored: the panel goes back to the newest stored
+      // frame, as when no frame runs.
+      await showNewestStored(frameId);
     }
   }
+}
+
+/** Shows the newest stored frame (after `gone`, a frame that was not kept), or says
+ * that `gone` was not kept when none is stored. */
+async function showNewestStored(gone: string): Promise<void> {
+  try {
+    const page = await scanner.listFrames({ pageSize: 1 });
+    const newest = page.frames[0]?.id;
+    if (newest) {
+      await showStoredFrame(newest);
+      return;
+    }
+  } catch (e) {
+    say(`the frame list could not be loaded: ${describe(e)}`, true);
+  }
+  setText("frame-lines", `${gone} was not kept`);
 }
 
 /** Shows stored frame `id` in the frame panel. */
@@ -782,7 +805,10 @@ function onEvent(ev: StatusEvent): void {
   tab.status = ev.status;
   renderStatus();
   const s = ev.status;
-  if (scope) scope.virtual = s?.device?.clock === ClockKind.VIRTUAL;
+  if (scope) {
+    scope.virtual = s?.device?.clock === ClockKind.VIRTUAL;
+    scope.lineRateHz = settingsForm?.current?.lineRateHz ?? 0;
+  }
   const job = s?.job;
   if (job && job.kind === JobKind.FRAME && jobRunning(s) && s?.state === ScannerState.SCANNING) void watchFrame(job.id);
   switch (ev.kind) {

@@ -1,5 +1,5 @@
 // The scope: reference, measured position and drive against device time, from
-// WatchTelemetry, in a bounded ring buffer, and the error (measured − reference, nm)
+// WatchTelemetry, in a bounded ring buffer, and the error (reference − measured, nm)
 // on its own axis while the sensor reads; the RMS tracking error of a running
 // prescan. The rate asked for is fitted to the window: about one sample per plot
 // pixel over the window's span of device time. While idle on the real-time clock
@@ -37,6 +37,9 @@ export class Scope {
   virtual = false;
   /** Draw the last whole line from its start (the trigger), not the window. */
   private triggered = false;
+  /** The line rate in force (set from the settings), lines/s. */
+  lineRateHz = 0;
+
 
   constructor(el: HTMLElement, trigger?: HTMLInputElement) {
     if (trigger) {
@@ -44,6 +47,11 @@ export class Scope {
       trigger.addEventListener("change", () => {
         this.triggered = trigger.checked;
         this.dirty = true;
+        // The virtual clock's rate follows the trigger: the stream is asked again.
+        if (this.virtual && this.abort) {
+          this.stop();
+          this.start();
+        }
       });
     }
     const width = Math.max(320, Math.min(900, el.clientWidth || 720));
@@ -57,7 +65,7 @@ export class Scope {
           { label: () => (this.triggered ? "time in the line, s (from its start)" : "device time, s") },
           { scale: "um", label: "x, µm" },
           { scale: "v", side: 1, label: "drive, V", grid: { show: false } },
-          { scale: "nm", side: 1, label: "error, nm", grid: { show: false }, stroke: "#76b", size: 60 },
+          { scale: "nm", side: 1, label: "reference − measured, nm", grid: { show: false }, stroke: "#76b", size: 60 },
         ],
         // The reference is drawn last, dashed: on top of the others without hiding them.
         // The error first and light: the sensor's noise fills its axis while the
@@ -92,7 +100,13 @@ export class Scope {
     this.abort = abort;
     void (async () => {
       while (!abort.signal.aborted) {
-        const rateHz = this.virtual ? VIRTUAL_RATE_HZ : Math.round(CAPACITY / WINDOW_S);
+        // Triggered on the virtual clock, enough samples for a line to be seen (50 a
+        // line, at most 400 a device second); else the window's rate.
+        const rateHz = this.virtual
+          ? this.triggered && this.lineRateHz > 0
+            ? Math.min(400, Math.max(VIRTUAL_RATE_HZ, Math.round(50 * this.lineRateHz)))
+            : VIRTUAL_RATE_HZ
+          : Math.round(CAPACITY / WINDOW_S);
         setText("scope-rate", `${rateHz} samples/s of device time, last ${CAPACITY}`);
         try {
           for await (const b of scanner.watchTelemetry({ rateHz }, { signal: abort.signal })) {
@@ -169,7 +183,8 @@ export class Scope {
       return out;
     };
     const t0 = shown?.t0 ?? 0;
-    const errorNm = (m: number, k: number) => (m - this.ref[k]) * 1000;
+    // reference − measured, as the daemon's tracking error and the line below.
+    const errorNm = (m: number, k: number) => (this.ref[k] - m) * 1000;
     this.plot.setData([
       pick(this.t, (v) => v - t0) as number[],
       pick(this.meas, errorNm),

@@ -254,7 +254,7 @@ function line(text: string, className = "", testid = ""): HTMLElement {
 /** "3 passes, 4.1 % (2.6 s), 5.9 nm RMS, 0.8 nm noise" for a frame measured. */
 function expectedText(f: ExpectedFrame): string {
   if (f.error) return `${f.label}: failed: ${f.error}`;
-  const parts = [`${f.refinements} pass${f.refinements === 1 ? "" : "es"}`, `${sig(f.overheadPct)} % (${sig(f.overheadS)} s)`];
+  const parts = [`${f.refinements} pass${f.refinements === 1 ? "" : "es"}`, `${sig(f.overheadPct)} % of this frame (${sig(f.overheadS)} s of learning)`];
   if (f.rmsErrorNm !== undefined) parts.push(`${sig(f.rmsErrorNm)} nm RMS`);
   if (f.noiseRmsNm !== undefined) parts.push(`${sig(f.noiseRmsNm)} nm noise`);
   return `${f.label}: ${parts.join(", ")}`;

@@ -469,6 +469,32 @@ const scenarios = {
     return result;
   },
 
+  /** A frame cancelled mid-way: the page says it was not kept, not as a refused
+   * call, and the frame panel goes back to the newest stored frame. */
+  async cancel() {
+    const page = await open();
+    await waitConnected(page);
+    await until(page, (id) => document.querySelector('[data-testid="frame-id"]').textContent === id, options.stored);
+    await page.click(byId("start-frame"));
+    await until(page, (stored) => {
+      const id = document.querySelector('[data-testid="frame-id"]').textContent;
+      return id !== stored && Number(document.querySelector('[data-testid="frame-lines"]').dataset.count ?? 0) >= 2;
+    }, options.stored);
+    const live = await page.textContent(byId("frame-id"));
+    // Every message shown from here on, with its kind.
+    await page.evaluate(() => {
+      const m = document.querySelector('[data-testid="message"]');
+      window.shownMessages = [];
+      new MutationObserver(() => window.shownMessages.push({ text: m.textContent, kind: m.dataset.kind })).observe(m, { childList: true, characterData: true, subtree: true, attributes: true });
+    });
+    await page.click(byId("cancel-job"));
+    await waitIdle(page);
+    await until(page, (stored) => document.querySelector('[data-testid="frame-id"]').textContent === stored, options.stored);
+    await until(page, () => window.shownMessages.some((m) => m.text.includes("not kept")));
+    const messages = await page.evaluate(() => window.shownMessages);
+    return { live, shown: await page.textContent(byId("frame-id")), messages };
+  },
+
   /** The settings form's preview of the values being typed: the daemon's answer
    * for them before Apply, a refusal said at its field, nothing applied. */
   async preview() {

@@ -348,20 +348,36 @@ pub struct FramesList {
     pub drive_mode: Option<DriveModeArg>,
     /// Only frames completed at or after this time: RFC 3339
     /// (`2026-12-24T09:00:00Z`) or a date (`2026-12-24`, its start in UTC).
-    #[arg(long, value_parser = parse_time)]
+    #[arg(long, value_parser = parse_since)]
     pub since: Option<prost_types::Timestamp>,
-    /// Only frames completed before this time, as `--since`.
-    #[arg(long, value_parser = parse_time)]
+    /// Only frames completed before this time (RFC 3339), or up to the end of this
+    /// date (`2026-12-24`: the whole day in UTC, so `--since D --until D` is day D).
+    #[arg(long, value_parser = parse_until)]
     pub until: Option<prost_types::Timestamp>,
 }
 
-/// A time as `--since` takes it.
-fn parse_time(text: &str) -> Result<prost_types::Timestamp, String> {
-    text.parse().map_err(|_| {
+/// A time as `--since` takes it (a date: its start).
+fn parse_since(text: &str) -> Result<prost_types::Timestamp, String> {
+    parse_time(text, 0)
+}
+
+/// A time as `--until` takes it (a date: the start of the next day).
+fn parse_until(text: &str) -> Result<prost_types::Timestamp, String> {
+    parse_time(text, 86_400)
+}
+
+/// RFC 3339, or a date `YYYY-MM-DD` (UTC) moved on by `date_end_s`.
+fn parse_time(text: &str, date_end_s: i64) -> Result<prost_types::Timestamp, String> {
+    let date_only = text.len() == 10 && text.as_bytes().get(4) == Some(&b'-');
+    let mut t: prost_types::Timestamp = text.parse().map_err(|_| {
         format!(
             "{text:?} is not a time: give RFC 3339 (2026-12-24T09:00:00Z) or a date (2026-12-24)"
         )
-    })
+    })?;
+    if date_only {
+        t.seconds += date_end_s;
+    }
+    Ok(t)
 }
 
 /// `frames …`

@@ -108,6 +108,13 @@ async fn run_command(mut cli: Cli, out: &Out) -> Result<(), CtlError> {
             out.message(fit.get_ref(), human::fit)
         }
         Command::Frames(FramesCommand::List(args)) => {
+            if let (Some(since), Some(until)) = (&args.since, &args.until)
+                && (until.seconds, until.nanos) <= (since.seconds, since.nanos)
+            {
+                return Err(CtlError::Usage(format!(
+                    "--until ({until}) is not after --since ({since}): no frame could match"
+                )));
+            }
             let filter = pb::ListFramesRequest {
                 drive_mode: args
                     .drive_mode

@@ -693,7 +693,12 @@ pub fn frames(list: &pb::ListFramesResponse) -> String {
             out,
             "{:<16} {:<28} {:<11} {:>11} {:>10} {:>9} {:>9.2} {:>7}",
             f.id,
-            time(f.created_at.as_ref()),
+            // To the second: the column's width.
+            time(
+                f.created_at
+                    .map(|t| prost_types::Timestamp { nanos: 0, ..t })
+                    .as_ref()
+            ),
             drive_mode_name(f.drive_mode),
             format!("{}×{}", f.pixels, f.lines),
             opt(s.range_um),

@@ -500,23 +500,32 @@ async fn frames_list_filters_by_drive_mode_and_time() {
     assert_eq!(ids(&day), frames(&mut [1205, 1204, 1203].into_iter()));
     let after = ctl(&d, &["frames", "list", "--since", "2026-01-02", "--json"]).await;
     assert_eq!(ids(&after), Vec::<String>::new());
-    // A window that holds no time is the daemon's INVALID_ARGUMENT; a time that is
-    // not one is refused before any call.
-    let empty = ctl(
-        &d,
-        &[
-            "frames",
-            "list",
-            "--since",
-            "2026-01-02",
-            "--until",
-            "2026-01-01",
-        ],
-    )
-    .await;
-    assert!(!empty.status.success());
+    // A date as --until is the whole day: --since D --until D is day D (every frame
+    // here, frames 1 to 1205 being minutes of 1 January).
+    let args = [
+        "frames",
+        "list",
+        "--since",
+        "2026-01-01",
+        "--until",
+        "2026-01-01",
+        "--json",
+    ];
+    assert_eq!(ids(&ctl(&d, &args).await), frames(&mut (1..=total).rev()));
+    // A window that holds no time is refused before any call, naming the flags; a
+    // time that is not one likewise.
+    let args = [
+        "frames",
+        "list",
+        "--since",
+        "2026-01-03",
+        "--until",
+        "2026-01-01",
+    ];
+    let empty = ctl(&d, &args).await;
+    assert_eq!(empty.status.code(), Some(64), "{}", stderr(&empty));
     assert!(
-        stderr(&empty).contains("created_before"),
+        stderr(&empty).contains("--until (2026-01-02T00:00:00Z) is not after --since"),
         "{}",
         stderr(&empty)
     );
