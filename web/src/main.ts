@@ -924,6 +924,9 @@ async function statusLoop(): Promise<never> {
 // ------------------------------------------------------------------ start
 
 function start(): void {
+  // The status stream first: its request is on its way while the panels are built
+  // (synchronously, before any answer can be handled).
+  void statusLoop();
   drawColourBar($("colour-bar") as HTMLCanvasElement);
   wireControls();
   wireToken();
@@ -946,7 +949,6 @@ function start(): void {
     latency: () => view && { arrivedMs: view.arrivedMs, paintedMs: view.paintedMs, timeOrigin: performance.timeOrigin },
     scope: () => scope?.drawn(),
   };
-  void statusLoop();
 }
 
 start();
