@@ -423,7 +423,12 @@ async fn run_boxed(
     shutdown.cancel();
     // The device saw the shutdown at once (child token): its job is cancelled and the
     // scanner parked or parking; the server has drained. Wait for the thread.
-    tracing::info!("shutting down: cancelling the running job and parking the scanner");
+    match &handle.status().job {
+        Some(job) => {
+            tracing::info!(job = %job.id, "shutting down: cancelling the running job and parking the scanner")
+        }
+        None => tracing::info!("shutting down: parking the scanner"),
+    }
     device_shutdown.cancel();
     // Kept to see whether the thread still shows signs of life while it stops.
     let device = handle;

@@ -8,7 +8,7 @@ import { Code, ConnectError } from "@connectrpc/connect";
 import { authHeaders, describe, isUnauthenticated, lastWords, scanner, setToken, token, whoAmI, type WhoAmI } from "./api";
 import { $, delay, setText } from "./dom";
 import { barLabels, Channel, displaySide, draw, drawColourBar, lengthText, niceLength, renderTicks, trim } from "./image";
-import { FitPanel } from "./fit";
+import { FitPanel, volts } from "./fit";
 import { Scope } from "./scope";
 import { SettingsForm } from "./settings";
 import {
@@ -548,7 +548,7 @@ function showFrameMeta(frame: Frame): void {
     ["drive mode", modeName(frame.driveMode) || "–"],
     ["fit", frame.fit ? `order ${frame.fit.order}${frame.fit.locked ? ", locked" : ""}` : "none (not a postfit frame)"],
   ];
-  if (frame.driftSincePreviousFitV !== undefined) rows.push(["drift since previous fit", `${trim(frame.driftSincePreviousFitV * 1000)} mV RMS`]);
+  if (frame.driftSincePreviousFitV !== undefined) rows.push(["drift since previous fit", `${volts(frame.driftSincePreviousFitV)} RMS`]);
   if (frame.truth) {
     rows.push(["position error", `${trim(frame.truth.rmsErrorNm)} nm RMS (${trim(frame.truth.rmsErrorPct)} %), max ${trim(frame.truth.maxErrorPct)} %`]);
     rows.push(["noise / ringing", `${trim(frame.truth.noiseRmsNm)} / ${trim(frame.truth.ringingRmsNm)} nm RMS`]);

@@ -65,14 +65,14 @@ export class Scope {
           { label: () => (this.triggered ? "time in the line, s (from its start)" : "device time, s") },
           { scale: "um", label: "x, µm" },
           { scale: "v", side: 1, label: "drive, V", grid: { show: false } },
-          { scale: "nm", side: 1, label: "reference − measured, nm", grid: { show: false }, stroke: "#76b", size: 60 },
+          { scale: "nm", side: 1, label: "error, nm", grid: { show: false }, stroke: "#76b", size: 60 },
         ],
         // The reference is drawn last, dashed: on top of the others without hiding them.
         // The error first and light: the sensor's noise fills its axis while the
         // sensor reads, and the traces are drawn over it.
         series: [
           { label: "t" },
-          { label: "error", scale: "nm", stroke: "rgba(118, 102, 187, 0.45)", width: 1 },
+          { label: "error (ref − meas)", scale: "nm", stroke: "rgba(118, 102, 187, 0.45)", width: 1 },
           { label: "measured", scale: "um", stroke: "#2a7", width: 1 },
           { label: "drive", scale: "v", stroke: "#c44", width: 1 },
           { label: "reference", scale: "um", stroke: "#111", width: 1.5, dash: [6, 4] },
