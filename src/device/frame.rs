@@ -498,7 +498,7 @@ impl Device {
         let mut retrace = vec![0.0; pixels * lines];
         let mut trace_x = vec![0.0; pixels * lines];
         let mut retrace_x = vec![0.0; pixels * lines];
-        let sample = self.io.scanner().sample_truth();
+        let sample = self.io.scanner().simulator().map(|sim| sim.sample_truth());
         let (mut ideal_trace, mut ideal_retrace) = match sample {
             Some(_) => (vec![0.0; pixels * lines], vec![0.0; pixels * lines]),
             None => (Vec::new(), Vec::new()),

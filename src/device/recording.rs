@@ -277,8 +277,4 @@ impl Scanner for RecordingScanner {
     fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
         self.inner.simulator()
     }
-
-    fn sample_truth(&self) -> Option<postfit_core::physics::Grating> {
-        self.inner.sample_truth()
-    }
 }

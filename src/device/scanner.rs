@@ -267,13 +267,9 @@ pub trait Scanner: Send {
     fn max_lateness_s(&self) -> f64 {
         0.0
     }
-    /// The simulator's controls, when this is a simulator.
+    /// The simulator's controls, when this is a simulator: what only a simulator
+    /// knows or can do (faults, drift, its clock, the sample under the tip).
     fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
-        None
-    }
-    /// The sample under the tip, when the backend knows it (a simulator): a frame is
-    /// then measured against the ideal image of it. Real hardware says `None`.
-    fn sample_truth(&self) -> Option<postfit_core::physics::Grating> {
         None
     }
 }
@@ -293,6 +289,8 @@ pub trait SimulatorControl {
     fn set_clock(&mut self, clock: super::ClockKind, pace_samples: usize);
     /// Its seed, parameters and drift switch, for a frame's record.
     fn setup(&self) -> crate::records::SimulatorSetup;
+    /// The sample under the tip: a frame is measured against the ideal image of it.
+    fn sample_truth(&self) -> postfit_core::physics::Grating;
 }
 
 #[cfg(test)]

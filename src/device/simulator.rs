@@ -249,13 +249,13 @@ impl Scanner for SimulatedScanner {
     fn simulator(&mut self) -> Option<&mut dyn SimulatorControl> {
         Some(self)
     }
-
-    fn sample_truth(&self) -> Option<Grating> {
-        Some(self.grating.clone())
-    }
 }
 
 impl SimulatorControl for SimulatedScanner {
+    fn sample_truth(&self) -> Grating {
+        self.grating.clone()
+    }
+
     fn inject_fault(&mut self, fault: SimFault) {
         self.fault = fault;
     }
