@@ -760,9 +760,13 @@ impl Settings {
             )
         })?;
         Self::check_prescan_pid(&raw)?;
+        // Against the simulator's figures, known here; for any other backend the
+        // device checks the same against what the backend reports, at start.
+        let simulated = raw.device.kind == "simulator";
         let p = &raw.simulator.plant;
-        if !(raw.device.rest_v.is_finite()
-            && (p.drive_min_v..=p.drive_max_v).contains(&raw.device.rest_v))
+        if simulated
+            && !(raw.device.rest_v.is_finite()
+                && (p.drive_min_v..=p.drive_max_v).contains(&raw.device.rest_v))
         {
             return Err(invalid(
                 "device.rest_v",
@@ -772,14 +776,16 @@ impl Settings {
                 ),
             ));
         }
-        raw.scan
-            .validate(&Self::simulator_limits(&raw)?)
-            .map_err(|e| {
-                invalid(
-                    &format!("scan.{}", e.field),
-                    format!("{} ({})", e.value, e.expected),
-                )
-            })?;
+        if simulated {
+            raw.scan
+                .validate(&Self::simulator_limits(&raw)?)
+                .map_err(|e| {
+                    invalid(
+                        &format!("scan.{}", e.field),
+                        format!("{} ({})", e.value, e.expected),
+                    )
+                })?;
+        }
         Ok(Self {
             listen,
             metrics_listen,
@@ -918,10 +924,10 @@ impl Settings {
             })
     }
 
-    /// Samples per pacing block.
-    pub fn block_samples(&self) -> usize {
-        ((self.raw.device.block_ms * 1e-3 * self.raw.simulator.sample_rate_hz).round() as usize)
-            .max(1)
+    /// Samples per pacing block (`device.block_ms`) on a backend sampling at
+    /// `sample_rate_hz`.
+    pub fn block_samples(&self, sample_rate_hz: f64) -> usize {
+        ((self.raw.device.block_ms * 1e-3 * sample_rate_hz).round() as usize).max(1)
     }
 }
 

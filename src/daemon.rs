@@ -574,7 +574,8 @@ fn start_device(
     let prescans = restore_prescans(&store, raw.storage.prescans_kept.get());
     let config = DeviceConfig {
         clock: raw.device.clock,
-        block_samples: settings.block_samples(),
+        // From the backend's own sample rate, not the simulator section's.
+        block_samples: settings.block_samples(scanner.info().sample_rate_hz),
         park_slew_v_per_s: raw.device.park_slew_v_per_s,
         rest_v: raw.device.rest_v,
         telemetry_rate_hz: raw.device.telemetry_rate_hz,

@@ -477,6 +477,34 @@ fn check_config(
     info: &DeviceInfo,
     simulator: bool,
 ) -> Result<(), SpawnError> {
+    // What the configuration can check only against the simulator's figures, done
+    // again against what this backend reports: the rest drive within its drive
+    // range, and the scan within its strokes, rate and bounds.
+    if !(config.rest_v.is_finite()
+        && (info.drive_min_v..=info.drive_max_v).contains(&config.rest_v))
+    {
+        return Err(SpawnError::Unsupported {
+            key: "device.rest_v",
+            message: format!(
+                "= {} V is outside the {} backend's drive range {}..{} V",
+                config.rest_v, info.kind, info.drive_min_v, info.drive_max_v
+            ),
+        });
+    }
+    let limits = Limits::new(
+        info.sample_rate_hz,
+        info.stroke_um,
+        info.y_stroke_um,
+        info.resonance_hz,
+        config.max_frame_bytes,
+        config.max_message_bytes,
+    );
+    if let Err(e) = config.settings.validate(&limits) {
+        return Err(SpawnError::Unsupported {
+            key: "scan",
+            message: format!("on the {} backend: {e}", info.kind),
+        });
+    }
     if config.clock == ClockKind::Virtual && !simulator {
         return Err(SpawnError::Unsupported {
             key: "device.clock",

@@ -567,3 +567,48 @@ fn a_backend_that_describes_itself_wrongly_is_refused_at_start_naming_the_fields
         "{text}"
     );
 }
+
+/// What the configuration checks against the simulator's figures is checked again at
+/// start against what the backend reports: a rest drive outside its drive range, and
+/// a scan beyond its stroke, are refused naming the key.
+#[test]
+fn the_rest_drive_and_the_scan_are_checked_against_the_backend_at_start() {
+    let start = |info: fn(device::DeviceInfo) -> device::DeviceInfo, rest_v: f64| {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Arc::new(FrameStore::open(dir.path()).unwrap());
+        let sim = SimulatedScanner::new(&ScannerParams::default(), 3).unwrap();
+        let reported = info(postfit::device::Scanner::info(&sim));
+        let scanner = RecordingScanner::new(Box::new(sim)).with_info(reported);
+        let config = DeviceConfig { rest_v, ..config() };
+        match device::spawn(Box::new(scanner), config, store, CancellationToken::new()) {
+            Ok(_) => None,
+            Err(e) => Some(e.to_string()),
+        }
+    };
+    // The backend drives 0 to 60 V: a rest drive of 100 V is refused.
+    let e = start(
+        |i| device::DeviceInfo {
+            drive_max_v: 60.0,
+            ..i
+        },
+        100.0,
+    )
+    .expect("refused");
+    assert!(e.starts_with("device.rest_v: = 100 V is outside"), "{e}");
+    assert!(e.contains("0..60 V"), "{e}");
+    // Its stroke is 5 µm: the default 18 µm scan is refused.
+    let e = start(
+        |i| device::DeviceInfo {
+            stroke_um: (0.0, 5.0),
+            ..i
+        },
+        0.0,
+    )
+    .expect("refused");
+    assert!(
+        e.starts_with("scan: on the \"simulator\" backend")
+            || e.starts_with("scan: on the simulator backend"),
+        "{e}"
+    );
+    assert!(e.contains("range_um"), "{e}");
+}
