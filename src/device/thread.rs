@@ -412,6 +412,19 @@ impl DeviceThread {
     }
 }
 
+/// What a scan may be on this backend under this configuration: the bounds
+/// `ScanSettings::validate` checks (at start, in previews and in every update).
+fn scan_limits(info: &DeviceInfo, config: &DeviceConfig) -> Limits {
+    Limits::new(
+        info.sample_rate_hz,
+        info.stroke_um,
+        info.y_stroke_um,
+        info.resonance_hz,
+        config.max_frame_bytes,
+        config.max_message_bytes,
+    )
+}
+
 /// `status` with the stall said: FAULT, a CRITICAL fault naming why.
 fn stalled_status(status: &StatusSnapshot, why: String) -> StatusSnapshot {
     StatusSnapshot {
@@ -491,14 +504,7 @@ fn check_config(
             ),
         });
     }
-    let limits = Limits::new(
-        info.sample_rate_hz,
-        info.stroke_um,
-        info.y_stroke_um,
-        info.resonance_hz,
-        config.max_frame_bytes,
-        config.max_message_bytes,
-    );
+    let limits = scan_limits(info, config);
     if let Err(e) = config.settings.validate(&limits) {
         return Err(SpawnError::Unsupported {
             key: "scan",
@@ -602,14 +608,7 @@ pub fn spawn(
         simulator,
         call_deadline: config.call_deadline,
         preview: PreviewBasis {
-            limits: Limits::new(
-                info.sample_rate_hz,
-                info.stroke_um,
-                info.y_stroke_um,
-                info.resonance_hz,
-                config.max_frame_bytes,
-                config.max_message_bytes,
-            ),
+            limits: scan_limits(&info, &config),
             schedule: config.prescan_pid.clone(),
             max_tracking_error_pct: config.faults.max_tracking_error_pct,
             sample_rate_hz: info.sample_rate_hz,
@@ -736,14 +735,7 @@ impl Device {
         publisher: Publisher,
     ) -> Self {
         let info = io.info.clone();
-        let limits = Limits::new(
-            info.sample_rate_hz,
-            info.stroke_um,
-            info.y_stroke_um,
-            info.resonance_hz,
-            config.max_frame_bytes,
-            config.max_message_bytes,
-        );
+        let limits = scan_limits(&info, &config);
         let boot = SystemTime::now()
             .duration_since(SystemTime::UNIX_EPOCH)
             .map(|d| d.as_secs())

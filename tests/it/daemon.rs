@@ -1070,12 +1070,7 @@ async fn a_held_lease_refuses_other_clients_naming_its_holder() {
 #[tokio::test]
 async fn a_second_daemon_on_the_same_data_directory_refuses_to_start() {
     let d = TestDaemon::start(small).await;
-    let mut raw = postfit::config::RawSettings::default();
-    raw.server.listen = "127.0.0.1:0".into();
-    // Not the default metrics port: a developer's own postfitd may hold it.
-    raw.metrics.listen = "127.0.0.1:0".into();
-    raw.device.clock = postfit::device::ClockKind::Virtual;
-    raw.storage.data_dir = d.data_dir.clone();
+    let raw = common::raw_settings(&d.data_dir);
     let settings = postfit::config::Settings::validate(raw).unwrap();
     let listener = tokio::net::TcpListener::bind(settings.listen)
         .await
@@ -1181,34 +1176,11 @@ async fn shutdown_with_a_device_thread_stuck_in_a_scanner_call_ends_and_says_why
     let (record, watch) = (scanner.record(), scanner.failures());
     record.lock().unwrap().arm_hang();
     let dir = tempfile::tempdir().unwrap();
-    let mut raw = postfit::config::RawSettings::default();
-    raw.server.listen = "127.0.0.1:0".into();
-    raw.metrics.listen = "127.0.0.1:0".into();
-    raw.device.clock = postfit::device::ClockKind::Virtual;
-    raw.storage.data_dir = dir.path().to_path_buf();
-    raw.server.shutdown_grace_s = 0.5;
-    raw.scan.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
-    let settings = postfit::config::Settings::validate(raw).unwrap();
-    let listener = tokio::net::TcpListener::bind(settings.listen)
-        .await
-        .unwrap();
-    let addr = listener.local_addr().unwrap();
-    let shutdown = tokio_util::sync::CancellationToken::new();
-    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-    let options = postfit::daemon::RunOptions {
-        scanner: Some(postfit::daemon::ScannerOverride::new(Box::new(scanner))),
-        ..Default::default()
-    };
-    let daemon = tokio::spawn(postfit::daemon::run_with(
-        settings,
-        listener,
-        shutdown.clone(),
-        move |_| {
-            let _ = ready_tx.send(());
-        },
-        options,
-    ));
-    ready_rx.await.unwrap();
+    let (daemon, addr, shutdown) = run_on(dir.path(), Box::new(scanner), |raw| {
+        raw.server.shutdown_grace_s = 0.5;
+        raw.scan.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
+    })
+    .await;
     let mut c = pb::scanner_service_client::ScannerServiceClient::connect(format!("http://{addr}"))
         .await
         .unwrap();
@@ -1263,34 +1235,11 @@ async fn a_hung_scanner_call_is_a_critical_fault_within_its_deadline_and_the_dae
     let (record, watch) = (scanner.record(), scanner.failures());
     record.lock().unwrap().arm_hang();
     let dir = tempfile::tempdir().unwrap();
-    let mut raw = postfit::config::RawSettings::default();
-    raw.server.listen = "127.0.0.1:0".into();
-    raw.metrics.listen = "127.0.0.1:0".into();
-    raw.device.clock = postfit::device::ClockKind::Virtual;
-    raw.device.call_deadline_s = 0.3;
-    raw.storage.data_dir = dir.path().to_path_buf();
-    raw.scan.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
-    let settings = postfit::config::Settings::validate(raw).unwrap();
-    let listener = tokio::net::TcpListener::bind(settings.listen)
-        .await
-        .unwrap();
-    let addr = listener.local_addr().unwrap();
-    let shutdown = tokio_util::sync::CancellationToken::new();
-    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-    let options = postfit::daemon::RunOptions {
-        scanner: Some(postfit::daemon::ScannerOverride::new(Box::new(scanner))),
-        ..Default::default()
-    };
-    let daemon = tokio::spawn(postfit::daemon::run_with(
-        settings,
-        listener,
-        shutdown.clone(),
-        move |_| {
-            let _ = ready_tx.send(());
-        },
-        options,
-    ));
-    ready_rx.await.unwrap();
+    let (daemon, addr, shutdown) = run_on(dir.path(), Box::new(scanner), |raw| {
+        raw.device.call_deadline_s = 0.3;
+        raw.scan.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
+    })
+    .await;
     let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))
         .unwrap()
         .connect()
@@ -1380,4 +1329,41 @@ async fn a_hung_scanner_call_is_a_critical_fault_within_its_deadline_and_the_dae
     let _ = tokio::time::timeout(common::JOB_TIMEOUT, daemon)
         .await
         .expect("the daemon stopped");
+}
+
+/// Runs the daemon in `data_dir` on `scanner` with the test settings and `tweak`;
+/// returns its task (its result is how it stopped), address and shutdown.
+async fn run_on(
+    data_dir: &std::path::Path,
+    scanner: Box<dyn postfit::device::Scanner>,
+    tweak: impl FnOnce(&mut postfit::config::RawSettings),
+) -> (
+    tokio::task::JoinHandle<Result<postfit::daemon::StopReport, postfit::daemon::DaemonError>>,
+    std::net::SocketAddr,
+    tokio_util::sync::CancellationToken,
+) {
+    let mut raw = common::raw_settings(data_dir);
+    tweak(&mut raw);
+    let settings = postfit::config::Settings::validate(raw).unwrap();
+    let listener = tokio::net::TcpListener::bind(settings.listen)
+        .await
+        .unwrap();
+    let addr = listener.local_addr().unwrap();
+    let shutdown = tokio_util::sync::CancellationToken::new();
+    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+    let options = postfit::daemon::RunOptions {
+        scanner: Some(postfit::daemon::ScannerOverride::new(scanner)),
+        ..Default::default()
+    };
+    let daemon = tokio::spawn(postfit::daemon::run_with(
+        settings,
+        listener,
+        shutdown.clone(),
+        move |_| {
+            let _ = ready_tx.send(());
+        },
+        options,
+    ));
+    ready_rx.await.unwrap();
+    (daemon, addr, shutdown)
 }

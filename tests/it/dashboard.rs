@@ -1179,12 +1179,7 @@ async fn browser_the_gallery_filters_by_drive_mode_and_date_through_the_daemon()
             meta["fit"] = serde_json::Value::Null;
         }
     };
-    let first = dir.join("frames/frame-000001/frame-000001.json");
-    let mut meta: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&first).unwrap()).unwrap();
-    edit(&mut meta);
-    std::fs::write(&first, meta.to_string()).unwrap();
-    common::store_copies(&dir, "frame-000001", 2..=30, edit);
+    common::restamp_and_copy(&dir, 2..=30, edit);
     let d = TestDaemon::start_in(&dir, small_frame).await;
     let run = run_scenario(
         &web,

@@ -252,11 +252,7 @@ async fn a_preview_quotes_the_envelope_maps_nearest_cell_and_says_whose_it_is() 
     d.stop().await;
 
     // A map that cannot be read stops the start, naming the setting and the file.
-    let mut raw = postfit::config::RawSettings::default();
-    raw.server.listen = "127.0.0.1:0".into();
-    raw.metrics.listen = "127.0.0.1:0".into();
-    raw.device.clock = postfit::device::ClockKind::Virtual;
-    raw.storage.data_dir = dir.path().join("data");
+    let mut raw = common::raw_settings(&dir.path().join("data"));
     raw.device.envelope_map = Some(dir.path().join("missing.json"));
     let settings = postfit::config::Settings::validate(raw).unwrap();
     let listener = tokio::net::TcpListener::bind(settings.listen)

@@ -437,11 +437,7 @@ async fn frames_list_filters_by_drive_mode_and_time() {
             meta["fit"] = Value::Null;
         }
     };
-    let first = dir.join("frames/frame-000001/frame-000001.json");
-    let mut meta: Value = serde_json::from_slice(&std::fs::read(&first).unwrap()).unwrap();
-    edit(&mut meta);
-    std::fs::write(&first, meta.to_string()).unwrap();
-    common::store_copies(&dir, "frame-000001", 2..=total, edit);
+    common::restamp_and_copy(&dir, 2..=total, edit);
     let d = TestDaemon::start_in(&dir, small).await;
     let ids = |out: &Output| -> Vec<String> {
         json_ok(out)["frames"]

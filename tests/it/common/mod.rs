@@ -53,14 +53,37 @@ pub fn small(raw: &mut RawSettings) {
 /// [`TestDaemon::launch`]'s one future: an `async fn` generic over `tweak` would be
 /// compiled once for every closure a test passes (a hundred copies of the start).
 fn test_settings(data_dir: &Path, tweak: impl FnOnce(&mut RawSettings)) -> Settings {
+    let mut raw = raw_settings(data_dir);
+    tweak(&mut raw);
+    Settings::validate(raw).expect("valid test settings")
+}
+
+/// The test settings before validation, for a test that runs the daemon itself: every
+/// listener on 127.0.0.1 port 0 (a developer's own postfitd may hold the defaults),
+/// the virtual clock, `data_dir`, warnings only in the log.
+pub fn raw_settings(data_dir: &Path) -> RawSettings {
     let mut raw = RawSettings::default();
     raw.server.listen = "127.0.0.1:0".into();
     raw.device.clock = postfit::device::ClockKind::Virtual;
     raw.storage.data_dir = data_dir.to_path_buf();
     raw.logging.filter = "warn".into();
     raw.metrics.listen = "127.0.0.1:0".into();
-    tweak(&mut raw);
-    Settings::validate(raw).expect("valid test settings")
+    raw
+}
+
+/// Rewrites stored frame 1's metadata with `edit`, then stores copies of it numbered
+/// `numbers`, each edited too (`edit` sees each copy's id).
+pub fn restamp_and_copy(
+    data_dir: &Path,
+    numbers: impl IntoIterator<Item = u64>,
+    edit: impl Fn(&mut serde_json::Value),
+) {
+    let first = data_dir.join("frames/frame-000001/frame-000001.json");
+    let mut meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&first).expect("frame 1")).expect("metadata");
+    edit(&mut meta);
+    std::fs::write(&first, meta.to_string()).expect("frame 1 rewritten");
+    store_copies(data_dir, "frame-000001", numbers, edit);
 }
 
 impl TestDaemon {
