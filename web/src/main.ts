@@ -932,6 +932,7 @@ function start(): void {
   wireToken();
   settingsForm = new SettingsForm($("settings-form") as HTMLFormElement, leaseId, (st) => {
     if (view && st) renderAxes(st.rangeUm ?? 0, st.offsetUm ?? 0, st.yOffsetUm ?? 0, view.pixels, view.lines);
+    if (scope && st) scope.lineRateHz = st.lineRateHz ?? 0;
   });
   fitPanel = new FitPanel($("fit-plot"), $("fit-passes"));
   scope = new Scope($("scope"), $("scope-trigger") as HTMLInputElement);

@@ -37,8 +37,8 @@ export class Scope {
   virtual = false;
   /** Draw the last whole line from its start (the trigger), not the window. */
   private triggered = false;
-  /** The line rate in force (set from the settings), lines/s. */
-  lineRateHz = 0;
+  /** The line rate in force, lines/s. */
+  private lineRate = 0;
 
 
   constructor(el: HTMLElement, trigger?: HTMLInputElement) {
@@ -47,11 +47,7 @@ export class Scope {
       trigger.addEventListener("change", () => {
         this.triggered = trigger.checked;
         this.dirty = true;
-        // The virtual clock's rate follows the trigger: the stream is asked again.
-        if (this.virtual && this.abort) {
-          this.stop();
-          this.start();
-        }
+        this.askAgain();
       });
     }
     const width = Math.max(320, Math.min(900, el.clientWidth || 720));
@@ -84,6 +80,22 @@ export class Scope {
     setInterval(() => this.redraw(), 100);
   }
 
+  /** The line rate in force (from the settings), lines/s. */
+  set lineRateHz(rate: number) {
+    if (rate === this.lineRate) return;
+    this.lineRate = rate;
+    this.askAgain();
+  }
+
+  /** On the virtual clock the rate asked for follows the trigger and the line rate:
+   * a running stream is asked again when either changes. */
+  private askAgain(): void {
+    if (this.virtual && this.abort) {
+      this.stop();
+      this.start();
+    }
+  }
+
   /** Whether a prescan runs (the tracking error is shown then). */
   phase(prescanning: boolean): void {
     if (prescanning && !this.prescanning) {
@@ -103,8 +115,8 @@ export class Scope {
         // Triggered on the virtual clock, enough samples for a line to be seen (50 a
         // line, at most 400 a device second); else the window's rate.
         const rateHz = this.virtual
-          ? this.triggered && this.lineRateHz > 0
-            ? Math.min(400, Math.max(VIRTUAL_RATE_HZ, Math.round(50 * this.lineRateHz)))
+          ? this.triggered && this.lineRate > 0
+            ? Math.min(400, Math.max(VIRTUAL_RATE_HZ, Math.round(50 * this.lineRate)))
             : VIRTUAL_RATE_HZ
           : Math.round(CAPACITY / WINDOW_S);
         setText("scope-rate", `${rateHz} samples/s of device time, last ${CAPACITY}`);
