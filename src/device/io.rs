@@ -1,28 +1,41 @@
 //! The device's side of the scanner: [`Io`] owns the [`Scanner`], applies the
-//! amplifier's slew limit to every sample on every path, collects the decimated
-//! telemetry, and counts samples into blocks (the unit at which the device thread
-//! serves commands, publishes progress and checks for cancellation).
+//! amplifier's slew limit to every sample it writes, keeps the backend's streams
+//! (started in a mode, fed blocks ahead, stopped), enforces the block bounds the
+//! backend declared, collects the decimated telemetry, and counts samples into blocks
+//! (the unit at which the device thread serves commands, publishes progress and
+//! checks for cancellation).
 //!
-//! Closed loops go one sample at a time ([`Io::step`]); open-loop passes write up to
-//! the rest of the current block in one [`Scanner::transfer`] ([`Io::write`]). The
-//! scanner's own sample clock paces both; [`Io`] never sleeps.
+//! A host closed loop goes one sample at a time ([`Io::step`]); every other pass is
+//! streamed: [`Io::submit`] queues a block (up to [`Io::queue_blocks`] ahead) and
+//! [`Io::collect`] takes the oldest block's readings back. The scanner's own sample
+//! clock paces both; [`Io`] never sleeps.
+
+use std::collections::VecDeque;
 
 use super::TelemetryBatch;
-use super::scanner::{DeviceInfo, DriveSample, Reading, Scanner, ScannerError};
+use super::scanner::{DeviceInfo, DriveSample, Reading, Scanner, ScannerError, StreamMode};
 
 /// Device time between two telemetry samples while idle, s: 20 samples a second,
 /// a live reading for the scope that costs nothing.
 pub const IDLE_TELEMETRY_PERIOD_S: f64 = 0.05;
 
-/// The scanner, the slew limit, telemetry and block counting.
+/// A block submitted and not yet collected.
+struct InFlight {
+    /// The samples written (the pass's, then any held to reach the least block).
+    block: Vec<DriveSample>,
+    /// How many of them are the pass's.
+    real: usize,
+}
+
+/// The scanner, the slew limit, the streams, telemetry and block counting.
 pub(super) struct Io {
     /// The hardware.
     scanner: Box<dyn Scanner>,
     /// What the hardware is.
     pub info: DeviceInfo,
-    /// The drive of the last sample, V.
+    /// The drive of the last sample collected, V.
     pub drive_v: f64,
-    /// The y position of the last sample, µm (ideal y axis; 0 at rest).
+    /// The y position of the last sample collected, µm (ideal y axis; 0 at rest).
     pub y_um: f64,
     /// The sensor's last reading (NaN when off or absent), µm.
     pub reading_um: f64,
@@ -44,17 +57,25 @@ pub(super) struct Io {
     block_left: usize,
     /// Samples written since the counter was last reset (job progress).
     pub samples_done: usize,
-    /// The block being written.
-    out: Vec<DriveSample>,
-    /// The reference of each sample being written, µm (telemetry only).
-    refs: Vec<f64>,
-    /// The readings of the block written.
+    /// The stream running, if one is.
+    stream: Option<StreamMode>,
+    /// The index the next block collected must start at.
+    next_index: u64,
+    /// The drive of the last sample submitted, V (where the slew limit starts).
+    submitted_v: f64,
+    /// Blocks submitted and not yet collected, oldest first.
+    in_flight: VecDeque<InFlight>,
+    /// Spent block buffers.
+    spare: Vec<Vec<DriveSample>>,
+    /// The readings of the block collected last.
     readings: Vec<Reading>,
+    /// Idle time not yet a whole sample, s.
+    idle_carry_s: f64,
 }
 
 impl Io {
-    /// `scanner` at rest at `rest_v`, blocks of `block_samples` (at most what the
-    /// backend takes in one transfer).
+    /// `scanner` at rest at `rest_v`, blocks of `block_samples` (clamped into the
+    /// backend's bounds).
     pub fn new(
         scanner: Box<dyn Scanner>,
         info: DeviceInfo,
@@ -83,20 +104,25 @@ impl Io {
             block_samples,
             block_left: block_samples,
             samples_done: 0,
-            out: Vec::with_capacity(block_samples),
-            refs: Vec::with_capacity(block_samples),
+            stream: None,
+            next_index: 0,
+            submitted_v: rest_v,
+            in_flight: VecDeque::new(),
+            spare: Vec::new(),
             readings: Vec::with_capacity(block_samples),
+            idle_carry_s: 0.0,
         }
     }
 
-    /// The scanner, for what is not sampling (its time, the simulator's controls).
+    /// The scanner, for what is not sampling (its lifecycle, the simulator's
+    /// controls).
     pub fn scanner(&mut self) -> &mut dyn Scanner {
         self.scanner.as_mut()
     }
 
-    /// Device time, s.
+    /// Device time, s: the sample clock's count over the sample rate.
     pub fn time_s(&self) -> f64 {
-        self.scanner.time_s()
+        self.scanner.sample_clock() as f64 / self.info.sample_rate_hz
     }
 
     /// The scanner's worst lateness, s.
@@ -109,23 +135,48 @@ impl Io {
         self.max_step_v
     }
 
-    /// Switches the sensor; off forgets the last reading.
+    /// Blocks a streamed pass keeps submitted ahead.
+    pub fn queue_blocks(&self) -> usize {
+        self.info.queue_blocks.max(1)
+    }
+
+    /// Blocks submitted and not yet collected.
+    pub fn in_flight(&self) -> usize {
+        self.in_flight.len()
+    }
+
+    /// Samples per block.
+    pub fn block_samples(&self) -> usize {
+        self.block_samples
+    }
+
+    /// Switches the sensor (the stream, if any, stopped first); off forgets the last
+    /// reading.
     ///
     /// # Errors
     /// The hardware failed.
     pub fn set_sensor(&mut self, on: bool) -> Result<(), ScannerError> {
+        self.stop_stream()?;
         if !on {
             self.reading_um = f64::NAN;
         }
         self.scanner.set_sensor(on)
     }
 
-    /// Lets `seconds` pass with the drive held.
+    /// Lets `seconds` pass with the drive held (the stream, if any, stopped first),
+    /// as whole samples (the rest carried to the next call).
     ///
     /// # Errors
     /// The hardware failed.
     pub fn idle(&mut self, seconds: f64) -> Result<(), ScannerError> {
-        self.scanner.idle(seconds)
+        self.stop_stream()?;
+        let total_s = self.idle_carry_s + seconds.max(0.0);
+        let samples = (total_s * self.info.sample_rate_hz).floor();
+        self.idle_carry_s = total_s - samples / self.info.sample_rate_hz;
+        if samples >= 1.0 {
+            self.scanner.idle(samples as u64)?;
+        }
+        Ok(())
     }
 
     /// While the scanner sits idle (no block is written): one telemetry sample about
@@ -135,7 +186,7 @@ impl Io {
     /// while the sensor is off, as it is between jobs), with no reference, for no
     /// line is scanned. Whether one was taken.
     pub fn idle_telemetry(&mut self) -> bool {
-        let now = self.scanner.time_s();
+        let now = self.time_s();
         if now - self.idle_sampled_s < 0.9 * IDLE_TELEMETRY_PERIOD_S {
             return false;
         }
@@ -159,10 +210,37 @@ impl Io {
         self.block_left = self.block_samples;
     }
 
-    /// Samples that still fit into the current block (at least 1).
-    #[inline]
-    pub fn block_room(&self) -> usize {
-        self.block_left.max(1)
+    /// Starts a stream in `mode`, unless one in that mode runs (an open-loop stream
+    /// goes on; a tracking stream always starts afresh, from the drive held now).
+    ///
+    /// # Errors
+    /// The hardware failed, or cannot run `mode`.
+    pub fn start_stream(&mut self, mode: StreamMode) -> Result<(), ScannerError> {
+        if self.stream == Some(StreamMode::OpenLoop) && mode == StreamMode::OpenLoop {
+            return Ok(());
+        }
+        self.stop_stream()?;
+        self.scanner.start(mode)?;
+        self.stream = Some(mode);
+        self.next_index = self.scanner.sample_clock();
+        self.submitted_v = self.drive_v;
+        Ok(())
+    }
+
+    /// Ends the stream, if one runs; blocks not yet collected are dropped (the drive
+    /// holds the last sample collected).
+    ///
+    /// # Errors
+    /// The hardware failed.
+    pub fn stop_stream(&mut self) -> Result<(), ScannerError> {
+        for f in self.in_flight.drain(..) {
+            self.spare.push(f.block);
+        }
+        self.submitted_v = self.drive_v;
+        if self.stream.take().is_some() {
+            self.scanner.stop()?;
+        }
+        Ok(())
     }
 
     /// The amplifier's slew limit, on every path (scan lines, overrides, the PID,
@@ -182,11 +260,12 @@ impl Io {
         }
     }
 
-    /// One sample, read back before the next is computed (a closed loop): `drive_v`
-    /// on x, `y_um` on y; `reference_um` is for telemetry.
+    /// One sample of a host closed loop, read back before the next is computed:
+    /// `drive_v` on x, `y_um` on y; `reference_um` is for telemetry. Needs
+    /// [`DeviceInfo::closed_loop`].
     ///
     /// # Errors
-    /// The hardware failed.
+    /// The hardware failed, or it cannot turn a sample around (`Refused`).
     #[inline]
     pub fn step(
         &mut self,
@@ -194,76 +273,154 @@ impl Io {
         reference_um: f64,
         y_um: f64,
     ) -> Result<Reading, ScannerError> {
-        let drive_v = self.limit(self.drive_v, drive_v);
-        let t0 = self.scanner.time_s();
-        let sample = [DriveSample { drive_v, y_um }];
-        let mut reading = [Reading::default()];
-        self.scanner.transfer(&sample, &mut reading)?;
-        self.after(&sample, std::slice::from_ref(&reference_um), &reading, t0);
-        Ok(reading[0])
+        if !self.info.closed_loop {
+            return Err(ScannerError::Refused(format!(
+                "the {} backend cannot turn a sample around: no host loop",
+                self.info.kind
+            )));
+        }
+        self.start_stream(StreamMode::OpenLoop)?;
+        if !self.in_flight.is_empty() {
+            // A host loop needs the last reading: what a pass left queued comes first.
+            return Err(ScannerError::Refused(
+                "a host loop sample with blocks still queued".into(),
+            ));
+        }
+        self.submit(1, |_| (drive_v, reference_um, y_um))?;
+        let (_, readings) = self.collect()?;
+        Ok(readings[0])
     }
 
-    /// Writes `n` samples (at most [`Io::block_room`]) generated by `sample(i)` as
-    /// `(drive_v, reference_um, y_um)`, open-loop, in one transfer, and returns their
-    /// readings.
+    /// Queues `n` samples (1 to [`Io::block_samples`]) generated by `sample(i)` as
+    /// `(drive_v, reference_um, y_um)` in the stream running: the drive slew-limited
+    /// (open loop) or not read (tracking). A block shorter than the backend's least is
+    /// filled out with its last sample held.
     ///
     /// # Errors
-    /// The hardware failed.
-    pub fn write(
+    /// The hardware failed, or no stream runs (`Refused`).
+    pub fn submit(
         &mut self,
         n: usize,
         mut sample: impl FnMut(usize) -> (f64, f64, f64),
-    ) -> Result<&[Reading], ScannerError> {
-        let mut out = std::mem::take(&mut self.out);
-        let mut refs = std::mem::take(&mut self.refs);
-        let mut readings = std::mem::take(&mut self.readings);
-        out.clear();
-        refs.clear();
-        let mut previous_v = self.drive_v;
+    ) -> Result<(), ScannerError> {
+        let Some(mode) = self.stream else {
+            return Err(ScannerError::Refused("a block with no stream".into()));
+        };
+        let n = n.clamp(1, self.block_samples);
+        let mut block = self.spare.pop().unwrap_or_default();
+        block.clear();
+        let open = mode == StreamMode::OpenLoop;
+        let mut previous_v = self.submitted_v;
         for i in 0..n {
             let (drive_v, reference_um, y_um) = sample(i);
-            let drive_v = self.limit(previous_v, drive_v);
-            previous_v = drive_v;
-            out.push(DriveSample { drive_v, y_um });
-            refs.push(reference_um);
+            let drive_v = if open {
+                let v = self.limit(previous_v, drive_v);
+                previous_v = v;
+                v
+            } else {
+                f64::NAN
+            };
+            block.push(DriveSample {
+                drive_v,
+                reference_um,
+                y_um,
+            });
         }
-        readings.clear();
-        readings.resize(n, Reading::default());
-        let t0 = self.scanner.time_s();
-        let result = self.scanner.transfer(&out, &mut readings);
-        if result.is_ok() {
-            self.after(&out, &refs, &readings, t0);
+        let least = self.info.min_block_samples.max(1);
+        if let Some(&last) = block.last() {
+            block.resize(n.max(least), last);
         }
-        self.out = out;
-        self.refs = refs;
-        self.readings = readings;
-        result.map(|()| &self.readings[..n])
+        self.submitted_v = previous_v;
+        let result = self.scanner.submit(&block);
+        match result {
+            Ok(()) => {
+                self.in_flight.push_back(InFlight { block, real: n });
+                Ok(())
+            }
+            Err(e) => {
+                self.spare.push(block);
+                Err(e)
+            }
+        }
     }
 
-    /// Books a transferred block: the drive and position it left, its telemetry, the
+    /// The readings of the oldest block queued (the pass's samples only), and its
+    /// first sample's index; books the block (drive, position, telemetry, counts).
+    ///
+    /// # Errors
+    /// The hardware failed, or its readings break the contract: not one per sample,
+    /// or not the samples next in the stream (samples lost: an `Underrun`).
+    pub fn collect(&mut self) -> Result<(u64, &[Reading]), ScannerError> {
+        let Some(flight) = self.in_flight.pop_front() else {
+            return Err(ScannerError::Refused("collect with nothing queued".into()));
+        };
+        let mut readings = std::mem::take(&mut self.readings);
+        let first = match self.scanner.collect(&mut readings) {
+            Ok(first) => first,
+            Err(e) => {
+                self.readings = readings;
+                self.spare.push(flight.block);
+                return Err(e);
+            }
+        };
+        let expected = self.next_index;
+        let len = flight.block.len();
+        let broken = if readings.len() != len {
+            Some(ScannerError::Refused(format!(
+                "the backend returned {} readings for a block of {len} samples",
+                readings.len()
+            )))
+        } else if first != expected {
+            Some(ScannerError::Underrun(format!(
+                "the block read back starts at sample {first}, the stream was at sample {expected}: samples were lost"
+            )))
+        } else {
+            None
+        };
+        if let Some(e) = broken {
+            self.readings = readings;
+            self.spare.push(flight.block);
+            return Err(e);
+        }
+        self.next_index = first + len as u64;
+        self.book(&flight.block, &readings, first);
+        self.readings = readings;
+        self.spare.push(flight.block);
+        Ok((first, &self.readings[..flight.real]))
+    }
+
+    /// Books a collected block: the drive and position it left, its telemetry, the
     /// block and progress counts.
     #[inline]
-    fn after(&mut self, out: &[DriveSample], refs: &[f64], readings: &[Reading], t0: f64) {
-        let Some((last, reading)) = out.last().zip(readings.last()) else {
+    fn book(&mut self, block: &[DriveSample], readings: &[Reading], first: u64) {
+        let Some((last, reading)) = block.last().zip(readings.last()) else {
             return;
         };
-        self.drive_v = last.drive_v;
+        let tracking = matches!(self.stream, Some(StreamMode::Track(_)));
+        self.drive_v = if tracking {
+            reading.drive_v
+        } else {
+            last.drive_v
+        };
         self.y_um = last.y_um;
         self.reading_um = reading.sensor_um.unwrap_or(f64::NAN);
-        let dt = 1.0 / self.info.sample_rate_hz;
-        for (i, ((d, r), reading)) in out.iter().zip(refs).zip(readings).enumerate() {
+        let rate = self.info.sample_rate_hz;
+        for (i, (d, reading)) in block.iter().zip(readings).enumerate() {
+            if tracking && reading.slew_limited {
+                self.slew_limited_samples += 1;
+            }
             self.telemetry_count += 1;
             if self.telemetry_count >= self.telemetry_every {
                 self.telemetry_count = 0;
                 let t = &mut self.telemetry;
-                t.device_time_s.push(t0 + (i + 1) as f64 * dt);
-                t.reference_um.push(*r);
+                t.device_time_s.push((first + i as u64 + 1) as f64 / rate);
+                t.reference_um.push(d.reference_um);
                 t.measured_um.push(reading.sensor_um.unwrap_or(f64::NAN));
-                t.drive_v.push(d.drive_v);
+                t.drive_v.push(if tracking { reading.drive_v } else { d.drive_v });
             }
         }
-        self.samples_done += out.len();
-        self.block_left = self.block_left.saturating_sub(out.len());
+        self.samples_done += block.len();
+        self.block_left = self.block_left.saturating_sub(block.len());
     }
 
     /// The telemetry collected since the last call, if any.

@@ -43,7 +43,7 @@ pub use phase::{Phase, PhaseKind, PhaseTrigger, UnknownPhase};
 pub use publish::FrameInProgress;
 pub use recording::{FailureWatch, Recorded, RecordingScanner, Script};
 pub use scanner::{
-    DeviceInfo, DriveSample, InvalidDeviceInfo, Reading, Scanner, ScannerError, SimFault,
+    DeviceInfo, DriveSample, InvalidDeviceInfo, MOST_QUEUE_BLOCKS, Reading, Scanner, ScannerError, SimFault, StreamMode, TrackingLoop,
     SimulatorControl,
 };
 pub use settings::{DeviceSettings, FaultSettings, PrescanFailure};

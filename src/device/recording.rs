@@ -10,7 +10,9 @@
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::Duration;
 
-use super::scanner::{DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimulatorControl};
+use super::scanner::{
+    DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimulatorControl, StreamMode,
+};
 
 /// When the backend fails, and how.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -38,10 +40,19 @@ pub struct Recorded {
     pub max_step_v: f64,
     /// Samples given a drive that is not a number.
     pub not_finite: usize,
-    /// The largest block one transfer wrote.
+    /// The largest block one submit wrote.
     pub largest_block: usize,
-    /// Transfers made.
+    /// The smallest block one submit wrote (0 before the first).
+    pub smallest_block: usize,
+    /// Blocks submitted.
     pub transfers: usize,
+    /// The most blocks queued (submitted, not yet collected) at once.
+    pub deepest_queue: usize,
+    /// Streams started, by mode: (open loop, tracking).
+    pub streams: (usize, usize),
+    /// Every call that broke the contract of the DeviceInfo it reports (each also
+    /// refused): what a strict backend would refuse.
+    pub violations: Vec<String>,
     /// The errors returned: (samples written before it, error).
     pub failures: Vec<(usize, ScannerError)>,
     /// The script in force.
@@ -58,6 +69,13 @@ pub struct Recorded {
     pub hung: bool,
     /// The hung transfer may return.
     released: bool,
+    /// The stream running.
+    stream: Option<StreamMode>,
+    /// Blocks submitted and not yet collected.
+    queued: usize,
+    /// The y of each tracked block not yet collected (its drive is booked when it
+    /// comes back).
+    tracked_ys: std::collections::VecDeque<Vec<f64>>,
 }
 
 impl Recorded {
@@ -86,7 +104,8 @@ impl Recorded {
             return Some(lost.clone());
         }
         let script = self.script.as_ref()?;
-        let open = if self.sensor_on && block == 1 {
+        let closed = matches!(self.stream, Some(StreamMode::Track(_)));
+        let open = if closed || (self.sensor_on && block == 1) {
             0
         } else {
             block as u64
@@ -103,10 +122,40 @@ impl Recorded {
         Some(error)
     }
 
+    /// A call that breaks the contract: recorded, and refused.
+    fn violation(&mut self, what: String) -> ScannerError {
+        self.violations.push(what.clone());
+        ScannerError::Refused(what)
+    }
+
+    /// Books a block's drive: written (open loop) or applied (tracking, at collect).
+    fn book_drives(&mut self, drives: impl Iterator<Item = (f64, f64)>) {
+        for (v, y) in drives {
+            if !v.is_finite() {
+                self.not_finite += 1;
+            }
+            if let Some(&last) = self.drives_v.last() {
+                self.max_step_v = self.max_step_v.max((v - last).abs());
+            }
+            self.drives_v.push(v);
+            self.ys_um.push(y);
+        }
+    }
+
     /// Books a block written.
     fn book(&mut self, drive: &[DriveSample]) {
         self.transfers += 1;
         self.largest_block = self.largest_block.max(drive.len());
+        self.smallest_block = if self.transfers == 1 {
+            drive.len()
+        } else {
+            self.smallest_block.min(drive.len())
+        };
+        if matches!(self.stream, Some(StreamMode::Track(_))) {
+            self.tracked_ys
+                .push_back(drive.iter().map(|d| d.y_um).collect());
+            return;
+        }
         for d in drive {
             if !d.drive_v.is_finite() {
                 self.not_finite += 1;
@@ -221,6 +270,9 @@ impl Scanner for RecordingScanner {
             if let Some(lost) = &record.lost {
                 return Err(lost.clone());
             }
+            if record.stream.is_some() {
+                return Err(record.violation("the sensor switched while a stream runs".into()));
+            }
             let at = record.drives_v.len();
             record.sensor.push((at, on));
             record.sensor_on = on;
@@ -228,11 +280,34 @@ impl Scanner for RecordingScanner {
         self.inner.set_sensor(on)
     }
 
-    fn transfer(
-        &mut self,
-        drive: &[DriveSample],
-        readings: &mut [Reading],
-    ) -> Result<(), ScannerError> {
+    fn start(&mut self, mode: StreamMode) -> Result<(), ScannerError> {
+        let tracking = self.info().tracking;
+        {
+            let mut record = self.lock();
+            if let Some(lost) = &record.lost {
+                return Err(lost.clone());
+            }
+            if record.stream.is_some() {
+                return Err(record.violation("start with a stream running".into()));
+            }
+            match mode {
+                StreamMode::Track(_) if !tracking => {
+                    return Err(record.violation(
+                        "a tracking stream on a backend that reports no tracking".into(),
+                    ));
+                }
+                StreamMode::Track(_) => record.streams.1 += 1,
+                StreamMode::OpenLoop => record.streams.0 += 1,
+            }
+            record.stream = Some(mode);
+            record.queued = 0;
+            record.tracked_ys.clear();
+        }
+        self.inner.start(mode)
+    }
+
+    fn submit(&mut self, block: &[DriveSample]) -> Result<(), ScannerError> {
+        let info = self.info();
         {
             let mut record = self.lock();
             if record.hang_armed {
@@ -248,26 +323,86 @@ impl Scanner for RecordingScanner {
                 record.lost = Some(lost.clone());
                 return Err(lost);
             }
-            if let Some(error) = record.scripted_failure(drive.len()) {
+            if record.stream.is_none() {
+                return Err(record.violation("a block submitted with no stream".into()));
+            }
+            let n = block.len();
+            if n < info.min_block_samples || n > info.max_block_samples {
+                return Err(record.violation(format!(
+                    "a block of {n} samples, outside {}..={}",
+                    info.min_block_samples, info.max_block_samples
+                )));
+            }
+            let queued = record.queued;
+            if queued >= info.queue_blocks {
+                return Err(record.violation(format!(
+                    "a block submitted with {queued} queued, at most {}",
+                    info.queue_blocks
+                )));
+            }
+            if let Some(error) = record.scripted_failure(n) {
                 let at = record.drives_v.len();
                 record.failures.push((at, error.clone()));
                 self.failed.notify_all();
                 return Err(error);
             }
-            record.book(drive);
+            record.book(block);
+            record.queued += 1;
+            record.deepest_queue = record.deepest_queue.max(record.queued);
         }
-        self.inner.transfer(drive, readings)
+        self.inner.submit(block)
     }
 
-    fn time_s(&self) -> f64 {
-        self.inner.time_s()
+    fn collect(&mut self, readings: &mut Vec<Reading>) -> Result<u64, ScannerError> {
+        {
+            let mut record = self.lock();
+            if let Some(lost) = &record.lost {
+                return Err(lost.clone());
+            }
+            if record.queued == 0 {
+                return Err(record.violation("collect with nothing queued".into()));
+            }
+            record.queued -= 1;
+        }
+        let first = self.inner.collect(readings)?;
+        let mut record = self.lock();
+        if matches!(record.stream, Some(StreamMode::Track(_))) {
+            // What the backend's loop applied; y as it was written.
+            let ys = record.tracked_ys.pop_front().unwrap_or_default();
+            record.book_drives(readings.iter().map(|r| r.drive_v).zip(ys));
+        }
+        Ok(first)
     }
 
-    fn idle(&mut self, seconds: f64) -> Result<(), ScannerError> {
-        if let Some(lost) = &self.lock().lost {
-            return Err(lost.clone());
+    fn stop(&mut self) -> Result<(), ScannerError> {
+        {
+            let mut record = self.lock();
+            if let Some(lost) = &record.lost {
+                return Err(lost.clone());
+            }
+            if record.stream.take().is_none() {
+                return Err(record.violation("stop with no stream".into()));
+            }
+            record.queued = 0;
         }
-        self.inner.idle(seconds)
+        self.inner.stop()
+    }
+
+    fn sample_clock(&self) -> u64 {
+        self.inner.sample_clock()
+    }
+
+    fn idle(&mut self, samples: u64) -> Result<(), ScannerError> {
+        {
+            let mut record = self.lock();
+            if let Some(lost) = &record.lost {
+                return Err(lost.clone());
+            }
+            if record.stream.is_some() {
+                return Err(record.violation("idle while a stream runs".into()));
+            }
+        }
+        self.inner.idle(samples)
     }
 
     fn max_lateness_s(&self) -> f64 {

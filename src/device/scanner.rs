@@ -1,12 +1,17 @@
 //! The hardware boundary: the [`Scanner`] trait a backend implements (the simulator,
 //! the recording backend of the tests, a real DAQ), and the types it speaks.
 //!
-//! The trait is narrow on purpose: a block of drive samples out (the x drive and the
-//! y position of each), the same block of readings back, the sensor switched, time
-//! told, and what the hardware is ([`DeviceInfo`]). The backend paces the block by its
-//! own sample clock; the device thread is the only caller and never sleeps to pace it.
-//! Every call can fail with a typed [`ScannerError`]; the device turns it into a fault
-//! and a park. `docs/scanner-backend.md` is the contract in full.
+//! The trait is narrow on purpose, and shaped like streaming hardware (a DAQ's
+//! continuous output and input, an FPGA's DMA): blocks of samples are submitted ahead
+//! ([`Scanner::submit`]) while older ones are clocked out, their readings come back in
+//! order tagged with their first sample's index ([`Scanner::collect`]), and a stream
+//! is started and stopped as a whole. In a stream the backend either writes the drive
+//! it is given (open loop) or, when it offers [`DeviceInfo::tracking`], runs the loop
+//! itself ([`StreamMode::Track`]): it tracks the reference with the gains it was
+//! handed and returns the drive it applied. Time is the sample clock's count. The
+//! device thread is the only caller and never sleeps to pace: the backend's clock
+//! does. Every call can fail with a typed [`ScannerError`]; the device turns it into a
+//! fault and a park. `docs/scanner-backend.md` is the contract in full.
 
 /// What the hardware is, as the backend reports it.
 #[derive(Debug, Clone, PartialEq)]
@@ -38,10 +43,22 @@ pub struct DeviceInfo {
     /// Most samples [`Scanner::transfer`] accepts in one call.
     pub max_block_samples: usize,
     /// Whether the reading of sample `n` is back before sample `n + 1` must be
-    /// written, at the sample rate: what a closed loop (the approach, the prescan)
-    /// needs. A DAQ that buffers blocks says `false`, and prescans are refused on it.
+    /// written, at the sample rate: the host can close a loop through the backend one
+    /// sample at a time (an in-process simulator). A DAQ that buffers blocks says
+    /// `false`; its closed loops need [`DeviceInfo::tracking`].
     pub closed_loop: bool,
+    /// Whether the backend runs the loop itself ([`StreamMode::Track`]): an FPGA's PID,
+    /// a DAQ server's. The approach, the prescan and closed-loop frames use it when
+    /// there is no host loop.
+    pub tracking: bool,
+    /// Blocks the device keeps submitted ahead of the one whose readings it waits for
+    /// (at least 1): what the hardware's output buffer needs not to run dry between two
+    /// calls. 1 submits a block and collects it before the next.
+    pub queue_blocks: usize,
 }
+
+/// Most blocks a backend may ask to have queued.
+pub const MOST_QUEUE_BLOCKS: usize = 64;
 
 /// A backend's [`DeviceInfo`] that the device cannot work with: each bad field, named.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -129,6 +146,24 @@ impl DeviceInfo {
                 ),
             );
         }
+        if self.queue_blocks == 0 || self.queue_blocks > MOST_QUEUE_BLOCKS {
+            bad(
+                "queue_blocks",
+                format!(
+                    "= {}: give 1 to {MOST_QUEUE_BLOCKS} blocks queued",
+                    self.queue_blocks
+                ),
+            );
+        }
+        if self.closed_loop && self.min_block_samples > 1 {
+            bad(
+                "closed_loop",
+                format!(
+                    "= true with min_block_samples = {}: a host loop writes one sample at a time",
+                    self.min_block_samples
+                ),
+            );
+        }
         if problems.is_empty() {
             Ok(())
         } else {
@@ -140,11 +175,16 @@ impl DeviceInfo {
     }
 }
 
-/// One sample written: the x drive and the y position it is taken at.
+/// One sample written: the x drive (open loop) or the x reference (tracking), and the
+/// y position it is taken at.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DriveSample {
-    /// The x drive, V (already inside the drive range and the slew limit).
+    /// The x drive, V (already inside the drive range and the slew limit). In a
+    /// tracking stream the backend's loop sets the drive, and this is not read.
     pub drive_v: f64,
+    /// Where x should be, µm: what a tracking stream's loop follows (in an open-loop
+    /// stream it is for the record only, and may be NaN).
+    pub reference_um: f64,
     /// The y position, µm.
     pub y_um: f64,
 }
@@ -156,6 +196,12 @@ pub struct Reading {
     pub sensor_um: Option<f64>,
     /// The sample's height under the tip (the AFM's topography channel), µm.
     pub height_um: f64,
+    /// The drive applied over the sample, V: the one written (open loop) or the one
+    /// the backend's loop computed (tracking).
+    pub drive_v: f64,
+    /// Whether the backend's loop had its drive cut by the slew limit at this sample
+    /// (tracking only; in open loop the device limits the drive before writing it).
+    pub slew_limited: bool,
     /// The true x position, µm: only a simulator knows it.
     pub true_x_um: Option<f64>,
 }
@@ -165,9 +211,43 @@ impl Default for Reading {
         Self {
             sensor_um: None,
             height_um: f64::NAN,
+            drive_v: f64::NAN,
+            slew_limited: false,
             true_x_um: None,
         }
     }
+}
+
+/// The loop a tracking stream runs on the backend's side: the gains the device's
+/// stability check passed, the drive range, the slew limit, and the bumpless start.
+///
+/// Its timing is a hardware-timed loop's, the same as the host's: the stream's first
+/// sample applies `start_v`; sample `k + 1` applies the PID's output computed from
+/// the reading at the end of sample `k` and the reference of sample `k + 1`, clamped
+/// into the drive range and then cut to `max_step_v` from the drive before it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackingLoop {
+    /// The PID's gains.
+    pub gains: postfit_core::control::PidGains,
+    /// Lowest drive, V.
+    pub drive_min_v: f64,
+    /// Highest drive, V.
+    pub drive_max_v: f64,
+    /// Largest drive change of one sample, V.
+    pub max_step_v: f64,
+    /// The drive held when the stream starts, V (the PID's integrator starts there).
+    pub start_v: f64,
+    /// The sensor's reading when the stream starts, µm.
+    pub start_um: f64,
+}
+
+/// What a stream does with the samples it is given.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StreamMode {
+    /// Writes each sample's drive.
+    OpenLoop,
+    /// Runs the loop on the backend's side: each sample's reference is tracked.
+    Track(TrackingLoop),
 }
 
 /// Why a backend call failed. Each kind has its severity: see [`ScannerError::severity`].
@@ -229,39 +309,76 @@ pub enum SimFault {
     DevicePanic,
 }
 
-/// The scanner hardware, driven block by block by the device thread.
+/// The scanner hardware, streamed block by block by the device thread.
 ///
-/// Closed loops call [`Scanner::transfer`] with one sample at a time (and need
-/// [`DeviceInfo::closed_loop`]); open-loop passes (ramps, lead-in, imaging) write whole
-/// blocks of up to the device's block length.
+/// The lifecycle: [`Scanner::open`] once before anything else; then streams, each
+/// [`Scanner::start`]ed in a mode, fed with [`Scanner::submit`] (up to
+/// [`DeviceInfo::queue_blocks`] blocks ahead), drained with [`Scanner::collect`], and
+/// [`Scanner::stop`]ped (the drive holds its last sample); between streams, the sensor
+/// switched and idle time; [`Scanner::close`] once at the end, after the park. Every
+/// block carries between [`DeviceInfo::min_block_samples`] and
+/// [`DeviceInfo::max_block_samples`] samples; a host closed loop (only with
+/// [`DeviceInfo::closed_loop`]) submits and collects one sample at a time.
 pub trait Scanner: Send {
     /// What the hardware is.
     fn info(&self) -> DeviceInfo;
-    /// Switches the displacement sensor on or off.
+    /// Makes the hardware ready (connects, arms, checks it answers); called once,
+    /// before any other call but [`Scanner::info`].
+    ///
+    /// # Errors
+    /// The hardware cannot be used: the daemon does not start.
+    fn open(&mut self) -> Result<(), ScannerError> {
+        Ok(())
+    }
+    /// Switches the displacement sensor on or off (between streams).
     ///
     /// # Errors
     /// The hardware failed.
     fn set_sensor(&mut self, on: bool) -> Result<(), ScannerError>;
-    /// Writes `drive` (one sample after the other at the sample rate, the drive held
-    /// over each) and fills `readings` (as long as `drive`) with the readings at the
-    /// end of each sample. Returns when the block's readings are in: the backend's
-    /// sample clock paces the caller.
+    /// Starts a stream in `mode` from the drive held now: its first submitted sample
+    /// is the one after the sample clock's count at this call.
     ///
     /// # Errors
-    /// The hardware failed; the readings are then not to be used.
-    fn transfer(
-        &mut self,
-        drive: &[DriveSample],
-        readings: &mut [Reading],
-    ) -> Result<(), ScannerError>;
-    /// Device time, s since the device started: the sample clock's count.
-    fn time_s(&self) -> f64;
-    /// Lets `seconds` pass with the drive held and nothing sampled (idle time); the
-    /// next transfer starts a new stream from here.
+    /// The hardware failed, or it cannot run `mode` (`Refused`).
+    fn start(&mut self, mode: StreamMode) -> Result<(), ScannerError>;
+    /// Queues `block` (one sample after the other at the sample rate, each held over
+    /// its sample) behind the ones submitted before. Returns once it is queued; the
+    /// device keeps up to [`DeviceInfo::queue_blocks`] blocks submitted and not yet
+    /// collected.
+    ///
+    /// # Errors
+    /// The hardware failed, or the block breaks the contract (`Refused`).
+    fn submit(&mut self, block: &[DriveSample]) -> Result<(), ScannerError>;
+    /// The readings of the oldest block submitted and not yet collected, in `readings`
+    /// (resized to the block's length), each taken at the end of its sample; returns
+    /// the sample index of the block's first sample. Waits until they are in: the
+    /// backend's sample clock paces the caller.
+    ///
+    /// # Errors
+    /// The hardware failed (an `Underrun` when the stream ran dry between two
+    /// submits); the readings are then not to be used.
+    fn collect(&mut self, readings: &mut Vec<Reading>) -> Result<u64, ScannerError>;
+    /// Ends the stream after what was submitted (a block not yet collected is
+    /// dropped): the drive holds the last sample written.
     ///
     /// # Errors
     /// The hardware failed.
-    fn idle(&mut self, seconds: f64) -> Result<(), ScannerError>;
+    fn stop(&mut self) -> Result<(), ScannerError>;
+    /// Device time: the samples the sample clock has counted since the device started.
+    fn sample_clock(&self) -> u64;
+    /// Lets `samples` sample periods pass between streams with the drive held and
+    /// nothing sampled (idle time).
+    ///
+    /// # Errors
+    /// The hardware failed.
+    fn idle(&mut self, samples: u64) -> Result<(), ScannerError>;
+    /// Releases the hardware, its drive parked; called once, at the end.
+    ///
+    /// # Errors
+    /// The hardware failed (logged: the daemon is stopping).
+    fn close(&mut self) -> Result<(), ScannerError> {
+        Ok(())
+    }
     /// The worst lateness of the sample clock against the wall clock, s (0 for a
     /// clock that does not follow the wall clock).
     fn max_lateness_s(&self) -> f64 {
@@ -312,6 +429,8 @@ mod tests {
             min_block_samples: 1,
             max_block_samples: 10_000,
             closed_loop: true,
+            tracking: false,
+            queue_blocks: 1,
         }
     }
 
@@ -425,6 +544,7 @@ mod tests {
                 DeviceInfo {
                     min_block_samples: 64,
                     max_block_samples: 32,
+                    closed_loop: false,
                     ..good()
                 },
                 "max_block_samples = 32 is below min_block_samples = 64",
@@ -435,6 +555,27 @@ mod tests {
                     ..good()
                 },
                 "at most 10000000 samples a block",
+            ),
+            (
+                DeviceInfo {
+                    queue_blocks: 0,
+                    ..good()
+                },
+                "queue_blocks = 0",
+            ),
+            (
+                DeviceInfo {
+                    queue_blocks: 65,
+                    ..good()
+                },
+                "queue_blocks = 65",
+            ),
+            (
+                DeviceInfo {
+                    min_block_samples: 16,
+                    ..good()
+                },
+                "closed_loop = true with min_block_samples = 16",
             ),
         ];
         for (info, says) in table {

@@ -2,6 +2,7 @@
 //! [`Scanner`] trait, with its own sample clock (as fast as the CPU allows, or paced to
 //! the wall clock in short blocks) and the faults a client can inject.
 
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use postfit_core::physics::{Grating, ParamError, ScannerModel, ScannerParams};
@@ -9,6 +10,7 @@ use postfit_core::physics::{Grating, ParamError, ScannerModel, ScannerParams};
 use super::ClockKind;
 use super::scanner::{
     DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimFault, SimulatorControl,
+    StreamMode,
 };
 
 /// The simulator's sample clock: how its time relates to the wall clock.
@@ -77,6 +79,16 @@ pub struct SimulatedScanner {
     stroke_um: (f64, f64),
     /// Its sample clock.
     clock: SampleClock,
+    /// Samples counted since it started (its device time).
+    samples: u64,
+    /// Whether a stream runs.
+    streaming: bool,
+    /// The blocks submitted and not yet collected: their first sample's index and
+    /// their readings (the physics runs when a block is submitted; the clock paces
+    /// the collect).
+    queued: VecDeque<(u64, Vec<Reading>)>,
+    /// Spent reading buffers, for the next blocks.
+    spare: Vec<Vec<Reading>>,
 }
 
 impl SimulatedScanner {
@@ -102,6 +114,10 @@ impl SimulatedScanner {
                 origin: (Instant::now(), 0.0),
                 max_lateness_s: 0.0,
             },
+            samples: 0,
+            streaming: false,
+            queued: VecDeque::new(),
+            spare: Vec::new(),
         })
     }
 
@@ -129,9 +145,12 @@ impl SimulatedScanner {
             SimFault::SensorSaturation => self.sensor_full_scale_um,
             _ => s,
         });
+        self.samples += 1;
         Reading {
             sensor_um,
             height_um: self.grating.height_um(out.true_um, y_um),
+            drive_v,
+            slew_limited: false,
             true_x_um: Some(out.true_um),
         }
     }
@@ -193,6 +212,8 @@ pub fn simulator_info(params: &ScannerParams, stroke_um: (f64, f64)) -> DeviceIn
         min_block_samples: 1,
         max_block_samples: 1 << 20,
         closed_loop: true,
+        tracking: false,
+        queue_blocks: 1,
     }
 }
 
@@ -211,34 +232,63 @@ impl Scanner for SimulatedScanner {
         Ok(())
     }
 
-    #[inline]
-    fn transfer(
-        &mut self,
-        drive: &[DriveSample],
-        readings: &mut [Reading],
-    ) -> Result<(), ScannerError> {
-        if drive.len() != readings.len() {
-            return Err(ScannerError::Refused(format!(
-                "{} drive samples but room for {} readings",
-                drive.len(),
-                readings.len()
-            )));
+    fn start(&mut self, mode: StreamMode) -> Result<(), ScannerError> {
+        if let StreamMode::Track(_) = mode {
+            return Err(ScannerError::Refused(
+                "the simulator does not run a loop of its own: close it on the host".into(),
+            ));
         }
-        for (d, r) in drive.iter().zip(readings.iter_mut()) {
-            *r = self.step(d.drive_v, d.y_um);
-        }
-        let time_s = self.model.time_s();
-        self.clock.advance(drive.len(), time_s);
+        self.streaming = true;
         Ok(())
     }
 
-    fn time_s(&self) -> f64 {
-        self.model.time_s()
+    #[inline]
+    fn submit(&mut self, block: &[DriveSample]) -> Result<(), ScannerError> {
+        if !self.streaming {
+            return Err(ScannerError::Refused(
+                "a block was submitted with no stream started".into(),
+            ));
+        }
+        let first = self.samples;
+        let mut readings = self.spare.pop().unwrap_or_default();
+        readings.clear();
+        readings.extend(block.iter().map(|d| self.step(d.drive_v, d.y_um)));
+        self.queued.push_back((first, readings));
+        Ok(())
     }
 
-    fn idle(&mut self, seconds: f64) -> Result<(), ScannerError> {
-        self.model.idle(seconds);
-        self.clock.restart(self.model.time_s());
+    #[inline]
+    fn collect(&mut self, readings: &mut Vec<Reading>) -> Result<u64, ScannerError> {
+        let Some((first, block)) = self.queued.pop_front() else {
+            return Err(ScannerError::Refused(
+                "collect with no block submitted".into(),
+            ));
+        };
+        // The readings are in when the wall clock reaches the block's end.
+        let end_s = (first + block.len() as u64) as f64 / self.params.sample_rate_hz;
+        self.clock.advance(block.len(), end_s);
+        let spent = std::mem::replace(readings, block);
+        self.spare.push(spent);
+        Ok(first)
+    }
+
+    fn stop(&mut self) -> Result<(), ScannerError> {
+        self.streaming = false;
+        self.queued.clear();
+        Ok(())
+    }
+
+    fn sample_clock(&self) -> u64 {
+        self.samples
+    }
+
+    fn idle(&mut self, samples: u64) -> Result<(), ScannerError> {
+        if self.streaming {
+            return Err(ScannerError::Refused("idle while a stream runs".into()));
+        }
+        self.model.idle(samples as f64 / self.params.sample_rate_hz);
+        self.samples += samples;
+        self.clock.restart(self.samples as f64 / self.params.sample_rate_hz);
         Ok(())
     }
 
@@ -275,7 +325,7 @@ impl SimulatorControl for SimulatedScanner {
     fn set_clock(&mut self, clock: ClockKind, pace_samples: usize) {
         self.clock.kind = clock;
         self.clock.pace_samples = pace_samples.max(1);
-        self.clock.restart(self.model.time_s());
+        self.clock.restart(self.samples as f64 / self.params.sample_rate_hz);
     }
 
     fn setup(&self) -> crate::records::SimulatorSetup {
@@ -306,40 +356,77 @@ mod tests {
         assert!(hi - lo < 21.0, "{lo}..{hi}");
     }
 
+    fn drive(n: usize) -> Vec<DriveSample> {
+        (0..n)
+            .map(|k| DriveSample {
+                drive_v: 50.0 + 0.1 * k as f64,
+                reference_um: f64::NAN,
+                y_um: 3.0,
+            })
+            .collect()
+    }
+
     #[test]
     fn a_block_reads_what_the_same_samples_one_by_one_read() {
         let params = ScannerParams::default();
         let mut a = SimulatedScanner::new(&params, 5).unwrap();
         let mut b = SimulatedScanner::new(&params, 5).unwrap();
-        a.set_sensor(true).unwrap();
-        b.set_sensor(true).unwrap();
-        let drive: Vec<DriveSample> = (0..500)
-            .map(|k| DriveSample {
-                drive_v: 50.0 + 0.1 * k as f64,
-                y_um: 3.0,
-            })
-            .collect();
-        let mut block = vec![Reading::default(); drive.len()];
-        a.transfer(&drive, &mut block).unwrap();
-        for (d, expect) in drive.iter().zip(&block) {
-            let mut one = [Reading::default()];
-            b.transfer(std::slice::from_ref(d), &mut one).unwrap();
+        for s in [&mut a, &mut b] {
+            s.set_sensor(true).unwrap();
+            s.start(StreamMode::OpenLoop).unwrap();
+        }
+        let drive = drive(500);
+        let mut block = Vec::new();
+        a.submit(&drive).unwrap();
+        assert_eq!(a.collect(&mut block).unwrap(), 0);
+        assert_eq!(block.len(), 500);
+        let mut one = Vec::new();
+        for (k, (d, expect)) in drive.iter().zip(&block).enumerate() {
+            b.submit(std::slice::from_ref(d)).unwrap();
+            assert_eq!(b.collect(&mut one).unwrap(), k as u64);
             assert_eq!(&one[0], expect);
         }
-        assert_eq!(a.time_s(), b.time_s());
-        assert!((a.time_s() - 500.0 / params.sample_rate_hz).abs() < 1e-12);
+        assert_eq!(a.sample_clock(), 500);
+        assert_eq!(b.sample_clock(), 500);
+        assert!((a.model().time_s() - 500.0 / params.sample_rate_hz).abs() < 1e-12);
     }
 
     #[test]
-    fn a_block_without_room_for_its_readings_is_refused() {
+    fn blocks_queued_ahead_come_back_in_order_tagged_with_their_first_sample() {
         let mut s = SimulatedScanner::new(&ScannerParams::default(), 1).unwrap();
-        let drive = [DriveSample {
-            drive_v: 1.0,
-            y_um: 0.0,
-        }; 3];
-        let mut readings = [Reading::default(); 2];
-        let err = s.transfer(&drive, &mut readings).unwrap_err();
+        s.start(StreamMode::OpenLoop).unwrap();
+        let d = drive(30);
+        s.submit(&d[..10]).unwrap();
+        s.submit(&d[10..25]).unwrap();
+        s.submit(&d[25..]).unwrap();
+        let mut r = Vec::new();
+        assert_eq!(s.collect(&mut r).unwrap(), 0);
+        assert_eq!(r.len(), 10);
+        assert_eq!(s.collect(&mut r).unwrap(), 10);
+        assert_eq!(r.len(), 15);
+        assert_eq!(r[0].drive_v, d[10].drive_v);
+        assert_eq!(s.collect(&mut r).unwrap(), 25);
+        assert!(matches!(s.collect(&mut r), Err(ScannerError::Refused(_))));
+        s.stop().unwrap();
+        s.idle(70).unwrap();
+        assert_eq!(s.sample_clock(), 100);
+    }
+
+    #[test]
+    fn it_refuses_blocks_outside_a_stream_and_a_loop_of_its_own() {
+        let mut s = SimulatedScanner::new(&ScannerParams::default(), 1).unwrap();
+        let err = s.submit(&drive(3)).unwrap_err();
         assert!(matches!(err, ScannerError::Refused(_)), "{err}");
-        assert_eq!(s.time_s(), 0.0);
+        assert_eq!(s.sample_clock(), 0);
+        assert!(!s.info().tracking);
+        let track = StreamMode::Track(crate::device::scanner::TrackingLoop {
+            gains: postfit_core::control::PidGains::HIGH,
+            drive_min_v: 0.0,
+            drive_max_v: 150.0,
+            max_step_v: 1.0,
+            start_v: 0.0,
+            start_um: 0.0,
+        });
+        assert!(matches!(s.start(track), Err(ScannerError::Refused(_))));
     }
 }

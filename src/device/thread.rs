@@ -16,7 +16,7 @@ use tokio_util::sync::CancellationToken;
 use super::io::Io;
 use super::phase::{Phase, PhaseKind, PhaseTrigger};
 use super::publish::{FrameInProgress, Publisher, Shared};
-use super::scanner::{Reading, ScannerError};
+use super::scanner::{Reading, ScannerError, StreamMode};
 use super::settings::{FaultSettings, PrescanFailure};
 use super::{
     ClockKind, DeviceError, DeviceEvent, DeviceInfo, EventKind, FitRecord, FrameLine, JobInfo,
@@ -451,6 +451,9 @@ pub enum SpawnError {
     /// The backend's DeviceInfo cannot be used.
     #[error(transparent)]
     DeviceInfo(#[from] super::scanner::InvalidDeviceInfo),
+    /// The backend could not be opened.
+    #[error("the scanner backend could not be opened: {0}")]
+    Open(ScannerError),
     /// The configuration asks what this backend cannot do.
     #[error("{key}: {message}")]
     Unsupported {
@@ -560,6 +563,7 @@ pub fn spawn(
     // of 0 would make every duration infinite; block bounds out of order would panic).
     let info = scanner.info();
     info.validate()?;
+    scanner.open().map_err(SpawnError::Open)?;
     let index = Arc::new(FrameIndex::scan(&store).map_err(std::io::Error::other)?);
     let (writer, writer_thread) = crate::acquisition::writer::spawn(store.clone(), index.clone())?;
     let (tx, rx) = std::sync::mpsc::sync_channel(256);
@@ -578,7 +582,7 @@ pub fn spawn(
         device: info.clone(),
         clock: config.clock,
         fault: None,
-        device_time_s: scanner.time_s(),
+        device_time_s: scanner.sample_clock() as f64 / info.sample_rate_hz,
         max_lateness_s: 0.0,
         last_save_max_lateness_s: 0.0,
         frames_completed: 0,
@@ -652,6 +656,39 @@ fn prescan_number(id: &str, boot: &str) -> Option<u64> {
         .strip_prefix('-')?
         .parse()
         .ok()
+}
+
+/// What a streamed pass writes and what it does with the readings.
+pub(super) trait Pass {
+    /// Sample `k` of the pass: `(drive_v, reference_um, y_um)` (the drive is not read
+    /// in a tracking stream). Called in order, up to the backend's queue ahead of the
+    /// readings.
+    fn sample(&mut self, k: usize) -> (f64, f64, f64);
+    /// The reading of sample `k`, in order; an error stops the pass.
+    ///
+    /// # Errors
+    /// Whatever the pass finds wrong in it.
+    fn reading(&mut self, device: &mut Device, k: usize, reading: &Reading) -> Result<(), Stop>;
+}
+
+/// A pass of two closures: the samples, and what sees each reading.
+pub(super) struct Closures<S, E>(pub S, pub E);
+
+impl<S, E> Pass for Closures<S, E>
+where
+    S: FnMut(usize) -> (f64, f64, f64),
+    E: FnMut(usize, &Reading),
+{
+    #[inline]
+    fn sample(&mut self, k: usize) -> (f64, f64, f64) {
+        (self.0)(k)
+    }
+
+    #[inline]
+    fn reading(&mut self, _: &mut Device, k: usize, reading: &Reading) -> Result<(), Stop> {
+        (self.1)(k, reading);
+        Ok(())
+    }
 }
 
 /// Why a job stopped before its end.
@@ -794,6 +831,9 @@ impl Device {
             return self.io.drive_v;
         }
         self.park_at_exit();
+        if let Err(e) = self.io.scanner().close() {
+            tracing::error!(error = %e, "the scanner backend did not close cleanly");
+        }
         tracing::info!(
             drive_v = self.io.drive_v,
             "device thread stopped, scanner parked"
@@ -1408,7 +1448,7 @@ impl Device {
                     // saving; a shutdown or a backend error stops the drive here (the
                     // save is waited for regardless), and the job ends with it.
                     let (drive_v, y_um) = (self.io.drive_v, self.io.y_um);
-                    let n = self.io.block_room();
+                    let n = self.io.block_samples();
                     if let Err(stop) = self.open_loop(n, |_| (drive_v, f64::NAN, y_um), |_, _| {}) {
                         if let Stop::Hardware(e) = &stop {
                             tracing::error!(frame = %frame_id, error = %e, "the scanner failed while the frame was being saved; the save goes on, the job fails");
@@ -1540,33 +1580,71 @@ impl Device {
     }
 
     /// `n` open-loop samples from `sample(k)` = `(drive_v, reference_um, y_um)`,
-    /// written a block at a time; `each(k, reading)` sees every reading in order.
+    /// streamed a block at a time; `each(k, reading)` sees every reading in order.
     pub(super) fn open_loop(
         &mut self,
         n: usize,
-        mut sample: impl FnMut(usize) -> (f64, f64, f64),
-        mut each: impl FnMut(usize, &Reading),
+        sample: impl FnMut(usize) -> (f64, f64, f64),
+        each: impl FnMut(usize, &Reading),
     ) -> Result<(), Stop> {
-        let mut k = 0;
-        while k < n {
-            let m = self.io.block_room().min(n - k);
-            let readings = self
-                .io
-                .write(m, |i| sample(k + i))
-                .map_err(Stop::Hardware)?;
-            for (i, r) in readings.iter().enumerate() {
-                each(k + i, r);
-            }
-            k += m;
-            if self.io.block_due() {
-                self.end_block()?;
-            }
+        self.stream(n, StreamMode::OpenLoop, &mut Closures(sample, each))
+    }
+
+    /// One stream of `n` samples in `mode` (open loop, or the backend's loop
+    /// tracking each sample's reference): blocks of the device's length submitted up
+    /// to the backend's queue ahead, each collected block's readings handed to
+    /// `pass` in order, and between blocks commands, progress and cancellation. The
+    /// stream is stopped at the end (the drive holds), and at once on any error (what
+    /// was queued is dropped).
+    pub(super) fn stream(
+        &mut self,
+        n: usize,
+        mode: StreamMode,
+        pass: &mut impl Pass,
+    ) -> Result<(), Stop> {
+        let result = self.stream_inner(n, mode, pass);
+        let stopped = self.io.stop_stream().map_err(Stop::Hardware);
+        result.and(stopped)
+    }
+
+    fn stream_inner(
+        &mut self,
+        n: usize,
+        mode: StreamMode,
+        pass: &mut impl Pass,
+    ) -> Result<(), Stop> {
+        if n == 0 {
+            return Ok(());
         }
-        Ok(())
+        self.io.start_stream(mode).map_err(Stop::Hardware)?;
+        let (depth, block) = (self.io.queue_blocks(), self.io.block_samples());
+        let (mut submitted, mut delivered) = (0usize, 0usize);
+        let mut readings = Vec::with_capacity(block);
+        loop {
+            while submitted < n && self.io.in_flight() < depth {
+                let m = block.min(n - submitted);
+                let from = submitted;
+                self.io
+                    .submit(m, |i| pass.sample(from + i))
+                    .map_err(Stop::Hardware)?;
+                submitted += m;
+            }
+            if self.io.in_flight() == 0 {
+                return Ok(());
+            }
+            let (_, got) = self.io.collect().map_err(Stop::Hardware)?;
+            readings.clear();
+            readings.extend_from_slice(got);
+            for r in &readings {
+                pass.reading(self, delivered, r)?;
+                delivered += 1;
+            }
+            self.end_block()?;
+        }
     }
 
     /// Between blocks: telemetry, commands, progress, shutdown and cancellation.
-    fn end_block(&mut self) -> Result<(), Stop> {
+    pub(super) fn end_block(&mut self) -> Result<(), Stop> {
         self.publisher.shared.heartbeat.beat();
         self.io.next_block();
         self.idle_mark = Instant::now();

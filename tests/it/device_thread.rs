@@ -546,6 +546,7 @@ fn a_backend_that_describes_itself_wrongly_is_refused_at_start_naming_the_fields
         sample_rate_hz: 0.0,
         min_block_samples: 512,
         max_block_samples: 64,
+        closed_loop: false,
         ..postfit::device::Scanner::info(&sim)
     };
     let scanner = RecordingScanner::new(Box::new(sim)).with_info(info);
