@@ -17,7 +17,7 @@ use std::time::SystemTime;
 use super::phase::Phase;
 use super::scanner::Reading;
 use super::settings::PrescanFailure;
-use super::thread::{Device, Stop};
+use super::thread::{Device, Pass, Stop};
 use super::{EventKind, FitRecord, FrameLine, FrameMeta, ScannerState, Severity};
 use crate::acquisition::truth::{TRUTH_EXTRA, TRUTH_X_RETRACE, TRUTH_X_TRACE};
 use crate::acquisition::{LineBinning, LineCheck, LineMonitor};
@@ -118,9 +118,9 @@ impl Device {
             _ if settings.monitor_sensor => Sensing::Monitored,
             _ => Sensing::Off,
         };
-        if sensing == Sensing::FedBack && !self.info.closed_loop {
+        if sensing == Sensing::FedBack && !self.info.closed_loop && !self.info.tracking {
             return Err(Stop::Failed(format!(
-                "the {} backend cannot close a loop at its sample rate: it cannot image in closed-loop mode",
+                "the {} backend can neither turn a sample around nor run a loop itself: it cannot image in closed-loop mode",
                 self.info.kind
             )));
         }
@@ -189,13 +189,7 @@ impl Device {
         self.sensor(sensing != Sensing::Off)?;
         self.set_state(ScannerState::Scanning);
         self.set_phase(Phase::LeadIn);
-        self.lead_in(&line, &settings, &mut drive, sensing)?;
-        if let Drive::Tracked { tracker, .. } = &mut drive {
-            tracker.begin_image();
-        }
-        let cut_before = self.io.slew_limited_samples;
-        let acquired = self.acquire_lines(&line, &settings, &mut drive, sensing, &frame_id)?;
-        let cut = self.io.slew_limited_samples - cut_before;
+        let (acquired, cut) = self.drive_frame(&line, &settings, &mut drive, sensing, &frame_id)?;
         let drift_tracking = match &drive {
             Drive::Tracked { tracker, .. } => {
                 let (f, b) = (
@@ -382,89 +376,47 @@ impl Device {
         Ok(record)
     }
 
-    /// Goes to the first line's start (a ramp open-loop, the approach closed-loop) and
-    /// runs the lead-in cycles on it; a monitored cycle the scanner did not follow
-    /// faults.
-    fn lead_in(
+    /// Goes to the first line's start (a ramp open-loop, the approach closed-loop),
+    /// then runs the lead-in cycles and the lines as one pass: open-loop in one
+    /// stream, or closed-loop (on the host, or in one tracking stream on the
+    /// backend). Returns the lines and the samples of them the slew limit cut.
+    fn drive_frame(
         &mut self,
         line: &ScanLine,
         settings: &ScanSettings,
         drive: &mut Drive,
         sensing: Sensing,
-    ) -> Result<(), Stop> {
-        let reference = line.reference_line();
+        frame_id: &str,
+    ) -> Result<(Acquired, u64), Stop> {
         let y0 = line_y_um(settings, 0);
         match drive {
             Drive::Table(table) | Drive::Tracked { table, .. } => self.ramp_to(table[0], y0)?,
             Drive::Pid(pid) => {
-                // The first reading after switching on, then the approach.
-                self.sample(self.io.drive_v, f64::NAN, self.io.y_um)?;
+                self.first_reading()?;
                 self.approach_closed_loop(line, y0)?;
                 pid.reset(self.io.drive_v, self.reading("at the line start")?);
             }
         }
-        let mut monitor = LineMonitor::new(&reference, line.range_um());
-        for cycle in 0..settings.lead_in_cycles {
-            self.drive_line(drive, &reference, y0, |k, r| monitor.push(k, r.sensor_um))?;
-            if sensing != Sensing::Off {
-                self.check_followed(
-                    monitor.finish(),
-                    &format!("lead-in cycle {} of {}", cycle + 1, settings.lead_in_cycles),
-                )?;
-            }
+        let sample = self.io.scanner().simulator().map(|sim| sim.sample_truth());
+        let lead = settings.lead_in_cycles as usize;
+        let n = line.samples() * (lead + settings.lines as usize);
+        let pid = match drive {
+            Drive::Pid(pid) => Some(pid.clone()),
+            _ => None,
+        };
+        let mut pass = FramePass::new(self, line, settings, sensing, frame_id, sample, drive);
+        // Cuts count in the image's lines: the lead-in may start with a step.
+        let first_line = self.io.sample_clock() + (lead * line.samples()) as u64;
+        pass.first_line_s = first_line as f64 / self.info.sample_rate_hz;
+        self.io.count_cuts_from(first_line);
+        if let Some(mut pid) = pid {
+            let gains = self.prescan_gains();
+            self.closed_pass(n, &mut pid, gains, "while imaging closed-loop", &mut pass)?;
+        } else {
+            self.open_loop_pass(n, &mut pass)?;
         }
-        Ok(())
-    }
-
-    /// One line period at `y_um`: the table open-loop a block at a time, or the PID
-    /// sample by sample; `each(k, reading)` sees every reading in order.
-    fn drive_line(
-        &mut self,
-        drive: &mut Drive,
-        reference: &[f64],
-        y_um: f64,
-        mut each: impl FnMut(usize, &Reading),
-    ) -> Result<(), Stop> {
-        match drive {
-            Drive::Table(table) => {
-                let table = &*table;
-                self.open_loop(table.len(), |k| (table[k], reference[k], y_um), each)
-            }
-            Drive::Tracked {
-                base,
-                table,
-                tracker,
-            } => {
-                let driven = &*table;
-                // The live offset (slow lines only) reaches the samples not yet written.
-                let live = std::cell::Cell::new(tracker.live_v());
-                let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
-                self.open_loop(
-                    driven.len(),
-                    |k| {
-                        let v = (driven[k] + live.get()).clamp(min_v, max_v);
-                        (v, reference[k], y_um)
-                    },
-                    |k, reading| {
-                        tracker.push(k, reading.sensor_um);
-                        live.set(tracker.live_v());
-                        each(k, reading);
-                    },
-                )?;
-                tracker.end_line();
-                tracker.apply(base, table);
-                Ok(())
-            }
-            Drive::Pid(pid) => {
-                for (k, &r) in reference.iter().enumerate() {
-                    let measured = self.reading("while imaging closed-loop")?;
-                    let v = pid.update(r, measured);
-                    let reading = self.sample(v, r, y_um)?;
-                    each(k, &reading);
-                }
-                Ok(())
-            }
-        }
+        let cut = self.io.cuts_counted();
+        Ok((pass.finish(), cut))
     }
 
     /// Faults when a monitored pass shows the scanner did not follow its drive (a
@@ -478,113 +430,6 @@ impl Device {
             ))),
             _ => Ok(()),
         }
-    }
-
-    /// The lines: each driven, binned, checked (when the sensor is read) and published
-    /// as it ends.
-    fn acquire_lines(
-        &mut self,
-        line: &ScanLine,
-        settings: &ScanSettings,
-        drive: &mut Drive,
-        sensing: Sensing,
-        frame_id: &str,
-    ) -> Result<Acquired, Stop> {
-        let (pixels, lines) = (settings.pixels as usize, settings.lines as usize);
-        let reference = line.reference_line();
-        let samples = reference.len();
-        let binning = LineBinning::new(line.half_samples(), pixels);
-        let mut trace = vec![0.0; pixels * lines];
-        let mut retrace = vec![0.0; pixels * lines];
-        let mut trace_x = vec![0.0; pixels * lines];
-        let mut retrace_x = vec![0.0; pixels * lines];
-        let sample = self.io.scanner().simulator().map(|sim| sim.sample_truth());
-        let (mut ideal_trace, mut ideal_retrace) = match sample {
-            Some(_) => (vec![0.0; pixels * lines], vec![0.0; pixels * lines]),
-            None => (Vec::new(), Vec::new()),
-        };
-        let mut heights = vec![0.0; samples];
-        let mut xs = vec![0.0; samples];
-        let mut ideal = vec![0.0; samples];
-        let mut monitor = LineMonitor::new(&reference, line.range_um());
-        let mut monitor_error_pct = Vec::new();
-        let mut blind_lines = 0u32;
-        let ringing_window = (self.info.sample_rate_hz / 2000.0).round() as usize;
-        // The noise over blocks of 4 lines, as `postfit-sim compare` measures 4 lines:
-        // a long frame's slow drift is distortion, not noise.
-        let mut truth = TruthAccumulator::with_noise_blocks(line, ringing_window, 4);
-        let mut has_truth = true;
-        let first_line_s = self.io.time_s();
-        let job_id = self.job_id();
-        for l in 0..lines {
-            self.set_phase_quiet(Phase::Line {
-                line: l as u32 + 1,
-                of: lines as u32,
-            });
-            let y = line_y_um(settings, l);
-            self.drive_line(drive, &reference, y, |k, reading| {
-                let x = reading.true_x_um.unwrap_or(f64::NAN);
-                has_truth &= reading.true_x_um.is_some();
-                truth.push(x);
-                heights[k] = reading.height_um;
-                xs[k] = x;
-                monitor.push(k, reading.sensor_um);
-            })?;
-            let row = l * pixels..(l + 1) * pixels;
-            binning.bin(&heights, &mut trace[row.clone()], &mut retrace[row.clone()]);
-            binning.bin(&xs, &mut trace_x[row.clone()], &mut retrace_x[row.clone()]);
-            if let Some(g) = &sample {
-                for (h, r) in ideal.iter_mut().zip(&reference) {
-                    *h = g.height_um(*r, y);
-                }
-                binning.bin(
-                    &ideal,
-                    &mut ideal_trace[row.clone()],
-                    &mut ideal_retrace[row.clone()],
-                );
-            }
-            let check = (sensing != Sensing::Off).then(|| monitor.finish());
-            if let Some(check) = check {
-                self.check_followed(check, &format!("line {} of {lines}", l + 1))?;
-                monitor_error_pct.push(check.map(|c| c.error_pct));
-                blind_lines += u32::from(check.is_none());
-            }
-            self.publisher.line(Arc::new(FrameLine {
-                frame_id: frame_id.to_string(),
-                job_id: job_id.clone(),
-                line: l as u32,
-                lines: lines as u32,
-                trace_um: as_stored(&trace[row.clone()]),
-                retrace_um: as_stored(&retrace[row]),
-                monitor_error_pct: check.flatten().map(|c| c.error_pct),
-            }));
-        }
-        let fidelity = sample.map(|g| {
-            let p = g.params();
-            let pixel_um = settings.range_um / pixels as f64;
-            // A ridge narrower than two pixels is aliased, not resolved: no contrast.
-            let period_px = if p.fine_width_um >= 2.0 * pixel_um {
-                p.fine_pitch_um / pixel_um
-            } else {
-                0.0
-            };
-            let of = |image: &[f64], ideal: &[f64]| {
-                ImageFidelity::measure(image, ideal, pixels, period_px, p.height_um / 2.0)
-            };
-            ImageFidelity::both(&of(&trace, &ideal_trace), &of(&retrace, &ideal_retrace))
-        });
-        Ok(Acquired {
-            blind_lines,
-            truth: if has_truth { truth.finish() } else { None },
-            fidelity: has_truth.then_some(fidelity).flatten(),
-            monitor_error_pct,
-            trace,
-            retrace,
-            trace_x,
-            retrace_x,
-            has_truth,
-            first_line_s,
-        })
     }
 
     /// Whether a failed prescan may fall back to the fit in force: by policy, and only
@@ -639,4 +484,288 @@ fn as_stored(v: &[f64]) -> Vec<f64> {
     v.iter()
         .map(|h| f64::from((h * 1e-6) as f32) * 1e6)
         .collect()
+}
+
+/// A frame's lead-in cycles and lines as one pass: the drive of each sample, and
+/// each line's readings binned, checked and published as the line ends.
+struct FramePass<'a> {
+    /// One line's reference, µm.
+    reference: Vec<f64>,
+    /// The frame's settings.
+    settings: &'a ScanSettings,
+    /// What the sensor does.
+    sensing: Sensing,
+    /// The frame.
+    frame_id: &'a str,
+    /// Its job.
+    job_id: String,
+    /// How the lines are driven (the table, or its drift-corrected form; a
+    /// closed-loop frame's samples are references only).
+    drive: &'a mut Drive,
+    /// A drift-corrected table waiting for its line: from that cycle on it is driven.
+    pending: Option<(usize, Vec<f64>)>,
+    /// The live drift offset, V (reaches the samples not yet written).
+    live_v: f64,
+    /// Samples generated so far.
+    generated: usize,
+    /// The drive range, V.
+    drive_range_v: (f64, f64),
+    /// Lead-in cycles.
+    lead: usize,
+    /// How samples become pixels.
+    binning: LineBinning,
+    /// The images, µm.
+    trace: Vec<f64>,
+    retrace: Vec<f64>,
+    trace_x: Vec<f64>,
+    retrace_x: Vec<f64>,
+    /// The ideal images of the sample, µm (simulator).
+    ideal_trace: Vec<f64>,
+    ideal_retrace: Vec<f64>,
+    /// The sample under the tip, when the scanner knows it.
+    sample: Option<postfit_core::physics::Grating>,
+    /// This line's heights, true x and ideal heights, per sample.
+    heights: Vec<f64>,
+    xs: Vec<f64>,
+    ideal: Vec<f64>,
+    /// This cycle's tracking check.
+    monitor: LineMonitor,
+    /// Each line's monitored error.
+    monitor_error_pct: Vec<Option<f64>>,
+    /// Monitored lines with no reading.
+    blind_lines: u32,
+    /// The truth figures.
+    truth: TruthAccumulator,
+    /// Whether every reading had the true x.
+    has_truth: bool,
+    /// Device time the first line started, s.
+    first_line_s: f64,
+}
+
+impl<'a> FramePass<'a> {
+    fn new(
+        device: &Device,
+        line: &ScanLine,
+        settings: &'a ScanSettings,
+        sensing: Sensing,
+        frame_id: &'a str,
+        sample: Option<postfit_core::physics::Grating>,
+        drive: &'a mut Drive,
+    ) -> Self {
+        let (pixels, lines) = (settings.pixels as usize, settings.lines as usize);
+        let reference = line.reference_line();
+        let samples = reference.len();
+        let ringing_window = (device.info.sample_rate_hz / 2000.0).round() as usize;
+        let images = |on: bool| if on { vec![0.0; pixels * lines] } else { Vec::new() };
+        Self {
+            monitor: LineMonitor::new(&reference, line.range_um()),
+            reference,
+            settings,
+            sensing,
+            frame_id,
+            job_id: device.job_id(),
+            drive,
+            pending: None,
+            live_v: 0.0,
+            generated: 0,
+            drive_range_v: (device.info.drive_min_v, device.info.drive_max_v),
+            lead: settings.lead_in_cycles as usize,
+            binning: LineBinning::new(line.half_samples(), pixels),
+            trace: vec![0.0; pixels * lines],
+            retrace: vec![0.0; pixels * lines],
+            trace_x: vec![0.0; pixels * lines],
+            retrace_x: vec![0.0; pixels * lines],
+            ideal_trace: images(sample.is_some()),
+            ideal_retrace: images(sample.is_some()),
+            sample,
+            heights: vec![0.0; samples],
+            xs: vec![0.0; samples],
+            ideal: vec![0.0; samples],
+            monitor_error_pct: Vec::new(),
+            blind_lines: 0,
+            // The noise over blocks of 4 lines, as `postfit-sim compare` measures 4
+            // lines: a long frame's slow drift is distortion, not noise.
+            truth: TruthAccumulator::with_noise_blocks(line, ringing_window, 4),
+            has_truth: true,
+            first_line_s: f64::NAN,
+        }
+    }
+
+    /// The y of cycle `c` (the lead-in's on the first line), µm.
+    fn y_um(&self, c: usize) -> f64 {
+        line_y_um(self.settings, c.saturating_sub(self.lead))
+    }
+
+    /// A cycle has ended: the drift correction learns from it and drives the first
+    /// cycle not yet begun.
+    fn learn_drift(&mut self) {
+        if let Drive::Tracked {
+            base,
+            table,
+            tracker,
+        } = &mut *self.drive
+        {
+            tracker.end_line();
+            let mut next = table.clone();
+            tracker.apply(base, &mut next);
+            let from = self.generated.div_ceil(self.reference.len());
+            self.pending = Some((from, next));
+        }
+    }
+
+    /// Line `l` has been read: binned, checked, published.
+    fn end_line(&mut self, device: &mut Device, l: usize) -> Result<(), Stop> {
+        let (pixels, lines) = (self.settings.pixels as usize, self.settings.lines as usize);
+        let row = l * pixels..(l + 1) * pixels;
+        self.binning.bin(
+            &self.heights,
+            &mut self.trace[row.clone()],
+            &mut self.retrace[row.clone()],
+        );
+        self.binning.bin(
+            &self.xs,
+            &mut self.trace_x[row.clone()],
+            &mut self.retrace_x[row.clone()],
+        );
+        if let Some(g) = &self.sample {
+            let y = line_y_um(self.settings, l);
+            for (h, r) in self.ideal.iter_mut().zip(&self.reference) {
+                *h = g.height_um(*r, y);
+            }
+            self.binning.bin(
+                &self.ideal,
+                &mut self.ideal_trace[row.clone()],
+                &mut self.ideal_retrace[row.clone()],
+            );
+        }
+        let check = (self.sensing != Sensing::Off).then(|| self.monitor.finish());
+        if let Some(check) = check {
+            device.check_followed(check, &format!("line {} of {lines}", l + 1))?;
+            self.monitor_error_pct.push(check.map(|c| c.error_pct));
+            self.blind_lines += u32::from(check.is_none());
+        }
+        device.publisher.line(Arc::new(FrameLine {
+            frame_id: self.frame_id.to_string(),
+            job_id: self.job_id.clone(),
+            line: l as u32,
+            lines: lines as u32,
+            trace_um: as_stored(&self.trace[row.clone()]),
+            retrace_um: as_stored(&self.retrace[row]),
+            monitor_error_pct: check.flatten().map(|c| c.error_pct),
+        }));
+        Ok(())
+    }
+
+    /// What was acquired.
+    fn finish(self) -> Acquired {
+        let settings = self.settings;
+        let pixels = settings.pixels as usize;
+        let fidelity = self.sample.as_ref().map(|g| {
+            let p = g.params();
+            let pixel_um = settings.range_um / pixels as f64;
+            // A ridge narrower than two pixels is aliased, not resolved: no contrast.
+            let period_px = if p.fine_width_um >= 2.0 * pixel_um {
+                p.fine_pitch_um / pixel_um
+            } else {
+                0.0
+            };
+            let of = |image: &[f64], ideal: &[f64]| {
+                ImageFidelity::measure(image, ideal, pixels, period_px, p.height_um / 2.0)
+            };
+            ImageFidelity::both(
+                &of(&self.trace, &self.ideal_trace),
+                &of(&self.retrace, &self.ideal_retrace),
+            )
+        });
+        let has_truth = self.has_truth;
+        Acquired {
+            blind_lines: self.blind_lines,
+            truth: if has_truth { self.truth.finish() } else { None },
+            fidelity: has_truth.then_some(fidelity).flatten(),
+            monitor_error_pct: self.monitor_error_pct,
+            trace: self.trace,
+            retrace: self.retrace,
+            trace_x: self.trace_x,
+            retrace_x: self.retrace_x,
+            has_truth,
+            first_line_s: self.first_line_s,
+        }
+    }
+}
+
+impl Pass for FramePass<'_> {
+    #[inline]
+    fn sample(&mut self, k: usize) -> (f64, f64, f64) {
+        let samples = self.reference.len();
+        let (c, i) = (k / samples, k % samples);
+        self.generated = k + 1;
+        let y = self.y_um(c);
+        let v = match &mut *self.drive {
+            Drive::Table(table) => table.get(i).copied().unwrap_or(f64::NAN),
+            Drive::Tracked { table, .. } => {
+                if let Some((from, _)) = &self.pending
+                    && *from <= c
+                    && let Some((_, next)) = self.pending.take()
+                {
+                    *table = next;
+                }
+                let (lo, hi) = self.drive_range_v;
+                (table[i] + self.live_v).clamp(lo, hi)
+            }
+            Drive::Pid(_) => f64::NAN,
+        };
+        (v, self.reference[i], y)
+    }
+
+    fn block_end(&self, k: usize) -> usize {
+        let samples = self.reference.len();
+        (k / samples + 1) * samples
+    }
+
+    fn reading(&mut self, device: &mut Device, k: usize, reading: &Reading) -> Result<(), Stop> {
+        let samples = self.reference.len();
+        let (c, i) = (k / samples, k % samples);
+        if let Drive::Tracked { tracker, .. } = &mut *self.drive {
+            tracker.push(i, reading.sensor_um);
+            self.live_v = tracker.live_v();
+        }
+        self.monitor.push(i, reading.sensor_um);
+        if c < self.lead {
+            if i + 1 == samples {
+                if self.sensing != Sensing::Off {
+                    device.check_followed(
+                        self.monitor.finish(),
+                        &format!("lead-in cycle {} of {}", c + 1, self.lead),
+                    )?;
+                } else {
+                    self.monitor.finish();
+                }
+                self.learn_drift();
+                if c + 1 == self.lead
+                    && let Drive::Tracked { tracker, .. } = &mut *self.drive
+                {
+                    tracker.begin_image();
+                }
+            }
+            return Ok(());
+        }
+        let l = c - self.lead;
+        if i == 0 {
+            let lines = self.settings.lines;
+            device.set_phase_quiet(Phase::Line {
+                line: l as u32 + 1,
+                of: lines,
+            });
+        }
+        let x = reading.true_x_um.unwrap_or(f64::NAN);
+        self.has_truth &= reading.true_x_um.is_some();
+        self.truth.push(x);
+        self.heights[i] = reading.height_um;
+        self.xs[i] = x;
+        if i + 1 == samples {
+            self.learn_drift();
+            self.end_line(device, l)?;
+        }
+        Ok(())
+    }
 }

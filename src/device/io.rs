@@ -71,6 +71,12 @@ pub(super) struct Io {
     readings: Vec<Reading>,
     /// Idle time not yet a whole sample, s.
     idle_carry_s: f64,
+    /// The index of the next sample submitted.
+    submit_index: u64,
+    /// Cuts are counted from this sample index on ([`Io::cuts_from`]).
+    cut_mark: u64,
+    /// Samples at or after `cut_mark` the slew limit cut.
+    cuts_after_mark: u64,
 }
 
 impl Io {
@@ -111,6 +117,9 @@ impl Io {
             spare: Vec::new(),
             readings: Vec::with_capacity(block_samples),
             idle_carry_s: 0.0,
+            submit_index: 0,
+            cut_mark: u64::MAX,
+            cuts_after_mark: 0,
         }
     }
 
@@ -223,8 +232,26 @@ impl Io {
         self.scanner.start(mode)?;
         self.stream = Some(mode);
         self.next_index = self.scanner.sample_clock();
+        self.submit_index = self.next_index;
         self.submitted_v = self.drive_v;
         Ok(())
+    }
+
+    /// The sample clock's count now.
+    pub fn sample_clock(&self) -> u64 {
+        self.scanner.sample_clock()
+    }
+
+    /// Counts the samples the slew limit cuts from sample index `index` on (open
+    /// loop: as they are written; tracking: as the backend reports them).
+    pub fn count_cuts_from(&mut self, index: u64) {
+        self.cut_mark = index;
+        self.cuts_after_mark = 0;
+    }
+
+    /// The samples cut since [`Io::count_cuts_from`]'s index.
+    pub fn cuts_counted(&self) -> u64 {
+        self.cuts_after_mark
     }
 
     /// Ends the stream, if one runs; blocks not yet collected are dropped (the drive
@@ -247,16 +274,25 @@ impl Io {
     /// ramps): a commanded step larger than one sample's worth is cut; a drive that is
     /// not a number holds the last one.
     #[inline]
-    fn limit(&mut self, previous_v: f64, drive_v: f64) -> f64 {
+    fn limit(&mut self, index: u64, previous_v: f64, drive_v: f64) -> f64 {
         let step = drive_v - previous_v;
-        if !drive_v.is_finite() {
-            self.slew_limited_samples += 1;
+        let limited = if !drive_v.is_finite() {
             previous_v
         } else if step.abs() > self.max_step_v {
-            self.slew_limited_samples += 1;
             previous_v + self.max_step_v.copysign(step)
         } else {
-            drive_v
+            return drive_v;
+        };
+        self.count_cut(index);
+        limited
+    }
+
+    /// One sample cut by the slew limit.
+    #[inline]
+    fn count_cut(&mut self, index: u64) {
+        self.slew_limited_samples += 1;
+        if index >= self.cut_mark {
+            self.cuts_after_mark += 1;
         }
     }
 
@@ -314,7 +350,7 @@ impl Io {
         for i in 0..n {
             let (drive_v, reference_um, y_um) = sample(i);
             let drive_v = if open {
-                let v = self.limit(previous_v, drive_v);
+                let v = self.limit(self.submit_index + i as u64, previous_v, drive_v);
                 previous_v = v;
                 v
             } else {
@@ -334,6 +370,7 @@ impl Io {
         let result = self.scanner.submit(&block);
         match result {
             Ok(()) => {
+                self.submit_index += block.len() as u64;
                 self.in_flight.push_back(InFlight { block, real: n });
                 Ok(())
             }
@@ -407,7 +444,7 @@ impl Io {
         let rate = self.info.sample_rate_hz;
         for (i, (d, reading)) in block.iter().zip(readings).enumerate() {
             if tracking && reading.slew_limited {
-                self.slew_limited_samples += 1;
+                self.count_cut(first + i as u64);
             }
             self.telemetry_count += 1;
             if self.telemetry_count >= self.telemetry_every {

@@ -32,6 +32,7 @@ pub mod scanner;
 pub mod settings;
 pub mod simulator;
 mod thread;
+pub mod tracking;
 
 use std::sync::Arc;
 use std::time::SystemTime;
@@ -48,6 +49,7 @@ pub use scanner::{
 };
 pub use settings::{DeviceSettings, FaultSettings, PrescanFailure};
 pub use simulator::SimulatedScanner;
+pub use tracking::TrackingScanner;
 pub use thread::{
     Command, DeviceConfig, DeviceHandle, DeviceThread, SpawnError, Y_SLEW_UM_PER_S, loop_plant,
     spawn,

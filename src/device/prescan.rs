@@ -20,7 +20,8 @@
 use std::time::SystemTime;
 
 use super::phase::{Phase, PhaseKind};
-use super::thread::{Device, Stop};
+use super::scanner::Reading;
+use super::thread::{Closures, Device, Pass, Stop};
 use super::{FitRecord, FitSource, PrescanCheck, PrescanFailed, PrescanRecord, ScannerState};
 use crate::records::{Refinement, RefinementStop};
 use postfit_core::control::{Pid, PidGains, ScanLine};
@@ -243,17 +244,16 @@ impl Device {
         started: f64,
         refinement: &mut Option<Refinement>,
     ) -> Result<String, Stop> {
-        if !self.info.closed_loop {
+        if !self.info.closed_loop && !self.info.tracking {
             return Err(Stop::Failed(format!(
-                "the {} backend cannot close a loop at its sample rate: it cannot prescan; set a fit (SetFit) and the refit policy to never",
+                "the {} backend can neither turn a sample around nor run a loop itself: it cannot prescan; set a fit (SetFit) and the refit policy to never",
                 self.info.kind
             )));
         }
         self.set_state(ScannerState::Prescanning);
         self.set_phase(Phase::Approach);
         self.sensor(true)?;
-        // The first reading after switching on.
-        self.sample(self.io.drive_v, f64::NAN, self.io.y_um)?;
+        self.first_reading()?;
         // The approach faults only for want of a reading.
         self.approach_closed_loop(line, self.io.y_um)
             .map_err(|e| self.failing(PrescanCheck::SensorDropout, e))?;
@@ -327,9 +327,7 @@ impl Device {
         if self.io.reading_um.is_finite() {
             Ok(self.io.reading_um)
         } else {
-            Err(Stop::Fault(format!(
-                "the displacement sensor gave no reading {during} (dropout); check the sensor"
-            )))
+            Err(Stop::Fault(super::thread::dropout(during)))
         }
     }
 
@@ -350,21 +348,20 @@ impl Device {
             (2.0 * line.range_um() * line.line_rate_hz()).max(MIN_APPROACH_UM_PER_S);
         let dt = 1.0 / self.info.sample_rate_hz;
         let steps = (((to - from).abs() / speed_um_per_s / dt).ceil() as usize).max(1);
-        let mut pid = Pid::new(
-            self.prescan_gains(),
-            dt,
-            self.info.drive_min_v,
-            self.info.drive_max_v,
-        );
+        let gains = self.prescan_gains();
+        let mut pid = Pid::new(gains, dt, self.info.drive_min_v, self.info.drive_max_v);
         pid.reset(self.io.drive_v, from);
-        for k in 1..=steps {
-            let reading = self.reading("on the way to the line start")?;
-            let f = k as f64 / steps as f64;
-            let reference = from + (to - from) * f;
-            let v = pid.update(reference, reading);
-            self.sample(v, reference, y_from + (y_to_um - y_from) * f)?;
-        }
-        Ok(())
+        let ramp = |k: usize| {
+            let f = (k + 1) as f64 / steps as f64;
+            (f64::NAN, from + (to - from) * f, y_from + (y_to_um - y_from) * f)
+        };
+        self.closed_pass(
+            steps,
+            &mut pid,
+            gains,
+            "on the way to the line start",
+            &mut Closures(ramp, |_: usize, _: &Reading| {}),
+        )
     }
 
     /// The prescan PID's gains for the line in force: the schedule's point for the
@@ -396,35 +393,57 @@ impl Device {
         // with a step from the approach's last drive.
         let mut cut_before = self.io.slew_limited_samples;
         let mut tracking = TrackingRecorder::new(line.samples(), settings.discard_cycles);
-        let mut k = 0usize;
         let n = line.samples();
         let record_from = settings.discard_cycles * n;
-        let looped = loop {
-            if k.is_multiple_of(n) && k < seq.progress().1 {
-                // A fault armed for this line (`prescan i`) strikes as it begins.
-                self.strike_armed_counted(
-                    PhaseKind::Prescan,
-                    (k / n) as u32 + 1,
-                    settings.cycles as u32,
-                );
-            }
-            let reading = match self.reading("during the prescan") {
-                Ok(reading) => reading,
-                Err(e) => break Err(self.failing(PrescanCheck::SensorDropout, e)),
+        let (looped, k) = if self.info.closed_loop {
+            let mut k = 0usize;
+            let looped = loop {
+                if k.is_multiple_of(n) && k < seq.progress().1 {
+                    // A fault armed for this line (`prescan i`) strikes as it begins.
+                    self.strike_armed_counted(
+                        PhaseKind::Prescan,
+                        (k / n) as u32 + 1,
+                        settings.cycles as u32,
+                    );
+                }
+                let reading = match self.reading("during the prescan") {
+                    Ok(reading) => reading,
+                    Err(e) => break Err(self.failing(PrescanCheck::SensorDropout, e)),
+                };
+                if k == record_from {
+                    cut_before = self.io.slew_limited_samples;
+                }
+                if k < seq.progress().1 {
+                    tracking.push(reference[k % reference.len()], reading);
+                }
+                let Some(v) = seq.step(reading) else {
+                    break Ok(());
+                };
+                if let Err(e) = self.sample(v, reference[k % reference.len()], self.io.y_um) {
+                    break Err(e);
+                }
+                k += 1;
             };
-            if k == record_from {
-                cut_before = self.io.slew_limited_samples;
-            }
-            if k < seq.progress().1 {
-                tracking.push(reference[k % reference.len()], reading);
-            }
-            let Some(v) = seq.step(reading) else {
-                break Ok(());
-            };
-            if let Err(e) = self.sample(v, reference[k % reference.len()], self.io.y_um) {
-                break Err(e);
-            }
-            k += 1;
+            (looped, k)
+        } else {
+            // The loop on the backend's side, with the same gains and the prescan's
+            // timing (the drive computed during a sample, applied at the next).
+            let total = seq.progress().1;
+            let start_um = self.io.reading_um;
+            let looped = self.tracking_mode(gains, start_um, 1).and_then(|mode| {
+                self.io.count_cuts_from(self.io.sample_clock() + record_from as u64);
+                let mut pass = TrackedPrescan {
+                    seq: &mut seq,
+                    tracking: &mut tracking,
+                    reference: &reference,
+                    y_um: self.io.y_um,
+                    cycles: settings.cycles as u32,
+                    measured_um: start_um,
+                };
+                self.stream(total, mode, &mut pass)
+            });
+            cut_before = self.io.slew_limited_samples - self.io.cuts_counted();
+            (looped, seq.progress().0)
         };
         self.prescan_draft.recorded = seq.recorded();
         let average = seq.finish();
@@ -738,30 +757,28 @@ impl Device {
         let reference = line.reference_line();
         let table = postfit_core::postfit::correction::drive_line(fit, correction, line);
         let mut seq = LearningSequence::from_table(
-            table,
+            table.clone(),
             line,
             refine_settings.cycles,
             refine_settings.settle_cycles,
         )
         .map_err(|e| Stop::Failed(e.to_string()))?;
-        let mut k = 0usize;
         // Cuts count in the measured lines: a settling line may start with a step
         // from the last drive.
         let measure_from = refine_settings.settle_cycles * line.samples();
-        let mut cut_before = self.io.slew_limited_samples;
-        while let Some(v) = {
-            let reading = self
-                .reading("during refinement")
-                .map_err(|e| self.failing(PrescanCheck::SensorDropout, e))?;
-            seq.step(reading)
-        } {
-            if k == measure_from {
-                cut_before = self.io.slew_limited_samples;
-            }
-            self.sample(v, reference[k % reference.len()], self.io.y_um)?;
-            k += 1;
-        }
-        self.check_uncut(cut_before, k.saturating_sub(measure_from), "refinement")
+        let total = seq.progress().1;
+        self.io
+            .count_cuts_from(self.io.sample_clock() + measure_from as u64);
+        let mut pass = LearningPass {
+            seq: &mut seq,
+            table: &table,
+            reference: &reference,
+            y_um: self.io.y_um,
+            measured_um: self.io.reading_um,
+        };
+        self.open_loop_pass(total, &mut pass)?;
+        let cut_before = self.io.slew_limited_samples - self.io.cuts_counted();
+        self.check_uncut(cut_before, total.saturating_sub(measure_from), "refinement")
             .map_err(|e| self.failing(PrescanCheck::SlewCut, e))?;
         let error = seq
             .finish()
@@ -821,6 +838,80 @@ impl Device {
                 )));
             }
         }
+        Ok(())
+    }
+}
+
+/// The prescan with the loop on the backend's side: the reference out, the drive the
+/// loop applied and the sensor back, recorded as the host's loop records them.
+struct TrackedPrescan<'a> {
+    /// The prescan's record of the drive.
+    seq: &'a mut PrescanSequence,
+    /// Its record of the tracking.
+    tracking: &'a mut TrackingRecorder,
+    /// One line's reference, µm.
+    reference: &'a [f64],
+    /// The line's y, µm.
+    y_um: f64,
+    /// The prescan's lines.
+    cycles: u32,
+    /// The reading at the start of the next sample, µm.
+    measured_um: f64,
+}
+
+impl Pass for TrackedPrescan<'_> {
+    #[inline]
+    fn sample(&mut self, k: usize) -> (f64, f64, f64) {
+        (f64::NAN, self.reference[k % self.reference.len()], self.y_um)
+    }
+
+    fn reading(&mut self, device: &mut Device, k: usize, reading: &Reading) -> Result<(), Stop> {
+        let n = self.reference.len();
+        if k.is_multiple_of(n) {
+            // A fault armed for this line (`prescan i`) strikes as it is read.
+            device.strike_armed_counted(PhaseKind::Prescan, (k / n) as u32 + 1, self.cycles);
+        }
+        if !self.measured_um.is_finite() {
+            let e = Stop::Fault(super::thread::dropout("during the prescan"));
+            return Err(device.failing(PrescanCheck::SensorDropout, e));
+        }
+        self.tracking.push(self.reference[k % n], self.measured_um);
+        self.seq.observe(reading.drive_v, self.measured_um);
+        self.measured_um = reading.sensor_um.unwrap_or(f64::NAN);
+        Ok(())
+    }
+}
+
+/// A refinement's learning pass: the table open-loop, the sensor's error averaged
+/// against the reading at each sample's start, as the host's loop averaged it.
+struct LearningPass<'a> {
+    /// Where the error is averaged.
+    seq: &'a mut LearningSequence,
+    /// One line of drive, V.
+    table: &'a [f64],
+    /// One line's reference, µm.
+    reference: &'a [f64],
+    /// The line's y, µm.
+    y_um: f64,
+    /// The reading at the start of the next sample, µm.
+    measured_um: f64,
+}
+
+impl Pass for LearningPass<'_> {
+    #[inline]
+    fn sample(&mut self, k: usize) -> (f64, f64, f64) {
+        let i = k % self.table.len();
+        (self.table[i], self.reference[i], self.y_um)
+    }
+
+    #[inline]
+    fn reading(&mut self, device: &mut Device, _: usize, reading: &Reading) -> Result<(), Stop> {
+        if !self.measured_um.is_finite() {
+            let e = Stop::Fault(super::thread::dropout("during refinement"));
+            return Err(device.failing(PrescanCheck::SensorDropout, e));
+        }
+        self.seq.step(self.measured_um);
+        self.measured_um = reading.sensor_um.unwrap_or(f64::NAN);
         Ok(())
     }
 }

@@ -17,11 +17,9 @@ use super::scanner::{
 /// When the backend fails, and how.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Script {
-    /// Fail the transfer that would write the `n`-th open-loop sample (1-based) after
-    /// the script was armed: a sample written with the sensor off, or in a block of
-    /// more than one (a ramp, the lead-in, the lines, monitored or not; closed loops
-    /// write one sample at a time).
-    pub after_open_loop_samples: u64,
+    /// Fail the submit that would write the `n`-th sample (1-based) after the script
+    /// was armed, whatever the stream.
+    pub after_samples: u64,
     /// The error. [`ScannerError::DeviceLost`] stays: every later call fails too;
     /// any other fails that one transfer.
     pub error: ScannerError,
@@ -57,8 +55,8 @@ pub struct Recorded {
     pub failures: Vec<(usize, ScannerError)>,
     /// The script in force.
     script: Option<Script>,
-    /// Open-loop samples written since the script was armed.
-    open_loop_since_armed: u64,
+    /// Samples written since the script was armed.
+    since_armed: u64,
     /// Whether the sensor is on.
     sensor_on: bool,
     /// A lost device stays lost.
@@ -82,7 +80,7 @@ impl Recorded {
     /// Arms `script` from now on (its count starts at zero).
     pub fn arm(&mut self, script: Script) {
         self.script = Some(script);
-        self.open_loop_since_armed = 0;
+        self.since_armed = 0;
     }
 
     /// Hangs the next transfer, as a driver stuck in a call does, until
@@ -104,14 +102,8 @@ impl Recorded {
             return Some(lost.clone());
         }
         let script = self.script.as_ref()?;
-        let closed = matches!(self.stream, Some(StreamMode::Track(_)));
-        let open = if closed || (self.sensor_on && block == 1) {
-            0
-        } else {
-            block as u64
-        };
-        if self.open_loop_since_armed + open < script.after_open_loop_samples {
-            self.open_loop_since_armed += open;
+        if self.since_armed + (block as u64) < script.after_samples {
+            self.since_armed += block as u64;
             return None;
         }
         let error = script.error.clone();

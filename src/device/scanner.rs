@@ -221,10 +221,13 @@ impl Default for Reading {
 /// The loop a tracking stream runs on the backend's side: the gains the device's
 /// stability check passed, the drive range, the slew limit, and the bumpless start.
 ///
-/// Its timing is a hardware-timed loop's, the same as the host's: the stream's first
-/// sample applies `start_v`; sample `k + 1` applies the PID's output computed from
-/// the reading at the end of sample `k` and the reference of sample `k + 1`, clamped
-/// into the drive range and then cut to `max_step_v` from the drive before it.
+/// Its timing is a hardware-timed loop's, the same as the host's. With `m(j)` the
+/// reading at the end of sample `j` and `m(−1) = start_um`, sample `k` applies
+/// `PID(reference(k), m(k − 1 − delay_samples))` for `k ≥ delay_samples`, and
+/// `start_v` before: 0 for a loop that computes between two samples, 1 for one that
+/// computes during a whole sample and outputs at the next tick (the prescan's). The
+/// PID clamps into the drive range and holds its output on a reading that is not a
+/// number; the drive is then cut to `max_step_v` from the one before it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrackingLoop {
     /// The PID's gains.
@@ -239,6 +242,8 @@ pub struct TrackingLoop {
     pub start_v: f64,
     /// The sensor's reading when the stream starts, µm.
     pub start_um: f64,
+    /// Whole samples the loop's computation takes (0 or 1; see above).
+    pub delay_samples: usize,
 }
 
 /// What a stream does with the samples it is given.

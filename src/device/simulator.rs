@@ -426,6 +426,7 @@ mod tests {
             max_step_v: 1.0,
             start_v: 0.0,
             start_um: 0.0,
+            delay_samples: 0,
         });
         assert!(matches!(s.start(track), Err(ScannerError::Refused(_))));
     }

@@ -664,6 +664,13 @@ pub(super) trait Pass {
     /// in a tracking stream). Called in order, up to the backend's queue ahead of the
     /// readings.
     fn sample(&mut self, k: usize) -> (f64, f64, f64);
+    /// Where the block that holds sample `k` should end, if the pass has a say (a
+    /// line's end): the first sample of the next block. A block is cut there only
+    /// when what comes before is at least the backend's least block.
+    fn block_end(&self, k: usize) -> usize {
+        let _ = k;
+        usize::MAX
+    }
     /// The reading of sample `k`, in order; an error stops the pass.
     ///
     /// # Errors
@@ -689,6 +696,38 @@ where
         (self.1)(k, reading);
         Ok(())
     }
+}
+
+/// A pass whose every reading must be a number (a closed loop's).
+struct Sighted<'a, P> {
+    /// The pass.
+    pass: &'a mut P,
+    /// What the fault names.
+    during: &'a str,
+}
+
+impl<P: Pass> Pass for Sighted<'_, P> {
+    #[inline]
+    fn sample(&mut self, k: usize) -> (f64, f64, f64) {
+        self.pass.sample(k)
+    }
+
+    fn block_end(&self, k: usize) -> usize {
+        self.pass.block_end(k)
+    }
+
+    #[inline]
+    fn reading(&mut self, device: &mut Device, k: usize, reading: &Reading) -> Result<(), Stop> {
+        if !reading.sensor_um.is_some_and(f64::is_finite) {
+            return Err(Stop::Fault(dropout(self.during)));
+        }
+        self.pass.reading(device, k, reading)
+    }
+}
+
+/// What a fault for a missing reading says.
+pub(super) fn dropout(during: &str) -> String {
+    format!("the displacement sensor gave no reading {during} (dropout); check the sensor")
 }
 
 /// Why a job stopped before its end.
@@ -1590,6 +1629,11 @@ impl Device {
         self.stream(n, StreamMode::OpenLoop, &mut Closures(sample, each))
     }
 
+    /// An open-loop stream of `n` samples of `pass`.
+    pub(super) fn open_loop_pass(&mut self, n: usize, pass: &mut impl Pass) -> Result<(), Stop> {
+        self.stream(n, StreamMode::OpenLoop, pass)
+    }
+
     /// One stream of `n` samples in `mode` (open loop, or the backend's loop
     /// tracking each sample's reference): blocks of the device's length submitted up
     /// to the backend's queue ahead, each collected block's readings handed to
@@ -1622,7 +1666,11 @@ impl Device {
         let mut readings = Vec::with_capacity(block);
         loop {
             while submitted < n && self.io.in_flight() < depth {
-                let m = block.min(n - submitted);
+                let mut m = block.min(n - submitted);
+                let to_end = pass.block_end(submitted).saturating_sub(submitted);
+                if to_end > 0 && to_end < m && to_end >= self.info.min_block_samples {
+                    m = to_end;
+                }
                 let from = submitted;
                 self.io
                     .submit(m, |i| pass.sample(from + i))
@@ -1640,6 +1688,73 @@ impl Device {
                 delivered += 1;
             }
             self.end_block()?;
+        }
+    }
+
+    /// A closed-loop pass of `n` samples: `pass.sample(k)` gives each sample's
+    /// reference and y (its drive is not read), and the loop runs where the backend
+    /// lets it: on the host one sample at a time with `pid` (which goes on from where
+    /// it is), or on the backend's side with `pid`'s `gains`, started bumplessly from
+    /// the drive held and the last reading. A reading that is not a number faults
+    /// naming `during`: a closed loop must not run blind.
+    pub(super) fn closed_pass(
+        &mut self,
+        n: usize,
+        pid: &mut postfit_core::control::Pid,
+        gains: postfit_core::control::PidGains,
+        during: &str,
+        pass: &mut impl Pass,
+    ) -> Result<(), Stop> {
+        if self.info.closed_loop {
+            for k in 0..n {
+                let (_, reference_um, y_um) = pass.sample(k);
+                let measured = self.reading(during)?;
+                let v = pid.update(reference_um, measured);
+                let reading = self.sample(v, reference_um, y_um)?;
+                pass.reading(self, k, &reading)?;
+            }
+            return Ok(());
+        }
+        let start_um = self.reading(during)?;
+        let mode = self.tracking_mode(gains, start_um, 0)?;
+        self.stream(n, mode, &mut Sighted { pass, during })
+    }
+
+    /// The backend's loop for a tracking stream from the drive held and `start_um`.
+    ///
+    /// # Errors
+    /// The backend offers no loop (nor does the host).
+    pub(super) fn tracking_mode(
+        &self,
+        gains: postfit_core::control::PidGains,
+        start_um: f64,
+        delay_samples: usize,
+    ) -> Result<StreamMode, Stop> {
+        if !self.info.tracking {
+            return Err(Stop::Failed(format!(
+                "the {} backend can neither turn a sample around nor run a loop itself: it cannot close a loop; set a fit (SetFit) and the refit policy to never",
+                self.info.kind
+            )));
+        }
+        Ok(StreamMode::Track(super::scanner::TrackingLoop {
+            gains,
+            drive_min_v: self.info.drive_min_v,
+            drive_max_v: self.info.drive_max_v,
+            max_step_v: self.io.max_step_v(),
+            start_v: self.io.drive_v,
+            start_um,
+            delay_samples,
+        }))
+    }
+
+    /// One sample at the drive held, for the sensor's first reading after it was
+    /// switched on (a host loop sample, or the least block the backend takes).
+    pub(super) fn first_reading(&mut self) -> Result<(), Stop> {
+        let (drive_v, y_um) = (self.io.drive_v, self.io.y_um);
+        if self.info.closed_loop {
+            self.sample(drive_v, f64::NAN, y_um).map(|_| ())
+        } else {
+            self.open_loop(1, |_| (drive_v, f64::NAN, y_um), |_, _| {})
         }
     }
 

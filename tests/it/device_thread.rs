@@ -315,20 +315,26 @@ async fn a_cancel_parks_at_the_park_slew_rate() {
     r.stop().await;
 }
 
-/// Runs a frame (with its prescan) whose backend fails with `error` half-way through
-/// its third line; returns the rig, the job's last event and the lines published.
+/// Runs a prescan, then a frame on its fit whose backend fails with `error` half-way
+/// through its third line; returns the rig, the job's last event and the lines
+/// published.
 async fn frame_failing_with(error: ScannerError) -> (Rig, DeviceEvent, usize) {
-    let r = rig();
+    let mut never = config();
+    never.settings.refit_policy = postfit_core::scan::RefitPolicy::Never;
+    let r = rig_with(never);
     let (mut lines, _) = r.handle.frame_lines();
     let mut events = r.handle.events();
-    // Open-loop samples: the ramp to the first line's y (the longer of the two
+    let job = r.handle.request(Command::StartPrescan).await.unwrap();
+    let (_, end) = follow(&mut events, &job.id).await;
+    assert_eq!(end.status.job.as_ref().unwrap().state, JobState::Done);
+    // The frame's samples: the ramp to the first line's y (the longer of the two
     // ramps: the drive ends the refinement near the line start), 2 lead-in cycles,
     // 2.5 lines.
     let s = &config().settings;
     let y0_um = s.offset_um - s.range_um / 2.0 + s.range_um * 0.5 / f64::from(s.lines);
     let ramp = (y0_um / device::Y_SLEW_UM_PER_S * RATE_HZ).ceil() as u64;
     r.record.lock().unwrap().arm(Script {
-        after_open_loop_samples: ramp + 4 * LINE_SAMPLES + LINE_SAMPLES / 2,
+        after_samples: ramp + 4 * LINE_SAMPLES + LINE_SAMPLES / 2,
         error,
     });
     let job = r.handle.request(Command::StartFrame).await.unwrap();
@@ -495,7 +501,7 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
     assert_eq!(handle.status().job.as_ref().unwrap().phase, Phase::Saving);
     // The next held block trips a limit; then the save is let through.
     record.lock().unwrap().arm(Script {
-        after_open_loop_samples: 1,
+        after_samples: 1,
         error: ScannerError::LimitHit("end stop (test)".into()),
     });
     let failed = tokio::task::spawn_blocking(move || failures.wait(1, JOB_TIMEOUT))

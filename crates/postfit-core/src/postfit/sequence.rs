@@ -88,6 +88,23 @@ impl PrescanSequence {
         Some(applied)
     }
 
+    /// For a loop that runs elsewhere (the hardware's, with the same gains and
+    /// timing): records `applied_v`, the drive the loop applied at the next sample,
+    /// given `measured_um`, the reading at that sample's start, as [`Self::step`]
+    /// would have. Whether the prescan needs more samples.
+    #[inline]
+    pub fn observe(&mut self, applied_v: f64, measured_um: f64) -> bool {
+        if self.recorder.is_complete() {
+            return false;
+        }
+        if !measured_um.is_finite() && self.missing_reading.is_none() {
+            self.missing_reading = Some(self.k);
+        }
+        self.recorder.push(applied_v);
+        self.k += 1;
+        !self.recorder.is_complete()
+    }
+
     /// Samples done and samples in all.
     pub fn progress(&self) -> (usize, usize) {
         (self.k, self.recorder.total_samples())
