@@ -556,7 +556,13 @@ impl<'a> FramePass<'a> {
         let reference = line.reference_line();
         let samples = reference.len();
         let ringing_window = (device.info.sample_rate_hz / 2000.0).round() as usize;
-        let images = |on: bool| if on { vec![0.0; pixels * lines] } else { Vec::new() };
+        let images = |on: bool| {
+            if on {
+                vec![0.0; pixels * lines]
+            } else {
+                Vec::new()
+            }
+        };
         Self {
             monitor: LineMonitor::new(&reference, line.range_um()),
             reference,

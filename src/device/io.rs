@@ -453,7 +453,8 @@ impl Io {
                 t.device_time_s.push((first + i as u64 + 1) as f64 / rate);
                 t.reference_um.push(d.reference_um);
                 t.measured_um.push(reading.sensor_um.unwrap_or(f64::NAN));
-                t.drive_v.push(if tracking { reading.drive_v } else { d.drive_v });
+                t.drive_v
+                    .push(if tracking { reading.drive_v } else { d.drive_v });
             }
         }
         self.samples_done += block.len();

@@ -44,16 +44,16 @@ pub use phase::{Phase, PhaseKind, PhaseTrigger, UnknownPhase};
 pub use publish::FrameInProgress;
 pub use recording::{FailureWatch, Recorded, RecordingScanner, Script};
 pub use scanner::{
-    DeviceInfo, DriveSample, InvalidDeviceInfo, MOST_QUEUE_BLOCKS, Reading, Scanner, ScannerError, SimFault, StreamMode, TrackingLoop,
-    SimulatorControl,
+    DeviceInfo, DriveSample, InvalidDeviceInfo, MOST_QUEUE_BLOCKS, Reading, Scanner, ScannerError,
+    SimFault, SimulatorControl, StreamMode, TrackingLoop,
 };
 pub use settings::{DeviceSettings, FaultSettings, PrescanFailure};
 pub use simulator::SimulatedScanner;
-pub use tracking::TrackingScanner;
 pub use thread::{
     Command, DeviceConfig, DeviceHandle, DeviceThread, SpawnError, Y_SLEW_UM_PER_S, loop_plant,
     spawn,
 };
+pub use tracking::TrackingScanner;
 
 use postfit_core::postfit::{AveragedCycle, OrderResidual};
 use postfit_core::scan::{ScanSettings, SettingError};

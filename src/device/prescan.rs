@@ -353,7 +353,11 @@ impl Device {
         pid.reset(self.io.drive_v, from);
         let ramp = |k: usize| {
             let f = (k + 1) as f64 / steps as f64;
-            (f64::NAN, from + (to - from) * f, y_from + (y_to_um - y_from) * f)
+            (
+                f64::NAN,
+                from + (to - from) * f,
+                y_from + (y_to_um - y_from) * f,
+            )
         };
         self.closed_pass(
             steps,
@@ -431,7 +435,8 @@ impl Device {
             let total = seq.progress().1;
             let start_um = self.io.reading_um;
             let looped = self.tracking_mode(gains, start_um, 1).and_then(|mode| {
-                self.io.count_cuts_from(self.io.sample_clock() + record_from as u64);
+                self.io
+                    .count_cuts_from(self.io.sample_clock() + record_from as u64);
                 let mut pass = TrackedPrescan {
                     seq: &mut seq,
                     tracking: &mut tracking,
@@ -862,7 +867,11 @@ struct TrackedPrescan<'a> {
 impl Pass for TrackedPrescan<'_> {
     #[inline]
     fn sample(&mut self, k: usize) -> (f64, f64, f64) {
-        (f64::NAN, self.reference[k % self.reference.len()], self.y_um)
+        (
+            f64::NAN,
+            self.reference[k % self.reference.len()],
+            self.y_um,
+        )
     }
 
     fn reading(&mut self, device: &mut Device, k: usize, reading: &Reading) -> Result<(), Stop> {

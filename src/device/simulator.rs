@@ -9,8 +9,7 @@ use postfit_core::physics::{Grating, ParamError, ScannerModel, ScannerParams};
 
 use super::ClockKind;
 use super::scanner::{
-    DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimFault, SimulatorControl,
-    StreamMode,
+    DeviceInfo, DriveSample, Reading, Scanner, ScannerError, SimFault, SimulatorControl, StreamMode,
 };
 
 /// The simulator's sample clock: how its time relates to the wall clock.
@@ -288,7 +287,8 @@ impl Scanner for SimulatedScanner {
         }
         self.model.idle(samples as f64 / self.params.sample_rate_hz);
         self.samples += samples;
-        self.clock.restart(self.samples as f64 / self.params.sample_rate_hz);
+        self.clock
+            .restart(self.samples as f64 / self.params.sample_rate_hz);
         Ok(())
     }
 
@@ -325,7 +325,8 @@ impl SimulatorControl for SimulatedScanner {
     fn set_clock(&mut self, clock: ClockKind, pace_samples: usize) {
         self.clock.kind = clock;
         self.clock.pace_samples = pace_samples.max(1);
-        self.clock.restart(self.samples as f64 / self.params.sample_rate_hz);
+        self.clock
+            .restart(self.samples as f64 / self.params.sample_rate_hz);
     }
 
     fn setup(&self) -> crate::records::SimulatorSetup {

@@ -158,7 +158,9 @@ impl Scanner for TrackingScanner {
             return self.inner.collect(readings);
         };
         let Some((first, block)) = self.queued.pop_front() else {
-            return Err(ScannerError::Refused("collect with no block submitted".into()));
+            return Err(ScannerError::Refused(
+                "collect with no block submitted".into(),
+            ));
         };
         readings.clear();
         for d in &block {
@@ -172,9 +174,7 @@ impl Scanner for TrackingScanner {
             let mut r = self.one[0];
             r.drive_v = v;
             r.slew_limited = cut;
-            running
-                .readings
-                .push_back(r.sensor_um.unwrap_or(f64::NAN));
+            running.readings.push_back(r.sensor_um.unwrap_or(f64::NAN));
             readings.push(r);
         }
         Ok(first)

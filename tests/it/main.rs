@@ -7,6 +7,7 @@
 mod common;
 
 mod auth;
+mod backend_seam;
 mod bad_input;
 mod connections;
 mod crash;

@@ -1,0 +1,200 @@
+//! The scanner seam as streaming hardware meets it: a backend with no host loop that
+//! runs the loop itself ([`TrackingScanner`]), blocks queued ahead, and block bounds
+//! the device must keep. The device thread runs alone on the virtual clock over the
+//! recording backend, which refuses (and records) every call that breaks the
+//! contract of the DeviceInfo it reports.
+
+use std::sync::{Arc, Mutex};
+
+use postfit::acquisition::FrameStore;
+use postfit::device::{
+    self, ClockKind, Command, DeviceConfig, DeviceEvent, DeviceHandle, DeviceInfo, EventKind,
+    JobState, Recorded, RecordingScanner, Scanner, SimulatedScanner, TrackingScanner,
+};
+use postfit_core::physics::ScannerParams;
+use postfit_core::scan::{DriveMode, ScanSettings};
+use rand::{RngExt, SeedableRng};
+use tokio::sync::broadcast::Receiver;
+use tokio_util::sync::CancellationToken;
+
+/// A short frame: 4 lines of 32 pixels at 10 lines/s.
+fn config(block_samples: usize) -> DeviceConfig {
+    DeviceConfig {
+        clock: ClockKind::Virtual,
+        block_samples,
+        settings: ScanSettings {
+            pixels: 32,
+            lines: 4,
+            line_rate_hz: 10.0,
+            ..ScanSettings::default()
+        },
+        ..DeviceConfig::default()
+    }
+}
+
+fn simulator() -> Box<dyn Scanner> {
+    Box::new(SimulatedScanner::new(&ScannerParams::default(), 11).unwrap())
+}
+
+struct Rig {
+    handle: DeviceHandle,
+    thread: device::DeviceThread,
+    shutdown: CancellationToken,
+    record: Arc<Mutex<Recorded>>,
+    _dir: tempfile::TempDir,
+}
+
+fn rig(scanner: RecordingScanner, config: DeviceConfig) -> Rig {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(FrameStore::open(dir.path()).unwrap());
+    let record = scanner.record();
+    let shutdown = CancellationToken::new();
+    let (handle, thread) =
+        device::spawn(Box::new(scanner), config, store, shutdown.clone()).unwrap();
+    Rig {
+        handle,
+        thread,
+        shutdown,
+        record,
+        _dir: dir,
+    }
+}
+
+impl Rig {
+    /// Runs `command` as a job to its end; its last event.
+    async fn job(&self, command: fn(Reply) -> Command) -> DeviceEvent {
+        let mut events = self.handle.events();
+        let job = self.handle.request(command).await.unwrap();
+        follow(&mut events, &job.id).await
+    }
+
+    async fn stop(self) {
+        self.shutdown.cancel();
+        drop(self.handle);
+        tokio::task::spawn_blocking(move || self.thread.join())
+            .await
+            .unwrap()
+            .unwrap();
+    }
+}
+
+async fn follow(events: &mut Receiver<DeviceEvent>, id: &str) -> DeviceEvent {
+    loop {
+        let e = events.recv().await.unwrap();
+        if e.kind == EventKind::JobEnded && e.status.job.as_ref().is_some_and(|j| j.id == id) {
+            return e;
+        }
+    }
+}
+
+/// What a job command answers on.
+type Reply = tokio::sync::oneshot::Sender<Result<device::JobInfo, device::DeviceError>>;
+
+fn state(e: &DeviceEvent) -> (JobState, Option<String>) {
+    let job = e.status.job.as_ref().unwrap();
+    (job.state, job.error.clone())
+}
+
+/// A prescan, a postfit frame and a closed-loop frame; each must end DONE.
+async fn run_jobs(r: &Rig) {
+    let commands: [fn(Reply) -> Command; 4] = [
+        Command::StartPrescan,
+        Command::StartFrame,
+        |reply| Command::StartFrameIn(DriveMode::ClosedLoop, reply),
+        |reply| Command::StartFrameIn(DriveMode::OpenLoop, reply),
+    ];
+    for command in commands {
+        let end = r.job(command).await;
+        assert_eq!(state(&end).0, JobState::Done, "{:?}", state(&end));
+    }
+}
+
+/// The oracle: the loop run on the backend's side, with the gains and timing the
+/// device hands over, applies the very drive the host's loop applies, sample for
+/// sample: the approach, the prescan (whose fit is then the same, coefficient for
+/// coefficient), the refinement, and a closed-loop frame. Same simulator, same seed.
+#[tokio::test]
+async fn the_backends_loop_applies_the_drive_the_hosts_loop_applies_sample_for_sample() {
+    let host = rig(RecordingScanner::new(simulator()), config(1000));
+    assert!(host.handle.status().device.closed_loop);
+    run_jobs(&host).await;
+    let beside = TrackingScanner::new(simulator(), 1, 1).unwrap();
+    let side = rig(RecordingScanner::new(Box::new(beside)), config(1000));
+    let info = side.handle.status().device.clone();
+    assert!(!info.closed_loop && info.tracking, "{info:?}");
+    run_jobs(&side).await;
+    let (fit_host, fit_side) = (
+        host.handle.status().fit.clone().unwrap().fit,
+        side.handle.status().fit.clone().unwrap().fit,
+    );
+    assert_eq!(fit_host, fit_side);
+    {
+        let (h, s) = (host.record.lock().unwrap(), side.record.lock().unwrap());
+        assert!(h.violations.is_empty() && s.violations.is_empty());
+        // The host closed its loops one sample at a time; the other went through
+        // tracking streams, and never a host-loop sample.
+        assert_eq!(h.streams.1, 0);
+        assert!(s.streams.1 >= 4, "{:?}", s.streams);
+        assert_eq!(h.drives_v.len(), s.drives_v.len());
+        let first_difference = h
+            .drives_v
+            .iter()
+            .zip(&s.drives_v)
+            .position(|(a, b)| a.to_bits() != b.to_bits());
+        assert_eq!(first_difference, None, "the drives part");
+    }
+    host.stop().await;
+    side.stop().await;
+}
+
+/// The block-bounds property: over backends of many shapes (blocks queued ahead,
+/// least and most block, the device's own block length, seeded), no call breaks the
+/// contract through a prescan, a postfit, a closed-loop and an open-loop frame and
+/// the park: every block within the bounds, never more queued than declared, and
+/// the queue used to its depth.
+#[tokio::test]
+async fn no_call_breaks_the_backends_block_bounds_or_its_queue() {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(20);
+    for case in 0..6 {
+        let queue = rng.random_range(1..=6usize);
+        let least = if case == 0 {
+            1
+        } else {
+            rng.random_range(2..=400usize)
+        };
+        let most = rng.random_range(least.max(50)..=4000);
+        let block = rng.random_range(1..=3000usize);
+        let beside = TrackingScanner::new(simulator(), queue, least).unwrap();
+        let info = DeviceInfo {
+            max_block_samples: most,
+            ..beside.info()
+        };
+        let r = rig(
+            RecordingScanner::new(Box::new(beside)).with_info(info),
+            config(block),
+        );
+        run_jobs(&r).await;
+        let shape = format!("queue {queue}, blocks {least}..={most}, device block {block}");
+        // The park at the end too.
+        let record = r.record.clone();
+        r.stop().await;
+        let record = record.lock().unwrap();
+        assert!(
+            record.violations.is_empty(),
+            "{shape}: {:?}",
+            record.violations
+        );
+        assert!(
+            record.smallest_block >= least,
+            "{shape}: {}",
+            record.smallest_block
+        );
+        assert!(
+            record.largest_block <= most,
+            "{shape}: {}",
+            record.largest_block
+        );
+        assert_eq!(record.deepest_queue, queue, "{shape}");
+        assert!(record.streams.1 >= 4, "{shape}: {:?}", record.streams);
+    }
+}
