@@ -54,6 +54,8 @@ pub struct RawSettings {
     pub scan: ScanSettings,
     /// `[simulator]`: the simulated scanner (with `device.kind = "simulator"`).
     pub simulator: ScannerParams,
+    /// `[remote]`: the DAQ server (with `device.kind = "remote"`).
+    pub remote: crate::device::remote::RemoteSettings,
 }
 
 /// The configuration, validated.
@@ -753,12 +755,19 @@ impl Settings {
                 "must be a number of volts > 0".into(),
             ));
         }
+        // Each backend's section on its own type: `[simulator]` always (the simulator
+        // control RPCs and check-config use it), `[remote]` when it is the backend.
         raw.simulator.validate().map_err(|e| {
             invalid(
                 &format!("simulator.{}", e.field),
                 format!("{} ({})", e.value, e.expected),
             )
         })?;
+        if raw.device.kind == "remote" {
+            raw.remote
+                .validate()
+                .map_err(|(key, message)| invalid(key, message))?;
+        }
         Self::check_prescan_pid(&raw)?;
         // Against the simulator's figures, known here; for any other backend the
         // device checks the same against what the backend reports, at start.
@@ -823,7 +832,8 @@ impl Settings {
                 key: "device.kind".into(),
                 message: e.to_string(),
             })?;
-        let Some(plant) = crate::device::loop_plant(&info) else {
+        // A backend known only once it answers: the device checks at start.
+        let Some(plant) = info.as_ref().and_then(crate::device::loop_plant) else {
             return Ok(());
         };
         for (index, gains) in points {
@@ -846,6 +856,22 @@ impl Settings {
             })?;
         }
         Ok(())
+    }
+
+    /// What check-config cannot check without the backend, and the device checks
+    /// against what the backend reports when it starts (empty for the simulator,
+    /// whose figures are known from `[simulator]`).
+    pub fn checked_at_start(&self) -> Vec<&'static str> {
+        if self.raw.device.kind == "simulator" {
+            return Vec::new();
+        }
+        vec![
+            "the backend's DeviceInfo (validated)",
+            "the prescan PID's stability on its resonance, damping, gain and sensor bandwidth",
+            "device.rest_v within its drive range",
+            "the scan within its x and y strokes",
+            "the block length from its sample rate, within its block bounds",
+        ]
     }
 
     /// The limits of the simulated scanner these settings describe (the device thread

@@ -539,7 +539,12 @@ fn start_device(
     let raw = &settings.raw;
     let scanner = match scanner.as_ref().and_then(ScannerOverride::take) {
         Some(scanner) => scanner,
-        None => device::backend::build(&raw.device.kind, &raw.simulator, raw.device.seed)?,
+        None => device::backend::build(
+            &raw.device.kind,
+            &raw.simulator,
+            raw.device.seed,
+            &raw.remote,
+        )?,
     };
     let data_dir = &settings.raw.storage.data_dir;
     std::fs::create_dir_all(data_dir)?;

@@ -27,6 +27,7 @@ pub mod api;
 pub mod clock;
 pub mod config;
 pub mod daemon;
+pub mod daq;
 pub mod device;
 pub mod envelope_map;
 pub mod logging;

@@ -13,16 +13,25 @@ const PROTOS: &[&str] = &[
     "../../proto/postfit/v1/simulator.proto",
 ];
 
+/// The DAQ protocol, versioned on its own, with a descriptor set of its own (the
+/// daemon's reflection does not list it; `postfit-sim daq-server` serves it).
+const DAQ_PROTOS: &[&str] = &["../../proto/postfit/daq/v1/daq.proto"];
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    for proto in PROTOS {
+    for proto in PROTOS.iter().chain(DAQ_PROTOS) {
         println!("cargo:rerun-if-changed={proto}");
     }
     let out_dir = PathBuf::from(std::env::var("OUT_DIR")?);
-    let fds = protox::compile(PROTOS, [PROTO_ROOT])?;
-    std::fs::write(out_dir.join("postfit_descriptor.bin"), fds.encode_to_vec())?;
-    tonic_prost_build::configure()
-        .build_client(true)
-        .build_server(true)
-        .compile_fds(fds)?;
+    for (protos, descriptor) in [
+        (PROTOS, "postfit_descriptor.bin"),
+        (DAQ_PROTOS, "postfit_daq_descriptor.bin"),
+    ] {
+        let fds = protox::compile(protos, [PROTO_ROOT])?;
+        std::fs::write(out_dir.join(descriptor), fds.encode_to_vec())?;
+        tonic_prost_build::configure()
+            .build_client(true)
+            .build_server(true)
+            .compile_fds(fds)?;
+    }
     Ok(())
 }

@@ -90,11 +90,19 @@ fn main() -> ExitCode {
     };
     if let Some(Command::CheckConfig) = cli.command {
         println!(
-            "configuration OK: listen {}, clock {:?}, data_dir {}",
+            "configuration OK: listen {}, clock {:?}, data_dir {}, backend {}",
             settings.listen,
             settings.raw.device.clock,
-            settings.raw.storage.data_dir.display()
+            settings.raw.storage.data_dir.display(),
+            settings.raw.device.kind
         );
+        let later = settings.checked_at_start();
+        if !later.is_empty() {
+            println!(
+                "checked when postfitd starts, against what the backend reports: {}",
+                later.join("; ")
+            );
+        }
         return ExitCode::SUCCESS;
     }
     init_tracing(&settings, filter);

@@ -230,6 +230,17 @@ impl Io {
         }
         self.stop_stream()?;
         self.scanner.start(mode)?;
+        if let Some(held) = self.scanner.held_drive_v()
+            && held.is_finite()
+            && (held - self.drive_v).abs() > 1e-9
+        {
+            tracing::warn!(
+                held_v = held,
+                believed_v = self.drive_v,
+                "the backend holds another drive than the device last wrote (it restarted): going on from the one it holds"
+            );
+            self.drive_v = held;
+        }
         self.stream = Some(mode);
         self.next_index = self.scanner.sample_clock();
         self.submit_index = self.next_index;

@@ -28,6 +28,7 @@ mod prescan;
 pub mod preview;
 mod publish;
 pub mod recording;
+pub mod remote;
 pub mod scanner;
 pub mod settings;
 pub mod simulator;

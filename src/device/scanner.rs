@@ -272,6 +272,11 @@ pub enum ScannerError {
     /// The call broke the contract (a block outside the sizes [`DeviceInfo`] allows).
     #[error("refused by the backend: {0}")]
     Refused(String),
+    /// The link to a backend in another process failed (silent past its deadline,
+    /// closed, refused): what was streaming is lost, and the backend's side keeps the
+    /// hardware safe by itself. The next call between streams connects again.
+    #[error("the link to the backend failed: {0}")]
+    LinkLost(String),
 }
 
 impl ScannerError {
@@ -285,6 +290,7 @@ impl ScannerError {
             Self::DeviceLost(m) => Self::DeviceLost(add(m)),
             Self::LimitHit(m) => Self::LimitHit(add(m)),
             Self::Refused(m) => Self::Refused(add(m)),
+            Self::LinkLost(m) => Self::LinkLost(add(m)),
         }
     }
 
@@ -294,7 +300,9 @@ impl ScannerError {
     pub fn severity(&self) -> super::Severity {
         match self {
             Self::DeviceLost(_) => super::Severity::Critical,
-            Self::Underrun(_) | Self::LimitHit(_) | Self::Refused(_) => super::Severity::Error,
+            Self::Underrun(_) | Self::LimitHit(_) | Self::Refused(_) | Self::LinkLost(_) => {
+                super::Severity::Error
+            }
         }
     }
 }
@@ -383,6 +391,21 @@ pub trait Scanner: Send {
     /// The hardware failed (logged: the daemon is stopping).
     fn close(&mut self) -> Result<(), ScannerError> {
         Ok(())
+    }
+    /// The drive the hardware holds, V, when the backend knows it better than the
+    /// device's own account: a DAQ server that restarted (at rest) while the daemon
+    /// had left the drive elsewhere. The device takes it at the start of each stream,
+    /// so that no ramp starts from a drive the hardware does not hold. `None` (the
+    /// default): the drive is the last one written.
+    fn held_drive_v(&self) -> Option<f64> {
+        None
+    }
+    /// Whether the sample clock runs as fast as it is fed, not at the wall clock's
+    /// pace (a simulator on the virtual clock behind a DAQ server): what
+    /// `device.clock = "virtual"` needs of a backend that is not the in-process
+    /// simulator. Hardware says `false` (the default).
+    fn virtual_clock(&self) -> bool {
+        false
     }
     /// The worst lateness of the sample clock against the wall clock, s (0 for a
     /// clock that does not follow the wall clock).

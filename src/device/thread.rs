@@ -574,7 +574,7 @@ pub fn spawn(
         }
         None => false,
     };
-    check_config(&config, &info, simulator)?;
+    check_config(&config, &info, simulator || scanner.virtual_clock())?;
     let initial = Arc::new(StatusSnapshot {
         state: ScannerState::Idle,
         job: None,

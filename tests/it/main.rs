@@ -26,6 +26,7 @@ mod metrics;
 mod postfitd;
 mod preview;
 mod properties;
+mod remote;
 mod slew;
 mod slow_save;
 mod storage_faults;

@@ -6,6 +6,16 @@
 
 tonic::include_proto!("postfit.v1");
 
+/// The DAQ protocol (`proto/postfit/daq/v1/daq.proto`, package `postfit.daq.v1`): how
+/// postfitd drives a scanner behind a DAQ server.
+pub mod daq {
+    tonic::include_proto!("postfit.daq.v1");
+
+    /// The encoded descriptor set of the DAQ protocol, for a DAQ server's reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/postfit_daq_descriptor.bin"));
+}
+
 /// The encoded descriptor set of the proto files, for server reflection and for
 /// clients that print messages as proto3 JSON.
 pub const FILE_DESCRIPTOR_SET: &[u8] =

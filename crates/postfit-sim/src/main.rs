@@ -88,11 +88,52 @@ enum Command {
     /// TCP connections that send nothing, and optionally the largest frame; reports
     /// what the daemon answered and its memory (VmRSS, VmHWM).
     Probe(ProbeArgs),
+    /// Serve the simulated scanner behind the DAQ protocol (postfit.daq.v1), as a DAQ
+    /// box beside real hardware would: the loop runs here, blocks are clocked out at
+    /// the sample rate (real-time) or as fast as they come (virtual), a link model adds
+    /// latency and jitter, and a watchdog ramps the drive to rest when the host goes
+    /// silent. postfitd drives it with `device.kind = "remote"`.
+    DaqServer(DaqServerArgs),
     /// Map the operating envelope through the daemon: frames over a grid of line rate
     /// × range in each drive mode (virtual clock, drift on, a fresh daemon per cell,
     /// two frames a cell: the first and the steady state); writes envelope.json,
     /// envelope.csv and a heat-map PNG per mode, and prints a summary.
     Envelope(EnvelopeArgs),
+}
+
+#[derive(Args)]
+struct DaqServerArgs {
+    /// Address to serve on.
+    #[arg(long, default_value = "127.0.0.1:50061", value_name = "ADDR")]
+    listen: std::net::SocketAddr,
+    /// Mean one-way delay the link adds to every message, ms.
+    #[arg(long, default_value_t = 0.0, value_name = "MS")]
+    latency_ms: f64,
+    /// Most the delay departs from the mean, either way (uniform), ms.
+    #[arg(long, default_value_t = 0.0, value_name = "MS")]
+    jitter_ms: f64,
+    /// `realtime` (blocks clocked out at the sample rate; late blocks are underruns)
+    /// or `virtual` (as fast as they come).
+    #[arg(long, default_value = "realtime", value_parser = ["realtime", "virtual"])]
+    clock: String,
+    /// The watchdog when the host asks for none, and the most it may ask for, ms.
+    #[arg(long, default_value_t = 200, value_name = "MS")]
+    watchdog_ms: u64,
+    /// The drive the watchdog ramps to, V.
+    #[arg(long, default_value_t = 0.0, value_name = "V")]
+    rest_v: f64,
+    /// The watchdog ramp's slew rate, V/s.
+    #[arg(long, default_value_t = 300.0, value_name = "V_PER_S")]
+    safe_slew_v_per_s: f64,
+    /// Blocks the host is asked to keep queued ahead.
+    #[arg(long, default_value_t = 4, value_name = "N")]
+    queue_blocks: usize,
+    /// Simulator parameters (TOML, as for `compare --params`).
+    #[arg(long, value_name = "FILE")]
+    params: Option<PathBuf>,
+    /// Seed of the simulator's noise and drift and of the link's jitter.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
 }
 
 #[derive(Args)]
@@ -557,6 +598,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Fig5(args) => fig5(args),
         Command::Probe(args) => probe(args),
         Command::Envelope(args) => envelope(args),
+        Command::DaqServer(args) => daq_server(args),
         Command::Params(args) => out(&toml::to_string_pretty(&ScannerParams {
             plant: PlantParams::preset(args.hysteresis.into()),
             ..ScannerParams::default()
@@ -627,6 +669,70 @@ fn refine_sweep(args: SweepArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `postfit-sim daq-server`: serves until Ctrl-C.
+fn daq_server(args: DaqServerArgs) -> Result<()> {
+    use postfit::daq::LinkModel;
+    use postfit::daq::server::{DaqServer, ServerConfig};
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let ms = |v: f64, name: &str| -> Result<std::time::Duration> {
+        anyhow::ensure!(
+            v.is_finite() && (0.0..=10_000.0).contains(&v),
+            "--{name} = {v}: give 0 to 10000 ms"
+        );
+        Ok(std::time::Duration::from_secs_f64(v / 1e3))
+    };
+    anyhow::ensure!(
+        (1..=postfit::device::MOST_QUEUE_BLOCKS).contains(&args.queue_blocks),
+        "--queue-blocks = {}: give 1 to {}",
+        args.queue_blocks,
+        postfit::device::MOST_QUEUE_BLOCKS
+    );
+    let config = ServerConfig {
+        params: load_params(args.params.as_deref())?,
+        seed: args.seed,
+        clock: if args.clock == "virtual" {
+            postfit::device::ClockKind::Virtual
+        } else {
+            postfit::device::ClockKind::Realtime
+        },
+        link: LinkModel {
+            latency: ms(args.latency_ms, "latency-ms")?,
+            jitter: ms(args.jitter_ms, "jitter-ms")?,
+            seed: args.seed,
+        },
+        watchdog: std::time::Duration::from_millis(args.watchdog_ms.clamp(20, 10_000)),
+        rest_v: args.rest_v,
+        safe_slew_v_per_s: args.safe_slew_v_per_s,
+        queue_blocks: args.queue_blocks,
+        min_block_samples: 1,
+    };
+    let rt = runtime()?;
+    rt.block_on(async move {
+        let server = DaqServer::new(config.clone())?;
+        let shutdown = tokio_util::sync::CancellationToken::new();
+        let (addr, serving) = server.bind(args.listen, shutdown.clone()).await?;
+        eprintln!(
+            "postfit-sim daq-server: serving the simulated scanner on {addr} ({} clock, link {} ± {} ms, watchdog {} ms); Ctrl-C stops",
+            args.clock,
+            args.latency_ms,
+            args.jitter_ms,
+            config.watchdog.as_millis()
+        );
+        tokio::select! {
+            r = tokio::signal::ctrl_c() => r?,
+            r = serving => r??,
+        }
+        shutdown.cancel();
+        Ok(())
+    })
 }
 
 /// A runtime for a subcommand that drives a daemon.
