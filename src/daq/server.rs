@@ -152,7 +152,16 @@ impl DaqServer {
         let reflection_alpha = reflection::v1alpha::ServerReflectionServer::new(
             reflection::v1alpha::Reflection(descriptors),
         );
-        let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+        // Nagle's algorithm would hold a small answer for the peer's delayed ACK
+        // (40 ms): every connection sends at once.
+        let incoming = tokio_stream::StreamExt::map(
+            tokio_stream::wrappers::TcpListenerStream::new(listener),
+            |conn| {
+                conn.inspect(|c| {
+                    let _ = c.set_nodelay(true);
+                })
+            },
+        );
         tonic::transport::Server::builder()
             .add_service(DaqServiceServer::new(self).max_decoding_message_size(64 << 20))
             .add_service(reflection)
@@ -490,6 +499,12 @@ impl<'a> Session<'a> {
                 std::thread::sleep(end - now);
             }
         }
+        tracing::trace!(
+            first = b.first_sample,
+            n,
+            since_arrival_ms = arrived.elapsed().as_secs_f64() * 1e3,
+            "block clocked out"
+        );
         let r = &self.readings;
         let truth: Vec<f64> = r.iter().filter_map(|r| r.true_x_um).collect();
         self.send(

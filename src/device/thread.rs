@@ -540,8 +540,8 @@ fn check_config(
             "the scanner does not report its resonance, damping, gain and sensor bandwidth: the prescan PID's stability is not checked"
         ),
     }
-    if !info.closed_loop {
-        tracing::warn!(kind = %info.kind, "the scanner cannot close a loop at its sample rate: prescans will be refused");
+    if !info.closed_loop && !info.tracking {
+        tracing::warn!(kind = %info.kind, "the scanner can neither turn a sample around nor run a loop itself: prescans and closed-loop frames will be refused");
     }
     Ok(())
 }
