@@ -502,12 +502,8 @@ struct FramePass<'a> {
     /// How the lines are driven (the table, or its drift-corrected form; a
     /// closed-loop frame's samples are references only).
     drive: &'a mut Drive,
-    /// A drift-corrected table waiting for its line: from that cycle on it is driven.
-    pending: Option<(usize, Vec<f64>)>,
     /// The live drift offset, V (reaches the samples not yet written).
     live_v: f64,
-    /// Samples generated so far.
-    generated: usize,
     /// The drive range, V.
     drive_range_v: (f64, f64),
     /// Lead-in cycles.
@@ -571,9 +567,7 @@ impl<'a> FramePass<'a> {
             frame_id,
             job_id: device.job_id(),
             drive,
-            pending: None,
             live_v: 0.0,
-            generated: 0,
             drive_range_v: (device.info.drive_min_v, device.info.drive_max_v),
             lead: settings.lead_in_cycles as usize,
             binning: LineBinning::new(line.half_samples(), pixels),
@@ -602,8 +596,12 @@ impl<'a> FramePass<'a> {
         line_y_um(self.settings, c.saturating_sub(self.lead))
     }
 
-    /// A cycle has ended: the drift correction learns from it and drives the first
-    /// cycle not yet begun.
+    /// A cycle has ended: the drift correction learns from it and drives every sample
+    /// not yet written. With one block queued that is the next line from its start;
+    /// with more, the rest of a line already begun (a step of the correction's change,
+    /// a fraction of a nanometre): waiting for the line after would put the
+    /// correction between lines a whole line late, and its integral action rings
+    /// (the image's noise tripled at 4 lines/s with 4 blocks queued).
     fn learn_drift(&mut self) {
         if let Drive::Tracked {
             base,
@@ -612,10 +610,7 @@ impl<'a> FramePass<'a> {
         } = &mut *self.drive
         {
             tracker.end_line();
-            let mut next = table.clone();
-            tracker.apply(base, &mut next);
-            let from = self.generated.div_ceil(self.reference.len());
-            self.pending = Some((from, next));
+            tracker.apply(base, table);
         }
     }
 
@@ -704,17 +699,10 @@ impl Pass for FramePass<'_> {
     fn sample(&mut self, k: usize) -> (f64, f64, f64) {
         let samples = self.reference.len();
         let (c, i) = (k / samples, k % samples);
-        self.generated = k + 1;
         let y = self.y_um(c);
         let v = match &mut *self.drive {
             Drive::Table(table) => table.get(i).copied().unwrap_or(f64::NAN),
             Drive::Tracked { table, .. } => {
-                if let Some((from, _)) = &self.pending
-                    && *from <= c
-                    && let Some((_, next)) = self.pending.take()
-                {
-                    *table = next;
-                }
                 let (lo, hi) = self.drive_range_v;
                 (table[i] + self.live_v).clamp(lo, hi)
             }

@@ -493,7 +493,12 @@ impl Scanner for RemoteScanner {
                 let due = (self.clock - s0) as f64 / self.info.sample_rate_hz;
                 let late = now.duration_since(t0).as_secs_f64() - due;
                 if late > self.max_lateness_s {
-                    tracing::debug!(late_ms = late * 1e3, sample = p.first, since_stream_start = self.clock - s0, "readings later than ever");
+                    tracing::debug!(
+                        late_ms = late * 1e3,
+                        sample = p.first,
+                        since_stream_start = self.clock - s0,
+                        "readings later than ever"
+                    );
                     self.max_lateness_s = late;
                 }
             }
