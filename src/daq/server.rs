@@ -194,10 +194,17 @@ impl DaqService for DaqServer {
         &self,
         request: Request<Streaming<pb::HostMessage>>,
     ) -> Result<Response<Self::SessionStream>, Status> {
-        if self.busy.swap(true, Ordering::SeqCst) {
-            return Err(Status::resource_exhausted(
-                "a session runs: the DAQ server serves one host at a time",
-            ));
+        // A host that reconnects (after a cut link, a restart) may find its old
+        // session still ending: its watchdog and ramp to rest come first.
+        let patience = 2 * self.config.watchdog + Duration::from_millis(500);
+        let asked = std::time::Instant::now();
+        while self.busy.swap(true, Ordering::SeqCst) {
+            if asked.elapsed() > patience {
+                return Err(Status::resource_exhausted(
+                    "a session runs: the DAQ server serves one host at a time",
+                ));
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
         }
         let cut = CancellationToken::new();
         *self.cut.lock().unwrap_or_else(|e| e.into_inner()) = cut.clone();

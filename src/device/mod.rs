@@ -20,6 +20,7 @@
 //! | `prescan`, `frame`, `job` | the jobs as steps over the device |
 
 pub mod backend;
+pub mod daq_wire;
 mod frame;
 mod io;
 mod job;

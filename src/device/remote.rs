@@ -21,8 +21,8 @@ use postfit_proto::daq as pb;
 use postfit_proto::daq::daq_service_client::DaqServiceClient;
 use tokio::sync::mpsc;
 
+use super::daq_wire as daq;
 use super::scanner::{DeviceInfo, DriveSample, Reading, Scanner, ScannerError, StreamMode};
-use crate::daq;
 
 /// `[remote]`: where the DAQ server is and how the link is watched.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
