@@ -359,9 +359,16 @@ impl<'a> Session<'a> {
             },
             Err(_) => return,
         }
+        // The watchdog counts from the last message heard, not the last one
+        // handled: blocks queued ahead are clocked out after they came.
+        let mut heard = std::time::Instant::now();
         let why = loop {
-            match rx.recv_timeout(self.watchdog) {
-                Ok((arrived, m)) => self.handle(arrived, m),
+            let left = (heard + self.watchdog).saturating_duration_since(std::time::Instant::now());
+            match rx.recv_timeout(left) {
+                Ok((arrived, m)) => {
+                    heard = heard.max(arrived.into_std());
+                    self.handle(arrived, m);
+                }
                 Err(RecvTimeoutError::Timeout) => {
                     break format!(
                         "the host was silent for {} ms (the watchdog)",
