@@ -767,6 +767,19 @@ impl Settings {
             raw.remote
                 .validate()
                 .map_err(|(key, message)| invalid(key, message))?;
+            // A reconnection (connect, the session, Hello) must fit in the device's
+            // deadline, or a slow server is taken for a stuck thread.
+            let r = &raw.remote;
+            let reconnect_s = f64::from(2 * r.connect_timeout_ms + r.call_timeout_ms) / 1000.0;
+            if reconnect_s >= raw.device.call_deadline_s {
+                return Err(invalid(
+                    "remote.connect_timeout_ms",
+                    format!(
+                        "two connect timeouts and a call timeout ({reconnect_s} s) must be less than device.call_deadline_s ({} s): a reconnection would look like a stuck device thread",
+                        raw.device.call_deadline_s
+                    ),
+                ));
+            }
         }
         Self::check_prescan_pid(&raw)?;
         // Against the simulator's figures, known here; for any other backend the

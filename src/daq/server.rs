@@ -129,8 +129,10 @@ impl DaqServer {
         self.busy.load(Ordering::SeqCst)
     }
 
-    /// Cuts the link of the session running, as a pulled cable does: both ways go
-    /// silent (the host's calls time out; the server's watchdog trips).
+    /// Ends the session running from the server's side, as a server that dies does:
+    /// the hardware's thread sees the session end and ramps to rest at once, and the
+    /// host's next call finds the session closed. (A host gone silent, the
+    /// watchdog's case, is `the_server_ramps_to_rest_by_itself_when_the_host_goes_silent`.)
     pub fn cut_link(&self) {
         self.cut.lock().unwrap_or_else(|e| e.into_inner()).cancel();
     }
@@ -242,14 +244,31 @@ impl DaqService for DaqServer {
             self.config.clone(),
             self.busy.clone(),
         );
+        /// Frees the server for the next session however the session ends (a panic
+        /// included, after which the hardware is ramped to rest), or if its thread
+        /// cannot start.
+        struct Free(Arc<AtomicBool>);
+        impl Drop for Free {
+            fn drop(&mut self) {
+                self.0.store(false, Ordering::SeqCst);
+            }
+        }
+        let free = Free(busy);
         std::thread::Builder::new()
             .name("daq-hardware".into())
             .spawn(move || {
-                {
-                    let mut hw = hardware.lock().unwrap_or_else(|e| e.into_inner());
+                let _free = free;
+                let mut hw = hardware.lock().unwrap_or_else(|e| e.into_inner());
+                let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                     Session::new(&mut hw, &config, out_tx).run(&hw_rx);
+                }));
+                if run.is_err() {
+                    tracing::error!("the session panicked: ramping the drive to rest");
+                    let (tx, _) = mpsc::unbounded_channel();
+                    let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        Session::new(&mut hw, &config, tx).ramp_to_rest("the session panicked");
+                    }));
                 }
-                busy.store(false, Ordering::SeqCst);
             })
             .map_err(|e| Status::internal(format!("cannot start the session: {e}")))?;
         Ok(Response::new(UnboundedReceiverStream::new(client_rx)))
@@ -333,8 +352,9 @@ impl<'a> Session<'a> {
             Ok((_, m)) => match m.body {
                 Some(pb::host_message::Body::Hello(hello)) => {
                     if hello.watchdog_ms > 0 {
-                        self.watchdog =
-                            Duration::from_millis(u64::from(hello.watchdog_ms)).min(MOST_WATCHDOG);
+                        self.watchdog = Duration::from_millis(u64::from(hello.watchdog_ms))
+                            .min(self.config.watchdog)
+                            .min(MOST_WATCHDOG);
                     }
                     tracing::info!(client = %hello.client, watchdog_ms = self.watchdog.as_millis() as u64, "a host connected");
                     self.send(
@@ -363,7 +383,26 @@ impl<'a> Session<'a> {
         // handled: blocks queued ahead are clocked out after they came.
         let mut heard = std::time::Instant::now();
         let why = loop {
-            let left = (heard + self.watchdog).saturating_duration_since(std::time::Instant::now());
+            let now = std::time::Instant::now();
+            // A stream with no block for a watchdog past its last sample: the host's
+            // link lives (heartbeats come) but nothing feeds the output (its device
+            // thread hangs). The output has run dry; the hardware is made safe.
+            if let Some(end) = self.starved_at()
+                && now >= end
+            {
+                let e = ScannerError::Underrun(format!(
+                    "no block came for {} ms after the stream's last sample: the output ran dry, and the drive was ramped to rest",
+                    self.watchdog.as_millis()
+                ));
+                tracing::warn!(%e, "a stream starved");
+                self.fail(0, &e);
+                self.ramp_to_rest("the stream starved");
+                continue;
+            }
+            let mut left = (heard + self.watchdog).saturating_duration_since(now);
+            if let Some(end) = self.starved_at() {
+                left = left.min(end.saturating_duration_since(now));
+            }
             match rx.recv_timeout(left) {
                 Ok((arrived, m)) => {
                     heard = heard.max(arrived.into_std());
@@ -422,6 +461,21 @@ impl<'a> Session<'a> {
             Ok(()) => self.done(seq),
             Err(e) => self.fail(seq, &e),
         }
+    }
+
+    /// When a real-time stream that has started clocking out starves: a watchdog
+    /// after its last queued sample is due.
+    fn starved_at(&self) -> Option<std::time::Instant> {
+        if self.config.clock != ClockKind::Realtime {
+            return None;
+        }
+        let ((_, next), c) = (self.stream?, self.clock.as_ref()?);
+        let rate = self.hw.scanner.info().sample_rate_hz;
+        Some(
+            c.origin
+                + Duration::from_secs_f64((next - c.origin_sample) as f64 / rate)
+                + self.watchdog,
+        )
     }
 
     fn stop_stream(&mut self) {

@@ -404,6 +404,11 @@ impl Device {
             Drive::Pid(pid) => Some(pid.clone()),
             _ => None,
         };
+        if lead == 0
+            && let Drive::Tracked { tracker, .. } = &mut *drive
+        {
+            tracker.begin_image();
+        }
         let mut pass = FramePass::new(self, line, settings, sensing, frame_id, sample, drive);
         // Cuts count in the image's lines: the lead-in may start with a step.
         let first_line = self.io.sample_clock() + (lead * line.samples()) as u64;
@@ -611,6 +616,8 @@ impl<'a> FramePass<'a> {
         {
             tracker.end_line();
             tracker.apply(base, table);
+            // The live offset gave up the share the correction took over.
+            self.live_v = tracker.live_v();
         }
     }
 

@@ -265,12 +265,19 @@ impl Io {
         self.cuts_after_mark
     }
 
-    /// Ends the stream, if one runs; blocks not yet collected are dropped (the drive
-    /// holds the last sample collected).
+    /// Ends the stream, if one runs. Blocks still queued (a pass stopped by a cancel
+    /// or a fault) are collected first: the hardware plays what it was given, and the
+    /// device must know the drive it holds; their readings are booked and otherwise
+    /// dropped. A failing collect ends that (the hardware is not asked twice).
     ///
     /// # Errors
     /// The hardware failed.
     pub fn stop_stream(&mut self) -> Result<(), ScannerError> {
+        while !self.in_flight.is_empty() {
+            if self.collect().is_err() {
+                break;
+            }
+        }
         for f in self.in_flight.drain(..) {
             self.spare.push(f.block);
         }

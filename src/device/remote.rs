@@ -46,7 +46,7 @@ impl Default for RemoteSettings {
             address: "http://127.0.0.1:50061".into(),
             watchdog_ms: 200,
             call_timeout_ms: 1000,
-            connect_timeout_ms: 2000,
+            connect_timeout_ms: 1000,
         }
     }
 }
@@ -142,6 +142,10 @@ pub struct RemoteScanner {
     unreachable: bool,
     /// Whether the server's clock is virtual.
     virtual_clock: bool,
+    /// The heartbeats' interval, ms.
+    heartbeat_ms: Arc<AtomicU64>,
+    /// The sensor as the device last set it (set again on a new session).
+    sensor_on: bool,
 }
 
 impl RemoteScanner {
@@ -188,6 +192,8 @@ impl RemoteScanner {
             last_attempt: None,
             unreachable: false,
             virtual_clock: false,
+            heartbeat_ms: Arc::new(AtomicU64::new(50)),
+            sensor_on: false,
         };
         let welcome = me.open_link()?;
         me.info = daq::info_from_proto(&welcome.info.unwrap_or_default());
@@ -201,7 +207,11 @@ impl RemoteScanner {
     fn open_link(&mut self) -> Result<pb::Welcome, ScannerError> {
         let address = self.settings.address.clone();
         let connect_timeout = Duration::from_millis(u64::from(self.settings.connect_timeout_ms));
-        let heartbeat = Duration::from_millis(u64::from(self.settings.watchdog_ms / 4).max(5));
+        let heartbeat_ms = self.heartbeat_ms.clone();
+        heartbeat_ms.store(
+            u64::from(self.settings.watchdog_ms / 4).max(5),
+            Ordering::SeqCst,
+        );
         let (tx, out_rx) = mpsc::unbounded_channel::<pb::HostMessage>();
         let (in_tx, rx) = std::sync::mpsc::channel();
         let stop = tokio_util::sync::CancellationToken::new();
@@ -245,11 +255,11 @@ impl RemoteScanner {
         let beat_tx = tx.clone();
         let stop_beat = stop.clone();
         self.runtime.spawn(async move {
-            let mut tick = tokio::time::interval(heartbeat);
             loop {
+                let every = Duration::from_millis(heartbeat_ms.load(Ordering::SeqCst));
                 tokio::select! {
                     () = stop_beat.cancelled() => break,
-                    _ = tick.tick() => {
+                    () = tokio::time::sleep(every) => {
                         let m = pb::HostMessage {
                             seq: seq.fetch_add(1, Ordering::SeqCst) + 1,
                             body: Some(pb::host_message::Body::Heartbeat(pb::Heartbeat {})),
@@ -270,6 +280,11 @@ impl RemoteScanner {
         match self.answer(seq, Duration::ZERO)? {
             pb::daq_message::Body::Welcome(w) => {
                 self.clock = w.sample_clock;
+                // The watchdog the server took: heartbeats every quarter of it.
+                if w.watchdog_ms > 0 {
+                    self.heartbeat_ms
+                        .store(u64::from(w.watchdog_ms / 4).max(5), Ordering::SeqCst);
+                }
                 Ok(w)
             }
             _ => Err(self.lose("the server did not answer Hello with Welcome")),
@@ -327,6 +342,12 @@ impl RemoteScanner {
         }
         self.drive_v = welcome.drive_v;
         tracing::info!(address = %self.settings.address, "reconnected to the DAQ server");
+        // A new session starts with the sensor off; the device may have it on.
+        if self.sensor_on {
+            self.call(pb::host_message::Body::SetSensor(pb::SetSensor {
+                on: true,
+            }))?;
+        }
         Ok(())
     }
 
@@ -407,14 +428,23 @@ impl Scanner for RemoteScanner {
 
     fn set_sensor(&mut self, on: bool) -> Result<(), ScannerError> {
         self.ensure_link()?;
-        self.call(pb::host_message::Body::SetSensor(pb::SetSensor { on }))
+        self.call(pb::host_message::Body::SetSensor(pb::SetSensor { on }))?;
+        self.sensor_on = on;
+        Ok(())
     }
 
     fn start(&mut self, mode: StreamMode) -> Result<(), ScannerError> {
         self.ensure_link()?;
         let track = match mode {
             StreamMode::OpenLoop => None,
-            StreamMode::Track(l) => Some(daq::loop_to_proto(&l)),
+            StreamMode::Track(mut l) => {
+                // From the drive the hardware holds (after a reconnect it may not be
+                // the one the device last wrote).
+                if self.drive_v.is_finite() {
+                    l.start_v = self.drive_v;
+                }
+                Some(daq::loop_to_proto(&l))
+            }
         };
         self.call(pb::host_message::Body::Start(pb::StartStream { track }))?;
         self.streaming = true;

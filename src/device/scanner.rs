@@ -371,8 +371,8 @@ pub trait Scanner: Send {
     /// The hardware failed (an `Underrun` when the stream ran dry between two
     /// submits); the readings are then not to be used.
     fn collect(&mut self, readings: &mut Vec<Reading>) -> Result<u64, ScannerError>;
-    /// Ends the stream after what was submitted (a block not yet collected is
-    /// dropped): the drive holds the last sample written.
+    /// Ends the stream after what was submitted (the device collects every block it
+    /// submitted first): the drive holds the last sample written.
     ///
     /// # Errors
     /// The hardware failed.

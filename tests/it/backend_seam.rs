@@ -198,3 +198,46 @@ async fn no_call_breaks_the_backends_block_bounds_or_its_queue() {
         assert!(record.streams.1 >= 4, "{shape}: {:?}", record.streams);
     }
 }
+
+/// A frame cancelled mid-line on a backend with blocks queued ahead: the hardware
+/// plays what it was given, so the device collects those blocks before it stops the
+/// stream, and the park starts from the drive the hardware holds. Before, the park
+/// started from the last drive collected, three blocks behind: a step of tens of
+/// volts at the amplifier.
+#[tokio::test]
+async fn a_cancel_with_blocks_queued_parks_from_the_drive_the_hardware_holds() {
+    let beside = TrackingScanner::new(simulator(), 4, 1).unwrap();
+    let r = rig(RecordingScanner::new(Box::new(beside)), config(1000));
+    let mut events = r.handle.events();
+    let job = r.handle.request(Command::StartFrame).await.unwrap();
+    loop {
+        let e = events.recv().await.unwrap();
+        let Some(j) = e.status.job.as_ref().filter(|j| j.id == job.id) else {
+            continue;
+        };
+        if matches!(j.phase, device::Phase::Line { line: 2, .. }) {
+            break;
+        }
+    }
+    let in_lines = r.record.lock().unwrap().drives_v.len() - 1000;
+    let id = job.id.clone();
+    r.handle
+        .request(|reply| Command::CancelJob(id, reply))
+        .await
+        .unwrap();
+    let end = follow(&mut events, &job.id).await;
+    assert_eq!(state(&end).0, JobState::Cancelled);
+    let record = r.record.clone();
+    r.stop().await;
+    let record = record.lock().unwrap();
+    assert!(record.violations.is_empty(), "{:?}", record.violations);
+    // Lines and ramps step by well under a volt a sample here (the prescan's PID
+    // does not, and is left out); a park from a stale drive would not.
+    // From a line before the cancel to the end: the lines, the cancel, the park.
+    let steepest = record.drives_v[in_lines..]
+        .windows(2)
+        .map(|w| (w[1] - w[0]).abs())
+        .fold(0.0, f64::max);
+    assert!(steepest < 1.0, "a step of {steepest} V");
+    assert_eq!(*record.drives_v.last().unwrap(), 0.0, "parked at rest");
+}
