@@ -147,7 +147,9 @@ impl DaqServer {
         shutdown: CancellationToken,
     ) -> anyhow::Result<()> {
         use crate::api::reflection;
-        let descriptors = reflection::descriptors(pb::FILE_DESCRIPTOR_SET, &[])?;
+        // Health's descriptors are in the index, but the DAQ server does not serve it.
+        let descriptors =
+            reflection::descriptors(pb::FILE_DESCRIPTOR_SET, &["grpc.health.v1.Health"])?;
         let reflection = reflection::v1::ServerReflectionServer::new(reflection::v1::Reflection(
             descriptors.clone(),
         ));
@@ -650,12 +652,17 @@ impl<'a> Session<'a> {
             let _ = self.hw.scanner.stop();
         }
         let _ = self.hw.scanner.set_sensor(false);
-        tracing::warn!(
-            why,
-            from_v = from,
-            rest_v = self.hw.drive_v,
-            ramp_ms = started.elapsed().as_secs_f64() * 1e3,
-            "the session is over: the drive was ramped to rest"
-        );
+        let ramp_ms = started.elapsed().as_secs_f64() * 1e3;
+        if n > 0 {
+            tracing::warn!(
+                why,
+                from_v = from,
+                rest_v = self.hw.drive_v,
+                ramp_ms,
+                "the drive was ramped to rest"
+            );
+        } else {
+            tracing::info!(why, rest_v = self.hw.drive_v, "the drive is at rest");
+        }
     }
 }

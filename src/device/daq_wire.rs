@@ -30,12 +30,13 @@ pub fn info_to_proto(i: &DeviceInfo) -> pb::DeviceInfo {
     }
 }
 
-/// The device's DeviceInfo from the protocol's (a host loop never runs over a link,
-/// whatever the server says).
+/// The device's DeviceInfo from the protocol's: its kind says it is behind a DAQ
+/// server (`remote: simulator`), and a host loop never runs over a link, whatever
+/// the server says.
 pub fn info_from_proto(i: &pb::DeviceInfo) -> DeviceInfo {
     let size = |v: u64| usize::try_from(v).unwrap_or(usize::MAX);
     DeviceInfo {
-        kind: i.kind.clone(),
+        kind: format!("remote: {}", i.kind),
         sample_rate_hz: i.sample_rate_hz,
         drive_min_v: i.drive_min_v,
         drive_max_v: i.drive_max_v,

@@ -141,7 +141,10 @@ async fn a_frame_runs_through_the_daq_server_with_its_loop() {
     assert_eq!(ended(&end).0, JobState::Done, "{:?}", ended(&end));
     let frame = end.status.job.as_ref().unwrap().frame_id.clone().unwrap();
     let meta = d.handle.frame_index().get(&frame).expect("listed");
-    assert_eq!(meta.instrument.as_ref().unwrap().backend, "simulator");
+    assert_eq!(
+        meta.instrument.as_ref().unwrap().backend,
+        "remote: simulator"
+    );
     let mut events = d.handle.events();
     let job = d
         .handle
