@@ -446,15 +446,16 @@ async fn every_fault_kind_fires_in_every_phase_and_fails_safe() {
     }
     d.stop().await;
     // Parking: a frame cancelled mid-lines parks; a stuck drive armed for it is seen.
-    // (512 lines: the cancel comes long before the frame's end. The rest drive far
-    // from the lines' drives: wherever in a line the cancel lands, the park is long
-    // enough to be checked; one shorter than the check's least move is not checked,
-    // by design, and a cancel near the line's start once made this test pass or fail
-    // with the timing.)
+    // (512 lines: the cancel comes long before the frame's end. The rest drive, 50 V,
+    // lies outside the lines' drives, about 100 to 145 V here: wherever in a line the
+    // cancel lands, the park moves at least 9 µm and is checked. A park shorter than
+    // the check's least move, 2 µm, is not checked, by design: at the default rest,
+    // and then at 100 V, inside the lines' drives, a cancel at the wrong moment asked
+    // for one, and the case passed or failed with the timing.)
     let d = TestDaemon::start(|raw| {
         small(raw);
         raw.scan.lines = 512;
-        raw.device.rest_v = 100.0;
+        raw.device.rest_v = 50.0;
     })
     .await;
     let (mut c, mut sim) = (d.scanner().await, d.simulator().await);
