@@ -4,18 +4,16 @@
 //! recording backend, which refuses (and records) every call that breaks the
 //! contract of the DeviceInfo it reports.
 
-use std::sync::{Arc, Mutex};
-
-use postfit::acquisition::FrameStore;
 use postfit::device::{
-    self, ClockKind, Command, DeviceConfig, DeviceEvent, DeviceHandle, DeviceInfo, EventKind,
-    JobState, Recorded, RecordingScanner, Scanner, SimulatedScanner, TrackingScanner,
+    self, ClockKind, Command, DeviceConfig, DeviceEvent, DeviceInfo, EventKind, JobState,
+    RecordingScanner, Scanner, SimulatedScanner, TrackingScanner,
 };
 use postfit_core::physics::ScannerParams;
 use postfit_core::scan::{DriveMode, ScanSettings};
 use rand::{RngExt, SeedableRng};
 use tokio::sync::broadcast::Receiver;
-use tokio_util::sync::CancellationToken;
+
+use crate::device_thread::{Rig, rig_on};
 
 /// A short frame: 4 lines of 32 pixels at 10 lines/s.
 fn config(block_samples: usize) -> DeviceConfig {
@@ -36,46 +34,11 @@ fn simulator() -> Box<dyn Scanner> {
     Box::new(SimulatedScanner::new(&ScannerParams::default(), 11).unwrap())
 }
 
-struct Rig {
-    handle: DeviceHandle,
-    thread: device::DeviceThread,
-    shutdown: CancellationToken,
-    record: Arc<Mutex<Recorded>>,
-    _dir: tempfile::TempDir,
-}
-
-fn rig(scanner: RecordingScanner, config: DeviceConfig) -> Rig {
-    let dir = tempfile::tempdir().unwrap();
-    let store = Arc::new(FrameStore::open(dir.path()).unwrap());
-    let record = scanner.record();
-    let shutdown = CancellationToken::new();
-    let (handle, thread) =
-        device::spawn(Box::new(scanner), config, store, shutdown.clone()).unwrap();
-    Rig {
-        handle,
-        thread,
-        shutdown,
-        record,
-        _dir: dir,
-    }
-}
-
-impl Rig {
-    /// Runs `command` as a job to its end; its last event.
-    async fn job(&self, command: fn(Reply) -> Command) -> DeviceEvent {
-        let mut events = self.handle.events();
-        let job = self.handle.request(command).await.unwrap();
-        follow(&mut events, &job.id).await
-    }
-
-    async fn stop(self) {
-        self.shutdown.cancel();
-        drop(self.handle);
-        tokio::task::spawn_blocking(move || self.thread.join())
-            .await
-            .unwrap()
-            .unwrap();
-    }
+/// Runs `command` as a job on `r` to its end; its last event.
+async fn job(r: &Rig, command: fn(Reply) -> Command) -> DeviceEvent {
+    let mut events = r.handle.events();
+    let job = r.handle.request(command).await.unwrap();
+    follow(&mut events, &job.id).await
 }
 
 async fn follow(events: &mut Receiver<DeviceEvent>, id: &str) -> DeviceEvent {
@@ -104,7 +67,7 @@ async fn run_jobs(r: &Rig) {
         |reply| Command::StartFrameIn(DriveMode::OpenLoop, reply),
     ];
     for command in commands {
-        let end = r.job(command).await;
+        let end = job(r, command).await;
         assert_eq!(state(&end).0, JobState::Done, "{:?}", state(&end));
     }
 }
@@ -115,11 +78,11 @@ async fn run_jobs(r: &Rig) {
 /// coefficient), the refinement, and a closed-loop frame. Same simulator, same seed.
 #[tokio::test]
 async fn the_backends_loop_applies_the_drive_the_hosts_loop_applies_sample_for_sample() {
-    let host = rig(RecordingScanner::new(simulator()), config(1000));
+    let host = rig_on(RecordingScanner::new(simulator()), config(1000));
     assert!(host.handle.status().device.closed_loop);
     run_jobs(&host).await;
     let beside = TrackingScanner::new(simulator(), 1, 1).unwrap();
-    let side = rig(RecordingScanner::new(Box::new(beside)), config(1000));
+    let side = rig_on(RecordingScanner::new(Box::new(beside)), config(1000));
     let info = side.handle.status().device.clone();
     assert!(!info.closed_loop && info.tracking, "{info:?}");
     run_jobs(&side).await;
@@ -169,7 +132,7 @@ async fn no_call_breaks_the_backends_block_bounds_or_its_queue() {
             max_block_samples: most,
             ..beside.info()
         };
-        let r = rig(
+        let r = rig_on(
             RecordingScanner::new(Box::new(beside)).with_info(info),
             config(block),
         );
@@ -207,7 +170,7 @@ async fn no_call_breaks_the_backends_block_bounds_or_its_queue() {
 #[tokio::test]
 async fn a_cancel_with_blocks_queued_parks_from_the_drive_the_hardware_holds() {
     let beside = TrackingScanner::new(simulator(), 4, 1).unwrap();
-    let r = rig(RecordingScanner::new(Box::new(beside)), config(1000));
+    let r = rig_on(RecordingScanner::new(Box::new(beside)), config(1000));
     let mut events = r.handle.events();
     let job = r.handle.request(Command::StartFrame).await.unwrap();
     loop {

@@ -25,11 +25,13 @@ const BLOCK: usize = 1000;
 /// Samples of one scan line.
 const LINE_SAMPLES: u64 = (RATE_HZ / LINE_RATE_HZ) as u64;
 
-struct Rig {
-    handle: DeviceHandle,
+/// The device thread on a recording backend, with a frame store in a temporary
+/// directory (`backend_seam` uses it too).
+pub(crate) struct Rig {
+    pub(crate) handle: DeviceHandle,
     thread: device::DeviceThread,
     shutdown: CancellationToken,
-    record: Arc<Mutex<Recorded>>,
+    pub(crate) record: Arc<Mutex<Recorded>>,
     _dir: tempfile::TempDir,
 }
 
@@ -59,9 +61,13 @@ fn rig() -> Rig {
 }
 
 fn rig_with(config: DeviceConfig) -> Rig {
+    rig_on(recording(), config)
+}
+
+/// The device thread on `scanner`.
+pub(crate) fn rig_on(scanner: RecordingScanner, config: DeviceConfig) -> Rig {
     let dir = tempfile::tempdir().unwrap();
     let store = Arc::new(FrameStore::open(dir.path()).unwrap());
-    let scanner = recording();
     let record = scanner.record();
     let shutdown = CancellationToken::new();
     let (handle, thread) =
@@ -76,7 +82,8 @@ fn rig_with(config: DeviceConfig) -> Rig {
 }
 
 impl Rig {
-    async fn stop(self) -> f64 {
+    /// Shuts the device down and waits for its thread; the drive it parked at, V.
+    pub(crate) async fn stop(self) -> f64 {
         self.shutdown.cancel();
         drop(self.handle);
         tokio::task::spawn_blocking(move || self.thread.join())
