@@ -910,7 +910,8 @@ impl Settings {
 
     /// Checks what the daemon reads beside the configuration before it starts: the
     /// TLS certificate and key (readable, and a PEM chain and key that make a TLS
-    /// server), and that the data directory is not a file. `check-config` and the daemon both call it, before anything is created.
+    /// server), the DAQ link's TLS files (readable), and that the data directory is
+    /// not a file. `check-config` and the daemon both call it, before anything is created.
     ///
     /// # Errors
     /// The file that cannot be read or used, by key (the path is named; the key
@@ -930,6 +931,17 @@ impl Settings {
                     there.display()
                 ),
             });
+        }
+        if self.raw.device.kind == "remote" {
+            // The link's TLS files, readable (their content is judged by the first
+            // connection).
+            self.raw
+                .remote
+                .client_tls()
+                .map_err(|(key, message)| ConfigError::Invalid {
+                    key: key.into(),
+                    message,
+                })?;
         }
         let server = &self.raw.server;
         if server.tls_cert.as_os_str().is_empty() {

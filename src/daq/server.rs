@@ -56,6 +56,29 @@ pub struct ServerConfig {
     pub queue_blocks: usize,
     /// Its least block, samples.
     pub min_block_samples: usize,
+    /// TLS, when the link leaves the machine: its identity, and the CA whose
+    /// certificates it asks of hosts (mutual TLS), if any.
+    pub tls: Option<ServerTls>,
+}
+
+/// The DAQ server's TLS, in PEM.
+#[derive(Clone)]
+pub struct ServerTls {
+    /// Its certificate chain.
+    pub cert: Vec<u8>,
+    /// Its private key.
+    pub key: Vec<u8>,
+    /// The CA that signs the hosts' certificates: a host without one is refused.
+    pub client_ca: Option<Vec<u8>>,
+}
+
+impl std::fmt::Debug for ServerTls {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // The key stays out of logs.
+        f.debug_struct("ServerTls")
+            .field("mutual", &self.client_ca.is_some())
+            .finish_non_exhaustive()
+    }
 }
 
 impl Default for ServerConfig {
@@ -70,6 +93,7 @@ impl Default for ServerConfig {
             safe_slew_v_per_s: 300.0,
             queue_blocks: 4,
             min_block_samples: 1,
+            tls: None,
         }
     }
 }
@@ -166,7 +190,16 @@ impl DaqServer {
                 })
             },
         );
-        tonic::transport::Server::builder()
+        let mut builder = tonic::transport::Server::builder();
+        if let Some(tls) = &self.config.tls {
+            let mut config = tonic::transport::ServerTlsConfig::new()
+                .identity(tonic::transport::Identity::from_pem(&tls.cert, &tls.key));
+            if let Some(ca) = &tls.client_ca {
+                config = config.client_ca_root(tonic::transport::Certificate::from_pem(ca));
+            }
+            builder = builder.tls_config(config)?;
+        }
+        builder
             .add_service(DaqServiceServer::new(self).max_decoding_message_size(64 << 20))
             .add_service(reflection)
             .add_service(reflection_alpha)

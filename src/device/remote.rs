@@ -12,6 +12,7 @@
 //! a server restart with no step by hand.
 
 use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
@@ -28,8 +29,19 @@ use super::scanner::{DeviceInfo, DriveSample, Reading, Scanner, ScannerError, St
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RemoteSettings {
-    /// The DAQ server, `http://host:port`.
+    /// The DAQ server, `http://host:port`, or `https://host:port` for TLS.
     pub address: String,
+    /// With `https://`: the CA (PEM) that signed the server's certificate; empty
+    /// trusts the system's roots.
+    pub tls_ca: PathBuf,
+    /// With `https://`: the name the server's certificate must carry, when it is not
+    /// the address's host (empty: the host).
+    pub tls_domain: String,
+    /// With `https://`, for a server that asks hosts for a certificate (mutual TLS):
+    /// the daemon's certificate chain (PEM), with `tls_key`.
+    pub tls_cert: PathBuf,
+    /// The private key of `tls_cert` (PEM).
+    pub tls_key: PathBuf,
     /// The watchdog asked of the server, ms: it ramps the drive to rest when the
     /// daemon is silent that long. Heartbeats go every quarter of it.
     pub watchdog_ms: u32,
@@ -44,6 +56,10 @@ impl Default for RemoteSettings {
     fn default() -> Self {
         Self {
             address: "http://127.0.0.1:50061".into(),
+            tls_ca: PathBuf::new(),
+            tls_domain: String::new(),
+            tls_cert: PathBuf::new(),
+            tls_key: PathBuf::new(),
             watchdog_ms: 200,
             call_timeout_ms: 1000,
             connect_timeout_ms: 1000,
@@ -57,17 +73,39 @@ impl RemoteSettings {
     /// # Errors
     /// `(key, why)` of the first bad field.
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        match self.address.parse::<http::Uri>() {
-            Ok(uri) if matches!(uri.scheme_str(), Some("http")) && uri.host().is_some() => {}
+        let tls = match self.address.parse::<http::Uri>() {
+            Ok(uri) if uri.host().is_some() && uri.scheme_str() == Some("http") => false,
+            Ok(uri) if uri.host().is_some() && uri.scheme_str() == Some("https") => true,
             _ => {
                 return Err((
                     "remote.address",
                     format!(
-                        "`{}` is not an http://host:port address (TLS to a DAQ server is not supported yet)",
+                        "`{}` is not an http://host:port (or, for TLS, https://host:port) address",
                         self.address
                     ),
                 ));
             }
+        };
+        let set = [
+            ("remote.tls_ca", !self.tls_ca.as_os_str().is_empty()),
+            ("remote.tls_domain", !self.tls_domain.is_empty()),
+            ("remote.tls_cert", !self.tls_cert.as_os_str().is_empty()),
+            ("remote.tls_key", !self.tls_key.as_os_str().is_empty()),
+        ];
+        if let Some((key, _)) = set.iter().find(|(_, on)| *on).filter(|_| !tls) {
+            return Err((
+                key,
+                format!(
+                    "is set but remote.address `{}` is plain http://: give https:// for TLS",
+                    self.address
+                ),
+            ));
+        }
+        if set[2].1 != set[3].1 {
+            return Err((
+                "remote.tls_cert",
+                "give both remote.tls_cert and remote.tls_key (mutual TLS), or neither".into(),
+            ));
         }
         if !(20..=10_000).contains(&self.watchdog_ms) {
             return Err((
@@ -88,6 +126,40 @@ impl RemoteSettings {
             ));
         }
         Ok(())
+    }
+
+    /// The link's TLS, its files read: `None` for an `http://` address.
+    ///
+    /// # Errors
+    /// `(key, why)`: a file that cannot be read.
+    pub fn client_tls(
+        &self,
+    ) -> Result<Option<tonic::transport::ClientTlsConfig>, (&'static str, String)> {
+        if !self.address.starts_with("https://") {
+            return Ok(None);
+        }
+        let read = |key: &'static str, path: &Path| {
+            std::fs::read(path).map_err(|e| (key, format!("{}: {e}", path.display())))
+        };
+        let mut tls = tonic::transport::ClientTlsConfig::new();
+        tls = if self.tls_ca.as_os_str().is_empty() {
+            tls.with_native_roots()
+        } else {
+            tls.ca_certificate(tonic::transport::Certificate::from_pem(read(
+                "remote.tls_ca",
+                &self.tls_ca,
+            )?))
+        };
+        if !self.tls_domain.is_empty() {
+            tls = tls.domain_name(self.tls_domain.clone());
+        }
+        if !self.tls_cert.as_os_str().is_empty() {
+            tls = tls.identity(tonic::transport::Identity::from_pem(
+                read("remote.tls_cert", &self.tls_cert)?,
+                read("remote.tls_key", &self.tls_key)?,
+            ));
+        }
+        Ok(Some(tls))
     }
 }
 
@@ -217,25 +289,52 @@ impl RemoteScanner {
         let stop = tokio_util::sync::CancellationToken::new();
         let seq = self.seq.clone();
         let lost = |e: String| ScannerError::LinkLost(format!("the DAQ server at {address}: {e}"));
+        let tls = self
+            .settings
+            .client_tls()
+            .map_err(|(key, why)| lost(format!("{key}: {why}")))?;
         let started = self.runtime.block_on(async {
-            let endpoint = tonic::transport::Endpoint::from_shared(address.clone())
+            let mut endpoint = tonic::transport::Endpoint::from_shared(address.clone())
                 .map_err(|e| e.to_string())?
                 .connect_timeout(connect_timeout)
                 .tcp_nodelay(true);
+            if let Some(tls) = tls {
+                endpoint = endpoint
+                    .tls_config(tls)
+                    .map_err(|e| format!("the TLS settings cannot be used ({e})"))?;
+            }
             let channel = tokio::time::timeout(connect_timeout, endpoint.connect())
                 .await
                 .map_err(|_| "no answer to the connection".to_owned())?
-                .map_err(|e| format!("cannot connect ({e})"))?;
+                .map_err(|e| format!("cannot connect ({})", causes(&e)))?;
             let mut client = DaqServiceClient::new(channel).max_decoding_message_size(64 << 20);
             let outbound = tokio_stream::wrappers::UnboundedReceiverStream::new(out_rx);
             let inbound = tokio::time::timeout(connect_timeout, client.session(outbound))
                 .await
                 .map_err(|_| "no answer to the session".to_owned())?
-                .map_err(|s| format!("the session was refused: {}", s.message()))?
+                .map_err(|s| {
+                    let below = std::error::Error::source(&s).map(causes);
+                    match below {
+                        Some(below) => format!("the session was refused: {}: {below}", s.message()),
+                        None => format!("the session was refused: {}", s.message()),
+                    }
+                })?
                 .into_inner();
             Ok::<_, String>(inbound)
         });
-        let mut inbound = started.map_err(&lost)?;
+        // A server that wants a host's certificate drops the connection after the
+        // handshake: the session, not the connection, fails.
+        let hint = if self.settings.address.starts_with("https://")
+            && self.settings.tls_cert.as_os_str().is_empty()
+            && started
+                .as_ref()
+                .is_err_and(|e| e.starts_with("the session was refused"))
+        {
+            " (a server that asks hosts for a certificate refuses one without: remote.tls_cert and remote.tls_key)"
+        } else {
+            ""
+        };
+        let mut inbound = started.map_err(|e| lost(format!("{e}{hint}")))?;
         let stop_in = stop.clone();
         self.runtime.spawn(async move {
             loop {
@@ -598,5 +697,83 @@ impl Scanner for RemoteScanner {
 
     fn held_drive_v(&self) -> Option<f64> {
         Some(self.drive_v)
+    }
+}
+
+/// An error with its causes, `a: b: c` (tonic's transport error says only
+/// "transport error"; a TLS failure is in its sources).
+fn causes(e: &(dyn std::error::Error + 'static)) -> String {
+    std::iter::successors(Some(e), |e| e.source())
+        .map(ToString::to_string)
+        .collect::<Vec<_>>()
+        .join(": ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each bad `[remote]` is refused naming its key: TLS files with a plain address,
+    /// a certificate without its key, a scheme that is neither.
+    #[test]
+    fn remote_settings_name_their_bad_key() {
+        let https = RemoteSettings {
+            address: "https://daq.lab:50061".into(),
+            ..RemoteSettings::default()
+        };
+        assert_eq!(https.validate(), Ok(()));
+        let cases = [
+            (
+                RemoteSettings {
+                    tls_ca: "ca.pem".into(),
+                    ..RemoteSettings::default()
+                },
+                "remote.tls_ca",
+            ),
+            (
+                RemoteSettings {
+                    tls_domain: "daq.lab".into(),
+                    ..RemoteSettings::default()
+                },
+                "remote.tls_domain",
+            ),
+            (
+                RemoteSettings {
+                    tls_cert: "host.pem".into(),
+                    ..https.clone()
+                },
+                "remote.tls_cert",
+            ),
+            (
+                RemoteSettings {
+                    tls_key: "host.key".into(),
+                    ..https.clone()
+                },
+                "remote.tls_cert",
+            ),
+            (
+                RemoteSettings {
+                    address: "ftp://daq.lab:50061".into(),
+                    ..RemoteSettings::default()
+                },
+                "remote.address",
+            ),
+        ];
+        for (settings, key) in cases {
+            assert_eq!(
+                settings.validate().map_err(|(k, _)| k),
+                Err(key),
+                "{settings:?}"
+            );
+        }
+        // A file that is not there is named by its key when the link is built.
+        let missing = RemoteSettings {
+            tls_ca: "/nonexistent/ca.pem".into(),
+            ..https
+        };
+        assert_eq!(
+            missing.client_tls().err().map(|(k, _)| k),
+            Some("remote.tls_ca")
+        );
     }
 }

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use postfit::acquisition::FrameStore;
-use postfit::daq::server::{DaqServer, ServerConfig};
+use postfit::daq::server::{DaqServer, ServerConfig, ServerTls};
 use postfit::device::remote::{RemoteScanner, RemoteSettings};
 use postfit::device::{
     self, ClockKind, Command, DeviceConfig, DeviceEvent, DeviceHandle, EventKind, JobState, Phase,
@@ -53,7 +53,11 @@ struct Daemon {
 
 /// The device thread on the DAQ server at `addr`: 4 lines of 32 pixels at 10 lines/s.
 async fn daemon(addr: std::net::SocketAddr) -> Daemon {
-    let remote = settings(addr);
+    daemon_on(settings(addr)).await
+}
+
+/// The device thread on the DAQ server `remote` names.
+async fn daemon_on(remote: RemoteSettings) -> Daemon {
     let dir = tempfile::tempdir().unwrap();
     let store = Arc::new(FrameStore::open(dir.path()).unwrap());
     let shutdown = CancellationToken::new();
@@ -302,6 +306,101 @@ async fn each_side_survives_the_others_restart() {
     let end = d.frame().await;
     assert_eq!(ended(&end).0, JobState::Done, "{:?}", ended(&end));
     assert!(d.handle.status().fault.is_none());
+    d.stop().await;
+    stop.cancel();
+}
+
+/// A certificate for `name` signed by `ca` (for a server, or for a client): its PEM
+/// chain and its key.
+fn signed(
+    ca: &rcgen::Issuer<'static, rcgen::KeyPair>,
+    name: &str,
+    server: bool,
+) -> (String, String) {
+    let mut params = rcgen::CertificateParams::new(vec![name.to_string()]).unwrap();
+    params.extended_key_usages.push(if server {
+        rcgen::ExtendedKeyUsagePurpose::ServerAuth
+    } else {
+        rcgen::ExtendedKeyUsagePurpose::ClientAuth
+    });
+    let key = rcgen::KeyPair::generate().unwrap();
+    (
+        params.signed_by(&key, ca).unwrap().pem(),
+        key.serialize_pem(),
+    )
+}
+
+/// The link over mutual TLS (a CA that signs the server's and the daemon's
+/// certificates): a frame runs; a host that does not trust the server's CA, one
+/// without a certificate of its own, and one in plain text are each refused, naming
+/// the DAQ server.
+#[tokio::test]
+async fn the_link_runs_over_mutual_tls_and_refuses_hosts_it_cannot_trust() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut params = rcgen::CertificateParams::new(Vec::new()).unwrap();
+    params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+    let ca_key = rcgen::KeyPair::generate().unwrap();
+    let ca_pem = params.self_signed(&ca_key).unwrap().pem();
+    let ca = rcgen::Issuer::new(params, ca_key);
+    let (server_cert, server_key) = signed(&ca, "daq.lab", true);
+    let (host_cert, host_key) = signed(&ca, "postfitd", false);
+    let file = |name: &str, pem: &str| {
+        let path = dir.path().join(name);
+        std::fs::write(&path, pem).unwrap();
+        path
+    };
+    let server = DaqServer::new(ServerConfig {
+        tls: Some(ServerTls {
+            cert: server_cert.into_bytes(),
+            key: server_key.into_bytes(),
+            client_ca: Some(ca_pem.clone().into_bytes()),
+        }),
+        ..server_config()
+    })
+    .unwrap();
+    let (addr, stop) = serve(server.clone(), 0).await;
+    let trusted = RemoteSettings {
+        address: format!("https://{addr}"),
+        tls_ca: file("ca.pem", &ca_pem),
+        tls_domain: "daq.lab".into(),
+        tls_cert: file("host.pem", &host_cert),
+        tls_key: file("host.key", &host_key),
+        ..settings(addr)
+    };
+    trusted.validate().unwrap();
+    let other = rcgen::generate_simple_self_signed(vec!["daq.lab".to_string()]).unwrap();
+    let refused = [
+        (
+            "a CA that did not sign the server's certificate",
+            RemoteSettings {
+                tls_ca: file("other.pem", &other.cert.pem()),
+                ..trusted.clone()
+            },
+        ),
+        (
+            "no certificate of the host's own",
+            RemoteSettings {
+                tls_cert: Default::default(),
+                tls_key: Default::default(),
+                ..trusted.clone()
+            },
+        ),
+        ("plain text", settings(addr)),
+    ];
+    for (what, remote) in refused {
+        let refused = tokio::task::spawn_blocking(move || RemoteScanner::connect(&remote).err())
+            .await
+            .unwrap();
+        match refused {
+            Some(device::ScannerError::LinkLost(why)) => {
+                assert!(why.contains("DAQ server"), "{what}: {why}")
+            }
+            other => panic!("{what}: {other:?}"),
+        }
+    }
+    let d = daemon_on(trusted).await;
+    let end = d.frame().await;
+    assert_eq!(ended(&end).0, JobState::Done, "{:?}", ended(&end));
     d.stop().await;
     stop.cancel();
 }

@@ -134,6 +134,17 @@ struct DaqServerArgs {
     /// Seed of the simulator's noise and drift and of the link's jitter.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Serve TLS with this certificate chain (PEM); needs --tls-key. Hosts then
+    /// connect to `https://…` (`remote.tls_ca` trusting its CA).
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Ask every host for a certificate signed by this CA (PEM), and refuse one
+    /// without (mutual TLS; the daemon's `remote.tls_cert` and `remote.tls_key`).
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -713,6 +724,23 @@ fn daq_server(args: DaqServerArgs) -> Result<()> {
         safe_slew_v_per_s: args.safe_slew_v_per_s,
         queue_blocks: args.queue_blocks,
         min_block_samples: 1,
+        tls: match (&args.tls_cert, &args.tls_key) {
+            (Some(cert), Some(key)) => {
+                let read = |flag: &str, path: &std::path::Path| {
+                    std::fs::read(path).with_context(|| format!("--{flag} {}", path.display()))
+                };
+                Some(postfit::daq::server::ServerTls {
+                    cert: read("tls-cert", cert)?,
+                    key: read("tls-key", key)?,
+                    client_ca: args
+                        .tls_client_ca
+                        .as_deref()
+                        .map(|ca| read("tls-client-ca", ca))
+                        .transpose()?,
+                })
+            }
+            _ => None,
+        },
     };
     let rt = runtime()?;
     rt.block_on(async move {
@@ -720,7 +748,8 @@ fn daq_server(args: DaqServerArgs) -> Result<()> {
         let shutdown = tokio_util::sync::CancellationToken::new();
         let (addr, serving) = server.bind(args.listen, shutdown.clone()).await?;
         eprintln!(
-            "postfit-sim daq-server: serving the simulated scanner on {addr} ({} clock, link {} ± {} ms, watchdog {} ms); Ctrl-C stops",
+            "postfit-sim daq-server: serving the simulated scanner on {}://{addr} ({} clock, link {} ± {} ms, watchdog {} ms); Ctrl-C stops",
+            if config.tls.is_some() { "https" } else { "http" },
             args.clock,
             args.latency_ms,
             args.jitter_ms,
