@@ -101,31 +101,31 @@ impl Device {
     /// acquire the lines, store the frame.
     pub(super) fn frame_job(&mut self, mode: DriveMode) -> Result<(), Stop> {
         let line = self.line()?;
-        let mut settings = self.settings.clone();
+        let mut settings = self.settings().clone();
         settings.drive_mode = mode;
-        let started = self.io.time_s();
+        let started = self.io().time_s();
         let refit = mode == DriveMode::Postfit && self.needs_refit();
         let frame_samples =
             line.samples() * (settings.lead_in_cycles as usize + settings.lines as usize);
-        self.progress_total = frame_samples
-            + if refit {
-                self.prescan_samples(&line)
-            } else {
-                0
-            };
+        let prescan_samples = if refit {
+            self.prescan_samples(&line)
+        } else {
+            0
+        };
+        self.plan_progress(frame_samples + prescan_samples);
         let sensing = match mode {
             DriveMode::ClosedLoop => Sensing::FedBack,
             _ if settings.monitor_sensor => Sensing::Monitored,
             _ => Sensing::Off,
         };
-        if sensing == Sensing::FedBack && !self.info.closed_loop && !self.info.tracking {
+        if sensing == Sensing::FedBack && !self.info().closed_loop && !self.info().tracking {
             return Err(Stop::Failed(format!(
                 "the {} backend can neither turn a sample around nor run a loop itself: it cannot image in closed-loop mode",
-                self.info.kind
+                self.info().kind
             )));
         }
         let (record, refit_result, drift_v) = if mode == DriveMode::Postfit {
-            let previous_fit = self.fit.as_ref().map(|f| f.fit.clone());
+            let previous_fit = self.fit().map(|f| f.fit.clone());
             let refit_result = self.refit_for_frame(&line, &settings, refit, started)?;
             let record = self.fit_for_frame(&line, &settings)?;
             let drift_v = previous_fit
@@ -170,22 +170,22 @@ impl Device {
             (Some(record), _) => Drive::Table(record.drive_line(&line)),
             (None, DriveMode::OpenLoop) => Drive::Table(self.linear_drive(&line)?),
             (None, _) => {
-                let dt = 1.0 / self.info.sample_rate_hz;
+                let dt = 1.0 / self.info().sample_rate_hz;
                 let pid = Pid::new(
                     self.prescan_gains(),
                     dt,
-                    self.info.drive_min_v,
-                    self.info.drive_max_v,
+                    self.info().drive_min_v,
+                    self.info().drive_max_v,
                 );
                 Drive::Pid(pid)
             }
         };
-        let frame_id = self.writer.next_id();
-        if let Some(job) = &mut self.job {
+        let frame_id = self.writer().next_id();
+        if let Some(job) = self.job_mut() {
             job.frame_id = Some(frame_id.clone());
         }
         // From the moment the frame has an id, WatchFrame can follow it.
-        self.publisher.begin_frame(&frame_id, &self.job_id());
+        self.publisher().begin_frame(&frame_id, &self.job_id());
         self.sensor(sensing != Sensing::Off)?;
         self.set_state(ScannerState::Scanning);
         self.set_phase(Phase::LeadIn);
@@ -244,16 +244,16 @@ impl Device {
             id: frame_id.clone(),
             created_at: SystemTime::now(),
             instrument: Some(Instrument {
-                backend: self.info.kind.clone(),
-                clock: self.config.clock,
-                simulator: self.io.scanner().simulator().map(|sim| sim.setup()),
+                backend: self.info().kind.clone(),
+                clock: self.config().clock,
+                simulator: self.simulator().map(|sim| sim.setup()),
             }),
             software: Some(Software::this_build()),
             settings: settings.clone(),
             fit: record,
             prescan_id,
             started_device_s: acquired.first_line_s,
-            duration_s: self.io.time_s() - started,
+            duration_s: self.io().time_s() - started,
             prescan_duration_s,
             truth: acquired.truth,
             fidelity: acquired.fidelity,
@@ -285,7 +285,7 @@ impl Device {
         if after.is_none() {
             self.check_after_save();
         }
-        self.frames_completed += 1;
+        self.count_frame();
         self.publish(EventKind::FrameCompleted, Some(frame_id));
         after.map_or(Ok(()), Err)
     }
@@ -294,12 +294,12 @@ impl Device {
     /// scanner's nominal sensitivity over its stroke (the drive range maps linearly
     /// onto the stroke, as a regular AFM's linear calibration does), no compensation.
     fn linear_drive(&self, line: &ScanLine) -> Result<Vec<f64>, Stop> {
-        let (lo_um, hi_um) = self.info.stroke_um;
-        let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
+        let (lo_um, hi_um) = self.info().stroke_um;
+        let (min_v, max_v) = (self.info().drive_min_v, self.info().drive_max_v);
         if hi_um.partial_cmp(&lo_um) != Some(std::cmp::Ordering::Greater) {
             return Err(Stop::Failed(format!(
                 "the {} backend does not know its stroke: it cannot image in open-loop mode",
-                self.info.kind
+                self.info().kind
             )));
         }
         let volts_per_um = (max_v - min_v) / (hi_um - lo_um);
@@ -311,10 +311,6 @@ impl Device {
     }
 
     /// The running job's id ("" outside a job).
-    fn job_id(&self) -> String {
-        self.job.as_ref().map(|j| j.id.clone()).unwrap_or_default()
-    }
-
     /// Prescans when the policy asks; under `use_last_good_fit` a prescan that faults
     /// falls back to the fit in force with a warning.
     fn refit_for_frame(
@@ -344,7 +340,7 @@ impl Device {
         Ok(Refit {
             fell_back: prescan_id.is_none(),
             prescan_id,
-            duration_s: self.io.time_s() - started,
+            duration_s: self.io().time_s() - started,
             warnings,
         })
     }
@@ -352,7 +348,7 @@ impl Device {
     /// The fit in force, if it belongs to these settings and stays in the amplifier's
     /// range.
     fn fit_for_frame(&self, line: &ScanLine, settings: &ScanSettings) -> Result<FitRecord, Stop> {
-        let record = match &self.fit {
+        let record = match self.fit() {
             Some(f) if f.settings.same_line_as(settings) => f.clone(),
             Some(_) => {
                 return Err(Stop::Failed(
@@ -367,7 +363,7 @@ impl Device {
         };
         record
             .fit
-            .check(line, self.info.drive_min_v, self.info.drive_max_v)
+            .check(line, self.info().drive_min_v, self.info().drive_max_v)
             .map_err(|e| {
                 Stop::Failed(format!(
                     "the fit in force leaves the amplifier's range: {e}"
@@ -394,10 +390,10 @@ impl Device {
             Drive::Pid(pid) => {
                 self.first_reading()?;
                 self.approach_closed_loop(line, y0)?;
-                pid.reset(self.io.drive_v, self.reading("at the line start")?);
+                pid.reset(self.io().drive_v, self.reading("at the line start")?);
             }
         }
-        let sample = self.io.scanner().simulator().map(|sim| sim.sample_truth());
+        let sample = self.simulator().map(|sim| sim.sample_truth());
         let lead = settings.lead_in_cycles as usize;
         let n = line.samples() * (lead + settings.lines as usize);
         let pid = match drive {
@@ -411,16 +407,16 @@ impl Device {
         }
         let mut pass = FramePass::new(self, line, settings, sensing, frame_id, sample, drive);
         // Cuts count in the image's lines: the lead-in may start with a step.
-        let first_line = self.io.sample_clock() + (lead * line.samples()) as u64;
-        pass.first_line_s = first_line as f64 / self.info.sample_rate_hz;
-        self.io.count_cuts_from(first_line);
+        let first_line = self.io().sample_clock() + (lead * line.samples()) as u64;
+        pass.first_line_s = first_line as f64 / self.info().sample_rate_hz;
+        self.count_cuts_from(first_line);
         if let Some(mut pid) = pid {
             let gains = self.prescan_gains();
             self.closed_pass(n, &mut pid, gains, "while imaging closed-loop", &mut pass)?;
         } else {
             self.open_loop_pass(n, &mut pass)?;
         }
-        let cut = self.io.cuts_counted();
+        let cut = self.io().cuts_counted();
         Ok((pass.finish(), cut))
     }
 
@@ -440,17 +436,16 @@ impl Device {
     /// Whether a failed prescan may fall back to the fit in force: by policy, and only
     /// for a fit made for the same scan line.
     fn may_use_last_good_fit(&self, settings: &ScanSettings) -> bool {
-        self.config.faults.prescan_failure == PrescanFailure::UseLastGoodFit
+        self.config().faults.prescan_failure == PrescanFailure::UseLastGoodFit
             && self
-                .fit
-                .as_ref()
+                .fit()
                 .is_some_and(|f| f.settings.same_line_as(settings))
     }
 
     /// After a failed prescan under `use_last_good_fit`: a WARNING fault, the sensor
     /// off, and the warning the frame carries.
     fn fall_back_to_last_good_fit(&mut self, reason: &str) -> Result<String, Stop> {
-        let (prescan, made_s) = match &self.fit {
+        let (prescan, made_s) = match self.fit() {
             Some(fit) => (
                 fit.prescan_id
                     .clone()
@@ -461,16 +456,13 @@ impl Device {
         };
         // The failed prescan is kept, and the job names it.
         let failed = self
-            .job
-            .as_ref()
+            .job()
             .and_then(|j| j.prescan_id.as_deref())
             .map_or(String::new(), |id| format!(", {id}"));
         let warning = format!(
             "the prescan before this frame{failed} failed ({reason}); the frame was taken with the last good fit ({prescan}, made at device time {made_s:.1} s) instead (faults.prescan_failure = use_last_good_fit)",
         );
-        self.raise_fault(Severity::Warning, warning.clone());
-        self.state = ScannerState::Fault;
-        self.publish(EventKind::Fault, None);
+        self.fault_now(Severity::Warning, warning.clone());
         self.sensor(false)?;
         Ok(warning)
     }
@@ -556,7 +548,7 @@ impl<'a> FramePass<'a> {
         let (pixels, lines) = (settings.pixels as usize, settings.lines as usize);
         let reference = line.reference_line();
         let samples = reference.len();
-        let ringing_window = (device.info.sample_rate_hz / 2000.0).round() as usize;
+        let ringing_window = (device.info().sample_rate_hz / 2000.0).round() as usize;
         let images = |on: bool| {
             if on {
                 vec![0.0; pixels * lines]
@@ -573,7 +565,7 @@ impl<'a> FramePass<'a> {
             job_id: device.job_id(),
             drive,
             live_v: 0.0,
-            drive_range_v: (device.info.drive_min_v, device.info.drive_max_v),
+            drive_range_v: (device.info().drive_min_v, device.info().drive_max_v),
             lead: settings.lead_in_cycles as usize,
             binning: LineBinning::new(line.half_samples(), pixels),
             trace: vec![0.0; pixels * lines],
@@ -652,7 +644,7 @@ impl<'a> FramePass<'a> {
             self.monitor_error_pct.push(check.map(|c| c.error_pct));
             self.blind_lines += u32::from(check.is_none());
         }
-        device.publisher.line(Arc::new(FrameLine {
+        device.publisher().line(Arc::new(FrameLine {
             frame_id: self.frame_id.to_string(),
             job_id: self.job_id.clone(),
             line: l as u32,

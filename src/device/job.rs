@@ -2,6 +2,7 @@
 //! override of SetFit, putting a fit in force, the refit policy, and storing a frame.
 //! The jobs themselves are in `prescan.rs` and `frame.rs`.
 
+use super::scheme::refit_needed;
 use super::thread::{Device, Stop};
 use super::{DeviceError, EventKind, FitRecord, FitSource, FrameMeta};
 use crate::acquisition::truth::{TRUTH_EXTRA, TRUTH_X_RETRACE, TRUTH_X_TRACE, truth_document};
@@ -10,7 +11,6 @@ use crate::records::TruthJson;
 use postfit_core::control::{Half, ScanLine};
 use postfit_core::postfit::{Fit, OrderResidual, Polynomial};
 use postfit_core::postfit::{FitError, TrackingReport};
-use postfit_core::scan::RefitPolicy;
 use std::time::SystemTime;
 
 impl Device {
@@ -29,7 +29,7 @@ impl Device {
         what: &str,
         factor: f64,
     ) -> Result<(), Stop> {
-        let max_pct = factor * self.config.faults.max_tracking_error_pct;
+        let max_pct = factor * self.config().faults.max_tracking_error_pct;
         let range = line.range_um();
         let rms_um = report.averaged_rms_um;
         if rms_um.is_nan() || !report.tracked(range, max_pct) {
@@ -60,10 +60,10 @@ impl Device {
     /// Puts `record` in force, persists it, tells everyone.
     pub(super) fn install_fit(&mut self, record: FitRecord) {
         match serde_json::to_value(&record) {
-            Ok(value) => self.writer.save_fit(value),
+            Ok(value) => self.writer().save_fit(value),
             Err(e) => tracing::error!(error = %e, "could not serialise the fit"),
         }
-        self.fit = Some(record);
+        self.set_fit_record(record);
         self.publish(EventKind::FitUpdated, None);
     }
 
@@ -74,7 +74,7 @@ impl Device {
         backward: Vec<f64>,
         lock: bool,
     ) -> Result<FitRecord, DeviceError> {
-        let line = self.settings.validate(&self.limits)?;
+        let line = self.settings().validate(self.limits())?;
         for (name, c) in [("forward", &forward), ("backward", &backward)] {
             if !(3..=6).contains(&c.len()) {
                 return Err(DeviceError::InvalidFit(format!(
@@ -104,7 +104,7 @@ impl Device {
             },
             continuous: false,
         };
-        fit.check(&line, self.info.drive_min_v, self.info.drive_max_v)
+        fit.check(&line, self.info().drive_min_v, self.info().drive_max_v)
             .map_err(|e| match &e {
                 FitError::OutOfLimits { half, .. } => {
                     let name = if *half == Half::Forward {
@@ -122,9 +122,9 @@ impl Device {
             fit,
             source: FitSource::Override,
             created_at: SystemTime::now(),
-            created_device_s: self.io.time_s(),
+            created_device_s: self.io().time_s(),
             prescan_id: None,
-            settings: self.settings.clone(),
+            settings: self.settings().clone(),
             residual: OrderResidual {
                 order,
                 forward_rms_v: 0.0,
@@ -149,7 +149,7 @@ impl Device {
         samples: usize,
         what: &str,
     ) -> Result<(), Stop> {
-        let cut = self.io.slew_limited_samples - cut_before;
+        let cut = self.io().slew_limited_samples - cut_before;
         // The high-gain PID steps past the limit on rare samples (a sensor-noise spike
         // through the derivative): a few in 10⁵ change the averaged drive by nothing
         // measurable. More than 0.1 % is a loop that rings or a limit set too low.
@@ -160,7 +160,7 @@ impl Device {
         if cut > 0 {
             return Err(Stop::Fault(format!(
                 "the amplifier's slew limit cut {cut} samples of the {what} (device.max_slew_v_per_s = {} V/s): the recorded drive is not the applied one; the loop may be unstable, or the limit too low",
-                self.config.max_slew_v_per_s
+                self.config().max_slew_v_per_s
             )));
         }
         Ok(())
@@ -185,8 +185,8 @@ impl Device {
             };
             return Err(DeviceError::FitOutOfRange(format!(
                 "{field}: the drive changes by {step:.3} V in one sample ({:.0} V/s); at most {:.0} V/s (device.max_slew_v_per_s)",
-                step * self.info.sample_rate_hz,
-                self.config.max_slew_v_per_s
+                step * self.info().sample_rate_hz,
+                self.config().max_slew_v_per_s
             )));
         }
         Ok(())
@@ -194,7 +194,7 @@ impl Device {
 
     /// Whether a frame must first refit, by policy and lock.
     pub(super) fn needs_refit(&self) -> bool {
-        refit_needed(self.fit.as_ref(), &self.settings, self.io.time_s())
+        refit_needed(self.fit(), self.settings(), self.io().time_s())
     }
 
     /// Hands the frame to the writer and holds the scanner until it is durable (see
@@ -262,7 +262,7 @@ impl Device {
         });
         // The job's error is shown to every observer: the files it names are given
         // relative to the data directory (the log has the full paths).
-        let data_dir = self.writer.store().data_dir().to_owned();
+        let data_dir = self.writer().store().data_dir().to_owned();
         let why = |e: crate::acquisition::SaveError| {
             tracing::warn!(frame = %id, error = %e, "the frame could not be saved");
             format!(
@@ -271,7 +271,7 @@ impl Device {
             )
         };
         let failed = |e| Stop::Failed(why(e));
-        let pending = self.writer.save_frame(meta, build).map_err(failed)?;
+        let pending = self.writer().save_frame(meta, build).map_err(failed)?;
         let (outcome, stopped) = self.hold_until_durable(&id, &pending);
         // A shutdown that stopped the held drive leaves the job done: its frame is
         // saved, and the daemon parks on its way out. A scanner error fails the job
@@ -315,30 +315,5 @@ fn gsf_channel(
         title: title.to_owned(),
         extra: extra.to_vec(),
         data_m,
-    }
-}
-
-/// Whether a frame at `settings` must first refit (prescan, fit, refine), with `fit`
-/// in force at device time `now_s`: by the refit policy and the fit's lock.
-pub(super) fn refit_needed(
-    fit: Option<&crate::records::FitRecord>,
-    settings: &postfit_core::scan::ScanSettings,
-    now_s: f64,
-) -> bool {
-    let Some(fit) = fit else {
-        return settings.refit_policy != RefitPolicy::Never;
-    };
-    if fit.locked {
-        return false;
-    }
-    if !fit.settings.same_line_as(settings) {
-        return settings.refit_policy != RefitPolicy::Never;
-    }
-    match settings.refit_policy {
-        RefitPolicy::BeforeEveryFrame => true,
-        RefitPolicy::Never => false,
-        RefitPolicy::IfOlderThan => {
-            fit.restored || now_s - fit.created_device_s > settings.refit_max_age_s
-        }
     }
 }

@@ -16,7 +16,13 @@
 //! | [`phase`] | the typed phase of a job, and the phase a fault is armed for |
 //! | `io` | the scanner seen from the device: slew limit, telemetry, blocks |
 //! | `publish` | status, events, telemetry, lines, the shared records |
-//! | `thread` | the command loop, job start and end, park, faults |
+//! | `thread` | the device's state (private, in small types) and a job's start and end |
+//! | `thread::handle` | the daemon's side: commands, status, subscriptions, the join |
+//! | `thread::supervisor` | start, the command loop between jobs, the park at exit, a panic |
+//! | `thread::commands` | what each command does, idle or while a job runs |
+//! | `thread::motion` | streams of blocks, ramps, the park and its retries and check |
+//! | `thread::saving` | a frame held until durable, the check after the save |
+//! | `scheme` | what the jobs carry between them: settings, fit, what was learned, a prescan's draft |
 //! | `prescan`, `frame`, `job` | the jobs as steps over the device |
 
 pub mod backend;
@@ -31,6 +37,7 @@ mod publish;
 pub mod recording;
 pub mod remote;
 pub mod scanner;
+mod scheme;
 pub mod settings;
 pub mod simulator;
 mod thread;

@@ -21,6 +21,7 @@ use std::time::SystemTime;
 
 use super::phase::{Phase, PhaseKind};
 use super::scanner::Reading;
+use super::scheme::{Draft, Learned};
 use super::thread::{Closures, Device, Pass, Stop};
 use super::{FitRecord, FitSource, PrescanCheck, PrescanFailed, PrescanRecord, ScannerState};
 use crate::records::{Refinement, RefinementStop};
@@ -31,8 +32,8 @@ use postfit_core::postfit::tracking::{
     K_FLOOR, allowed_um, smooth_periodic, smoothed_rms_um, smoothing_window, split_affine,
 };
 use postfit_core::postfit::{
-    AveragedCycle, Convergence, Correction, Fit, FitReport, LearningSequence, OrderResidual,
-    PrescanSequence, TrackingRecorder, TrackingReport, Verdict,
+    AveragedCycle, Convergence, Correction, Fit, FitReport, LearningSequence, PrescanSequence,
+    TrackingRecorder, TrackingReport, Verdict,
 };
 
 /// The smallest part of the line a refinement pass must see the scanner span: a pass
@@ -56,21 +57,6 @@ const CARRY_AFFINE_MAX_FRACTION: f64 = 0.01;
 /// (creep, warm-up): the same pass measures them, and corrects them.
 const CARRY_TOLERANCE: f64 = 2.0;
 
-/// The drive a refinement kept, for the next frame of the same line: its polynomials
-/// and its sampled correction.
-#[derive(Debug, Clone)]
-pub(crate) struct Learned {
-    /// The settings of the line it was learned on (range, offset, line rate).
-    settings: postfit_core::scan::ScanSettings,
-    /// The kept drive's polynomials, V.
-    fit: Fit,
-    /// The sampled correction kept.
-    correction: Option<Correction>,
-    /// The error the kept drive measured with its offset and slope per half left out
-    /// (what drift between frames does not change), µm.
-    final_shape_um: f64,
-}
-
 /// The drive a refinement ends with, and its record.
 struct Refined {
     /// The polynomials.
@@ -79,30 +65,6 @@ struct Refined {
     correction: Option<Correction>,
     /// How it went.
     record: Option<Refinement>,
-}
-
-/// What a prescan job has made so far: the record of a prescan that fails is what
-/// it had made up to the failure, nothing more.
-#[derive(Debug, Default)]
-pub(crate) struct Draft {
-    /// The check that failed, as the step that failed named it.
-    check: Option<PrescanCheck>,
-    /// The PID gains it ran with.
-    gains: Option<PidGains>,
-    /// The average of the whole kept lines (all of them once the recording ended).
-    average: Option<AveragedCycle>,
-    /// Samples recorded, and the whole lines among them.
-    recorded: (usize, usize),
-    /// Device time from the start to the end of the recording, s.
-    recording_s: Option<f64>,
-    /// The recording's tracking report, once it ended.
-    tracking: Option<TrackingReport>,
-    /// The fit's residual per order, once it was fitted.
-    sweep: Vec<OrderResidual>,
-    /// Wall-clock time the fit took, s.
-    fit_compute_s: f64,
-    /// Device time the refinement started, s.
-    refine_started_s: Option<f64>,
 }
 
 /// The slowest closed-loop approach to a line's start, µm/s: the whole stroke (20 µm
@@ -125,22 +87,23 @@ impl Device {
     /// A prescan job: prescan, fit, refine; a success clears a fault.
     pub(super) fn prescan_job(&mut self) -> Result<(), Stop> {
         let line = self.line()?;
-        self.progress_total = self.prescan_samples(&line);
+        self.plan_progress(self.prescan_samples(&line));
         self.prescan_and_fit(&line)?;
         Ok(())
     }
 
     /// The scan line of the settings in force.
     pub(super) fn line(&self) -> Result<ScanLine, Stop> {
-        self.settings
-            .validate(&self.limits)
+        self.settings()
+            .validate(self.limits())
             .map_err(|e| Stop::Failed(format!("invalid setting {e}")))
     }
 
     /// Samples a prescan + refinement takes (for progress).
     pub(super) fn prescan_samples(&self, line: &ScanLine) -> usize {
-        let refine = self.settings.refine();
-        line.samples() * (self.settings.prescan_cycles as usize + refine.iterations * refine.cycles)
+        let refine = self.settings().refine();
+        line.samples()
+            * (self.settings().prescan_cycles as usize + refine.iterations * refine.cycles)
     }
 
     /// Steps 1 and 2: approach the line start closed-loop, prescan, fit, refine; the
@@ -148,8 +111,8 @@ impl Device {
     /// fails (not one cancelled) is kept all the same, with its failure and what it
     /// had recorded, and the job names it; the fit in force stays as it was.
     pub(super) fn prescan_and_fit(&mut self, line: &ScanLine) -> Result<String, Stop> {
-        let started = self.io.time_s();
-        self.prescan_draft = Draft::default();
+        let started = self.io().time_s();
+        *self.draft() = Draft::default();
         let mut refinement = None;
         let result = self.try_prescan_and_fit(line, started, &mut refinement);
         let Err(stop) = result else {
@@ -157,7 +120,7 @@ impl Device {
         };
         if matches!(stop, Stop::Failed(_) | Stop::Fault(_) | Stop::Hardware(_)) {
             let id = self.keep_failed_prescan(line, started, refinement, &stop);
-            if let Some(job) = &mut self.job {
+            if let Some(job) = self.job_mut() {
                 job.prescan_id = Some(id);
             }
         }
@@ -168,7 +131,7 @@ impl Device {
     /// named its own, or the backend failed).
     pub(super) fn failing(&mut self, check: PrescanCheck, stop: Stop) -> Stop {
         if matches!(stop, Stop::Failed(_) | Stop::Fault(_)) {
-            self.prescan_draft.check.get_or_insert(check);
+            self.draft().check.get_or_insert(check);
         }
         stop
     }
@@ -183,7 +146,7 @@ impl Device {
         mut refinement: Option<Refinement>,
         stop: &Stop,
     ) -> String {
-        let draft = std::mem::take(&mut self.prescan_draft);
+        let draft = std::mem::take(self.draft());
         let reason = match stop {
             Stop::Failed(m) | Stop::Fault(m) => m.clone(),
             Stop::Hardware(e) => format!("the scanner failed: {e}"),
@@ -193,9 +156,9 @@ impl Device {
             Stop::Hardware(_) => PrescanCheck::Hardware,
             _ => draft.check.unwrap_or(PrescanCheck::Other),
         };
-        let now = self.io.time_s();
-        let phase = self.job.as_ref().map_or(Phase::Prescan, |j| j.phase);
-        let settings = self.settings.prescan();
+        let now = self.io().time_s();
+        let phase = self.job().map_or(Phase::Prescan, |j| j.phase);
+        let settings = self.settings().prescan();
         let (samples_recorded, lines_recorded) = draft.recorded;
         let duration_s = draft.recording_s.unwrap_or(now - started);
         if let Some(r) = refinement.as_mut() {
@@ -217,7 +180,7 @@ impl Device {
             cycles_dropped: settings.discard_cycles.min(lines_recorded),
             duration_s,
             started_device_s: started,
-            settings: self.settings.clone(),
+            settings: self.settings().clone(),
             tracking_rms_um: draft.tracking.and_then(|t| finite(t.raw_rms_um)),
             fit_duration_s: now - started - duration_s,
             fit_compute_s: draft.fit_compute_s,
@@ -244,10 +207,10 @@ impl Device {
         started: f64,
         refinement: &mut Option<Refinement>,
     ) -> Result<String, Stop> {
-        if !self.info.closed_loop && !self.info.tracking {
+        if !self.info().closed_loop && !self.info().tracking {
             return Err(Stop::Failed(format!(
                 "the {} backend can neither turn a sample around nor run a loop itself: it cannot prescan; set a fit (SetFit) and the refit policy to never",
-                self.info.kind
+                self.info().kind
             )));
         }
         self.set_state(ScannerState::Prescanning);
@@ -255,7 +218,7 @@ impl Device {
         self.sensor(true)?;
         self.first_reading()?;
         // The approach faults only for want of a reading.
-        self.approach_closed_loop(line, self.io.y_um)
+        self.approach_closed_loop(line, self.io().y_um)
             .map_err(|e| self.failing(PrescanCheck::SensorDropout, e))?;
         self.set_phase(Phase::Prescan);
         let recorded = self.record_prescan(line, started)?;
@@ -264,8 +227,8 @@ impl Device {
         let fit_clock = std::time::Instant::now();
         let report = self.fit_average(line, &recorded.average)?;
         let fit_compute_s = fit_clock.elapsed().as_secs_f64();
-        self.prescan_draft.fit_compute_s = fit_compute_s;
-        self.prescan_draft.refine_started_s = Some(self.io.time_s());
+        self.draft().fit_compute_s = fit_compute_s;
+        self.draft().refine_started_s = Some(self.io().time_s());
         let refined = self.refine_fit(line, report.fit.clone(), &recorded.tracking, refinement)?;
         let fit = refined.fit;
         let table =
@@ -284,12 +247,12 @@ impl Device {
             id: prescan_id.clone(),
             average: recorded.average,
             sweep: report.sweep.clone(),
-            cycles_dropped: self.settings.prescan().discard_cycles,
+            cycles_dropped: self.settings().prescan().discard_cycles,
             duration_s: recorded.duration_s,
             started_device_s: started,
-            settings: self.settings.clone(),
+            settings: self.settings().clone(),
             tracking_rms_um: Some(recorded.tracking.raw_rms_um),
-            fit_duration_s: self.io.time_s() - started - recorded.duration_s,
+            fit_duration_s: self.io().time_s() - started - recorded.duration_s,
             fit_compute_s,
             tracking_averaged_um: Some(recorded.tracking.averaged_rms_um),
             sensor_noise_um: Some(recorded.tracking.sensor_noise_um),
@@ -297,16 +260,16 @@ impl Device {
             refinement: refined.record.clone(),
             failure: None,
         });
-        if let Some(job) = &mut self.job {
+        if let Some(job) = self.job_mut() {
             job.prescan_id = Some(prescan_id.clone());
         }
         self.install_fit(FitRecord {
             fit,
             source: FitSource::Prescan,
             created_at: SystemTime::now(),
-            created_device_s: self.io.time_s(),
+            created_device_s: self.io().time_s(),
             prescan_id: Some(prescan_id.clone()),
-            settings: self.settings.clone(),
+            settings: self.settings().clone(),
             residual: report.residual,
             locked: false,
             refinements,
@@ -315,17 +278,15 @@ impl Device {
             refinement: refined.record,
         });
         // The scanner tracked and fitted: whatever fault there was is gone.
-        if let Some(fault) = self.fault.take() {
-            tracing::info!(reason = %fault.reason, "fault cleared by a successful prescan");
-        }
+        self.clear_fault_by_prescan();
         Ok(prescan_id)
     }
 
     /// The sensor's reading at the start of the next sample, or a fault naming `during`
     /// when there is none (a dropout): a closed loop must not run blind.
     pub(super) fn reading(&self, during: &str) -> Result<f64, Stop> {
-        if self.io.reading_um.is_finite() {
-            Ok(self.io.reading_um)
+        if self.io().reading_um.is_finite() {
+            Ok(self.io().reading_um)
         } else {
             Err(Stop::Fault(super::thread::dropout(during)))
         }
@@ -339,18 +300,18 @@ impl Device {
         line: &ScanLine,
         y_to_um: f64,
     ) -> Result<(), Stop> {
-        let y_from = self.io.y_um;
+        let y_from = self.io().y_um;
         let from = self.reading("when switched on")?;
         let to = line.reference(0);
         // At the scan speed, but never slower than MIN_APPROACH_UM_PER_S: a small range
         // at a slow rate must not make the approach (device time ∝ 1/range) endless.
         let speed_um_per_s =
             (2.0 * line.range_um() * line.line_rate_hz()).max(MIN_APPROACH_UM_PER_S);
-        let dt = 1.0 / self.info.sample_rate_hz;
+        let dt = 1.0 / self.info().sample_rate_hz;
         let steps = (((to - from).abs() / speed_um_per_s / dt).ceil() as usize).max(1);
         let gains = self.prescan_gains();
-        let mut pid = Pid::new(gains, dt, self.info.drive_min_v, self.info.drive_max_v);
-        pid.reset(self.io.drive_v, from);
+        let mut pid = Pid::new(gains, dt, self.info().drive_min_v, self.info().drive_max_v);
+        pid.reset(self.io().drive_v, from);
         let ramp = |k: usize| {
             let f = (k + 1) as f64 / steps as f64;
             (
@@ -373,33 +334,35 @@ impl Device {
     /// one served: a line is a whole number of samples, so 3 lines/s at 100 kHz is
     /// served at 2.99994, and a point "from 3 lines/s" serves it.
     pub(super) fn prescan_gains(&self) -> PidGains {
-        self.config.prescan_pid.gains(self.settings.line_rate_hz)
+        self.config()
+            .prescan_pid
+            .gains(self.settings().line_rate_hz)
     }
 
     /// The PID prescan: runs the sequence closed-loop, checks the slew limit did not
     /// cut the recorded drive and that the loop tracked, and returns the average.
     fn record_prescan(&mut self, line: &ScanLine, started: f64) -> Result<Recorded, Stop> {
-        let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
-        let settings = self.settings.prescan();
+        let (min_v, max_v) = (self.info().drive_min_v, self.info().drive_max_v);
+        let settings = self.settings().prescan();
         let gains = self.prescan_gains();
         let mut seq = PrescanSequence::new(
             line,
             gains,
             settings,
             (min_v, max_v),
-            self.io.drive_v,
-            self.io.reading_um,
+            self.io().drive_v,
+            self.io().reading_um,
         )
         .map_err(|e| Stop::Failed(e.to_string()))?;
         let reference = line.reference_line();
-        self.prescan_draft.gains = Some(gains);
+        self.draft().gains = Some(gains);
         // Cuts count from the first recorded cycle: the dropped first cycle may start
         // with a step from the approach's last drive.
-        let mut cut_before = self.io.slew_limited_samples;
+        let mut cut_before = self.io().slew_limited_samples;
         let mut tracking = TrackingRecorder::new(line.samples(), settings.discard_cycles);
         let n = line.samples();
         let record_from = settings.discard_cycles * n;
-        let (looped, k) = if self.info.closed_loop {
+        let (looped, k) = if self.info().closed_loop {
             let mut k = 0usize;
             let looped = loop {
                 if k.is_multiple_of(n) && k < seq.progress().1 {
@@ -415,7 +378,7 @@ impl Device {
                     Err(e) => break Err(self.failing(PrescanCheck::SensorDropout, e)),
                 };
                 if k == record_from {
-                    cut_before = self.io.slew_limited_samples;
+                    cut_before = self.io().slew_limited_samples;
                 }
                 if k < seq.progress().1 {
                     tracking.push(reference[k % reference.len()], reading);
@@ -423,7 +386,7 @@ impl Device {
                 let Some(v) = seq.step(reading) else {
                     break Ok(());
                 };
-                if let Err(e) = self.sample(v, reference[k % reference.len()], self.io.y_um) {
+                if let Err(e) = self.sample(v, reference[k % reference.len()], self.io().y_um) {
                     break Err(e);
                 }
                 k += 1;
@@ -433,37 +396,37 @@ impl Device {
             // The loop on the backend's side, with the same gains and the prescan's
             // timing (the drive computed during a sample, applied at the next).
             let total = seq.progress().1;
-            let start_um = self.io.reading_um;
+            let start_um = self.io().reading_um;
             let looped = self.tracking_mode(gains, start_um, 1).and_then(|mode| {
-                self.io
-                    .count_cuts_from(self.io.sample_clock() + record_from as u64);
+                let from = self.io().sample_clock() + record_from as u64;
+                self.count_cuts_from(from);
                 let mut pass = TrackedPrescan {
                     seq: &mut seq,
                     tracking: &mut tracking,
                     reference: &reference,
-                    y_um: self.io.y_um,
+                    y_um: self.io().y_um,
                     cycles: settings.cycles as u32,
                     measured_um: start_um,
                 };
                 self.stream(total, mode, &mut pass)
             });
-            cut_before = self.io.slew_limited_samples - self.io.cuts_counted();
+            cut_before = self.io().slew_limited_samples - self.io().cuts_counted();
             (looped, seq.progress().0)
         };
-        self.prescan_draft.recorded = seq.recorded();
+        self.draft().recorded = seq.recorded();
         let average = seq.finish();
         // What a failure from here on keeps: every kept line averaged, or (stopped
         // early) the whole ones recorded.
-        self.prescan_draft.average = average.clone().ok().or_else(|| seq.partial());
+        self.draft().average = average.clone().ok().or_else(|| seq.partial());
         looped?;
-        self.prescan_draft.recording_s = Some(self.io.time_s() - started);
+        self.draft().recording_s = Some(self.io().time_s() - started);
         self.check_uncut(cut_before, k.saturating_sub(record_from), "prescan")
             .map_err(|e| self.failing(PrescanCheck::SlewCut, e))?;
         let average = average
             .map_err(|e| Stop::Fault(format!("prescan failed: {e}")))
             .map_err(|e| self.failing(PrescanCheck::SensorDropout, e))?;
         let tracking = tracking.finish();
-        self.prescan_draft.tracking = Some(tracking);
+        self.draft().tracking = Some(tracking);
         // A loop that did not track (saturated sensor, stuck drive, unstable loop, a scan
         // beyond the stroke) gives an average that is no drive: never fit it.
         self.check_tracking(
@@ -475,7 +438,7 @@ impl Device {
         .map_err(|e| self.failing(PrescanCheck::Tracking, e))?;
         Ok(Recorded {
             average,
-            duration_s: self.io.time_s() - started,
+            duration_s: self.io().time_s() - started,
             tracking,
             gains,
         })
@@ -484,18 +447,18 @@ impl Device {
     /// The least-squares fit of the average (orders 2..=5 by the settings), through
     /// the quality gate and inside the amplifier's range.
     fn fit_average(&mut self, line: &ScanLine, average: &AveragedCycle) -> Result<FitReport, Stop> {
-        let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
-        let options = self.settings.fit_options();
+        let (min_v, max_v) = (self.info().drive_min_v, self.info().drive_max_v);
+        let options = self.settings().fit_options();
         let report = self
             .basis(line.half_samples())
             .fit(average, &options)
             .map_err(|e| Stop::Failed(format!("fit failed: {e}")))?;
-        self.prescan_draft.sweep = report.sweep.clone();
-        let max_residual_v = self.config.faults.max_fit_residual_v;
+        self.draft().sweep = report.sweep.clone();
+        let max_residual_v = self.config().faults.max_fit_residual_v;
         let residual = &report.residual;
         let worst_v = residual.forward_rms_v.max(residual.backward_rms_v);
         if worst_v.is_nan() || worst_v > max_residual_v {
-            self.prescan_draft.check = Some(PrescanCheck::FitResidual);
+            self.draft().check = Some(PrescanCheck::FitResidual);
             return Err(Stop::Fault(format!(
                 "the fit failed its quality gate: RMS residual {:.3} V forward, {:.3} V backward (order {}), at most {max_residual_v} V allowed by faults.max_fit_residual_v; the prescan was too noisy or did not track",
                 residual.forward_rms_v, residual.backward_rms_v, residual.order
@@ -523,21 +486,21 @@ impl Device {
         prescan: &TrackingReport,
         record: &mut Option<Refinement>,
     ) -> Result<Refined, Stop> {
-        let refine_settings = self.settings.refine();
+        let refine_settings = self.settings().refine();
         if refine_settings.iterations == 0 {
-            self.learned = None;
+            self.set_learned(None);
             return Ok(Refined {
                 fit: fit0,
                 correction: None,
                 record: None,
             });
         }
-        let started = self.io.time_s();
+        let started = self.io().time_s();
         let half = line.half_samples();
         let window = if refine_settings.correction_window_s > 0.0 {
             correction_window(
                 half,
-                self.info.sample_rate_hz,
+                self.info().sample_rate_hz,
                 refine_settings.correction_window_s,
             )
         } else {
@@ -551,9 +514,8 @@ impl Device {
         let noise_floor_um =
             prescan.sensor_noise_um / ((kept * smoothing_window(half)) as f64).sqrt();
         let carried = self
-            .learned
-            .take()
-            .filter(|l| l.settings.same_line_as(&self.settings));
+            .take_learned()
+            .filter(|l| l.settings.same_line_as(self.settings()));
         let last_shape_um = carried.as_ref().map_or(f64::NAN, |l| l.final_shape_um);
         let (mut fit, mut correction) = match &carried {
             // The drive the last frame kept, as it was: its first pass measures what
@@ -580,7 +542,7 @@ impl Device {
         // Stopping short for want of improvement only where the end gate would pass.
         let acceptable_um = allowed_um(
             line.range_um(),
-            self.config.faults.max_tracking_error_pct,
+            self.config().faults.max_tracking_error_pct,
             noise_floor_um,
         );
         let mut rule = Convergence::with_acceptable(acceptable_um);
@@ -662,7 +624,7 @@ impl Device {
                     iteration,
                     errors_um: [a, b, c],
                 } => {
-                    self.prescan_draft.check = Some(PrescanCheck::RefinementDiverged);
+                    self.draft().check = Some(PrescanCheck::RefinementDiverged);
                     return Err(Stop::Fault(format!(
                         "the refinement diverged: the error grew over two iterations, {:.1} → {:.1} → {:.1} nm at iteration {iteration} of {of}; the scanner may have changed during the refinement, or refine settings may not suit it",
                         1e3 * a,
@@ -727,13 +689,13 @@ impl Device {
             1.0,
         )
         .map_err(|e| self.failing(PrescanCheck::Tracking, e))?;
-        record.duration_s = self.io.time_s() - started;
-        self.learned = Some(Learned {
-            settings: self.settings.clone(),
+        record.duration_s = self.io().time_s() - started;
+        self.set_learned(Some(Learned {
+            settings: self.settings().clone(),
             fit: fit.clone(),
             correction: correction.clone(),
             final_shape_um,
-        });
+        }));
         Ok(Refined {
             fit,
             correction,
@@ -752,7 +714,7 @@ impl Device {
         correction: Option<&Correction>,
         settle: bool,
     ) -> Result<AveragedCycle, Stop> {
-        let mut refine_settings = self.settings.refine();
+        let mut refine_settings = self.settings().refine();
         if !settle {
             refine_settings.cycles -= refine_settings
                 .settle_cycles
@@ -772,17 +734,17 @@ impl Device {
         // from the last drive.
         let measure_from = refine_settings.settle_cycles * line.samples();
         let total = seq.progress().1;
-        self.io
-            .count_cuts_from(self.io.sample_clock() + measure_from as u64);
+        let from = self.io().sample_clock() + measure_from as u64;
+        self.count_cuts_from(from);
         let mut pass = LearningPass {
             seq: &mut seq,
             table: &table,
             reference: &reference,
-            y_um: self.io.y_um,
-            measured_um: self.io.reading_um,
+            y_um: self.io().y_um,
+            measured_um: self.io().reading_um,
         };
         self.open_loop_pass(total, &mut pass)?;
-        let cut_before = self.io.slew_limited_samples - self.io.cuts_counted();
+        let cut_before = self.io().slew_limited_samples - self.io().cuts_counted();
         self.check_uncut(cut_before, total.saturating_sub(measure_from), "refinement")
             .map_err(|e| self.failing(PrescanCheck::SlewCut, e))?;
         let error = seq
@@ -803,7 +765,7 @@ impl Device {
         let span_um = hi - lo;
         // NaN (no reading at all) fails too.
         if span_um.is_nan() || span_um < PASS_MIN_SPAN_FRACTION * line.range_um() {
-            self.prescan_draft.check = Some(PrescanCheck::RefinementNotFollowed);
+            self.draft().check = Some(PrescanCheck::RefinementNotFollowed);
             return Err(Stop::Fault(format!(
                 "the scanner did not follow the fitted drive during refinement: the sensor saw it span {span_um:.3} µm of the {:.3} µm line (RMS tracking error {:.1} % of the range); the sensor may be saturated, the drive stuck, or the range beyond the scanner's stroke",
                 line.range_um(),
@@ -820,7 +782,7 @@ impl Device {
         fit: &Fit,
         correction: Option<&Correction>,
     ) -> Result<(), Stop> {
-        let (min_v, max_v) = (self.info.drive_min_v, self.info.drive_max_v);
+        let (min_v, max_v) = (self.info().drive_min_v, self.info().drive_max_v);
         fit.check(line, min_v, max_v).map_err(|e| {
             Stop::Failed(format!(
                 "the refined drive leaves the amplifier's range ({e})"
