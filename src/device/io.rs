@@ -527,4 +527,117 @@ mod tests {
         );
         assert!(io.take_telemetry().is_none(), "taken once");
     }
+
+    /// An open-loop stream on a recording backend of the default simulator: `rate`
+    /// samples a second, slew limit `slew_v_per_s`, telemetry at 1 kHz, blocks of
+    /// `block`, the backend's least block `least`.
+    fn recorded(
+        slew_v_per_s: f64,
+        block: usize,
+        least: usize,
+    ) -> (
+        Io,
+        std::sync::Arc<std::sync::Mutex<crate::device::Recorded>>,
+    ) {
+        let sim = SimulatedScanner::new(&Default::default(), 3).expect("the default simulator");
+        let info = DeviceInfo {
+            min_block_samples: least,
+            ..sim.info()
+        };
+        let scanner = crate::device::RecordingScanner::new(Box::new(sim)).with_info(info.clone());
+        let record = scanner.record();
+        let mut io = Io::new(Box::new(scanner), info, 0.0, slew_v_per_s, 1000.0, block);
+        io.start_stream(StreamMode::OpenLoop).expect("a stream");
+        (io, record)
+    }
+
+    /// The slew limit: a commanded step of 10 V at 1 V a sample is written as the
+    /// ramp 1, 2, …, 10 V, nine samples cut (the tenth step is 1 V, within it); a
+    /// drive that is not a number holds the last one and is counted; cuts are
+    /// counted from the mark on only.
+    #[test]
+    fn the_slew_limit_cuts_a_step_into_a_ramp_and_counts_each_cut() {
+        let rate = SimulatedScanner::new(&Default::default(), 3)
+            .unwrap()
+            .info()
+            .sample_rate_hz;
+        let (mut io, record) = recorded(rate, 1000, 1);
+        assert_eq!(io.max_step_v(), 1.0);
+        io.count_cuts_from(5);
+        io.submit(14, |i| {
+            (if i == 12 { f64::NAN } else { 10.0 }, f64::NAN, 0.0)
+        })
+        .unwrap();
+        io.collect().unwrap();
+        let drives = record.lock().unwrap().drives_v.clone();
+        let expected: Vec<f64> = (1..=10).chain([10, 10, 10, 10]).map(f64::from).collect();
+        assert_eq!(drives, expected);
+        assert_eq!(io.slew_limited_samples, 9 + 1);
+        // Samples 5..=8 were cut, and the NaN at 12.
+        assert_eq!(io.cuts_counted(), 4 + 1);
+        assert_eq!(io.drive_v, 10.0);
+        // The next block starts from where the last one ended: no new step.
+        io.submit(3, |_| (9.5, f64::NAN, 0.0)).unwrap();
+        io.collect().unwrap();
+        assert_eq!(io.slew_limited_samples, 10);
+        assert_eq!(io.drive_v, 9.5);
+    }
+
+    /// Telemetry keeps every (sample rate / telemetry rate)-th sample with its own
+    /// device time and drive, across blocks.
+    #[test]
+    fn telemetry_keeps_one_sample_in_every_decimation_with_its_time() {
+        let (mut io, _) = recorded(1e9, 250, 1);
+        let rate = io.info.sample_rate_hz;
+        let every = (rate / 1000.0).round() as usize;
+        let drive = |k: usize| k as f64 * 1e-3;
+        let mut k = 0;
+        while k < 10 * every {
+            io.submit(250, |i| (drive(k + i), f64::NAN, 0.0)).unwrap();
+            io.collect().unwrap();
+            k += 250;
+        }
+        let batch = io.take_telemetry().expect("a batch");
+        assert_eq!(batch.drive_v.len(), 10);
+        for (j, (v, t)) in batch.drive_v.iter().zip(&batch.device_time_s).enumerate() {
+            let sample = (j + 1) * every - 1;
+            assert_eq!(*v, drive(sample), "telemetry sample {j}");
+            assert_eq!(*t, (sample + 1) as f64 / rate, "telemetry sample {j}");
+        }
+        assert!(io.take_telemetry().is_none(), "taken once");
+    }
+
+    /// Block counting: a block is due once its samples are written, whatever the
+    /// submits' sizes; progress counts every sample the backend played; a submit
+    /// shorter than the backend's least block is filled out with its last sample
+    /// held, and only its own readings come back.
+    #[test]
+    fn blocks_are_counted_and_a_short_block_is_filled_out_to_the_least() {
+        let (mut io, record) = recorded(1e9, 1000, 50);
+        for n in [400, 500] {
+            io.submit(n, |_| (1.0, f64::NAN, 0.0)).unwrap();
+            io.collect().unwrap();
+            assert!(!io.block_due());
+        }
+        io.submit(100, |_| (1.0, f64::NAN, 0.0)).unwrap();
+        io.collect().unwrap();
+        assert!(io.block_due());
+        io.next_block();
+        assert!(!io.block_due());
+        assert_eq!(io.samples_done, 1000);
+        // Ten samples, the backend's least is 50: 40 more of the last held.
+        io.submit(10, |i| (1.0 + i as f64 * 0.1, f64::NAN, 0.0))
+            .unwrap();
+        let (first, readings) = io.collect().unwrap();
+        assert_eq!((first, readings.len()), (1000, 10));
+        let record = record.lock().unwrap();
+        assert_eq!(record.smallest_block, 50);
+        assert!(record.drives_v[1010..].iter().all(|&v| v == 1.9));
+        assert_eq!(io.samples_done, 1050);
+        assert_eq!(io.drive_v, 1.9);
+        // The block size is clamped into the backend's bounds.
+        drop(record);
+        let (io, _) = recorded(1e9, 5, 50);
+        assert_eq!(io.block_samples(), 50);
+    }
 }

@@ -21,8 +21,10 @@ pub struct Script {
     /// was armed, whatever the stream.
     pub after_samples: u64,
     /// The error. [`ScannerError::DeviceLost`] stays: every later call fails too;
-    /// any other fails that one transfer.
+    /// any other fails `times` transfers in a row.
     pub error: ScannerError,
+    /// How many transfers in a row fail (at least 1).
+    pub times: u32,
 }
 
 /// What the recorder saw.
@@ -101,13 +103,20 @@ impl Recorded {
         if let Some(lost) = &self.lost {
             return Some(lost.clone());
         }
-        let script = self.script.as_ref()?;
+        let script = self.script.clone()?;
         if self.since_armed + (block as u64) < script.after_samples {
             self.since_armed += block as u64;
             return None;
         }
         let error = script.error.clone();
-        self.script = None;
+        if script.times > 1 {
+            self.script = Some(Script {
+                times: script.times - 1,
+                ..script
+            });
+        } else {
+            self.script = None;
+        }
         if matches!(error, ScannerError::DeviceLost(_)) {
             self.lost = Some(error.clone());
         }

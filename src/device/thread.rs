@@ -736,3 +736,51 @@ fn prescan_number(id: &str, boot: &str) -> Option<u64> {
         .parse()
         .ok()
 }
+
+#[cfg(test)]
+pub(super) mod testing {
+    //! A device to test the thread's parts on, with no thread running it.
+
+    use std::sync::{Arc, Mutex};
+
+    use tokio_util::sync::CancellationToken;
+
+    use super::{Device, DeviceConfig, DeviceHandle, supervisor};
+    use crate::acquisition::FrameStore;
+    use crate::device::{ClockKind, Recorded, RecordingScanner, Scanner, SimulatedScanner};
+
+    /// A device on the simulator behind a recording backend.
+    pub(in crate::device) struct Rig {
+        pub device: Device,
+        /// What the backend was given.
+        pub record: Arc<Mutex<Recorded>>,
+        /// Its handle (the outlets stay open while the rig lives).
+        pub _handle: DeviceHandle,
+        _dir: tempfile::TempDir,
+    }
+
+    /// The device (virtual clock, default settings, rest at 0 V) on the default
+    /// simulator (seed 7), behind the recording backend `backend` makes of it.
+    pub(in crate::device) fn rig(
+        backend: impl FnOnce(Box<dyn Scanner>) -> RecordingScanner,
+    ) -> Rig {
+        let dir = tempfile::tempdir().expect("a temporary directory");
+        let store = Arc::new(FrameStore::open(dir.path()).expect("a frame store"));
+        let sim = SimulatedScanner::new(&Default::default(), 7).expect("the default simulator");
+        let scanner = backend(Box::new(sim));
+        let record = scanner.record();
+        let config = DeviceConfig {
+            clock: ClockKind::Virtual,
+            ..DeviceConfig::default()
+        };
+        let (device, handle, _writer) =
+            supervisor::assemble(Box::new(scanner), config, store, CancellationToken::new())
+                .expect("the device assembled");
+        Rig {
+            device,
+            record,
+            _handle: handle,
+            _dir: dir,
+        }
+    }
+}

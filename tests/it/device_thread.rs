@@ -343,6 +343,7 @@ async fn frame_failing_with(error: ScannerError) -> (Rig, DeviceEvent, usize) {
     r.record.lock().unwrap().arm(Script {
         after_samples: ramp + 4 * LINE_SAMPLES + LINE_SAMPLES / 2,
         error,
+        times: 1,
     });
     let job = r.handle.request(Command::StartFrame).await.unwrap();
     let (phases, end) = follow(&mut events, &job.id).await;
@@ -510,6 +511,7 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
     record.lock().unwrap().arm(Script {
         after_samples: 1,
         error: ScannerError::LimitHit("end stop (test)".into()),
+        times: 1,
     });
     let failed = tokio::task::spawn_blocking(move || failures.wait(1, JOB_TIMEOUT))
         .await

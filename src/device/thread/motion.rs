@@ -465,3 +465,191 @@ pub(super) fn followed(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::{Rig, rig};
+    use super::*;
+    use crate::device::{RecordingScanner, Script, TrackingScanner};
+    use postfit_core::control::Pid;
+
+    /// The rig with its drive ramped to `v` and the record's mark there.
+    fn at(v: f64) -> (Rig, usize) {
+        let mut r = rig(RecordingScanner::new);
+        r.device.ramp_to(v, 0.0).expect("the ramp");
+        assert_eq!(r.device.io.drive_v, v);
+        let mark = r.record.lock().unwrap().drives_v.len();
+        (r, mark)
+    }
+
+    fn arm(r: &Rig, error: ScannerError, times: u32) {
+        r.record.lock().unwrap().arm(Script {
+            after_samples: 5_000,
+            error,
+            times,
+        });
+    }
+
+    /// A park's drives from `mark` on: towards rest, never back, each step within
+    /// the park's slew rate.
+    fn assert_a_safe_ramp(r: &Rig, mark: usize) {
+        let step_v = r.device.config.park_slew_v_per_s / r.device.info.sample_rate_hz;
+        let record = r.record.lock().unwrap();
+        let drives = &record.drives_v[mark - 1..];
+        for w in drives.windows(2) {
+            let down = w[0] - w[1];
+            assert!(
+                (0.0..=step_v * (1.0 + 1e-9)).contains(&down),
+                "{} → {} V (at most {step_v} V down a sample)",
+                w[0],
+                w[1]
+            );
+        }
+    }
+
+    /// Two failed blocks in a row: the park goes on from where the drive is, and ends
+    /// at rest, its ramp unbroken.
+    #[test]
+    fn a_park_rides_out_two_failed_blocks_and_ends_at_rest() {
+        let (mut r, mark) = at(60.0);
+        arm(&r, ScannerError::Underrun("a late block (test)".into()), 2);
+        r.device.park().expect("the park");
+        assert_eq!(r.device.io.drive_v, r.device.config.rest_v);
+        assert_eq!(r.record.lock().unwrap().failures.len(), 2);
+        assert_eq!(r.record.lock().unwrap().drives_v.last(), Some(&0.0));
+        assert_a_safe_ramp(&r, mark);
+    }
+
+    /// Three failed blocks: the park gives up ([`PARK_FAILURES`]) with the last
+    /// error, short of rest.
+    #[test]
+    fn a_park_gives_up_after_three_failed_blocks() {
+        let (mut r, mark) = at(60.0);
+        arm(&r, ScannerError::Underrun("a late block (test)".into()), 10);
+        let e = r.device.park().expect_err("three failures end the park");
+        assert!(matches!(e, ScannerError::Underrun(_)), "{e}");
+        assert_eq!(r.record.lock().unwrap().failures.len(), 3);
+        let left = r.device.io.drive_v;
+        assert!(0.0 < left && left < 60.0, "{left} V");
+        assert_a_safe_ramp(&r, mark);
+    }
+
+    /// A lost device ends the park at once: no retry.
+    #[test]
+    fn a_park_stops_at_once_when_the_device_is_lost() {
+        let (mut r, _) = at(60.0);
+        arm(&r, ScannerError::DeviceLost("unplugged (test)".into()), 1);
+        let e = r.device.park().expect_err("a lost device ends the park");
+        assert!(matches!(e, ScannerError::DeviceLost(_)), "{e}");
+        assert_eq!(r.record.lock().unwrap().failures.len(), 1);
+    }
+
+    /// Neither a shutdown nor a cancel stops a park.
+    #[test]
+    fn a_park_goes_on_through_a_shutdown_and_a_cancel() {
+        let (mut r, mark) = at(60.0);
+        r.device.inbox.shutdown.cancel();
+        r.device.run.cancel = true;
+        r.device.park().expect("the park");
+        assert_eq!(r.device.io.drive_v, 0.0);
+        assert_a_safe_ramp(&r, mark);
+        // A ramp that is not a park stops at its first block's end.
+        let before = r.record.lock().unwrap().drives_v.len();
+        assert_eq!(r.device.ramp_to(60.0, 0.0), Err(Stop::Shutdown));
+        let written = r.record.lock().unwrap().drives_v.len() - before;
+        assert!(written <= r.device.io.block_samples() * r.device.io.queue_blocks());
+    }
+
+    /// `n` samples of a closed pass towards `target_um` from the drive held, with the
+    /// prescan's gains at 4 lines/s; the mean of the last `tail` readings.
+    fn settle(r: &mut Rig, n: usize, tail: usize) -> (f64, f64) {
+        let d = &mut r.device;
+        d.sensor(true).unwrap();
+        d.first_reading().unwrap();
+        let target_um = d.io.reading_um + 2.0;
+        let gains = d.config.prescan_pid.gains(4.0);
+        let mut pid = Pid::new(
+            gains,
+            1.0 / d.info.sample_rate_hz,
+            d.info.drive_min_v,
+            d.info.drive_max_v,
+        );
+        pid.reset(d.io.drive_v, d.io.reading_um);
+        let (mut sum, mut count) = (0.0, 0);
+        let mut pass = Closures(
+            |_| (f64::NAN, target_um, 0.0),
+            |k, reading: &Reading| {
+                if k >= n - tail {
+                    sum += reading.sensor_um.expect("the sensor is on");
+                    count += 1;
+                }
+            },
+        );
+        d.closed_pass(n, &mut pid, gains, "the test's pass", &mut pass)
+            .expect("the pass");
+        (target_um, sum / count as f64)
+    }
+
+    /// On a backend with no host loop that runs one itself, a closed pass is one
+    /// tracking stream in whole blocks (a host loop is a transfer a sample), and the
+    /// loop settles on its reference as the host's does: the integral action leaves
+    /// no steady error beyond the sensor's noise averaged (σ = 0.1 µm over 2000
+    /// readings: 2 nm).
+    #[test]
+    fn a_closed_pass_runs_on_the_backends_loop_when_there_is_no_host_loop() {
+        let (n, tail) = (20_000, 2_000);
+        let mut host = rig(RecordingScanner::new);
+        assert!(host.device.info.closed_loop);
+        let (target, mean) = settle(&mut host, n, tail);
+        assert!((mean - target).abs() < 0.01, "host: {mean} µm for {target}");
+        let host_transfers = host.record.lock().unwrap().transfers;
+        assert!(host_transfers >= n, "{host_transfers}");
+
+        let mut hw = rig(|sim| {
+            RecordingScanner::new(Box::new(TrackingScanner::new(sim, 4, 1).expect("a loop")))
+        });
+        assert!(!hw.device.info.closed_loop && hw.device.info.tracking);
+        assert!(matches!(
+            hw.device.io.step(0.0, 0.0, 0.0),
+            Err(ScannerError::Refused(_))
+        ));
+        let before = hw.record.lock().unwrap().transfers;
+        let (target, mean) = settle(&mut hw, n, tail);
+        assert!(
+            (mean - target).abs() < 0.01,
+            "backend: {mean} µm for {target}"
+        );
+        let record = hw.record.lock().unwrap();
+        let blocks = n.div_ceil(hw.device.io.block_samples());
+        // The first reading's block, then the pass's.
+        assert_eq!(record.transfers - before, 1 + blocks);
+        assert_eq!(record.streams.1, 1, "one tracking stream");
+        assert!(record.violations.is_empty(), "{:?}", record.violations);
+    }
+
+    /// A backend with neither loop: the pass fails naming the backend, and nothing
+    /// is driven.
+    #[test]
+    fn a_closed_pass_fails_on_a_backend_with_no_loop_at_all() {
+        let mut r = rig(|sim| {
+            let info = crate::device::DeviceInfo {
+                closed_loop: false,
+                tracking: false,
+                ..sim.info()
+            };
+            RecordingScanner::new(sim).with_info(info)
+        });
+        let d = &mut r.device;
+        d.sensor(true).unwrap();
+        d.first_reading().unwrap();
+        let before = r.record.lock().unwrap().drives_v.len();
+        let gains = d.config.prescan_pid.gains(4.0);
+        let mut pid = Pid::new(gains, 1e-5, d.info.drive_min_v, d.info.drive_max_v);
+        let mut pass = Closures(|_| (f64::NAN, 1.0, 0.0), |_, _: &Reading| {});
+        match d.closed_pass(100, &mut pid, gains, "the test's pass", &mut pass) {
+            Err(Stop::Failed(why)) => assert!(why.contains("cannot close a loop"), "{why}"),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(r.record.lock().unwrap().drives_v.len(), before);
+    }
+}

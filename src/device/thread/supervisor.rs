@@ -17,7 +17,7 @@ use super::super::{
 };
 use super::handle::{DeviceHandle, DeviceThread, PreviewBasis, panic_message};
 use super::{Device, DeviceConfig, scan_limits};
-use crate::acquisition::{FrameIndex, FrameStore};
+use crate::acquisition::{FrameIndex, FrameStore, WriterThread};
 use crate::device::Scanner;
 use postfit_core::control::stability::{self, LoopPlant};
 
@@ -136,11 +136,30 @@ fn check_config(
 /// The prescan PID is not stable on the scanner, the configuration asks what the
 /// backend cannot do, `frames/` cannot be listed, or the OS cannot start a thread.
 pub fn spawn(
+    scanner: Box<dyn Scanner>,
+    config: DeviceConfig,
+    store: Arc<FrameStore>,
+    shutdown: CancellationToken,
+) -> Result<(DeviceHandle, DeviceThread), SpawnError> {
+    let (device, handle, writer) = assemble(scanner, config, store, shutdown)?;
+    let join = std::thread::Builder::new()
+        .name("postfit-device".into())
+        .spawn(move || device.run())?;
+    Ok((handle, DeviceThread { join, writer }))
+}
+
+/// The device and its handle on `scanner`, checked and opened, and the frame writer
+/// on `store` (started: it ends when the device is dropped), before any thread runs
+/// the device.
+///
+/// # Errors
+/// As [`spawn`].
+pub(super) fn assemble(
     mut scanner: Box<dyn Scanner>,
     mut config: DeviceConfig,
     store: Arc<FrameStore>,
     shutdown: CancellationToken,
-) -> Result<(DeviceHandle, DeviceThread), SpawnError> {
+) -> Result<(Device, DeviceHandle, WriterThread), SpawnError> {
     // The backend's own account, checked before anything relies on it (a sample rate
     // of 0 would make every duration infinite; block bounds out of order would panic).
     let info = scanner.info();
@@ -218,16 +237,7 @@ pub fn spawn(
         config.block_samples,
     );
     let device = Device::new(io, config, writer, rx, shutdown, publisher);
-    let join = std::thread::Builder::new()
-        .name("postfit-device".into())
-        .spawn(move || device.run())?;
-    Ok((
-        handle,
-        DeviceThread {
-            join,
-            writer: writer_thread,
-        },
-    ))
+    Ok((device, handle, writer_thread))
 }
 
 impl Device {
