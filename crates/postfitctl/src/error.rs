@@ -23,7 +23,7 @@ pub const EXIT_INTERRUPTED: u8 = 130;
 #[derive(Debug, thiserror::Error)]
 pub enum CtlError {
     /// A call answered with an error status.
-    #[error("{}: {}", code_name(.0.code()), .0.message())]
+    #[error("{}: {}", code_name(.0.code()), rpc_message(.0))]
     Rpc(Box<tonic::Status>),
     /// The daemon could not be reached at all, or what answered is not its gRPC API.
     #[error("unavailable: cannot connect to {addr} ({reason}); {}", match hint {
@@ -147,9 +147,31 @@ pub fn code_name(code: tonic::Code) -> &'static str {
     }
 }
 
+/// What an error status says; a call the daemon does not serve at all says nothing
+/// (tonic's own answer), so it is said here.
+fn rpc_message(status: &tonic::Status) -> String {
+    if status.code() == tonic::Code::Unimplemented && status.message().is_empty() {
+        return "the daemon does not serve this call: the simulator's calls (`postfitctl sim …`) are served only when its scanner is the in-process simulator (device.kind = \"simulator\"), and an older postfitd may lack a newer call".into();
+    }
+    status.message().to_string()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_call_the_daemon_does_not_serve_says_so() {
+        let e = CtlError::from(tonic::Status::unimplemented(""));
+        assert!(
+            e.one_line()
+                .starts_with("unimplemented: the daemon does not serve this call"),
+            "{}",
+            e.one_line()
+        );
+        let e = CtlError::from(tonic::Status::unimplemented("not yet"));
+        assert_eq!(e.one_line(), "unimplemented: not yet");
+    }
 
     #[test]
     fn rpc_errors_exit_with_their_code_and_name_it() {
