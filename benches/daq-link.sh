@@ -30,10 +30,10 @@ for rate in 4 10; do
   fi
   if [ $kind = remote ]; then
     $B/postfit-sim daq-server --listen 127.0.0.1:50161 --latency-ms 2 --jitter-ms 1 --seed 1 \
-      "${tls_server[@]}" 2> $out/server-$backend-$rate.log &
+      ${tls_server[@]+"${tls_server[@]}"} 2> $out/server-$backend-$rate.log &
     spid=$!; sleep 0.5
   fi
-  env "${tls_host[@]}" POSTFIT_DEVICE__KIND=$kind POSTFIT_REMOTE__ADDRESS=$scheme://127.0.0.1:50161 \
+  env ${tls_host[@]+"${tls_host[@]}"} POSTFIT_DEVICE__KIND=$kind POSTFIT_REMOTE__ADDRESS=$scheme://127.0.0.1:50161 \
   POSTFIT_DEVICE__CLOCK=realtime \
   POSTFIT_SERVER__LISTEN=127.0.0.1:50191 POSTFIT_METRICS__LISTEN=127.0.0.1:0 POSTFIT_STORAGE__DATA_DIR=$d \
   POSTFIT_SCAN__LINES=32 POSTFIT_SCAN__PIXELS=256 POSTFIT_SCAN__LINE_RATE_HZ=$rate \

@@ -933,15 +933,46 @@ impl Settings {
             });
         }
         if self.raw.device.kind == "remote" {
-            // The link's TLS files, readable (their content is judged by the first
-            // connection).
-            self.raw
-                .remote
+            // The link's TLS files: readable, and PEM that makes a TLS client.
+            let remote = &self.raw.remote;
+            let tls = remote
                 .client_tls()
                 .map_err(|(key, message)| ConfigError::Invalid {
                     key: key.into(),
                     message,
                 })?;
+            if let Some(tls) = tls {
+                let ca = if remote.tls_ca.as_os_str().is_empty() {
+                    "the system's roots".to_string()
+                } else {
+                    remote.tls_ca.display().to_string()
+                };
+                let (key, files) = if remote.tls_cert.as_os_str().is_empty() {
+                    ("remote.tls_ca", ca)
+                } else {
+                    (
+                        "remote.tls_cert",
+                        format!(
+                            "{ca}, {} and {}",
+                            remote.tls_cert.display(),
+                            remote.tls_key.display()
+                        ),
+                    )
+                };
+                tonic::transport::Endpoint::from_static("https://localhost")
+                    .tls_config(tls)
+                    .map_err(|e| ConfigError::Invalid {
+                        key: key.into(),
+                        message: format!(
+                            "{files} do not make a TLS client (PEM certificates, a PEM key): {}",
+                            std::iter::successors(Some(&e as &dyn std::error::Error), |e| e
+                                .source())
+                            .map(ToString::to_string)
+                            .collect::<Vec<_>>()
+                            .join(": ")
+                        ),
+                    })?;
+            }
         }
         let server = &self.raw.server;
         if server.tls_cert.as_os_str().is_empty() {
@@ -1009,6 +1040,39 @@ mod tests {
             loaded.metrics_listen,
             Some("127.0.0.1:9464".parse().unwrap())
         );
+    }
+
+    /// The DAQ link's TLS files are checked before start: unreadable, or not PEM
+    /// that makes a TLS client, each refused by its key; a CA's certificate passes.
+    #[test]
+    fn the_daq_links_tls_files_are_checked_by_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let ca = rcgen::generate_simple_self_signed(vec!["daq.lab".to_string()]).unwrap();
+        let good = dir.path().join("ca.pem");
+        std::fs::write(&good, ca.cert.pem()).unwrap();
+        let garbage = dir.path().join("garbage.pem");
+        std::fs::write(
+            &garbage,
+            "-----BEGIN CERTIFICATE-----\nnot base64\n-----END CERTIFICATE-----\n",
+        )
+        .unwrap();
+        let checked = |tls_ca: &Path| {
+            let mut raw = RawSettings::default();
+            raw.device.kind = "remote".into();
+            raw.remote.address = "https://daq.lab:50061".into();
+            raw.remote.tls_ca = tls_ca.to_owned();
+            Settings::validate(raw).unwrap().check_files()
+        };
+        assert!(checked(&good).is_ok());
+        for bad in [garbage, dir.path().join("missing.pem")] {
+            match checked(&bad) {
+                Err(ConfigError::Invalid { key, message }) => {
+                    assert_eq!(key, "remote.tls_ca", "{message}");
+                    assert!(message.contains(&*bad.to_string_lossy()), "{message}");
+                }
+                other => panic!("{}: {other:?}", bad.display()),
+            }
+        }
     }
 
     #[test]

@@ -8,13 +8,12 @@
 //! the daemon and the server each survive the other's restart.
 
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use postfit_proto::daq as pb;
 use postfit_proto::daq::daq_service_server::{DaqService, DaqServiceServer};
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 use tokio::time::Instant;
 use tokio_stream::wrappers::UnboundedReceiverStream;
 use tokio_util::sync::CancellationToken;
@@ -111,7 +110,8 @@ struct Hardware {
 pub struct DaqServer {
     hardware: Arc<Mutex<Hardware>>,
     config: Arc<ServerConfig>,
-    busy: Arc<AtomicBool>,
+    /// Whether a session runs (the one slot).
+    busy: Arc<watch::Sender<bool>>,
     /// Ends the session running (a test's "cut the link").
     cut: Arc<Mutex<CancellationToken>>,
 }
@@ -135,7 +135,7 @@ impl DaqServer {
                 drive_v: 0.0,
             })),
             config: Arc::new(config),
-            busy: Arc::new(AtomicBool::new(false)),
+            busy: Arc::new(watch::Sender::new(false)),
             cut: Arc::new(Mutex::new(CancellationToken::new())),
         })
     }
@@ -150,7 +150,15 @@ impl DaqServer {
 
     /// Whether a session runs.
     pub fn in_session(&self) -> bool {
-        self.busy.load(Ordering::SeqCst)
+        *self.busy.borrow()
+    }
+
+    /// Waits until no session runs (the hardware then rests where its session left
+    /// it).
+    pub async fn session_ended(&self) {
+        let mut slot = self.busy.subscribe();
+        // The sender lives as long as `self`: the wait ends only when the slot frees.
+        let _ = slot.wait_for(|busy| !*busy).await;
     }
 
     /// Ends the session running from the server's side, as a server that dies does:
@@ -234,14 +242,18 @@ impl DaqService for DaqServer {
         // A host that reconnects (after a cut link, a restart) may find its old
         // session still ending: its watchdog and ramp to rest come first.
         let patience = 2 * self.config.watchdog + Duration::from_millis(500);
-        let asked = std::time::Instant::now();
-        while self.busy.swap(true, Ordering::SeqCst) {
-            if asked.elapsed() > patience {
+        let deadline = Instant::now() + patience;
+        let mut slot = self.busy.subscribe();
+        while !self
+            .busy
+            .send_if_modified(|busy| !std::mem::replace(busy, true))
+        {
+            let freed = tokio::time::timeout_at(deadline, slot.wait_for(|busy| !*busy)).await;
+            if !matches!(freed, Ok(Ok(_))) {
                 return Err(Status::resource_exhausted(
                     "a session runs: the DAQ server serves one host at a time",
                 ));
             }
-            tokio::time::sleep(Duration::from_millis(10)).await;
         }
         let cut = CancellationToken::new();
         *self.cut.lock().unwrap_or_else(|e| e.into_inner()) = cut.clone();
@@ -282,10 +294,10 @@ impl DaqService for DaqServer {
         /// Frees the server for the next session however the session ends (a panic
         /// included, after which the hardware is ramped to rest), or if its thread
         /// cannot start.
-        struct Free(Arc<AtomicBool>);
+        struct Free(Arc<watch::Sender<bool>>);
         impl Drop for Free {
             fn drop(&mut self) {
-                self.0.store(false, Ordering::SeqCst);
+                self.0.send_replace(false);
             }
         }
         let free = Free(busy);

@@ -310,7 +310,6 @@ impl Device {
             .collect())
     }
 
-    /// The running job's id ("" outside a job).
     /// Prescans when the policy asks; under `use_last_good_fit` a prescan that faults
     /// falls back to the fit in force with a warning.
     fn refit_for_frame(

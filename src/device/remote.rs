@@ -128,6 +128,13 @@ impl RemoteSettings {
         Ok(())
     }
 
+    /// Whether the address asks for TLS (`https://`, in any case).
+    pub fn tls(&self) -> bool {
+        self.address
+            .parse::<http::Uri>()
+            .is_ok_and(|uri| uri.scheme_str() == Some("https"))
+    }
+
     /// The link's TLS, its files read: `None` for an `http://` address.
     ///
     /// # Errors
@@ -135,7 +142,7 @@ impl RemoteSettings {
     pub fn client_tls(
         &self,
     ) -> Result<Option<tonic::transport::ClientTlsConfig>, (&'static str, String)> {
-        if !self.address.starts_with("https://") {
+        if !self.tls() {
             return Ok(None);
         }
         let read = |key: &'static str, path: &Path| {
@@ -293,6 +300,7 @@ impl RemoteScanner {
             .settings
             .client_tls()
             .map_err(|(key, why)| lost(format!("{key}: {why}")))?;
+        let cert_hint = tls.is_some() && self.settings.tls_cert.as_os_str().is_empty();
         let started = self.runtime.block_on(async {
             let mut endpoint = tonic::transport::Endpoint::from_shared(address.clone())
                 .map_err(|e| e.to_string())?
@@ -312,29 +320,24 @@ impl RemoteScanner {
             let inbound = tokio::time::timeout(connect_timeout, client.session(outbound))
                 .await
                 .map_err(|_| "no answer to the session".to_owned())?
-                .map_err(|s| {
-                    let below = std::error::Error::source(&s).map(causes);
-                    match below {
-                        Some(below) => format!("the session was refused: {}: {below}", s.message()),
-                        None => format!("the session was refused: {}", s.message()),
-                    }
+                .map_err(|s| match std::error::Error::source(&s).map(causes) {
+                    // The transport failed under the call: a server that wants a
+                    // host's certificate drops the connection after the handshake.
+                    Some(below) => format!(
+                        "the session was refused: {}: {below}{}",
+                        s.message(),
+                        if cert_hint {
+                            " (a server that asks hosts for a certificate refuses one without: remote.tls_cert and remote.tls_key)"
+                        } else {
+                            ""
+                        }
+                    ),
+                    None => format!("the session was refused: {}", s.message()),
                 })?
                 .into_inner();
             Ok::<_, String>(inbound)
         });
-        // A server that wants a host's certificate drops the connection after the
-        // handshake: the session, not the connection, fails.
-        let hint = if self.settings.address.starts_with("https://")
-            && self.settings.tls_cert.as_os_str().is_empty()
-            && started
-                .as_ref()
-                .is_err_and(|e| e.starts_with("the session was refused"))
-        {
-            " (a server that asks hosts for a certificate refuses one without: remote.tls_cert and remote.tls_key)"
-        } else {
-            ""
-        };
-        let mut inbound = started.map_err(|e| lost(format!("{e}{hint}")))?;
+        let mut inbound = started.map_err(&lost)?;
         let stop_in = stop.clone();
         self.runtime.spawn(async move {
             loop {

@@ -5,7 +5,6 @@
 //! which the next frame succeeds with no step by hand.
 
 use std::sync::Arc;
-use std::time::Duration;
 
 use postfit::acquisition::FrameStore;
 use postfit::daq::server::{DaqServer, ServerConfig, ServerTls};
@@ -27,12 +26,33 @@ fn server_config() -> ServerConfig {
 }
 
 async fn serve(server: DaqServer, port: u16) -> (std::net::SocketAddr, CancellationToken) {
+    let (addr, stop, _) = serve_joined(server, port).await;
+    (addr, stop)
+}
+
+/// The server on `127.0.0.1:port`, its stop, and its task (which ends once it has
+/// stopped serving and let its port go).
+async fn serve_joined(
+    server: DaqServer,
+    port: u16,
+) -> (
+    std::net::SocketAddr,
+    CancellationToken,
+    tokio::task::JoinHandle<anyhow::Result<()>>,
+) {
     let stop = CancellationToken::new();
-    let (addr, _) = server
+    let (addr, serving) = server
         .bind(([127, 0, 0, 1], port).into(), stop.clone())
         .await
         .unwrap();
-    (addr, stop)
+    (addr, stop, serving)
+}
+
+/// Waits (boundedly) until the server's session has ended.
+async fn ended_session(server: &DaqServer) {
+    tokio::time::timeout(crate::common::JOB_TIMEOUT, server.session_ended())
+        .await
+        .expect("the session ended");
 }
 
 fn settings(addr: std::net::SocketAddr) -> RemoteSettings {
@@ -159,12 +179,7 @@ async fn a_frame_runs_through_the_daq_server_with_its_loop() {
     assert_eq!(ended(&end).0, JobState::Done, "{:?}", ended(&end));
     d.stop().await;
     // The daemon parked at its rest (0 V), and the session ended.
-    for _ in 0..500 {
-        if !server.in_session() {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    ended_session(&server).await;
     assert!(!server.in_session());
     assert!(server.drive_v().abs() < 1e-9, "{} V", server.drive_v());
     stop.cancel();
@@ -266,12 +281,7 @@ async fn the_server_ramps_to_rest_by_itself_when_the_host_goes_silent() {
     // The session ends (the stream closes) once the watchdog has tripped and the
     // ramp is done.
     while inbound.message().await.ok().flatten().is_some() {}
-    for _ in 0..500 {
-        if !server.in_session() {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    ended_session(&server).await;
     assert!(!server.in_session());
     assert_eq!(server.drive_v(), 0.0, "at rest");
     drop(tx);
@@ -284,23 +294,22 @@ async fn the_server_ramps_to_rest_by_itself_when_the_host_goes_silent() {
 #[tokio::test]
 async fn each_side_survives_the_others_restart() {
     let server = DaqServer::new(server_config()).unwrap();
-    let (addr, stop) = serve(server.clone(), 0).await;
+    let (addr, stop, serving) = serve_joined(server.clone(), 0).await;
     let d = daemon(addr).await;
     assert_eq!(ended(&d.frame().await).0, JobState::Done);
     d.stop().await;
     // A new daemon on the same server.
-    for _ in 0..500 {
-        if !server.in_session() {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    ended_session(&server).await;
     let d = daemon(addr).await;
     assert_eq!(ended(&d.frame().await).0, JobState::Done);
     // The server goes away and comes back on its port, at rest (a new process).
     stop.cancel();
     server.cut_link();
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    tokio::time::timeout(crate::common::JOB_TIMEOUT, serving)
+        .await
+        .expect("the server stopped")
+        .unwrap()
+        .unwrap();
     let again = DaqServer::new(server_config()).unwrap();
     let (_, stop) = serve(again.clone(), addr.port()).await;
     let end = d.frame().await;
@@ -372,6 +381,7 @@ async fn the_link_runs_over_mutual_tls_and_refuses_hosts_it_cannot_trust() {
     let refused = [
         (
             "a CA that did not sign the server's certificate",
+            "invalid peer certificate",
             RemoteSettings {
                 tls_ca: file("other.pem", &other.cert.pem()),
                 ..trusted.clone()
@@ -379,21 +389,25 @@ async fn the_link_runs_over_mutual_tls_and_refuses_hosts_it_cannot_trust() {
         ),
         (
             "no certificate of the host's own",
+            "remote.tls_cert and remote.tls_key",
             RemoteSettings {
                 tls_cert: Default::default(),
                 tls_key: Default::default(),
                 ..trusted.clone()
             },
         ),
-        ("plain text", settings(addr)),
+        ("plain text", "the session was refused", settings(addr)),
     ];
-    for (what, remote) in refused {
+    for (what, cause, remote) in refused {
         let refused = tokio::task::spawn_blocking(move || RemoteScanner::connect(&remote).err())
             .await
             .unwrap();
         match refused {
             Some(device::ScannerError::LinkLost(why)) => {
-                assert!(why.contains("DAQ server"), "{what}: {why}")
+                assert!(
+                    why.contains("the DAQ server at") && why.contains(cause),
+                    "{what}: {why}"
+                )
             }
             other => panic!("{what}: {other:?}"),
         }

@@ -115,7 +115,7 @@ impl Device {
     }
 
     /// ClearFault: a WARNING or ERROR fault goes; a CRITICAL one cannot.
-    pub(super) fn clear_fault(&mut self) -> Result<(), DeviceError> {
+    fn clear_fault(&mut self) -> Result<(), DeviceError> {
         match &self.health.fault {
             None => Ok(()),
             Some(f) if f.severity == Severity::Critical => {
@@ -168,16 +168,13 @@ impl Device {
         }
     }
 
-    pub(super) fn finished_job(&self, id: &str) -> Result<JobInfo, DeviceError> {
+    fn finished_job(&self, id: &str) -> Result<JobInfo, DeviceError> {
         self.publisher
             .job(id)
             .ok_or_else(|| DeviceError::UnknownJob(id.into()))
     }
 
-    pub(super) fn update_settings(
-        &mut self,
-        patch: &ScanSettingsPatch,
-    ) -> Result<ScanSettings, DeviceError> {
+    fn update_settings(&mut self, patch: &ScanSettingsPatch) -> Result<ScanSettings, DeviceError> {
         let next = patch.apply(&self.scheme.settings);
         next.validate(&self.limits)?;
         if next != self.scheme.settings {
@@ -188,7 +185,7 @@ impl Device {
     }
 
     /// `NotSimulator` unless the scanner is one.
-    pub(super) fn simulator_only(&mut self) -> Result<(), DeviceError> {
+    fn simulator_only(&mut self) -> Result<(), DeviceError> {
         self.io
             .scanner()
             .simulator()
@@ -236,7 +233,7 @@ impl Device {
     }
 
     /// AdvanceClock, while idle on the virtual clock.
-    pub(super) fn advance_clock(&mut self, seconds: f64) -> Result<f64, DeviceError> {
+    fn advance_clock(&mut self, seconds: f64) -> Result<f64, DeviceError> {
         if self.config.clock != ClockKind::Virtual {
             return Err(DeviceError::NotVirtualClock);
         }

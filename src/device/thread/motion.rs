@@ -150,7 +150,7 @@ impl Device {
         result.and(stopped)
     }
 
-    pub(super) fn stream_inner(
+    fn stream_inner(
         &mut self,
         n: usize,
         mode: StreamMode,
@@ -318,7 +318,7 @@ impl Device {
     }
 
     /// Where a ramp starts and how many samples it takes.
-    pub(super) fn ramp_plan(&self, target_v: f64, target_y_um: f64) -> (f64, f64, usize) {
+    fn ramp_plan(&self, target_v: f64, target_y_um: f64) -> (f64, f64, usize) {
         let dt = 1.0 / self.info.sample_rate_hz;
         let (x0, y0) = (self.io.drive_v, self.io.y_um);
         let x_steps = (target_v - x0).abs() / (self.config.park_slew_v_per_s * dt);

@@ -16,7 +16,7 @@ impl Device {
     /// lateness, go on through the save); on the virtual clock no device time passes,
     /// as when idle, and commands are served every few milliseconds of wall time.
     /// While it waits, StartFrame and StartPrescan are refused naming the frame
-    /// ([`DeviceError::Saving`]), and CancelJob of this job answers with the job and
+    /// ([`DeviceError::Saving`](crate::device::DeviceError::Saving)), and CancelJob of this job answers with the job and
     /// does not stop the save; a shutdown waits for the save too.
     pub(in crate::device) fn hold_until_durable(
         &mut self,

@@ -266,7 +266,7 @@ impl Device {
     /// Supervision after a panic in the thread: report a CRITICAL fault, fail the job,
     /// try once to park, and end the thread, so that every command then answers
     /// UNAVAILABLE (the command queue closes) while the last status stays readable.
-    pub(super) fn after_panic(&mut self, message: &str) {
+    fn after_panic(&mut self, message: &str) {
         tracing::error!(panic = %message, "the device thread panicked; the scanner needs a restart of the daemon");
         // Close the command queue first: from now on every command answers UNAVAILABLE,
         // also while the park below runs.
@@ -317,7 +317,7 @@ impl Device {
     }
 
     /// Serves commands until shutdown or until every handle is gone.
-    pub(super) fn serve(&mut self) {
+    fn serve(&mut self) {
         if let Err(e) = self.io.set_sensor(false) {
             self.hardware_fault_idle(&e);
         }
@@ -340,7 +340,7 @@ impl Device {
     /// Real-time clock: idle wall time is device time too (the scanner sits at its
     /// drive while it passes; drift goes on), and the scope gets a live reading of
     /// the drive (and of the sensor, were it on) at a low rate.
-    pub(super) fn account_idle(&mut self) {
+    fn account_idle(&mut self) {
         let now = Instant::now();
         if self.config.clock == ClockKind::Realtime {
             let elapsed = now.duration_since(self.inbox.idle_mark).as_secs_f64();
@@ -373,7 +373,7 @@ impl Device {
         self.publish(EventKind::Fault, None);
     }
 
-    pub(super) fn park_at_exit(&mut self) {
+    fn park_at_exit(&mut self) {
         // Ramp to rest; commands are no longer served, and shutdown does not stop it.
         self.health.state = ScannerState::Parking;
         self.publish(EventKind::StateChanged, None);
