@@ -1286,7 +1286,8 @@ async fn browser_the_settings_form_previews_the_values_typed_as_the_daemon_expec
     let noise = r["typed"]["noise"][0].as_str().unwrap();
     assert!(noise.contains(&typed.sensor_noise_prescan_id), "{noise}");
     // A value the daemon refuses: said in the preview and at its field, in the
-    // words UpdateScanSettings uses.
+    // words UpdateScanSettings uses (at the field with the value in force, as a
+    // refused submit says it).
     let refused = c
         .update_scan_settings(pb::UpdateScanSettingsRequest {
             settings: Some(pb::ScanSettings {
@@ -1298,7 +1299,12 @@ async fn browser_the_settings_form_previews_the_values_typed_as_the_daemon_expec
         })
         .await
         .unwrap_err();
-    assert_eq!(r["refused"]["field"], refused.message(), "{r}");
+    let in_force = before.range_um.expect("the range in force");
+    assert_eq!(
+        r["refused"]["field"],
+        format!("{} (in force: {in_force})", refused.message()),
+        "{r}"
+    );
     assert_eq!(
         r["refused"]["preview"],
         format!("the daemon would refuse this: {}", refused.message()),

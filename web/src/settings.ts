@@ -170,6 +170,10 @@ export class SettingsForm {
 
   /** Sends the changed fields; a refusal is shown at its field. */
   async apply(): Promise<void> {
+    // A preview on its way is for the fields before this submit: its answer is
+    // dropped, so it cannot overwrite the submit's own at a field.
+    clearTimeout(this.previewTimer);
+    this.previews++;
     for (const e of this.errors.values()) e.textContent = "";
     this.note.textContent = "";
     const made = this.patch();
@@ -192,13 +196,18 @@ export class SettingsForm {
       const at = field ? this.errors.get(field) : undefined;
       if (at && field) {
         // The refused value stays for the user to correct, marked, with what is in force.
-        const f = FIELDS.find((f) => f.name === field);
-        const inForce = f ? this.current?.[f.key] : undefined;
-        at.textContent = `${(e as ConnectError).rawMessage}${inForce === undefined ? "" : ` (in force: ${String(inForce)})`}`;
+        at.textContent = this.refusal((e as ConnectError).rawMessage, field);
         this.inputs.get(field)?.classList.add("refused");
         this.note.textContent = "refused: nothing was changed";
       } else this.note.textContent = `refused: ${describe(e)}`;
     }
+  }
+
+  /** What a field shows when the daemon refuses its value: why, and what is in force. */
+  private refusal(message: string, field: string): string {
+    const f = FIELDS.find((f) => f.name === field);
+    const inForce = f ? this.current?.[f.key] : undefined;
+    return `${message}${inForce === undefined ? "" : ` (in force: ${String(inForce)})`}`;
   }
 
   /** A preview a moment after the last keystroke (one call per pause, not per key). */
@@ -226,7 +235,7 @@ export class SettingsForm {
       const message = e instanceof ConnectError ? e.rawMessage : describe(e);
       const field = e instanceof ConnectError && e.code === Code.InvalidArgument ? /settings\.([a-z_]+)/.exec(e.rawMessage)?.[1] : undefined;
       const at = field ? this.errors.get(field) : undefined;
-      if (at) at.textContent = message;
+      if (at && field) at.textContent = this.refusal(message, field);
       this.preview.dataset.state = "refused";
       this.preview.replaceChildren(line(`the daemon would refuse this: ${message}`, "warning"));
       return;
