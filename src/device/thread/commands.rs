@@ -48,12 +48,7 @@ impl Device {
     /// Answers a command while a job runs (from between blocks).
     pub(super) fn handle_busy(&mut self, command: Command) {
         let busy = || DeviceError::Busy {
-            job_id: self
-                .run
-                .job
-                .as_ref()
-                .map(|j| j.id.clone())
-                .unwrap_or_default(),
+            job_id: self.job_id(),
         };
         match command {
             Command::StartPrescan(reply)
@@ -61,12 +56,7 @@ impl Device {
             | Command::StartFrameIn(_, reply) => {
                 let refusal = match &self.saving.frame_id {
                     Some(frame_id) => DeviceError::Saving {
-                        job_id: self
-                            .run
-                            .job
-                            .as_ref()
-                            .map(|j| j.id.clone())
-                            .unwrap_or_default(),
+                        job_id: self.job_id(),
                         frame_id: frame_id.clone(),
                     },
                     None => busy(),
