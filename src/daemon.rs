@@ -527,7 +527,7 @@ struct Started {
     lock: std::fs::File,
 }
 
-/// The blocking part of the start: the backend, the data directory and its lock, the
+/// The blocking part of the start: the data directory and its lock, the backend, the
 /// store with the saved fit and prescans, and the device thread (whose frame index
 /// scans the store). Run on `spawn_blocking`.
 fn start_device(
@@ -537,6 +537,16 @@ fn start_device(
     device_shutdown: CancellationToken,
 ) -> Result<Started, DaemonError> {
     let raw = &settings.raw;
+    let data_dir = &settings.raw.storage.data_dir;
+    std::fs::create_dir_all(data_dir)?;
+    // One daemon per data directory: a second one would write the same frame ids.
+    // Taken before the backend is opened: a second daemon must not take the
+    // scanner (a DAQ server's one session) from the first.
+    let lock_path = data_dir.join("postfitd.lock");
+    let lock = std::fs::File::create(&lock_path)?;
+    if lock.try_lock().is_err() {
+        return Err(DaemonError::Busy(lock_path));
+    }
     let scanner = match scanner.as_ref().and_then(ScannerOverride::take) {
         Some(scanner) => scanner,
         None => device::backend::build(
@@ -546,14 +556,6 @@ fn start_device(
             &raw.remote,
         )?,
     };
-    let data_dir = &settings.raw.storage.data_dir;
-    std::fs::create_dir_all(data_dir)?;
-    // One daemon per data directory: a second one would write the same frame ids.
-    let lock_path = data_dir.join("postfitd.lock");
-    let lock = std::fs::File::create(&lock_path)?;
-    if lock.try_lock().is_err() {
-        return Err(DaemonError::Busy(lock_path));
-    }
     let durability = durability.unwrap_or_else(|| Arc::new(crate::acquisition::OsDurability));
     let store = Arc::new(FrameStore::open_with(data_dir, durability)?);
     let fit = match store.load_state("fit") {

@@ -1087,6 +1087,31 @@ async fn a_second_daemon_on_the_same_data_directory_refuses_to_start() {
         err.to_string().contains("in use by another postfitd"),
         "{err}"
     );
+    // The lock comes before the backend: a second daemon whose backend is a DAQ
+    // server (none listens at its address) is refused for the directory, without
+    // trying the link (it would take the server's one session from the first).
+    let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let nobody = free.local_addr().unwrap();
+    drop(free);
+    let mut raw = common::raw_settings(&d.data_dir);
+    raw.device.kind = "remote".into();
+    raw.remote.address = format!("http://{nobody}");
+    let settings = postfit::config::Settings::validate(raw).unwrap();
+    let listener = tokio::net::TcpListener::bind(settings.listen)
+        .await
+        .unwrap();
+    let err = postfit::daemon::run(
+        settings,
+        listener,
+        tokio_util::sync::CancellationToken::new(),
+        |_| {},
+    )
+    .await
+    .unwrap_err();
+    assert!(
+        err.to_string().contains("in use by another postfitd"),
+        "{err}"
+    );
     // The first one is unaffected.
     let mut c = d.scanner().await;
     assert!(c.get_status(pb::GetStatusRequest {}).await.is_ok());
