@@ -351,6 +351,11 @@ pub fn status(s: &StatusSnapshot, control: Option<Control>) -> pb::Status {
             resonance_hz: s.device.resonance_hz,
             y_stroke_min_um: s.device.y_stroke_um.0,
             y_stroke_max_um: s.device.y_stroke_um.1,
+            host_loop: s.device.closed_loop,
+            tracking: s.device.tracking,
+            queue_blocks: u32::try_from(s.device.queue_blocks).unwrap_or(u32::MAX),
+            min_block_samples: u32::try_from(s.device.min_block_samples).unwrap_or(u32::MAX),
+            max_block_samples: u32::try_from(s.device.max_block_samples).unwrap_or(u32::MAX),
         }),
         fault: s.fault.as_ref().map(|f| pb::Fault {
             severity: match f.severity {

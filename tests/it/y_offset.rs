@@ -58,6 +58,27 @@ async fn settings_a_y_offset_off_the_y_stroke_is_invalid_argument_naming_y_offse
     assert!(x_length > 19.0, "{device:?}");
     assert!((hi - lo - x_length).abs() < 1e-9, "{device:?}");
     assert!((hi + lo).abs() < 1e-9, "{device:?}");
+    // Where its loop runs, and its blocks, as the simulator reports them.
+    let info = postfit::device::SimulatedScanner::new(&Default::default(), 1)
+        .unwrap()
+        .info();
+    use postfit::device::Scanner as _;
+    assert_eq!(
+        (device.host_loop, device.tracking),
+        (info.closed_loop, info.tracking)
+    );
+    assert_eq!(
+        (
+            device.queue_blocks as usize,
+            device.min_block_samples as usize,
+            device.max_block_samples as usize
+        ),
+        (
+            info.queue_blocks,
+            info.min_block_samples,
+            info.max_block_samples
+        )
+    );
 
     let range = 18.0;
     let before = update(&mut c, |s| s.range_um = Some(range)).await.unwrap();

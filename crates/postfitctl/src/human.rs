@@ -92,6 +92,23 @@ pub fn status(s: &pb::Status) -> String {
                 d.y_stroke_max_um
             ),
         ));
+        rows.push((
+            "loop",
+            match (d.host_loop, d.tracking) {
+                (true, _) => "on the host (the backend turns a sample around)".to_string(),
+                (false, true) => {
+                    "on the backend (its own PID, with the daemon's checked gains)".to_string()
+                }
+                (false, false) => "none: prescans and closed-loop frames are refused".to_string(),
+            },
+        ));
+        rows.push((
+            "blocks",
+            format!(
+                "{} queued ahead, {}..{} samples",
+                d.queue_blocks, d.min_block_samples, d.max_block_samples
+            ),
+        ));
     }
     rows.push(("device time (s)", format!("{:.3}", s.device_time_s)));
     rows.push(("max lateness (s)", format!("{:.6}", s.max_lateness_s)));
