@@ -182,7 +182,7 @@ pub struct RecordingScanner {
     info: Option<DeviceInfo>,
 }
 
-/// Waits for the recording scanner's failures, from another thread.
+/// Waits for the recording scanner's failures (and blocks), from another thread.
 #[derive(Clone)]
 pub struct FailureWatch {
     record: Arc<Mutex<Recorded>>,
@@ -199,6 +199,17 @@ impl FailureWatch {
             .wait_timeout_while(record, timeout, |r| r.failures.len() < n)
             .unwrap_or_else(|e| e.into_inner());
         record.failures.len() >= n
+    }
+
+    /// Blocks until the backend has taken at least `n` blocks, or `timeout` passes;
+    /// whether it had.
+    pub fn wait_blocks(&self, n: usize, timeout: Duration) -> bool {
+        let record = self.record.lock().unwrap_or_else(|e| e.into_inner());
+        let (record, _) = self
+            .failed
+            .wait_timeout_while(record, timeout, |r| r.transfers < n)
+            .unwrap_or_else(|e| e.into_inner());
+        record.transfers >= n
     }
 
     /// Blocks until a transfer hangs ([`Recorded::arm_hang`]), or `timeout` passes;
@@ -350,6 +361,7 @@ impl Scanner for RecordingScanner {
             record.book(block);
             record.queued += 1;
             record.deepest_queue = record.deepest_queue.max(record.queued);
+            self.failed.notify_all();
         }
         self.inner.submit(block)
     }

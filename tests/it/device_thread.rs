@@ -475,8 +475,8 @@ async fn an_unstable_prescan_pid_is_refused_when_the_device_starts() {
     assert!(text.contains("unstable"), "{text}");
 }
 
-/// On the real-time clock the scanner's drive is held, block by block, while a frame
-/// is saved. A scanner error then (here a tripped limit, the backend's answer to a
+/// On the real-time clock the scanner's drive is held, block by block in one stream,
+/// while a frame is saved. A scanner error then (here a tripped limit, the backend's answer to a
 /// held block) is kept: the job fails naming it, the scanner faults and is parked,
 /// and the frame, saved all the same, is listed. Before, the error was dropped, the
 /// hold spun unpaced until the save ended, and the job ended DONE.
@@ -507,6 +507,22 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
     };
     assert!(held, "the save reached its first sync");
     assert_eq!(handle.status().job.as_ref().unwrap().phase, Phase::Saving);
+    // The drive is held by one stream running on, block after block, as a DAQ's
+    // output task runs (not a stream started and stopped every block): three more
+    // blocks, and at most the hold's own stream started meanwhile.
+    let (streams, blocks) = {
+        let r = record.lock().unwrap();
+        (r.streams.0, r.transfers)
+    };
+    let more = {
+        let failures = failures.clone();
+        tokio::task::spawn_blocking(move || failures.wait_blocks(blocks + 3, JOB_TIMEOUT))
+            .await
+            .unwrap()
+    };
+    assert!(more, "the drive is held block after block");
+    let started = record.lock().unwrap().streams.0 - streams;
+    assert!(started <= 1, "{started} streams started for 3 held blocks");
     // The next held block trips a limit; then the save is let through.
     record.lock().unwrap().arm(Script {
         after_samples: 1,

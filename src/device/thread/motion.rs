@@ -34,6 +34,13 @@ pub(in crate::device) trait Pass {
     /// # Errors
     /// Whatever the pass finds wrong in it.
     fn reading(&mut self, device: &mut Device, k: usize, reading: &Reading) -> Result<(), Stop>;
+    /// Whether the pass ends here, before its `n` samples (an open-ended pass: the
+    /// hold while a frame is saved). Asked before each block is submitted; once it
+    /// says so, nothing more is submitted, the blocks queued are collected, and the
+    /// stream ends.
+    fn ended(&mut self) -> bool {
+        false
+    }
 }
 
 /// A pass of two closures: the samples, and what sees each reading.
@@ -72,6 +79,10 @@ impl<P: Pass> Pass for Sighted<'_, P> {
 
     fn block_end(&self, k: usize) -> usize {
         self.pass.block_end(k)
+    }
+
+    fn ended(&mut self) -> bool {
+        self.pass.ended()
     }
 
     #[inline]
@@ -163,8 +174,13 @@ impl Device {
         let (depth, block) = (self.io.queue_blocks(), self.io.block_samples());
         let (mut submitted, mut delivered) = (0usize, 0usize);
         let mut readings = Vec::with_capacity(block);
+        let mut ended = false;
         loop {
-            while submitted < n && self.io.in_flight() < depth {
+            while submitted < n && self.io.in_flight() < depth && !ended {
+                if pass.ended() {
+                    ended = true;
+                    break;
+                }
                 let mut m = block.min(n - submitted);
                 let to_end = pass.block_end(submitted).saturating_sub(submitted);
                 if to_end > 0 && to_end < m && to_end >= self.info.min_block_samples {

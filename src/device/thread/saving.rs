@@ -4,8 +4,9 @@
 
 use std::time::{Duration, Instant};
 
+use super::super::scanner::Reading;
 use super::super::{ClockKind, PrescanRecord, Severity};
-use super::motion::{CHECK_MOVE_UM, followed};
+use super::motion::{CHECK_MOVE_UM, Pass, followed};
 use super::{Device, Stop};
 use crate::acquisition::{PendingFrame, SaveOutcome};
 
@@ -29,45 +30,43 @@ impl Device {
         // as on the virtual clock, the scanner no longer driven (a failed backend is
         // not called again; a shutdown parks after the save).
         let mut stopped: Option<Stop> = None;
-        // The lateness the save adds: wall time running ahead of device time, counted
-        // from the end of the first held block. The scanner paces each block to its own
-        // sample clock, so at a block's end the two agree; mid-block (where the save
-        // begins) the simulator may be up to a block ahead, which is not lateness. The
-        // scanner's own worst figure since start stays in `Io::max_lateness_s`.
-        let mut origin: Option<(Instant, f64)> = None;
+        // The lateness the save adds ([`Hold`]).
         let mut worst_s = 0.0_f64;
+        if self.config.clock == ClockKind::Realtime {
+            // The held drive, one open-ended stream until the writer reports (the
+            // hardware's output task runs on, as it does through a frame). A cancel
+            // is not taken while saving; a shutdown or a backend error stops the
+            // drive here (the save is waited for regardless), and the job ends with
+            // it.
+            let mut hold = Hold {
+                pending,
+                drive_v: self.io.drive_v,
+                y_um: self.io.y_um,
+                outcome: None,
+                origin: None,
+                worst_s: 0.0,
+            };
+            let held = self.open_loop_pass(usize::MAX, &mut hold);
+            worst_s = hold.worst_s;
+            if let Err(stop) = held {
+                if let Stop::Hardware(e) = &stop {
+                    tracing::error!(frame = %frame_id, error = %e, "the scanner failed while the frame was being saved; the save goes on, the job fails");
+                }
+                stopped = Some(stop);
+            }
+        }
+        // What is left of the save (all of it on the virtual clock), waited for with
+        // the scanner not driven: commands served every few milliseconds.
         let outcome = loop {
             if let Some(outcome) = pending.try_outcome() {
                 break outcome;
             }
-            match self.config.clock {
-                ClockKind::Realtime if stopped.is_none() => {
-                    // One block of the held drive. A cancel is not taken while
-                    // saving; a shutdown or a backend error stops the drive here (the
-                    // save is waited for regardless), and the job ends with it.
-                    let (drive_v, y_um) = (self.io.drive_v, self.io.y_um);
-                    let n = self.io.block_samples();
-                    if let Err(stop) = self.open_loop(n, |_| (drive_v, f64::NAN, y_um), |_, _| {}) {
-                        if let Stop::Hardware(e) = &stop {
-                            tracing::error!(frame = %frame_id, error = %e, "the scanner failed while the frame was being saved; the save goes on, the job fails");
-                        }
-                        stopped = Some(stop);
-                        continue;
-                    }
-                    let (wall0, device0) =
-                        *origin.get_or_insert_with(|| (Instant::now(), self.io.time_s()));
-                    let late_s = wall0.elapsed().as_secs_f64() - (self.io.time_s() - device0);
-                    worst_s = worst_s.max(late_s);
-                }
-                _ => {
-                    self.publisher.shared.heartbeat.beat();
-                    if let Some(outcome) = pending.wait(Duration::from_millis(2)) {
-                        break outcome;
-                    }
-                    while let Ok(command) = self.inbox.commands.try_recv() {
-                        self.handle_busy(command);
-                    }
-                }
+            self.publisher.shared.heartbeat.beat();
+            if let Some(outcome) = pending.wait(Duration::from_millis(2)) {
+                break outcome;
+            }
+            while let Ok(command) = self.inbox.commands.try_recv() {
+                self.handle_busy(command);
             }
         };
         self.saving.frame_id = None;
@@ -131,5 +130,44 @@ impl Device {
             }
         }
         self.publisher.remember_prescan(record);
+    }
+}
+
+/// The drive held while a frame is saved: its samples, the writer's answer (which
+/// ends it), and the lateness it adds (wall time running ahead of device time, from
+/// the end of its first block on: the scanner paces each block to its own sample
+/// clock, so at a block's end the two agree, whatever the blocks queued ahead; where
+/// the save begins, mid-block, the simulator may be up to a block ahead, which is not
+/// lateness). The scanner's own worst figure since start stays in
+/// `Io::max_lateness_s`.
+struct Hold<'a> {
+    pending: &'a PendingFrame,
+    drive_v: f64,
+    y_um: f64,
+    outcome: Option<SaveOutcome>,
+    origin: Option<(Instant, f64)>,
+    worst_s: f64,
+}
+
+impl Pass for Hold<'_> {
+    fn sample(&mut self, _: usize) -> (f64, f64, f64) {
+        (self.drive_v, f64::NAN, self.y_um)
+    }
+
+    fn reading(&mut self, device: &mut Device, k: usize, _: &Reading) -> Result<(), Stop> {
+        if (k + 1).is_multiple_of(device.io.block_samples()) {
+            let now_s = device.io.time_s();
+            let (wall0, device0) = *self.origin.get_or_insert_with(|| (Instant::now(), now_s));
+            let late_s = wall0.elapsed().as_secs_f64() - (now_s - device0);
+            self.worst_s = self.worst_s.max(late_s);
+        }
+        Ok(())
+    }
+
+    fn ended(&mut self) -> bool {
+        if self.outcome.is_none() {
+            self.outcome = self.pending.try_outcome();
+        }
+        self.outcome.is_some()
     }
 }
