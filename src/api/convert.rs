@@ -970,3 +970,46 @@ pub fn settings_preview(
         warnings: p.warnings.clone(),
     }
 }
+
+#[cfg(test)]
+mod status_tests {
+    use super::*;
+    use crate::device::{Scanner as _, SimulatedScanner};
+
+    /// GetStatus.device tells where the loop runs and the block bounds, each field
+    /// from its own (a backend with its own loop, 4 blocks queued, blocks of 2 to
+    /// 3000 samples).
+    #[test]
+    fn the_device_says_where_its_loop_runs_and_its_blocks() {
+        let info = crate::device::DeviceInfo {
+            closed_loop: false,
+            tracking: true,
+            queue_blocks: 4,
+            min_block_samples: 2,
+            max_block_samples: 3000,
+            ..SimulatedScanner::new(&Default::default(), 1)
+                .unwrap()
+                .info()
+        };
+        let snapshot = StatusSnapshot {
+            state: ScannerState::Idle,
+            job: None,
+            fit: None,
+            device: info,
+            clock: crate::device::ClockKind::Realtime,
+            fault: None,
+            device_time_s: 0.0,
+            max_lateness_s: 0.0,
+            last_save_max_lateness_s: 0.0,
+            frames_completed: 0,
+            slew_limited_samples: 0,
+            settings: Default::default(),
+        };
+        let d = status(&snapshot, None).device.expect("the device");
+        assert_eq!((d.host_loop, d.tracking), (false, true));
+        assert_eq!(
+            (d.queue_blocks, d.min_block_samples, d.max_block_samples),
+            (4, 2, 3000)
+        );
+    }
+}

@@ -565,6 +565,53 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
     drop(store);
 }
 
+/// On the real-time clock a frame whose save takes a while (held at its first sync
+/// for three held blocks) ends DONE: the writer's answer, which ends the hold, is
+/// the job's, the frame is listed and nothing faults.
+#[tokio::test]
+async fn a_frame_saved_while_the_drive_is_held_on_the_real_time_clock_ends_done() {
+    use crate::common::{JOB_TIMEOUT, SyncGate};
+    let gate = Arc::new(SyncGate::default());
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(FrameStore::open_with(dir.path(), gate.clone()).unwrap());
+    let scanner = recording();
+    let (record, blocks) = (scanner.record(), scanner.failures());
+    let shutdown = CancellationToken::new();
+    let mut config = config();
+    config.clock = ClockKind::Realtime;
+    config.settings.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
+    let (handle, thread) =
+        device::spawn(Box::new(scanner), config, store.clone(), shutdown.clone()).unwrap();
+    let mut events = handle.events();
+    let job = handle.request(Command::StartFrame).await.unwrap();
+    let held = {
+        let gate = gate.clone();
+        tokio::task::spawn_blocking(move || gate.wait_held(JOB_TIMEOUT))
+            .await
+            .unwrap()
+    };
+    assert!(held, "the save reached its first sync");
+    let now = record.lock().unwrap().transfers;
+    let more = tokio::task::spawn_blocking(move || blocks.wait_blocks(now + 3, JOB_TIMEOUT))
+        .await
+        .unwrap();
+    assert!(more, "the drive is held block after block");
+    gate.open();
+    let (_, end) = follow(&mut events, &job.id).await;
+    let ended = end.status.job.clone().unwrap();
+    assert_eq!(ended.state, JobState::Done, "{ended:?}");
+    assert_eq!(ended.frame_id.as_deref(), Some("frame-000001"));
+    assert!(end.status.fault.is_none(), "{:?}", end.status.fault);
+    assert!(handle.frame_index().get("frame-000001").is_some());
+    shutdown.cancel();
+    drop(handle);
+    tokio::task::spawn_blocking(move || thread.join())
+        .await
+        .unwrap()
+        .unwrap();
+    drop(store);
+}
+
 /// A backend whose DeviceInfo cannot be used is refused at start, naming each bad
 /// field, before anything relies on it: block bounds out of order used to panic in
 /// `Io::new`, and a sample rate of 0 made every duration infinite.

@@ -167,7 +167,8 @@ impl Device {
         mode: StreamMode,
         pass: &mut impl Pass,
     ) -> Result<(), Stop> {
-        if n == 0 {
+        // A pass that ends before its first sample starts nothing.
+        if n == 0 || pass.ended() {
             return Ok(());
         }
         self.io.start_stream(mode).map_err(Stop::Hardware)?;

@@ -32,6 +32,8 @@ impl Device {
         let mut stopped: Option<Stop> = None;
         // The lateness the save adds ([`Hold`]).
         let mut worst_s = 0.0_f64;
+        // The writer's answer, once taken (it is sent once).
+        let mut outcome = None;
         if self.config.clock == ClockKind::Realtime {
             // The held drive, one open-ended stream until the writer reports (the
             // hardware's output task runs on, as it does through a frame). A cancel
@@ -48,6 +50,7 @@ impl Device {
             };
             let held = self.open_loop_pass(usize::MAX, &mut hold);
             worst_s = hold.worst_s;
+            outcome = hold.outcome.take();
             if let Err(stop) = held {
                 if let Stop::Hardware(e) = &stop {
                     tracing::error!(frame = %frame_id, error = %e, "the scanner failed while the frame was being saved; the save goes on, the job fails");
@@ -58,7 +61,7 @@ impl Device {
         // What is left of the save (all of it on the virtual clock), waited for with
         // the scanner not driven: commands served every few milliseconds.
         let outcome = loop {
-            if let Some(outcome) = pending.try_outcome() {
+            if let Some(outcome) = outcome.take().or_else(|| pending.try_outcome()) {
                 break outcome;
             }
             self.publisher.shared.heartbeat.beat();
@@ -134,11 +137,11 @@ impl Device {
 }
 
 /// The drive held while a frame is saved: its samples, the writer's answer (which
-/// ends it), and the lateness it adds (wall time running ahead of device time, from
-/// the end of its first block on: the scanner paces each block to its own sample
-/// clock, so at a block's end the two agree, whatever the blocks queued ahead; where
-/// the save begins, mid-block, the simulator may be up to a block ahead, which is not
-/// lateness). The scanner's own worst figure since start stays in
+/// ends it, and is taken here once), and the lateness it adds: wall time running
+/// ahead of the device time its delivered samples make, from the end of its first
+/// block on (the scanner paces each block to its own sample clock, so at a block's
+/// end the two agree; where the save begins, mid-block, the simulator may be up to a
+/// block ahead, which is not lateness). The scanner's own worst figure since start stays in
 /// `Io::max_lateness_s`.
 struct Hold<'a> {
     pending: &'a PendingFrame,
@@ -156,7 +159,9 @@ impl Pass for Hold<'_> {
 
     fn reading(&mut self, device: &mut Device, k: usize, _: &Reading) -> Result<(), Stop> {
         if (k + 1).is_multiple_of(device.io.block_samples()) {
-            let now_s = device.io.time_s();
+            // Device time as the samples delivered tell it (a backend's sample clock
+            // may count the blocks queued ahead too).
+            let now_s = (k + 1) as f64 / device.info.sample_rate_hz;
             let (wall0, device0) = *self.origin.get_or_insert_with(|| (Instant::now(), now_s));
             let late_s = wall0.elapsed().as_secs_f64() - (now_s - device0);
             self.worst_s = self.worst_s.max(late_s);
