@@ -1070,23 +1070,24 @@ async fn a_held_lease_refuses_other_clients_naming_its_holder() {
 #[tokio::test]
 async fn a_second_daemon_on_the_same_data_directory_refuses_to_start() {
     let d = TestDaemon::start(small).await;
-    let raw = common::raw_settings(&d.data_dir);
-    let settings = postfit::config::Settings::validate(raw).unwrap();
-    let listener = tokio::net::TcpListener::bind(settings.listen)
+    // Why a second daemon on `raw` did not start.
+    let second = |raw| async move {
+        let settings = postfit::config::Settings::validate(raw).unwrap();
+        let listener = tokio::net::TcpListener::bind(settings.listen)
+            .await
+            .unwrap();
+        postfit::daemon::run(
+            settings,
+            listener,
+            tokio_util::sync::CancellationToken::new(),
+            |_| {},
+        )
         .await
-        .unwrap();
-    let err = postfit::daemon::run(
-        settings,
-        listener,
-        tokio_util::sync::CancellationToken::new(),
-        |_| {},
-    )
-    .await
-    .unwrap_err();
-    assert!(
-        err.to_string().contains("in use by another postfitd"),
-        "{err}"
-    );
+        .unwrap_err()
+        .to_string()
+    };
+    let err = second(common::raw_settings(&d.data_dir)).await;
+    assert!(err.contains("in use by another postfitd"), "{err}");
     // The lock comes before the backend: a second daemon whose backend is a DAQ
     // server (none listens at its address) is refused for the directory, without
     // trying the link (it would take the server's one session from the first).
@@ -1096,22 +1097,8 @@ async fn a_second_daemon_on_the_same_data_directory_refuses_to_start() {
     let mut raw = common::raw_settings(&d.data_dir);
     raw.device.kind = "remote".into();
     raw.remote.address = format!("http://{nobody}");
-    let settings = postfit::config::Settings::validate(raw).unwrap();
-    let listener = tokio::net::TcpListener::bind(settings.listen)
-        .await
-        .unwrap();
-    let err = postfit::daemon::run(
-        settings,
-        listener,
-        tokio_util::sync::CancellationToken::new(),
-        |_| {},
-    )
-    .await
-    .unwrap_err();
-    assert!(
-        err.to_string().contains("in use by another postfitd"),
-        "{err}"
-    );
+    let err = second(raw).await;
+    assert!(err.contains("in use by another postfitd"), "{err}");
     // The first one is unaffected.
     let mut c = d.scanner().await;
     assert!(c.get_status(pb::GetStatusRequest {}).await.is_ok());

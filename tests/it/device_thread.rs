@@ -17,6 +17,8 @@ use postfit_core::scan::ScanSettings;
 use tokio::sync::broadcast::Receiver;
 use tokio_util::sync::CancellationToken;
 
+use crate::common::JOB_TIMEOUT;
+
 const RATE_HZ: f64 = 100_000.0;
 const PARK_V_PER_S: f64 = 300.0;
 const LINE_RATE_HZ: f64 = 10.0;
@@ -475,15 +477,23 @@ async fn an_unstable_prescan_pid_is_refused_when_the_device_starts() {
     assert!(text.contains("unstable"), "{text}");
 }
 
-/// On the real-time clock the scanner's drive is held, block by block in one stream,
-/// while a frame is saved. A scanner error then (here a tripped limit, the backend's answer to a
-/// held block) is kept: the job fails naming it, the scanner faults and is parked,
-/// and the frame, saved all the same, is listed. Before, the error was dropped, the
-/// hold spun unpaced until the save ended, and the job ended DONE.
-#[tokio::test]
-async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the_job_and_parks() {
-    use crate::common::{JOB_TIMEOUT, SyncGate};
-    let gate = Arc::new(SyncGate::default());
+/// A real-time open-loop frame (no prescan, 6 lines at 10 lines/s) on the recording
+/// backend, its save held at the first sync of its files: the drive is being held.
+struct HeldSave {
+    gate: Arc<crate::common::SyncGate>,
+    store: Arc<FrameStore>,
+    record: Arc<Mutex<Recorded>>,
+    failures: device::FailureWatch,
+    shutdown: CancellationToken,
+    handle: DeviceHandle,
+    thread: device::DeviceThread,
+    events: Receiver<DeviceEvent>,
+    job: device::JobInfo,
+    _dir: tempfile::TempDir,
+}
+
+async fn held_save() -> HeldSave {
+    let gate = Arc::new(crate::common::SyncGate::default());
     let dir = tempfile::tempdir().unwrap();
     let store = Arc::new(FrameStore::open_with(dir.path(), gate.clone()).unwrap());
     let scanner = recording();
@@ -491,14 +501,11 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
     let shutdown = CancellationToken::new();
     let mut config = config();
     config.clock = ClockKind::Realtime;
-    // Open loop: no prescan, 6 lines at 10 lines/s of real time.
     config.settings.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
     let (handle, thread) =
         device::spawn(Box::new(scanner), config, store.clone(), shutdown.clone()).unwrap();
-    let mut events = handle.events();
+    let events = handle.events();
     let job = handle.request(Command::StartFrame).await.unwrap();
-
-    // The frame's files are held at their first sync: the drive is being held.
     let held = {
         let gate = gate.clone();
         tokio::task::spawn_blocking(move || gate.wait_held(JOB_TIMEOUT))
@@ -506,6 +513,39 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
             .unwrap()
     };
     assert!(held, "the save reached its first sync");
+    HeldSave {
+        gate,
+        store,
+        record,
+        failures,
+        shutdown,
+        handle,
+        thread,
+        events,
+        job,
+        _dir: dir,
+    }
+}
+
+/// On the real-time clock the scanner's drive is held, block by block in one stream,
+/// while a frame is saved. A scanner error then (here a tripped limit, the backend's answer to a
+/// held block) is kept: the job fails naming it, the scanner faults and is parked,
+/// and the frame, saved all the same, is listed. Before, the error was dropped, the
+/// hold spun unpaced until the save ended, and the job ended DONE.
+#[tokio::test]
+async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the_job_and_parks() {
+    let HeldSave {
+        gate,
+        store,
+        record,
+        failures,
+        shutdown,
+        handle,
+        thread,
+        mut events,
+        job,
+        _dir,
+    } = held_save().await;
     assert_eq!(handle.status().job.as_ref().unwrap().phase, Phase::Saving);
     // The drive is held by one stream running on, block after block, as a DAQ's
     // output task runs (not a stream started and stopped every block): three more
@@ -570,27 +610,18 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
 /// the job's, the frame is listed and nothing faults.
 #[tokio::test]
 async fn a_frame_saved_while_the_drive_is_held_on_the_real_time_clock_ends_done() {
-    use crate::common::{JOB_TIMEOUT, SyncGate};
-    let gate = Arc::new(SyncGate::default());
-    let dir = tempfile::tempdir().unwrap();
-    let store = Arc::new(FrameStore::open_with(dir.path(), gate.clone()).unwrap());
-    let scanner = recording();
-    let (record, blocks) = (scanner.record(), scanner.failures());
-    let shutdown = CancellationToken::new();
-    let mut config = config();
-    config.clock = ClockKind::Realtime;
-    config.settings.drive_mode = postfit_core::scan::DriveMode::OpenLoop;
-    let (handle, thread) =
-        device::spawn(Box::new(scanner), config, store.clone(), shutdown.clone()).unwrap();
-    let mut events = handle.events();
-    let job = handle.request(Command::StartFrame).await.unwrap();
-    let held = {
-        let gate = gate.clone();
-        tokio::task::spawn_blocking(move || gate.wait_held(JOB_TIMEOUT))
-            .await
-            .unwrap()
-    };
-    assert!(held, "the save reached its first sync");
+    let HeldSave {
+        gate,
+        store,
+        record,
+        failures: blocks,
+        shutdown,
+        handle,
+        thread,
+        mut events,
+        job,
+        _dir,
+    } = held_save().await;
     let now = record.lock().unwrap().transfers;
     let more = tokio::task::spawn_blocking(move || blocks.wait_blocks(now + 3, JOB_TIMEOUT))
         .await
