@@ -527,6 +527,29 @@ async fn held_save() -> HeldSave {
     }
 }
 
+impl HeldSave {
+    /// Waits (boundedly) until the backend has taken `more` blocks beyond those it
+    /// has now; whether it did.
+    async fn held_for(&self, more: usize) -> bool {
+        let (watch, now) = (self.failures.clone(), self.record.lock().unwrap().transfers);
+        tokio::task::spawn_blocking(move || watch.wait_blocks(now + more, JOB_TIMEOUT))
+            .await
+            .unwrap()
+    }
+
+    /// Shuts the device down and joins it.
+    async fn stop(self) {
+        self.shutdown.cancel();
+        drop(self.handle);
+        let thread = self.thread;
+        tokio::task::spawn_blocking(move || thread.join())
+            .await
+            .unwrap()
+            .unwrap();
+        drop(self.store);
+    }
+}
+
 /// On the real-time clock the scanner's drive is held, block by block in one stream,
 /// while a frame is saved. A scanner error then (here a tripped limit, the backend's answer to a
 /// held block) is kept: the job fails naming it, the scanner faults and is parked,
@@ -534,48 +557,29 @@ async fn held_save() -> HeldSave {
 /// hold spun unpaced until the save ended, and the job ended DONE.
 #[tokio::test]
 async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the_job_and_parks() {
-    let HeldSave {
-        gate,
-        store,
-        record,
-        failures,
-        shutdown,
-        handle,
-        thread,
-        mut events,
-        job,
-        _dir,
-    } = held_save().await;
-    assert_eq!(handle.status().job.as_ref().unwrap().phase, Phase::Saving);
+    let mut h = held_save().await;
+    assert_eq!(h.handle.status().job.as_ref().unwrap().phase, Phase::Saving);
     // The drive is held by one stream running on, block after block, as a DAQ's
     // output task runs (not a stream started and stopped every block): three more
     // blocks, and at most the hold's own stream started meanwhile.
-    let (streams, blocks) = {
-        let r = record.lock().unwrap();
-        (r.streams.0, r.transfers)
-    };
-    let more = {
-        let failures = failures.clone();
-        tokio::task::spawn_blocking(move || failures.wait_blocks(blocks + 3, JOB_TIMEOUT))
-            .await
-            .unwrap()
-    };
-    assert!(more, "the drive is held block after block");
-    let started = record.lock().unwrap().streams.0 - streams;
+    let streams = h.record.lock().unwrap().streams.0;
+    assert!(h.held_for(3).await, "the drive is held block after block");
+    let started = h.record.lock().unwrap().streams.0 - streams;
     assert!(started <= 1, "{started} streams started for 3 held blocks");
     // The next held block trips a limit; then the save is let through.
-    record.lock().unwrap().arm(Script {
+    h.record.lock().unwrap().arm(Script {
         after_samples: 1,
         error: ScannerError::LimitHit("end stop (test)".into()),
         times: 1,
     });
+    let failures = h.failures.clone();
     let failed = tokio::task::spawn_blocking(move || failures.wait(1, JOB_TIMEOUT))
         .await
         .unwrap();
     assert!(failed, "a held block met the armed failure");
-    gate.open();
+    h.gate.open();
 
-    let (_, end) = follow(&mut events, &job.id).await;
+    let (_, end) = follow(&mut h.events, &h.job.id).await;
     let ended = end.status.job.clone().unwrap();
     assert_eq!(ended.state, JobState::Failed, "{ended:?}");
     let error = ended.error.clone().unwrap_or_default();
@@ -590,19 +594,13 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
     assert_eq!(fault.severity, Severity::Error);
     assert_eq!(end.status.state, ScannerState::Fault);
     // Parked: the last drive written is the rest drive.
-    let last = *record.lock().unwrap().drives_v.last().unwrap();
+    let last = *h.record.lock().unwrap().drives_v.last().unwrap();
     assert!(last.abs() < 1e-9, "parked at {last} V");
     // The frame was saved and is listed.
-    let index = handle.frame_index();
+    let index = h.handle.frame_index();
     assert_eq!(index.len(), 1);
     assert!(index.get("frame-000001").is_some());
-    shutdown.cancel();
-    drop(handle);
-    tokio::task::spawn_blocking(move || thread.join())
-        .await
-        .unwrap()
-        .unwrap();
-    drop(store);
+    h.stop().await;
 }
 
 /// On the real-time clock a frame whose save takes a while (held at its first sync
@@ -610,37 +608,16 @@ async fn a_scanner_error_while_a_frame_is_saved_on_the_real_time_clock_fails_the
 /// the job's, the frame is listed and nothing faults.
 #[tokio::test]
 async fn a_frame_saved_while_the_drive_is_held_on_the_real_time_clock_ends_done() {
-    let HeldSave {
-        gate,
-        store,
-        record,
-        failures: blocks,
-        shutdown,
-        handle,
-        thread,
-        mut events,
-        job,
-        _dir,
-    } = held_save().await;
-    let now = record.lock().unwrap().transfers;
-    let more = tokio::task::spawn_blocking(move || blocks.wait_blocks(now + 3, JOB_TIMEOUT))
-        .await
-        .unwrap();
-    assert!(more, "the drive is held block after block");
-    gate.open();
-    let (_, end) = follow(&mut events, &job.id).await;
+    let mut h = held_save().await;
+    assert!(h.held_for(3).await, "the drive is held block after block");
+    h.gate.open();
+    let (_, end) = follow(&mut h.events, &h.job.id).await;
     let ended = end.status.job.clone().unwrap();
     assert_eq!(ended.state, JobState::Done, "{ended:?}");
     assert_eq!(ended.frame_id.as_deref(), Some("frame-000001"));
     assert!(end.status.fault.is_none(), "{:?}", end.status.fault);
-    assert!(handle.frame_index().get("frame-000001").is_some());
-    shutdown.cancel();
-    drop(handle);
-    tokio::task::spawn_blocking(move || thread.join())
-        .await
-        .unwrap()
-        .unwrap();
-    drop(store);
+    assert!(h.handle.frame_index().get("frame-000001").is_some());
+    h.stop().await;
 }
 
 /// A backend whose DeviceInfo cannot be used is refused at start, naming each bad
