@@ -965,11 +965,7 @@ impl Settings {
                         key: key.into(),
                         message: format!(
                             "{files} do not make a TLS client (PEM certificates, a PEM key): {}",
-                            std::iter::successors(Some(&e as &dyn std::error::Error), |e| e
-                                .source())
-                            .map(ToString::to_string)
-                            .collect::<Vec<_>>()
-                            .join(": ")
+                            crate::logging::causes(&e)
                         ),
                     })?;
             }
@@ -998,10 +994,7 @@ impl Settings {
                     "{} and {} do not make a TLS identity (a PEM certificate chain and its PEM private key): {}",
                     server.tls_cert.display(),
                     server.tls_key.display(),
-                    std::iter::successors(Some(&e as &dyn std::error::Error), |e| e.source())
-                        .map(ToString::to_string)
-                        .collect::<Vec<_>>()
-                        .join(": ")
+                    crate::logging::causes(&e)
                 ),
             })
     }

@@ -3,6 +3,16 @@
 use serde::{Deserialize, Serialize};
 use tracing_subscriber::EnvFilter;
 
+/// An error with its causes, `a: b: c`, as a user reads it (tonic's transport error
+/// says only "transport error"; what failed, a TLS handshake or a PEM file, is in its
+/// sources).
+pub fn causes(e: &(dyn std::error::Error + 'static)) -> String {
+    std::iter::successors(Some(e), |e| e.source())
+        .map(ToString::to_string)
+        .collect::<Vec<_>>()
+        .join(": ")
+}
+
 /// A log filter that does not parse: the key (or variable) that gave it, and why.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{key}: {message}")]

@@ -24,6 +24,7 @@ use tokio::sync::mpsc;
 
 use super::daq_wire as daq;
 use super::scanner::{DeviceInfo, DriveSample, Reading, Scanner, ScannerError, StreamMode};
+use crate::logging::causes;
 
 /// `[remote]`: where the DAQ server is and how the link is watched.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -701,15 +702,6 @@ impl Scanner for RemoteScanner {
     fn held_drive_v(&self) -> Option<f64> {
         Some(self.drive_v)
     }
-}
-
-/// An error with its causes, `a: b: c` (tonic's transport error says only
-/// "transport error"; a TLS failure is in its sources).
-fn causes(e: &(dyn std::error::Error + 'static)) -> String {
-    std::iter::successors(Some(e), |e| e.source())
-        .map(ToString::to_string)
-        .collect::<Vec<_>>()
-        .join(": ")
 }
 
 #[cfg(test)]
