@@ -97,8 +97,8 @@ pub enum RefinementStop {
     Converged,
     /// The most iterations allowed (`refine_iterations`) ran.
     MaxIterations,
-    /// The correction carried from the last frame held at its first pass, which
-    /// also corrected its offset and slope (the drift since).
+    /// The correction carried from the last frame held at its first pass, and one
+    /// learning step from that pass corrected it (the drift since with it).
     Carried,
     /// It failed (a failed prescan's record): the passes measured up to the failure,
     /// no drive kept.

@@ -14,8 +14,9 @@
 //! keeps the best drive it measured. That drive is carried to the next frame of the
 //! same line ([`Learned`]): the next prescan and fit still run (they check the scanner
 //! and the sensor, and are where a fresh refinement starts), the first learning pass
-//! checks the carried drive and corrects its offset and slope, and a drive that no
-//! longer holds is dropped for a fresh refinement.
+//! checks the carried drive and takes one learning step from it (the drift since the
+//! last frame, mostly an offset and a span, with it), and a drive that no longer holds
+//! is dropped for a fresh refinement.
 
 use std::time::SystemTime;
 
@@ -44,11 +45,17 @@ use postfit_core::postfit::{
 /// range that is a large part of the loop).
 const PASS_MIN_SPAN_FRACTION: f64 = crate::acquisition::monitor::MIN_SPAN_FRACTION;
 
-/// The largest error of a carried drive's pass, as a fraction of the range, whose
-/// offset and slope are corrected from the pass and used without measuring again: a
-/// drive moved by much more changes its hysteresis loop (at a small range the loop is
-/// most of the line), and the correction is then learned, pass by pass.
-const CARRY_AFFINE_MAX_FRACTION: f64 = 0.01;
+/// The largest error of a carried drive's pass, as a fraction of the range, that is
+/// corrected from that pass alone (one learning step) and used without measuring
+/// again, when its shape holds ([`CARRY_TOLERANCE`]): what drift moves between frames
+/// is mostly an offset and a span, tens to hundreds of nanometres on a scanner just
+/// switched on (creep), which at 1 µm is several per cent of the range. A drive off by
+/// more than this is not drifted but lost, and is learned pass by pass. One step
+/// leaves part of a large offset (the loop's response to an offset is not the fit's
+/// average slope), which the lead-in's drift tracking takes out; learning it pass by
+/// pass instead measured better at the slowest lines but cost up to 8 passes
+/// (BENCHMARKS.md, "The carried drive in one pass").
+const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
 
 /// A carried correction holds when its first pass measures, offset and slope left
 /// out, at most this many times what the previous frame's refinement ended at (plus
@@ -70,6 +77,20 @@ struct Refined {
 /// The slowest closed-loop approach to a line's start, µm/s: the whole stroke (20 µm
 /// on the simulator) in 2 s at most, well within what the high-gain loop tracks.
 const MIN_APPROACH_UM_PER_S: f64 = 10.0;
+
+/// The speed of the closed-loop approach to `line`'s start, µm/s: the scan speed of a
+/// line across the whole stroke (`stroke_um`, when the backend knows it; else the
+/// line's own) at the line's rate, never slower than [`MIN_APPROACH_UM_PER_S`]. The
+/// prescan's gains are chosen by the line rate alone and track a full-stroke line at
+/// that rate (the envelope's 18 µm row), so they track this ramp too. At the line's
+/// own scan speed a small range made the approach long: 2 µm back from the check
+/// after a save took 0.8 of a line at 1 µm and 4 lines/s, and the 13.6 µm from rest
+/// to the start of a 0.5 µm line at 40 lines/s 13.6 lines, 5.3 % of a 256-line frame.
+fn approach_speed_um_per_s(line: &ScanLine, stroke_um: (f64, f64)) -> f64 {
+    let (lo, hi) = stroke_um;
+    let span_um = if hi > lo { hi - lo } else { 0.0 };
+    (2.0 * span_um.max(line.range_um()) * line.line_rate_hz()).max(MIN_APPROACH_UM_PER_S)
+}
 
 /// What the recording step hands to the fit.
 struct Recorded {
@@ -303,10 +324,7 @@ impl Device {
         let y_from = self.io().y_um;
         let from = self.reading("when switched on")?;
         let to = line.reference(0);
-        // At the scan speed, but never slower than MIN_APPROACH_UM_PER_S: a small range
-        // at a slow rate must not make the approach (device time ∝ 1/range) endless.
-        let speed_um_per_s =
-            (2.0 * line.range_um() * line.line_rate_hz()).max(MIN_APPROACH_UM_PER_S);
+        let speed_um_per_s = approach_speed_um_per_s(line, self.info().stroke_um);
         let dt = 1.0 / self.info().sample_rate_hz;
         let steps = (((to - from).abs() / speed_um_per_s / dt).ceil() as usize).max(1);
         let gains = self.prescan_gains();
@@ -562,7 +580,7 @@ impl Device {
             let settle = i == 0 || record.carried_rejected.is_some() && measured.is_empty();
             let error = self.learning_pass(line, &fit, correction.as_ref(), settle)?;
             let error_um = smoothed_rms_um(&error);
-            let (affine, shape) = split_affine(&error);
+            let (_, shape) = split_affine(&error);
             let shape_um = smoothed_rms_um(&shape);
             if i == 0 && record.carried {
                 let holds_below_um = CARRY_TOLERANCE * last_shape_um + K_FLOOR * noise_floor_um;
@@ -581,16 +599,17 @@ impl Device {
                     continue;
                 }
                 if error_um <= CARRY_AFFINE_MAX_FRACTION * line.range_um() {
-                    // It holds: its offset and slope, moved by drift since the last
-                    // frame, are corrected from this pass; the lead-in's drift
-                    // tracking checks what is left.
-                    (fit, _) = refine_drive(
+                    // It holds: one learning step from this pass corrects what drift
+                    // moved since the last frame (its offset and slope) and goes on
+                    // learning its shape, frame by frame; the lead-in's drift
+                    // tracking takes out what the step left.
+                    (fit, correction) = refine_drive(
                         &basis,
-                        (&fit, None),
-                        &affine,
+                        (&fit, correction.as_ref()),
+                        &error,
                         line,
                         refine_settings.learning_gain,
-                        0,
+                        window,
                     )
                     .map_err(|e| Stop::Failed(format!("refinement failed: {e}")))?;
                     self.check_refined(line, &fit, correction.as_ref())
