@@ -52,9 +52,10 @@ const PASS_MIN_SPAN_FRACTION: f64 = crate::acquisition::monitor::MIN_SPAN_FRACTI
 /// switched on (creep), which at 1 µm is several per cent of the range. A drive off by
 /// more than this is not drifted but lost, and is learned pass by pass. One step
 /// leaves part of a large offset (the loop's response to an offset is not the fit's
-/// average slope), which the lead-in's drift tracking takes out; learning it pass by
-/// pass instead measured better at the slowest lines but cost up to 8 passes
-/// (BENCHMARKS.md, "The carried drive in one pass").
+/// average slope), which the lead-in's drift tracking takes out. A limit of 25 % met
+/// the 2 % overhead everywhere but could not bring back a scanner drifted for 30
+/// minutes; 1 % refined most small ranges pass by pass (BENCHMARKS.md, "a faster
+/// approach, the carried drive learning in one pass").
 const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
 
 /// A carried correction holds when its first pass measures, offset and slope left
@@ -903,5 +904,30 @@ impl Pass for LearningPass<'_> {
         self.seq.step(self.measured_um);
         self.measured_um = reading.sensor_um.unwrap_or(f64::NAN);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The approach runs at a full-stroke line's speed at the line's rate, at the
+    /// line's own when the stroke is unknown, and never below the floor.
+    #[test]
+    fn the_approach_runs_at_a_full_stroke_lines_speed() {
+        let line = ScanLine::new(100_000.0, 4.0, 14.1, 1.0).unwrap();
+        assert_eq!(
+            approach_speed_um_per_s(&line, (0.0, 25.0)),
+            2.0 * 25.0 * 4.0
+        );
+        assert_eq!(
+            approach_speed_um_per_s(&line, (0.0, 0.0)),
+            MIN_APPROACH_UM_PER_S
+        );
+        let wide = ScanLine::new(100_000.0, 40.0, 10.0, 18.0).unwrap();
+        assert_eq!(
+            approach_speed_um_per_s(&wide, (0.0, 0.0)),
+            2.0 * 18.0 * 40.0
+        );
     }
 }
