@@ -192,6 +192,9 @@ impl Device {
         let (acquired, cut) = self.drive_frame(&line, &settings, &mut drive, sensing, &frame_id)?;
         let drift_tracking = match &drive {
             Drive::Tracked { tracker, .. } => {
+                if let Some(record) = &record {
+                    self.carry_drift(tracker, record);
+                }
                 let (f, b) = (
                     tracker.total_correction(postfit_core::control::Half::Forward),
                     tracker.total_correction(postfit_core::control::Half::Backward),
@@ -288,6 +291,25 @@ impl Device {
         self.count_frame();
         self.publish(EventKind::FrameCompleted, Some(frame_id));
         after.map_or(Ok(()), Err)
+    }
+
+    /// A frame has driven `record`'s drive to its last line with the drift corrected
+    /// by `tracker`: when that drive is the one the last refinement learned, it is
+    /// carried to the next frame with the drift the tracker measured over the image
+    /// folded in ([`DriftTracker::image_drift`]). The next frame's first pass then
+    /// measures mostly the drift since this frame's last line (the save, the check,
+    /// the prescan), not the frame's own too: at 0.25 lines/s a 16-line frame lasts a
+    /// minute, over which a scanner just switched on creeps by tens to hundreds of
+    /// nanometres, several per cent of a small range, and more than a carried drive's
+    /// one learning step may correct (BENCHMARKS.md, "the image's drift carried").
+    fn carry_drift(&mut self, tracker: &DriftTracker, record: &FitRecord) {
+        let Some(mut learned) = self.take_learned() else {
+            return;
+        };
+        if learned.fit == record.fit && learned.correction == record.correction {
+            learned.fit = tracker.folded_into(&learned.fit);
+        }
+        self.set_learned(Some(learned));
     }
 
     /// The open-loop mode's drive: the linear triangle, each position divided by the

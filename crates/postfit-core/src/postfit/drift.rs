@@ -25,6 +25,7 @@
 //! sensor at 100 kHz), and, as a first-order loop, it only ever shrinks what it sees.
 
 use crate::control::{Half, ScanLine};
+use crate::postfit::fit::{Fit, Polynomial};
 
 /// Most of a line's measured offset and slope corrected on the next line.
 pub const MAX_DRIFT_GAIN: f64 = 0.5;
@@ -94,6 +95,8 @@ pub struct DriftTracker {
     live_gain: f64,
     /// The live correction in force, V: common to both halves.
     live_v: f64,
+    /// The whole correction in force after each of the image's lines, per half.
+    image_lines: Vec<[HalfCorrection; 2]>,
 }
 
 impl DriftTracker {
@@ -118,6 +121,7 @@ impl DriftTracker {
             .filter(|g| g.is_finite() && line.period_s() >= LIVE_MIN_PERIODS * LIVE_TIME_CONSTANT_S)
             .unwrap_or(0.0),
             live_v: 0.0,
+            image_lines: Vec::new(),
         }
     }
 
@@ -189,6 +193,10 @@ impl DriftTracker {
                 self.live_v -= taken_over;
             }
             self.lines += 1;
+            if self.imaging {
+                let c = [Half::Forward, Half::Backward].map(|h| self.total_correction(h));
+                self.image_lines.push(c);
+            }
         }
         self.sums = [(0.0, 0.0, 0); 2];
     }
@@ -227,6 +235,47 @@ impl DriftTracker {
     /// Lines folded in so far.
     pub fn lines(&self) -> usize {
         self.lines
+    }
+
+    /// The scanner's drift over the whole image, per half, as the correction measured
+    /// it: its change over the image's second half (the live offset included), at
+    /// that rate over all the image's lines. The first half is left out: there the
+    /// correction also takes out what the drive was off by when the image began (the
+    /// part of a large offset a learning step leaves, and the hysteresis settling
+    /// after the prescan's loop), which is not drift and does not last to the next
+    /// frame. Zero with fewer than two image lines folded in.
+    pub fn image_drift(&self, half: Half) -> HalfCorrection {
+        let n = self.image_lines.len();
+        if n < 2 {
+            return HalfCorrection::default();
+        }
+        let (h, mid) = (half_index(half), n / 2);
+        let (end, then) = (self.image_lines[n - 1][h], self.image_lines[mid - 1][h]);
+        let per_half = n as f64 / (n - mid) as f64;
+        HalfCorrection {
+            offset_v: per_half * (end.offset_v - then.offset_v),
+            slope_v: per_half * (end.slope_v - then.slope_v),
+        }
+    }
+
+    /// `fit` with the image's drift ([`Self::image_drift`]) folded into its
+    /// polynomials (offset and slope per half): `fit` as the scanner needed it at the
+    /// image's end, when `fit` is the drive this tracker corrected.
+    pub fn folded_into(&self, fit: &Fit) -> Fit {
+        let fold = |p: &Polynomial, c: HalfCorrection| {
+            let mut coefficients = p.coefficients.clone();
+            if coefficients.len() < 2 {
+                coefficients.resize(2, 0.0);
+            }
+            coefficients[0] += c.offset_v;
+            coefficients[1] += c.slope_v;
+            Polynomial { coefficients }
+        };
+        Fit {
+            forward: fold(&fit.forward, self.image_drift(Half::Forward)),
+            backward: fold(&fit.backward, self.image_drift(Half::Backward)),
+            continuous: fit.continuous,
+        }
     }
 
     /// `base` (one line of drive, V) with the correction in force added, into `out`.
@@ -289,6 +338,71 @@ mod tests {
         still.end_line();
         let c = still.correction(Half::Forward);
         assert!(c.offset_v.abs() < 1e-9 && c.slope_v.abs() < 1e-9, "{c:?}");
+    }
+
+    #[test]
+    fn the_image_drift_is_the_drifts_rate_over_the_image_and_not_a_starting_offset() {
+        // 4 lines/s (no live offset), an exact scanner x = 0.1·(v + offset(t)).
+        let line = ScanLine::new(100_000.0, 4.0, 10.0, 18.0).unwrap();
+        let lines = 40;
+        let image_s = lines as f64 * line.period_s();
+        // A drift of −0.05 V/s: over the image the drive must gain 0.05 V/s × 10 s =
+        // 0.5 V, whatever the tracker lagged behind at its start.
+        let mut tracker = DriftTracker::new(&line, 0.1);
+        tracker.begin_image();
+        drive(&mut tracker, &line, lines, 0.1, |t| -0.05 * t);
+        for half in [Half::Forward, Half::Backward] {
+            let d = tracker.image_drift(half);
+            assert!(
+                (d.offset_v - 0.05 * image_s).abs() < 0.02 * 0.05 * image_s,
+                "{d:?}"
+            );
+            assert!(d.slope_v.abs() < 1e-3, "{d:?}");
+        }
+        // A drive 0.1 V off from the start, no drift: the correction takes it out
+        // (it is in force at the end), but it is not drift. The rate's tracker still
+        // rings off it in the image's second half: at most a fifth of it is taken for
+        // drift (the whole correction would take all of it).
+        let mut tracker = DriftTracker::new(&line, 0.1);
+        tracker.begin_image();
+        drive(&mut tracker, &line, lines, 0.1, |_| 0.1);
+        let whole = tracker.total_correction(Half::Forward);
+        assert!((whole.offset_v + 0.1).abs() < 1e-3, "{whole:?}");
+        let d = tracker.image_drift(Half::Forward);
+        assert!(d.offset_v.abs() < 0.2 * 0.1, "{d:?}");
+        // Folded into a fit, the drift adds to its offset (and slope) per half; a fit
+        // of order 0 grows a slope term.
+        let fit = Fit {
+            forward: Polynomial {
+                coefficients: vec![50.0],
+            },
+            backward: Polynomial {
+                coefficients: vec![50.0, -40.0, 1.0],
+            },
+            continuous: true,
+        };
+        let mut drifting = DriftTracker::new(&line, 0.1);
+        drifting.begin_image();
+        drive(&mut drifting, &line, lines, 0.1, |t| -0.05 * t);
+        let folded = drifting.folded_into(&fit);
+        let (f, b) = (
+            drifting.image_drift(Half::Forward),
+            drifting.image_drift(Half::Backward),
+        );
+        assert_eq!(
+            folded.forward.coefficients,
+            vec![50.0 + f.offset_v, f.slope_v]
+        );
+        assert_eq!(
+            folded.backward.coefficients,
+            vec![50.0 + b.offset_v, -40.0 + b.slope_v, 1.0]
+        );
+        // Before the image, nothing is drift.
+        let lead_in = DriftTracker::new(&line, 0.1);
+        assert_eq!(
+            lead_in.image_drift(Half::Forward),
+            HalfCorrection::default()
+        );
     }
 
     #[test]
