@@ -60,10 +60,28 @@ const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
 
 /// A carried correction holds when its first pass measures, offset and slope left
 /// out, at most this many times what the previous frame's refinement ended at (plus
-/// the noise floor's allowance); past that the scanner has changed, and the
-/// refinement starts afresh. Offset and slope are what drift moves between frames
-/// (creep, warm-up): the same pass measures them, and corrects them.
+/// the noise floor's allowance), or at most [`CARRY_SHAPE_GOOD_FRACTION`] of the
+/// range; past both the scanner has changed, and the refinement starts afresh.
+/// Offset and slope are what drift moves between frames (creep, warm-up): the same
+/// pass measures them, and corrects them.
 const CARRY_TOLERANCE: f64 = 2.0;
+
+/// A carried correction whose shape error is within this fraction of the range
+/// holds however well the last frame ended: half the 0.2 % the scheme is to reach
+/// (the 0.1 % it is to reach over 18 µm), before its one learning step. Over 10–18 µm at 0.25 lines/s the last frame ends a few nanometres off
+/// (0.02 %), and its warm-up changes the loop's shape over a minute's frame by more
+/// than as much again; twice that alone dropped a drive 11–15 nm off for a fresh
+/// refinement starting 340 nm off (BENCHMARKS.md, "the image's drift carried").
+const CARRY_SHAPE_GOOD_FRACTION: f64 = 0.001;
+
+/// The largest shape error (offset and slope per half left out), µm, at which a
+/// drive carried from the last frame holds: twice what that frame ended at plus the
+/// noise floor's allowance ([`CARRY_TOLERANCE`]), or [`CARRY_SHAPE_GOOD_FRACTION`] of
+/// `range_um`, whichever is larger. A NaN last shape leaves only the second.
+fn carried_holds_below_um(last_shape_um: f64, noise_floor_um: f64, range_um: f64) -> f64 {
+    (CARRY_TOLERANCE * last_shape_um + K_FLOOR * noise_floor_um)
+        .max(CARRY_SHAPE_GOOD_FRACTION * range_um)
+}
 
 /// The drive a refinement ends with, and its record.
 struct Refined {
@@ -584,14 +602,16 @@ impl Device {
             let (_, shape) = split_affine(&error);
             let shape_um = smoothed_rms_um(&shape);
             if i == 0 && record.carried {
-                let holds_below_um = CARRY_TOLERANCE * last_shape_um + K_FLOOR * noise_floor_um;
+                let holds_below_um =
+                    carried_holds_below_um(last_shape_um, noise_floor_um, line.range_um());
                 let holds = shape_um <= holds_below_um; // a NaN shape does not hold
                 if !holds {
                     let why = format!(
-                        "the correction carried from the last frame measured {:.1} nm (offset and slope left out), above {:.1} nm ({CARRY_TOLERANCE} × the {:.1} nm it ended at, plus the noise): refined afresh",
+                        "the correction carried from the last frame measured {:.1} nm (offset and slope left out), above {:.1} nm ({CARRY_TOLERANCE} × the {:.1} nm it ended at, plus the noise, or {} % of the range): refined afresh",
                         1e3 * shape_um,
                         1e3 * holds_below_um,
-                        1e3 * last_shape_um
+                        1e3 * last_shape_um,
+                        100.0 * CARRY_SHAPE_GOOD_FRACTION
                     );
                     tracing::info!(%why, "a carried correction no longer holds");
                     record.carried = false;
@@ -929,5 +949,22 @@ mod tests {
             approach_speed_um_per_s(&wide, (0.0, 0.0)),
             2.0 * 18.0 * 40.0
         );
+    }
+
+    #[test]
+    fn a_carried_drive_holds_within_twice_its_last_shape_or_a_tenth_of_a_per_cent() {
+        // 18 µm, a last frame ended 3.7 nm off with a 1.2 nm noise floor: twice that
+        // plus four floors is 12.2 nm, below 0.1 % of the range (18 nm), which holds.
+        let below = carried_holds_below_um(0.0037, 0.0012, 18.0);
+        assert!((below - 0.018).abs() < 1e-12, "{below}");
+        // 1 µm, the same: 0.1 % is 1 nm, and twice the last shape rules.
+        let below = carried_holds_below_um(0.0037, 0.0012, 1.0);
+        assert!(
+            (below - (2.0 * 0.0037 + 4.0 * 0.0012)).abs() < 1e-12,
+            "{below}"
+        );
+        // No last shape known: only the range's allowance.
+        let below = carried_holds_below_um(f64::NAN, 0.0012, 18.0);
+        assert!((below - 0.018).abs() < 1e-12, "{below}");
     }
 }
