@@ -12,7 +12,8 @@
 //! is judged cycle-averaged and smoothed. The refinement runs until its stopping rule
 //! ([`Convergence`]) says it has converged, at most `refine_iterations` times, and
 //! keeps the best drive it measured. That drive is carried to the next frame of the
-//! same line ([`Learned`]): the next prescan and fit still run (they check the scanner
+//! same line ([`Learned`]), with the drift the frame that drove it measured over its
+//! image folded in: the next prescan and fit still run (they check the scanner
 //! and the sensor, and are where a fresh refinement starts), the first learning pass
 //! checks the carried drive and takes one learning step from it (the drift since the
 //! last frame, mostly an offset and a span, with it), and a drive that no longer holds

@@ -25,7 +25,8 @@ pub(super) struct Scheme {
 }
 
 /// The drive a refinement kept, for the next frame of the same line: its polynomials
-/// and its sampled correction.
+/// and its sampled correction. A frame that drives it folds the drift its tracker
+/// measured over the image into the polynomials (`Device::carry_drift`).
 #[derive(Debug, Clone)]
 pub(super) struct Learned {
     /// The settings of the line it was learned on (range, offset, line rate).
