@@ -193,7 +193,7 @@ impl Device {
         let drift_tracking = match &drive {
             Drive::Tracked { tracker, .. } => {
                 if let Some(record) = &record {
-                    self.carry_drift(tracker, record);
+                    self.carry_drift(&line, tracker, record);
                 }
                 let (f, b) = (
                     tracker.total_correction(postfit_core::control::Half::Forward),
@@ -302,12 +302,23 @@ impl Device {
     /// minute, over which a scanner just switched on creeps by tens to hundreds of
     /// nanometres, several per cent of a small range, and more than a carried drive's
     /// one learning step may correct (BENCHMARKS.md, "the image's drift carried").
-    fn carry_drift(&mut self, tracker: &DriftTracker, record: &FitRecord) {
+    /// A folded drive that would leave the amplifier's range is not carried folded
+    /// (its first pass would drive it unchecked).
+    fn carry_drift(&mut self, line: &ScanLine, tracker: &DriftTracker, record: &FitRecord) {
+        let (min_v, max_v) = (self.info().drive_min_v, self.info().drive_max_v);
         let Some(mut learned) = self.take_learned() else {
             return;
         };
         if learned.fit == record.fit && learned.correction == record.correction {
-            learned.fit = tracker.folded_into(&learned.fit);
+            let folded = tracker.folded_into(&learned.fit);
+            let drive = postfit_core::postfit::correction::drive_line(
+                &folded,
+                learned.correction.as_ref(),
+                line,
+            );
+            if drive.iter().all(|v| (min_v..=max_v).contains(v)) {
+                learned.fit = folded;
+            }
         }
         self.set_learned(Some(learned));
     }

@@ -68,11 +68,12 @@ const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
 const CARRY_TOLERANCE: f64 = 2.0;
 
 /// A carried correction whose shape error is within this fraction of the range
-/// holds however well the last frame ended: half the 0.2 % the scheme is to reach
-/// (the 0.1 % it is to reach over 18 µm), before its one learning step. Over 10–18 µm at 0.25 lines/s the last frame ends a few nanometres off
-/// (0.02 %), and its warm-up changes the loop's shape over a minute's frame by more
-/// than as much again; twice that alone dropped a drive 11–15 nm off for a fresh
-/// refinement starting 340 nm off (BENCHMARKS.md, "the image's drift carried").
+/// holds however well the last frame ended: half the 0.2 % the scheme is to reach at
+/// most ranges (at 18 µm the 0.1 % asked there), before its one learning step. Over
+/// 10–18 µm at 0.25 lines/s the last frame ends a few nanometres off (0.02 %), and
+/// the warm-up changes the loop's shape over a minute's frame by more than as much
+/// again: twice that alone dropped a drive 14 nm off at 18 µm for a fresh refinement
+/// starting 340 nm off (BENCHMARKS.md, "the image's drift carried").
 const CARRY_SHAPE_GOOD_FRACTION: f64 = 0.001;
 
 /// The largest shape error (offset and slope per half left out), µm, at which a
@@ -556,8 +557,9 @@ impl Device {
             .filter(|l| l.settings.same_line_as(self.settings()));
         let last_shape_um = carried.as_ref().map_or(f64::NAN, |l| l.final_shape_um);
         let (mut fit, mut correction) = match &carried {
-            // The drive the last frame kept, as it was: its first pass measures what
-            // drift did since, and corrects its offset and slope. Adding what the last
+            // The drive the last frame kept (with the drift that frame measured over
+            // its image folded in): its first pass measures what drift did since,
+            // and corrects its offset and slope. Adding what the last
             // frame learned to this prescan's fit instead measured worse on both
             // plants, at every range but 18 µm on Bouc–Wen's slowest lines: the
             // prescan's fit changes from frame to frame by more than the drift does

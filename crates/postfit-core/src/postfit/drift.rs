@@ -50,6 +50,10 @@ pub const LIVE_TIME_CONSTANT_S: f64 = 0.125;
 /// already closer to the scanner than the live one's own noise (BENCHMARKS.md).
 pub const LIVE_MIN_PERIODS: f64 = 4.0;
 
+/// The fewest image lines folded in from which [`DriftTracker::image_drift`] is
+/// taken.
+pub const MIN_DRIFT_LINES: usize = 4;
+
 /// The per-half offset and slope of a drive correction, V: `a + b·u`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct HalfCorrection {
@@ -95,8 +99,11 @@ pub struct DriftTracker {
     live_gain: f64,
     /// The live correction in force, V: common to both halves.
     live_v: f64,
-    /// The whole correction in force after each of the image's lines, per half.
-    image_lines: Vec<[HalfCorrection; 2]>,
+    /// The image's lines ended so far, dropouts included.
+    image_lines_ended: usize,
+    /// The whole correction in force after each of the image's lines folded in, per
+    /// half, with the number of image lines ended by then.
+    image_lines: Vec<(usize, [HalfCorrection; 2])>,
 }
 
 impl DriftTracker {
@@ -121,6 +128,7 @@ impl DriftTracker {
             .filter(|g| g.is_finite() && line.period_s() >= LIVE_MIN_PERIODS * LIVE_TIME_CONSTANT_S)
             .unwrap_or(0.0),
             live_v: 0.0,
+            image_lines_ended: 0,
             image_lines: Vec::new(),
         }
     }
@@ -195,8 +203,11 @@ impl DriftTracker {
             self.lines += 1;
             if self.imaging {
                 let c = [Half::Forward, Half::Backward].map(|h| self.total_correction(h));
-                self.image_lines.push(c);
+                self.image_lines.push((self.image_lines_ended + 1, c));
             }
+        }
+        if self.imaging {
+            self.image_lines_ended += 1;
         }
         self.sums = [(0.0, 0.0, 0); 2];
     }
@@ -243,18 +254,29 @@ impl DriftTracker {
     /// correction also takes out what the drive was off by when the image began (the
     /// part of a large offset a learning step leaves, and the hysteresis settling
     /// after the prescan's loop), which is not drift and does not last to the next
-    /// frame. Zero with fewer than two image lines folded in.
+    /// frame. The rate is per image line ended (a dropout's line counts, though it
+    /// was not folded in). Zero with fewer than [`MIN_DRIFT_LINES`] image lines
+    /// folded in: on so few the second half is still the frame's start.
     pub fn image_drift(&self, half: Half) -> HalfCorrection {
-        let n = self.image_lines.len();
-        if n < 2 {
-            return HalfCorrection::default();
+        let none = HalfCorrection::default();
+        let n = self.image_lines_ended;
+        let (Some(&(i_end, end)), true) = (
+            self.image_lines.last(),
+            self.image_lines.len() >= MIN_DRIFT_LINES,
+        ) else {
+            return none;
+        };
+        let Some(&(i_mid, then)) = self.image_lines.iter().find(|(i, _)| 2 * i >= n) else {
+            return none;
+        };
+        if i_end <= i_mid {
+            return none;
         }
-        let (h, mid) = (half_index(half), n / 2);
-        let (end, then) = (self.image_lines[n - 1][h], self.image_lines[mid - 1][h]);
-        let per_half = n as f64 / (n - mid) as f64;
+        let h = half_index(half);
+        let over_image = n as f64 / (i_end - i_mid) as f64;
         HalfCorrection {
-            offset_v: per_half * (end.offset_v - then.offset_v),
-            slope_v: per_half * (end.slope_v - then.slope_v),
+            offset_v: over_image * (end[h].offset_v - then[h].offset_v),
+            slope_v: over_image * (end[h].slope_v - then[h].slope_v),
         }
     }
 
@@ -397,6 +419,19 @@ mod tests {
             folded.backward.coefficients,
             vec![50.0 + b.offset_v, -40.0 + b.slope_v, 1.0]
         );
+        // Driven, the folded fit is the fit plus the tracker's own correction's form
+        // (`a + b·u` at each sample's phase), sample for sample.
+        let (before, after) = (fit.drive_line(&line), folded.drive_line(&line));
+        for (k, (x, y)) in before.iter().zip(&after).enumerate() {
+            let (half, j) = line.locate(k);
+            let expected = drifting.image_drift(half).at(line.phase(j));
+            assert!((y - x - expected).abs() < 1e-9, "sample {k}");
+        }
+        // Too few image lines: no drift is taken from them.
+        let mut short = DriftTracker::new(&line, 0.1);
+        short.begin_image();
+        drive(&mut short, &line, MIN_DRIFT_LINES - 1, 0.1, |t| -0.05 * t);
+        assert_eq!(short.image_drift(Half::Forward), HalfCorrection::default());
         // Before the image, nothing is drift.
         let lead_in = DriftTracker::new(&line, 0.1);
         assert_eq!(
