@@ -12,8 +12,9 @@
 //! the image (the lead-in's) are averaged as they come (weight `1/(n + 2)` on the
 //! `n`-th), so an offset left since the prescan is taken out before the image begins;
 //! in the image ([`DriftTracker::begin_image`]) the weight is the line period over
-//! [`DRIFT_TIME_CONSTANT_S`] (at most [`MAX_DRIFT_GAIN`]), so that the image's lines
-//! move by no more than the drift does.
+//! [`DRIFT_TIME_CONSTANT_S`] ([`LIVE_DRIFT_TIME_CONSTANT_S`] on lines also corrected
+//! live; at most [`MAX_DRIFT_GAIN`]), so that the image's lines move by no more than
+//! the drift does.
 //!
 //! On a slow line that alone leaves the scanner's offset wander within the line: a
 //! line-to-line step of the wander (σ·√(2T/τ) for an Ornstein–Uhlenbeck offset) blurs
@@ -38,6 +39,16 @@ pub const MAX_DRIFT_GAIN: f64 = 0.5;
 /// lines, so that it adds a fraction of a nanometre of noise to the image (2 s lost
 /// 0.02 % of an 18 µm range at 10 lines/s to the warm-up, BENCHMARKS.md).
 pub const DRIFT_TIME_CONSTANT_S: f64 = 1.0;
+
+/// The time constant of the integral action across lines on lines that are also
+/// corrected live, s: there the live correction follows the common offset within the
+/// line, and the correction between lines has only what it does not (the slope, the
+/// halves' difference, and taking the live one's share over), which warm-up moves
+/// over minutes. Four seconds average each line's measurement noise over eight lines
+/// at 2 lines/s: with [`DRIFT_TIME_CONSTANT_S`] there the image's noise was 1.06–1.2
+/// nm on a first frame, with this 0.91–0.97 nm (BENCHMARKS.md, "drift tracking on
+/// live lines"). At 0.5 lines/s and slower the gain is [`MAX_DRIFT_GAIN`] either way.
+pub const LIVE_DRIFT_TIME_CONSTANT_S: f64 = 4.0;
 
 /// The time constant of the live correction of the offset within a line, s: the
 /// sensor's noise averaged over this long, against the wander that moves the scanner
@@ -160,7 +171,12 @@ impl DriftTracker {
         let half = self.line.half_samples();
         // A running mean over the first lines (the first line at half weight: it may
         // still settle from the move to the line), then the integral action.
-        let steady = (self.line.period_s() / DRIFT_TIME_CONSTANT_S).min(MAX_DRIFT_GAIN);
+        let time_constant_s = if self.is_live() {
+            LIVE_DRIFT_TIME_CONSTANT_S
+        } else {
+            DRIFT_TIME_CONSTANT_S
+        };
+        let steady = (self.line.period_s() / time_constant_s).min(MAX_DRIFT_GAIN);
         let per_line = if self.imaging {
             steady
         } else {
@@ -529,11 +545,13 @@ mod tests {
         // A scanner 1 % less sensitive than the drive assumes: it needs a slope and an
         // offset per half, c = r·(1/0.099 − 10) V for the reference r = 14.1 ± 9u µm.
         // The live offset alone would chase the triangle within each line; the
-        // correction between lines must learn it, and take it over from the live one.
+        // correction between lines must learn it, and take it over from the live one,
+        // at its time constant on live lines (4 s: a gain of a quarter a line).
         let line = ScanLine::new(100_000.0, 1.0, 14.1, 18.0).unwrap();
         let mut tracker = DriftTracker::new(&line, 0.1);
         tracker.begin_image();
-        let errors = drive(&mut tracker, &line, 40, 0.099, |_| 0.0);
+        let lines = 80;
+        let errors = drive(&mut tracker, &line, lines, 0.099, |_| 0.0);
         let k = 1.0 / 0.099 - 10.0;
         let f = tracker.total_correction(Half::Forward);
         let b = tracker.total_correction(Half::Backward);
@@ -546,7 +564,7 @@ mod tests {
             tracker.live_v()
         );
         // The last line follows to within a nanometre.
-        let last = &errors[39 * line.samples()..];
+        let last = &errors[(lines - 1) * line.samples()..];
         let worst = last.iter().fold(0.0_f64, |m, e| m.max(e.abs()));
         assert!(worst < 1e-3, "worst {worst} µm");
     }
