@@ -457,6 +457,37 @@ mod tests {
     }
 
     #[test]
+    fn in_the_image_a_line_corrects_its_period_over_the_time_constant_and_live_lines_over_four_seconds()
+     {
+        // The scanner reads 1 % short about the line's centre (a slope error of
+        // 0.01·9u µm forward, 0.09/0.1 = 0.9 V of slope at full weight); one image
+        // line corrects it by the alpha-beta's gains, g + g²/(2 − g), with g the line
+        // period over the time constant: 1 s on a 4 lines/s line (no live offset),
+        // 4 s on a 1 line/s line (live).
+        for (rate_hz, time_constant_s, live) in [
+            (4.0, DRIFT_TIME_CONSTANT_S, false),
+            (1.0, LIVE_DRIFT_TIME_CONSTANT_S, true),
+        ] {
+            let line = ScanLine::new(100_000.0, rate_hz, 10.0, 18.0).unwrap();
+            let reference = line.reference_line();
+            let mut t = DriftTracker::new(&line, 0.1);
+            assert_eq!(t.is_live(), live);
+            t.begin_image();
+            for (k, r) in reference.iter().enumerate() {
+                t.push(k, Some(10.0 + 0.99 * (r - 10.0)));
+            }
+            t.end_line();
+            let g = line.period_s() / time_constant_s;
+            let expected = 0.9 * (g + g * g / (2.0 - g));
+            let f = t.correction(Half::Forward);
+            assert!(
+                (f.slope_v - expected).abs() < 0.01 * expected,
+                "{rate_hz} lines/s: {f:?}, expected a slope of {expected} V"
+            );
+        }
+    }
+
+    #[test]
     fn a_known_slope_is_measured_as_a_slope() {
         // The scanner reads 1 % short of the reference about the line's centre: the
         // correction is a slope, with no offset.
