@@ -444,6 +444,10 @@ class FrameView {
 
 let view: FrameView | null = null;
 let watching: { job: string; abort: AbortController } | null = null;
+/** Counts what took the frame panel (a live frame's first line, a stored frame asked
+ * for): an answer that comes after something newer took the panel is not shown, so a
+ * slow GetFrame of an older frame cannot put it back over a newer one. */
+let panelTaken = 0;
 
 /** Axes in µm and the scale bar for a frame of `range_um` around `offset_um` in x and
  * `y_offset_um` in y (line 0, the smallest y, at the top). */
@@ -470,6 +474,7 @@ async function watchFrame(job: string): Promise<void> {
   try {
     for await (const line of scanner.watchFrame({ id: job }, { signal: abort.signal })) {
       if (!view || view.id !== line.frameId) {
+        panelTaken++;
         view = new FrameView(line.frameId, line.traceUm.length, line.lines);
         const st = settingsForm?.current;
         if (st) renderAxes(st.rangeUm ?? 0, st.offsetUm ?? 0, st.yOffsetUm ?? 0, line.traceUm.length, line.lines);
@@ -490,14 +495,16 @@ async function watchFrame(job: string): Promise<void> {
   }
   if (frameId && view?.id === frameId) {
     // The frame is complete (or its job ended): fill any line missed, show the record.
+    const shown = view;
     try {
-      const frame = await scanner.getFrame({ id: frameId, includePixels: view.trace.count() < view.lines });
-      if (frame.traceUm.length) view.fill(frame);
+      const frame = await scanner.getFrame({ id: frameId, includePixels: shown.trace.count() < shown.lines });
+      if (view !== shown) return; // a newer frame has the panel
+      if (frame.traceUm.length) shown.fill(frame);
       showFrameMeta(frame);
     } catch {
       // A cancelled frame is never stored: the panel goes back to the newest stored
       // frame, as when no frame runs.
-      await showNewestStored(frameId);
+      if (view === shown) await showNewestStored(frameId);
     }
   }
 }
@@ -520,8 +527,10 @@ async function showNewestStored(gone: string): Promise<void> {
 
 /** Shows stored frame `id` in the frame panel. */
 async function showStoredFrame(id: string): Promise<void> {
+  const asked = ++panelTaken;
   try {
     const frame = await scanner.getFrame({ id, includePixels: true });
+    if (asked !== panelTaken) return; // something newer took the panel meanwhile
     if (jobRunning(tab.status) && watching) return; // the live frame has the panel
     view = new FrameView(frame.id, frame.pixels, frame.lines);
     view.fill(frame);
