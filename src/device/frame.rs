@@ -302,21 +302,18 @@ impl Device {
     /// minute, over which a scanner just switched on creeps by tens to hundreds of
     /// nanometres, several per cent of a small range, and more than a carried drive's
     /// one learning step may correct (BENCHMARKS.md, "the image's drift carried").
-    /// A folded drive that would leave the amplifier's range is not carried folded
-    /// (its first pass would drive it unchecked).
+    /// A folded drive that fails the refinement's own check (the amplifier's range)
+    /// is not carried folded: its first pass would drive it unchecked.
     fn carry_drift(&mut self, line: &ScanLine, tracker: &DriftTracker, record: &FitRecord) {
-        let (min_v, max_v) = (self.info().drive_min_v, self.info().drive_max_v);
         let Some(mut learned) = self.take_learned() else {
             return;
         };
         if learned.fit == record.fit && learned.correction == record.correction {
             let folded = tracker.folded_into(&learned.fit);
-            let drive = postfit_core::postfit::correction::drive_line(
-                &folded,
-                learned.correction.as_ref(),
-                line,
-            );
-            if drive.iter().all(|v| (min_v..=max_v).contains(v)) {
+            if self
+                .check_refined(line, &folded, learned.correction.as_ref())
+                .is_ok()
+            {
                 learned.fit = folded;
             }
         }

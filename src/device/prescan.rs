@@ -559,8 +559,8 @@ impl Device {
         let (mut fit, mut correction) = match &carried {
             // The drive the last frame kept (with the drift that frame measured over
             // its image folded in): its first pass measures what drift did since,
-            // and corrects its offset and slope. Adding what the last
-            // frame learned to this prescan's fit instead measured worse on both
+            // and corrects its offset and slope. Adding what the last frame
+            // learned to this prescan's fit instead measured worse on both
             // plants, at every range but 18 µm on Bouc–Wen's slowest lines: the
             // prescan's fit changes from frame to frame by more than the drift does
             // (its noisy drive shakes the hysteresis loop, and the scanner comes back
@@ -819,7 +819,7 @@ impl Device {
     }
 
     /// A refined drive must stay within the amplifier's range at every sample.
-    fn check_refined(
+    pub(super) fn check_refined(
         &self,
         line: &ScanLine,
         fit: &Fit,

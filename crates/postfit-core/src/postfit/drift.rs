@@ -276,13 +276,13 @@ impl DriftTracker {
     pub fn image_drift(&self, half: Half) -> HalfCorrection {
         let none = HalfCorrection::default();
         let n = self.image_lines_ended;
-        let (Some(&(i_end, end)), true) = (
-            self.image_lines.last(),
-            self.image_lines.len() >= MIN_DRIFT_LINES,
-        ) else {
+        if self.image_lines.len() < MIN_DRIFT_LINES {
             return none;
-        };
-        let Some(&(i_mid, then)) = self.image_lines.iter().find(|(i, _)| 2 * i >= n) else {
+        }
+        let (Some(&(i_end, end)), Some(&(i_mid, then))) = (
+            self.image_lines.last(),
+            self.image_lines.iter().find(|(i, _)| 2 * i >= n),
+        ) else {
             return none;
         };
         if i_end <= i_mid {
