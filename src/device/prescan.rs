@@ -552,6 +552,10 @@ impl Device {
             .max(1);
         let noise_floor_um =
             prescan.sensor_noise_um / ((kept * smoothing_window(half)) as f64).sqrt();
+        // The noise of one sample of a pass's averaged error.
+        let noise_of = |error: &AveragedCycle| {
+            prescan.sensor_noise_um / (error.cycles_used.max(1) as f64).sqrt()
+        };
         let carried = self
             .take_learned()
             .filter(|l| l.settings.same_line_as(self.settings()));
@@ -634,6 +638,7 @@ impl Device {
                         line,
                         refine_settings.learning_gain,
                         window,
+                        noise_of(&error),
                     )
                     .map_err(|e| Stop::Failed(format!("refinement failed: {e}")))?;
                     self.check_refined(line, &fit, correction.as_ref())
@@ -683,6 +688,7 @@ impl Device {
                 line,
                 refine_settings.learning_gain,
                 window,
+                noise_of(&error),
             )
             .map_err(|e| Stop::Failed(format!("refinement failed: {e}")))?;
             self.check_refined(line, &better, better_correction.as_ref())

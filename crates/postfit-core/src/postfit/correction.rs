@@ -13,7 +13,11 @@
 //! [`correction_window`] samples, at least one resonance period of the scanner (a
 //! window shorter than that lets the learning feed the resonance: it diverges), and
 //! the knots are half a window apart. The sensor's noise, averaged over the learning
-//! cycles and that window, leaves it at a few nm.
+//! cycles and that window, still leaves each knot of a pass's error 5–10 nm off at
+//! 4–10 lines/s (σ = 100 nm), as much as the whole shape left to learn at a range of
+//! 1–2 µm; added as it came, it was frozen into every image line of the frame. So
+//! each step's knots are shrunk by a local Wiener gain ([`shrink_to_signal`]) against
+//! the noise the prescan measured, before they are added.
 
 use serde::{Deserialize, Serialize};
 
@@ -165,6 +169,58 @@ pub fn residual_knots(
     }
 }
 
+/// The variance left of white noise of unit variance after [`smooth_periodic`] twice
+/// with `window` samples: the sum of the squares of the triangular kernel it makes.
+pub fn twice_smoothed_variance(window: usize) -> f64 {
+    let w = window.max(1) as f64;
+    // Σ_{|k|<w} (w − |k|)² / w⁴ = (w² + 2 Σ_{m<w} m²) / w⁴.
+    (w * w + (w - 1.0) * w * (2.0 * w - 1.0) / 3.0) / w.powi(4)
+}
+
+/// Knots on either side of a knot over which [`shrink_to_signal`] measures the step's
+/// power: four smoothing windows (knots are half a window apart), so that about a
+/// dozen independent noise samples make the estimate, yet a turnaround's correction,
+/// a few windows wide, is measured apart from the flat rest of the line.
+pub const SHRINK_REACH_KNOTS: usize = 8;
+
+/// A learning step's sampled part with the sensor's noise shrunk out of it: each knot
+/// is scaled by `max(0, 1 − v / P)` (a local Wiener gain), where `v` is the variance
+/// the sensor's noise gives one knot and `P` the step's mean square over the knots
+/// within [`SHRINK_REACH_KNOTS`] of it.
+///
+/// Where the step is mostly noise (at a small range the shape left to learn is a few
+/// nm, and the noise a knot carries, σ over the square root of the samples it
+/// averages, is 5–10 nm at 4–10 lines/s) it adds little, so the drive does not freeze
+/// one pass's noise into every image line; where the step stands well above the noise
+/// (the turnarounds at fast lines, the first pass's shape at a large range) it adds
+/// nearly all of itself. What a shrunk step leaves, the next pass measures again.
+/// A `knot_variance` that is not positive (no noise known) keeps the step as it is.
+pub fn shrink_to_signal(step: &mut Correction, knot_variance: f64) {
+    if knot_variance.is_nan() || knot_variance <= 0.0 {
+        return;
+    }
+    for half in [&mut step.forward, &mut step.backward] {
+        let n = half.len();
+        let power: Vec<f64> = (0..n)
+            .map(|i| {
+                let (a, b) = (
+                    i.saturating_sub(SHRINK_REACH_KNOTS),
+                    (i + SHRINK_REACH_KNOTS + 1).min(n),
+                );
+                half[a..b].iter().map(|x| x * x).sum::<f64>() / (b - a) as f64
+            })
+            .collect();
+        for (x, p) in half.iter_mut().zip(power) {
+            // A NaN power (a NaN step) leaves the knot NaN: the range check refuses it.
+            *x *= if p > 0.0 {
+                (1.0 - knot_variance / p).max(0.0)
+            } else {
+                1.0
+            };
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -191,5 +247,103 @@ mod tests {
         assert_eq!(correction_window(200_000, 1e5, 5e-4), 3125);
         assert_eq!(knots_for(200_000, 3125), 128);
         assert_eq!(knots_for(100, 100), MIN_KNOTS);
+    }
+
+    /// White noise of σ, smoothed twice by `window` and sampled at `knots` knots
+    /// half a window apart, as [`residual_knots`] samples a learning pass's error.
+    fn noise_knots(seed: u64, sigma: f64, window: usize, knots: usize) -> Vec<f64> {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+        let normal = Normal::new(0.0, sigma).unwrap();
+        let n = knots * window / 2;
+        let x: Vec<f64> = (0..n).map(|_| normal.sample(&mut rng)).collect();
+        let s = smooth_periodic(&smooth_periodic(&x, window), window);
+        (0..knots).map(|i| s[i * window / 2]).collect()
+    }
+
+    fn rms(x: &[f64]) -> f64 {
+        (x.iter().map(|v| v * v).sum::<f64>() / x.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn the_twice_smoothed_variance_is_the_kernels_squared_norm() {
+        // The oracle: smooth a unit impulse twice and sum the squares of what comes out.
+        for window in [1, 2, 3, 7, 50, 3125] {
+            let mut impulse = vec![0.0; 4 * window + 8];
+            impulse[2 * window] = 1.0;
+            let kernel = smooth_periodic(&smooth_periodic(&impulse, window), window);
+            let norm: f64 = kernel.iter().map(|k| k * k).sum();
+            let formula = twice_smoothed_variance(window);
+            assert!(
+                (formula - norm).abs() < 1e-12 * norm.max(1.0),
+                "window {window}: {formula} vs {norm}"
+            );
+        }
+    }
+
+    #[test]
+    fn noise_alone_is_shrunk_out_and_a_turnarounds_correction_is_kept() {
+        let (sigma, window, knots) = (1.0, 50, 128);
+        let v = sigma * sigma * twice_smoothed_variance(window);
+        // Pure noise: over 20 seeds, a third of it is added (a ninth of its power),
+        // at most 60 %.
+        let mut ratios = Vec::new();
+        for seed in 0..20 {
+            let noise = noise_knots(seed, sigma, window, knots);
+            let before = rms(&noise);
+            assert!(
+                (before / v.sqrt() - 1.0).abs() < 0.35,
+                "{before} vs {}",
+                v.sqrt()
+            );
+            let mut step = Correction {
+                forward: noise.clone(),
+                backward: noise_knots(seed + 100, sigma, window, knots),
+            };
+            shrink_to_signal(&mut step, v);
+            let after = rms(&step.forward).max(rms(&step.backward));
+            assert!(after < 0.6 * before, "seed {seed}: {after} of {before}");
+            ratios.push(after / before);
+        }
+        let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
+        assert!(mean < 0.45, "{ratios:?}");
+        // A turnaround's correction 10 noise σ high and a few windows wide, on the
+        // same noise: it is kept to within 5 %, while the flat rest is shrunk to a
+        // third, as noise alone.
+        let bump = |i: usize| 10.0 * v.sqrt() * (-((i as f64 - 6.0) / 4.0).powi(2)).exp();
+        let noise = noise_knots(7, sigma, window, knots);
+        let mut step = Correction {
+            forward: (0..knots).map(|i| bump(i) + noise[i]).collect(),
+            backward: (0..knots).map(bump).collect(),
+        };
+        let clean = step.backward.clone();
+        shrink_to_signal(&mut step, v);
+        let kept_peak = step.forward[6] / bump(6);
+        assert!(
+            (kept_peak - 1.0).abs() < 0.05 + noise[6].abs() / bump(6),
+            "{kept_peak}"
+        );
+        assert!(
+            rms(&step.forward[40..]) < 0.5 * rms(&noise[40..]),
+            "flat part: {} of {}",
+            rms(&step.forward[40..]),
+            rms(&noise[40..])
+        );
+        // Without noise, the same correction is kept within 10 %, knot for knot, where
+        // it stands above the noise (it is measured against its neighbours' power).
+        for (i, (a, b)) in step.backward.iter().zip(&clean).enumerate() {
+            if b.abs() > 3.0 * v.sqrt() {
+                assert!((a / b - 1.0).abs() < 0.1, "knot {i}: {a} vs {b}");
+            }
+        }
+        // No noise known: the step is kept as it is.
+        let mut same = Correction {
+            forward: noise.clone(),
+            backward: noise.clone(),
+        };
+        shrink_to_signal(&mut same, 0.0);
+        shrink_to_signal(&mut same, f64::NAN);
+        assert_eq!(same.forward, noise);
     }
 }

@@ -15,7 +15,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::correction::{Correction, knots_for, residual_knots};
+use super::correction::{
+    Correction, knots_for, residual_knots, shrink_to_signal, twice_smoothed_variance,
+};
 use super::fit::{Fit, FitBasis, FitError};
 use super::prescan::AveragedCycle;
 use crate::control::{Half, ScanLine};
@@ -101,8 +103,11 @@ pub fn refine(
 
 /// One learning step of the whole drive: the polynomials corrected as [`refine`]
 /// does, and what they could not take up of the smoothed error added to the sampled
-/// correction ([`super::correction`]), which starts from zero when there is none.
-/// A `window` of 0 samples keeps the correction as it is.
+/// correction ([`super::correction`]), which starts from zero when there is none,
+/// with the sensor's noise shrunk out of it ([`shrink_to_signal`]): `noise_um` is
+/// the noise of one sample of `error_um` (the sensor's σ over the square root of the
+/// cycles averaged; 0 when none is known). A `window` of 0 samples keeps the
+/// correction as it is.
 ///
 /// # Errors
 /// As [`refine`].
@@ -113,6 +118,7 @@ pub fn refine_drive(
     line: &ScanLine,
     learning_gain: f64,
     window: usize,
+    noise_um: f64,
 ) -> Result<(Fit, Option<Correction>), FitError> {
     let better = refine(basis, fit, error_um, line.range_um(), learning_gain)?;
     if window == 0 {
@@ -133,7 +139,13 @@ pub fn refine_drive(
         || knots_for(line.half_samples(), window),
         |c| c.forward.len(),
     );
-    let step = residual_knots(&scaled, &change, line, window, knots);
+    let mut step = residual_knots(&scaled, &change, line, window, knots);
+    // The noise of one knot: the error's per-sample noise, scaled and smoothed as
+    // the step was.
+    shrink_to_signal(
+        &mut step,
+        (gain * noise_um).powi(2) * twice_smoothed_variance(window),
+    );
     let mut next = correction
         .cloned()
         .unwrap_or_else(|| Correction::zero(knots));
@@ -381,8 +393,8 @@ mod tests {
                     backward: e[half..].to_vec(),
                     cycles_used: 1,
                 };
-                (f, c) =
-                    refine_drive(&basis, (&f, c.as_ref()), &error, &line, 1.0, window).unwrap();
+                (f, c) = refine_drive(&basis, (&f, c.as_ref()), &error, &line, 1.0, window, 0.0)
+                    .unwrap();
             }
             let table = crate::postfit::correction::drive_line(&f, c.as_ref(), &line);
             let rms = (table
@@ -408,6 +420,89 @@ mod tests {
             with_correction < 0.1 * polynomial_only,
             "{with_correction} V RMS vs {polynomial_only}"
         );
+    }
+
+    #[test]
+    fn the_sensors_noise_is_kept_out_of_the_learned_drive() {
+        // The scanner of the test above, x = 0.1·v − 1, over 1 µm at 10 lines/s, with
+        // a 30 nm bump after each turnaround to learn, read through a sensor of σ =
+        // 100 nm (the simulated one's): each pass's error carries σ/√78 ≈ 9 nm of
+        // noise per knot after smoothing, as large as the shape left to learn. The
+        // oracle is the known inverse: the drive learned with the noise shrunk out is
+        // nearer to it than one that adds each pass's noise as it comes.
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let line = ScanLine::new(100_000.0, 10.0, 10.0, 1.0).unwrap(); // 10 000 samples
+        let basis = FitBasis::for_line(&line);
+        let half = line.half_samples();
+        let window = crate::postfit::correction::correction_window(half, 100_000.0, 5e-4);
+        assert_eq!(window, 78);
+        let bump = |u: f64| 0.03 * (-((u + 0.9) / 0.05).powi(2)).exp();
+        let wanted = |k: usize| {
+            let (h, j) = line.locate(k);
+            let u = line.phase(j);
+            line.reference_at(h, u) + bump(u)
+        };
+        let inverse: Vec<f64> = (0..line.samples())
+            .map(|k| 10.0 * (wanted(k) + 1.0))
+            .collect();
+        let fit = Fit {
+            forward: Polynomial {
+                coefficients: vec![110.0, 5.0, 0.0, 0.0, 0.0, 0.0],
+            },
+            backward: Polynomial {
+                coefficients: vec![110.0, -5.0, 0.0, 0.0, 0.0, 0.0],
+            },
+            continuous: false,
+        };
+        let sigma = 0.1;
+        // `sigma` read, `noise_um` told to the learning.
+        let run = |sigma: f64, noise_um: f64, seed: u64| {
+            let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+            let normal = Normal::new(0.0, sigma).unwrap();
+            let (mut f, mut c) = (fit.clone(), None);
+            for _ in 0..6 {
+                let table = crate::postfit::correction::drive_line(&f, c.as_ref(), &line);
+                let e: Vec<f64> = (0..line.samples())
+                    .map(|k| wanted(k) - (0.1 * table[k] - 1.0) + normal.sample(&mut rng))
+                    .collect();
+                let error = AveragedCycle {
+                    forward: e[..half].to_vec(),
+                    backward: e[half..].to_vec(),
+                    cycles_used: 1,
+                };
+                (f, c) = refine_drive(
+                    &basis,
+                    (&f, c.as_ref()),
+                    &error,
+                    &line,
+                    1.0,
+                    window,
+                    noise_um,
+                )
+                .unwrap();
+            }
+            let table = crate::postfit::correction::drive_line(&f, c.as_ref(), &line);
+            // The position error the drive leaves, µm RMS.
+            (table
+                .iter()
+                .zip(&inverse)
+                .map(|(a, b)| (0.1 * (a - b)).powi(2))
+                .sum::<f64>()
+                / table.len() as f64)
+                .sqrt()
+        };
+        // Without noise, the bump is learned whole (the shrinking told of 1 nm).
+        let clean = run(0.0, 0.001, 1);
+        assert!(clean < 1e-4, "{clean} µm");
+        // Measured: 8.4–10.1 nm added as it comes, 4.6–5.9 nm shrunk.
+        for seed in 1..=4 {
+            let (noisy, shrunk) = (run(sigma, 0.0, seed), run(sigma, sigma, seed));
+            assert!(
+                shrunk < 0.7 * noisy,
+                "seed {seed}: {shrunk} µm vs {noisy} µm"
+            );
+        }
     }
 
     #[test]
