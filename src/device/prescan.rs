@@ -29,6 +29,7 @@ use super::{FitRecord, FitSource, PrescanCheck, PrescanFailed, PrescanRecord, Sc
 use crate::records::{Refinement, RefinementStop};
 use postfit_core::control::{Pid, PidGains, ScanLine};
 use postfit_core::postfit::correction::correction_window;
+use postfit_core::postfit::drift::corrects_live;
 use postfit_core::postfit::refine::refine_drive;
 use postfit_core::postfit::tracking::{
     K_FLOOR, allowed_um, smooth_periodic, smoothed_rms_um, smoothing_window, split_affine,
@@ -51,13 +52,45 @@ const PASS_MIN_SPAN_FRACTION: f64 = crate::acquisition::monitor::MIN_SPAN_FRACTI
 /// again, when its shape holds ([`CARRY_TOLERANCE`]): what drift moves between frames
 /// is mostly an offset and a span, tens to hundreds of nanometres on a scanner just
 /// switched on (creep), which at 1 µm is several per cent of the range. A drive off by
-/// more than this is not drifted but lost, and is learned pass by pass. One step
-/// leaves part of a large offset (the loop's response to an offset is not the fit's
-/// average slope), which the lead-in's drift tracking takes out. A limit of 25 % met
-/// the 2 % overhead everywhere but could not bring back a scanner drifted for 30
-/// minutes; 1 % refined most small ranges pass by pass (BENCHMARKS.md, "a faster
-/// approach, the carried drive learning in one pass").
+/// more than this (and than [`CARRY_DRIFT_TRACKED_UM`] where the drift is tracked) is
+/// not drifted but lost, and is learned pass by pass. One step leaves part of a large
+/// offset (the loop's response to an offset is not the fit's average slope), which
+/// the lead-in's drift tracking takes out. A limit of 25 % met the 2 % overhead
+/// everywhere but could not bring back a scanner drifted for 30 minutes; 1 % refined
+/// most small ranges pass by pass (BENCHMARKS.md, "a faster approach, the carried
+/// drive learning in one pass").
 const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
+
+/// Drift between frames is nanometres, not a part of the range: a minute-long frame
+/// at slow lines warms up and creeps by 20–180 nm at any range, 4–36 % of 0.5 µm. Where
+/// the frame's drift is tracked, a carried pass off by up to this much, µm, is also
+/// corrected in one step: what the step leaves of the offset, the lead-in's tracking
+/// takes out. With this and [`CARRY_DRIFT_LIVE_UM`], 8 of the 9 second frames that 3 %
+/// alone refined on for 2–6 passes (Bouc–Wen, 0.5–2 µm) and all 13 on
+/// Prandtl–Ishlinskii hold in one pass (1.97 % of a frame), at an RMS error within
+/// 0.1–2 nm of before; 50 nm left 2 and 8; 200 nm on every line made 0.5 µm at 40
+/// lines/s 44 → 64 nm, where the tracker's gain is 0.025 a line (BENCHMARKS.md, "the
+/// sensor's noise kept out of the learned drive").
+const CARRY_DRIFT_TRACKED_UM: f64 = 0.1;
+
+/// [`CARRY_DRIFT_TRACKED_UM`] on lines also corrected live (2 lines/s and slower),
+/// µm: the live loop takes out what the step left of the common offset within an
+/// eighth of a second. It held the Prandtl–Ishlinskii plant's 2–5 µm frames at
+/// 0.25–1 lines/s, whose creep moved them by 120–180 nm, in one pass (2.5 → 3.8 nm
+/// RMS at worst, within the 5 nm asked).
+const CARRY_DRIFT_LIVE_UM: f64 = 0.2;
+
+/// The largest error of a carried drive's pass, µm, that one learning step corrects
+/// ([`CARRY_AFFINE_MAX_FRACTION`] of the range, or the drift allowance where the
+/// frame's drift is `tracked`, larger on lines also corrected `live`).
+fn carried_step_below_um(range_um: f64, tracked: bool, live: bool) -> f64 {
+    let drift_um = match (tracked, live) {
+        (false, _) => 0.0,
+        (true, false) => CARRY_DRIFT_TRACKED_UM,
+        (true, true) => CARRY_DRIFT_LIVE_UM,
+    };
+    (CARRY_AFFINE_MAX_FRACTION * range_um).max(drift_um)
+}
 
 /// A carried correction holds when its first pass measures, offset and slope left
 /// out, at most this many times what the previous frame's refinement ended at (plus
@@ -560,6 +593,9 @@ impl Device {
             .take_learned()
             .filter(|l| l.settings.same_line_as(self.settings()));
         let last_shape_um = carried.as_ref().map_or(f64::NAN, |l| l.final_shape_um);
+        let tracked = self.settings().track_drift && self.settings().monitor_sensor;
+        let step_below_um =
+            carried_step_below_um(line.range_um(), tracked, tracked && corrects_live(line));
         let (mut fit, mut correction) = match &carried {
             // The drive the last frame kept (with the drift that frame measured over
             // its image folded in): its first pass measures what drift did since,
@@ -626,7 +662,7 @@ impl Device {
                     (fit, correction) = (fit0.clone(), None);
                     continue;
                 }
-                if error_um <= CARRY_AFFINE_MAX_FRACTION * line.range_um() {
+                if error_um <= step_below_um {
                     // It holds: one learning step from this pass corrects what drift
                     // moved since the last frame (its offset and slope) and goes on
                     // learning its shape, frame by frame; the lead-in's drift
@@ -975,5 +1011,21 @@ mod tests {
         // No last shape known: only the range's allowance.
         let below = carried_holds_below_um(f64::NAN, 0.0012, 18.0);
         assert!((below - 0.018).abs() < 1e-12, "{below}");
+    }
+
+    #[test]
+    fn a_carried_pass_is_corrected_in_one_step_within_3_per_cent_or_the_drift_allowance() {
+        // 18 µm: 3 % of the range (540 nm) rules, tracked or not.
+        for (tracked, live) in [(false, false), (true, false), (true, true)] {
+            let below = carried_step_below_um(18.0, tracked, live);
+            assert!((below - 0.54).abs() < 1e-12, "{below}");
+        }
+        // 0.5 µm: 15 nm untracked; 100 nm tracked; 200 nm tracked and live.
+        assert!((carried_step_below_um(0.5, false, false) - 0.015).abs() < 1e-12);
+        assert!((carried_step_below_um(0.5, false, true) - 0.015).abs() < 1e-12);
+        assert!((carried_step_below_um(0.5, true, false) - 0.1).abs() < 1e-12);
+        assert!((carried_step_below_um(0.5, true, true) - 0.2).abs() < 1e-12);
+        // 5 µm, live: 200 nm is above 3 % (150 nm).
+        assert!((carried_step_below_um(5.0, true, true) - 0.2).abs() < 1e-12);
     }
 }

@@ -65,6 +65,12 @@ pub const LIVE_MIN_PERIODS: f64 = 4.0;
 /// taken.
 pub const MIN_DRIFT_LINES: usize = 4;
 
+/// Whether a tracker of `line` also corrects the common offset live, within the line:
+/// lines of at least [`LIVE_MIN_PERIODS`] × [`LIVE_TIME_CONSTANT_S`].
+pub fn corrects_live(line: &ScanLine) -> bool {
+    line.period_s() >= LIVE_MIN_PERIODS * LIVE_TIME_CONSTANT_S
+}
+
 /// The per-half offset and slope of a drive correction, V: `a + b·u`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct HalfCorrection {
@@ -136,7 +142,7 @@ impl DriftTracker {
             live_gain: Some(
                 1.0 / (line.sample_rate_hz() * LIVE_TIME_CONSTANT_S * sensitivity_um_per_v),
             )
-            .filter(|g| g.is_finite() && line.period_s() >= LIVE_MIN_PERIODS * LIVE_TIME_CONSTANT_S)
+            .filter(|g| g.is_finite() && corrects_live(line))
             .unwrap_or(0.0),
             live_v: 0.0,
             image_lines_ended: 0,
