@@ -55,7 +55,7 @@ const PASS_MIN_SPAN_FRACTION: f64 = crate::acquisition::monitor::MIN_SPAN_FRACTI
 /// more than this (and than [`CARRY_DRIFT_TRACKED_UM`] where the drift is tracked) is
 /// not drifted but lost, and is learned pass by pass. One step leaves part of a large
 /// offset (the loop's response to an offset is not the fit's average slope), which
-/// the lead-in's drift tracking takes out. A limit of 25 % met the 2 % overhead
+/// the frame's drift tracking takes out, where it runs. A limit of 25 % met the 2 % overhead
 /// everywhere but could not bring back a scanner drifted for 30 minutes; 1 % refined
 /// most small ranges pass by pass (BENCHMARKS.md, "a faster approach, the carried
 /// drive learning in one pass").
@@ -63,14 +63,16 @@ const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
 
 /// Drift between frames is nanometres, not a part of the range: a minute-long frame
 /// at slow lines warms up and creeps by 20–180 nm at any range, 4–36 % of 0.5 µm. Where
-/// the frame's drift is tracked, a carried pass off by up to this much, µm, is also
-/// corrected in one step: what the step leaves of the offset, the lead-in's tracking
-/// takes out. With this and [`CARRY_DRIFT_LIVE_UM`], 8 of the 9 second frames that 3 %
-/// alone refined on for 2–6 passes (Bouc–Wen, 0.5–2 µm) and all 13 on
-/// Prandtl–Ishlinskii hold in one pass (1.97 % of a frame), at an RMS error within
-/// 0.1–2 nm of before; 50 nm left 2 and 8; 200 nm on every line made 0.5 µm at 40
-/// lines/s 44 → 64 nm, where the tracker's gain is 0.025 a line (BENCHMARKS.md, "the
-/// sensor's noise kept out of the learned drive").
+/// the frame's drift is tracked (`track_drift` and `monitor_sensor`, with a lead-in), a
+/// carried pass off by up to this much, µm, is also corrected in one step: what the
+/// step leaves of the offset, the tracking takes out, two thirds of it over the
+/// default 2 lead-in lines and the rest in the image's first lines. Of the second
+/// frames that 3 % alone refined on for 2–8 passes (after 562b2c3, the noise
+/// shrinkage), this and [`CARRY_DRIFT_LIVE_UM`] hold 8 of 9 on Bouc–Wen (0.5–2 µm)
+/// and all 13 on Prandtl–Ishlinskii (0.5–5 µm) in one pass (1.97 % of a frame), each
+/// within 2 nm RMS of before; 50 nm on every line left 2 and 8 refined on; 200 nm on
+/// every line made 0.5 µm at 40 lines/s 44 → 64 nm, where the tracker's gain is 0.025
+/// a line (BENCHMARKS.md, "the sensor's noise kept out of the learned drive").
 const CARRY_DRIFT_TRACKED_UM: f64 = 0.1;
 
 /// [`CARRY_DRIFT_TRACKED_UM`] on lines also corrected live (2 lines/s and slower),
@@ -593,7 +595,14 @@ impl Device {
             .take_learned()
             .filter(|l| l.settings.same_line_as(self.settings()));
         let last_shape_um = carried.as_ref().map_or(f64::NAN, |l| l.final_shape_um);
-        let tracked = self.settings().track_drift && self.settings().monitor_sensor;
+        // Whether the frame will track its drift from its lead-in on (what a one-step
+        // correction of a large offset leaves, its tracking takes out). A later frame
+        // that falls back to this fit unmonitored (`use_last_good_fit` after a failed
+        // prescan) drives it untracked, what the step left included, as it does any
+        // drift since; its warning says the lines were not monitored.
+        let tracked = self.settings().track_drift
+            && self.settings().monitor_sensor
+            && self.settings().lead_in_cycles > 0;
         let step_below_um =
             carried_step_below_um(line.range_um(), tracked, tracked && corrects_live(line));
         let (mut fit, mut correction) = match &carried {
@@ -665,8 +674,8 @@ impl Device {
                 if error_um <= step_below_um {
                     // It holds: one learning step from this pass corrects what drift
                     // moved since the last frame (its offset and slope) and goes on
-                    // learning its shape, frame by frame; the lead-in's drift
-                    // tracking takes out what the step left.
+                    // learning its shape, frame by frame; the frame's drift
+                    // tracking takes out what the step left of a large offset.
                     (fit, correction) = refine_drive(
                         &basis,
                         (&fit, correction.as_ref()),

@@ -38,9 +38,9 @@ pub struct DeviceInfo {
     pub gain_um_per_v: f64,
     /// −3 dB bandwidth of the displacement sensor, Hz; 0 when unknown.
     pub sensor_bandwidth_hz: f64,
-    /// Fewest samples [`Scanner::transfer`] accepts in one call.
+    /// Fewest samples [`Scanner::submit`] accepts in one block.
     pub min_block_samples: usize,
-    /// Most samples [`Scanner::transfer`] accepts in one call.
+    /// Most samples [`Scanner::submit`] accepts in one block.
     pub max_block_samples: usize,
     /// Whether the reading of sample `n` is back before sample `n + 1` must be
     /// written, at the sample rate: the host can close a loop through the backend one

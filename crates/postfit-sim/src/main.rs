@@ -7,28 +7,28 @@
 //!   off) and writes the motion, so a waveform can be tried before it meets hardware.
 //! - `postfit-sim load` starts the real daemon on loopback and measures frames under
 //!   200 `WatchStatus` streams and a stalled client, and `GetStatus` latency at
-//!   1 000 requests/s ([`crate::load`]).
+//!   1 000 requests/s ([`crate::load`](mod@crate::load)).
 //! - `postfit-sim slow-disk` starts the real daemon on loopback with every `fsync`
 //!   slowed and reports the device thread's lateness across a frame save
-//!   ([`crate::slow_disk`]).
+//!   ([`crate::slow_disk`](mod@crate::slow_disk)).
 //! - `postfit-sim probe` plays an adversary against a running daemon on loopback
 //!   (answers with pixels never read, idle connections, the largest frame) and
-//!   reports what it answered and its memory ([`crate::probe`]).
+//!   reports what it answered and its memory ([`crate::probe`](mod@crate::probe)).
 //! - `postfit-sim fig5` takes the paper's Fig. 5 through the daemon: one frame of the
-//!   same grating in each drive mode, side by side, with their figures ([`crate::fig5`]).
+//!   same grating in each drive mode, side by side, with their figures ([`crate::fig5`](mod@crate::fig5)).
 //! - `postfit-sim envelope` maps the scheme's operating envelope through the daemon: a
 //!   grid of frames over line rate × range in each drive mode, two frames a cell on a
 //!   fresh daemon (virtual clock), written as JSON, CSV and heat maps
-//!   ([`crate::envelope`]).
+//!   ([`crate::envelope`](mod@crate::envelope)).
 //!
 //! | module | owns |
 //! |---|---|
 //! | [`report`] | the comparison as rows, its timing, and the paper's figures as PNGs |
-//! | [`load`] | the load benchmark against the in-process daemon |
-//! | [`slow_disk`] | the device's lateness across a slowed frame save |
-//! | [`probe`] | an adversary against a running daemon, and the daemon's memory |
-//! | [`fig5`] | Fig. 5 through the daemon: the three drive modes side by side |
-//! | [`envelope`] | the grid of frames over rate × range × mode through the daemon, its files and heat maps |
+//! | [`load`](mod@load) | the load benchmark against the in-process daemon |
+//! | [`slow_disk`](mod@slow_disk) | the device's lateness across a slowed frame save |
+//! | [`probe`](mod@probe) | an adversary against a running daemon, and the daemon's memory |
+//! | [`fig5`](mod@fig5) | Fig. 5 through the daemon: the three drive modes side by side |
+//! | [`envelope`](mod@envelope) | the grid of frames over rate × range × mode through the daemon, its files and heat maps |
 //!
 //! `compare`, `plant`, `params` and `refine-sweep` use only `postfit-core`; `load`,
 //! `slow-disk`, `fig5` and `envelope` run the daemon (`postfit`) and talk to it through

@@ -1,5 +1,5 @@
 //! The command line of `postfitctl`, as clap derive types: parsed once in
-//! [`super::run`], then dispatched by [`super::commands`].
+//! [`crate::commands::run`], which dispatches it.
 
 use std::path::PathBuf;
 

@@ -178,9 +178,10 @@ pub fn twice_smoothed_variance(window: usize) -> f64 {
 }
 
 /// Knots on either side of a knot over which [`shrink_to_signal`] measures the step's
-/// power: four smoothing windows (knots are half a window apart), so that about a
-/// dozen independent noise samples make the estimate, yet a turnaround's correction,
-/// a few windows wide, is measured apart from the flat rest of the line.
+/// power: four smoothing windows (knots are half a window apart), so that about eight
+/// independent noise samples make the estimate (half as many at a half's ends, where
+/// the reach is one-sided), yet a turnaround's correction, a few windows wide, is
+/// measured apart from the flat rest of the line.
 pub const SHRINK_REACH_KNOTS: usize = 8;
 
 /// A learning step's sampled part with the sensor's noise shrunk out of it: each knot
@@ -189,11 +190,24 @@ pub const SHRINK_REACH_KNOTS: usize = 8;
 /// within [`SHRINK_REACH_KNOTS`] of it.
 ///
 /// Where the step is mostly noise (at a small range the shape left to learn is a few
-/// nm, and the noise a knot carries, σ over the square root of the samples it
-/// averages, is 5–10 nm at 4–10 lines/s) it adds little, so the drive does not freeze
-/// one pass's noise into every image line; where the step stands well above the noise
+/// nm, and the noise a knot carries, σ/√(1.5 × window) after the double smoothing,
+/// is 5–10 nm at 4–10 lines/s) it adds little, so the drive does not freeze one
+/// pass's noise into every image line; where the step stands well above the noise
 /// (the turnarounds at fast lines, the first pass's shape at a large range) it adds
-/// nearly all of itself. What a shrunk step leaves, the next pass measures again.
+/// nearly all of itself. What a shrunk step leaves, the next pass measures again; the
+/// noise a step lets through is measured again below the noise too and mostly shrunk
+/// again, so over many steps (frame after carried frame) it settles at about 0.6 of
+/// one pass's, where a step that added everything leaves one whole pass's.
+///
+/// `v` is taken as the smoothed noise's variance, [`twice_smoothed_variance`]; the
+/// knots of [`residual_knots`] also have the polynomial step subtracted, fitted from
+/// the same noise, which leaves them 0.85–0.92 v mid-line and 0.4–0.7 v on the few
+/// knots next to a turnaround (order 5, 10 and 40 lines/s), and 1.1–1.5 v on the
+/// turnaround's own knot, whose smoothing reaches across into the other half: next
+/// to a turnaround the step is shrunk somewhat more than the Wiener gain would, and
+/// learned over more passes. An exact `v` per knot (from the basis's `Q` and the
+/// continuity constraint) is left undone. It assumes the
+/// sensor's noise is white, as the prescan's estimate of σ does.
 /// A `knot_variance` that is not positive (no noise known) keeps the step as it is.
 pub fn shrink_to_signal(step: &mut Correction, knot_variance: f64) {
     if knot_variance.is_nan() || knot_variance <= 0.0 {
@@ -211,7 +225,8 @@ pub fn shrink_to_signal(step: &mut Correction, knot_variance: f64) {
             })
             .collect();
         for (x, p) in half.iter_mut().zip(power) {
-            // A NaN power (a NaN step) leaves the knot NaN: the range check refuses it.
+            // A NaN step leaves a NaN power over its reach, and those knots unshrunk:
+            // the drive's range check refuses the NaN.
             *x *= if p > 0.0 {
                 (1.0 - knot_variance / p).max(0.0)
             } else {
@@ -345,5 +360,42 @@ mod tests {
         shrink_to_signal(&mut same, 0.0);
         shrink_to_signal(&mut same, f64::NAN);
         assert_eq!(same.forward, noise);
+    }
+
+    #[test]
+    fn noise_let_through_settles_below_one_pass_of_it_over_many_steps() {
+        // A scanner that needs no correction, learned step after step (frame after
+        // frame, carried): each pass measures what the correction has become plus
+        // fresh noise, and the shrunk step adds it. What a step lets through is
+        // measured again below the noise and mostly shrunk again, so it walks up
+        // over the steps; it settles below a whole pass's noise, which a step that
+        // added everything would leave (measured, the larger half: 0.46 σ_k after one
+        // step, 0.45–0.74 over 40 steps, 0.57 on average).
+        let (sigma, window, knots) = (1.0, 50, 128);
+        let v = sigma * sigma * twice_smoothed_variance(window);
+        let mut c = Correction::zero(knots);
+        let mut levels = Vec::new();
+        for step in 0..40 {
+            let measured = |c: &[f64], seed: u64| -> Vec<f64> {
+                let noise = noise_knots(seed, sigma, window, knots);
+                c.iter().zip(noise).map(|(c, n)| -c + n).collect()
+            };
+            let mut d = Correction {
+                forward: measured(&c.forward, 1000 + step),
+                backward: measured(&c.backward, 2000 + step),
+            };
+            shrink_to_signal(&mut d, v);
+            for (c, d) in c.forward.iter_mut().zip(&d.forward) {
+                *c += d;
+            }
+            for (c, d) in c.backward.iter_mut().zip(&d.backward) {
+                *c += d;
+            }
+            levels.push(rms(&c.forward).max(rms(&c.backward)) / v.sqrt());
+        }
+        assert!(levels[0] < 0.6, "{levels:?}");
+        assert!(levels.iter().all(|l| *l < 0.8), "{levels:?}");
+        let settled = levels[10..].iter().sum::<f64>() / 30.0;
+        assert!(settled < 0.65, "{levels:?}");
     }
 }

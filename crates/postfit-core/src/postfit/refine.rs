@@ -6,8 +6,12 @@
 //! fitted drive open-loop with the sensor on for a few line periods, averages the
 //! position error `e = reference − measured` phase by phase (sensor noise averages
 //! out), and adds `gain · e` to the drive — projected onto the same polynomial basis,
-//! order and continuity as the fit, so the correction is as smooth as the fit and the
-//! sensor's noise never reaches the imaging drive.
+//! order and continuity as the fit, so the correction is as smooth as the fit — and
+//! keeps what the polynomials cannot take up as a sampled correction
+//! ([`super::correction`]), shrunk against the sensor's noise. The sensor's noise
+//! reaches the imaging drive only as the little of it one step keeps: the
+//! polynomial step's, σ·√((order + 1) / half) (3.5 nm at 10 lines/s, not shrunk), and
+//! what the shrinkage lets through of the sampled step's.
 //!
 //! The gain is `learning_gain / s`, where `s` (µm/V) is the fit's average slope: the
 //! scan range over the forward drive's span. Since the local slope of a hysteretic
@@ -425,11 +429,13 @@ mod tests {
     #[test]
     fn the_sensors_noise_is_kept_out_of_the_learned_drive() {
         // The scanner of the test above, x = 0.1·v − 1, over 1 µm at 10 lines/s, with
-        // a 30 nm bump after each turnaround to learn, read through a sensor of σ =
-        // 100 nm (the simulated one's): each pass's error carries σ/√78 ≈ 9 nm of
-        // noise per knot after smoothing, as large as the shape left to learn. The
-        // oracle is the known inverse: the drive learned with the noise shrunk out is
-        // nearer to it than one that adds each pass's noise as it comes.
+        // a 60 nm bump after each turnaround to learn (the polynomials leave 15 nm
+        // of it), read through a sensor of σ = 100 nm (the simulated one's): each
+        // pass's error carries σ/√(1.5 × 78) ≈ 9 nm of noise per knot after the
+        // smoothing. The oracle is the known inverse: the drive learned with the noise
+        // shrunk out is nearer to it than one that adds each pass's noise as it comes,
+        // and than the polynomials alone (which take in no knot's noise, and leave the
+        // bump).
         use rand::SeedableRng;
         use rand_distr::{Distribution, Normal};
         let line = ScanLine::new(100_000.0, 10.0, 10.0, 1.0).unwrap(); // 10 000 samples
@@ -437,7 +443,7 @@ mod tests {
         let half = line.half_samples();
         let window = crate::postfit::correction::correction_window(half, 100_000.0, 5e-4);
         assert_eq!(window, 78);
-        let bump = |u: f64| 0.03 * (-((u + 0.9) / 0.05).powi(2)).exp();
+        let bump = |u: f64| 0.06 * (-((u + 0.9) / 0.05).powi(2)).exp();
         let wanted = |k: usize| {
             let (h, j) = line.locate(k);
             let u = line.phase(j);
@@ -457,7 +463,7 @@ mod tests {
         };
         let sigma = 0.1;
         // `sigma` read, `noise_um` told to the learning.
-        let run = |sigma: f64, noise_um: f64, seed: u64| {
+        let run = |sigma: f64, noise_um: f64, window: usize, seed: u64| {
             let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
             let normal = Normal::new(0.0, sigma).unwrap();
             let (mut f, mut c) = (fit.clone(), None);
@@ -493,14 +499,17 @@ mod tests {
                 .sqrt()
         };
         // Without noise, the bump is learned whole (the shrinking told of 1 nm).
-        let clean = run(0.0, 0.001, 1);
+        let clean = run(0.0, 0.001, window, 1);
         assert!(clean < 1e-4, "{clean} µm");
-        // Measured: 8.4–10.1 nm added as it comes, 4.6–5.9 nm shrunk.
+        // Measured: 8.3–10.0 nm with each pass's noise added whole, 7.8–8.5 nm with
+        // the polynomials alone, 4.6–5.8 nm shrunk.
         for seed in 1..=4 {
-            let (noisy, shrunk) = (run(sigma, 0.0, seed), run(sigma, sigma, seed));
+            let noisy = run(sigma, 0.0, window, seed);
+            let polynomials = run(sigma, sigma, 0, seed);
+            let shrunk = run(sigma, sigma, window, seed);
             assert!(
-                shrunk < 0.7 * noisy,
-                "seed {seed}: {shrunk} µm vs {noisy} µm"
+                shrunk < 0.75 * noisy.min(polynomials),
+                "seed {seed}: {shrunk} µm shrunk, {noisy} µm added whole, {polynomials} µm polynomials alone"
             );
         }
     }
