@@ -55,10 +55,10 @@ const PASS_MIN_SPAN_FRACTION: f64 = crate::acquisition::monitor::MIN_SPAN_FRACTI
 /// more than this (and than [`CARRY_DRIFT_TRACKED_UM`] where the drift is tracked) is
 /// not drifted but lost, and is learned pass by pass. One step leaves part of a large
 /// offset (the loop's response to an offset is not the fit's average slope), which
-/// the frame's drift tracking takes out, where it runs. A limit of 25 % met the 2 % overhead
-/// everywhere but could not bring back a scanner drifted for 30 minutes; 1 % refined
-/// most small ranges pass by pass (BENCHMARKS.md, "a faster approach, the carried
-/// drive learning in one pass").
+/// the frame's drift tracking takes out, where it runs. A limit of 25 % met the 2 %
+/// overhead everywhere but could not bring back a scanner drifted for 30 minutes; 1 %
+/// refined most small ranges pass by pass (BENCHMARKS.md, "a faster approach, the
+/// carried drive learning in one pass").
 const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
 
 /// Drift between frames is nanometres, not a part of the range: a minute-long frame

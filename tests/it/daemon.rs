@@ -1379,3 +1379,58 @@ async fn run_on(
     ready_rx.await.unwrap();
     (daemon, addr, shutdown)
 }
+
+/// Two frames of one 0.5 µm line at 2 lines/s; the second's refinement record.
+async fn second_frames_refinement(track_drift: bool) -> pb::Refinement {
+    let d = TestDaemon::start(move |raw| {
+        raw.scan.pixels = 32;
+        raw.scan.lines = 16;
+        raw.scan.range_um = 0.5;
+        raw.scan.line_rate_hz = 2.0;
+        raw.scan.track_drift = track_drift;
+    })
+    .await;
+    let mut c = d.scanner().await;
+    frame(&mut c).await;
+    let second = frame(&mut c).await;
+    d.stop().await;
+    second
+        .fit
+        .expect("a postfit frame has its fit")
+        .refinement
+        .expect("refined")
+}
+
+#[tokio::test]
+async fn drift_of_more_than_3_per_cent_of_a_small_range_is_corrected_in_one_step_only_where_it_is_tracked()
+ {
+    // The rule (src/device/prescan.rs, carried_step_below_um): a carried drive whose
+    // first pass is off by more than 3 % of the range (15 nm at 0.5 µm) but at most
+    // 200 nm (2 lines/s: the offset is corrected live) is corrected in that one step
+    // when the frame tracks its drift, and refined on, pass by pass, when it does not.
+    let tracked = second_frames_refinement(true).await;
+    assert!(tracked.carried, "{tracked:?}");
+    let first_nm = tracked.errors_nm[0];
+    assert!(
+        first_nm > 15.0 && first_nm <= 200.0,
+        "the scenario no longer drifts between 3 % and the allowance: {tracked:?}"
+    );
+    assert_eq!(
+        tracked.stop,
+        pb::RefinementStop::Carried as i32,
+        "{tracked:?}"
+    );
+    assert_eq!(tracked.errors_nm.len(), 1, "{tracked:?}");
+
+    let untracked = second_frames_refinement(false).await;
+    assert!(
+        untracked.errors_nm[0] > 15.0,
+        "the scenario no longer drifts over 3 %: {untracked:?}"
+    );
+    assert_ne!(
+        untracked.stop,
+        pb::RefinementStop::Carried as i32,
+        "{untracked:?}"
+    );
+    assert!(untracked.errors_nm.len() > 1, "{untracked:?}");
+}
