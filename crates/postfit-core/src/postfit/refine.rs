@@ -357,16 +357,24 @@ mod tests {
         assert_eq!(rule.push(f64::NAN, 0.01), Verdict::Continue);
     }
 
-    #[test]
-    fn a_known_inverse_is_recovered_beyond_what_the_polynomial_carries() {
-        // A static linear scanner x = 0.1·v − 1 (inverse v = 10·(x + 1)), asked for a
-        // triangle with a bump after each turnaround that no order-5 polynomial
-        // carries. The exact drive is the inverse of that reference; the learning must
-        // find it to within the smoothing of its window.
-        let line = ScanLine::new(100_000.0, 20.0, 10.0, 18.0).unwrap(); // 5000 samples
-        let basis = FitBasis::for_line(&line);
+    /// Six learning steps on a static linear scanner x = 0.1·v − 1 (inverse
+    /// v = 10·(x + 1)) asked for `line`'s triangle with a bump of `bump_um` after each
+    /// turnaround, which no order-5 polynomial carries; each pass read with white
+    /// noise of `sigma_um` (seeded), the learning told `noise_um`. From a drive of the
+    /// right offset and `slope_v` per half. Returns the RMS of the drive learned
+    /// against the exact inverse, V, and the sampled correction.
+    fn learn_a_bump(
+        line: &ScanLine,
+        bump_um: f64,
+        slope_v: f64,
+        window: usize,
+        (sigma_um, noise_um, seed): (f64, f64, u64),
+    ) -> (f64, Option<Correction>) {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let basis = FitBasis::for_line(line);
         let half = line.half_samples();
-        let bump = |u: f64| 0.3 * (-((u + 0.9) / 0.05).powi(2)).exp();
+        let bump = |u: f64| bump_um * (-((u + 0.9) / 0.05).powi(2)).exp();
         let wanted = |k: usize| {
             let (h, j) = line.locate(k);
             let u = line.phase(j);
@@ -375,43 +383,61 @@ mod tests {
         let inverse: Vec<f64> = (0..line.samples())
             .map(|k| 10.0 * (wanted(k) + 1.0))
             .collect();
-        let fit = Fit {
-            forward: Polynomial {
-                coefficients: vec![110.0, 90.0, 0.0, 0.0, 0.0, 0.0],
-            },
-            backward: Polynomial {
-                coefficients: vec![110.0, -90.0, 0.0, 0.0, 0.0, 0.0],
-            },
-            continuous: false,
+        let half_fit = |slope: f64| Polynomial {
+            coefficients: vec![110.0, slope, 0.0, 0.0, 0.0, 0.0],
         };
+        let (mut f, mut c) = (
+            Fit {
+                forward: half_fit(slope_v),
+                backward: half_fit(-slope_v),
+                continuous: false,
+            },
+            None,
+        );
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+        let normal = Normal::new(0.0, sigma_um).unwrap();
+        for _ in 0..6 {
+            let table = crate::postfit::correction::drive_line(&f, c.as_ref(), line);
+            let e: Vec<f64> = (0..line.samples())
+                .map(|k| wanted(k) - (0.1 * table[k] - 1.0) + normal.sample(&mut rng))
+                .collect();
+            let error = AveragedCycle {
+                forward: e[..half].to_vec(),
+                backward: e[half..].to_vec(),
+                cycles_used: 1,
+            };
+            (f, c) = refine_drive(
+                &basis,
+                (&f, c.as_ref()),
+                &error,
+                line,
+                1.0,
+                window,
+                noise_um,
+            )
+            .unwrap();
+        }
+        let table = crate::postfit::correction::drive_line(&f, c.as_ref(), line);
+        let rms = (table
+            .iter()
+            .zip(&inverse)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f64>()
+            / table.len() as f64)
+            .sqrt();
+        (rms, c)
+    }
+
+    #[test]
+    fn a_known_inverse_is_recovered_beyond_what_the_polynomial_carries() {
+        // A 0.3 µm bump over 18 µm at 20 lines/s, read without noise. The exact drive
+        // is the inverse of that reference; the learning must find it to within the
+        // smoothing of its window.
+        let line = ScanLine::new(100_000.0, 20.0, 10.0, 18.0).unwrap(); // 5000 samples
+        let half = line.half_samples();
         let window = 50;
-        let run = |window: usize| {
-            let (mut f, mut c) = (fit.clone(), None);
-            for _ in 0..6 {
-                let table = crate::postfit::correction::drive_line(&f, c.as_ref(), &line);
-                let e: Vec<f64> = (0..line.samples())
-                    .map(|k| wanted(k) - (0.1 * table[k] - 1.0))
-                    .collect();
-                let error = AveragedCycle {
-                    forward: e[..half].to_vec(),
-                    backward: e[half..].to_vec(),
-                    cycles_used: 1,
-                };
-                (f, c) = refine_drive(&basis, (&f, c.as_ref()), &error, &line, 1.0, window, 0.0)
-                    .unwrap();
-            }
-            let table = crate::postfit::correction::drive_line(&f, c.as_ref(), &line);
-            let rms = (table
-                .iter()
-                .zip(&inverse)
-                .map(|(a, b)| (a - b).powi(2))
-                .sum::<f64>()
-                / table.len() as f64)
-                .sqrt();
-            (rms, c)
-        };
-        let (polynomial_only, none) = run(0);
-        let (with_correction, some) = run(window);
+        let (polynomial_only, none) = learn_a_bump(&line, 0.3, 90.0, 0, (0.0, 0.0, 1));
+        let (with_correction, some) = learn_a_bump(&line, 0.3, 90.0, window, (0.0, 0.0, 1));
         assert!(none.is_none());
         assert_eq!(some.unwrap().forward.len(), 2 * half / window);
         // The polynomial leaves the bump (≈ 3 V high, 1 V RMS-ish over its width);
@@ -428,85 +454,31 @@ mod tests {
 
     #[test]
     fn the_sensors_noise_is_kept_out_of_the_learned_drive() {
-        // The scanner of the test above, x = 0.1·v − 1, over 1 µm at 10 lines/s, with
-        // a 60 nm bump after each turnaround to learn (the polynomials leave 15 nm
-        // of it), read through a sensor of σ = 100 nm (the simulated one's): each
-        // pass's error carries σ/√(1.5 × 78) ≈ 9 nm of noise per knot after the
-        // smoothing. The oracle is the known inverse: the drive learned with the noise
-        // shrunk out is nearer to it than one that adds each pass's noise as it comes,
-        // and than the polynomials alone (which take in no knot's noise, and leave the
-        // bump).
-        use rand::SeedableRng;
-        use rand_distr::{Distribution, Normal};
+        // The scanner of the test above over 1 µm at 10 lines/s, with a 60 nm bump
+        // after each turnaround to learn (the polynomials leave 15 nm of it), read
+        // through a sensor of σ = 100 nm (the simulated one's): each pass's error
+        // carries σ/√(1.5 × 78) ≈ 9 nm of noise per knot after the smoothing. The
+        // oracle is the known inverse: the drive learned with the noise shrunk out is
+        // nearer to it than one that adds each pass's noise as it comes, and than the
+        // polynomials alone (which take in no knot's noise, and leave the bump).
         let line = ScanLine::new(100_000.0, 10.0, 10.0, 1.0).unwrap(); // 10 000 samples
-        let basis = FitBasis::for_line(&line);
-        let half = line.half_samples();
-        let window = crate::postfit::correction::correction_window(half, 100_000.0, 5e-4);
+        let window =
+            crate::postfit::correction::correction_window(line.half_samples(), 100_000.0, 5e-4);
         assert_eq!(window, 78);
-        let bump = |u: f64| 0.06 * (-((u + 0.9) / 0.05).powi(2)).exp();
-        let wanted = |k: usize| {
-            let (h, j) = line.locate(k);
-            let u = line.phase(j);
-            line.reference_at(h, u) + bump(u)
-        };
-        let inverse: Vec<f64> = (0..line.samples())
-            .map(|k| 10.0 * (wanted(k) + 1.0))
-            .collect();
-        let fit = Fit {
-            forward: Polynomial {
-                coefficients: vec![110.0, 5.0, 0.0, 0.0, 0.0, 0.0],
-            },
-            backward: Polynomial {
-                coefficients: vec![110.0, -5.0, 0.0, 0.0, 0.0, 0.0],
-            },
-            continuous: false,
-        };
         let sigma = 0.1;
-        // `sigma` read, `noise_um` told to the learning.
-        let run = |sigma: f64, noise_um: f64, window: usize, seed: u64| {
-            let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
-            let normal = Normal::new(0.0, sigma).unwrap();
-            let (mut f, mut c) = (fit.clone(), None);
-            for _ in 0..6 {
-                let table = crate::postfit::correction::drive_line(&f, c.as_ref(), &line);
-                let e: Vec<f64> = (0..line.samples())
-                    .map(|k| wanted(k) - (0.1 * table[k] - 1.0) + normal.sample(&mut rng))
-                    .collect();
-                let error = AveragedCycle {
-                    forward: e[..half].to_vec(),
-                    backward: e[half..].to_vec(),
-                    cycles_used: 1,
-                };
-                (f, c) = refine_drive(
-                    &basis,
-                    (&f, c.as_ref()),
-                    &error,
-                    &line,
-                    1.0,
-                    window,
-                    noise_um,
-                )
-                .unwrap();
-            }
-            let table = crate::postfit::correction::drive_line(&f, c.as_ref(), &line);
-            // The position error the drive leaves, µm RMS.
-            (table
-                .iter()
-                .zip(&inverse)
-                .map(|(a, b)| (0.1 * (a - b)).powi(2))
-                .sum::<f64>()
-                / table.len() as f64)
-                .sqrt()
+        // The position error the drive leaves, µm RMS (the scanner's 0.1 µm/V).
+        let run = |window: usize, read: (f64, f64, u64)| {
+            0.1 * learn_a_bump(&line, 0.06, 5.0, window, read).0
         };
         // Without noise, the bump is learned whole (the shrinking told of 1 nm).
-        let clean = run(0.0, 0.001, window, 1);
+        let clean = run(window, (0.0, 0.001, 1));
         assert!(clean < 1e-4, "{clean} µm");
         // Measured: 8.3–10.0 nm with each pass's noise added whole, 7.8–8.5 nm with
         // the polynomials alone, 4.6–5.8 nm shrunk.
         for seed in 1..=4 {
-            let noisy = run(sigma, 0.0, window, seed);
-            let polynomials = run(sigma, sigma, 0, seed);
-            let shrunk = run(sigma, sigma, window, seed);
+            let noisy = run(window, (sigma, 0.0, seed));
+            let polynomials = run(0, (sigma, sigma, seed));
+            let shrunk = run(window, (sigma, sigma, seed));
             assert!(
                 shrunk < 0.75 * noisy.min(polynomials),
                 "seed {seed}: {shrunk} µm shrunk, {noisy} µm added whole, {polynomials} µm polynomials alone"
