@@ -446,16 +446,19 @@ async fn every_fault_kind_fires_in_every_phase_and_fails_safe() {
     }
     d.stop().await;
     // Parking: a frame cancelled mid-lines parks; a stuck drive armed for it is seen.
-    // (512 lines: the cancel comes long before the frame's end. The rest drive, 50 V,
-    // lies outside the lines' drives, about 100 to 145 V here: wherever in a line the
-    // cancel lands, the park moves at least 9 µm and is checked. A park shorter than
-    // the check's least move, 2 µm, is not checked, by design: at the default rest,
-    // and then at 100 V, inside the lines' drives, a cancel at the wrong moment asked
-    // for one, and the case passed or failed with the timing.)
+    // (512 lines: the cancel comes long before the frame's end. A 2 µm line at the
+    // default offset, 14.1 µm, drives the scanner between about 65 and 85 V; the rest,
+    // 10 V, lies far outside: wherever in a line the cancel lands, the park moves
+    // at least 10 µm and is checked. A park shorter than the check's least move, 2 µm,
+    // is not checked, by design. The default 18 µm line sweeps 5 to 145 V, across
+    // any rest inside the amplifier's range: at a rest of 100 V, then 50 V, a cancel
+    // that landed where the line's drive passed the rest asked for a park too short
+    // to be checked, and the case passed or failed with the timing.)
     let d = TestDaemon::start(|raw| {
         small(raw);
         raw.scan.lines = 512;
-        raw.device.rest_v = 50.0;
+        raw.scan.range_um = 2.0;
+        raw.device.rest_v = 10.0;
     })
     .await;
     let (mut c, mut sim) = (d.scanner().await, d.simulator().await);
