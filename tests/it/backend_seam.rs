@@ -170,7 +170,11 @@ async fn no_call_breaks_the_backends_block_bounds_or_its_queue() {
 #[tokio::test]
 async fn a_cancel_with_blocks_queued_parks_from_the_drive_the_hardware_holds() {
     let beside = TrackingScanner::new(simulator(), 4, 1).unwrap();
-    let r = rig_on(RecordingScanner::new(Box::new(beside)), config(1000));
+    // 64 lines: the cancel lands mid-frame however late it comes (on 4 lines, a
+    // cancel delayed by a loaded machine found the frame done).
+    let mut settings = config(1000);
+    settings.settings.lines = 64;
+    let r = rig_on(RecordingScanner::new(Box::new(beside)), settings);
     let mut events = r.handle.events();
     let job = r.handle.request(Command::StartFrame).await.unwrap();
     loop {
@@ -178,7 +182,8 @@ async fn a_cancel_with_blocks_queued_parks_from_the_drive_the_hardware_holds() {
         let Some(j) = e.status.job.as_ref().filter(|j| j.id == job.id) else {
             continue;
         };
-        if matches!(j.phase, device::Phase::Line { line: 2, .. }) {
+        // At least the second line (progress events may step over one).
+        if matches!(j.phase, device::Phase::Line { line, .. } if line >= 2) {
             break;
         }
     }

@@ -274,15 +274,24 @@ async fn a_frames_lines_are_written_at_the_y_the_proto_gives_them() {
 
 #[tokio::test]
 async fn a_cancel_parks_at_the_park_slew_rate() {
-    let r = rig();
+    // A 2 µm line drives the scanner between about 64 and 85 V, above the 20 V from
+    // which the ramp is judged, wherever in a line the cancel lands (the default 18 µm
+    // line passes 10 V at every line's end, where a block ends: a cancel taken there
+    // left no drive above 20 V to start from). 64 lines: the cancel lands long before
+    // the frame's end, however late it comes.
+    let mut settings = config();
+    settings.settings.range_um = 2.0;
+    settings.settings.lines = 64;
+    let r = rig_with(settings);
     let mut events = r.handle.events();
     let job = r.handle.request(Command::StartFrame).await.unwrap();
     loop {
         let e = events.recv().await.unwrap();
+        // At least the second line (progress events may step over one).
         if e.status
             .job
             .as_ref()
-            .is_some_and(|j| matches!(j.phase, Phase::Line { line: 2, .. }))
+            .is_some_and(|j| matches!(j.phase, Phase::Line { line, .. } if line >= 2))
         {
             break;
         }

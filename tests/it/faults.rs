@@ -446,7 +446,8 @@ async fn every_fault_kind_fires_in_every_phase_and_fails_safe() {
     }
     d.stop().await;
     // Parking: a frame cancelled mid-lines parks; a stuck drive armed for it is seen.
-    // (512 lines: the cancel comes long before the frame's end. A 2 µm line at the
+    // (4096 lines: the cancel comes long before the frame's end, however loaded the
+    // machine; at 512, a cancel 1.3 s late found the frame done. A 2 µm line at the
     // default offset, 14.1 µm, drives the scanner between about 65 and 85 V; the rest,
     // 10 V, lies far outside: wherever in a line the cancel lands, the park moves
     // at least 10 µm and is checked. A park shorter than the check's least move, 2 µm,
@@ -456,7 +457,7 @@ async fn every_fault_kind_fires_in_every_phase_and_fails_safe() {
     // to be checked, and the case passed or failed with the timing.)
     let d = TestDaemon::start(|raw| {
         small(raw);
-        raw.scan.lines = 512;
+        raw.scan.lines = 4096;
         raw.scan.range_um = 2.0;
         raw.device.rest_v = 10.0;
     })

@@ -30,6 +30,11 @@ struct Rig {
 }
 
 fn rig(max_slew_v_per_s: f64) -> Rig {
+    rig_with(max_slew_v_per_s, |_| {})
+}
+
+/// The rig with its scan settings changed by `tweak`.
+fn rig_with(max_slew_v_per_s: f64, tweak: impl FnOnce(&mut ScanSettings)) -> Rig {
     let dir = tempfile::tempdir().unwrap();
     let store = Arc::new(FrameStore::open(dir.path()).unwrap());
     // The in-tree recording backend over the simulator.
@@ -37,16 +42,18 @@ fn rig(max_slew_v_per_s: f64) -> Rig {
         SimulatedScanner::new(&ScannerParams::default(), 3).unwrap(),
     ));
     let seen = scanner.record();
+    let mut settings = ScanSettings {
+        pixels: 32,
+        lines: 6,
+        line_rate_hz: 10.0,
+        ..ScanSettings::default()
+    };
+    tweak(&mut settings);
     let config = DeviceConfig {
         clock: ClockKind::Virtual,
         park_slew_v_per_s: PARK_V_PER_S,
         max_slew_v_per_s,
-        settings: ScanSettings {
-            pixels: 32,
-            lines: 6,
-            line_rate_hz: 10.0,
-            ..ScanSettings::default()
-        },
+        settings,
         ..DeviceConfig::default()
     };
     let shutdown = CancellationToken::new();
@@ -58,6 +65,28 @@ fn rig(max_slew_v_per_s: f64) -> Rig {
         shutdown,
         seen,
         _dir: dir,
+    }
+}
+
+impl Rig {
+    /// Shuts the device thread down and checks every drive it wrote: finite, and
+    /// steps within `max_step_v`.
+    async fn stop_checked(self, max_step_v: f64) {
+        self.shutdown.cancel();
+        drop(self.handle);
+        let thread = self.thread;
+        tokio::task::spawn_blocking(move || thread.join())
+            .await
+            .unwrap()
+            .unwrap();
+        let seen = self.seen.lock().unwrap();
+        assert_eq!(seen.not_finite, 0);
+        assert!(
+            seen.max_step_v <= max_step_v * (1.0 + 1e-9),
+            "a step of {} V beyond the {} V a sample limit",
+            seen.max_step_v,
+            max_step_v
+        );
     }
 }
 
@@ -97,7 +126,20 @@ async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
     assert!(record.locked);
     let job = r.handle.request(Command::StartFrame).await.unwrap();
     assert_eq!(ended(&mut events, &job.id).await, JobState::Done);
-    // A cancel in the middle of a line: the cancel parks.
+    // The shipped limit cut nothing here: it bounds faults, not the scheme.
+    assert_eq!(r.handle.status().slew_limited_samples, 0);
+    r.stop_checked(max_step).await;
+
+    // A cancel and a shutdown, each in the middle of a frame, park. 64 lines: they
+    // land mid-frame however late they come. A 2 µm line drives the scanner between
+    // about 64 and 85 V, above the 20 V from which the park is judged, wherever in a
+    // line they land (the default 18 µm line passes 10 V at every line's end, where a
+    // block may end).
+    let r = rig_with(SLEW_V_PER_S, |s| {
+        s.lines = 64;
+        s.range_um = 2.0;
+    });
+    let mut events = r.handle.events();
     let job = r.handle.request(Command::StartFrame).await.unwrap();
     loop {
         let e = events.recv().await.unwrap();
@@ -132,7 +174,6 @@ async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
         }
     }
     let parks_from = r.seen.lock().unwrap().drives_v.len();
-    let cut = r.handle.status().slew_limited_samples;
     r.shutdown.cancel();
     drop(r.handle);
     let final_v = tokio::task::spawn_blocking(move || r.thread.join())
@@ -148,12 +189,13 @@ async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
         seen.max_step_v,
         max_step
     );
-    // The shipped limit cut nothing here: it bounds faults, not the scheme.
-    assert_eq!(cut, 0, "largest step {} V", seen.max_step_v);
     // The park after shutdown falls at no more than the park rate (0.003 V a sample),
     // and reaches rest.
     let park = &seen.drives_v[parks_from..];
-    let park_start = park.iter().rposition(|&v| v > 20.0).unwrap_or(0);
+    let park_start = park
+        .iter()
+        .rposition(|&v| v > 20.0)
+        .expect("the park starts from a line, above 20 V");
     let ramp = &park[park_start..];
     let steepest = ramp
         .windows(2)
