@@ -85,6 +85,13 @@ pub struct DriftTracking {
     pub backward_offset_v: f64,
     /// Backward half: slope over `u`, V.
     pub backward_slope_v: f64,
+    /// The drift's rate the correction started from, forward and backward offset, V
+    /// a line: the last frame's of the same line, scaled to this frame's time since
+    /// the move to the line (creep slows as one over it). Absent: it started from no
+    /// rate (the line's first frame, or the last one's image ended longer ago than
+    /// it lasted).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub started_rate_v_per_line: Option<[f64; 2]>,
 }
 
 /// Why a refinement stopped.

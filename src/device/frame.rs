@@ -16,6 +16,7 @@ use std::time::SystemTime;
 
 use super::phase::Phase;
 use super::scanner::Reading;
+use super::scheme::DriftRate;
 use super::settings::PrescanFailure;
 use super::thread::{Device, Pass, Stop};
 use super::{EventKind, FitRecord, FrameLine, FrameMeta, ScannerState, Severity};
@@ -155,16 +156,22 @@ impl Device {
         } else {
             sensing
         };
+        let mut started_rate = None;
         let mut drive = match (&record, mode) {
             (Some(record), DriveMode::Postfit)
                 if settings.track_drift && sensing == Sensing::Monitored =>
             {
                 let base = record.drive_line(&line);
                 let sensitivity = sensitivity_um_per_v(&record.fit, line.range_um());
+                let mut tracker = DriftTracker::new(&line, sensitivity);
+                started_rate = self.drift_rate_of(&line);
+                if let Some(rate) = started_rate {
+                    tracker.start_rate(rate);
+                }
                 Drive::Tracked {
                     table: base.clone(),
                     base,
-                    tracker: DriftTracker::new(&line, sensitivity),
+                    tracker,
                 }
             }
             (Some(record), _) => Drive::Table(record.drive_line(&line)),
@@ -195,6 +202,15 @@ impl Device {
                 if let Some(record) = &record {
                     self.carry_drift(&line, tracker, record);
                 }
+                use postfit_core::control::Half;
+                let until_s = self.io().time_s();
+                self.set_drift_rate(DriftRate {
+                    line,
+                    rate: [Half::Forward, Half::Backward].map(|h| tracker.image_rate(h)),
+                    since_s: self.line_since_s(&line, started),
+                    until_s,
+                    over_s: until_s - acquired.first_line_s,
+                });
                 let (f, b) = (
                     tracker.total_correction(postfit_core::control::Half::Forward),
                     tracker.total_correction(postfit_core::control::Half::Backward),
@@ -205,6 +221,7 @@ impl Device {
                     forward_slope_v: f.slope_v,
                     backward_offset_v: b.offset_v,
                     backward_slope_v: b.slope_v,
+                    started_rate_v_per_line: started_rate.map(|r| r.map(|h| h.offset_v)),
                 })
             }
             _ => None,

@@ -3,7 +3,8 @@
 //! made so far; and when a frame must refit. Plain data, held by the device thread
 //! and worked on by the jobs.
 
-use postfit_core::control::PidGains;
+use postfit_core::control::{PidGains, ScanLine};
+use postfit_core::postfit::drift::HalfCorrection;
 use postfit_core::postfit::tracking::TrackingReport;
 use postfit_core::postfit::{AveragedCycle, Correction, Fit, FitBasis, OrderResidual};
 use postfit_core::scan::{RefitPolicy, ScanSettings};
@@ -20,6 +21,9 @@ pub(super) struct Scheme {
     pub(super) basis: Option<FitBasis>,
     /// What the last refinement learned, for the next frame of the same line.
     pub(super) learned: Option<Learned>,
+    /// The drift's rate per line the last tracked frame measured over its image:
+    /// where the next frame of that line starts its tracker's rate.
+    pub(super) drift_rate: Option<DriftRate>,
     /// What the running prescan has made so far, kept as its record if it fails.
     pub(super) draft: Draft,
 }
@@ -38,6 +42,50 @@ pub(super) struct Learned {
     /// The error the kept drive measured with its offset and slope per half left out
     /// (what drift between frames does not change), µm.
     pub(super) final_shape_um: f64,
+}
+
+/// The drift's rate a tracked frame measured over its image, and where and when.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct DriftRate {
+    /// The line it was measured on.
+    pub(super) line: ScanLine,
+    /// Per line, forward and backward halves, V.
+    pub(super) rate: [HalfCorrection; 2],
+    /// Device time the frames of this line began (the first one's start: the move
+    /// to the line, from which its creep runs), s.
+    pub(super) since_s: f64,
+    /// Device time of the image's end, s.
+    pub(super) until_s: f64,
+    /// The image's length, s.
+    pub(super) over_s: f64,
+}
+
+impl DriftRate {
+    /// The rate to start a frame of the same line from, at device time `now_s`
+    /// (before its lead-in), or `None` when the image it was measured on ended more
+    /// than its own length before. A piezo's creep after a move runs as the
+    /// logarithm of the time since (x = x₀·(1 + γ·log₁₀ t/t₀)): its rate falls as
+    /// one over that time. The rate was measured over the image's second half
+    /// (about a quarter of the image before its end) and is wanted over the next
+    /// image (about half an image after `now_s`); it is scaled by the ratio of the
+    /// two times since the move. The next frames of a line come ever later after
+    /// the move, and the ratio goes to one (warm-up, whose rate changes over
+    /// minutes, then keeps its rate).
+    pub(super) fn at(&self, now_s: f64) -> Option<[HalfCorrection; 2]> {
+        if now_s - self.until_s > self.over_s {
+            return None;
+        }
+        let measured = self.until_s - 0.25 * self.over_s - self.since_s;
+        let wanted = now_s + 0.5 * self.over_s - self.since_s;
+        let scale = measured / wanted;
+        if !(scale.is_finite() && scale > 0.0) {
+            return None;
+        }
+        Some(self.rate.map(|r| HalfCorrection {
+            offset_v: scale * r.offset_v,
+            slope_v: scale * r.slope_v,
+        }))
+    }
 }
 
 /// What a prescan job has made so far: the record of a prescan that fails is what
@@ -82,5 +130,55 @@ pub(super) fn refit_needed(fit: Option<&FitRecord>, settings: &ScanSettings, now
         RefitPolicy::IfOlderThan => {
             fit.restored || now_s - fit.created_device_s > settings.refit_max_age_s
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rate(offset_v: f64) -> DriftRate {
+        DriftRate {
+            line: ScanLine::new(100_000.0, 10.0, 1.0, 14.1).unwrap(),
+            rate: [
+                HalfCorrection {
+                    offset_v,
+                    slope_v: 0.5 * offset_v,
+                },
+                HalfCorrection {
+                    offset_v: -offset_v,
+                    slope_v: 0.0,
+                },
+            ],
+            since_s: 10.0,
+            until_s: 12.0,
+            over_s: 1.6,
+        }
+    }
+
+    #[test]
+    fn a_carried_rate_falls_as_logarithmic_creep_does_and_expires() {
+        // Creep x = A·ln(t − t₀) after the move at t₀ = 10 s moves at A/(t − t₀). An
+        // image from 10.4 to 12 s measures it over its second half, about 11.6 s (age
+        // 1.6 s); the next image, starting its lead-in at 12.5 s, is wanted at about
+        // 13.3 s (age 3.3 s): the rate that was A/1.6 is A/3.3 there.
+        let d = rate(0.02);
+        let [f, b] = d.at(12.5).expect("within the image's length of its end");
+        let scale = 1.6 / 3.3;
+        assert!((f.offset_v - 0.02 * scale).abs() < 1e-12, "{f:?}");
+        assert!((f.slope_v - 0.01 * scale).abs() < 1e-12, "{f:?}");
+        assert!((b.offset_v + 0.02 * scale).abs() < 1e-12, "{b:?}");
+        // Long after the move the ratio goes to one.
+        let late = DriftRate {
+            since_s: -1e6,
+            ..rate(0.02)
+        };
+        let [f, _] = late.at(12.5).unwrap();
+        assert!((f.offset_v - 0.02).abs() < 1e-6, "{f:?}");
+        // More than the image's length after its end: no rate.
+        assert!(d.at(12.0 + 1.6 + 1e-9).is_none());
+        assert!(d.at(13.6).is_some());
+        // A time before the move (a clock that went back): no rate.
+        assert!(d.at(5.0).is_none());
     }
 }

@@ -27,15 +27,16 @@ use super::io::Io;
 use super::phase::{Phase, PhaseTrigger};
 use super::publish::Publisher;
 use super::scanner::ScannerError;
-use super::scheme::{Draft, Learned, Scheme};
+use super::scheme::{Draft, DriftRate, Learned, Scheme};
 use super::settings::{FaultSettings, PrescanFailure};
 use super::{
     ClockKind, DeviceError, DeviceInfo, EventKind, Fault, FitRecord, JobInfo, JobKind, JobState,
     PrescanRecord, ScannerState, Severity, SimFault, SimulatorControl, StatusSnapshot,
 };
 use crate::acquisition::FrameWriter;
-use postfit_core::control::PidSchedule;
+use postfit_core::control::{PidSchedule, ScanLine};
 use postfit_core::postfit::FitBasis;
+use postfit_core::postfit::drift::HalfCorrection;
 use postfit_core::scan::{DriveMode, Limits, ScanSettings};
 
 pub use handle::{Command, DeviceHandle, DeviceThread};
@@ -285,6 +286,7 @@ impl Device {
                 fit: config.fit.clone(),
                 basis: None,
                 learned: None,
+                drift_rate: None,
                 draft: Default::default(),
             },
             info,
@@ -351,6 +353,30 @@ impl Device {
     /// What the last refinement learned, taken (to be kept again if it still holds).
     pub(super) fn take_learned(&mut self) -> Option<Learned> {
         self.scheme.learned.take()
+    }
+
+    /// The rate a frame of `line` starts its drift tracker from now: what the last
+    /// tracked frame measured, if it was of `line` ([`DriftRate::at`]).
+    pub(super) fn drift_rate_of(&self, line: &ScanLine) -> Option<[HalfCorrection; 2]> {
+        let now = self.io.time_s();
+        self.scheme
+            .drift_rate
+            .filter(|d| d.line == *line)
+            .and_then(|d| d.at(now))
+    }
+
+    /// When the frames of `line` began: the last tracked frame's if it was of
+    /// `line`, else `started_s`.
+    pub(super) fn line_since_s(&self, line: &ScanLine, started_s: f64) -> f64 {
+        self.scheme
+            .drift_rate
+            .filter(|d| d.line == *line)
+            .map_or(started_s, |d| d.since_s)
+    }
+
+    /// Keeps the drift's rate a tracked frame measured.
+    pub(super) fn set_drift_rate(&mut self, rate: DriftRate) {
+        self.scheme.drift_rate = Some(rate);
     }
 
     /// Keeps (or forgets) what the last refinement learned.

@@ -1434,3 +1434,67 @@ async fn drift_of_more_than_3_per_cent_of_a_small_range_is_corrected_in_one_step
     );
     assert!(untracked.errors_nm.len() > 1, "{untracked:?}");
 }
+
+/// The drift tracking a stored frame's record shows (its JSON file).
+fn drift_tracking(d: &TestDaemon, frame_id: &str) -> serde_json::Value {
+    let path = d
+        .data_dir
+        .join("frames")
+        .join(frame_id)
+        .join(format!("{frame_id}.json"));
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).expect("the frame's record")).unwrap();
+    record["drift_tracking"].clone()
+}
+
+#[tokio::test]
+async fn the_next_frame_of_the_same_line_starts_its_drift_tracking_from_the_last_ones_rate() {
+    // The rule (src/device/scheme.rs, DriftRate::at): a frame's tracker starts from
+    // the rate the last tracked frame of the same line measured, scaled down to the
+    // later time since the move to the line (creep slows), and from no rate on a
+    // line's first frame. The record says which.
+    let d = TestDaemon::start(|raw| {
+        raw.scan.pixels = 32;
+        raw.scan.lines = 16;
+        raw.scan.range_um = 1.0;
+        raw.scan.line_rate_hz = 10.0;
+    })
+    .await;
+    let mut c = d.scanner().await;
+    let first = frame(&mut c).await;
+    let second = frame(&mut c).await;
+    c.update_scan_settings(pb::UpdateScanSettingsRequest {
+        settings: Some(pb::ScanSettings {
+            range_um: Some(2.0),
+            ..Default::default()
+        }),
+        lease_id: String::new(),
+    })
+    .await
+    .unwrap();
+    let other_line = frame(&mut c).await;
+    let first = drift_tracking(&d, &first.id);
+    let second = drift_tracking(&d, &second.id);
+    let other_line = drift_tracking(&d, &other_line.id);
+    d.stop().await;
+    assert!(first["lines"].as_u64().unwrap() > 0, "tracked: {first}");
+    assert!(first.get("started_rate_v_per_line").is_none(), "{first}");
+    let started = second["started_rate_v_per_line"]
+        .as_array()
+        .unwrap_or_else(|| panic!("the second frame starts from a rate: {second}"));
+    assert_eq!(started.len(), 2);
+    assert!(
+        started
+            .iter()
+            .all(|r| r.as_f64().is_some_and(f64::is_finite)),
+        "{second}"
+    );
+    assert!(
+        started.iter().any(|r| r.as_f64().unwrap() != 0.0),
+        "a measured drift: {second}"
+    );
+    assert!(
+        other_line.get("started_rate_v_per_line").is_none(),
+        "another line starts from none: {other_line}"
+    );
+}

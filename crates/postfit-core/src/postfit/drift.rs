@@ -302,6 +302,36 @@ impl DriftTracker {
         }
     }
 
+    /// The scanner's drift per image line, per half: [`Self::image_drift`] over the
+    /// image's lines (zero where that is zero). What the next frame of the same line
+    /// starts its rate from ([`Self::start_rate`]).
+    pub fn image_rate(&self, half: Half) -> HalfCorrection {
+        let n = self.image_lines_ended as f64;
+        let d = self.image_drift(half);
+        if n == 0.0 {
+            return HalfCorrection::default();
+        }
+        HalfCorrection {
+            offset_v: d.offset_v / n,
+            slope_v: d.slope_v / n,
+        }
+    }
+
+    /// Starts the rate of change from `rate` (per line, forward and backward halves)
+    /// instead of from zero: the drift a previous frame of the same line measured
+    /// ([`Self::image_rate`]). Creep and warm-up change their rate over minutes, so
+    /// the frame's first lines follow them at once instead of after the tens of lines
+    /// the rate takes to learn from nothing; the rate is then learned on from there.
+    /// Non-finite rates are ignored.
+    pub fn start_rate(&mut self, rate: [HalfCorrection; 2]) {
+        if rate
+            .iter()
+            .all(|r| r.offset_v.is_finite() && r.slope_v.is_finite())
+        {
+            self.rate = rate;
+        }
+    }
+
     /// `fit` with the image's drift ([`Self::image_drift`]) folded into its
     /// polynomials (offset and slope per half): `fit` as the scanner needed it at the
     /// image's end, when `fit` is the drive this tracker corrected.
@@ -382,6 +412,85 @@ mod tests {
         still.end_line();
         let c = still.correction(Half::Forward);
         assert!(c.offset_v.abs() < 1e-9 && c.slope_v.abs() < 1e-9, "{c:?}");
+    }
+
+    #[test]
+    fn a_rate_started_from_the_last_frames_follows_a_ramp_from_the_first_line() {
+        // 10 lines/s (no live offset), an exact scanner x = 0.1·(v + offset(t)) whose
+        // offset falls at a constant 0.02 V a line (2 nm a line: creep seconds after
+        // a move). A first frame measures the rate over its image; a second frame's
+        // tracker started from it keeps the lines on the ramp from the first, where a
+        // tracker started from no rate lags by up to the ramp over the tens of lines
+        // its rate takes to learn.
+        let line = ScanLine::new(100_000.0, 10.0, 1.0, 14.1).unwrap();
+        let per_line_v = 0.02;
+        let period = line.period_s();
+        let ramp = |t: f64| -per_line_v * t / period;
+        let lines = 16;
+        let mut first = DriftTracker::new(&line, 0.1);
+        first.begin_image();
+        drive(&mut first, &line, lines, 0.1, ramp);
+        // The rate measured over the image's second half: the correction's, which
+        // started from rest and is still catching up with the ramp (an integral
+        // action and its rate never overshoot a ramp from rest): below the ramp's,
+        // above four fifths of it; no slope.
+        for half in [Half::Forward, Half::Backward] {
+            let r = first.image_rate(half);
+            assert!(
+                (0.8 * per_line_v..=per_line_v).contains(&r.offset_v),
+                "{half:?}: {r:?}"
+            );
+            assert!(r.slope_v.abs() < 0.05 * per_line_v, "{half:?}: {r:?}");
+        }
+        // Each line's mean error, µm, of a frame whose offset starts where the
+        // correction does (the carried fit folds the offset in; the rate is what is
+        // left).
+        let mean_errors = |tracker: &mut DriftTracker| -> Vec<f64> {
+            let errors = drive(tracker, &line, lines, 0.1, ramp);
+            errors
+                .chunks(line.samples())
+                .map(|l| l.iter().sum::<f64>() / l.len() as f64)
+                .collect()
+        };
+        let worst = |e: &[f64]| e.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+        let mut fresh = DriftTracker::new(&line, 0.1);
+        fresh.begin_image();
+        let from_nothing = worst(&mean_errors(&mut fresh));
+        let mut started = DriftTracker::new(&line, 0.1);
+        started.begin_image();
+        let exact = HalfCorrection {
+            offset_v: per_line_v,
+            slope_v: 0.0,
+        };
+        started.start_rate([exact; 2]);
+        let from_rate = worst(&mean_errors(&mut started));
+        // Started from the rate the first frame measured: between the two.
+        let mut measured = DriftTracker::new(&line, 0.1);
+        measured.begin_image();
+        measured.start_rate([Half::Forward, Half::Backward].map(|h| first.image_rate(h)));
+        let from_measured = worst(&mean_errors(&mut measured));
+        // Started: half a line's own drift, 1 nm (the correction steps once a line,
+        // the ramp moves on through it: the line's mean is half a step behind), the
+        // first line's included, on which no correction is yet in force. From
+        // nothing: the lag of an integral action of gain 0.1 a line builds to several
+        // steps. From the measured rate, most of the way to the exact one.
+        let step_um = 0.1 * per_line_v;
+        assert!(from_rate <= 0.55 * step_um, "{from_rate} µm");
+        assert!(from_nothing > 4.0 * step_um, "{from_nothing} µm");
+        assert!(
+            from_measured < 0.25 * from_nothing,
+            "{from_measured} µm against {from_nothing} µm"
+        );
+        // A rate that is not finite is not taken.
+        let mut guarded = DriftTracker::new(&line, 0.1);
+        guarded.start_rate([
+            HalfCorrection {
+                offset_v: f64::NAN,
+                slope_v: 0.0,
+            },
+            HalfCorrection::default(),
+        ]);
+        assert_eq!(guarded.rate, [HalfCorrection::default(); 2]);
     }
 
     #[test]
