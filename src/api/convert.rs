@@ -326,6 +326,8 @@ impl From<&DriftTracking> for pb::DriftTracking {
             forward_slope_v: d.forward_slope_v,
             backward_offset_v: d.backward_offset_v,
             backward_slope_v: d.backward_slope_v,
+            started_rate_v_per_line: d.started_rate_v_per_line.map_or_else(Vec::new, Vec::from),
+            measured_rate_v_per_line: d.measured_rate_v_per_line.map_or_else(Vec::new, Vec::from),
         }
     }
 }
@@ -870,6 +872,7 @@ mod record_tests {
             "forward_slope_v": -0.125,
             "backward_offset_v": 0.5,
             "backward_slope_v": 0.0625,
+            "measured_rate_v_per_line": [0.001, -0.002],
         })));
         assert_eq!(
             f.drift_tracking,
@@ -879,6 +882,9 @@ mod record_tests {
                 forward_slope_v: -0.125,
                 backward_offset_v: 0.5,
                 backward_slope_v: 0.0625,
+                // Absent in the record: none.
+                started_rate_v_per_line: vec![],
+                measured_rate_v_per_line: vec![0.001, -0.002],
             })
         );
         assert_eq!(

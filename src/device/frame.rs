@@ -105,6 +105,7 @@ impl Device {
         let mut settings = self.settings().clone();
         settings.drive_mode = mode;
         let started = self.io().time_s();
+        self.enter_line(&line, started);
         let refit = mode == DriveMode::Postfit && self.needs_refit();
         let frame_samples =
             line.samples() * (settings.lead_in_cycles as usize + settings.lines as usize);
@@ -164,7 +165,10 @@ impl Device {
                 let base = record.drive_line(&line);
                 let sensitivity = sensitivity_um_per_v(&record.fit, line.range_um());
                 let mut tracker = DriftTracker::new(&line, sensitivity);
-                started_rate = self.drift_rate_of(&line);
+                // The new image's middle, from now: its lead-in and half its lines.
+                let ahead_s = line.period_s()
+                    * (f64::from(settings.lead_in_cycles) + 0.5 * f64::from(settings.lines));
+                started_rate = self.drift_rate_of(&line, ahead_s);
                 if let Some(rate) = started_rate {
                     tracker.start_rate(rate);
                 }
@@ -204,16 +208,19 @@ impl Device {
                 }
                 use postfit_core::control::Half;
                 let until_s = self.io().time_s();
-                self.set_drift_rate(DriftRate {
+                let measured_rate = tracker
+                    .image_rate(Half::Forward)
+                    .zip(tracker.image_rate(Half::Backward))
+                    .map(|(f, b)| [f, b]);
+                self.set_drift_rate(measured_rate.map(|rate| DriftRate {
                     line,
-                    rate: [Half::Forward, Half::Backward].map(|h| tracker.image_rate(h)),
-                    since_s: self.line_since_s(&line, started),
+                    rate,
                     until_s,
                     over_s: until_s - acquired.first_line_s,
-                });
+                }));
                 let (f, b) = (
-                    tracker.total_correction(postfit_core::control::Half::Forward),
-                    tracker.total_correction(postfit_core::control::Half::Backward),
+                    tracker.total_correction(Half::Forward),
+                    tracker.total_correction(Half::Backward),
                 );
                 Some(crate::records::DriftTracking {
                     lines: tracker.lines() as u32,
@@ -222,6 +229,7 @@ impl Device {
                     backward_offset_v: b.offset_v,
                     backward_slope_v: b.slope_v,
                     started_rate_v_per_line: started_rate.map(|r| r.map(|h| h.offset_v)),
+                    measured_rate_v_per_line: measured_rate.map(|r| r.map(|h| h.offset_v)),
                 })
             }
             _ => None,

@@ -164,6 +164,8 @@ impl Device {
     /// A prescan job: prescan, fit, refine; a success clears a fault.
     pub(super) fn prescan_job(&mut self) -> Result<(), Stop> {
         let line = self.line()?;
+        let started = self.io().time_s();
+        self.enter_line(&line, started);
         self.plan_progress(self.prescan_samples(&line));
         self.prescan_and_fit(&line)?;
         Ok(())

@@ -21,6 +21,9 @@ pub(super) struct Scheme {
     pub(super) basis: Option<FitBasis>,
     /// What the last refinement learned, for the next frame of the same line.
     pub(super) learned: Option<Learned>,
+    /// The line the scanner was last moved to by a job, and the device time of that
+    /// move (its job's start): where creep runs from. A park forgets it.
+    pub(super) line_since: Option<(ScanLine, f64)>,
     /// The drift's rate per line the last tracked frame measured over its image:
     /// where the next frame of that line starts its tracker's rate.
     pub(super) drift_rate: Option<DriftRate>,
@@ -51,9 +54,6 @@ pub(super) struct DriftRate {
     pub(super) line: ScanLine,
     /// Per line, forward and backward halves, V.
     pub(super) rate: [HalfCorrection; 2],
-    /// Device time the frames of this line began (the first one's start: the move
-    /// to the line, from which its creep runs), s.
-    pub(super) since_s: f64,
     /// Device time of the image's end, s.
     pub(super) until_s: f64,
     /// The image's length, s.
@@ -62,21 +62,22 @@ pub(super) struct DriftRate {
 
 impl DriftRate {
     /// The rate to start a frame of the same line from, at device time `now_s`
-    /// (before its lead-in), or `None` when the image it was measured on ended more
-    /// than its own length before. A piezo's creep after a move runs as the
-    /// logarithm of the time since (x = x₀·(1 + γ·log₁₀ t/t₀)): its rate falls as
-    /// one over that time. The rate was measured over the image's second half
-    /// (about a quarter of the image before its end) and is wanted over the next
-    /// image (about half an image after `now_s`); it is scaled by the ratio of the
-    /// two times since the move. The next frames of a line come ever later after
-    /// the move, and the ratio goes to one (warm-up, whose rate changes over
-    /// minutes, then keeps its rate).
-    pub(super) fn at(&self, now_s: f64) -> Option<[HalfCorrection; 2]> {
+    /// (before its lead-in), the scanner having moved to the line at `since_s`, the
+    /// middle of the new frame's image `ahead_s` after `now_s`; or `None` when the
+    /// image it was measured on ended more than its own length before. A piezo's
+    /// creep after a move runs as the logarithm of the time since (x = x₀·(1 +
+    /// γ·log₁₀ t/t₀)): its rate falls as one over that time. The rate was measured
+    /// over the image's second half (a quarter of the image before its end) and is
+    /// wanted over the new image; it is scaled by the ratio of the two times since
+    /// the move. The later frames of a line come ever later after the move, and the
+    /// ratio goes to one (warm-up, whose rate changes over minutes, then keeps its
+    /// rate).
+    pub(super) fn at(&self, since_s: f64, now_s: f64, ahead_s: f64) -> Option<[HalfCorrection; 2]> {
         if now_s - self.until_s > self.over_s {
             return None;
         }
-        let measured = self.until_s - 0.25 * self.over_s - self.since_s;
-        let wanted = now_s + 0.5 * self.over_s - self.since_s;
+        let measured = self.until_s - 0.25 * self.over_s - since_s;
+        let wanted = now_s + ahead_s - since_s;
         let scale = measured / wanted;
         if !(scale.is_finite() && scale > 0.0) {
             return None;
@@ -137,48 +138,57 @@ pub(super) fn refit_needed(fit: Option<&FitRecord>, settings: &ScanSettings, now
 mod tests {
     use super::*;
 
-    fn rate(offset_v: f64) -> DriftRate {
-        DriftRate {
-            line: ScanLine::new(100_000.0, 10.0, 1.0, 14.1).unwrap(),
-            rate: [
-                HalfCorrection {
-                    offset_v,
-                    slope_v: 0.5 * offset_v,
-                },
-                HalfCorrection {
-                    offset_v: -offset_v,
-                    slope_v: 0.0,
-                },
-            ],
-            since_s: 10.0,
-            until_s: 12.0,
-            over_s: 1.6,
-        }
+    /// Creep after a move at `since_s`: x = A·ln(t − t₀), A = 0.1.
+    fn creep(since_s: f64, t: f64) -> f64 {
+        0.1 * (t - since_s).ln()
     }
 
     #[test]
-    fn a_carried_rate_falls_as_logarithmic_creep_does_and_expires() {
-        // Creep x = A·ln(t − t₀) after the move at t₀ = 10 s moves at A/(t − t₀). An
-        // image from 10.4 to 12 s measures it over its second half, about 11.6 s (age
-        // 1.6 s); the next image, starting its lead-in at 12.5 s, is wanted at about
-        // 13.3 s (age 3.3 s): the rate that was A/1.6 is A/3.3 there.
-        let d = rate(0.02);
-        let [f, b] = d.at(12.5).expect("within the image's length of its end");
-        let scale = 1.6 / 3.3;
-        assert!((f.offset_v - 0.02 * scale).abs() < 1e-12, "{f:?}");
-        assert!((f.slope_v - 0.01 * scale).abs() < 1e-12, "{f:?}");
-        assert!((b.offset_v + 0.02 * scale).abs() < 1e-12, "{b:?}");
-        // Long after the move the ratio goes to one.
-        let late = DriftRate {
-            since_s: -1e6,
-            ..rate(0.02)
+    fn a_carried_rate_is_the_creeps_rate_over_the_next_image() {
+        // The oracle: logarithmic creep itself. A 1.6 s image ends at 12 s, 2 s after
+        // the move to the line at 10 s; its second half saw the creep move at the
+        // mean rate (x(12) − x(11.2)) / 0.8 s. The next frame's tracker is made at
+        // 12.5 s, its image from 12.7 to 14.3 s: what it needs is the creep's mean
+        // rate over that image.
+        let (since, until, over) = (10.0, 12.0, 1.6);
+        let measured = (creep(since, until) - creep(since, until - over / 2.0)) / (over / 2.0);
+        let d = DriftRate {
+            line: ScanLine::new(100_000.0, 10.0, 1.0, 14.1).unwrap(),
+            rate: [
+                HalfCorrection {
+                    offset_v: measured,
+                    slope_v: 0.5 * measured,
+                },
+                HalfCorrection {
+                    offset_v: -measured,
+                    slope_v: 0.0,
+                },
+            ],
+            until_s: until,
+            over_s: over,
         };
-        let [f, _] = late.at(12.5).unwrap();
-        assert!((f.offset_v - 0.02).abs() < 1e-6, "{f:?}");
+        let (now, lead, image) = (12.5, 0.2, 1.6);
+        let needed = (creep(since, now + lead + image) - creep(since, now + lead)) / image;
+        let [f, b] = d
+            .at(since, now, lead + image / 2.0)
+            .expect("within the image's length of its end");
+        // To 5 % (the mean rates of a curve taken at the intervals' middles); the
+        // unscaled rate is more than twice it.
+        assert!(
+            (f.offset_v / needed - 1.0).abs() < 0.05,
+            "{f:?} for {needed}"
+        );
+        assert!(measured > 2.0 * needed);
+        // Every part scaled alike, signs kept.
+        assert!((f.slope_v - 0.5 * f.offset_v).abs() < 1e-12, "{f:?}");
+        assert!((b.offset_v + f.offset_v).abs() < 1e-12, "{b:?}");
+        // Long after the move the scale goes to one.
+        let [late, _] = d.at(-1e6, now, lead + image / 2.0).unwrap();
+        assert!((late.offset_v / measured - 1.0).abs() < 1e-5, "{late:?}");
         // More than the image's length after its end: no rate.
-        assert!(d.at(12.0 + 1.6 + 1e-9).is_none());
-        assert!(d.at(13.6).is_some());
+        assert!(d.at(since, until + over + 1e-9, 1.0).is_none());
+        assert!(d.at(since, until + over - 1e-9, 1.0).is_some());
         // A time before the move (a clock that went back): no rate.
-        assert!(d.at(5.0).is_none());
+        assert!(d.at(since, 5.0, 1.0).is_none());
     }
 }

@@ -286,6 +286,7 @@ impl Device {
                 fit: config.fit.clone(),
                 basis: None,
                 learned: None,
+                line_since: None,
                 drift_rate: None,
                 draft: Default::default(),
             },
@@ -355,28 +356,45 @@ impl Device {
         self.scheme.learned.take()
     }
 
-    /// The rate a frame of `line` starts its drift tracker from now: what the last
-    /// tracked frame measured, if it was of `line` ([`DriftRate::at`]).
-    pub(super) fn drift_rate_of(&self, line: &ScanLine) -> Option<[HalfCorrection; 2]> {
-        let now = self.io.time_s();
-        self.scheme
-            .drift_rate
-            .filter(|d| d.line == *line)
-            .and_then(|d| d.at(now))
+    /// A job drives the scanner to `line`, starting at device time `at_s`: a move
+    /// from another line (or from rest) restarts the time creep runs from, and
+    /// forgets another line's drift rate.
+    pub(super) fn enter_line(&mut self, line: &ScanLine, at_s: f64) {
+        if self.scheme.line_since.is_none_or(|(l, _)| l != *line) {
+            self.scheme.line_since = Some((*line, at_s));
+        }
+        if self.scheme.drift_rate.is_some_and(|d| d.line != *line) {
+            self.scheme.drift_rate = None;
+        }
     }
 
-    /// When the frames of `line` began: the last tracked frame's if it was of
-    /// `line`, else `started_s`.
-    pub(super) fn line_since_s(&self, line: &ScanLine, started_s: f64) -> f64 {
-        self.scheme
-            .drift_rate
-            .filter(|d| d.line == *line)
-            .map_or(started_s, |d| d.since_s)
+    /// The scanner was parked: the next move to a line starts creep anew, and no
+    /// drift rate measured before holds.
+    pub(super) fn left_line(&mut self) {
+        self.scheme.line_since = None;
+        self.scheme.drift_rate = None;
     }
 
-    /// Keeps the drift's rate a tracked frame measured.
-    pub(super) fn set_drift_rate(&mut self, rate: DriftRate) {
-        self.scheme.drift_rate = Some(rate);
+    /// The rate a frame of `line` starts its drift tracker from now, its image's
+    /// middle `ahead_s` from now: what the last tracked frame of `line` measured,
+    /// scaled to the time since the move to it ([`DriftRate::at`]).
+    pub(super) fn drift_rate_of(
+        &self,
+        line: &ScanLine,
+        ahead_s: f64,
+    ) -> Option<[HalfCorrection; 2]> {
+        let (on, since_s) = self.scheme.line_since?;
+        let rate = self.scheme.drift_rate?;
+        if on != *line || rate.line != *line {
+            return None;
+        }
+        rate.at(since_s, self.io.time_s(), ahead_s)
+    }
+
+    /// Keeps the drift's rate a tracked frame measured, or forgets the last one
+    /// (`None`: the frame measured none).
+    pub(super) fn set_drift_rate(&mut self, rate: Option<DriftRate>) {
+        self.scheme.drift_rate = rate;
     }
 
     /// Keeps (or forgets) what the last refinement learned.
@@ -578,6 +596,7 @@ impl Device {
         // checked: a drive that did not move or a sensor that gave no reading is an
         // ERROR fault (the scanner may not be at rest).
         let unparked = if result.is_err() {
+            self.left_line();
             self.health.state = ScannerState::Parking;
             self.set_phase_quiet(Phase::Parking);
             self.publish(EventKind::StateChanged, None);

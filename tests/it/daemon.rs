@@ -1447,12 +1447,21 @@ fn drift_tracking(d: &TestDaemon, frame_id: &str) -> serde_json::Value {
     record["drift_tracking"].clone()
 }
 
+/// A record's rate (`started_rate_v_per_line`, `measured_rate_v_per_line`): its two
+/// halves, or `None` when absent.
+fn rate_of(tracking: &serde_json::Value, key: &str) -> Option<[f64; 2]> {
+    let values = tracking.get(key)?.as_array()?;
+    assert_eq!(values.len(), 2, "{tracking}");
+    Some([0, 1].map(|i| values[i].as_f64().expect("a number")))
+}
+
 #[tokio::test]
 async fn the_next_frame_of_the_same_line_starts_its_drift_tracking_from_the_last_ones_rate() {
     // The rule (src/device/scheme.rs, DriftRate::at): a frame's tracker starts from
-    // the rate the last tracked frame of the same line measured, scaled down to the
-    // later time since the move to the line (creep slows), and from no rate on a
-    // line's first frame. The record says which.
+    // the rate the last tracked frame of the same line measured, scaled down by one
+    // factor below 1 (the later time since the move to the line: creep slows), and
+    // from no rate on the first frame after a move to the line or a park, or once
+    // the last image ended longer ago than it lasted. The records say which.
     let d = TestDaemon::start(|raw| {
         raw.scan.pixels = 32;
         raw.scan.lines = 16;
@@ -1460,41 +1469,71 @@ async fn the_next_frame_of_the_same_line_starts_its_drift_tracking_from_the_last
         raw.scan.line_rate_hz = 10.0;
     })
     .await;
-    let mut c = d.scanner().await;
-    let first = frame(&mut c).await;
-    let second = frame(&mut c).await;
-    c.update_scan_settings(pb::UpdateScanSettingsRequest {
+    let (mut c, mut sim) = (d.scanner().await, d.simulator().await);
+    let set_range = |range_um: f64| pb::UpdateScanSettingsRequest {
         settings: Some(pb::ScanSettings {
-            range_um: Some(2.0),
+            range_um: Some(range_um),
             ..Default::default()
         }),
+        lease_id: String::new(),
+    };
+    let mut ids = Vec::new();
+    ids.push(frame(&mut c).await.id); // 0: the first on the line
+    ids.push(frame(&mut c).await.id); // 1: from 0's rate
+    c.update_scan_settings(set_range(2.0)).await.unwrap();
+    ids.push(frame(&mut c).await.id); // 2: another line
+    c.update_scan_settings(set_range(1.0)).await.unwrap();
+    ids.push(frame(&mut c).await.id); // 3: back, after a move: from none
+    ids.push(frame(&mut c).await.id); // 4: from 3's rate
+    // A frame cancelled in its lines parks: the next starts from none.
+    let (mut events, job) = common::start_watched(&mut c, true).await;
+    loop {
+        let e = events.message().await.unwrap().expect("status stream");
+        if e.status
+            .and_then(|s| s.job)
+            .is_some_and(|j| j.id == job.id && j.phase.starts_with("line"))
+        {
+            break;
+        }
+    }
+    c.cancel_job(pb::CancelJobRequest {
+        id: job.id.clone(),
         lease_id: String::new(),
     })
     .await
     .unwrap();
-    let other_line = frame(&mut c).await;
-    let first = drift_tracking(&d, &first.id);
-    let second = drift_tracking(&d, &second.id);
-    let other_line = drift_tracking(&d, &other_line.id);
+    assert_eq!(
+        wait_job(&mut events, &job.id).await.state,
+        pb::JobState::Cancelled as i32
+    );
+    ids.push(frame(&mut c).await.id); // 5: after the park: from none
+    // Long after the last image (its length is 1.8 s): from none.
+    sim.advance_clock(pb::AdvanceClockRequest {
+        seconds: 10.0,
+        lease_id: String::new(),
+    })
+    .await
+    .unwrap();
+    ids.push(frame(&mut c).await.id); // 6: too late: from none
+    let records: Vec<_> = ids.iter().map(|id| drift_tracking(&d, id)).collect();
     d.stop().await;
-    assert!(first["lines"].as_u64().unwrap() > 0, "tracked: {first}");
-    assert!(first.get("started_rate_v_per_line").is_none(), "{first}");
-    let started = second["started_rate_v_per_line"]
-        .as_array()
-        .unwrap_or_else(|| panic!("the second frame starts from a rate: {second}"));
-    assert_eq!(started.len(), 2);
-    assert!(
-        started
-            .iter()
-            .all(|r| r.as_f64().is_some_and(f64::is_finite)),
-        "{second}"
-    );
-    assert!(
-        started.iter().any(|r| r.as_f64().unwrap() != 0.0),
-        "a measured drift: {second}"
-    );
-    assert!(
-        other_line.get("started_rate_v_per_line").is_none(),
-        "another line starts from none: {other_line}"
-    );
+    let started = |i: usize| rate_of(&records[i], "started_rate_v_per_line");
+    let measured = |i: usize| {
+        rate_of(&records[i], "measured_rate_v_per_line")
+            .unwrap_or_else(|| panic!("frame {i} measured its drift: {}", records[i]))
+    };
+    for i in [0, 2, 3, 5, 6] {
+        assert_eq!(started(i), None, "frame {i}: {}", records[i]);
+    }
+    for (from, to) in [(0, 1), (3, 4)] {
+        let (m, s) = (measured(from), started(to).expect("started from a rate"));
+        assert!(m.iter().all(|v| v.is_finite() && *v != 0.0), "{m:?}");
+        // One scale for both halves, each kept to its own half and sign.
+        let scale = s[0] / m[0];
+        assert!(scale > 0.0 && scale < 1.0, "frame {to}: {s:?} from {m:?}");
+        assert!(
+            (s[1] / m[1] - scale).abs() < 1e-9,
+            "frame {to}: {s:?} from {m:?}"
+        );
+    }
 }

@@ -151,11 +151,20 @@ async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
             break;
         }
     }
+    // The prescan is done: its PID may have had a sample cut (a sensor-noise spike
+    // through its derivative, about one in 10^5 samples: deploy/postfitd.toml); the
+    // lines, the cancel and its park must have none.
+    let cut_before_lines = r.handle.status().slew_limited_samples;
     r.handle
         .request(|reply| Command::CancelJob(job.id.clone(), reply))
         .await
         .unwrap();
     assert_eq!(ended(&mut events, &job.id).await, JobState::Cancelled);
+    assert_eq!(
+        r.handle.status().slew_limited_samples,
+        cut_before_lines,
+        "the lines or the park were cut"
+    );
     let after_cancel = *r.seen.lock().unwrap().drives_v.last().unwrap();
     assert!(
         after_cancel.abs() < 1e-9,

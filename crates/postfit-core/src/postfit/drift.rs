@@ -280,41 +280,47 @@ impl DriftTracker {
     /// was not folded in). Zero with fewer than [`MIN_DRIFT_LINES`] image lines
     /// folded in: on so few the second half is still the frame's start.
     pub fn image_drift(&self, half: Half) -> HalfCorrection {
-        let none = HalfCorrection::default();
+        self.measured_drift(half)
+            .map_or_else(HalfCorrection::default, |(d, _)| d)
+    }
+
+    /// [`Self::image_drift`] where it was measured (at least [`MIN_DRIFT_LINES`]
+    /// image lines folded in, spanning the image's second half), with the number of
+    /// image lines it is over.
+    fn measured_drift(&self, half: Half) -> Option<(HalfCorrection, usize)> {
         let n = self.image_lines_ended;
         if self.image_lines.len() < MIN_DRIFT_LINES {
-            return none;
+            return None;
         }
-        let (Some(&(i_end, end)), Some(&(i_mid, then))) = (
-            self.image_lines.last(),
-            self.image_lines.iter().find(|(i, _)| 2 * i >= n),
-        ) else {
-            return none;
-        };
+        let (&(i_end, end), &(i_mid, then)) = (
+            self.image_lines.last()?,
+            self.image_lines.iter().find(|(i, _)| 2 * i >= n)?,
+        );
         if i_end <= i_mid {
-            return none;
+            return None;
         }
         let h = half_index(half);
         let over_image = n as f64 / (i_end - i_mid) as f64;
-        HalfCorrection {
-            offset_v: over_image * (end[h].offset_v - then[h].offset_v),
-            slope_v: over_image * (end[h].slope_v - then[h].slope_v),
-        }
+        Some((
+            HalfCorrection {
+                offset_v: over_image * (end[h].offset_v - then[h].offset_v),
+                slope_v: over_image * (end[h].slope_v - then[h].slope_v),
+            },
+            n,
+        ))
     }
 
     /// The scanner's drift per image line, per half: [`Self::image_drift`] over the
-    /// image's lines (zero where that is zero). What the next frame of the same line
-    /// starts its rate from ([`Self::start_rate`]).
-    pub fn image_rate(&self, half: Half) -> HalfCorrection {
-        let n = self.image_lines_ended as f64;
-        let d = self.image_drift(half);
-        if n == 0.0 {
-            return HalfCorrection::default();
-        }
-        HalfCorrection {
+    /// image's lines, or `None` where it was not measured (fewer than
+    /// [`MIN_DRIFT_LINES`] image lines folded in). What the next frame of the same
+    /// line starts its rate from ([`Self::start_rate`]).
+    pub fn image_rate(&self, half: Half) -> Option<HalfCorrection> {
+        let (d, n) = self.measured_drift(half)?;
+        let n = n as f64;
+        Some(HalfCorrection {
             offset_v: d.offset_v / n,
             slope_v: d.slope_v / n,
-        }
+        })
     }
 
     /// Starts the rate of change from `rate` (per line, forward and backward halves)
@@ -435,7 +441,7 @@ mod tests {
         // action and its rate never overshoot a ramp from rest): below the ramp's,
         // above four fifths of it; no slope.
         for half in [Half::Forward, Half::Backward] {
-            let r = first.image_rate(half);
+            let r = first.image_rate(half).expect("measured over 16 lines");
             assert!(
                 (0.8 * per_line_v..=per_line_v).contains(&r.offset_v),
                 "{half:?}: {r:?}"
@@ -467,7 +473,7 @@ mod tests {
         // Started from the rate the first frame measured: between the two.
         let mut measured = DriftTracker::new(&line, 0.1);
         measured.begin_image();
-        measured.start_rate([Half::Forward, Half::Backward].map(|h| first.image_rate(h)));
+        measured.start_rate([Half::Forward, Half::Backward].map(|h| first.image_rate(h).unwrap()));
         let from_measured = worst(&mean_errors(&mut measured));
         // Started: half a line's own drift, 1 nm (the correction steps once a line,
         // the ramp moves on through it: the line's mean is half a step behind), the
@@ -481,6 +487,11 @@ mod tests {
             from_measured < 0.25 * from_nothing,
             "{from_measured} µm against {from_nothing} µm"
         );
+        // Three image lines do not measure a rate.
+        let mut short = DriftTracker::new(&line, 0.1);
+        short.begin_image();
+        drive(&mut short, &line, MIN_DRIFT_LINES - 1, 0.1, ramp);
+        assert_eq!(short.image_rate(Half::Forward), None);
         // A rate that is not finite is not taken.
         let mut guarded = DriftTracker::new(&line, 0.1);
         guarded.start_rate([
