@@ -90,12 +90,14 @@ pub struct DriftTracking {
     /// (`measured_rate_v_per_line`), scaled to this frame's time since the move to
     /// the line (creep slows as one over it). Absent: it started from no rate (the
     /// first frame since the scanner moved to this line or was parked, a last frame
-    /// that measured none, or one whose image ended longer ago than it lasted).
+    /// that measured none (an untracked one included), or one whose image ended
+    /// longer ago than it lasted).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub started_rate_v_per_line: Option<[f64; 2]>,
     /// The drift's rate this frame measured over its image (the correction's change
     /// over the image's second half, per line), forward and backward offset, V a
-    /// line; absent when fewer than 4 image lines were read.
+    /// line; absent when fewer than 4 image lines were folded in (dropouts do not
+    /// count), or none in the image's second half.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub measured_rate_v_per_line: Option<[f64; 2]>,
 }

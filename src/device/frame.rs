@@ -232,7 +232,11 @@ impl Device {
                     measured_rate_v_per_line: measured_rate.map(|r| r.map(|h| h.offset_v)),
                 })
             }
-            _ => None,
+            _ => {
+                // An untracked frame measured no rate: the next one starts from none.
+                self.set_drift_rate(None);
+                None
+            }
         };
         if cut > 0 && mode != DriveMode::ClosedLoop {
             warnings.push(format!(

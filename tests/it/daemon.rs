@@ -1435,16 +1435,14 @@ async fn drift_of_more_than_3_per_cent_of_a_small_range_is_corrected_in_one_step
     assert!(untracked.errors_nm.len() > 1, "{untracked:?}");
 }
 
-/// The drift tracking a stored frame's record shows (its JSON file).
-fn drift_tracking(d: &TestDaemon, frame_id: &str) -> serde_json::Value {
+/// A stored frame's record (its JSON file).
+fn frame_record(d: &TestDaemon, frame_id: &str) -> serde_json::Value {
     let path = d
         .data_dir
         .join("frames")
         .join(frame_id)
         .join(format!("{frame_id}.json"));
-    let record: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&path).expect("the frame's record")).unwrap();
-    record["drift_tracking"].clone()
+    serde_json::from_slice(&std::fs::read(&path).expect("the frame's record")).unwrap()
 }
 
 /// A record's rate (`started_rate_v_per_line`, `measured_rate_v_per_line`): its two
@@ -1464,7 +1462,9 @@ async fn the_next_frame_of_the_same_line_starts_its_drift_tracking_from_the_last
     // the last image ended longer ago than it lasted. The records say which.
     let d = TestDaemon::start(|raw| {
         raw.scan.pixels = 32;
-        raw.scan.lines = 16;
+        // 64 lines: a 6.4 s image, so that no case below passes by the rate's expiry
+        // but the last one.
+        raw.scan.lines = 64;
         raw.scan.range_um = 1.0;
         raw.scan.line_rate_hz = 10.0;
     })
@@ -1507,7 +1507,7 @@ async fn the_next_frame_of_the_same_line_starts_its_drift_tracking_from_the_last
         pb::JobState::Cancelled as i32
     );
     ids.push(frame(&mut c).await.id); // 5: after the park: from none
-    // Long after the last image (its length is 1.8 s): from none.
+    // Long after the last image (its length is 6.4 s): from none.
     sim.advance_clock(pb::AdvanceClockRequest {
         seconds: 10.0,
         lease_id: String::new(),
@@ -1515,8 +1515,10 @@ async fn the_next_frame_of_the_same_line_starts_its_drift_tracking_from_the_last
     .await
     .unwrap();
     ids.push(frame(&mut c).await.id); // 6: too late: from none
-    let records: Vec<_> = ids.iter().map(|id| drift_tracking(&d, id)).collect();
+    let frames: Vec<_> = ids.iter().map(|id| frame_record(&d, id)).collect();
     d.stop().await;
+    let records: Vec<_> = frames.iter().map(|f| f["drift_tracking"].clone()).collect();
+    let time = |i: usize, key: &str| frames[i][key].as_f64().expect(key);
     let started = |i: usize| rate_of(&records[i], "started_rate_v_per_line");
     let measured = |i: usize| {
         rate_of(&records[i], "measured_rate_v_per_line")
@@ -1530,10 +1532,23 @@ async fn the_next_frame_of_the_same_line_starts_its_drift_tracking_from_the_last
         assert!(m.iter().all(|v| v.is_finite() && *v != 0.0), "{m:?}");
         // One scale for both halves, each kept to its own half and sign.
         let scale = s[0] / m[0];
-        assert!(scale > 0.0 && scale < 1.0, "frame {to}: {s:?} from {m:?}");
         assert!(
             (s[1] / m[1] - scale).abs() < 1e-9,
             "frame {to}: {s:?} from {m:?}"
+        );
+        // The scale from the records' times alone: the move to the line at the first
+        // frame's start (its lines' end less its duration), the rate measured a
+        // quarter image before that end, wanted at the middle of the next image.
+        let image = 64.0 / 10.0;
+        let moved = time(from, "started_device_s") + image - time(from, "duration_s");
+        let measured_at = time(from, "started_device_s") + 0.75 * image;
+        let wanted_at = time(to, "started_device_s") + 0.5 * image;
+        let expected = (measured_at - moved) / (wanted_at - moved);
+        assert!(expected > 0.0 && expected < 1.0, "{expected}");
+        // To 2 % (the ramp to the line's start before the lead-in: milliseconds).
+        assert!(
+            (scale / expected - 1.0).abs() < 0.02,
+            "frame {to}: scale {scale}, from the times {expected}"
         );
     }
 }
