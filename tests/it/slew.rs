@@ -69,25 +69,28 @@ fn rig_with(max_slew_v_per_s: f64, tweak: impl FnOnce(&mut ScanSettings)) -> Rig
 }
 
 impl Rig {
-    /// Shuts the device thread down and checks every drive it wrote: finite, and
-    /// steps within `max_step_v`.
-    async fn stop_checked(self, max_step_v: f64) {
+    /// Shuts the device thread down: the drive it ended at, and every drive it wrote.
+    async fn shut_down(self) -> (f64, Arc<Mutex<Recorded>>) {
         self.shutdown.cancel();
         drop(self.handle);
         let thread = self.thread;
-        tokio::task::spawn_blocking(move || thread.join())
+        let final_v = tokio::task::spawn_blocking(move || thread.join())
             .await
             .unwrap()
             .unwrap();
-        let seen = self.seen.lock().unwrap();
-        assert_eq!(seen.not_finite, 0);
-        assert!(
-            seen.max_step_v <= max_step_v * (1.0 + 1e-9),
-            "a step of {} V beyond the {} V a sample limit",
-            seen.max_step_v,
-            max_step_v
-        );
+        (final_v, self.seen)
     }
+}
+
+/// Every drive `seen` finite, and no step beyond `max_step_v`.
+fn assert_steps_within(seen: &Recorded, max_step_v: f64) {
+    assert_eq!(seen.not_finite, 0);
+    assert!(
+        seen.max_step_v <= max_step_v * (1.0 + 1e-9),
+        "a step of {} V beyond the {} V a sample limit",
+        seen.max_step_v,
+        max_step_v
+    );
 }
 
 async fn ended(events: &mut tokio::sync::broadcast::Receiver<DeviceEvent>, id: &str) -> JobState {
@@ -128,7 +131,8 @@ async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
     assert_eq!(ended(&mut events, &job.id).await, JobState::Done);
     // The shipped limit cut nothing here: it bounds faults, not the scheme.
     assert_eq!(r.handle.status().slew_limited_samples, 0);
-    r.stop_checked(max_step).await;
+    let (_, seen) = r.shut_down().await;
+    assert_steps_within(&seen.lock().unwrap(), max_step);
 
     // A cancel and a shutdown, each in the middle of a frame, park. 64 lines: they
     // land mid-frame however late they come. A 2 µm line drives the scanner between
@@ -183,21 +187,10 @@ async fn no_path_steps_the_drive_faster_than_the_slew_limit() {
         }
     }
     let parks_from = r.seen.lock().unwrap().drives_v.len();
-    r.shutdown.cancel();
-    drop(r.handle);
-    let final_v = tokio::task::spawn_blocking(move || r.thread.join())
-        .await
-        .unwrap()
-        .unwrap();
+    let (final_v, seen) = r.shut_down().await;
     assert_eq!(final_v, 0.0);
-    let seen = r.seen.lock().unwrap();
-    assert_eq!(seen.not_finite, 0);
-    assert!(
-        seen.max_step_v <= max_step * (1.0 + 1e-9),
-        "a step of {} V beyond the {} V a sample limit",
-        seen.max_step_v,
-        max_step
-    );
+    let seen = seen.lock().unwrap();
+    assert_steps_within(&seen, max_step);
     // The park after shutdown falls at no more than the park rate (0.003 V a sample),
     // and reaches rest.
     let park = &seen.drives_v[parks_from..];
