@@ -172,9 +172,13 @@ fn difference(a: &super::fit::Polynomial, b: &super::fit::Polynomial) -> super::
 }
 
 /// A refinement whose measured error is within this many noise floors has reached
-/// what the sensor can tell: the measurement is `√(error² + floor²)`, so at 1.5
-/// floors the scanner's own error is about one floor.
-pub const STOP_FLOORS: f64 = 1.5;
+/// what the sensor can tell: the measurement is `√(error² + floor²)`, so at 1.2
+/// floors the scanner's own error is two thirds of a floor. At 1.5 (its own error
+/// one floor) the small ranges from 10 lines/s stopped with the error the image then
+/// showed still at the floor (8 nm at 1 µm); 1.2 spends up to two more passes there,
+/// within the first frame's 5 % (BENCHMARKS.md, "the refinement stops closer to the
+/// noise floor"); 1.0 measured no better.
+pub const STOP_FLOORS: f64 = 1.2;
 
 /// Two rises in a row diverge when they leave the error above this many times the
 /// best: a learning loop that has gone unstable grows geometrically, while one that
@@ -316,8 +320,8 @@ mod tests {
         // An error within STOP_FLOORS noise floors stops at once.
         let mut rule = Convergence::new();
         assert_eq!(rule.push(0.5, 0.01), Verdict::Continue);
-        assert_eq!(rule.push(0.016, 0.01), Verdict::Continue);
-        assert_eq!(rule.push(0.014, 0.01), Verdict::AtNoiseFloor);
+        assert_eq!(rule.push(0.013, 0.01), Verdict::Continue);
+        assert_eq!(rule.push(0.0115, 0.01), Verdict::AtNoiseFloor);
         // One rise goes on; a fall after it that is no better than the best stops,
         // and the best stays the drive before the rise.
         let mut rule = Convergence::new();
