@@ -164,7 +164,8 @@ impl Device {
             {
                 let base = record.drive_line(&line);
                 let sensitivity = sensitivity_um_per_v(&record.fit, line.range_um());
-                let mut tracker = DriftTracker::new(&line, sensitivity);
+                let mut tracker = DriftTracker::new(&line, sensitivity)
+                    .sensed_with_lag(self.info().sensor_lag_s());
                 // The new image's middle, from now: its lead-in and half its lines.
                 let ahead_s = line.period_s()
                     * (f64::from(settings.lead_in_cycles) + 0.5 * f64::from(settings.lines));
@@ -615,7 +616,12 @@ impl<'a> FramePass<'a> {
             }
         };
         Self {
-            monitor: LineMonitor::new(&reference, line.range_um()),
+            // The readings judged against where the sensor sees a scanner on the
+            // reference (it lags the position).
+            monitor: LineMonitor::new(
+                &line.lagged_reference_line(device.info().sensor_lag_s()),
+                line.range_um(),
+            ),
             reference,
             settings,
             sensing,

@@ -817,7 +817,9 @@ impl Device {
                 .min(refine_settings.cycles - 1);
             refine_settings.settle_cycles = 0;
         }
-        let reference = line.reference_line();
+        // Where the readings are measured against (the sensed reference).
+        let reference =
+            line.lagged_reference_line(1.0 / line.sample_rate_hz() + self.info().sensor_lag_s());
         let table = postfit_core::postfit::correction::drive_line(fit, correction, line);
         let mut seq = LearningSequence::from_table(
             table.clone(),
@@ -825,7 +827,8 @@ impl Device {
             refine_settings.cycles,
             refine_settings.settle_cycles,
         )
-        .map_err(|e| Stop::Failed(e.to_string()))?;
+        .map_err(|e| Stop::Failed(e.to_string()))?
+        .measured_as_sensed(line, self.info().sensor_lag_s());
         // Cuts count in the measured lines: a settling line may start with a step
         // from the last drive.
         let measure_from = refine_settings.settle_cycles * line.samples();

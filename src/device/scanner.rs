@@ -71,6 +71,17 @@ pub struct InvalidDeviceInfo {
 }
 
 impl DeviceInfo {
+    /// How long the displacement sensor's reading lags the position on a ramp, s:
+    /// `1/(2π·bandwidth)` for the first-order sensor the bandwidth describes; 0 when
+    /// the bandwidth is unknown.
+    pub fn sensor_lag_s(&self) -> f64 {
+        if self.sensor_bandwidth_hz.is_finite() && self.sensor_bandwidth_hz > 0.0 {
+            1.0 / (2.0 * std::f64::consts::PI * self.sensor_bandwidth_hz)
+        } else {
+            0.0
+        }
+    }
+
     /// Checks what the device relies on: a positive sample rate, a drive range and
     /// strokes in order, figures that are numbers (0 where unknown, never negative),
     /// and block bounds of at least one sample with the least at most the most.
@@ -460,6 +471,17 @@ mod tests {
             tracking: false,
             queue_blocks: 1,
         }
+    }
+
+    #[test]
+    fn the_sensors_lag_is_its_first_order_time_constant_and_none_when_unknown() {
+        // A first-order sensor of bandwidth f lags a ramp by 1/(2πf): 7.96 µs at 20 kHz.
+        assert!((good().sensor_lag_s() - 7.957_747e-6).abs() < 1e-11);
+        let unknown = DeviceInfo {
+            sensor_bandwidth_hz: 0.0,
+            ..good()
+        };
+        assert_eq!(unknown.sensor_lag_s(), 0.0);
     }
 
     #[test]

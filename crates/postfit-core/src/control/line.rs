@@ -185,11 +185,42 @@ impl ScanLine {
     pub fn reference_line(&self) -> Vec<f64> {
         (0..self.samples).map(|k| self.reference(k)).collect()
     }
+
+    /// The reference `lag_s` later: what a sensor that lags the position by `lag_s`
+    /// reads of a scanner that follows the reference, sample by sample, µm
+    /// (linear between samples, periodic over the line).
+    pub fn lagged_reference_line(&self, lag_s: f64) -> Vec<f64> {
+        let base = self.reference_line();
+        let n = self.samples as f64;
+        let shift = lag_s * self.sample_rate_hz;
+        (0..self.samples)
+            .map(|k| {
+                let t = (k as f64 - shift).rem_euclid(n);
+                let i = t.floor() as usize % self.samples;
+                let f = t - t.floor();
+                base[i] * (1.0 - f) + base[(i + 1) % self.samples] * f
+            })
+            .collect()
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_lagged_reference_is_the_reference_that_long_before() {
+        let line = ScanLine::new(100_000.0, 40.0, 10.0, 18.0).unwrap();
+        let (r, n) = (line.reference_line(), line.samples());
+        // A whole number of samples: the reference shifted, around the line's end.
+        let one = line.lagged_reference_line(1e-5);
+        assert!((one[10] - r[9]).abs() < 1e-12 && (one[0] - r[n - 1]).abs() < 1e-12);
+        // Half a sample: the mean of the two around it.
+        let half = line.lagged_reference_line(5e-6);
+        assert!((half[10] - 0.5 * (r[9] + r[10])).abs() < 1e-12);
+        // None: the reference itself.
+        assert_eq!(line.lagged_reference_line(0.0), r);
+    }
 
     #[test]
     fn four_lines_per_second_at_100_khz_is_25000_samples() {

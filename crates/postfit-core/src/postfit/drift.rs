@@ -150,6 +150,17 @@ impl DriftTracker {
         }
     }
 
+    /// The tracker of a sensor that lags the position by `sensor_lag_s` (a
+    /// first-order sensor of bandwidth `f`: `1/(2πf)`): each reading is compared
+    /// with the reference as it was that long before, so that the scanner, not its
+    /// sensor, is kept on the reference (the trace and the retrace would otherwise be
+    /// moved apart by twice the scan's speed times the lag).
+    #[must_use]
+    pub fn sensed_with_lag(mut self, sensor_lag_s: f64) -> Self {
+        self.reference = self.line.lagged_reference_line(sensor_lag_s.max(0.0));
+        self
+    }
+
     /// Records sample `k`'s reading of the line being driven (`None`: none).
     #[inline]
     pub fn push(&mut self, k: usize, reading_um: Option<f64>) {
@@ -377,6 +388,38 @@ fn half_index(half: Half) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_scanner_on_the_reference_read_through_a_lagging_sensor_is_left_where_it_is() {
+        // The oracle: a scanner exactly on the reference, read through a sensor that
+        // lags it by 20 µs (its reading at sample k is the reference 20 µs before,
+        // two samples at 100 kHz). A tracker told the lag corrects nothing; one not
+        // told sees the trace behind and the retrace ahead by the speed times the lag
+        // (18 µm at 40 lines/s: 1440 µm/s, 28.8 nm) and moves the halves apart.
+        let line = ScanLine::new(100_000.0, 40.0, 10.0, 18.0).unwrap();
+        let read = line.lagged_reference_line(2e-5);
+        let reference = line.reference_line();
+        assert!((read[100] - reference[98]).abs() < 1e-12);
+        let run = |tracker: DriftTracker| {
+            let mut tracker = tracker;
+            tracker.begin_image();
+            for _ in 0..4 {
+                for (k, r) in read.iter().enumerate() {
+                    tracker.push(k, Some(*r));
+                }
+                tracker.end_line();
+            }
+            [Half::Forward, Half::Backward].map(|h| tracker.correction(h).offset_v)
+        };
+        let [f, b] = run(DriftTracker::new(&line, 0.1).sensed_with_lag(2e-5));
+        assert!(f.abs() < 1e-9 && b.abs() < 1e-9, "{f} {b}");
+        let [f, b] = run(DriftTracker::new(&line, 0.1));
+        // Driven up on the trace (the sensor reads it behind), down on the retrace.
+        assert!(
+            f > 0.0 && b < 0.0 && (f + b).abs() < 1e-6 * f.abs().max(1.0),
+            "{f} {b}"
+        );
+    }
 
     #[test]
     fn a_linear_scanner_that_drifts_is_followed_by_the_correction() {

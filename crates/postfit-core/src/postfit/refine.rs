@@ -189,6 +189,13 @@ pub const DIVERGED_FACTOR: f64 = 2.0;
 /// stopped improving.
 pub const MIN_IMPROVEMENT: f64 = 0.15;
 
+/// Within this many noise floors one pass that stopped improving stops the
+/// refinement; above it, two in a row. A refinement far above its floor can stall
+/// for one pass and then fall again: over 18 µm at 10 lines/s (seed 2) one ran 114 →
+/// 42.2 → 36.1 nm (14.5 % better: stopped, 0.114 % RMS against the 0.1 % asked),
+/// where the next pass measured 11.9 nm.
+pub const FAR_FLOORS: f64 = 3.0;
+
 /// What the stopping rule makes of the error measured after an iteration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Verdict {
@@ -214,7 +221,8 @@ pub enum Verdict {
 /// - an error within [`STOP_FLOORS`] noise floors is as good as the sensor can
 ///   tell: stop;
 /// - an error below the last one that fell by less than [`MIN_IMPROVEMENT`] of the
-///   best so far has converged: stop;
+///   best so far has converged: stop, if it is within [`FAR_FLOORS`] noise floors
+///   or the pass before it did not improve either (a rise included);
 /// - an error above the last one goes on once (one rise can be the hysteresis
 ///   settling into the new drive); a second rise in a row stops, and fails (it
 ///   diverges) when it leaves the error more than [`DIVERGED_FACTOR`] times the best
@@ -289,11 +297,22 @@ impl Convergence {
         if n >= 2 && error_um > e[n - 2] {
             return Verdict::Continue;
         }
+        let stalled = |i: usize| {
+            e[..i]
+                .iter()
+                .copied()
+                .reduce(f64::min)
+                .is_some_and(|best| e[i] > (1.0 - MIN_IMPROVEMENT) * best)
+        };
         match best_before {
             Some(best)
                 if error_um > (1.0 - MIN_IMPROVEMENT) * best && error_um <= self.acceptable_um =>
             {
-                Verdict::StoppedImproving
+                if error_um <= FAR_FLOORS * noise_floor_um || stalled(n - 2) {
+                    Verdict::StoppedImproving
+                } else {
+                    Verdict::Continue
+                }
             }
             _ => Verdict::Continue,
         }
@@ -309,14 +328,29 @@ mod tests {
     fn the_stopping_rule_on_known_error_sequences() {
         // Geometric convergence to a floor of 10 nm, measured through a 1 nm floor.
         let mut rule = Convergence::new();
-        let seq = [1.0, 0.3, 0.1, 0.04, 0.02, 0.019];
+        // Far above the floor (19 floors) one stalled pass goes on, two stop.
+        let seq = [1.0, 0.3, 0.1, 0.04, 0.02, 0.019, 0.0185];
         let verdicts: Vec<Verdict> = seq.iter().map(|&e| rule.push(e, 0.001)).collect();
         assert!(
-            verdicts[..5].iter().all(|v| *v == Verdict::Continue),
+            verdicts[..6].iter().all(|v| *v == Verdict::Continue),
             "{verdicts:?}"
         );
-        assert_eq!(verdicts[5], Verdict::StoppedImproving);
-        assert_eq!(rule.best(), Some(5));
+        assert_eq!(verdicts[6], Verdict::StoppedImproving);
+        assert_eq!(rule.best(), Some(6));
+        // Within FAR_FLOORS floors one stalled pass stops.
+        let mut rule = Convergence::new();
+        let verdicts: Vec<Verdict> = [1.0, 0.3, 0.1, 0.04, 0.02, 0.019]
+            .iter()
+            .map(|&e| rule.push(e, 0.007))
+            .collect();
+        assert_eq!(verdicts[5], Verdict::StoppedImproving, "{verdicts:?}");
+        // The stall the seed-2 envelope met: 42.2 → 36.1 nm through an 8 nm floor goes
+        // on (the next pass measured 11.9).
+        let mut rule = Convergence::new();
+        rule.push(0.114, 0.008);
+        rule.push(0.0422, 0.008);
+        assert_eq!(rule.push(0.0361, 0.008), Verdict::Continue);
+        assert_eq!(rule.push(0.0119, 0.008), Verdict::Continue);
         // An error within STOP_FLOORS noise floors stops at once.
         let mut rule = Convergence::new();
         assert_eq!(rule.push(0.5, 0.01), Verdict::Continue);
@@ -355,7 +389,9 @@ mod tests {
         rule.push(0.2, 0.0);
         assert_eq!(rule.push(0.19, 0.0), Verdict::Continue);
         assert_eq!(rule.push(0.04, 0.0), Verdict::Continue);
-        assert_eq!(rule.push(0.039, 0.0), Verdict::StoppedImproving);
+        // (no floor known: every error is far above it, and two stalls stop)
+        assert_eq!(rule.push(0.039, 0.0), Verdict::Continue);
+        assert_eq!(rule.push(0.0385, 0.0), Verdict::StoppedImproving);
         // A NaN error (a blind sensor) never counts as converged.
         let mut rule = Convergence::new();
         assert_eq!(rule.push(f64::NAN, 0.01), Verdict::Continue);

@@ -254,6 +254,21 @@ impl LearningSequence {
         })
     }
 
+    /// The error measured against where the scanner was when the reading was taken:
+    /// the reading given to [`Self::step`] is the one at the sample's start (the
+    /// position after the sample before), taken through a sensor that lags the
+    /// position by `sensor_lag_s` (a first-order sensor of bandwidth `f` lags a ramp
+    /// by `1/(2πf)`). Without it the drive learned puts the scanner ahead of the
+    /// reference by the scan's speed times one sample and the lag, forward on the
+    /// trace and back on the retrace: at 18 µm and 40 lines/s on the simulator's 20
+    /// kHz sensor at 100 kHz, 26 nm each way.
+    #[must_use]
+    pub fn measured_as_sensed(mut self, line: &ScanLine, sensor_lag_s: f64) -> Self {
+        self.reference =
+            line.lagged_reference_line(1.0 / line.sample_rate_hz() + sensor_lag_s.max(0.0));
+        self
+    }
+
     /// The drive for the next sample given the reading at its start, or `None` when done.
     #[inline]
     pub fn step(&mut self, measured_um: f64) -> Option<f64> {
@@ -285,6 +300,83 @@ mod tests {
 
     fn line() -> ScanLine {
         ScanLine::new(100_000.0, 50.0, 14.1, 18.0).unwrap() // 2000 samples
+    }
+
+    /// The oracle: a linear, instantaneous scanner `x = 0.1 µm/V · v − 1 µm` read
+    /// through the simulator's first-order 20 kHz sensor (noise-free), which lags a
+    /// ramp by exactly `1/(2π · 20 kHz)` = 7.96 µs, the reading given to each step
+    /// being the position after the sample before. Learned with the lag named, the
+    /// scanner itself sits on the reference; learned as read, it runs ahead of it by
+    /// the scan's speed times one sample and the lag (25.9 nm at 18 µm and 40
+    /// lines/s), forward on the trace and back on the retrace.
+    #[test]
+    fn a_drive_learned_through_a_lagging_sensor_puts_the_scanner_on_the_reference() {
+        use crate::physics::sensor::{Sensor, SensorParams};
+        let line = ScanLine::new(100_000.0, 40.0, 14.1, 18.0).unwrap(); // 2500 samples
+        let params = SensorParams {
+            bandwidth_hz: 20_000.0,
+            noise_um: 0.0,
+            resolution_um: 0.0,
+        };
+        let lag_s = 1.0 / (2.0 * std::f64::consts::PI * 20_000.0);
+        let speed_um_per_s = 2.0 * 18.0 * 40.0;
+        let ahead_um = speed_um_per_s * (1e-5 + lag_s);
+        let n = line.samples();
+        let half = line.half_samples();
+        let reference = line.reference_line();
+        // The mean of `x − reference` over the inner 80 % of each half, after four
+        // learning steps (gain 1, the scanner's own sensitivity) and a last pass.
+        let learned = |sensed: Option<f64>| -> (f64, f64) {
+            let mut table: Vec<f64> = reference.iter().map(|r| (r + 1.0) / 0.1).collect();
+            let mut sensor = Sensor::new(&params, 1e-5, 1).unwrap();
+            let mut x = 0.1 * table[n - 1] - 1.0;
+            sensor.settle_at(x);
+            let mut reading = x;
+            let mut truth = Vec::new();
+            for _ in 0..5 {
+                let mut seq = LearningSequence::from_table(table.clone(), &line, 2, 1).unwrap();
+                if let Some(lag_s) = sensed {
+                    seq = seq.measured_as_sensed(&line, lag_s);
+                }
+                truth.clear();
+                while let Some(v) = seq.step(reading) {
+                    let to = 0.1 * v - 1.0;
+                    reading = sensor.read(x, to);
+                    x = to;
+                    truth.push(x);
+                }
+                let error = seq.finish().unwrap();
+                for (t, e) in table
+                    .iter_mut()
+                    .zip(error.forward.iter().chain(&error.backward))
+                {
+                    *t += e / 0.1;
+                }
+            }
+            // The last pass's measured (second) line.
+            let last = &truth[n..];
+            let inner = |from: usize| {
+                let (a, b) = (from + half / 10, from + half - half / 10);
+                (a..b).map(|k| last[k] - reference[k]).sum::<f64>() / (b - a) as f64
+            };
+            (inner(0), inner(half))
+        };
+        let (trace, retrace) = learned(None);
+        assert!(
+            (trace / ahead_um - 1.0).abs() < 0.1 && (retrace / ahead_um + 1.0).abs() < 0.1,
+            "as read: {:.2} / {:.2} nm, expected ±{:.2}",
+            1e3 * trace,
+            1e3 * retrace,
+            1e3 * ahead_um
+        );
+        let (trace, retrace) = learned(Some(lag_s));
+        assert!(
+            trace.abs() < 0.05 * ahead_um && retrace.abs() < 0.05 * ahead_um,
+            "as sensed: {:.2} / {:.2} nm, against {:.2}",
+            1e3 * trace,
+            1e3 * retrace,
+            1e3 * ahead_um
+        );
     }
 
     /// The shipped loop: PrescanSequence (one-sample computation delay) on the full
