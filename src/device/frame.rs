@@ -547,6 +547,9 @@ fn as_stored(v: &[f64]) -> Vec<f64> {
 struct FramePass<'a> {
     /// One line's reference, µm.
     reference: Vec<f64>,
+    /// The same as the sensor sees it, the sensor's lag later, µm: what an open-loop
+    /// line's readings are judged against, and the setpoint its telemetry shows.
+    sensed: Vec<f64>,
     /// The frame's settings.
     settings: &'a ScanSettings,
     /// What the sensor does.
@@ -615,14 +618,13 @@ impl<'a> FramePass<'a> {
                 Vec::new()
             }
         };
+        // Where the sensor sees a scanner on the reference (it lags the position).
+        let sensed = line.lagged_reference_line(device.info().sensor_lag_s());
         Self {
-            // The readings judged against where the sensor sees a scanner on the
-            // reference (it lags the position).
-            monitor: LineMonitor::new(
-                &line.lagged_reference_line(device.info().sensor_lag_s()),
-                line.range_um(),
-            ),
+            // The readings judged against it.
+            monitor: LineMonitor::new(&sensed, line.range_um()),
             reference,
+            sensed,
             settings,
             sensing,
             frame_id,
@@ -771,7 +773,13 @@ impl Pass for FramePass<'_> {
             }
             Drive::Pid(_) => f64::NAN,
         };
-        (v, self.reference[i], y)
+        // A loop's setpoint is the reference itself; an open-loop line's readings
+        // are set against the reference as the sensor sees it.
+        let setpoint = match &*self.drive {
+            Drive::Pid(_) => self.reference[i],
+            Drive::Table(_) | Drive::Tracked { .. } => self.sensed[i],
+        };
+        (v, setpoint, y)
     }
 
     fn block_end(&self, k: usize) -> usize {

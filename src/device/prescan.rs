@@ -802,7 +802,8 @@ impl Device {
     /// One learning pass: the drive open-loop with the sensor on for the refinement's
     /// cycles (without its settling ones unless `settle`); the scanner must follow it
     /// (span at least [`PASS_MIN_SPAN_FRACTION`] of the line). Returns the averaged
-    /// error `reference − reading`, µm.
+    /// error `reference − reading` (the reference as the sensor sees it, a sample
+    /// and its lag later: [`LearningSequence::measured_as_sensed`]), µm.
     fn learning_pass(
         &mut self,
         line: &ScanLine,
@@ -817,9 +818,13 @@ impl Device {
                 .min(refine_settings.cycles - 1);
             refine_settings.settle_cycles = 0;
         }
-        // Where the readings are measured against (the sensed reference).
-        let reference =
-            line.lagged_reference_line(1.0 / line.sample_rate_hz() + self.info().sensor_lag_s());
+        // What each reading is measured against: the reference as the sensor sees
+        // it (its lag later), one sample later again for the learning (a step is
+        // given the reading at its sample's start); the first is the setpoint the
+        // telemetry shows, set against each sample's own reading.
+        let lag_s = self.info().sensor_lag_s();
+        let sensed = line.lagged_reference_line(lag_s);
+        let reference = line.lagged_reference_line(1.0 / line.sample_rate_hz() + lag_s);
         let table = postfit_core::postfit::correction::drive_line(fit, correction, line);
         let mut seq = LearningSequence::from_table(
             table.clone(),
@@ -828,7 +833,7 @@ impl Device {
             refine_settings.settle_cycles,
         )
         .map_err(|e| Stop::Failed(e.to_string()))?
-        .measured_as_sensed(line, self.info().sensor_lag_s());
+        .measured_as_sensed(line, lag_s);
         // Cuts count in the measured lines: a settling line may start with a step
         // from the last drive.
         let measure_from = refine_settings.settle_cycles * line.samples();
@@ -838,7 +843,7 @@ impl Device {
         let mut pass = LearningPass {
             seq: &mut seq,
             table: &table,
-            reference: &reference,
+            reference: &sensed,
             y_um: self.io().y_um,
             measured_um: self.io().reading_um,
         };
@@ -959,7 +964,7 @@ struct LearningPass<'a> {
     seq: &'a mut LearningSequence,
     /// One line of drive, V.
     table: &'a [f64],
-    /// One line's reference, µm.
+    /// One line's reference as the sensor sees it (the setpoint its telemetry shows), µm.
     reference: &'a [f64],
     /// The line's y, µm.
     y_um: f64,

@@ -175,9 +175,9 @@ fn difference(a: &super::fit::Polynomial, b: &super::fit::Polynomial) -> super::
 /// what the sensor can tell: the measurement is `√(error² + floor²)`, so at 1.2
 /// floors the scanner's own error is two thirds of a floor. At 1.5 (its own error
 /// one floor) the small ranges from 10 lines/s stopped with the error the image then
-/// showed still at the floor (8 nm at 1 µm); 1.2 spends up to two more passes there,
-/// within the first frame's 5 % (BENCHMARKS.md, "the refinement stops closer to the
-/// noise floor"); 1.0 measured no better.
+/// showed still at the floor (8 nm at 1 µm); 1.2 spends a pass or two more there,
+/// within the first frame's 5 % (BENCHMARKS.md, "a refinement that stops nearer its
+/// floor"); 1.0 measured no better.
 pub const STOP_FLOORS: f64 = 1.2;
 
 /// Two rises in a row diverge when they leave the error above this many times the
