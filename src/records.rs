@@ -125,8 +125,9 @@ pub enum RefinementStop {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Refinement {
     /// The smoothed, cycle-averaged error `reference − reading` of each drive
-    /// measured (the reference as the sensor sees it), in order, µm: the first is the drive it started from (the prescan's
-    /// fit, or that fit with the correction carried from the previous frame).
+    /// measured (the reference as the sensor sees it), in order, µm: the first is the
+    /// drive it started from (the prescan's fit, or that fit with the correction
+    /// carried from the previous frame).
     pub errors_um: Vec<f64>,
     /// Which of them is the drive kept (0-based); `None` when the last correction,
     /// made after the last measurement, was kept (the iterations ran out while the

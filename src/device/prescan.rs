@@ -818,13 +818,11 @@ impl Device {
                 .min(refine_settings.cycles - 1);
             refine_settings.settle_cycles = 0;
         }
-        // What each reading is measured against: the reference as the sensor sees
-        // it (its lag later), one sample later again for the learning (a step is
-        // given the reading at its sample's start); the first is the setpoint the
-        // telemetry shows, set against each sample's own reading.
+        // The setpoint the telemetry shows against each sample's own reading: the
+        // reference as the sensor sees it, its lag later (the learning measures one
+        // sample later again: `measured_as_sensed`).
         let lag_s = self.info().sensor_lag_s();
         let sensed = line.lagged_reference_line(lag_s);
-        let reference = line.lagged_reference_line(1.0 / line.sample_rate_hz() + lag_s);
         let table = postfit_core::postfit::correction::drive_line(fit, correction, line);
         let mut seq = LearningSequence::from_table(
             table.clone(),
@@ -855,7 +853,8 @@ impl Device {
             .finish()
             .map_err(|e| Stop::Fault(format!("refinement failed: {e}")))?;
         // The averaged reading, smoothed: what the scanner did, the noise left out.
-        let reading: Vec<f64> = reference
+        let reading: Vec<f64> = seq
+            .reference()
             .iter()
             .zip(error.forward.iter().chain(&error.backward))
             .map(|(r, e)| r - e)

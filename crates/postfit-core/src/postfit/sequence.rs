@@ -269,6 +269,12 @@ impl LearningSequence {
         self
     }
 
+    /// What the readings are measured against over one line, µm: the reference,
+    /// or as the sensor sees it ([`Self::measured_as_sensed`]).
+    pub fn reference(&self) -> &[f64] {
+        &self.reference
+    }
+
     /// The drive for the next sample given the reading at its start, or `None` when done.
     #[inline]
     pub fn step(&mut self, measured_um: f64) -> Option<f64> {
