@@ -15,9 +15,11 @@
 //! the knots are half a window apart. The sensor's noise, averaged over the learning
 //! cycles and that window, still leaves each knot of a pass's error 5–10 nm off at
 //! 4–10 lines/s (σ = 100 nm), as much as the whole shape left to learn at a range of
-//! 1–2 µm; added as it came, it was frozen into every image line of the frame. So
-//! each step's knots are shrunk by a local Wiener gain ([`shrink_to_signal`]) against
-//! the noise the prescan measured, before they are added.
+//! 1–2 µm; added as it came, it was frozen into every image line of the frame. So each
+//! knot learns as a Kalman filter would ([`learn_step`]): it takes a pass's step by
+//! how uncertain it still is against the noise the prescan measured, at once where a
+//! pass first measures a correction well above the noise, and then the average of the
+//! passes that follow.
 
 use serde::{Deserialize, Serialize};
 
@@ -53,14 +55,29 @@ pub struct Correction {
     pub forward: Vec<f64>,
     /// The backward half's values, V.
     pub backward: Vec<f64>,
+    /// How far each knot may still be from the correction the scanner needs, as a
+    /// variance, V² ([`learn_step`]); `None` where it is not known (a correction
+    /// recorded before it was kept, or learned with no noise known).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<KnotVariance>,
+}
+
+/// A variance per knot of a [`Correction`], V².
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KnotVariance {
+    /// The forward half's knots, V².
+    pub forward: Vec<f64>,
+    /// The backward half's knots, V².
+    pub backward: Vec<f64>,
 }
 
 impl Correction {
-    /// No correction, on `knots` knots per half.
+    /// No correction, on `knots` knots per half, its uncertainty not known.
     pub fn zero(knots: usize) -> Self {
         Self {
             forward: vec![0.0; knots.max(2)],
             backward: vec![0.0; knots.max(2)],
+            uncertainty: None,
         }
     }
 
@@ -166,6 +183,7 @@ pub fn residual_knots(
     Correction {
         forward: sample(Half::Forward, 0),
         backward: sample(Half::Backward, half),
+        uncertainty: None,
     }
 }
 
@@ -177,63 +195,127 @@ pub fn twice_smoothed_variance(window: usize) -> f64 {
     (w * w + (w - 1.0) * w * (2.0 * w - 1.0) / 3.0) / w.powi(4)
 }
 
-/// Knots on either side of a knot over which [`shrink_to_signal`] measures the step's
+/// Knots on either side of a knot over which [`learn_step`] measures a step's local
 /// power: four smoothing windows (knots are half a window apart), so that about eight
 /// independent noise samples make the estimate (half as many at a half's ends, where
 /// the reach is one-sided), yet a turnaround's correction, a few windows wide, is
 /// measured apart from the flat rest of the line.
-pub const SHRINK_REACH_KNOTS: usize = 8;
+pub const POWER_REACH_KNOTS: usize = 8;
 
-/// A learning step's sampled part with the sensor's noise shrunk out of it: each knot
-/// is scaled by `max(0, 1 − v / P)` (a local Wiener gain), where `v` is the variance
-/// the sensor's noise gives one knot and `P` the step's mean square over the knots
-/// within [`SHRINK_REACH_KNOTS`] of it.
+/// A knot already learned learns afresh from a step only where the step's local
+/// power is more than this many noise variances: then what the scanner needs there
+/// has changed (the hysteresis settling into a new drive, the plant answering a
+/// correction by more or less than it was asked, drift between frames), not just the
+/// noise. Pure noise measured over [`POWER_REACH_KNOTS`] (about eight independent
+/// samples) is above 3 variances on 0.2 % of the knots. 2 let more noise back in (1
+/// µm at 10 lines/s: 7.52 nm on a first frame, against 6.84 at 3), and relearning
+/// only above 3 × (uncertainty + noise) learned the fast lines' turnarounds too slowly
+/// (2 µm at 40 lines/s: 25.7 nm, against 19.2 before any of this and 15.9 at 3);
+/// BENCHMARKS.md, "the sampled correction learned as a Kalman filter".
+pub const RELEARN_NOISES: f64 = 3.0;
+
+/// The mean square of `half`'s knots within [`POWER_REACH_KNOTS`] of each knot.
+fn local_power(half: &[f64]) -> Vec<f64> {
+    let n = half.len();
+    (0..n)
+        .map(|i| {
+            let (a, b) = (
+                i.saturating_sub(POWER_REACH_KNOTS),
+                (i + POWER_REACH_KNOTS + 1).min(n),
+            );
+            half[a..b].iter().map(|x| x * x).sum::<f64>() / (b - a) as f64
+        })
+        .collect()
+}
+
+/// One learning step of the sampled correction, knot by knot as a Kalman filter
+/// learns: `step` is what a pass measured the correction still lacks (its smoothed
+/// error less the polynomials' share, [`residual_knots`]), each knot of it with the
+/// noise's variance `v` (`knot_variance`, V²). A knot uncertain by `p` (a variance,
+/// V²) takes the share `p / (p + v)` of its step, and is then uncertain by
+/// `(1 − share)·p`. `p` is the correction's own ([`Correction::uncertainty`]), or,
+/// where the step's local power `P` (its mean square over [`POWER_REACH_KNOTS`])
+/// says the knot is further off than that, `P − RELEARN_NOISES·v`
+/// ([`RELEARN_NOISES`]); where the correction has no uncertainty (the first step, or
+/// a correction recorded without it) it is `P − v`, at least 0, which makes the share
+/// the local Wiener gain `max(0, 1 − v/P)`.
 ///
-/// Where the step is mostly noise (at a small range the shape left to learn is a few
-/// nm, and the noise a knot carries, σ/√(1.5 × window) after the double smoothing,
-/// is 5–10 nm at 4–10 lines/s) it adds little, so the drive does not freeze one
-/// pass's noise into every image line; where the step stands well above the noise
-/// (the turnarounds at fast lines, the first pass's shape at a large range) it adds
-/// nearly all of itself. What a shrunk step leaves, the next pass measures again; the
-/// noise a step lets through is measured again below the noise too and mostly shrunk
-/// again, so over many steps (frame after carried frame) it settles at about 0.6 of
-/// one pass's, where a step that added everything leaves one whole pass's.
+/// So a knot learns at once where a pass first measures a correction well above the
+/// noise (the turnarounds at fast lines, the first pass's shape at a large range),
+/// then averages the passes that follow (its share falls as one over their count),
+/// and adds little where the step is mostly noise (at a small range the shape left
+/// to learn is a few nm, and the noise a knot carries, σ/√(1.5 × window) after the
+/// double smoothing, is 5–10 nm at 4–10 lines/s). Judged by the Wiener gain alone at
+/// every step, a knot where the scanner needs nothing sees the noise an earlier step
+/// let in as signal, and takes the next pass's noise with it: learned pass after pass
+/// (frame after carried frame) that settled at 0.45–0.74 of one pass's noise, most of
+/// the image's error at 1–2 µm from 10 lines/s (BENCHMARKS.md).
 ///
 /// `v` is taken as the smoothed noise's variance, [`twice_smoothed_variance`]; the
 /// knots of [`residual_knots`] also have the polynomial step subtracted, fitted from
 /// the same noise, which leaves them 0.85–0.92 v mid-line and 0.4–0.7 v on the few
 /// knots next to a turnaround (order 5, 10 and 40 lines/s), and 1.1–1.5 v on the
-/// turnaround's own knot, whose smoothing reaches across into the other half: next
-/// to a turnaround the step is shrunk somewhat more than the Wiener gain would, and
-/// learned over more passes. An exact `v` per knot (from the basis's `Q` and the
-/// continuity constraint) is left undone. It assumes the
-/// sensor's noise is white, as the prescan's estimate of σ does.
-/// A `knot_variance` that is not positive (no noise known) keeps the step as it is.
-pub fn shrink_to_signal(step: &mut Correction, knot_variance: f64) {
-    if knot_variance.is_nan() || knot_variance <= 0.0 {
-        return;
-    }
-    for half in [&mut step.forward, &mut step.backward] {
-        let n = half.len();
-        let power: Vec<f64> = (0..n)
-            .map(|i| {
-                let (a, b) = (
-                    i.saturating_sub(SHRINK_REACH_KNOTS),
-                    (i + SHRINK_REACH_KNOTS + 1).min(n),
-                );
-                half[a..b].iter().map(|x| x * x).sum::<f64>() / (b - a) as f64
-            })
-            .collect();
-        for (x, p) in half.iter_mut().zip(power) {
-            // A NaN step leaves a NaN power over its reach, and those knots unshrunk:
-            // the drive's range check refuses the NaN.
-            *x *= if p > 0.0 {
-                (1.0 - knot_variance / p).max(0.0)
-            } else {
-                1.0
-            };
+/// turnaround's own knot, whose smoothing reaches across into the other half. An
+/// exact `v` per knot (from the basis's `Q` and the continuity constraint) is left
+/// undone. It assumes the sensor's noise is white, as the prescan's estimate of σ
+/// does. A `knot_variance` that is not positive (no noise known) adds the step as it
+/// is, and leaves the uncertainty unknown.
+pub fn learn_step(
+    correction: Option<&Correction>,
+    step: &Correction,
+    knot_variance: f64,
+) -> Correction {
+    let mut next = correction
+        .filter(|c| {
+            c.forward.len() == step.forward.len() && c.backward.len() == step.backward.len()
+        })
+        .cloned()
+        .unwrap_or_else(|| Correction::zero(step.forward.len()));
+    let known = next.uncertainty.take().filter(|u| {
+        u.forward.len() == next.forward.len() && u.backward.len() == next.backward.len()
+    });
+    let v = knot_variance;
+    if v.is_nan() || v <= 0.0 {
+        for (c, d) in next.forward.iter_mut().zip(&step.forward) {
+            *c += d;
         }
+        for (c, d) in next.backward.iter_mut().zip(&step.backward) {
+            *c += d;
+        }
+        return next;
     }
+    let learn = |values: &mut [f64], step: &[f64], prior: Option<&[f64]>| -> Vec<f64> {
+        let power = local_power(step);
+        values
+            .iter_mut()
+            .zip(step)
+            .zip(power)
+            .enumerate()
+            .map(|(i, ((value, z), power))| {
+                let p = match prior.map(|u| u[i]).filter(|u| u.is_finite() && *u >= 0.0) {
+                    Some(u) => u.max(power - RELEARN_NOISES * v),
+                    None => (power - v).max(0.0),
+                };
+                // A NaN step leaves a NaN power over its reach, and those knots NaN:
+                // the drive's range check refuses them.
+                let share = if power.is_nan() { 1.0 } else { p / (p + v) };
+                *value += share * z;
+                (1.0 - share) * p
+            })
+            .collect()
+    };
+    let forward = learn(
+        &mut next.forward,
+        &step.forward,
+        known.as_ref().map(|u| &u.forward[..]),
+    );
+    let backward = learn(
+        &mut next.backward,
+        &step.backward,
+        known.as_ref().map(|u| &u.backward[..]),
+    );
+    next.uncertainty = Some(KnotVariance { forward, backward });
+    next
 }
 
 #[cfg(test)]
@@ -242,10 +324,7 @@ mod tests {
 
     #[test]
     fn interpolation_is_linear_between_knots_and_exact_on_them() {
-        let c = Correction {
-            forward: vec![0.0, 1.0, 4.0],
-            backward: vec![2.0, 2.0],
-        };
+        let c = knots(vec![0.0, 1.0, 4.0], vec![2.0, 2.0]);
         assert_eq!(c.eval(Half::Forward, -1.0), 0.0);
         assert_eq!(c.eval(Half::Forward, 0.0), 1.0);
         assert_eq!(c.eval(Half::Forward, 1.0), 4.0);
@@ -297,27 +376,35 @@ mod tests {
         }
     }
 
+    /// A correction made of two halves of knots (no uncertainty).
+    fn knots(forward: Vec<f64>, backward: Vec<f64>) -> Correction {
+        Correction {
+            forward,
+            backward,
+            uncertainty: None,
+        }
+    }
+
     #[test]
-    fn noise_alone_is_shrunk_out_and_a_turnarounds_correction_is_kept() {
-        let (sigma, window, knots) = (1.0, 50, 128);
+    fn a_first_step_keeps_a_turnarounds_correction_and_shrinks_noise_out() {
+        // The first step (no uncertainty known yet) is the local Wiener gain
+        // max(0, 1 − v/P) of the step's power P over its reach.
+        let (sigma, window, n) = (1.0, 50, 128);
         let v = sigma * sigma * twice_smoothed_variance(window);
         // Pure noise: over 20 seeds, a third of it is added (a ninth of its power),
         // at most 60 %.
         let mut ratios = Vec::new();
         for seed in 0..20 {
-            let noise = noise_knots(seed, sigma, window, knots);
+            let noise = noise_knots(seed, sigma, window, n);
             let before = rms(&noise);
             assert!(
                 (before / v.sqrt() - 1.0).abs() < 0.35,
                 "{before} vs {}",
                 v.sqrt()
             );
-            let mut step = Correction {
-                forward: noise.clone(),
-                backward: noise_knots(seed + 100, sigma, window, knots),
-            };
-            shrink_to_signal(&mut step, v);
-            let after = rms(&step.forward).max(rms(&step.backward));
+            let step = knots(noise.clone(), noise_knots(seed + 100, sigma, window, n));
+            let learned = learn_step(None, &step, v);
+            let after = rms(&learned.forward).max(rms(&learned.backward));
             assert!(after < 0.6 * before, "seed {seed}: {after} of {before}");
             ratios.push(after / before);
         }
@@ -327,75 +414,182 @@ mod tests {
         // same noise: it is kept to within 5 %, while the flat rest is shrunk to a
         // third, as noise alone.
         let bump = |i: usize| 10.0 * v.sqrt() * (-((i as f64 - 6.0) / 4.0).powi(2)).exp();
-        let noise = noise_knots(7, sigma, window, knots);
-        let mut step = Correction {
-            forward: (0..knots).map(|i| bump(i) + noise[i]).collect(),
-            backward: (0..knots).map(bump).collect(),
-        };
-        let clean = step.backward.clone();
-        shrink_to_signal(&mut step, v);
-        let kept_peak = step.forward[6] / bump(6);
+        let noise = noise_knots(7, sigma, window, n);
+        let step = knots(
+            (0..n).map(|i| bump(i) + noise[i]).collect(),
+            (0..n).map(bump).collect(),
+        );
+        let learned = learn_step(None, &step, v);
+        let kept_peak = learned.forward[6] / bump(6);
         assert!(
             (kept_peak - 1.0).abs() < 0.05 + noise[6].abs() / bump(6),
             "{kept_peak}"
         );
         assert!(
-            rms(&step.forward[40..]) < 0.5 * rms(&noise[40..]),
+            rms(&learned.forward[40..]) < 0.5 * rms(&noise[40..]),
             "flat part: {} of {}",
-            rms(&step.forward[40..]),
+            rms(&learned.forward[40..]),
             rms(&noise[40..])
         );
         // Without noise, the same correction is kept within 10 %, knot for knot, where
         // it stands above the noise (it is measured against its neighbours' power).
-        for (i, (a, b)) in step.backward.iter().zip(&clean).enumerate() {
+        for (i, (a, b)) in learned.backward.iter().zip(&step.backward).enumerate() {
             if b.abs() > 3.0 * v.sqrt() {
                 assert!((a / b - 1.0).abs() < 0.1, "knot {i}: {a} vs {b}");
             }
         }
-        // No noise known: the step is kept as it is.
-        let mut same = Correction {
-            forward: noise.clone(),
-            backward: noise.clone(),
-        };
-        shrink_to_signal(&mut same, 0.0);
-        shrink_to_signal(&mut same, f64::NAN);
-        assert_eq!(same.forward, noise);
+        // Each knot is then uncertain by (1 − share)·p = v·p/(p + v): below the
+        // noise, nearly all of it at the bump's top, nothing where nothing was taken.
+        let u = learned
+            .uncertainty
+            .as_ref()
+            .expect("an uncertainty per knot");
+        assert_eq!((u.forward.len(), u.backward.len()), (n, n));
+        assert!(
+            u.forward
+                .iter()
+                .chain(&u.backward)
+                .all(|p| (0.0..v).contains(p))
+        );
+        assert!(u.backward[6] > 0.9 * v, "{} of {v}", u.backward[6]);
+        for (i, (p, (x, z))) in u
+            .forward
+            .iter()
+            .zip(learned.forward.iter().zip(&step.forward))
+            .enumerate()
+        {
+            // share = x / z, and the uncertainty left is (1 − share)·p = share·v.
+            if z.abs() > 1e-9 {
+                assert!(
+                    (p - (x / z) * v).abs() < 1e-9 * v,
+                    "knot {i}: {p} vs {}",
+                    x / z * v
+                );
+            }
+        }
+        // No noise known: the step is added as it is, its uncertainty unknown.
+        let same = knots(noise.clone(), noise.clone());
+        for v in [0.0, f64::NAN] {
+            let added = learn_step(None, &same, v);
+            assert_eq!(added.forward, noise);
+            assert_eq!(added.uncertainty, None);
+        }
+    }
+
+    /// What a correction becomes over `steps` passes on a scanner that needs `need`
+    /// on each half, each pass measuring what the correction still lacks plus fresh
+    /// noise of σ = 1 smoothed over `window`; with `forget` the correction's
+    /// uncertainty is dropped before each step (each step judged by its Wiener gain
+    /// alone). Returns the largest half's RMS distance to the need after each step.
+    fn learn_passes(
+        need: &dyn Fn(usize) -> f64,
+        start: Correction,
+        steps: u64,
+        seed: u64,
+        forget: bool,
+    ) -> (Correction, Vec<f64>) {
+        let (window, n) = (50, start.forward.len());
+        let v = twice_smoothed_variance(window);
+        let mut c = start;
+        let mut levels = Vec::new();
+        for step in 0..steps {
+            let measured = |c: &[f64], seed: u64| -> Vec<f64> {
+                let noise = noise_knots(seed, 1.0, window, n);
+                c.iter()
+                    .zip(noise)
+                    .enumerate()
+                    .map(|(i, (c, e))| need(i) - c + e)
+                    .collect()
+            };
+            let d = knots(
+                measured(&c.forward, seed + 1000 + step),
+                measured(&c.backward, seed + 2000 + step),
+            );
+            if forget {
+                c.uncertainty = None;
+            }
+            c = learn_step(Some(&c), &d, v);
+            let off = |h: &[f64]| {
+                let e: Vec<f64> = h.iter().enumerate().map(|(i, x)| x - need(i)).collect();
+                rms(&e)
+            };
+            levels.push(off(&c.forward).max(off(&c.backward)) / v.sqrt());
+        }
+        (c, levels)
     }
 
     #[test]
-    fn noise_let_through_settles_below_one_pass_of_it_over_many_steps() {
+    fn noise_learned_pass_after_pass_is_averaged_down_not_taken_in() {
         // A scanner that needs no correction, learned step after step (frame after
         // frame, carried): each pass measures what the correction has become plus
-        // fresh noise, and the shrunk step adds it. What a step lets through is
-        // measured again below the noise and mostly shrunk again, so it walks up
-        // over the steps; it settles below a whole pass's noise, which a step that
-        // added everything would leave (measured, the larger half: 0.46 σ_k after one
-        // step, 0.45–0.74 over 40 steps, 0.57 on average).
-        let (sigma, window, knots) = (1.0, 50, 128);
-        let v = sigma * sigma * twice_smoothed_variance(window);
-        let mut c = Correction::zero(knots);
-        let mut levels = Vec::new();
-        for step in 0..40 {
-            let measured = |c: &[f64], seed: u64| -> Vec<f64> {
-                let noise = noise_knots(seed, sigma, window, knots);
-                c.iter().zip(noise).map(|(c, n)| -c + n).collect()
-            };
-            let mut d = Correction {
-                forward: measured(&c.forward, 1000 + step),
-                backward: measured(&c.backward, 2000 + step),
-            };
-            shrink_to_signal(&mut d, v);
-            for (c, d) in c.forward.iter_mut().zip(&d.forward) {
-                *c += d;
-            }
-            for (c, d) in c.backward.iter_mut().zip(&d.backward) {
-                *c += d;
-            }
-            levels.push(rms(&c.forward).max(rms(&c.backward)) / v.sqrt());
+        // fresh noise. Judged by the Wiener gain alone at every step, a knot sees the
+        // noise an earlier step let in as signal and takes the next pass's noise with
+        // it: the correction settles at about 0.6 σ_k (measured over these seeds:
+        // 0.10–0.46 after one step, 0.39–0.74 over 40, 0.57–0.59 on average from the
+        // tenth). Learned as a Kalman filter, each knot keeps how uncertain it is
+        // and averages the passes: after the same first step, 0.21–0.26 at the
+        // tenth, 0.13–0.14 at the fortieth, 0.13–0.17 on average from the tenth.
+        let nothing = |_: usize| 0.0;
+        for seed in [0, 7, 42] {
+            let (_, wiener) = learn_passes(&nothing, Correction::zero(128), 40, seed, true);
+            let (_, kalman) = learn_passes(&nothing, Correction::zero(128), 40, seed, false);
+            assert!((kalman[0] - wiener[0]).abs() < 1e-12, "the same first step");
+            assert!(kalman[0] < 0.6, "{kalman:?}");
+            let settled = |l: &[f64]| l[10..].iter().sum::<f64>() / 30.0;
+            assert!(settled(&wiener) > 0.4, "{wiener:?}");
+            assert!(
+                settled(&kalman) < 0.5 * settled(&wiener),
+                "{kalman:?} vs {wiener:?}"
+            );
+            assert!(kalman[10..].iter().all(|l| *l < 0.35), "{kalman:?}");
         }
-        assert!(levels[0] < 0.6, "{levels:?}");
-        assert!(levels.iter().all(|l| *l < 0.8), "{levels:?}");
-        let settled = levels[10..].iter().sum::<f64>() / 30.0;
-        assert!(settled < 0.65, "{levels:?}");
+    }
+
+    #[test]
+    fn a_change_of_what_the_scanner_needs_is_learned_afresh() {
+        // A turnaround's correction learned over 20 passes (its knots then averaging,
+        // their uncertainty a fraction of the noise's), after which the scanner
+        // needs twice as much (the hysteresis settling into a new drive): the knots
+        // whose step stands above RELEARN_NOISES × the noise learn afresh, and the
+        // new need is met within two passes, where a knot left to average would take
+        // tens. The oracle is the need itself.
+        let v: f64 = twice_smoothed_variance(50);
+        let bump =
+            |a: f64| move |i: usize| a * v.sqrt() * (-((i as f64 - 20.0) / 4.0).powi(2)).exp();
+        let before = bump(10.0);
+        let (learned, levels) = learn_passes(&before, Correction::zero(128), 20, 3, false);
+        assert!(levels[19] < 0.3, "{levels:?}");
+        let u = learned.uncertainty.clone().unwrap();
+        assert!(u.forward[20] < 0.2 * v, "{} of {v}", u.forward[20]);
+        let after = bump(20.0);
+        let (relearned, levels) = learn_passes(&after, learned, 2, 4, false);
+        // Two passes on: the peak within 10 % of the new need (a knot left to
+        // average, its share about 1/21 by now, would have taken a tenth of the
+        // change: 55 % of the new need), and the whole within 0.6 of a noise σ (the
+        // relearned knots take one pass's noise again).
+        let peak = relearned.forward[20] / after(20);
+        assert!((peak - 1.0).abs() < 0.1, "{peak}");
+        assert!(levels[1] < 0.6, "{levels:?}");
+    }
+
+    #[test]
+    fn an_uncertainty_that_does_not_fit_the_knots_is_not_used() {
+        // A correction whose uncertainty has other knots than it (a record edited by
+        // hand) learns as a first step does, from zero uncertainty known.
+        let v = twice_smoothed_variance(50);
+        let noise = noise_knots(5, 1.0, 50, 64);
+        let step = knots(noise.clone(), noise.clone());
+        let mut odd = Correction::zero(64);
+        odd.uncertainty = Some(KnotVariance {
+            forward: vec![v; 3],
+            backward: vec![v; 3],
+        });
+        assert_eq!(learn_step(Some(&odd), &step, v), learn_step(None, &step, v));
+        // A correction on other knots than the step's is started afresh.
+        let other = Correction::zero(32);
+        assert_eq!(
+            learn_step(Some(&other), &step, v),
+            learn_step(None, &step, v)
+        );
     }
 }

@@ -8,10 +8,11 @@
 //! out), and adds `gain · e` to the drive — projected onto the same polynomial basis,
 //! order and continuity as the fit, so the correction is as smooth as the fit — and
 //! keeps what the polynomials cannot take up as a sampled correction
-//! ([`super::correction`]), shrunk against the sensor's noise. The sensor's noise
-//! reaches the imaging drive only as the little of it one step keeps: the
-//! polynomial step's, σ·√((order + 1) / half) (3.5 nm at 10 lines/s, not shrunk), and
-//! what the shrinkage lets through of the sampled step's.
+//! ([`super::correction`]), each knot learning as a Kalman filter does against the
+//! sensor's noise. The sensor's noise reaches the imaging drive only as the little of
+//! it the steps keep: the last polynomial step's, σ·√((order + 1) / half) (3.5 nm at
+//! 10 lines/s), and what the sampled correction's knots took of each pass's, which
+//! they average over the passes.
 //!
 //! The gain is `learning_gain / s`, where `s` (µm/V) is the fit's average slope: the
 //! scan range over the forward drive's span. Since the local slope of a hysteretic
@@ -20,7 +21,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::correction::{
-    Correction, knots_for, residual_knots, shrink_to_signal, twice_smoothed_variance,
+    Correction, knots_for, learn_step, residual_knots, twice_smoothed_variance,
 };
 use super::fit::{Fit, FitBasis, FitError};
 use super::prescan::AveragedCycle;
@@ -108,7 +109,8 @@ pub fn refine(
 /// One learning step of the whole drive: the polynomials corrected as [`refine`]
 /// does, and what they could not take up of the smoothed error added to the sampled
 /// correction ([`super::correction`]), which starts from zero when there is none,
-/// with the sensor's noise shrunk out of it ([`shrink_to_signal`]): `noise_um` is
+/// knot by knot by how uncertain each knot still is against the sensor's noise
+/// ([`learn_step`]): `noise_um` is
 /// the noise of one sample of `error_um` (the sensor's σ over the square root of the
 /// cycles averaged; 0 when none is known). A `window` of 0 samples keeps the
 /// correction as it is.
@@ -143,22 +145,11 @@ pub fn refine_drive(
         || knots_for(line.half_samples(), window),
         |c| c.forward.len(),
     );
-    let mut step = residual_knots(&scaled, &change, line, window, knots);
+    let step = residual_knots(&scaled, &change, line, window, knots);
     // The noise of one knot: the error's per-sample noise, scaled and smoothed as
     // the step was.
-    shrink_to_signal(
-        &mut step,
-        (gain * noise_um).powi(2) * twice_smoothed_variance(window),
-    );
-    let mut next = correction
-        .cloned()
-        .unwrap_or_else(|| Correction::zero(knots));
-    for (c, d) in next.forward.iter_mut().zip(&step.forward) {
-        *c += d;
-    }
-    for (c, d) in next.backward.iter_mut().zip(&step.backward) {
-        *c += d;
-    }
+    let knot_variance = (gain * noise_um).powi(2) * twice_smoothed_variance(window);
+    let next = learn_step(correction, &step, knot_variance);
     Ok((better, Some(next)))
 }
 
@@ -498,7 +489,7 @@ mod tests {
         // after each turnaround to learn (the polynomials leave 15 nm of it), read
         // through a sensor of σ = 100 nm (the simulated one's): each pass's error
         // carries σ/√(1.5 × 78) ≈ 9 nm of noise per knot after the smoothing. The
-        // oracle is the known inverse: the drive learned with the noise shrunk out is
+        // oracle is the known inverse: the drive learned with the noise kept out is
         // nearer to it than one that adds each pass's noise as it comes, and than the
         // polynomials alone (which take in no knot's noise, and leave the bump).
         let line = ScanLine::new(100_000.0, 10.0, 10.0, 1.0).unwrap(); // 10 000 samples
@@ -510,18 +501,19 @@ mod tests {
         let run = |window: usize, read: (f64, f64, u64)| {
             0.1 * learn_a_bump(&line, 0.06, 5.0, window, read).0
         };
-        // Without noise, the bump is learned whole (the shrinking told of 1 nm).
+        // Without noise, the bump is learned whole (its noise told as 1 nm).
         let clean = run(window, (0.0, 0.001, 1));
         assert!(clean < 1e-4, "{clean} µm");
         // Measured: 8.3–10.0 nm with each pass's noise added whole, 7.8–8.5 nm with
-        // the polynomials alone, 4.6–5.8 nm shrunk.
+        // the polynomials alone, 3.2–4.4 nm learned knot by knot against the noise
+        // (4.6–5.8 nm when each step was only shrunk by its Wiener gain).
         for seed in 1..=4 {
             let noisy = run(window, (sigma, 0.0, seed));
             let polynomials = run(0, (sigma, sigma, seed));
-            let shrunk = run(window, (sigma, sigma, seed));
+            let learned = run(window, (sigma, sigma, seed));
             assert!(
-                shrunk < 0.75 * noisy.min(polynomials),
-                "seed {seed}: {shrunk} µm shrunk, {noisy} µm added whole, {polynomials} µm polynomials alone"
+                learned < 0.6 * noisy.min(polynomials),
+                "seed {seed}: {learned} µm learned, {noisy} µm added whole, {polynomials} µm polynomials alone"
             );
         }
     }
