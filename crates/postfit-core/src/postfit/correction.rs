@@ -56,9 +56,11 @@ pub struct Correction {
     /// The backward half's values, V.
     pub backward: Vec<f64>,
     /// How far each knot may still be from the correction the scanner needs, as a
-    /// variance, V² ([`learn_step`]); `None` where it is not known (a correction
-    /// recorded before it was kept, or learned with no noise known).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// variance, V² ([`learn_step`]); `None` where it is not known (learned with no
+    /// noise known, or read from a file: it is the learning's state, kept with the
+    /// correction the daemon carries from frame to frame, and not written to the
+    /// frame's or the fit's record).
+    #[serde(skip)]
     pub uncertainty: Option<KnotVariance>,
 }
 
@@ -214,6 +216,18 @@ pub const POWER_REACH_KNOTS: usize = 8;
 /// BENCHMARKS.md, "the sampled correction learned as a Kalman filter".
 pub const RELEARN_NOISES: f64 = 3.0;
 
+/// A knot averages at most this many passes: its uncertainty is kept at least the
+/// noise's variance over it, so that it goes on learning, at 1/17 of each step or
+/// more, what the scanner's need changes by slowly (warm-up, a creeping loop) and
+/// what a step stood too little above the noise to be taken at once (a plant that
+/// answers a step by less than it was asked, a knot the first step left at zero),
+/// while the noise it lets in stays about 0.2 of one pass's (0.13–0.17 without this
+/// limit, 0.6 judged by the Wiener gain alone: oracle tests below).
+/// Without it, a knot frame after carried frame became certain, and a change below
+/// [`RELEARN_NOISES`] (up to 1.4 of a knot's noise, 13 nm at 1 µm and 10 lines/s) was
+/// never learned.
+pub const MAX_AVERAGED_PASSES: f64 = 16.0;
+
 /// The mean square of `half`'s knots within [`POWER_REACH_KNOTS`] of each knot.
 fn local_power(half: &[f64]) -> Vec<f64> {
     let n = half.len();
@@ -258,7 +272,8 @@ fn local_power(half: &[f64]) -> Vec<f64> {
 /// turnaround's own knot, whose smoothing reaches across into the other half. An
 /// exact `v` per knot (from the basis's `Q` and the continuity constraint) is left
 /// undone. It assumes the sensor's noise is white, as the prescan's estimate of σ
-/// does. A `knot_variance` that is not positive (no noise known) adds the step as it
+/// does. A knot is left uncertain by at least `v /` [`MAX_AVERAGED_PASSES`]. A
+/// `knot_variance` that is not a positive number (no noise known) adds the step as it
 /// is, and leaves the uncertainty unknown.
 pub fn learn_step(
     correction: Option<&Correction>,
@@ -275,7 +290,7 @@ pub fn learn_step(
         u.forward.len() == next.forward.len() && u.backward.len() == next.backward.len()
     });
     let v = knot_variance;
-    if v.is_nan() || v <= 0.0 {
+    if !v.is_finite() || v <= 0.0 {
         for (c, d) in next.forward.iter_mut().zip(&step.forward) {
             *c += d;
         }
@@ -296,11 +311,11 @@ pub fn learn_step(
                     Some(u) => u.max(power - RELEARN_NOISES * v),
                     None => (power - v).max(0.0),
                 };
-                // A NaN step leaves a NaN power over its reach, and those knots NaN:
-                // the drive's range check refuses them.
+                // A NaN step leaves a NaN power over its reach: those knots take their
+                // whole step (the NaN knot NaN), which the drive's range check refuses.
                 let share = if power.is_nan() { 1.0 } else { p / (p + v) };
                 *value += share * z;
-                (1.0 - share) * p
+                ((1.0 - share) * p).max(v / MAX_AVERAGED_PASSES)
             })
             .collect()
     };
@@ -438,35 +453,39 @@ mod tests {
                 assert!((a / b - 1.0).abs() < 0.1, "knot {i}: {a} vs {b}");
             }
         }
-        // Each knot is then uncertain by (1 − share)·p = v·p/(p + v): below the
-        // noise, nearly all of it at the bump's top, nothing where nothing was taken.
+        // The oracle for each knot, the power over its reach computed here: it takes
+        // max(0, 1 − v/P) of its step, and is left uncertain by v·(P − v)/P (that
+        // share times v), at least v / MAX_AVERAGED_PASSES.
         let u = learned
             .uncertainty
             .as_ref()
             .expect("an uncertainty per knot");
         assert_eq!((u.forward.len(), u.backward.len()), (n, n));
-        assert!(
-            u.forward
+        for (i, z) in step.forward.iter().enumerate() {
+            let reach = i.saturating_sub(POWER_REACH_KNOTS)..(i + POWER_REACH_KNOTS + 1).min(n);
+            let power = step.forward[reach.clone()]
                 .iter()
-                .chain(&u.backward)
-                .all(|p| (0.0..v).contains(p))
-        );
-        assert!(u.backward[6] > 0.9 * v, "{} of {v}", u.backward[6]);
-        for (i, (p, (x, z))) in u
-            .forward
-            .iter()
-            .zip(learned.forward.iter().zip(&step.forward))
-            .enumerate()
-        {
-            // share = x / z, and the uncertainty left is (1 − share)·p = share·v.
-            if z.abs() > 1e-9 {
-                assert!(
-                    (p - (x / z) * v).abs() < 1e-9 * v,
-                    "knot {i}: {p} vs {}",
-                    x / z * v
-                );
-            }
+                .map(|x| x * x)
+                .sum::<f64>()
+                / reach.len() as f64;
+            let share = (1.0 - v / power).max(0.0);
+            assert!(
+                (learned.forward[i] - share * z).abs() < 1e-12 * v.sqrt(),
+                "knot {i}"
+            );
+            let left = (share * v).max(v / MAX_AVERAGED_PASSES);
+            assert!(
+                (u.forward[i] - left).abs() < 1e-12 * v,
+                "knot {i}: {} vs {left}",
+                u.forward[i]
+            );
         }
+        assert!(u.backward[6] > 0.9 * v, "{} of {v}", u.backward[6]);
+        let none = learn_step(None, &step, f64::INFINITY);
+        assert_eq!(
+            (none.forward.clone(), none.uncertainty),
+            (step.forward.clone(), None)
+        );
         // No noise known: the step is added as it is, its uncertainty unknown.
         let same = knots(noise.clone(), noise.clone());
         for v in [0.0, f64::NAN] {
@@ -502,8 +521,8 @@ mod tests {
                     .collect()
             };
             let d = knots(
-                measured(&c.forward, seed + 1000 + step),
-                measured(&c.backward, seed + 2000 + step),
+                measured(&c.forward, 1_000_000 * seed + 2 * step),
+                measured(&c.backward, 1_000_000 * seed + 2 * step + 1),
             );
             if forget {
                 c.uncertainty = None;
@@ -525,12 +544,13 @@ mod tests {
         // fresh noise. Judged by the Wiener gain alone at every step, a knot sees the
         // noise an earlier step let in as signal and takes the next pass's noise with
         // it: the correction settles at about 0.6 σ_k (measured over these seeds:
-        // 0.10–0.46 after one step, 0.39–0.74 over 40, 0.57–0.59 on average from the
+        // 0.25–0.45 after one step, 0.25–0.87 over 40, 0.59–0.63 on average from the
         // tenth). Learned as a Kalman filter, each knot keeps how uncertain it is
-        // and averages the passes: after the same first step, 0.21–0.26 at the
-        // tenth, 0.13–0.14 at the fortieth, 0.13–0.17 on average from the tenth.
+        // and averages the passes (at most MAX_AVERAGED_PASSES of them): after the
+        // same first step, 0.20–0.24 at the tenth and at the fortieth, 0.20–0.22 on
+        // average from the tenth (0.13–0.17 with no such limit, on seeds 0, 7, 42).
         let nothing = |_: usize| 0.0;
-        for seed in [0, 7, 42] {
+        for seed in [1, 2, 3] {
             let (_, wiener) = learn_passes(&nothing, Correction::zero(128), 40, seed, true);
             let (_, kalman) = learn_passes(&nothing, Correction::zero(128), 40, seed, false);
             assert!((kalman[0] - wiener[0]).abs() < 1e-12, "the same first step");
@@ -557,12 +577,12 @@ mod tests {
         let bump =
             |a: f64| move |i: usize| a * v.sqrt() * (-((i as f64 - 20.0) / 4.0).powi(2)).exp();
         let before = bump(10.0);
-        let (learned, levels) = learn_passes(&before, Correction::zero(128), 20, 3, false);
+        let (learned, levels) = learn_passes(&before, Correction::zero(128), 20, 4, false);
         assert!(levels[19] < 0.3, "{levels:?}");
         let u = learned.uncertainty.clone().unwrap();
         assert!(u.forward[20] < 0.2 * v, "{} of {v}", u.forward[20]);
         let after = bump(20.0);
-        let (relearned, levels) = learn_passes(&after, learned, 2, 4, false);
+        let (relearned, levels) = learn_passes(&after, learned, 2, 5, false);
         // Two passes on: the peak within 10 % of the new need (a knot left to
         // average, its share about 1/21 by now, would have taken a tenth of the
         // change: 55 % of the new need), and the whole within 0.6 of a noise σ (the
@@ -570,6 +590,39 @@ mod tests {
         let peak = relearned.forward[20] / after(20);
         assert!((peak - 1.0).abs() < 0.1, "{peak}");
         assert!(levels[1] < 0.6, "{levels:?}");
+    }
+
+    #[test]
+    fn a_need_that_changes_slowly_or_stands_little_above_the_noise_is_learned() {
+        // The oracle is the need. (a) A bump 1.5 noise σ high, which a first step
+        // takes little of and a later one not afresh (its power stays below
+        // RELEARN_NOISES): learned over the passes all the same, as their average.
+        let v: f64 = twice_smoothed_variance(50);
+        let bump =
+            |a: f64| move |i: usize| a * v.sqrt() * (-((i as f64 - 20.0) / 4.0).powi(2)).exp();
+        let small = bump(1.5);
+        let (learned, _) = learn_passes(&small, Correction::zero(128), 60, 6, false);
+        let peak = learned.forward[20] / small(20);
+        assert!((peak - 1.0).abs() < 0.25, "{peak}");
+        // (b) Learned, then the need grows slowly: by 0.02 noise σ a pass at its
+        // peak over 50 passes (a whole noise σ in all, under the relearning
+        // threshold). A knot sharing at least 1/17 of each step lags a steady ramp
+        // by at most 16 steps of it (0.32 σ); then, the ramp stopped, the lag
+        // falls as (16/17) a pass. Measured: at most 0.20 σ during the ramp, within
+        // 0.16 σ 40 passes after it; with no limit on the passes averaged, the peak
+        // of (a) was 0.81 of the need, and the lag 0.54 σ at the ramp's end and still
+        // 0.41 σ 50 passes later.
+        let (learned, _) = learn_passes(&bump(5.0), Correction::zero(128), 40, 7, false);
+        let mut c = learned;
+        let mut lags = Vec::new();
+        for k in 0..100u64 {
+            let a = 5.0 + 0.02 * (k.min(50) as f64);
+            let (next, _) = learn_passes(&bump(a), c, 1, 100 + k, false);
+            c = next;
+            lags.push((bump(a)(20) - c.forward[20]) / v.sqrt());
+        }
+        assert!(lags[40..50].iter().all(|l| *l < 0.45), "{lags:?}");
+        assert!(lags[90..].iter().all(|l| l.abs() < 0.3), "{lags:?}");
     }
 
     #[test]
