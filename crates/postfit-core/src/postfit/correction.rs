@@ -217,7 +217,7 @@ pub const POWER_REACH_KNOTS: usize = 8;
 pub const RELEARN_NOISES: f64 = 3.0;
 
 /// A knot averages at most this many passes: its uncertainty is kept at least the
-/// noise's variance over it, so that it goes on learning, at 1/17 of each step or
+/// noise's variance over this many, so that it goes on learning, at 1/17 of each step or
 /// more, what the scanner's need changes by slowly (warm-up, a creeping loop) and
 /// what a step stood too little above the noise to be taken at once (a plant that
 /// answers a step by less than it was asked, a knot the first step left at zero),
