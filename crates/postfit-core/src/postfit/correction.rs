@@ -59,7 +59,8 @@ pub struct Correction {
     /// variance, V² ([`learn_step`]); `None` where it is not known (learned with no
     /// noise known, or read from a file: it is the learning's state, kept with the
     /// correction the daemon carries from frame to frame, and not written to the
-    /// frame's or the fit's record).
+    /// frame's or the fit's record; so a correction read back compares unequal to
+    /// the one learned, whose uncertainty is known).
     #[serde(skip)]
     pub uncertainty: Option<KnotVariance>,
 }
@@ -222,7 +223,7 @@ pub const RELEARN_NOISES: f64 = 3.0;
 /// what a step stood too little above the noise to be taken at once (a plant that
 /// answers a step by less than it was asked, a knot the first step left at zero),
 /// while the noise it lets in stays about 0.2 of one pass's (0.13–0.17 without this
-/// limit, 0.6 judged by the Wiener gain alone: oracle tests below).
+/// limit on other seeds, 0.6 judged by the Wiener gain alone: oracle tests below).
 /// Without it, a knot frame after carried frame became certain, and a change below
 /// [`RELEARN_NOISES`] (up to 1.4 of a knot's noise, 13 nm at 1 µm and 10 lines/s) was
 /// never learned.
@@ -256,13 +257,14 @@ fn local_power(half: &[f64]) -> Vec<f64> {
 ///
 /// So a knot learns at once where a pass first measures a correction well above the
 /// noise (the turnarounds at fast lines, the first pass's shape at a large range),
-/// then averages the passes that follow (its share falls as one over their count),
+/// then averages the passes that follow (its share falls as one over their count,
+/// down to 1/17: [`MAX_AVERAGED_PASSES`]),
 /// and adds little where the step is mostly noise (at a small range the shape left
 /// to learn is a few nm, and the noise a knot carries, σ/√(1.5 × window) after the
 /// double smoothing, is 5–10 nm at 4–10 lines/s). Judged by the Wiener gain alone at
 /// every step, a knot where the scanner needs nothing sees the noise an earlier step
 /// let in as signal, and takes the next pass's noise with it: learned pass after pass
-/// (frame after carried frame) that settled at 0.45–0.74 of one pass's noise, most of
+/// (frame after carried frame) that settled at about 0.6 of one pass's noise, most of
 /// the image's error at 1–2 µm from 10 lines/s (BENCHMARKS.md).
 ///
 /// `v` is taken as the smoothed noise's variance, [`twice_smoothed_variance`]; the
@@ -584,7 +586,7 @@ mod tests {
         let after = bump(20.0);
         let (relearned, levels) = learn_passes(&after, learned, 2, 5, false);
         // Two passes on: the peak within 10 % of the new need (a knot left to
-        // average, its share about 1/21 by now, would have taken a tenth of the
+        // average, its share 1/21 to 1/17 by now, would have taken a tenth of the
         // change: 55 % of the new need), and the whole within 0.6 of a noise σ (the
         // relearned knots take one pass's noise again).
         let peak = relearned.forward[20] / after(20);
@@ -597,21 +599,28 @@ mod tests {
         // The oracle is the need. (a) A bump 1.5 noise σ high, which a first step
         // takes little of and a later one not afresh (its power stays below
         // RELEARN_NOISES): learned over the passes all the same, as their average.
+        // Measured over four seeds, its peak 0.92–1.16 of the need after 60 passes;
+        // with no limit on the passes averaged, one seed's first step left the peak's
+        // knots at zero share, and they stayed at zero (the peak 7e-11 of the need),
+        // another's at 0.81.
         let v: f64 = twice_smoothed_variance(50);
         let bump =
             |a: f64| move |i: usize| a * v.sqrt() * (-((i as f64 - 20.0) / 4.0).powi(2)).exp();
         let small = bump(1.5);
-        let (learned, _) = learn_passes(&small, Correction::zero(128), 60, 6, false);
-        let peak = learned.forward[20] / small(20);
-        assert!((peak - 1.0).abs() < 0.25, "{peak}");
+        let peaks: Vec<f64> = (6..10u64)
+            .map(|seed| {
+                let (learned, _) = learn_passes(&small, Correction::zero(128), 60, seed, false);
+                learned.forward[20] / small(20)
+            })
+            .collect();
+        assert!(peaks.iter().all(|p| (p - 1.0).abs() < 0.25), "{peaks:?}");
         // (b) Learned, then the need grows slowly: by 0.02 noise σ a pass at its
         // peak over 50 passes (a whole noise σ in all, under the relearning
         // threshold). A knot sharing at least 1/17 of each step lags a steady ramp
         // by at most 16 steps of it (0.32 σ); then, the ramp stopped, the lag
         // falls as (16/17) a pass. Measured: at most 0.20 σ during the ramp, within
-        // 0.16 σ 40 passes after it; with no limit on the passes averaged, the peak
-        // of (a) was 0.81 of the need, and the lag 0.54 σ at the ramp's end and still
-        // 0.41 σ 50 passes later.
+        // 0.16 σ 40 passes after it; with no limit on the passes averaged, the lag
+        // 0.54 σ at the ramp's end and still 0.41 σ 50 passes later.
         let (learned, _) = learn_passes(&bump(5.0), Correction::zero(128), 40, 7, false);
         let mut c = learned;
         let mut lags = Vec::new();
@@ -627,8 +636,8 @@ mod tests {
 
     #[test]
     fn an_uncertainty_that_does_not_fit_the_knots_is_not_used() {
-        // A correction whose uncertainty has other knots than it (a record edited by
-        // hand) learns as a first step does, from zero uncertainty known.
+        // A correction whose uncertainty has other knots than it (built by other
+        // code than learn_step) learns as a first step does, no uncertainty known.
         let v = twice_smoothed_variance(50);
         let noise = noise_knots(5, 1.0, 50, 64);
         let step = knots(noise.clone(), noise.clone());
