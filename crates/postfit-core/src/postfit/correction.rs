@@ -567,6 +567,13 @@ mod tests {
         }
     }
 
+    /// A turnaround's correction of `a` knot noise σ (of [`learn_passes`]'
+    /// window) at its peak, knot 20, four knots wide.
+    fn bump(a: f64) -> impl Fn(usize) -> f64 {
+        let sigma = twice_smoothed_variance(50).sqrt();
+        move |i: usize| a * sigma * (-((i as f64 - 20.0) / 4.0).powi(2)).exp()
+    }
+
     #[test]
     fn a_change_of_what_the_scanner_needs_is_learned_afresh() {
         // A turnaround's correction learned over 20 passes (its knots then averaging,
@@ -576,8 +583,6 @@ mod tests {
         // new need is met within two passes, where a knot left to average would take
         // tens. The oracle is the need itself.
         let v: f64 = twice_smoothed_variance(50);
-        let bump =
-            |a: f64| move |i: usize| a * v.sqrt() * (-((i as f64 - 20.0) / 4.0).powi(2)).exp();
         let before = bump(10.0);
         let (learned, levels) = learn_passes(&before, Correction::zero(128), 20, 4, false);
         assert!(levels[19] < 0.3, "{levels:?}");
@@ -604,8 +609,6 @@ mod tests {
         // knots at zero share, and they stayed at zero (the peak 7e-11 of the need),
         // another's at 0.81.
         let v: f64 = twice_smoothed_variance(50);
-        let bump =
-            |a: f64| move |i: usize| a * v.sqrt() * (-((i as f64 - 20.0) / 4.0).powi(2)).exp();
         let small = bump(1.5);
         let peaks: Vec<f64> = (6..10u64)
             .map(|seed| {
