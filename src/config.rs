@@ -1189,12 +1189,17 @@ mod tests {
     fn the_prescan_pid_is_a_setting_checked_for_stability() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("pid.toml");
-        // No gains given: the schedule, gentle below 3 lines/s.
+        // No gains given: the schedule, gentle below 3 lines/s, moderate from 3,
+        // high-gain from 7.
         let s = Settings::load_from(None, no_env()).unwrap();
         assert_eq!(s.raw.device.prescan_pid, None);
         let schedule = s.raw.device.prescan_schedule();
         assert_eq!(schedule.gains(1.0), postfit_core::control::PidGains::GENTLE);
-        assert_eq!(schedule.gains(4.0), postfit_core::control::PidGains::HIGH);
+        assert_eq!(
+            schedule.gains(4.0),
+            postfit_core::control::PidGains::MODERATE
+        );
+        assert_eq!(schedule.gains(10.0), postfit_core::control::PidGains::HIGH);
         // Explicit gains, written out, override it at every rate.
         std::fs::write(
             &path,

@@ -244,10 +244,14 @@ mod tests {
     #[test]
     fn the_gains_are_the_schedules_point_for_the_rate_or_the_override() {
         let schedule = PidSchedule::default();
-        for rate in [0.25, 1.0, 2.5, 4.0, 40.0] {
+        for rate in [0.25, 1.0, 2.5, 4.0, 6.5, 7.0, 40.0] {
             let p = learning(&settings(18.0, rate), &schedule, 1e5, 5.0, None);
             assert_eq!(p.gains, schedule.gains(rate), "{rate} lines/s");
-            let from = if rate < 3.0 { "0" } else { "3" };
+            let from = match rate {
+                r if r < 3.0 => "0",
+                r if r < 7.0 => "3",
+                _ => "7",
+            };
             assert_eq!(
                 p.gains_source,
                 format!("schedule: the point from {from} lines/s")
@@ -259,7 +263,7 @@ mod tests {
         let p = learning(&settings(18.0, 3.0), &schedule, 1e5, 5.0, None);
         let served = ScanLine::new(1e5, 3.0, 0.0, 18.0).unwrap().line_rate_hz();
         assert!(served < 3.0);
-        assert_eq!(p.gains, PidGains::HIGH);
+        assert_eq!(p.gains, PidGains::MODERATE);
         assert_eq!(p.gains_source, "schedule: the point from 3 lines/s");
         let fixed = PidSchedule {
             fixed: Some(PidGains::GENTLE),

@@ -80,7 +80,7 @@ pub struct DeviceSettings {
     /// `[[device.prescan_pid_schedule]]`: the gains by line rate, each point from its
     /// `from_line_rate_hz` up to the next point's, the first from 0 (default:
     /// [`postfit_core::control::pid::DEFAULT_SCHEDULE`], the gentle tuning below 3
-    /// lines/s, the high-gain one from 3 lines/s). Every point is checked for a stable
+    /// lines/s, the moderate one from 3 lines/s, the high-gain one from 7 lines/s). Every point is checked for a stable
     /// loop against the scanner's resonance before use.
     pub prescan_pid_schedule: Vec<SchedulePoint>,
     /// An `envelope.json` written by `postfit-sim envelope`: the measured map that

@@ -58,16 +58,25 @@ async fn a_preview_says_the_gains_the_learning_and_the_noise_and_changes_nothing
         p.warnings
     );
     assert!(p.measured_here.is_empty() && p.envelope.is_empty());
-    // The high-gain point from 3 lines/s.
-    let fast = c
-        .preview_scan_settings(patch(18.0, 10.0))
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(
-        fast.prescan_gains_source,
-        "schedule: the point from 3 lines/s"
-    );
+    // The moderate point from 3 lines/s (README: ki 20 000, kd 0.0002), the
+    // high-gain one from 7 (ki 50 000, kd 0.00035).
+    for (rate, from, ki, kd) in [(4.0, 3, 20_000.0, 0.0002), (10.0, 7, 50_000.0, 0.00035)] {
+        let fast = c
+            .preview_scan_settings(patch(18.0, rate))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            fast.prescan_gains_source,
+            format!("schedule: the point from {from} lines/s")
+        );
+        let g = fast.prescan_gains.unwrap();
+        assert_eq!(
+            (g.ki_v_per_um_s, g.kd_v_s_per_um),
+            (ki, kd),
+            "{rate} lines/s"
+        );
+    }
 
     // A refused field: refused as UpdateScanSettings refuses it, word for word.
     let bad = patch(-1.0, 1.0);

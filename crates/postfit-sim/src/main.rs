@@ -398,9 +398,10 @@ struct CompareArgs {
     #[arg(long)]
     no_timing: bool,
     /// The gains of the prescan and of the `pid_high` row: `high` (the paper's
-    /// high-gain tuning, the default), `gentle` (a tenth of its integral gain, no
+    /// high-gain tuning, the default), `moderate` (two fifths of its integral gain,
+    /// four sevenths of its derivative), `gentle` (a tenth of its integral gain, no
     /// derivative) or `schedule` (the daemon's default schedule: gentle below 3
-    /// lines/s, high from 3 lines/s).
+    /// lines/s, moderate from 3, high from 7 lines/s).
     #[arg(long, value_enum, default_value_t = PrescanGains::High)]
     prescan_gains: PrescanGains,
 }
@@ -410,6 +411,8 @@ struct CompareArgs {
 enum PrescanGains {
     /// The paper's high-gain tuning at every rate.
     High,
+    /// The moderate tuning at every rate.
+    Moderate,
     /// The gentle tuning at every rate.
     Gentle,
     /// The daemon's default schedule over the line rate.
@@ -422,6 +425,7 @@ impl PrescanGains {
         use postfit_core::control::{PidGains, PidSchedule};
         match self {
             Self::High => PidGains::HIGH,
+            Self::Moderate => PidGains::MODERATE,
             Self::Gentle => PidGains::GENTLE,
             Self::Schedule => PidSchedule::default().gains(line_rate_hz),
         }

@@ -66,6 +66,25 @@ impl PidGains {
         kd_v_s_per_um: 0.0,
         derivative_filter_s: 20e-6,
     };
+
+    /// The moderate prescan tuning of lines from 3 to 7 lines/s: two fifths of
+    /// [`Self::HIGH`]'s integral gain and four sevenths of its derivative. There the
+    /// high-gain loop's drive noise shakes the hysteresis of a small scan (Bouc–Wen's
+    /// loops do not close), and once the fitted drive takes over the scanner's offset
+    /// walks on for several lines: a frame that carries its correction (one pass
+    /// before the image) meets the walk in its image (at 1 µm and 4 lines/s, drift
+    /// tracking off, 15 nm beyond the creep over the image's first six lines; with
+    /// this tuning 2–5 nm). The moderate loop tracks such lines to within what the
+    /// refinement takes out; from 7 lines/s on its lag costs more than the walk
+    /// (BENCHMARKS.md, "The prescan schedule"). Its closed loop is further inside the
+    /// unit circle than [`Self::HIGH`]'s (spectral radius 0.982 on the default
+    /// scanner, against 0.984).
+    pub const MODERATE: Self = Self {
+        kp_v_per_um: 0.05,
+        ki_v_per_um_s: 2.0e4,
+        kd_v_s_per_um: 2.0e-4,
+        derivative_filter_s: 20e-6,
+    };
 }
 
 /// One point of a prescan PID schedule: the gains from a line rate up to the next
@@ -108,11 +127,13 @@ impl SchedulePoint {
     }
 }
 
-/// The default schedule: [`PidGains::GENTLE`] below 3 lines/s, [`PidGains::HIGH`]
-/// from 3 lines/s on (measured: BENCHMARKS.md, "The prescan schedule").
-pub const DEFAULT_SCHEDULE: [SchedulePoint; 2] = [
+/// The default schedule: [`PidGains::GENTLE`] below 3 lines/s,
+/// [`PidGains::MODERATE`] from 3 lines/s, [`PidGains::HIGH`] from 7 lines/s on
+/// (measured: BENCHMARKS.md, "The prescan schedule").
+pub const DEFAULT_SCHEDULE: [SchedulePoint; 3] = [
     SchedulePoint::new(0.0, PidGains::GENTLE),
-    SchedulePoint::new(3.0, PidGains::HIGH),
+    SchedulePoint::new(3.0, PidGains::MODERATE),
+    SchedulePoint::new(7.0, PidGains::HIGH),
 ];
 
 /// The prescan's PID gains as a function of the line rate: the points of a schedule,
@@ -291,7 +312,9 @@ mod tests {
         let s = PidSchedule::default();
         assert_eq!(s.gains(0.25), PidGains::GENTLE);
         assert_eq!(s.gains(2.99), PidGains::GENTLE);
-        assert_eq!(s.gains(3.0), PidGains::HIGH);
+        assert_eq!(s.gains(3.0), PidGains::MODERATE);
+        assert_eq!(s.gains(6.99), PidGains::MODERATE);
+        assert_eq!(s.gains(7.0), PidGains::HIGH);
         assert_eq!(s.gains(40.0), PidGains::HIGH);
         assert!(s.check_points().is_ok());
         // An override holds at every rate.
