@@ -179,7 +179,9 @@ pub struct FrameMeta {
     pub started_device_s: f64,
     /// Device time it took, prescan included, s.
     pub duration_s: f64,
-    /// Device time of its prescan + fit (+ refinement), s.
+    /// Device time of its learning, s: prescan + fit (+ refinement), and the lead-in
+    /// lines it added to learn the drift's rate (a frame that starts without one:
+    /// `settings.lead_in_cycles` then counts them).
     pub prescan_duration_s: f64,
     /// Truth metrics (simulator only), written as [`TruthJson`]: the API's
     /// `TruthMetrics` in its units, but for the image's fidelity (in `fidelity`).

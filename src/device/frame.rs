@@ -24,7 +24,7 @@ use crate::acquisition::truth::{TRUTH_EXTRA, TRUTH_X_RETRACE, TRUTH_X_TRACE};
 use crate::acquisition::{LineBinning, LineCheck, LineMonitor};
 use crate::records::{Instrument, Software};
 use postfit_core::control::{Pid, ScanLine};
-use postfit_core::postfit::drift::DriftTracker;
+use postfit_core::postfit::drift::{DriftTracker, RATE_LEAD_IN_LINES, corrects_live};
 use postfit_core::postfit::truth::{TruthAccumulator, TruthMetrics};
 use postfit_core::postfit::{ImageFidelity, sensitivity_um_per_v};
 use postfit_core::scan::{DriveMode, ScanSettings};
@@ -79,8 +79,9 @@ enum Drive {
         base: Vec<f64>,
         /// The line driven now: `base` plus the correction in force, V.
         table: Vec<f64>,
-        /// The correction, learned from each line's monitored readings.
-        tracker: DriftTracker,
+        /// The correction, learned from each line's monitored readings (boxed: it is
+        /// most of the enum's size).
+        tracker: Box<DriftTracker>,
     },
     /// The prescan PID on the sensor, sample by sample (closed-loop mode).
     Pid(Pid),
@@ -107,6 +108,13 @@ impl Device {
         let started = self.io().time_s();
         self.enter_line(&line, started);
         let refit = mode == DriveMode::Postfit && self.needs_refit();
+        // Lead-in lines this frame adds to learn the drift's rate: learning time, as
+        // the prescan's, and taken from the refinement's most passes.
+        let rate_lead_in_lines = if mode == DriveMode::Postfit {
+            self.rate_lead_in_lines(&line, &settings)
+        } else {
+            0
+        };
         let frame_samples =
             line.samples() * (settings.lead_in_cycles as usize + settings.lines as usize);
         let prescan_samples = if refit {
@@ -128,7 +136,8 @@ impl Device {
         }
         let (record, refit_result, drift_v) = if mode == DriveMode::Postfit {
             let previous_fit = self.fit().map(|f| f.fit.clone());
-            let refit_result = self.refit_for_frame(&line, &settings, refit, started)?;
+            let refit_result =
+                self.refit_for_frame(&line, &settings, (refit, rate_lead_in_lines), started)?;
             let record = self.fit_for_frame(&line, &settings)?;
             let drift_v = previous_fit
                 .filter(|_| refit_result.prescan_id.is_some())
@@ -166,17 +175,26 @@ impl Device {
                 let sensitivity = sensitivity_um_per_v(&record.fit, line.range_um());
                 let mut tracker = DriftTracker::new(&line, sensitivity)
                     .sensed_with_lag(self.info().sensor_lag_s());
-                // The new image's middle, from now: its lead-in and half its lines.
-                let ahead_s = line.period_s()
-                    * (f64::from(settings.lead_in_cycles) + 0.5 * f64::from(settings.lines));
-                started_rate = self.drift_rate_of(&line, ahead_s);
-                if let Some(rate) = started_rate {
-                    tracker.start_rate(rate);
+                if let Some(since_s) = self.time_on_line() {
+                    tracker = tracker.creeping_since(since_s);
+                }
+                // The rate over the lead-in's first line, from now (the tracker
+                // carries it on from line to line as creep slows).
+                started_rate = self.drift_rate_of(&line, 0.5 * line.period_s());
+                match started_rate {
+                    Some(rate) => tracker.start_rate(rate),
+                    // No rate to start from: a lead-in long enough to learn it, its
+                    // lines taken from the refinement's.
+                    None if rate_lead_in_lines > 0 => {
+                        settings.lead_in_cycles += rate_lead_in_lines as u32;
+                        tracker = tracker.learning_rate_in_lead_in();
+                    }
+                    None => {}
                 }
                 Drive::Tracked {
                     table: base.clone(),
                     base,
-                    tracker,
+                    tracker: Box::new(tracker),
                 }
             }
             (Some(record), _) => Drive::Table(record.drive_line(&line)),
@@ -192,6 +210,11 @@ impl Device {
                 Drive::Pid(pid)
             }
         };
+        if rate_lead_in_lines > 0 {
+            self.plan_progress(
+                frame_samples + prescan_samples + rate_lead_in_lines * line.samples(),
+            );
+        }
         let frame_id = self.writer().next_id();
         if let Some(job) = self.job_mut() {
             job.frame_id = Some(frame_id.clone());
@@ -287,7 +310,8 @@ impl Device {
             prescan_id,
             started_device_s: acquired.first_line_s,
             duration_s: self.io().time_s() - started,
-            prescan_duration_s,
+            // The lead-in lines that learned the drift's rate are learning time too.
+            prescan_duration_s: prescan_duration_s + rate_lead_in_lines as f64 * line.period_s(),
             truth: acquired.truth,
             fidelity: acquired.fidelity,
             monitor_error_pct: acquired.monitor_error_pct,
@@ -370,13 +394,28 @@ impl Device {
             .collect())
     }
 
+    /// The lead-in lines a postfit frame of `settings` on `line` adds so that its
+    /// tracker learns the drift's rate before the image ([`RATE_LEAD_IN_LINES`] in
+    /// all): none when it will start from a rate the last frame of the line measured,
+    /// when it does not track its drift (or leads in for none), on lines the live
+    /// correction follows within (2 lines/s and slower), or when `lead_in_cycles` is
+    /// already as long.
+    pub(super) fn rate_lead_in_lines(&self, line: &ScanLine, settings: &ScanSettings) -> usize {
+        let lead = settings.lead_in_cycles as usize;
+        let tracked = settings.track_drift && settings.monitor_sensor && lead > 0;
+        if !tracked || corrects_live(line) || self.drift_rate_of(line, 0.0).is_some() {
+            return 0;
+        }
+        RATE_LEAD_IN_LINES.saturating_sub(lead)
+    }
+
     /// Prescans when the policy asks; under `use_last_good_fit` a prescan that faults
     /// falls back to the fit in force with a warning.
     fn refit_for_frame(
         &mut self,
         line: &ScanLine,
         settings: &ScanSettings,
-        refit: bool,
+        (refit, reserved_lines): (bool, usize),
         started: f64,
     ) -> Result<Refit, Stop> {
         let mut warnings = Vec::new();
@@ -388,7 +427,7 @@ impl Device {
                 fell_back: false,
             });
         }
-        let prescan_id = match self.prescan_and_fit(line) {
+        let prescan_id = match self.prescan_and_fit(line, reserved_lines) {
             Ok(id) => Some(id),
             Err(Stop::Fault(reason)) if self.may_use_last_good_fit(settings) => {
                 warnings.push(self.fall_back_to_last_good_fit(&reason)?);

@@ -75,6 +75,15 @@ const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
 /// a line (BENCHMARKS.md, "the sensor's noise kept out of the learned drive").
 const CARRY_DRIFT_TRACKED_UM: f64 = 0.1;
 
+/// At most this fraction of the range is corrected in one step from a carried pass
+/// where the drift is tracked between lines only (not live): on a small scan a step
+/// that large walks the hysteresis for lines after it (Bouc–Wen's minor loops do not
+/// close), faster than the tracker's gain follows. At 0.5 µm and 40 lines/s a carried
+/// pass 95 nm off, corrected in one step, left the image 38 nm off at its first line
+/// and 75 nm at its eighth (69 nm RMS, noise 1.24 nm); refined afresh instead, 24 nm
+/// and 0.46 nm, in 3.5 % of a frame (BENCHMARKS.md, "The first frame's drift rate").
+const CARRY_DRIFT_TRACKED_FRACTION: f64 = 0.1;
+
 /// [`CARRY_DRIFT_TRACKED_UM`] on lines also corrected live (2 lines/s and slower),
 /// µm: the live loop takes out what the step left of the common offset within an
 /// eighth of a second. It held the Prandtl–Ishlinskii plant's 2–5 µm frames at
@@ -88,7 +97,7 @@ const CARRY_DRIFT_LIVE_UM: f64 = 0.2;
 fn carried_step_below_um(range_um: f64, tracked: bool, live: bool) -> f64 {
     let drift_um = match (tracked, live) {
         (false, _) => 0.0,
-        (true, false) => CARRY_DRIFT_TRACKED_UM,
+        (true, false) => CARRY_DRIFT_TRACKED_UM.min(CARRY_DRIFT_TRACKED_FRACTION * range_um),
         (true, true) => CARRY_DRIFT_LIVE_UM,
     };
     (CARRY_AFFINE_MAX_FRACTION * range_um).max(drift_um)
@@ -118,6 +127,22 @@ const CARRY_SHAPE_GOOD_FRACTION: f64 = 0.001;
 fn carried_holds_below_um(last_shape_um: f64, noise_floor_um: f64, range_um: f64) -> f64 {
     (CARRY_TOLERANCE * last_shape_um + K_FLOOR * noise_floor_um)
         .max(CARRY_SHAPE_GOOD_FRACTION * range_um)
+}
+
+/// The passes a refinement keeps however many lines a frame's lead-in takes from it
+/// to learn the drift's rate: most refinements have converged by then (3–5 passes
+/// over the envelope's grid), and those that go on mostly chase the creep that the
+/// lead-in then learns (the Prandtl–Ishlinskii scanner at 4 lines/s: 8 passes, each
+/// 10–20 nm off by the creep since the last).
+const PASSES_KEPT_FROM_LEAD_IN: usize = 4;
+
+/// The most passes of a refinement of at most `iterations` whose frame's lead-in
+/// takes `reserved_lines` from it: one fewer a line, down to
+/// [`PASSES_KEPT_FROM_LEAD_IN`] (or `iterations`, when fewer).
+fn passes_beside_lead_in(iterations: usize, reserved_lines: usize) -> usize {
+    iterations
+        .saturating_sub(reserved_lines)
+        .max(iterations.min(PASSES_KEPT_FROM_LEAD_IN))
 }
 
 /// The drive a refinement ends with, and its record.
@@ -167,7 +192,7 @@ impl Device {
         let started = self.io().time_s();
         self.enter_line(&line, started);
         self.plan_progress(self.prescan_samples(&line));
-        self.prescan_and_fit(&line)?;
+        self.prescan_and_fit(&line, 0)?;
         Ok(())
     }
 
@@ -189,11 +214,15 @@ impl Device {
     /// new fit goes into force (and to disk as the last good fit). A prescan that
     /// fails (not one cancelled) is kept all the same, with its failure and what it
     /// had recorded, and the job names it; the fit in force stays as it was.
-    pub(super) fn prescan_and_fit(&mut self, line: &ScanLine) -> Result<String, Stop> {
+    pub(super) fn prescan_and_fit(
+        &mut self,
+        line: &ScanLine,
+        reserved_lines: usize,
+    ) -> Result<String, Stop> {
         let started = self.io().time_s();
         *self.draft() = Draft::default();
         let mut refinement = None;
-        let result = self.try_prescan_and_fit(line, started, &mut refinement);
+        let result = self.try_prescan_and_fit(line, started, reserved_lines, &mut refinement);
         let Err(stop) = result else {
             return result;
         };
@@ -284,6 +313,7 @@ impl Device {
         &mut self,
         line: &ScanLine,
         started: f64,
+        reserved_lines: usize,
         refinement: &mut Option<Refinement>,
     ) -> Result<String, Stop> {
         if !self.info().closed_loop && !self.info().tracking {
@@ -308,7 +338,13 @@ impl Device {
         let fit_compute_s = fit_clock.elapsed().as_secs_f64();
         self.draft().fit_compute_s = fit_compute_s;
         self.draft().refine_started_s = Some(self.io().time_s());
-        let refined = self.refine_fit(line, report.fit.clone(), &recorded.tracking, refinement)?;
+        let refined = self.refine_fit(
+            line,
+            report.fit.clone(),
+            &recorded.tracking,
+            reserved_lines,
+            refinement,
+        )?;
         let fit = refined.fit;
         let table =
             postfit_core::postfit::correction::drive_line(&fit, refined.correction.as_ref(), line);
@@ -554,15 +590,22 @@ impl Device {
     /// checks the scanner followed it, and corrects it by the measured error, until
     /// the stopping rule says it has converged (at most `refine_iterations` times).
     /// It starts from what the last frame of the same line learned, when that still
-    /// holds, and keeps the best drive it measured.
+    /// holds, and keeps the best drive it measured. `reserved_lines` of its most
+    /// iterations beyond the first [`PASSES_KEPT_FROM_LEAD_IN`] (a later pass is one
+    /// line) go to the frame's lead-in instead, which learns the drift's rate there
+    /// (`Device::rate_lead_in_lines`): at the defaults the learning then takes no
+    /// longer than it did, at most.
     fn refine_fit(
         &mut self,
         line: &ScanLine,
         fit0: Fit,
         prescan: &TrackingReport,
+        reserved_lines: usize,
         record: &mut Option<Refinement>,
     ) -> Result<Refined, Stop> {
-        let refine_settings = self.settings().refine();
+        let mut refine_settings = self.settings().refine();
+        refine_settings.iterations =
+            passes_beside_lead_in(refine_settings.iterations, reserved_lines);
         if refine_settings.iterations == 0 {
             self.set_learned(None);
             return Ok(Refined {
@@ -1032,17 +1075,35 @@ mod tests {
     }
 
     #[test]
+    fn a_lead_in_that_learns_the_rate_takes_its_lines_from_the_refinements_later_passes() {
+        // The defaults: 8 passes, 2 lead-in lines more: 6 (the learning's longest as
+        // before: each pass after the first is a line).
+        assert_eq!(passes_beside_lead_in(8, 2), 6);
+        assert_eq!(passes_beside_lead_in(8, 0), 8);
+        // Never below four passes, nor above what was asked.
+        assert_eq!(passes_beside_lead_in(5, 2), 4);
+        assert_eq!(passes_beside_lead_in(4, 2), 4);
+        assert_eq!(passes_beside_lead_in(2, 2), 2);
+        assert_eq!(passes_beside_lead_in(0, 2), 0);
+        assert_eq!(passes_beside_lead_in(16, 20), 4);
+    }
+
+    #[test]
     fn a_carried_pass_is_corrected_in_one_step_within_3_per_cent_or_the_drift_allowance() {
         // 18 µm: 3 % of the range (540 nm) rules, tracked or not.
         for (tracked, live) in [(false, false), (true, false), (true, true)] {
             let below = carried_step_below_um(18.0, tracked, live);
             assert!((below - 0.54).abs() < 1e-12, "{below}");
         }
-        // 0.5 µm: 15 nm untracked; 100 nm tracked; 200 nm tracked and live.
+        // 0.5 µm: 15 nm untracked; tracked, a tenth of the range (50 nm, under the
+        // 100 nm allowance); 200 nm tracked and live.
         assert!((carried_step_below_um(0.5, false, false) - 0.015).abs() < 1e-12);
         assert!((carried_step_below_um(0.5, false, true) - 0.015).abs() < 1e-12);
-        assert!((carried_step_below_um(0.5, true, false) - 0.1).abs() < 1e-12);
+        assert!((carried_step_below_um(0.5, true, false) - 0.05).abs() < 1e-12);
         assert!((carried_step_below_um(0.5, true, true) - 0.2).abs() < 1e-12);
+        // 1 µm and more, tracked: the 100 nm allowance.
+        assert!((carried_step_below_um(1.0, true, false) - 0.1).abs() < 1e-12);
+        assert!((carried_step_below_um(2.0, true, false) - 0.1).abs() < 1e-12);
         // 5 µm, live: 200 nm is above 3 % (150 nm).
         assert!((carried_step_below_um(5.0, true, true) - 0.2).abs() < 1e-12);
     }

@@ -368,6 +368,14 @@ impl Device {
         }
     }
 
+    /// How long ago the scanner moved to the line it is on, s (`None` after a park,
+    /// before the first move).
+    pub(super) fn time_on_line(&self) -> Option<f64> {
+        self.scheme
+            .line_since
+            .map(|(_, since_s)| self.io.time_s() - since_s)
+    }
+
     /// The scanner was parked: the next move to a line starts creep anew, and no
     /// drift rate measured before holds.
     pub(super) fn left_line(&mut self) {

@@ -1538,11 +1538,13 @@ async fn the_next_frame_of_the_same_line_starts_its_drift_tracking_from_the_last
         );
         // The scale from the records' times alone: the move to the line at the first
         // frame's start (its lines' end less its duration), the rate measured a
-        // quarter image before that end, wanted at the middle of the next image.
+        // quarter image before that end, wanted over the next frame's first lead-in
+        // line (its 2 lead-in lines of 0.1 s before its image; the tracker carries
+        // the rate on from there, slowing as creep does).
         let image = 64.0 / 10.0;
         let moved = time(from, "started_device_s") + image - time(from, "duration_s");
         let measured_at = time(from, "started_device_s") + 0.75 * image;
-        let wanted_at = time(to, "started_device_s") + 0.5 * image;
+        let wanted_at = time(to, "started_device_s") - 2.0 * 0.1 + 0.5 * 0.1;
         let expected = (measured_at - moved) / (wanted_at - moved);
         assert!(expected > 0.0 && expected < 1.0, "{expected}");
         // To 2 % (the ramp to the line's start before the lead-in: milliseconds).

@@ -13,6 +13,7 @@ use postfit::device::{
 };
 use postfit_core::control::{PidGains, PidSchedule, SchedulePoint};
 use postfit_core::physics::ScannerParams;
+use postfit_core::postfit::drift::RATE_LEAD_IN_LINES;
 use postfit_core::scan::ScanSettings;
 use tokio::sync::broadcast::Receiver;
 use tokio_util::sync::CancellationToken;
@@ -200,10 +201,12 @@ async fn a_prescan_then_a_frame_pass_their_phases_in_order() {
         // the lines, and nothing closed-loop; the sensor was on, read to monitor the
         // lines (scan.monitor_sensor), never fed back. After the save, the check that
         // the scanner still follows: 17 held samples, a 4 µm ramp at the park slew
-        // rate (at the simulator's nominal 0.1885 µm/V), 17 held samples.
+        // rate (at the simulator's nominal 0.1885 µm/V), 17 held samples. The lead-in
+        // is RATE_LEAD_IN_LINES long, not the 2 asked: the prescan job measured no
+        // drift rate, so the frame's lead-in learns one.
         let frame_samples = record.drives_v.len() - before;
         let check = 2 * 17 + (4.0 / 0.1885 / PARK_V_PER_S * RATE_HZ).ceil() as usize;
-        let expected = LINE_SAMPLES as usize * (2 + LINES as usize) + check;
+        let expected = LINE_SAMPLES as usize * (RATE_LEAD_IN_LINES + LINES as usize) + check;
         assert!(
             frame_samples >= expected && frame_samples < expected + LINE_SAMPLES as usize,
             "{frame_samples} vs {expected}"
@@ -346,13 +349,14 @@ async fn frame_failing_with(error: ScannerError) -> (Rig, DeviceEvent, usize) {
     let (_, end) = follow(&mut events, &job.id).await;
     assert_eq!(end.status.job.as_ref().unwrap().state, JobState::Done);
     // The frame's samples: the ramp to the first line's y (the longer of the two
-    // ramps: the drive ends the refinement near the line start), 2 lead-in cycles,
-    // 2.5 lines.
+    // ramps: the drive ends the refinement near the line start), the lead-in (the
+    // prescan job measured no drift rate: RATE_LEAD_IN_LINES cycles, which learn
+    // one), 2.5 lines.
     let s = &config().settings;
     let y0_um = s.offset_um - s.range_um / 2.0 + s.range_um * 0.5 / f64::from(s.lines);
     let ramp = (y0_um / device::Y_SLEW_UM_PER_S * RATE_HZ).ceil() as u64;
     r.record.lock().unwrap().arm(Script {
-        after_samples: ramp + 4 * LINE_SAMPLES + LINE_SAMPLES / 2,
+        after_samples: ramp + (RATE_LEAD_IN_LINES as u64 + 2) * LINE_SAMPLES + LINE_SAMPLES / 2,
         error,
         times: 1,
     });

@@ -202,7 +202,8 @@ async fn a_drive_stuck_during_the_lead_in_or_the_lines_fails_the_frame_naming_wh
     let d = TestDaemon::start(common::small).await;
     let (mut c, mut sim) = (d.scanner().await, d.simulator().await);
     for (mode, at_phase, named) in [
-        (pb::DriveMode::Postfit, "lead-in", "lead-in cycle 1 of 2"),
+        // The first frame's lead-in learns the drift's rate: RATE_LEAD_IN_LINES.
+        (pb::DriveMode::Postfit, "lead-in", "lead-in cycle 1 of 4"),
         (pb::DriveMode::Postfit, "line 3", "line 3 of 8"),
         (pb::DriveMode::OpenLoop, "line 5", "line 5 of 8"),
         (pb::DriveMode::ClosedLoop, "line 2", "line 2 of 8"),

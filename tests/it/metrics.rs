@@ -216,8 +216,15 @@ async fn two_frames_show_in_the_metrics_as_the_api_reports_them() {
         value(&s, "postfit_prescan_duration_seconds_sum", &[]),
         prescans_s
     ));
-    let fits_s = (first.prescan_duration_s - first_prescan.duration_s)
-        + (second.prescan_duration_s - prescan.duration_s);
+    // A frame's learning also counts the lead-in lines it added to learn the drift's
+    // rate (the first frame: the lead-in its settings record beyond the 2 asked).
+    let added_s = |f: &pb::Frame| {
+        let s = f.settings.as_ref().unwrap();
+        f64::from(s.lead_in_cycles.unwrap() - 2) / s.line_rate_hz.unwrap()
+    };
+    assert!(added_s(&first) > 0.0 && added_s(&second) == 0.0);
+    let fits_s = (first.prescan_duration_s - added_s(&first) - first_prescan.duration_s)
+        + (second.prescan_duration_s - added_s(&second) - prescan.duration_s);
     assert!(fits_s > 0.0, "small() refines: the fit takes device time");
     let got = value(&s, "postfit_fit_duration_seconds_sum", &[]);
     assert!((got - fits_s).abs() < 1e-9, "{got} vs {fits_s}");

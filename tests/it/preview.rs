@@ -132,13 +132,21 @@ async fn a_preview_says_the_gains_the_learning_and_the_noise_and_changes_nothing
     assert_eq!(m.rms_error_nm, frame.truth.map(|t| t.rms_error_nm));
     // The learning the preview promised is the learning the frame had: its device
     // time is the prescan, a first pass of refinement_pass_lines and each later pass
-    // one line shorter (no settling line), plus the approach to the line start (a
-    // ramp and a closed-loop settle, a small fraction of a line here).
+    // one line shorter (no settling line), the lead-in lines it added to learn the
+    // drift's rate (a first frame: beyond the 2 asked, its settings say how many; the
+    // refinement gave up as many passes beyond its fourth), plus the approach to the
+    // line start (a ramp and a closed-loop settle, a small fraction of a line here).
     let k = fit.refinements;
+    let added = frame.settings.as_ref().unwrap().lead_in_cycles.unwrap() - 2;
+    assert_eq!(
+        added, 2,
+        "a first frame learns the drift's rate in its lead-in"
+    );
     assert!(k >= 1 && k <= here.max_refinements, "{k} passes");
     let lines = here.prescan_lines
         + here.refinement_pass_lines
-        + (k - 1) * (here.refinement_pass_lines - 1);
+        + (k - 1) * (here.refinement_pass_lines - 1)
+        + added;
     let learnt_s = f64::from(lines) * here.line_period_s;
     let approach_s = frame.prescan_duration_s - learnt_s;
     assert!(

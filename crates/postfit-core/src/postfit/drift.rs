@@ -61,6 +61,116 @@ pub const LIVE_TIME_CONSTANT_S: f64 = 0.125;
 /// already closer to the scanner than the live one's own noise (BENCHMARKS.md).
 pub const LIVE_MIN_PERIODS: f64 = 4.0;
 
+/// The lead-in, in lines, of a frame whose tracker starts without a drift rate (the
+/// first frame on a line, or the first after a park or a long pause), on lines not
+/// corrected live ([`corrects_live`]: faster than 2 lines/s), when `lead_in_cycles`
+/// asks for fewer. Over these lines the tracker learns the drift's offset and rate
+/// ([`DriftTracker::learning_rate_in_lead_in`]), so that the image begins on the
+/// rate instead of learning it over its own first tens of lines: a scanner just
+/// moved to its line creeps at tens of nanometres a second (a first image at 2 µm
+/// and 10 lines/s on the Prandtl–Ishlinskii scanner with creep started 18 nm off and
+/// drifted 16 nm further before its tracker caught up: 28.8 nm RMS; with this
+/// lead-in 9.5). Six lines measured better again at 10 lines/s, but their two more
+/// lines would take the first frame's learning past 5 % of a 256-line frame
+/// (BENCHMARKS.md, "The first frame's drift rate").
+pub const RATE_LEAD_IN_LINES: usize = 4;
+
+/// The prior of the drift's rate that a lead-in learns from: creep of this much per
+/// decade of time since the scanner moved to its line, µm, so a rate of
+/// `c / (ln 10 · t)` at `t` after the move (43 nm/s a second after it). Piezos creep
+/// by 1–2 % of a move per decade; a move to a line is of the order of 10 µm.
+pub const CREEP_PRIOR_UM_PER_DECADE: f64 = 0.1;
+
+/// The prior of the drift's offset at a lead-in's start, µm: what a refinement
+/// leaves, tens of nanometres (the filter takes the first lines' offsets almost
+/// whole whatever it is, as long as it is well above a line's measurement noise).
+const OFFSET_PRIOR_UM: f64 = 0.1;
+
+/// The readings of a half line, as far as how well they measure its offset: their
+/// sum, sum of squares and sum of products of neighbours.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Scatter {
+    /// Readings.
+    n: usize,
+    /// Σe, Σe², Σ eₖ·eₖ₋₁.
+    sums: [f64; 3],
+    /// The last reading.
+    last: f64,
+}
+
+impl Scatter {
+    fn push(&mut self, e: f64) {
+        if self.n > 0 {
+            self.sums[2] += e * self.last;
+        }
+        self.sums[0] += e;
+        self.sums[1] += e * e;
+        self.last = e;
+        self.n += 1;
+    }
+
+    /// The variance of the readings' mean, µm²: their variance over their number,
+    /// times `(1 + ρ)/(1 − ρ)` for neighbours correlated by `ρ` (a sensor of finite
+    /// bandwidth: 0.28 for a first-order 20 kHz sensor read at 100 kHz, whose mean is
+    /// then known 1.8 times less well than independent readings' would be). ρ is
+    /// taken within [0, 0.9].
+    fn offset_variance(&self) -> f64 {
+        if self.n < 3 {
+            return f64::INFINITY;
+        }
+        let n = self.n as f64;
+        let mean = self.sums[0] / n;
+        let variance = (self.sums[1] / n - mean * mean).max(0.0);
+        let covariance = self.sums[2] / (n - 1.0) - mean * mean;
+        let rho = if variance > 0.0 {
+            (covariance / variance).clamp(0.0, 0.9)
+        } else {
+            0.0
+        };
+        variance / n * (1.0 + rho) / (1.0 - rho)
+    }
+}
+
+/// A lead-in's estimate of the drift: a Kalman filter of its offset and its rate per
+/// line (µm, µm a line), the rate falling as creep's from line to line. Its gains
+/// are the tracker's `α` and `β` on the lead-in's lines.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LeadInFilter {
+    /// The covariance of (offset, rate), µm², µm²/line, µm²/line².
+    p: [[f64; 2]; 2],
+}
+
+impl LeadInFilter {
+    /// A filter knowing only the priors: the offset within [`OFFSET_PRIOR_UM`], the
+    /// rate within `rate_prior_um` a line.
+    fn new(rate_prior_um: f64) -> Self {
+        Self {
+            p: [[OFFSET_PRIOR_UM.powi(2), 0.0], [0.0, rate_prior_um.powi(2)]],
+        }
+    }
+
+    /// Folds in a line's offset, measured with variance `r_um2`, and carries the
+    /// estimate to the next line (the rate scaled by `decay`). Returns the gains on
+    /// the measured offset: `(α, β)`, the offset's and the rate's.
+    fn update(&mut self, r_um2: f64, decay: f64) -> (f64, f64) {
+        let [[p00, p01], [p10, p11]] = self.p;
+        let s = p00 + r_um2;
+        let (alpha, beta) = (p00 / s, p10 / s);
+        // (I − K·H)·P, H = [1, 0].
+        let u = [
+            [(1.0 - alpha) * p00, (1.0 - alpha) * p01],
+            [p10 - beta * p00, p11 - beta * p01],
+        ];
+        // F·P·Fᵀ, F = [[1, d], [0, d]]: offset' = offset + rate', rate' = d·rate.
+        let d = decay;
+        let a = u[0][0] + d * (u[0][1] + u[1][0]) + d * d * u[1][1];
+        let b = d * (u[0][1] + d * u[1][1]);
+        let c = d * d * u[1][1];
+        self.p = [[a, b], [b, c]];
+        (alpha, beta)
+    }
+}
+
 /// The fewest image lines folded in from which [`DriftTracker::image_drift`] is
 /// taken.
 pub const MIN_DRIFT_LINES: usize = 4;
@@ -96,6 +206,9 @@ pub struct DriftTracker {
     reference: Vec<f64>,
     /// Least-squares sums of the line being read, per half: Σe, Σe·u, n.
     sums: [(f64, f64, usize); 2],
+    /// The scatter of the line's readings, per half: how well it measures the
+    /// offset.
+    noise: [Scatter; 2],
     /// Σu² over a half's phases (the same for both halves).
     uu: f64,
     /// The drive's sensitivity over the scan (range over drive span), µm/V.
@@ -121,6 +234,13 @@ pub struct DriftTracker {
     /// The whole correction in force after each of the image's lines folded in, per
     /// half, with the number of image lines ended by then.
     image_lines: Vec<(usize, [HalfCorrection; 2])>,
+    /// The lead-in's filter of the offset and the rate, when the lead-in learns the
+    /// rate.
+    lead_in: Option<LeadInFilter>,
+    /// The time since the scanner moved to the line at the start of the line being
+    /// read, s: the rate then falls as creep's does, one over that time. `None`:
+    /// the rate is held from line to line.
+    since_move_s: Option<f64>,
 }
 
 impl DriftTracker {
@@ -133,6 +253,7 @@ impl DriftTracker {
             line: *line,
             reference: line.reference_line(),
             sums: [(0.0, 0.0, 0); 2],
+            noise: [Scatter::default(); 2],
             uu,
             sensitivity_um_per_v,
             correction: [HalfCorrection::default(); 2],
@@ -147,7 +268,44 @@ impl DriftTracker {
             live_v: 0.0,
             image_lines_ended: 0,
             image_lines: Vec::new(),
+            lead_in: None,
+            since_move_s: None,
         }
+    }
+
+    /// The tracker of a frame that starts without a drift rate and leads in for at
+    /// least [`RATE_LEAD_IN_LINES`]: over the lead-in it learns the drift's offset
+    /// and rate with a Kalman filter instead of a running mean of the offset alone:
+    /// the offset's prior [`OFFSET_PRIOR_UM`], the rate's that of creep of
+    /// [`CREEP_PRIOR_UM_PER_DECADE`] at the time since the move
+    /// ([`Self::creeping_since`]; a line period when not given), each line's offset
+    /// measured to its readings' scatter (their correlation counted). Where the lines
+    /// measure the offset well (many readings a line) its gains are a least-squares
+    /// line's through the lines' offsets; where they do not (40 lines/s: a line's
+    /// offset is known to 2–3 nm) they fall towards the prior. The slope keeps the
+    /// running mean (warm-up changes it over minutes, and a line measures it √3
+    /// times less well). The lead-in is not imaged, so its large early steps move no
+    /// image line; the image then starts from the offset and the rate at the steady
+    /// gains. Call after [`Self::creeping_since`].
+    #[must_use]
+    pub fn learning_rate_in_lead_in(mut self) -> Self {
+        let p = self.line.period_s();
+        let t = self.since_move_s.map_or(p, |t| t + 0.5 * p);
+        let rate_um_per_s = CREEP_PRIOR_UM_PER_DECADE / (std::f64::consts::LN_10 * t);
+        self.lead_in = Some(LeadInFilter::new(rate_um_per_s * p));
+        self
+    }
+
+    /// The tracker of a scanner that moved to its line `since_move_s` before the
+    /// first line it reads: a piezo's creep after a move runs as the logarithm of
+    /// the time since, so its rate falls as one over that time, and the rate learned
+    /// is carried from each line to the next scaled so. Long after the move the scale
+    /// goes to one (warm-up, whose rate changes over minutes, then keeps its rate).
+    /// A time that is not finite and positive is ignored.
+    #[must_use]
+    pub fn creeping_since(mut self, since_move_s: f64) -> Self {
+        self.since_move_s = Some(since_move_s).filter(|t| t.is_finite() && *t > 0.0);
+        self
     }
 
     /// The tracker of a sensor that lags the position by `sensor_lag_s` (a
@@ -176,10 +334,12 @@ impl DriftTracker {
         let before_live = e + self.sensitivity_um_per_v * self.live_v;
         self.live_v += self.live_gain * e;
         let e = before_live;
-        let s = &mut self.sums[half_index(half)];
+        let h = half_index(half);
+        let s = &mut self.sums[h];
         s.0 += e;
         s.1 += e * u;
         s.2 += 1;
+        self.noise[h].push(e);
     }
 
     /// Ends the line: folds its offsets and slopes into the correction (a line with
@@ -205,24 +365,45 @@ impl DriftTracker {
         // decouples from the offset.
         let slope = |s: &(f64, f64, usize)| s.1 / self.uu * half as f64 / s.2 as f64;
         let [f, b] = &self.sums;
+        // What the rate learned on this line is over the next: creep's, falling as
+        // one over the time since the move (from this line's middle to the next's).
+        let decay = self.since_move_s.map_or(1.0, |t| {
+            let p = self.line.period_s();
+            (t + 0.5 * p) / (t + 1.5 * p)
+        });
+        let filtered = match &mut self.lead_in {
+            Some(filter) if !self.imaging && full(f) && full(b) => {
+                let r = 0.5 * (self.noise[0].offset_variance() + self.noise[1].offset_variance());
+                Some(filter.update(r, decay))
+            }
+            _ => None,
+        };
+        // The filter's gains are the offset's; the slope (a half's span, which
+        // warm-up changes over minutes and a line measures √3 times less well) keeps
+        // the running mean, without a rate, over the lead-in.
+        let slope_per_line = per_line;
+        let per_line = filtered.map_or(per_line, |(alpha, _)| alpha);
         let gain = per_line / self.sensitivity_um_per_v;
+        let slope_gain = slope_per_line / self.sensitivity_um_per_v;
         if gain.is_finite() && full(f) && full(b) {
             let (of, ob) = (offset(f), offset(b));
             let (sf, sb) = (slope(f), slope(b));
-            // The rate follows at the critically damped alpha-beta gain, in the image
-            // only (the lead-in's running mean takes out a constant offset).
-            let beta = if self.imaging {
-                per_line * per_line / (2.0 - per_line)
-            } else {
-                0.0
+            // The rate follows at the critically damped alpha-beta gain in the image,
+            // at the least-squares gain over a lead-in that learns it; a lead-in that
+            // does not takes out a constant offset by its running mean.
+            let beta = match filtered {
+                _ if self.imaging => per_line * per_line / (2.0 - per_line),
+                Some((_, beta)) => beta,
+                None => 0.0,
             };
             let k = beta / self.sensitivity_um_per_v;
+            let slope_k = if self.imaging { k } else { 0.0 };
             let mut taken_over = 0.0;
             for (i, (o, s)) in [(of, sf), (ob, sb)].into_iter().enumerate() {
-                self.rate[i].offset_v += k * o;
-                self.rate[i].slope_v += k * s;
+                self.rate[i].offset_v = decay * (self.rate[i].offset_v + k * o);
+                self.rate[i].slope_v = decay * (self.rate[i].slope_v + slope_k * s);
                 self.correction[i].offset_v += gain * o + self.rate[i].offset_v;
-                self.correction[i].slope_v += gain * s + self.rate[i].slope_v;
+                self.correction[i].slope_v += slope_gain * s + self.rate[i].slope_v;
                 taken_over += 0.5 * gain * o;
             }
             // The live offset is an estimate of what the correction between lines
@@ -242,7 +423,11 @@ impl DriftTracker {
         if self.imaging {
             self.image_lines_ended += 1;
         }
+        if let Some(t) = &mut self.since_move_s {
+            *t += self.line.period_s();
+        }
         self.sums = [(0.0, 0.0, 0); 2];
+        self.noise = [Scatter::default(); 2];
     }
 
     /// The image begins: from now on the steady gain only (the running mean is for
@@ -689,7 +874,9 @@ mod tests {
     ) -> Vec<f64> {
         let reference = line.reference_line();
         let base: Vec<f64> = reference.iter().map(|r| r / 0.1).collect();
+        // From the correction in force (none, on a new tracker).
         let mut table = base.clone();
+        tracker.apply(&base, &mut table);
         let dt = 1.0 / line.sample_rate_hz();
         let mut errors = Vec::with_capacity(lines * reference.len());
         for l in 0..lines {
@@ -767,5 +954,149 @@ mod tests {
         let last = &errors[(lines - 1) * line.samples()..];
         let worst = last.iter().fold(0.0_f64, |m, e| m.max(e.abs()));
         assert!(worst < 1e-3, "worst {worst} µm");
+    }
+
+    #[test]
+    fn a_lead_in_filter_that_knows_little_takes_the_least_squares_line() {
+        // The oracle: the growing-memory least-squares fit of a line through n
+        // equally good points corrects its offset by α = 2(2n − 1)/(n(n + 1)) and its
+        // slope by β = 6/(n(n + 1)) of the n-th point's residual. A Kalman filter of
+        // offset and rate whose priors are wide against the measurements' noise has
+        // the same gains from the second point on (the first takes the offset whole).
+        // 10 µm a line: nothing known; the measurements 10⁸ times better in variance
+        // than the priors (not more: the covariance's update loses digits as 1 − α).
+        let mut filter = LeadInFilter::new(10.0);
+        let r = 1e-6; // µm²
+        let (alpha, beta) = filter.update(r, 1.0);
+        // (To the measurement's variance over the offset's prior, 10⁻⁴.)
+        assert!(
+            (alpha - 1.0).abs() < 2e-4 && beta.abs() < 1e-9,
+            "{alpha} {beta}"
+        );
+        for n in 2..=6 {
+            let nf = n as f64;
+            let (alpha, beta) = filter.update(r, 1.0);
+            let want = (
+                2.0 * (2.0 * nf - 1.0) / (nf * (nf + 1.0)),
+                6.0 / (nf * (nf + 1.0)),
+            );
+            assert!(
+                (alpha - want.0).abs() < 1e-4 && (beta - want.1).abs() < 1e-4,
+                "line {n}: ({alpha}, {beta}) against {want:?}"
+            );
+        }
+        // Measurements a hundred times noisier than the rate's prior (σ 10 nm a line
+        // against 1 nm): the rate stays near the prior's zero, where four lines of
+        // least squares would take their scatter's slope (σ·√(12/60) = 4.5 nm a line)
+        // nearly whole.
+        let mut cautious = LeadInFilter::new(0.001);
+        let total_beta: f64 = (0..4).map(|_| cautious.update(1e-4, 1.0).1).sum();
+        assert!(total_beta < 0.05, "{total_beta}");
+        // The rate's variance never grows beyond its prior without process noise,
+        // and shrinks with every line; decaying it scales the variance by d².
+        let mut f = LeadInFilter::new(0.001);
+        let mut last = f.p[1][1];
+        for _ in 0..4 {
+            f.update(1e-6, 1.0);
+            assert!(f.p[1][1] <= last, "{:?}", f.p);
+            last = f.p[1][1];
+        }
+        let mut g = f;
+        let mut h = f;
+        g.update(1e-6, 1.0);
+        h.update(1e-6, 0.5);
+        assert!(
+            (h.p[1][1] - 0.25 * g.p[1][1]).abs() < 1e-18,
+            "{:?} {:?}",
+            g.p,
+            h.p
+        );
+    }
+
+    #[test]
+    fn a_lines_offset_noise_counts_the_readings_correlation() {
+        // The oracle: the variance of the mean of n readings of an AR(1) noise
+        // (neighbours correlated by ρ, variance σ²) is σ²/n·(1 + ρ)/(1 − ρ) for large
+        // n; white noise, ρ = 0, σ²/n.
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(17);
+        let n = 20_000;
+        let sigma = 0.1;
+        for rho in [0.0, 0.5] {
+            let mut scatter = Scatter::default();
+            let mut x: f64 = 0.0;
+            for k in 0..n {
+                let z: f64 = StandardNormal.sample(&mut rng);
+                x = if k == 0 {
+                    sigma * z
+                } else {
+                    rho * x + sigma * (1.0f64 - rho * rho).sqrt() * z
+                };
+                // A constant offset does not count: the scatter is about the mean.
+                scatter.push(0.3 + x);
+            }
+            let want = sigma * sigma / n as f64 * (1.0 + rho) / (1.0 - rho);
+            let got = scatter.offset_variance();
+            assert!(
+                (got / want - 1.0).abs() < 0.1,
+                "ρ {rho}: {got} against {want}"
+            );
+        }
+        // Too few readings measure nothing.
+        let mut two = Scatter::default();
+        two.push(1.0);
+        two.push(2.0);
+        assert_eq!(two.offset_variance(), f64::INFINITY);
+    }
+
+    #[test]
+    fn a_lead_in_that_learns_the_rate_follows_logarithmic_creep_into_the_image() {
+        // The oracle: creep after a move, x = c·ln(1 + t/τ) (τ = 0.1 s), on an exact
+        // scanner x = 0.1·(v + offset), 10 lines/s, its first line 1 s after the
+        // move: 4.3 nm a line then, 1.9 nm a line 1.6 s later. A lead-in of 4 lines
+        // that learns offset and rate, the rate then slowing as one over the time
+        // since the move, starts the 16-line image on the creep; a running mean over
+        // the same lead-in and a held rate leave the image lagging behind it.
+        let line = ScanLine::new(100_000.0, 10.0, 1.0, 14.1).unwrap();
+        let period = line.period_s();
+        let (since, tau, c_v) = (1.0, 0.1, -0.5);
+        let lead = 4;
+        let creep = move |t0: f64| move |t: f64| c_v * (1.0 + (since + t0 + t) / tau).ln();
+        let image_errors = |tracker: &mut DriftTracker| -> Vec<f64> {
+            drive(tracker, &line, lead, 0.1, creep(0.0));
+            tracker.begin_image();
+            let errors = drive(tracker, &line, 16, 0.1, creep(lead as f64 * period));
+            errors
+                .chunks(line.samples())
+                .map(|l| l.iter().sum::<f64>() / l.len() as f64)
+                .collect()
+        };
+        let worst = |e: &[f64]| e.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+        let mut plain = DriftTracker::new(&line, 0.1);
+        let lagging = worst(&image_errors(&mut plain));
+        let mut learning = DriftTracker::new(&line, 0.1)
+            .creeping_since(since)
+            .learning_rate_in_lead_in();
+        let following = worst(&image_errors(&mut learning));
+        // The creep's own step over a line at the image's start: 4.3 nm·… (the
+        // scale: c·0.1 µm/V·period/(t + τ)).
+        let step_um = (0.1 * c_v * period / (since + lead as f64 * period + tau)).abs();
+        assert!(
+            lagging > 3.0 * step_um,
+            "{lagging} µm, a line's creep {step_um} µm"
+        );
+        assert!(
+            following < 0.3 * lagging && following < step_um,
+            "{following} µm against {lagging} µm (a line's creep {step_um} µm)"
+        );
+        // Without the decay the rate learned over the lead-in overshoots the image's
+        // slower creep: the decay is what keeps it on.
+        let mut held = DriftTracker::new(&line, 0.1).learning_rate_in_lead_in();
+        let overshooting = worst(&image_errors(&mut held));
+        assert!(
+            following < 0.5 * overshooting,
+            "{following} µm with the decay, {overshooting} µm without"
+        );
     }
 }
