@@ -20,7 +20,8 @@ pub struct MapFrame {
     pub error: Option<String>,
     /// Refinement passes it used.
     pub refinements: Option<u32>,
-    /// Device time of its prescan + fit + refinement, s.
+    /// Device time of its learning (prescan + fit + refinement, and a first frame's
+    /// rate lead-in), s.
     pub overhead_s: Option<f64>,
     /// RMS position error, nm.
     pub rms_error_nm: Option<f64>,

@@ -17,7 +17,8 @@
 //! Per frame it records what the daemon reports: the job's end (an error is kept,
 //! never dropped; a fault is cleared with ClearFault before the next frame), the truth
 //! metrics of the simulator's frame (GetFrame's `truth`, the daemon's own figures),
-//! the prescan + fit + refinement time (`prescan_duration_s`) in device seconds and as
+//! the learning time (`prescan_duration_s`: prescan + fit + refinement, and the lead-in
+//! lines a first frame adds to learn the drift's rate) in device seconds and as
 //! % of a 256-line frame's imaging time at the rate, and what it reports of the
 //! refinement ([`refinement_of`], the one place that maps it). A cell whose settings
 //! the daemon refuses for the line rate is *skipped*, for anything else (a range beyond
@@ -252,7 +253,8 @@ pub struct FrameRecord {
     pub monitored_worst_pct: Option<f64>,
     /// Device time of the frame, prescan included, s.
     pub device_s: Option<f64>,
-    /// Device time of its prescan + fit + refinement, s (0 when none ran).
+    /// Device time of its learning (prescan + fit + refinement, and a first frame's
+    /// rate lead-in), s (0 when none ran).
     pub overhead_s: Option<f64>,
     /// `overhead_s` over a 256-line frame's imaging time at the rate asked, %.
     pub overhead_pct: Option<f64>,
@@ -902,7 +904,7 @@ pub fn render_text(envelope: &Envelope) -> String {
         let count = |o: Outcome| cells.iter().filter(|c| c.status == o).count();
         let _ = writeln!(
             out,
-            "{}: {} × {} pixels, seed {}; each figure first frame / steady state; overhead: prescan + fit + refinement, % of a 256-line frame's imaging time; iter: refinement iterations; carried: learning carried from the previous frame",
+            "{}: {} × {} pixels, seed {}; each figure first frame / steady state; overhead: prescan + fit + refinement (+ a first frame's rate lead-in), % of a 256-line frame's imaging time; iter: refinement iterations; carried: learning carried from the previous frame",
             mode.name(),
             g.pixels,
             g.lines,
