@@ -88,7 +88,9 @@ pub struct DriftTracking {
     /// The drift's rate the correction started from, forward and backward offset, V
     /// a line: what the last frame of the same line measured
     /// (`measured_rate_v_per_line`), scaled to this frame's time since the move to
-    /// the line (creep slows as one over it). Absent: it started from no rate (the
+    /// the line (creep slows as one over it) at its first lead-in line (since
+    /// 2026-12-25; before, at its image's middle), and carried on from there slowing
+    /// so. Absent: it started from no rate (the
     /// first frame since the scanner moved to this line or was parked, a last frame
     /// that measured none (an untracked one included), or one whose image ended
     /// longer ago than it lasted).

@@ -108,10 +108,14 @@ impl Device {
         let started = self.io().time_s();
         self.enter_line(&line, started);
         let refit = mode == DriveMode::Postfit && self.needs_refit();
-        // Lead-in lines this frame adds to learn the drift's rate: learning time, as
-        // the prescan's, and taken from the refinement's most passes.
-        let rate_lead_in_lines = if mode == DriveMode::Postfit {
-            self.rate_lead_in_lines(&line, &settings)
+        // Whether this frame will learn the drift's rate in its lead-in (it has none
+        // to start from), decided now, as the carried rate's expiry is (a rate the
+        // refit outlasts is still the one this frame starts from): the lines it adds
+        // are taken from the refinement's most passes.
+        let learns_rate =
+            mode == DriveMode::Postfit && self.learns_rate_in_lead_in(&line, &settings, started);
+        let reserved_lines = if learns_rate {
+            RATE_LEAD_IN_LINES.saturating_sub(settings.lead_in_cycles as usize)
         } else {
             0
         };
@@ -137,7 +141,7 @@ impl Device {
         let (record, refit_result, drift_v) = if mode == DriveMode::Postfit {
             let previous_fit = self.fit().map(|f| f.fit.clone());
             let refit_result =
-                self.refit_for_frame(&line, &settings, (refit, rate_lead_in_lines), started)?;
+                self.refit_for_frame(&line, &settings, (refit, reserved_lines), started)?;
             let record = self.fit_for_frame(&line, &settings)?;
             let drift_v = previous_fit
                 .filter(|_| refit_result.prescan_id.is_some())
@@ -167,6 +171,9 @@ impl Device {
             sensing
         };
         let mut started_rate = None;
+        // The lead-in lines this frame added to learn the drift's rate: learning
+        // time, as the prescan's.
+        let mut rate_lead_in_lines = 0;
         let mut drive = match (&record, mode) {
             (Some(record), DriveMode::Postfit)
                 if settings.track_drift && sensing == Sensing::Monitored =>
@@ -175,17 +182,17 @@ impl Device {
                 let sensitivity = sensitivity_um_per_v(&record.fit, line.range_um());
                 let mut tracker = DriftTracker::new(&line, sensitivity)
                     .sensed_with_lag(self.info().sensor_lag_s());
-                if let Some(since_s) = self.time_on_line() {
-                    tracker = tracker.creeping_since(since_s);
-                }
                 // The rate over the lead-in's first line, from now (the tracker
-                // carries it on from line to line as creep slows).
-                started_rate = self.drift_rate_of(&line, 0.5 * line.period_s());
+                // carries it on from line to line as creep slows), judged fresh as
+                // of the frame's start.
+                started_rate = self.drift_rate_of(&line, started, 0.5 * line.period_s());
                 match started_rate {
                     Some(rate) => tracker.start_rate(rate),
                     // No rate to start from: a lead-in long enough to learn it, its
                     // lines taken from the refinement's.
-                    None if rate_lead_in_lines > 0 => {
+                    None if learns_rate => {
+                        rate_lead_in_lines =
+                            RATE_LEAD_IN_LINES.saturating_sub(settings.lead_in_cycles as usize);
                         settings.lead_in_cycles += rate_lead_in_lines as u32;
                         tracker = tracker.learning_rate_in_lead_in();
                     }
@@ -394,23 +401,22 @@ impl Device {
             .collect())
     }
 
-    /// The lead-in lines a postfit frame of `settings` on `line` adds so that its
-    /// tracker learns the drift's rate before the image ([`RATE_LEAD_IN_LINES`] in
-    /// all): none when it will start from a rate the last frame of the line measured,
-    /// when it does not track its drift (or leads in for none), on lines the live
-    /// correction follows within (2 lines/s and slower), or when `lead_in_cycles` is
-    /// already as long.
-    pub(super) fn rate_lead_in_lines(&self, line: &ScanLine, settings: &ScanSettings) -> usize {
-        let lead = settings.lead_in_cycles as usize;
-        let tracked = settings.track_drift && settings.monitor_sensor && lead > 0;
-        if !tracked || corrects_live(line) || self.drift_rate_of(line, 0.0).is_some() {
-            return 0;
-        }
-        RATE_LEAD_IN_LINES.saturating_sub(lead)
+    /// Whether a postfit frame of `settings` on `line`, started at `started_s`, learns
+    /// the drift's rate in its lead-in ([`RATE_LEAD_IN_LINES`] long at least): it
+    /// tracks its drift (with a lead-in), on lines the live correction does not
+    /// follow within (faster than 2 lines/s), and has no rate the last frame of the
+    /// line measured to start from.
+    fn learns_rate_in_lead_in(
+        &self,
+        line: &ScanLine,
+        settings: &ScanSettings,
+        started_s: f64,
+    ) -> bool {
+        let tracked =
+            settings.track_drift && settings.monitor_sensor && settings.lead_in_cycles > 0;
+        tracked && !corrects_live(line) && self.drift_rate_of(line, started_s, 0.0).is_none()
     }
 
-    /// Prescans when the policy asks; under `use_last_good_fit` a prescan that faults
-    /// falls back to the fit in force with a warning.
     fn refit_for_frame(
         &mut self,
         line: &ScanLine,
@@ -484,7 +490,15 @@ impl Device {
     ) -> Result<(Acquired, u64), Stop> {
         let y0 = line_y_um(settings, 0);
         match drive {
-            Drive::Table(table) | Drive::Tracked { table, .. } => self.ramp_to(table[0], y0)?,
+            Drive::Table(table) => self.ramp_to(table[0], y0)?,
+            Drive::Tracked { table, tracker, .. } => {
+                self.ramp_to(table[0], y0)?;
+                // Creep runs from the move to the line: its time, now the lead-in
+                // begins.
+                if let Some(since_s) = self.time_on_line() {
+                    tracker.set_time_since_move(since_s);
+                }
+            }
             Drive::Pid(pid) => {
                 self.first_reading()?;
                 self.approach_closed_loop(line, y0)?;

@@ -72,7 +72,8 @@ const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
 /// and all 13 on Prandtl–Ishlinskii (0.5–5 µm) in one pass (1.97 % of a frame), each
 /// within 2 nm RMS of before; 50 nm on every line left 2 and 8 refined on; 200 nm on
 /// every line made 0.5 µm at 40 lines/s 44 → 64 nm, where the tracker's gain is 0.025
-/// a line (BENCHMARKS.md, "the sensor's noise kept out of the learned drive").
+/// a line (BENCHMARKS.md, "the sensor's noise kept out of the learned drive"). At
+/// most [`CARRY_DRIFT_TRACKED_FRACTION`] of the range, on lines not corrected live.
 const CARRY_DRIFT_TRACKED_UM: f64 = 0.1;
 
 /// At most this fraction of the range is corrected in one step from a carried pass
@@ -80,8 +81,9 @@ const CARRY_DRIFT_TRACKED_UM: f64 = 0.1;
 /// that large walks the hysteresis for lines after it (Bouc–Wen's minor loops do not
 /// close), faster than the tracker's gain follows. At 0.5 µm and 40 lines/s a carried
 /// pass 95 nm off, corrected in one step, left the image 38 nm off at its first line
-/// and 75 nm at its eighth (69 nm RMS, noise 1.24 nm); refined afresh instead, 24 nm
-/// and 0.46 nm, in 3.5 % of a frame (BENCHMARKS.md, "The first frame's drift rate").
+/// and 75 nm at its eighth (69 nm RMS, noise 1.24 nm); refined afresh instead, 30.9 nm
+/// and 0.46 nm, in 3.15 % of a frame (BENCHMARKS.md, the eleventh session's
+/// envelope).
 const CARRY_DRIFT_TRACKED_FRACTION: f64 = 0.1;
 
 /// [`CARRY_DRIFT_TRACKED_UM`] on lines also corrected live (2 lines/s and slower),
@@ -593,8 +595,9 @@ impl Device {
     /// holds, and keeps the best drive it measured. `reserved_lines` of its most
     /// iterations beyond the first [`PASSES_KEPT_FROM_LEAD_IN`] (a later pass is one
     /// line) go to the frame's lead-in instead, which learns the drift's rate there
-    /// (`Device::rate_lead_in_lines`): at the defaults the learning then takes no
-    /// longer than it did, at most.
+    /// (`Device::learns_rate_in_lead_in`): at the defaults the longest learning is then
+    /// what it was (a refinement that converges sooner leaves the lead-in's lines on
+    /// top).
     fn refine_fit(
         &mut self,
         line: &ScanLine,

@@ -61,23 +61,30 @@ pub(super) struct DriftRate {
 }
 
 impl DriftRate {
-    /// The rate to start a frame of the same line from, at device time `now_s`
-    /// (before its lead-in), the scanner having moved to the line at `since_s`, the
-    /// middle of the new frame's image `ahead_s` after `now_s`; or `None` when the
-    /// image it was measured on ended more than its own length before. A piezo's
-    /// creep after a move runs as the logarithm of the time since (x = x₀·(1 +
-    /// γ·log₁₀ t/t₀)): its rate falls as one over that time. The rate was measured
-    /// over the image's second half (a quarter of the image before its end) and is
-    /// wanted over the new image; it is scaled by the ratio of the two times since
-    /// the move. The later frames of a line come ever later after the move, and the
-    /// ratio goes to one (warm-up, whose rate changes over minutes, then keeps its
-    /// rate).
-    pub(super) fn at(&self, since_s: f64, now_s: f64, ahead_s: f64) -> Option<[HalfCorrection; 2]> {
-        if now_s - self.until_s > self.over_s {
+    /// The rate to start a frame of the same line from, the frame having started at
+    /// device time `started_s`, the scanner having moved to the line at `since_s`,
+    /// the rate wanted at `wanted_s` (over the new frame's first lead-in line: its
+    /// tracker carries it on from there, slowing line by line as creep does); or
+    /// `None` when the image it was measured on ended more than its own length
+    /// before the frame started (a refit that outlasts that does not expire it: the
+    /// frame decided to start from it when it started). A piezo's creep after a move
+    /// runs as the logarithm of the time since (x = x₀·(1 + γ·log₁₀ t/t₀)): its
+    /// rate falls as one over that time. The rate was measured over the image's
+    /// second half (a quarter of the image before its end) and is scaled by the
+    /// ratio of the two times since the move. The later frames of a line come ever
+    /// later after the move, and the ratio goes to one (warm-up, whose rate changes
+    /// over minutes, then keeps its rate).
+    pub(super) fn at(
+        &self,
+        since_s: f64,
+        started_s: f64,
+        wanted_s: f64,
+    ) -> Option<[HalfCorrection; 2]> {
+        if started_s - self.until_s > self.over_s {
             return None;
         }
         let measured = self.until_s - 0.25 * self.over_s - since_s;
-        let wanted = now_s + ahead_s - since_s;
+        let wanted = wanted_s - since_s;
         let scale = measured / wanted;
         if !(scale.is_finite() && scale > 0.0) {
             return None;
@@ -170,7 +177,7 @@ mod tests {
         let (now, lead, image) = (12.5, 0.2, 1.6);
         let needed = (creep(since, now + lead + image) - creep(since, now + lead)) / image;
         let [f, b] = d
-            .at(since, now, lead + image / 2.0)
+            .at(since, now, now + lead + image / 2.0)
             .expect("within the image's length of its end");
         // To 5 % (the mean rates of a curve taken at the intervals' middles); the
         // unscaled rate is more than twice it.
@@ -183,12 +190,19 @@ mod tests {
         assert!((f.slope_v - 0.5 * f.offset_v).abs() < 1e-12, "{f:?}");
         assert!((b.offset_v + f.offset_v).abs() < 1e-12, "{b:?}");
         // Long after the move the scale goes to one.
-        let [late, _] = d.at(-1e6, now, lead + image / 2.0).unwrap();
+        let [late, _] = d.at(-1e6, now, now + lead + image / 2.0).unwrap();
         assert!((late.offset_v / measured - 1.0).abs() < 1e-5, "{late:?}");
-        // More than the image's length after its end: no rate.
-        assert!(d.at(since, until + over + 1e-9, 1.0).is_none());
-        assert!(d.at(since, until + over - 1e-9, 1.0).is_some());
+        // A frame started more than the image's length after its end: no rate; one
+        // started within it keeps it however long its refit then takes.
+        assert!(
+            d.at(since, until + over + 1e-9, until + over + 1.0)
+                .is_none()
+        );
+        assert!(
+            d.at(since, until + over - 1e-9, until + over + 5.0)
+                .is_some()
+        );
         // A time before the move (a clock that went back): no rate.
-        assert!(d.at(since, 5.0, 1.0).is_none());
+        assert!(d.at(since, 5.0, 6.0).is_none());
     }
 }

@@ -383,12 +383,14 @@ impl Device {
         self.scheme.drift_rate = None;
     }
 
-    /// The rate a frame of `line` starts its drift tracker from now, its image's
-    /// middle `ahead_s` from now: what the last tracked frame of `line` measured,
-    /// scaled to the time since the move to it ([`DriftRate::at`]).
+    /// The rate a frame of `line` that started at `started_s` starts its drift
+    /// tracker from, wanted `ahead_s` from now (over the lead-in's first line): what
+    /// the last tracked frame of `line` measured, scaled to the time since the move
+    /// to it, if it was still fresh when the frame started ([`DriftRate::at`]).
     pub(super) fn drift_rate_of(
         &self,
         line: &ScanLine,
+        started_s: f64,
         ahead_s: f64,
     ) -> Option<[HalfCorrection; 2]> {
         let (on, since_s) = self.scheme.line_since?;
@@ -396,7 +398,7 @@ impl Device {
         if on != *line || rate.line != *line {
             return None;
         }
-        rate.at(since_s, self.io.time_s(), ahead_s)
+        rate.at(since_s, started_s, self.io.time_s() + ahead_s)
     }
 
     /// Keeps the drift's rate a tracked frame measured, or forgets the last one

@@ -10,7 +10,9 @@
 //! Only those four numbers a line reach the drive, once a line; the drive within a
 //! line stays the smooth fitted one, so the sensor's noise does not. The lines before
 //! the image (the lead-in's) are averaged as they come (weight `1/(n + 2)` on the
-//! `n`-th), so an offset left since the prescan is taken out before the image begins;
+//! `n`-th), so an offset left since the prescan is taken out before the image begins
+//! (a lead-in that learns the drift's rate as well takes the offset and the rate by a
+//! Kalman filter instead: [`DriftTracker::learning_rate_in_lead_in`]);
 //! in the image ([`DriftTracker::begin_image`]) the weight is the line period over
 //! [`DRIFT_TIME_CONSTANT_S`] ([`LIVE_DRIFT_TIME_CONSTANT_S`] on lines also corrected
 //! live; at most [`MAX_DRIFT_GAIN`]), so that the image's lines move by no more than
@@ -63,8 +65,8 @@ pub const LIVE_MIN_PERIODS: f64 = 4.0;
 
 /// The lead-in, in lines, of a frame whose tracker starts without a drift rate (the
 /// first frame on a line, or the first after a park or a long pause), on lines not
-/// corrected live ([`corrects_live`]: faster than 2 lines/s), when `lead_in_cycles`
-/// asks for fewer. Over these lines the tracker learns the drift's offset and rate
+/// corrected live ([`corrects_live`]: faster than 2 lines/s), at least (a longer
+/// `lead_in_cycles` is kept, and learns the rate over all its lines). Over these lines the tracker learns the drift's offset and rate
 /// ([`DriftTracker::learning_rate_in_lead_in`]), so that the image begins on the
 /// rate instead of learning it over its own first tens of lines: a scanner just
 /// moved to its line creeps at tens of nanometres a second (a first image at 2 µm
@@ -78,7 +80,9 @@ pub const RATE_LEAD_IN_LINES: usize = 4;
 /// The prior of the drift's rate that a lead-in learns from: creep of this much per
 /// decade of time since the scanner moved to its line, µm, so a rate of
 /// `c / (ln 10 · t)` at `t` after the move (43 nm/s a second after it). Piezos creep
-/// by 1–2 % of a move per decade; a move to a line is of the order of 10 µm.
+/// by 1–2 % of a move per decade; a move to a line is of the order of 10 µm. (The
+/// simulator's drift creeps by as much, 0.1 µm a decade from its start: on it the
+/// prior is the truth's scale; 0.3 and 1 µm measured worse at 40 lines/s.)
 pub const CREEP_PRIOR_UM_PER_DECADE: f64 = 0.1;
 
 /// The prior of the drift's offset at a lead-in's start, µm: what a refinement
@@ -87,13 +91,13 @@ pub const CREEP_PRIOR_UM_PER_DECADE: f64 = 0.1;
 const OFFSET_PRIOR_UM: f64 = 0.1;
 
 /// The readings of a half line, as far as how well they measure its offset: their
-/// sum, sum of squares and sum of products of neighbours.
+/// number and the sum of their neighbours' squared differences.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 struct Scatter {
     /// Readings.
     n: usize,
-    /// Σe, Σe², Σ eₖ·eₖ₋₁.
-    sums: [f64; 3],
+    /// Σ (eₖ − eₖ₋₁)².
+    differences: f64,
     /// The last reading.
     last: f64,
 }
@@ -101,33 +105,24 @@ struct Scatter {
 impl Scatter {
     fn push(&mut self, e: f64) {
         if self.n > 0 {
-            self.sums[2] += e * self.last;
+            self.differences += (e - self.last).powi(2);
         }
-        self.sums[0] += e;
-        self.sums[1] += e * e;
         self.last = e;
         self.n += 1;
     }
 
-    /// The variance of the readings' mean, µm²: their variance over their number,
-    /// times `(1 + ρ)/(1 − ρ)` for neighbours correlated by `ρ` (a sensor of finite
-    /// bandwidth: 0.28 for a first-order 20 kHz sensor read at 100 kHz, whose mean is
-    /// then known 1.8 times less well than independent readings' would be). ρ is
-    /// taken within [0, 0.9].
+    /// The variance of the readings' mean, µm²: the sensor's noise variance over
+    /// their number, the noise taken from neighbours' differences (half their mean
+    /// square), which the line's own shape, slope and offset (slow against a sample)
+    /// do not reach. It assumes the noise is white at the sample rate, as the
+    /// simulator's is; a sensor whose noise is correlated over neighbouring samples
+    /// measures the offset less well than this says.
     fn offset_variance(&self) -> f64 {
         if self.n < 3 {
             return f64::INFINITY;
         }
         let n = self.n as f64;
-        let mean = self.sums[0] / n;
-        let variance = (self.sums[1] / n - mean * mean).max(0.0);
-        let covariance = self.sums[2] / (n - 1.0) - mean * mean;
-        let rho = if variance > 0.0 {
-            (covariance / variance).clamp(0.0, 0.9)
-        } else {
-            0.0
-        };
-        variance / n * (1.0 + rho) / (1.0 - rho)
+        self.differences / (2.0 * (n - 1.0)) / n
     }
 }
 
@@ -154,7 +149,9 @@ impl LeadInFilter {
     /// the measured offset: `(α, β)`, the offset's and the rate's.
     fn update(&mut self, r_um2: f64, decay: f64) -> (f64, f64) {
         let [[p00, p01], [p10, p11]] = self.p;
-        let s = p00 + r_um2;
+        // A reading without noise measures the offset exactly, but a variance of
+        // zero would end in 0/0 once the offset is known.
+        let s = p00 + r_um2.max(f64::MIN_POSITIVE);
         let (alpha, beta) = (p00 / s, p10 / s);
         // (I − K·H)·P, H = [1, 0].
         let u = [
@@ -168,6 +165,11 @@ impl LeadInFilter {
         let c = d * d * u[1][1];
         self.p = [[a, b], [b, c]];
         (alpha, beta)
+    }
+
+    /// Carries the estimate over a line that measured nothing (a dropout).
+    fn skip(&mut self, decay: f64) {
+        self.update(f64::INFINITY, decay);
     }
 }
 
@@ -234,8 +236,9 @@ pub struct DriftTracker {
     /// The whole correction in force after each of the image's lines folded in, per
     /// half, with the number of image lines ended by then.
     image_lines: Vec<(usize, [HalfCorrection; 2])>,
-    /// The lead-in's filter of the offset and the rate, when the lead-in learns the
-    /// rate.
+    /// Whether the lead-in learns the rate as well as the offset.
+    learns_rate: bool,
+    /// Its filter of the offset and the rate, from its first line.
     lead_in: Option<LeadInFilter>,
     /// The time since the scanner moved to the line at the start of the line being
     /// read, s: the rate then falls as creep's does, one over that time. `None`:
@@ -268,6 +271,7 @@ impl DriftTracker {
             live_v: 0.0,
             image_lines_ended: 0,
             image_lines: Vec::new(),
+            learns_rate: false,
             lead_in: None,
             since_move_s: None,
         }
@@ -275,37 +279,51 @@ impl DriftTracker {
 
     /// The tracker of a frame that starts without a drift rate and leads in for at
     /// least [`RATE_LEAD_IN_LINES`]: over the lead-in it learns the drift's offset
-    /// and rate with a Kalman filter instead of a running mean of the offset alone:
-    /// the offset's prior [`OFFSET_PRIOR_UM`], the rate's that of creep of
+    /// and rate with a Kalman filter instead of a running mean of the offset alone
+    /// (whose weights `1/(n + 2)`, the first line at half, then hold only for the
+    /// slope): the offset's prior [`OFFSET_PRIOR_UM`], the rate's that of creep of
     /// [`CREEP_PRIOR_UM_PER_DECADE`] at the time since the move
-    /// ([`Self::creeping_since`]; a line period when not given), each line's offset
-    /// measured to its readings' scatter (their correlation counted). Where the lines
-    /// measure the offset well (many readings a line) its gains are a least-squares
-    /// line's through the lines' offsets; where they do not (40 lines/s: a line's
-    /// offset is known to 2–3 nm) they fall towards the prior. The slope keeps the
-    /// running mean (warm-up changes it over minutes, and a line measures it √3
+    /// ([`Self::set_time_since_move`]; a line period when not given), each line's
+    /// offset measured to the sensor's noise over the readings' number (the noise
+    /// from neighbours' differences). Where the lines measure the offset well (many
+    /// readings a line) its gains are a least-squares line's through the lines'
+    /// offsets, the first line taken almost whole; where they do not (40 lines/s: a
+    /// line's offset is known to 2–3 nm) they fall towards the prior. The slope keeps
+    /// the running mean (warm-up changes it over minutes, and a line measures it √3
     /// times less well). The lead-in is not imaged, so its large early steps move no
     /// image line; the image then starts from the offset and the rate at the steady
-    /// gains. Call after [`Self::creeping_since`].
+    /// gains. The gains assume the scanner answers a drive offset by the fit's average
+    /// slope; one that answers more (a hysteretic loop shifted whole) takes each step
+    /// by more, and the filter's later lines take the overshoot back.
     #[must_use]
     pub fn learning_rate_in_lead_in(mut self) -> Self {
-        let p = self.line.period_s();
-        let t = self.since_move_s.map_or(p, |t| t + 0.5 * p);
-        let rate_um_per_s = CREEP_PRIOR_UM_PER_DECADE / (std::f64::consts::LN_10 * t);
-        self.lead_in = Some(LeadInFilter::new(rate_um_per_s * p));
+        self.learns_rate = true;
         self
     }
 
-    /// The tracker of a scanner that moved to its line `since_move_s` before the
-    /// first line it reads: a piezo's creep after a move runs as the logarithm of
-    /// the time since, so its rate falls as one over that time, and the rate learned
-    /// is carried from each line to the next scaled so. Long after the move the scale
-    /// goes to one (warm-up, whose rate changes over minutes, then keeps its rate).
-    /// A time that is not finite and positive is ignored.
-    #[must_use]
-    pub fn creeping_since(mut self, since_move_s: f64) -> Self {
-        self.since_move_s = Some(since_move_s).filter(|t| t.is_finite() && *t > 0.0);
-        self
+    /// The scanner moved to its line `since_move_s` before the first line this
+    /// tracker reads (set before that line): a piezo's creep after a move runs as the
+    /// logarithm of the time since, so its rate falls as one over that time, and the
+    /// rate learned is carried from each line to the next scaled so (in every frame
+    /// that knows when it moved). Long after the move the scale goes to one (warm-up,
+    /// whose rate changes over minutes, then keeps its rate). A time that is not
+    /// finite is ignored; one below half a line period (a line just moved to) counts
+    /// as half a period (creep's law, `log(1 + t/τ)`, is not singular at the move).
+    pub fn set_time_since_move(&mut self, since_move_s: f64) {
+        let p = self.line.period_s();
+        self.since_move_s = Some(since_move_s)
+            .filter(|t| t.is_finite())
+            .map(|t| t.max(0.5 * p));
+    }
+
+    /// The lead-in filter's prior: the offset within [`OFFSET_PRIOR_UM`], the rate
+    /// that of creep of [`CREEP_PRIOR_UM_PER_DECADE`] at the first line's middle
+    /// after the move (a line period when not known).
+    fn lead_in_prior(&self) -> LeadInFilter {
+        let p = self.line.period_s();
+        let t = self.since_move_s.map_or(p, |t| t + 0.5 * p);
+        let rate_um_per_s = CREEP_PRIOR_UM_PER_DECADE / (std::f64::consts::LN_10 * t);
+        LeadInFilter::new(rate_um_per_s * p)
     }
 
     /// The tracker of a sensor that lags the position by `sensor_lag_s` (a
@@ -346,7 +364,8 @@ impl DriftTracker {
     /// fewer than nine tenths of its readings on either half is left out: a dropout).
     pub fn end_line(&mut self) {
         let half = self.line.half_samples();
-        // A running mean over the first lines (the first line at half weight: it may
+        // A running mean over the first lines (the slope's only, where the lead-in
+        // learns the rate; the first line at half weight: it may
         // still settle from the move to the line), then the integral action.
         let time_constant_s = if self.is_live() {
             LIVE_DRIFT_TIME_CONSTANT_S
@@ -371,10 +390,18 @@ impl DriftTracker {
             let p = self.line.period_s();
             (t + 0.5 * p) / (t + 1.5 * p)
         });
+        if self.learns_rate && !self.imaging && self.lead_in.is_none() {
+            self.lead_in = Some(self.lead_in_prior());
+        }
+        let measured = full(f) && full(b);
         let filtered = match &mut self.lead_in {
-            Some(filter) if !self.imaging && full(f) && full(b) => {
+            Some(filter) if !self.imaging && measured => {
                 let r = 0.5 * (self.noise[0].offset_variance() + self.noise[1].offset_variance());
                 Some(filter.update(r, decay))
+            }
+            Some(filter) if !self.imaging => {
+                filter.skip(decay);
+                None
             }
             _ => None,
         };
@@ -418,6 +445,13 @@ impl DriftTracker {
             if self.imaging {
                 let c = [Half::Forward, Half::Backward].map(|h| self.total_correction(h));
                 self.image_lines.push((self.image_lines_ended + 1, c));
+            }
+        } else {
+            // A dropout: the rate still slows as creep's over the line it missed (the
+            // correction itself stays where it was, as it always has).
+            for r in &mut self.rate {
+                r.offset_v *= decay;
+                r.slope_v *= decay;
             }
         }
         if self.imaging {
@@ -1014,35 +1048,36 @@ mod tests {
     }
 
     #[test]
-    fn a_lines_offset_noise_counts_the_readings_correlation() {
-        // The oracle: the variance of the mean of n readings of an AR(1) noise
-        // (neighbours correlated by ρ, variance σ²) is σ²/n·(1 + ρ)/(1 − ρ) for large
-        // n; white noise, ρ = 0, σ²/n.
+    fn a_lines_offset_noise_is_the_sensors_not_the_lines_shape() {
+        // The oracle: n readings of a line whose error has a shape (a slope and a
+        // bow of 50 nm, as a 1 µm line's residual has) plus the sensor's white noise
+        // σ: the variance of their mean is σ²/n, whatever the shape. The shape's
+        // scatter (1.4 times σ²/n more, taken about the mean) is left out.
         use rand::SeedableRng;
         use rand_distr::{Distribution, StandardNormal};
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(17);
         let n = 20_000;
         let sigma = 0.1;
-        for rho in [0.0, 0.5] {
-            let mut scatter = Scatter::default();
-            let mut x: f64 = 0.0;
-            for k in 0..n {
-                let z: f64 = StandardNormal.sample(&mut rng);
-                x = if k == 0 {
-                    sigma * z
-                } else {
-                    rho * x + sigma * (1.0f64 - rho * rho).sqrt() * z
-                };
-                // A constant offset does not count: the scatter is about the mean.
-                scatter.push(0.3 + x);
-            }
-            let want = sigma * sigma / n as f64 * (1.0 + rho) / (1.0 - rho);
-            let got = scatter.offset_variance();
-            assert!(
-                (got / want - 1.0).abs() < 0.1,
-                "ρ {rho}: {got} against {want}"
-            );
+        let mut scatter = Scatter::default();
+        let mut about_mean = (0.0, 0.0);
+        for k in 0..n {
+            let u = 2.0 * k as f64 / n as f64 - 1.0;
+            let shape = 0.3 + 0.1 * u + 0.05 * (1.0 - 2.0 * u * u);
+            let z: f64 = StandardNormal.sample(&mut rng);
+            let e = shape + sigma * z;
+            scatter.push(e);
+            about_mean.0 += e;
+            about_mean.1 += e * e;
         }
+        let want = sigma * sigma / n as f64;
+        let got = scatter.offset_variance();
+        assert!((got / want - 1.0).abs() < 0.05, "{got} against {want}");
+        let nf = n as f64;
+        let naive = (about_mean.1 / nf - (about_mean.0 / nf).powi(2)) / nf;
+        assert!(
+            naive > 1.2 * want,
+            "the shape's scatter: {naive} against {want}"
+        );
         // Too few readings measure nothing.
         let mut two = Scatter::default();
         two.push(1.0);
@@ -1075,9 +1110,8 @@ mod tests {
         let worst = |e: &[f64]| e.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
         let mut plain = DriftTracker::new(&line, 0.1);
         let lagging = worst(&image_errors(&mut plain));
-        let mut learning = DriftTracker::new(&line, 0.1)
-            .creeping_since(since)
-            .learning_rate_in_lead_in();
+        let mut learning = DriftTracker::new(&line, 0.1).learning_rate_in_lead_in();
+        learning.set_time_since_move(since);
         let following = worst(&image_errors(&mut learning));
         // The creep's own step over a line at the image's start: 4.3 nm·… (the
         // scale: c·0.1 µm/V·period/(t + τ)).
@@ -1090,8 +1124,9 @@ mod tests {
             following < 0.3 * lagging && following < step_um,
             "{following} µm against {lagging} µm (a line's creep {step_um} µm)"
         );
-        // Without the decay the rate learned over the lead-in overshoots the image's
-        // slower creep: the decay is what keeps it on.
+        // Not told when the scanner moved (no decay; the rate's prior that of a line
+        // period after the move, wider), the rate learned over the lead-in
+        // overshoots the image's slower creep.
         let mut held = DriftTracker::new(&line, 0.1).learning_rate_in_lead_in();
         let overshooting = worst(&image_errors(&mut held));
         assert!(
