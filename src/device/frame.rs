@@ -417,6 +417,9 @@ impl Device {
         tracked && !corrects_live(line) && self.drift_rate_of(line, started_s, 0.0).is_none()
     }
 
+    /// Prescans when the policy asks; under `use_last_good_fit` a prescan that faults
+    /// falls back to the fit in force with a warning. `reserved_lines` of the
+    /// refinement's passes go to the frame's lead-in (it learns the drift's rate).
     fn refit_for_frame(
         &mut self,
         line: &ScanLine,
