@@ -51,7 +51,7 @@ const FIGURES: [Figure; 5] = [
     Figure::Value("noise (line-to-line motion), nm RMS", |f| f.noise_rms_nm),
     Figure::Success,
     Figure::Value(
-        "learning (prescan + fit + refinement, a first frame's rate lead-in), % of a 256-line frame's imaging",
+        "learning (prescan, fit, refinement, rate lead-in), % of 256 lines",
         |f| f.overhead_pct,
     ),
 ];
