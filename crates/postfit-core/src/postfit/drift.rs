@@ -714,13 +714,8 @@ mod tests {
         // correction does (the carried fit folds the offset in; the rate is what is
         // left).
         let mean_errors = |tracker: &mut DriftTracker| -> Vec<f64> {
-            let errors = drive(tracker, &line, lines, 0.1, ramp);
-            errors
-                .chunks(line.samples())
-                .map(|l| l.iter().sum::<f64>() / l.len() as f64)
-                .collect()
+            line_means(&drive(tracker, &line, lines, 0.1, ramp), &line)
         };
-        let worst = |e: &[f64]| e.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
         let mut fresh = DriftTracker::new(&line, 0.1);
         fresh.begin_image();
         let from_nothing = worst(&mean_errors(&mut fresh));
@@ -893,6 +888,19 @@ mod tests {
         assert!((f.slope_v - 0.45).abs() < 0.01, "{f:?}");
         assert!(f.offset_v.abs() < 0.01, "{f:?}");
         assert!((b.slope_v + 0.45).abs() < 0.01, "{b:?}");
+    }
+
+    /// Each line's mean of `errors` (whole lines of `line`), µm.
+    fn line_means(errors: &[f64], line: &ScanLine) -> Vec<f64> {
+        errors
+            .chunks(line.samples())
+            .map(|l| l.iter().sum::<f64>() / l.len() as f64)
+            .collect()
+    }
+
+    /// The largest magnitude in `e`.
+    fn worst(e: &[f64]) -> f64 {
+        e.iter().fold(0.0_f64, |m, v| m.max(v.abs()))
     }
 
     /// Drives `lines` lines of `line` on a linear scanner `x = gain·(v + offset(t))`
@@ -1102,12 +1110,8 @@ mod tests {
             drive(tracker, &line, lead, 0.1, creep(0.0));
             tracker.begin_image();
             let errors = drive(tracker, &line, 16, 0.1, creep(lead as f64 * period));
-            errors
-                .chunks(line.samples())
-                .map(|l| l.iter().sum::<f64>() / l.len() as f64)
-                .collect()
+            line_means(&errors, &line)
         };
-        let worst = |e: &[f64]| e.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
         let mut plain = DriftTracker::new(&line, 0.1);
         let lagging = worst(&image_errors(&mut plain));
         let mut learning = DriftTracker::new(&line, 0.1).learning_rate_in_lead_in();
