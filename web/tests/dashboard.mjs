@@ -115,12 +115,18 @@ const contexts = [];
 const context = await launch();
 
 const consoleErrors = [];
+// Set while a scenario has the daemon away on purpose: a request refused then is
+// what the page is expected to meet, counted apart, not a page error.
+let daemonAway = false;
+const refusedWhileAway = [];
 const pages = [];
 async function open(ctx = context) {
   const page = await ctx.newPage();
   pages.push(page);
   page.on("console", (m) => {
-    if (m.type() === "error") consoleErrors.push(m.text());
+    if (m.type() !== "error") return;
+    if (daemonAway && m.text().includes("net::ERR_CONNECTION_REFUSED")) refusedWhileAway.push(m.text());
+    else consoleErrors.push(m.text());
   });
   page.on("pageerror", (e) => consoleErrors.push(String(e)));
   page.on("response", (r) => {
@@ -508,6 +514,7 @@ const scenarios = {
       head: await head(),
       gains: await texts("preview-gains"),
       overhead: await texts("preview-overhead"),
+      drift_rate: await texts("preview-drift-rate"),
       noise: await texts("preview-noise"),
       here: await texts("preview-here"),
       warnings: await texts("preview-warning"),
@@ -580,6 +587,9 @@ const scenarios = {
   async restart() {
     const page = await open();
     await waitConnected(page);
+    // From here until the page is connected again the daemon is stopped: the page's
+    // reconnection attempts are refused, as they should be.
+    daemonAway = true;
     step("connected");
     await page.waitForSelector(`${byId("connection")}[data-state="disconnected"]`);
     const text = await page.textContent(byId("connection"));
@@ -587,8 +597,9 @@ const scenarios = {
     step("disconnected");
     await waitForStdin("GO");
     await page.waitForSelector(`${byId("connection")}[data-state="connected"]`);
+    daemonAway = false;
     const state = await page.textContent(byId("state"));
-    return { disconnected_text: text, state_after: state };
+    return { disconnected_text: text, state_after: state, refused_while_away: refusedWhileAway.length };
   },
 
   /** Figures for BENCHMARKS.md and the README's screenshot: time to the first status
