@@ -959,6 +959,8 @@ pub fn settings_preview(
         prescan_lines: p.prescan_lines,
         refinement_pass_lines: p.pass_lines,
         max_refinements: p.max_refinements,
+        rate_lead_in_lines: p.rate_lead_in_lines,
+        drift_rate_carried_for_s: p.drift_rate_carried_for_s,
         overhead_min_pct: p.overhead_min_pct,
         overhead_max_pct: p.overhead_max_pct,
         refits: p.refits,
@@ -1011,6 +1013,7 @@ mod status_tests {
             frames_completed: 0,
             slew_limited_samples: 0,
             settings: Default::default(),
+            carried_drift_rate: None,
         };
         let d = status(&snapshot, None).device.expect("the device");
         assert_eq!((d.host_loop, d.tracking), (false, true));

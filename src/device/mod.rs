@@ -334,6 +334,10 @@ pub struct StatusSnapshot {
     pub slew_limited_samples: u64,
     /// The scan settings in force.
     pub settings: ScanSettings,
+    /// The line whose drift rate the last tracked frame measured, and the device
+    /// time up to which a frame of that line starts from it, s (`None`: none is
+    /// carried; the next tracked frame learns one in its lead-in).
+    pub carried_drift_rate: Option<(postfit_core::control::ScanLine, f64)>,
 }
 
 /// What an event reports.

@@ -141,7 +141,7 @@ const PASSES_KEPT_FROM_LEAD_IN: usize = 4;
 /// The most passes of a refinement of at most `iterations` whose frame's lead-in
 /// takes `reserved_lines` from it: one fewer a line, down to
 /// [`PASSES_KEPT_FROM_LEAD_IN`] (or `iterations`, when fewer).
-fn passes_beside_lead_in(iterations: usize, reserved_lines: usize) -> usize {
+pub(super) fn passes_beside_lead_in(iterations: usize, reserved_lines: usize) -> usize {
     iterations
         .saturating_sub(reserved_lines)
         .max(iterations.min(PASSES_KEPT_FROM_LEAD_IN))

@@ -1,13 +1,17 @@
 //! What the daemon expects of scan settings before they are applied
 //! (PreviewScanSettings): the prescan's gains at the line rate, the learning's device
-//! time, and what the sensor's noise lets the checks and the refinement see. Pure:
-//! the device thread gives it the settings, the schedule, the sample rate and the
-//! last prescan's noise estimate.
+//! time (a first frame's rate lead-in with it), and what the sensor's noise lets the
+//! checks and the refinement see. Pure: the device handle gives it the settings, the
+//! schedule, the sample rate, the last prescan's noise estimate and whether a drift
+//! rate is carried for the line.
 
 use postfit_core::control::{PidGains, PidSchedule, ScanLine};
+use postfit_core::postfit::drift::{RATE_LEAD_IN_LINES, corrects_live};
 use postfit_core::postfit::tracking::{K_FLOOR, allowed_um, smoothing_window};
 use postfit_core::postfit::{PrescanSettings, RefineSettings};
 use postfit_core::scan::{DriveMode, ScanSettings};
+
+use crate::device::prescan::passes_beside_lead_in;
 
 /// The sensor's noise as a prescan estimated it.
 #[derive(Debug, Clone, PartialEq)]
@@ -35,8 +39,15 @@ pub struct SettingsPreview {
     pub prescan_lines: u32,
     /// Line periods of one refinement pass.
     pub pass_lines: u32,
-    /// Most refinement passes.
+    /// Most refinement passes (fewer than `refine_iterations` when a rate lead-in
+    /// takes lines from them).
     pub max_refinements: u32,
+    /// Lead-in lines a frame started now adds to learn the drift's rate (none is
+    /// carried for the line), beyond `lead_in_cycles`.
+    pub rate_lead_in_lines: u32,
+    /// For how much longer a frame of this line starts from the drift rate its
+    /// last tracked frame measured, s of device time (`None`: none is carried).
+    pub drift_rate_carried_for_s: Option<f64>,
     /// The prescan and one pass, % of the imaging time.
     pub overhead_min_pct: f64,
     /// The prescan and every pass, % of the imaging time.
@@ -56,17 +67,36 @@ pub struct SettingsPreview {
     pub warnings: Vec<String>,
 }
 
+/// What the scanner's state adds to a preview: what the last prescan and the last
+/// frames left.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Standing {
+    /// The sensor's noise as the last prescan estimated it.
+    pub noise: Option<NoiseEstimate>,
+    /// Whether a postfit frame at the settings prescans and refines first (the fit
+    /// in force not kept by its lock or the refit policy).
+    pub refits: bool,
+    /// For how much longer a frame of the settings' line starts from the drift rate
+    /// its last tracked frame measured, s of device time (`None`, or below 0: none
+    /// is carried for this line).
+    pub drift_rate_carried_for_s: Option<f64>,
+}
+
 /// The preview of `settings` (already validated) on a scanner sampled at
 /// `sample_rate_hz`, with the prescan `schedule`, the tracking check at
-/// `max_tracking_error_pct` and the sensor's noise as last estimated.
+/// `max_tracking_error_pct`, and what the last prescan and frames left.
 pub fn preview(
     settings: &ScanSettings,
     schedule: &PidSchedule,
     sample_rate_hz: f64,
     max_tracking_error_pct: f64,
-    noise: Option<NoiseEstimate>,
-    refits: bool,
+    standing: Standing,
 ) -> SettingsPreview {
+    let Standing {
+        noise,
+        refits,
+        drift_rate_carried_for_s,
+    } = standing;
     let line = ScanLine::new(
         sample_rate_hz,
         settings.line_rate_hz,
@@ -104,21 +134,42 @@ pub fn preview(
     let imaging_s = f64::from(settings.lines) * period;
     let prescan_lines = prescan.cycles as u32;
     let pass_lines = refine.cycles as u32;
-    let max_refinements = refine.iterations as u32;
+    let refits = postfit && refits;
+    // A frame with no drift rate to start from learns one in a lead-in of
+    // RATE_LEAD_IN_LINES, as `Device::learns_rate_in_lead_in` decides at its start:
+    // the lines it adds are learning time, taken from the refinement's passes.
+    let drift_rate_carried_for_s = drift_rate_carried_for_s.filter(|s| *s >= 0.0);
+    let tracked = settings.track_drift && settings.monitor_sensor && settings.lead_in_cycles > 0;
+    let learns_rate = postfit
+        && tracked
+        && line.as_ref().is_ok_and(|l| !corrects_live(l))
+        && drift_rate_carried_for_s.is_none();
+    let rate_lead_in_lines = if learns_rate {
+        RATE_LEAD_IN_LINES.saturating_sub(settings.lead_in_cycles as usize) as u32
+    } else {
+        0
+    };
+    let max_refinements = if refits {
+        passes_beside_lead_in(refine.iterations, rate_lead_in_lines as usize) as u32
+    } else {
+        refine.iterations as u32
+    };
     let pct = |lines: u32| 100.0 * f64::from(lines) * period / imaging_s;
     // The first pass runs its settling line; the passes after it start from the last
     // one's periodic state and leave it out (`Device::learning_pass`).
     let later_pass_lines = pass_lines
         .saturating_sub(refine.settle_cycles as u32)
         .max(1);
-    let refits = postfit && refits;
     let (overhead_min_pct, overhead_max_pct) = match (refits, max_refinements) {
-        (false, _) => (0.0, 0.0),
-        (true, 0) => (pct(prescan_lines), pct(prescan_lines)),
-        (true, most) => (
-            pct(prescan_lines + pass_lines),
-            pct(prescan_lines + pass_lines + (most - 1) * later_pass_lines),
-        ),
+        (false, _) => (pct(rate_lead_in_lines), pct(rate_lead_in_lines)),
+        (true, 0) => {
+            let lines = prescan_lines + rate_lead_in_lines;
+            (pct(lines), pct(lines))
+        }
+        (true, most) => {
+            let first = prescan_lines + pass_lines + rate_lead_in_lines;
+            (pct(first), pct(first + (most - 1) * later_pass_lines))
+        }
     };
     // The noise floors, as the prescan's check and the refinement compute them.
     let window = smoothing_window(half) as f64;
@@ -138,6 +189,11 @@ pub fn preview(
     let mut warnings = Vec::new();
     if postfit && !refits {
         warnings.push("The fit in force is kept (it is locked, or the refit policy keeps it for this line): a frame here neither prescans nor refines.".to_owned());
+        if rate_lead_in_lines > 0 {
+            warnings.push(format!(
+                "No drift rate is carried for this line: a frame started now leads in {RATE_LEAD_IN_LINES} lines, {rate_lead_in_lines} more than lead_in_cycles, to learn the drift's rate (learning time, counted in the overheads)."
+            ));
+        }
     }
     if refits {
         match (&noise, floors, noise_limited_below_um) {
@@ -162,13 +218,24 @@ pub fn preview(
                 let target_um = (0.002 * settings.range_um).max(0.005);
                 if pass_floor > target_um {
                     warnings.push(format!(
-                        "Each refinement pass measures the error through {} nm of sensor noise (one line period at {} lines/s), more than 0.2 % of the range or 5 nm: expect an RMS error of that order. A slower line rate lowers it.",
+                        "Each refinement pass measures the error through {} nm of sensor noise (one line period at {} lines/s), more than 0.2 % of the range or 5 nm: the refinement cannot tell errors below that apart, and may stop above the target (what frames reached here: the frames measured here, the envelope map). A slower line rate lowers it.",
                         trim(pass_floor * 1e3),
                         trim(served),
                     ));
                 }
             }
             _ => {}
+        }
+        if rate_lead_in_lines > 0 {
+            let given_up = refine.iterations as u32 - max_refinements;
+            warnings.push(format!(
+                "No drift rate is carried for this line (a first frame on it, after a park, or more than an image's length after its last frame): a frame started now leads in {RATE_LEAD_IN_LINES} lines, {rate_lead_in_lines} more than lead_in_cycles, to learn the drift's rate. They are learning time, counted in the overheads{}.",
+                match given_up {
+                    0 => String::new(),
+                    1 => ", and the refinement gives up a pass for them".to_owned(),
+                    n => format!(", and the refinement gives up {n} passes for them"),
+                }
+            ));
         }
         if max_refinements == 0 {
             warnings.push(
@@ -185,6 +252,8 @@ pub fn preview(
         prescan_lines,
         pass_lines,
         max_refinements,
+        rate_lead_in_lines,
+        drift_rate_carried_for_s,
         overhead_min_pct,
         overhead_max_pct,
         refits,
@@ -214,7 +283,8 @@ fn trim(x: f64) -> String {
 mod tests {
     use super::*;
 
-    /// A preview of a frame that refits (prescans and refines first).
+    /// A preview of a frame that refits (prescans and refines first), a drift rate
+    /// carried for its line (no rate lead-in).
     fn learning(
         s: &ScanSettings,
         schedule: &PidSchedule,
@@ -222,7 +292,21 @@ mod tests {
         pct: f64,
         noise: Option<NoiseEstimate>,
     ) -> SettingsPreview {
-        preview(s, schedule, rate, pct, noise, true)
+        let standing = Standing {
+            noise,
+            refits: true,
+            drift_rate_carried_for_s: Some(10.0),
+        };
+        preview(s, schedule, rate, pct, standing)
+    }
+
+    /// The same with no drift rate carried, and whether it refits.
+    fn first(s: &ScanSettings, refits: bool) -> SettingsPreview {
+        let standing = Standing {
+            refits,
+            ..Standing::default()
+        };
+        preview(s, &PidSchedule::default(), 1e5, 5.0, standing)
     }
 
     fn settings(range_um: f64, line_rate_hz: f64) -> ScanSettings {
@@ -291,7 +375,11 @@ mod tests {
         assert!((p.overhead_min_pct - pct(pre + pass)).abs() < 1e-9);
         assert!((p.overhead_max_pct - pct(pre + pass + (most - 1))).abs() < 1e-9);
         // A fit kept by its lock or the policy: nothing learnt before the image.
-        let kept = preview(&s, &PidSchedule::default(), 1e5, 5.0, None, false);
+        let standing = Standing {
+            drift_rate_carried_for_s: Some(0.0),
+            ..Standing::default()
+        };
+        let kept = preview(&s, &PidSchedule::default(), 1e5, 5.0, standing);
         assert!(!kept.refits);
         assert_eq!((kept.overhead_min_pct, kept.overhead_max_pct), (0.0, 0.0));
         assert!(
@@ -307,6 +395,91 @@ mod tests {
         let p = learning(&open, &PidSchedule::default(), 1e5, 5.0, None);
         assert_eq!((p.overhead_min_pct, p.overhead_max_pct), (0.0, 0.0));
         assert!(p.warnings.is_empty(), "{:?}", p.warnings);
+    }
+
+    #[test]
+    fn a_frame_with_no_drift_rate_carried_leads_in_to_learn_one_and_says_so() {
+        // 4 lines/s, lead_in_cycles 2: RATE_LEAD_IN_LINES − 2 lines more, and the
+        // refinement's 8 passes give up as many (`passes_beside_lead_in`).
+        let s = settings(18.0, 4.0);
+        let (pre, pass, most) = (s.prescan_cycles, 2, s.refine_iterations);
+        let added = RATE_LEAD_IN_LINES as u32 - s.lead_in_cycles;
+        assert_eq!(added, 2);
+        let p = first(&s, true);
+        assert_eq!(p.rate_lead_in_lines, added);
+        assert_eq!(p.drift_rate_carried_for_s, None);
+        assert_eq!(p.max_refinements, most - added);
+        let pct = |lines: u32| 100.0 * f64::from(lines) / 256.0;
+        assert!((p.overhead_min_pct - pct(pre + pass + added)).abs() < 1e-9);
+        let longest = pre + pass + (most - added - 1) + added;
+        assert!((p.overhead_max_pct - pct(longest)).abs() < 1e-9);
+        assert!(
+            p.warnings
+                .iter()
+                .any(|w| w.starts_with("No drift rate is carried")
+                    && w.contains("gives up 2 passes")),
+            "{:?}",
+            p.warnings
+        );
+        // A rate carried, but no longer fresh: the same.
+        let standing = Standing {
+            refits: true,
+            drift_rate_carried_for_s: Some(-0.1),
+            ..Standing::default()
+        };
+        let expired = preview(&s, &PidSchedule::default(), 1e5, 5.0, standing);
+        assert_eq!(expired.rate_lead_in_lines, added);
+        assert_eq!(expired.drift_rate_carried_for_s, None);
+        // A fit kept: the lead-in's lines alone.
+        let kept = first(&s, false);
+        assert_eq!(kept.rate_lead_in_lines, added);
+        assert_eq!(kept.max_refinements, most);
+        assert_eq!(
+            (kept.overhead_min_pct, kept.overhead_max_pct),
+            (pct(added), pct(added))
+        );
+        assert!(
+            kept.warnings[1].starts_with("No drift rate is carried"),
+            "{:?}",
+            kept.warnings
+        );
+        // A lead-in already as long: nothing added, nothing given up.
+        let long = ScanSettings {
+            lead_in_cycles: RATE_LEAD_IN_LINES as u32,
+            ..s.clone()
+        };
+        let p = first(&long, true);
+        assert_eq!((p.rate_lead_in_lines, p.max_refinements), (0, most));
+        // No lead-in, the drift untracked, the sensor not read: no rate learnt.
+        for untracked in [
+            ScanSettings {
+                lead_in_cycles: 0,
+                ..s.clone()
+            },
+            ScanSettings {
+                track_drift: false,
+                ..s.clone()
+            },
+            ScanSettings {
+                monitor_sensor: false,
+                ..s.clone()
+            },
+        ] {
+            let p = first(&untracked, true);
+            assert_eq!((p.rate_lead_in_lines, p.max_refinements), (0, most));
+        }
+        // 2 lines/s and slower: the live correction follows the drift in the line.
+        let slow = settings(18.0, 2.0);
+        assert!(corrects_live(&ScanLine::new(1e5, 2.0, 0.0, 18.0).unwrap()));
+        assert_eq!(first(&slow, true).rate_lead_in_lines, 0);
+        // Other modes do not track.
+        let open = ScanSettings {
+            drive_mode: DriveMode::OpenLoop,
+            ..s
+        };
+        let p = first(&open, true);
+        assert_eq!(p.rate_lead_in_lines, 0);
+        assert_eq!((p.overhead_min_pct, p.overhead_max_pct), (0.0, 0.0));
     }
 
     #[test]

@@ -61,6 +61,12 @@ pub(super) struct DriftRate {
 }
 
 impl DriftRate {
+    /// The device time up to which a frame of the line starts from this rate, s:
+    /// the image's end and its own length again.
+    pub(super) fn fresh_until_s(&self) -> f64 {
+        self.until_s + self.over_s
+    }
+
     /// The rate to start a frame of the same line from, the frame having started at
     /// device time `started_s`, the scanner having moved to the line at `since_s`,
     /// the rate wanted at `wanted_s` (over the new frame's first lead-in line: its
@@ -80,7 +86,7 @@ impl DriftRate {
         started_s: f64,
         wanted_s: f64,
     ) -> Option<[HalfCorrection; 2]> {
-        if started_s - self.until_s > self.over_s {
+        if started_s > self.fresh_until_s() {
             return None;
         }
         let measured = self.until_s - 0.25 * self.over_s - since_s;

@@ -719,6 +719,7 @@ impl Device {
             frames_completed: self.health.frames_completed,
             slew_limited_samples: self.io.slew_limited_samples,
             settings: self.scheme.settings.clone(),
+            carried_drift_rate: self.scheme.drift_rate.map(|d| (d.line, d.fresh_until_s())),
         })
     }
 

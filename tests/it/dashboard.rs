@@ -1285,6 +1285,32 @@ async fn browser_the_settings_form_previews_the_values_typed_as_the_daemon_expec
     );
     let noise = r["typed"]["noise"][0].as_str().unwrap();
     assert!(noise.contains(&typed.sensor_noise_prescan_id), "{noise}");
+    // The line in force carries the frame's drift rate, and says so; the typed line
+    // has none, and its learning names the lead-in's added lines.
+    let carried = here.drift_rate_carried_for_s.expect("the frame's rate");
+    let rate_line = r["in_force"]["drift_rate"][0].as_str().unwrap_or_default();
+    assert!(
+        rate_line.starts_with("drift rate: carried from this line's last frame"),
+        "{r}"
+    );
+    let shown: f64 = rate_line
+        .split("for ")
+        .nth(1)
+        .and_then(|t| t.split(" s more").next())
+        .and_then(|t| t.parse().ok())
+        .unwrap_or(f64::NAN);
+    assert!(
+        (shown - carried).abs() <= 5e-3 * carried,
+        "{rate_line} (the daemon: {carried} s)"
+    );
+    assert_eq!(typed.drift_rate_carried_for_s, None);
+    assert_eq!(r["typed"]["drift_rate"], serde_json::json!([]), "{r}");
+    assert_eq!(typed.rate_lead_in_lines, 2);
+    let overhead = r["typed"]["overhead"][0].as_str().unwrap();
+    assert!(
+        overhead.contains("2 lead-in lines more to learn the drift's rate"),
+        "{overhead}"
+    );
     // A value the daemon refuses: said in the preview and at its field, in the
     // words UpdateScanSettings uses (at the field with the value in force, as a
     // refused submit says it).

@@ -99,6 +99,32 @@ async fn a_preview_says_the_gains_the_learning_and_the_noise_and_changes_nothing
         .into_inner();
     assert_eq!(after, before);
 
+    // Before the first frame no drift rate is carried: at 10 lines/s (not followed
+    // live, the drift tracked) the frame leads in RATE_LEAD_IN_LINES = 4 lines to
+    // learn it, 2 beyond the lead_in_cycles asked, taken from the refinement's
+    // passes beyond its fourth (8 → 6).
+    let ahead = c
+        .preview_scan_settings(pb::PreviewScanSettingsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    let asked = ahead.settings.as_ref().unwrap();
+    assert_eq!(
+        (asked.lead_in_cycles, asked.refine_iterations),
+        (Some(2), Some(8))
+    );
+    assert_eq!(ahead.rate_lead_in_lines, 2);
+    assert_eq!(ahead.drift_rate_carried_for_s, None);
+    assert_eq!(ahead.max_refinements, 6);
+    assert!(
+        ahead
+            .warnings
+            .iter()
+            .any(|w| w.starts_with("No drift rate is carried")),
+        "{:?}",
+        ahead.warnings
+    );
+
     // After a frame: the noise as its prescan estimated it, and the frame itself.
     let frame = common::frame(&mut c).await;
     let prescan = c
@@ -133,21 +159,17 @@ async fn a_preview_says_the_gains_the_learning_and_the_noise_and_changes_nothing
     // The learning the preview promised is the learning the frame had: its device
     // time is the prescan, a first pass of refinement_pass_lines and each later pass
     // one line shorter (no settling line), the lead-in lines it added to learn the
-    // drift's rate (a first frame: beyond the 2 asked, its settings say how many; the
-    // refinement gave up as many passes beyond its fourth), plus the approach to the
-    // line start (a ramp and a closed-loop settle, a small fraction of a line here).
+    // drift's rate (its settings say how many), plus the approach to the line start
+    // (a ramp and a closed-loop settle, a small fraction of a line here).
     let k = fit.refinements;
     let added = frame.settings.as_ref().unwrap().lead_in_cycles.unwrap() - 2;
-    assert_eq!(
-        added, 2,
-        "a first frame learns the drift's rate in its lead-in"
-    );
-    assert!(k >= 1 && k <= here.max_refinements, "{k} passes");
-    let lines = here.prescan_lines
-        + here.refinement_pass_lines
-        + (k - 1) * (here.refinement_pass_lines - 1)
+    assert_eq!(added, ahead.rate_lead_in_lines);
+    assert!(k >= 1 && k <= ahead.max_refinements, "{k} passes");
+    let lines = ahead.prescan_lines
+        + ahead.refinement_pass_lines
+        + (k - 1) * (ahead.refinement_pass_lines - 1)
         + added;
-    let learnt_s = f64::from(lines) * here.line_period_s;
+    let learnt_s = f64::from(lines) * ahead.line_period_s;
     let approach_s = frame.prescan_duration_s - learnt_s;
     assert!(
         (0.0..0.5 * here.line_period_s).contains(&approach_s),
@@ -155,13 +177,33 @@ async fn a_preview_says_the_gains_the_learning_and_the_noise_and_changes_nothing
         frame.prescan_duration_s,
         here.line_period_s
     );
-    let pct = 100.0 * frame.prescan_duration_s / here.imaging_s;
+    let pct = 100.0 * frame.prescan_duration_s / ahead.imaging_s;
     assert!(
-        here.overhead_min_pct <= pct
-            && pct <= here.overhead_max_pct + 100.0 * approach_s / here.imaging_s + 1e-9,
+        ahead.overhead_min_pct <= pct
+            && pct <= ahead.overhead_max_pct + 100.0 * approach_s / ahead.imaging_s + 1e-9,
         "{pct} % outside {}–{} %",
-        here.overhead_min_pct,
-        here.overhead_max_pct
+        ahead.overhead_min_pct,
+        ahead.overhead_max_pct
+    );
+    // The frame measured the rate, and the next frame of the line starts from it
+    // for as long as the image took again (its first line to its end, the frame
+    // finished a moment ago): no rate lead-in, every pass back.
+    let tracking = frame.drift_tracking.as_ref().expect("a tracked frame");
+    assert_eq!(tracking.measured_rate_v_per_line.len(), 2);
+    let carried = here.drift_rate_carried_for_s.expect("a rate carried");
+    let image_s = f64::from(frame.settings.as_ref().unwrap().lines.unwrap()) * here.line_period_s;
+    assert!(
+        (0.0..=image_s + 1e-9).contains(&carried),
+        "carried for {carried} s, the image {image_s} s"
+    );
+    assert_eq!((here.rate_lead_in_lines, here.max_refinements), (0, 8));
+    assert!(
+        !here
+            .warnings
+            .iter()
+            .any(|w| w.starts_with("No drift rate is carried")),
+        "{:?}",
+        here.warnings
     );
     // Another line has no frame yet.
     let other = c

@@ -284,6 +284,10 @@ function previewLines(p: ScanSettingsPreview): HTMLElement[] {
       ),
     );
   }
+  const leadIn = p.rateLeadInLines
+    ? `${p.rateLeadInLines} lead-in line${p.rateLeadInLines === 1 ? "" : "s"} more to learn the drift's rate`
+    : "";
+  const overhead = `${p.overheadMinPct === p.overheadMaxPct ? sig(p.overheadMinPct) : `${sig(p.overheadMinPct)}–${sig(p.overheadMaxPct)}`} % of this frame's ${sig(p.imagingS)} s`;
   if (mode === "postfit" && p.refits) {
     const later = Math.max(1, p.refinementPassLines - 1);
     const passes =
@@ -294,9 +298,20 @@ function previewLines(p: ScanSettingsPreview): HTMLElement[] {
           : `a refinement pass of ${p.refinementPassLines} lines and up to ${p.maxRefinements - 1} more of ${later}`;
     out.push(
       line(
-        `learning before the image: a prescan of ${p.prescanLines} lines and ${passes}: ${p.overheadMinPct === p.overheadMaxPct ? sig(p.overheadMinPct) : `${sig(p.overheadMinPct)}–${sig(p.overheadMaxPct)}`} % of this frame's ${sig(p.imagingS)} s (the approach to the line start on top)`,
+        `learning before the image: a prescan of ${p.prescanLines} lines, ${passes}${leadIn ? `, ${leadIn}` : ""}: ${overhead} (the approach to the line start on top)`,
         "",
         "preview-overhead",
+      ),
+    );
+  } else if (mode === "postfit" && leadIn) {
+    out.push(line(`learning before the image: ${leadIn}: ${overhead}`, "", "preview-overhead"));
+  }
+  if (mode === "postfit" && p.driftRateCarriedForS !== undefined) {
+    out.push(
+      line(
+        `drift rate: carried from this line's last frame, for ${sig(p.driftRateCarriedForS)} s more (then a frame learns it again in its lead-in)`,
+        "",
+        "preview-drift-rate",
       ),
     );
   }

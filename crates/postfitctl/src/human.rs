@@ -221,6 +221,15 @@ pub fn settings(s: &pb::ScanSettings) -> String {
     ])
 }
 
+/// The rate lead-in's lines a preview adds to the learning, as a clause.
+fn rate_lead_in(added: u32) -> String {
+    match added {
+        0 => String::new(),
+        1 => " + 1 lead-in line to learn the drift's rate".into(),
+        n => format!(" + {n} lead-in lines to learn the drift's rate"),
+    }
+}
+
 /// What the daemon expects of scan settings (PreviewScanSettings).
 pub fn settings_preview(p: &pb::ScanSettingsPreview) -> String {
     let s = p.settings.unwrap_or_default();
@@ -241,18 +250,33 @@ pub fn settings_preview(p: &pb::ScanSettingsPreview) -> String {
         ("imaging (s)", format!("{:.3}", p.imaging_s)),
         (
             "learning",
-            if p.refits {
-                format!(
-                    "prescan {} lines + a first pass of {} lines + up to {} more of {}: {:.2}–{:.2} % of the imaging",
+            match (p.refits, p.rate_lead_in_lines) {
+                (true, added) => format!(
+                    "prescan {} lines + a first pass of {} lines + up to {} more of {}{}: {:.2}–{:.2} % of the imaging",
                     p.prescan_lines,
                     p.refinement_pass_lines,
                     p.max_refinements.saturating_sub(1),
                     p.refinement_pass_lines.saturating_sub(1).max(1),
+                    rate_lead_in(added),
                     p.overhead_min_pct,
                     p.overhead_max_pct
-                )
-            } else {
-                "none: the fit in force is kept (or the mode does not learn)".to_owned()
+                ),
+                (false, 0) => {
+                    "none: the fit in force is kept (or the mode does not learn)".to_owned()
+                }
+                (false, added) => format!(
+                    "the fit in force is kept{}: {:.2} % of the imaging",
+                    rate_lead_in(added),
+                    p.overhead_min_pct
+                ),
+            },
+        ),
+        (
+            "drift rate",
+            match p.drift_rate_carried_for_s {
+                Some(s) => format!("carried from this line's last frame, for {s:.2} s more"),
+                None if p.rate_lead_in_lines > 0 => "none carried: learnt in the lead-in".into(),
+                None => "-".into(),
             },
         ),
         (

@@ -750,6 +750,19 @@ async fn settings_preview_shows_what_the_daemon_expects_and_applies_nothing() {
         .filter_map(|l| l.strip_prefix("warning").map(str::trim))
         .collect();
     assert_eq!(warnings, want.warnings, "{text}");
+    // Another line than the frame's: no drift rate carried, learnt in a lead-in
+    // whose added lines the learning names.
+    assert_eq!(want.rate_lead_in_lines, 2);
+    let learning = human_row(&text, "learning").unwrap_or_default();
+    assert!(
+        learning.contains(" + 2 lead-in lines to learn the drift's rate"),
+        "{text}"
+    );
+    assert_eq!(
+        human_row(&text, "drift rate"),
+        Some("none carried: learnt in the lead-in"),
+        "{text}"
+    );
     assert_eq!(
         stdout(&ctl(&d, &["settings", "get"]).await),
         before,

@@ -203,16 +203,24 @@ impl DeviceHandle {
     ) -> Result<crate::device::preview::SettingsPreview, DeviceError> {
         let status = self.status();
         let next = patch.apply(&status.settings);
-        next.validate(&self.preview.limits)?;
+        // The line as the device builds it, to tell whether a carried rate is its.
+        let line = next.validate(&self.preview.limits)?;
         let refits =
             crate::device::scheme::refit_needed(status.fit.as_ref(), &next, status.device_time_s);
+        let drift_rate_carried_for_s = status
+            .carried_drift_rate
+            .filter(|(on, _)| *on == line)
+            .map(|(_, until_s)| until_s - status.device_time_s);
         Ok(crate::device::preview::preview(
             &next,
             &self.preview.schedule,
             self.preview.sample_rate_hz,
             self.preview.max_tracking_error_pct,
-            self.last_noise_estimate(),
-            refits,
+            crate::device::preview::Standing {
+                noise: self.last_noise_estimate(),
+                refits,
+                drift_rate_carried_for_s,
+            },
         ))
     }
 

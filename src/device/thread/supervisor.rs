@@ -189,6 +189,7 @@ pub(super) fn assemble(
         frames_completed: 0,
         slew_limited_samples: 0,
         settings: config.settings.clone(),
+        carried_drift_rate: None,
     });
     let (status_tx, status_rx) = watch::channel(initial);
     let (events, _) = broadcast::channel(config.event_capacity.max(1));
