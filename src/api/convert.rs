@@ -784,6 +784,7 @@ mod record_tests {
             forward: vec![0.5, -0.5, 0.5, -0.5],
             backward: vec![0.5; 4],
             uncertainty: None,
+            shape_uncertainty: None,
         };
         let fit = pb::Fit::from(&fit_record(Some(refinement()), Some(correction)));
         assert_eq!(fit.refinements, 4);

@@ -63,6 +63,12 @@ pub struct Correction {
     /// the one learned, whose uncertainty is known).
     #[serde(skip)]
     pub uncertainty: Option<KnotVariance>,
+    /// The same for the polynomials' shape, per half and orthonormal component of
+    /// the fit's basis ([`super::refine::refine_drive`]: the components of order 2 and
+    /// up learn as the knots do; offset and slope at once), V²; the learning's
+    /// state, not written either.
+    #[serde(skip)]
+    pub shape_uncertainty: Option<KnotVariance>,
 }
 
 /// A variance per knot of a [`Correction`], V².
@@ -81,6 +87,7 @@ impl Correction {
             forward: vec![0.0; knots.max(2)],
             backward: vec![0.0; knots.max(2)],
             uncertainty: None,
+            shape_uncertainty: None,
         }
     }
 
@@ -187,6 +194,7 @@ pub fn residual_knots(
         forward: sample(Half::Forward, 0),
         backward: sample(Half::Backward, half),
         uncertainty: None,
+        shape_uncertainty: None,
     }
 }
 
@@ -228,6 +236,19 @@ pub const RELEARN_NOISES: f64 = 3.0;
 /// [`RELEARN_NOISES`] (up to 1.4 of a knot's noise, 13 nm at 1 µm and 10 lines/s) was
 /// never learned.
 pub const MAX_AVERAGED_PASSES: f64 = 16.0;
+
+/// The share of a step that a learned value takes, and how uncertain it is left, V²
+/// ([`learn_step`]'s rule): against a noise variance `v`, with the step's local power
+/// `power` and the value's own uncertainty `prior` (`None`, or not a number ≥ 0:
+/// not known, the Wiener gain). A NaN power (a NaN step) takes the whole step.
+pub(crate) fn kalman_share(prior: Option<f64>, power: f64, v: f64) -> (f64, f64) {
+    let p = match prior.filter(|u| u.is_finite() && *u >= 0.0) {
+        Some(u) => u.max(power - RELEARN_NOISES * v),
+        None => (power - v).max(0.0),
+    };
+    let share = if power.is_nan() { 1.0 } else { p / (p + v) };
+    (share, ((1.0 - share) * p).max(v / MAX_AVERAGED_PASSES))
+}
 
 /// The mean square of `half`'s knots within [`POWER_REACH_KNOTS`] of each knot.
 fn local_power(half: &[f64]) -> Vec<f64> {
@@ -309,15 +330,9 @@ pub fn learn_step(
             .zip(power)
             .enumerate()
             .map(|(i, ((value, z), power))| {
-                let p = match prior.map(|u| u[i]).filter(|u| u.is_finite() && *u >= 0.0) {
-                    Some(u) => u.max(power - RELEARN_NOISES * v),
-                    None => (power - v).max(0.0),
-                };
-                // A NaN step leaves a NaN power over its reach: those knots take their
-                // whole step (the NaN knot NaN), which the drive's range check refuses.
-                let share = if power.is_nan() { 1.0 } else { p / (p + v) };
+                let (share, left) = kalman_share(prior.map(|u| u[i]), power, v);
                 *value += share * z;
-                ((1.0 - share) * p).max(v / MAX_AVERAGED_PASSES)
+                left
             })
             .collect()
     };
@@ -399,6 +414,7 @@ mod tests {
             forward,
             backward,
             uncertainty: None,
+            shape_uncertainty: None,
         }
     }
 

@@ -281,7 +281,7 @@ impl DriftTracker {
     /// least [`RATE_LEAD_IN_LINES`]: over the lead-in it learns the drift's offset
     /// and rate with a Kalman filter instead of a running mean of the offset alone
     /// (whose weights `1/(n + 2)`, the first line at half, then hold only for the
-    /// slope): the offset's prior [`OFFSET_PRIOR_UM`], the rate's that of creep of
+    /// slope): the offset's prior (0.1 µm), the rate's that of creep of
     /// [`CREEP_PRIOR_UM_PER_DECADE`] at the time since the move
     /// ([`Self::set_time_since_move`]; a line period when not given), each line's
     /// offset measured to the sensor's noise over the readings' number (the noise

@@ -373,6 +373,51 @@ impl FitBasis {
         })
     }
 
+    /// The components of `signal` along the basis's orthonormal columns of orders
+    /// 0..=`order`, per half (`Qᵀy`: offset, slope, then the shape, each orthogonal
+    /// to the lower orders over the half's samples). White noise of variance `s²`
+    /// per sample gives each component the variance `s²`.
+    ///
+    /// # Errors
+    /// [`FitError::Length`] when a half does not have the basis's length,
+    /// [`FitError::BadOrder`] for an order outside 0..=5.
+    pub fn components(
+        &self,
+        signal: &AveragedCycle,
+        order: usize,
+    ) -> Result<[Vec<f64>; 2], FitError> {
+        if order > MAX_ORDER {
+            return Err(FitError::BadOrder(order));
+        }
+        let forward = self.project(Half::Forward, &signal.forward)?;
+        let backward = self.project(Half::Backward, &signal.backward)?;
+        Ok([
+            forward.qty[..=order].to_vec(),
+            backward.qty[..=order].to_vec(),
+        ])
+    }
+
+    /// The polynomials whose components ([`FitBasis::components`]) are `components`
+    /// (`R⁻¹c` per half), made continuous at the turnarounds when `continuous`: of
+    /// `components(y, k)`, the order-`k` least-squares fit of `y`, as
+    /// [`FitBasis::fit`] makes it.
+    pub fn from_components(&self, [forward, backward]: &[Vec<f64>; 2], continuous: bool) -> Fit {
+        let solve = |c: &[f64]| {
+            let mut qty = [0.0; COLS];
+            qty[..c.len()].copy_from_slice(c);
+            self.solve(&Projection { qty, yy: 0.0 }, c.len() - 1)
+        };
+        let (mut cf, mut cb) = (solve(forward), solve(backward));
+        if continuous {
+            (cf, cb) = self.make_continuous(&cf, &cb);
+        }
+        Fit {
+            forward: Polynomial { coefficients: cf },
+            backward: Polynomial { coefficients: cb },
+            continuous,
+        }
+    }
+
     /// Fits a correction (any signal on both halves) with the same order and
     /// continuity as `like`, for refinement.
     ///
@@ -505,6 +550,69 @@ mod tests {
         }
         // The residual of the true order is the noise.
         assert!((report.residual.forward_rms_v - 0.5).abs() < 0.02);
+    }
+
+    #[test]
+    fn components_and_back_are_the_least_squares_fit_and_white_noise_has_its_variance() {
+        // From a known polynomial with noise: the components turned back into
+        // polynomials are the fit of the same order and continuity, coefficient by
+        // coefficient.
+        let (f, b) = known();
+        let avg = AveragedCycle {
+            forward: sampled(&f, 0.5, 3),
+            backward: sampled(&b, 0.5, 4),
+            cycles_used: 1,
+        };
+        let basis = FitBasis::new(M);
+        for order in [2, 4, 5] {
+            for continuous in [false, true] {
+                let options = FitOptions {
+                    order: OrderChoice::Fixed(order),
+                    continuous,
+                    ..FitOptions::default()
+                };
+                let want = basis.fit(&avg, &options).unwrap().fit;
+                let components = basis.components(&avg, order).unwrap();
+                assert_eq!(components[0].len(), order + 1);
+                let got = basis.from_components(&components, continuous);
+                assert_eq!(got.continuous, continuous);
+                for (g, w) in [
+                    (&got.forward, &want.forward),
+                    (&got.backward, &want.backward),
+                ] {
+                    for (a, b) in g.coefficients.iter().zip(&w.coefficients) {
+                        assert!((a - b).abs() < 1e-9 * b.abs().max(1.0), "{a} vs {b}");
+                    }
+                }
+            }
+        }
+        assert!(matches!(
+            basis.components(&avg, 6),
+            Err(FitError::BadOrder(6))
+        ));
+        // White noise of σ per sample: each orthonormal component has variance σ²
+        // (200 draws × 6 components; the mean square's standard error is 6 %).
+        let zero = Polynomial {
+            coefficients: vec![0.0],
+        };
+        let sigma = 0.3;
+        let squares: Vec<f64> = (0..200)
+            .flat_map(|seed| {
+                let noise = AveragedCycle {
+                    forward: sampled(&zero, sigma, 100 + seed),
+                    backward: sampled(&zero, sigma, 1000 + seed),
+                    cycles_used: 1,
+                };
+                let [forward, _] = basis.components(&noise, 5).unwrap();
+                forward.into_iter().map(|c| c * c)
+            })
+            .collect();
+        let mean = squares.iter().sum::<f64>() / squares.len() as f64;
+        assert!(
+            (mean / (sigma * sigma) - 1.0).abs() < 0.2,
+            "{mean} against σ² = {}",
+            sigma * sigma
+        );
     }
 
     #[test]

@@ -9,10 +9,14 @@
 //! order and continuity as the fit, so the correction is as smooth as the fit — and
 //! keeps what the polynomials cannot take up as a sampled correction
 //! ([`super::correction`]), each knot learning as a Kalman filter does against the
-//! sensor's noise. The sensor's noise reaches the imaging drive only as the little of
-//! it the steps keep: the last polynomial step's, σ·√((order + 1) / half) (3.5 nm at
-//! 10 lines/s), and what the sampled correction's knots took of each pass's, which
-//! they average over the passes.
+//! sensor's noise. The polynomials' shape (their orthonormal components from order
+//! 2) learns the same way, component by component; offset and slope are taken whole.
+//! The sensor's noise reaches the imaging drive only as the little of it the steps
+//! keep: the last step's offset and slope, σ·√(2 / half) (1.4 nm at 10 lines/s, which
+//! the frame's drift tracking measures again line by line), and what the shape's
+//! components and the knots took of each pass's, which they average over the passes
+//! (a whole polynomial step left σ·√((order − 1) / half) of shape, 2.8 nm at 10
+//! lines/s, in the drive).
 //!
 //! The gain is `learning_gain / s`, where `s` (µm/V) is the fit's average slope: the
 //! scan range over the forward drive's span. Since the local slope of a hysteretic
@@ -21,7 +25,8 @@
 use serde::{Deserialize, Serialize};
 
 use super::correction::{
-    Correction, knots_for, learn_step, residual_knots, twice_smoothed_variance,
+    Correction, KnotVariance, kalman_share, knots_for, learn_step, residual_knots,
+    twice_smoothed_variance,
 };
 use super::fit::{Fit, FitBasis, FitError};
 use super::prescan::AveragedCycle;
@@ -107,9 +112,10 @@ pub fn refine(
 }
 
 /// One learning step of the whole drive: the polynomials corrected as [`refine`]
-/// does, and what they could not take up of the smoothed error added to the sampled
-/// correction ([`super::correction`]), which starts from zero when there is none,
-/// knot by knot by how uncertain each knot still is against the sensor's noise
+/// does, their shape by the share `shape_step` gives each component, and what the
+/// whole polynomial step could not take up of the smoothed error added to the
+/// sampled correction ([`super::correction`]), which starts from zero when there is
+/// none, knot by knot by how uncertain each knot still is against the sensor's noise
 /// ([`learn_step`]): `noise_um` is
 /// the noise of one sample of `error_um` (the sensor's σ over the square root of the
 /// cycles averaged; 0 when none is known). A `window` of 0 samples keeps the
@@ -145,20 +151,96 @@ pub fn refine_drive(
         || knots_for(line.half_samples(), window),
         |c| c.forward.len(),
     );
+    // The knots learn what the whole polynomial step leaves, whatever share of it
+    // the polynomials take.
     let step = residual_knots(&scaled, &change, line, window, knots);
     // The noise of one knot: the error's per-sample noise, scaled and smoothed as
     // the step was.
-    let knot_variance = (gain * noise_um).powi(2) * twice_smoothed_variance(window);
-    let next = learn_step(correction, &step, knot_variance);
-    Ok((better, Some(next)))
+    let sample_variance = (gain * noise_um).powi(2);
+    let knot_variance = sample_variance * twice_smoothed_variance(window);
+    let mut next = learn_step(correction, &step, knot_variance);
+    // The polynomials' shape learns as the knots do, component by orthonormal
+    // component, each as noisy as one sample.
+    let components = basis.components(&scaled, fit.order())?;
+    let prior = correction.and_then(|c| c.shape_uncertainty.as_ref());
+    let (taken, shape_uncertainty) = shape_step(components, prior, sample_variance);
+    next.shape_uncertainty = shape_uncertainty;
+    let taken = basis.from_components(&taken, fit.continuous);
+    let learned = Fit {
+        forward: sum(&fit.forward, &taken.forward),
+        backward: sum(&fit.backward, &taken.backward),
+        continuous: fit.continuous,
+    };
+    Ok((learned, Some(next)))
+}
+
+/// The components of a polynomial step from this one on are its shape; the lower
+/// ones (offset and slope) are taken whole.
+const SHAPE_FROM: usize = 2;
+
+/// The share of a polynomial step's `components` ([`FitBasis::components`], per
+/// half) that the drive takes, and how uncertain each component is left: offset and
+/// slope whole (drift moves them from pass to pass, and the frame's tracking is
+/// judged against them); the shape's components by [`learn_step`]'s rule, against
+/// the noise variance `v` of one component, the step's power the mean square of the
+/// half's shape components (as a knot's is its neighbours'). So a shape the sensor
+/// measures well above its noise is taken at once, and one at the noise is averaged
+/// over the passes (and carried frames) that follow, where each step taken whole
+/// would leave one pass's noise in the drive (σ·√(4 / half) over a half line of
+/// order 5: 2.8 nm at 10 lines/s). `v` not a positive number (no noise known): the
+/// whole step, the uncertainty unknown.
+fn shape_step(
+    mut components: [Vec<f64>; 2],
+    prior: Option<&KnotVariance>,
+    v: f64,
+) -> ([Vec<f64>; 2], Option<KnotVariance>) {
+    if !(v.is_finite() && v > 0.0) {
+        return (components, None);
+    }
+    let learn = |c: &mut [f64], prior: Option<&[f64]>| -> Vec<f64> {
+        let prior = prior.filter(|u| u.len() == c.len());
+        let shape = &c[SHAPE_FROM.min(c.len())..];
+        let power = shape.iter().map(|x| x * x).sum::<f64>() / shape.len().max(1) as f64;
+        c.iter_mut()
+            .enumerate()
+            .map(|(k, x)| {
+                if k < SHAPE_FROM {
+                    return 0.0;
+                }
+                let (share, left) = kalman_share(prior.map(|u| u[k]), power, v);
+                *x *= share;
+                left
+            })
+            .collect()
+    };
+    let [forward, backward] = &mut components;
+    let uncertainty = KnotVariance {
+        forward: learn(forward, prior.map(|p| &p.forward[..])),
+        backward: learn(backward, prior.map(|p| &p.backward[..])),
+    };
+    (components, Some(uncertainty))
 }
 
 /// `a − b`, coefficient by coefficient.
 fn difference(a: &super::fit::Polynomial, b: &super::fit::Polynomial) -> super::fit::Polynomial {
+    combine(a, b, -1.0)
+}
+
+/// `a + b`, coefficient by coefficient.
+fn sum(a: &super::fit::Polynomial, b: &super::fit::Polynomial) -> super::fit::Polynomial {
+    combine(a, b, 1.0)
+}
+
+/// `a + sign·b`, coefficient by coefficient (the shorter one padded with zeros).
+fn combine(
+    a: &super::fit::Polynomial,
+    b: &super::fit::Polynomial,
+    sign: f64,
+) -> super::fit::Polynomial {
     let n = a.coefficients.len().max(b.coefficients.len());
     let at = |p: &super::fit::Polynomial, k: usize| p.coefficients.get(k).copied().unwrap_or(0.0);
     super::fit::Polynomial {
-        coefficients: (0..n).map(|k| at(a, k) - at(b, k)).collect(),
+        coefficients: (0..n).map(|k| at(a, k) + sign * at(b, k)).collect(),
     }
 }
 
@@ -516,6 +598,91 @@ mod tests {
                 "seed {seed}: {learned} µm learned, {noisy} µm added whole, {polynomials} µm polynomials alone"
             );
         }
+    }
+
+    #[test]
+    fn the_polynomials_shape_averages_the_noise_and_takes_a_real_change_at_once() {
+        // The learning loop of one half's components, the scanner needing none: each
+        // pass measures what the drive still misses plus noise of variance v on
+        // every component, and the drive takes shape_step's share of it. Offset and
+        // slope are taken whole: each pass leaves the last pass's noise in them,
+        // variance v (a deadbeat loop). A shape component averages its passes down
+        // to what the floor on its uncertainty keeps learning: a share s = 1/17 of
+        // each pass (MAX_AVERAGED_PASSES + 1), whose noise settles at s/(2 − s)·v =
+        // v/33, and what the passes whose noise alone lifts the half's shape power
+        // above RELEARN_NOISES noises let in (χ² of 4 components above 12.25:
+        // 1.6 % of them): 0.068 v measured, against the whole step's v.
+        use crate::postfit::correction::MAX_AVERAGED_PASSES;
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let v: f64 = 4e-4;
+        let noise = Normal::new(0.0, v.sqrt()).unwrap();
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(7);
+        let mut need = [0.0; 6];
+        let mut drive = [[0.0; 6]; 2];
+        let mut prior: Option<KnotVariance> = None;
+        let mut pass =
+            |need: &[f64; 6], drive: &mut [[f64; 6]; 2], prior: &mut Option<KnotVariance>| {
+                let measured: [Vec<f64>; 2] = std::array::from_fn(|h| {
+                    (0..6)
+                        .map(|k| need[k] - drive[h][k] + noise.sample(&mut rng))
+                        .collect()
+                });
+                let (taken, left) = shape_step(measured, prior.as_ref(), v);
+                for (d, t) in drive.iter_mut().zip(&taken) {
+                    for (dk, tk) in d.iter_mut().zip(t) {
+                        *dk += tk;
+                    }
+                }
+                *prior = left;
+            };
+        let (mut affine, mut shape, mut n) = (0.0, 0.0, 0);
+        for i in 0..2000 {
+            pass(&need, &mut drive, &mut prior);
+            if i >= 100 {
+                for d in &drive {
+                    affine += d[..2].iter().map(|x| x * x).sum::<f64>();
+                    shape += d[2..].iter().map(|x| x * x).sum::<f64>();
+                }
+                n += 1;
+            }
+        }
+        let affine = affine / (4 * n) as f64;
+        let shape = shape / (8 * n) as f64;
+        assert!(
+            (affine / v - 1.0).abs() < 0.1,
+            "offset, slope: {} v",
+            affine / v
+        );
+        let s = 1.0 / (MAX_AVERAGED_PASSES + 1.0);
+        let settled = s / (2.0 - s);
+        assert!(
+            settled < shape / v && shape / v < 0.1,
+            "shape: {} v, the floor's {settled} v",
+            shape / v
+        );
+        // The uncertainty the floor keeps, v / MAX_AVERAGED_PASSES, on every shape
+        // component.
+        let left = prior.as_ref().unwrap();
+        assert!(
+            left.forward[2..]
+                .iter()
+                .all(|u| (u / v - 1.0 / MAX_AVERAGED_PASSES).abs() < 1e-12),
+            "{left:?}"
+        );
+        // A change the sensor measures well above its noise (10 noises on one
+        // component) is taken at once, not at the floor's 1/17 (which would leave
+        // 9.4 noises of it).
+        need[3] = 10.0 * v.sqrt();
+        pass(&need, &mut drive, &mut prior);
+        for d in &drive {
+            let left = (need[3] - d[3]).abs() / v.sqrt();
+            assert!(left < 3.0, "{left} noises left of 10");
+        }
+        // No noise known: the step whole, the uncertainty unknown.
+        let step = [vec![1.0; 6], vec![2.0; 6]];
+        let (taken, left) = shape_step(step.clone(), None, 0.0);
+        assert_eq!((taken, left), (step, None));
     }
 
     #[test]
