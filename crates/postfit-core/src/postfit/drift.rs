@@ -14,8 +14,9 @@
 //! (a lead-in that learns the drift's rate as well takes the offset and the rate by a
 //! Kalman filter instead: [`DriftTracker::learning_rate_in_lead_in`]);
 //! in the image ([`DriftTracker::begin_image`]) the weight is the line period over
-//! [`DRIFT_TIME_CONSTANT_S`] ([`LIVE_DRIFT_TIME_CONSTANT_S`] on lines also corrected
-//! live; at most [`MAX_DRIFT_GAIN`]), so that the image's lines move by no more than
+//! [`DRIFT_TIME_CONSTANT_S`] (at most [`MAX_FAST_LINE_DRIFT_GAIN`];
+//! [`LIVE_DRIFT_TIME_CONSTANT_S`] on lines also corrected live, at most
+//! [`MAX_DRIFT_GAIN`]), so that the image's lines move by no more than
 //! the drift does.
 //!
 //! On a slow line that alone leaves the scanner's offset wander within the line: a
@@ -30,25 +31,37 @@
 use crate::control::{Half, ScanLine};
 use crate::postfit::fit::{Fit, Polynomial};
 
-/// Most of a line's measured offset and slope corrected on the next line.
+/// Most of a line's measured offset and slope corrected on the next line, on lines
+/// also corrected live (2 lines/s and slower).
 pub const MAX_DRIFT_GAIN: f64 = 0.5;
 
+/// The same on lines the live correction does not follow (faster than 2 lines/s): a
+/// quarter. There the correction moves the drive by a step between lines, and a step
+/// shakes the hysteresis (Bouc–Wen's minor loops do not close): at 4 lines/s half a
+/// line's offset a line made the image's noise 1.2–1.5 nm, a quarter 0.8–1.0 nm
+/// (BENCHMARKS.md, "drift tracking at half a second").
+pub const MAX_FAST_LINE_DRIFT_GAIN: f64 = 0.25;
+
 /// The time constant of the integral action across lines, s: the gain per line is
-/// the line period over it (at most [`MAX_DRIFT_GAIN`]). A second follows warm-up and
-/// creep (a few nm/s once the scanner has been on for seconds) to within nanometres,
-/// and averages each line's measurement noise (σ over √ samples a half: 2.8 nm at 40
-/// lines/s, 0.45 nm at 1 line/s) and the scanner's own line-to-line motion over many
-/// lines, so that it adds a fraction of a nanometre of noise to the image (2 s lost
-/// 0.02 % of an 18 µm range at 10 lines/s to the warm-up, BENCHMARKS.md).
-pub const DRIFT_TIME_CONSTANT_S: f64 = 1.0;
+/// the line period over it (at most [`MAX_FAST_LINE_DRIFT_GAIN`]). Half a second
+/// follows warm-up and creep (a few nm/s once the scanner has been on for seconds) to
+/// within nanometres, and averages each line's measurement noise (σ over √ samples a
+/// half: 2.8 nm at 40 lines/s, 0.9 nm at 4 lines/s) and the scanner's own
+/// line-to-line motion over several lines, so that it adds a fraction of a nanometre
+/// of noise to the image. A first frame needs it shorter than the second it was: the
+/// rate it learns in its lead-in is carried on slowing as creep after the move does,
+/// while a fresh scanner's own creep (since it was powered) slows later, and over a
+/// second the image's lines fell behind it by 6–9 nm at 10 lines/s (0.5 s: first
+/// frames × 0.95–0.97 RMS over the grid, the noise × 1.06–1.09, BENCHMARKS.md).
+pub const DRIFT_TIME_CONSTANT_S: f64 = 0.5;
 
 /// The time constant of the integral action across lines on lines that are also
 /// corrected live, s: there the live correction follows the common offset within the
 /// line, and the correction between lines has only what it does not (the slope, the
 /// halves' difference, and taking the live one's share over), which warm-up moves
 /// over minutes. Four seconds average each line's measurement noise over eight lines
-/// at 2 lines/s: with [`DRIFT_TIME_CONSTANT_S`] there the image's noise was 1.06–1.2
-/// nm on a first frame, with this 0.91–0.97 nm (BENCHMARKS.md, "drift tracking on
+/// at 2 lines/s: with a second there the image's noise was 1.06–1.2 nm on a first
+/// frame, with this 0.91–0.97 nm (BENCHMARKS.md, "drift tracking on
 /// live lines"). At 0.5 lines/s and slower the gain is [`MAX_DRIFT_GAIN`] either way.
 pub const LIVE_DRIFT_TIME_CONSTANT_S: f64 = 4.0;
 
@@ -372,7 +385,12 @@ impl DriftTracker {
         } else {
             DRIFT_TIME_CONSTANT_S
         };
-        let steady = (self.line.period_s() / time_constant_s).min(MAX_DRIFT_GAIN);
+        let most = if self.is_live() {
+            MAX_DRIFT_GAIN
+        } else {
+            MAX_FAST_LINE_DRIFT_GAIN
+        };
+        let steady = (self.line.period_s() / time_constant_s).min(most);
         let per_line = if self.imaging {
             steady
         } else {
@@ -699,13 +717,14 @@ mod tests {
         first.begin_image();
         drive(&mut first, &line, lines, 0.1, ramp);
         // The rate measured over the image's second half: the correction's, which
-        // started from rest and is still catching up with the ramp (an integral
-        // action and its rate never overshoot a ramp from rest): below the ramp's,
-        // above four fifths of it; no slope.
+        // started from rest and is still closing its lag behind the ramp, so it moves
+        // somewhat faster than the ramp there (the alpha-beta's rate overshoots a
+        // ramp from rest: 1.2 of it at a gain of 0.2 a line): within a quarter of the
+        // ramp's; no slope.
         for half in [Half::Forward, Half::Backward] {
             let r = first.image_rate(half).expect("measured over 16 lines");
             assert!(
-                (0.8 * per_line_v..=per_line_v).contains(&r.offset_v),
+                (0.8 * per_line_v..=1.25 * per_line_v).contains(&r.offset_v),
                 "{half:?}: {r:?}"
             );
             assert!(r.slope_v.abs() < 0.05 * per_line_v, "{half:?}: {r:?}");
@@ -735,11 +754,11 @@ mod tests {
         // Started: half a line's own drift, 1 nm (the correction steps once a line,
         // the ramp moves on through it: the line's mean is half a step behind), the
         // first line's included, on which no correction is yet in force. From
-        // nothing: the lag of an integral action of gain 0.1 a line builds to several
+        // nothing: the lag of an integral action of gain 0.2 a line builds to three
         // steps. From the measured rate, most of the way to the exact one.
         let step_um = 0.1 * per_line_v;
         assert!(from_rate <= 0.55 * step_um, "{from_rate} µm");
-        assert!(from_nothing > 4.0 * step_um, "{from_nothing} µm");
+        assert!(from_nothing > 3.0 * step_um, "{from_nothing} µm");
         assert!(
             from_measured < 0.25 * from_nothing,
             "{from_measured} µm against {from_nothing} µm"
@@ -840,16 +859,18 @@ mod tests {
     }
 
     #[test]
-    fn in_the_image_a_line_corrects_its_period_over_the_time_constant_and_live_lines_over_four_seconds()
+    fn in_the_image_a_line_corrects_its_period_over_the_time_constant_up_to_a_quarter_and_live_lines_over_four_seconds()
      {
         // The scanner reads 1 % short about the line's centre (a slope error of
         // 0.01·9u µm forward, 0.09/0.1 = 0.9 V of slope at full weight); one image
         // line corrects it by the alpha-beta's gains, g + g²/(2 − g), with g the line
-        // period over the time constant: 1 s on a 4 lines/s line (no live offset),
-        // 4 s on a 1 line/s line (live).
-        for (rate_hz, time_constant_s, live) in [
-            (4.0, DRIFT_TIME_CONSTANT_S, false),
-            (1.0, LIVE_DRIFT_TIME_CONSTANT_S, true),
+        // period over the time constant: 0.5 s on a 10 lines/s line (no live
+        // offset), capped at a quarter on a 4 lines/s one; 4 s on a 1 line/s line
+        // (live).
+        for (rate_hz, g, live) in [
+            (10.0, 0.1 / DRIFT_TIME_CONSTANT_S, false),
+            (4.0, MAX_FAST_LINE_DRIFT_GAIN, false),
+            (1.0, 1.0 / LIVE_DRIFT_TIME_CONSTANT_S, true),
         ] {
             let line = ScanLine::new(100_000.0, rate_hz, 10.0, 18.0).unwrap();
             let reference = line.reference_line();
@@ -860,7 +881,7 @@ mod tests {
                 t.push(k, Some(10.0 + 0.99 * (r - 10.0)));
             }
             t.end_line();
-            let g = line.period_s() / time_constant_s;
+            assert!(g < 0.25 + 1e-12, "{g}");
             let expected = 0.9 * (g + g * g / (2.0 - g));
             let f = t.correction(Half::Forward);
             assert!(
