@@ -412,9 +412,9 @@ impl Device {
         settings: &ScanSettings,
         started_s: f64,
     ) -> bool {
-        let tracked =
-            settings.track_drift && settings.monitor_sensor && settings.lead_in_cycles > 0;
-        tracked && !corrects_live(line) && self.drift_rate_of(line, started_s, 0.0).is_none()
+        settings.tracks_drift()
+            && !corrects_live(line)
+            && self.drift_rate_of(line, started_s, 0.0).is_none()
     }
 
     /// Prescans when the policy asks; under `use_last_good_fit` a prescan that faults

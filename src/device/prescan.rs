@@ -71,8 +71,8 @@ const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
 /// shrinkage), this and [`CARRY_DRIFT_LIVE_UM`] hold 8 of 9 on Bouc–Wen (0.5–2 µm)
 /// and all 13 on Prandtl–Ishlinskii (0.5–5 µm) in one pass (1.97 % of a frame), each
 /// within 2 nm RMS of before; 50 nm on every line left 2 and 8 refined on; 200 nm on
-/// every line made 0.5 µm at 40 lines/s 44 → 64 nm, where the tracker's gain is 0.025
-/// a line (BENCHMARKS.md, "the sensor's noise kept out of the learned drive"). At
+/// every line made 0.5 µm at 40 lines/s 44 → 64 nm, where the tracker's gain is 0.05
+/// a line (0.025 then) (BENCHMARKS.md, "the sensor's noise kept out of the learned drive"). At
 /// most [`CARRY_DRIFT_TRACKED_FRACTION`] of the range, on lines not corrected live.
 const CARRY_DRIFT_TRACKED_UM: f64 = 0.1;
 
@@ -648,9 +648,7 @@ impl Device {
         // that falls back to this fit unmonitored (`use_last_good_fit` after a failed
         // prescan) drives it untracked, what the step left included, as it does any
         // drift since; its warning says the lines were not monitored.
-        let tracked = self.settings().track_drift
-            && self.settings().monitor_sensor
-            && self.settings().lead_in_cycles > 0;
+        let tracked = self.settings().tracks_drift();
         let step_below_um =
             carried_step_below_um(line.range_um(), tracked, tracked && corrects_live(line));
         let (mut fit, mut correction) = match &carried {

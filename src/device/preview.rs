@@ -46,11 +46,13 @@ pub struct SettingsPreview {
     /// carried for the line), beyond `lead_in_cycles`.
     pub rate_lead_in_lines: u32,
     /// For how much longer a frame of this line starts from the drift rate its
-    /// last tracked frame measured, s of device time (`None`: none is carried).
+    /// last tracked frame measured, s of device time (`None`: none is carried, or
+    /// the settings do not track the drift).
     pub drift_rate_carried_for_s: Option<f64>,
-    /// The prescan and one pass, % of the imaging time.
+    /// The prescan, one pass and the rate lead-in's lines, % of the imaging time
+    /// (the lead-in's lines alone when the frame does not refit).
     pub overhead_min_pct: f64,
-    /// The prescan and every pass, % of the imaging time.
+    /// The prescan, every pass and the rate lead-in's lines, % of the imaging time.
     pub overhead_max_pct: f64,
     /// Whether a frame at these settings prescans and refines first (postfit, and
     /// the fit in force not kept by its lock or the refit policy).
@@ -138,8 +140,10 @@ pub fn preview(
     // A frame with no drift rate to start from learns one in a lead-in of
     // RATE_LEAD_IN_LINES, as `Device::learns_rate_in_lead_in` decides at its start:
     // the lines it adds are learning time, taken from the refinement's passes.
-    let drift_rate_carried_for_s = drift_rate_carried_for_s.filter(|s| *s >= 0.0);
-    let tracked = settings.track_drift && settings.monitor_sensor && settings.lead_in_cycles > 0;
+    let tracked = settings.tracks_drift();
+    // A rate is carried only to a tracked postfit frame (any other clears it).
+    let drift_rate_carried_for_s =
+        drift_rate_carried_for_s.filter(|s| *s >= 0.0 && postfit && tracked);
     let learns_rate = postfit
         && tracked
         && line.as_ref().is_ok_and(|l| !corrects_live(l))
@@ -467,6 +471,34 @@ mod tests {
         ] {
             let p = first(&untracked, true);
             assert_eq!((p.rate_lead_in_lines, p.max_refinements), (0, most));
+        }
+        // A carried rate is said only to settings that track the drift (any other
+        // frame clears it).
+        for (settings, said) in [
+            (s.clone(), Some(10.0)),
+            (
+                ScanSettings {
+                    track_drift: false,
+                    ..s.clone()
+                },
+                None,
+            ),
+            (
+                ScanSettings {
+                    drive_mode: DriveMode::ClosedLoop,
+                    ..s.clone()
+                },
+                None,
+            ),
+        ] {
+            let standing = Standing {
+                refits: true,
+                drift_rate_carried_for_s: Some(10.0),
+                ..Standing::default()
+            };
+            let p = preview(&settings, &PidSchedule::default(), 1e5, 5.0, standing);
+            assert_eq!(p.drift_rate_carried_for_s, said);
+            assert_eq!(p.rate_lead_in_lines, 0);
         }
         // 2 lines/s and slower: the live correction follows the drift in the line.
         let slow = settings(18.0, 2.0);

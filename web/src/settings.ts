@@ -309,7 +309,7 @@ function previewLines(p: ScanSettingsPreview): HTMLElement[] {
   if (mode === "postfit" && p.driftRateCarriedForS !== undefined) {
     out.push(
       line(
-        `drift rate: carried from this line's last frame, for ${sig(p.driftRateCarriedForS)} s more (then a frame learns it again in its lead-in)`,
+        `drift rate: carried from this line's last frame, for ${sig(p.driftRateCarriedForS)} s more (after that a frame starts without one)`,
         "",
         "preview-drift-rate",
       ),

@@ -241,6 +241,13 @@ pub const MAX_REFINE_ITERATIONS: u32 = 16;
 pub const MAX_CYCLES: u32 = 100;
 
 impl ScanSettings {
+    /// Whether a postfit frame of these settings tracks its drift between lines:
+    /// `track_drift`, with the sensor read (`monitor_sensor`) and a lead-in to begin
+    /// on (`lead_in_cycles`).
+    pub fn tracks_drift(&self) -> bool {
+        self.track_drift && self.monitor_sensor && self.lead_in_cycles > 0
+    }
+
     /// Checks every field, the geometry at the sample rate, the scan against the
     /// stroke and the image against the y stroke, the line rate against the resonance and the frame against the memory
     /// bound of `limits`, returning the line. Nothing is allocated before the checks.

@@ -252,11 +252,18 @@ pub fn settings_preview(p: &pb::ScanSettingsPreview) -> String {
             "learning",
             match (p.refits, p.rate_lead_in_lines) {
                 (true, added) => format!(
-                    "prescan {} lines + a first pass of {} lines + up to {} more of {}{}: {:.2}–{:.2} % of the imaging",
+                    "prescan {} lines + {}{}: {:.2}–{:.2} % of the imaging",
                     p.prescan_lines,
-                    p.refinement_pass_lines,
-                    p.max_refinements.saturating_sub(1),
-                    p.refinement_pass_lines.saturating_sub(1).max(1),
+                    match p.max_refinements {
+                        0 => "no refinement".to_owned(),
+                        1 => format!("one pass of {} lines", p.refinement_pass_lines),
+                        most => format!(
+                            "a first pass of {} lines + up to {} more of {}",
+                            p.refinement_pass_lines,
+                            most - 1,
+                            p.refinement_pass_lines.saturating_sub(1).max(1)
+                        ),
+                    },
                     rate_lead_in(added),
                     p.overhead_min_pct,
                     p.overhead_max_pct
@@ -276,7 +283,7 @@ pub fn settings_preview(p: &pb::ScanSettingsPreview) -> String {
             match p.drift_rate_carried_for_s {
                 Some(s) => format!("carried from this line's last frame, for {s:.2} s more"),
                 None if p.rate_lead_in_lines > 0 => "none carried: learnt in the lead-in".into(),
-                None => "-".into(),
+                None => "none carried".into(),
             },
         ),
         (
