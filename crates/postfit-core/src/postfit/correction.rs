@@ -64,8 +64,9 @@ pub struct Correction {
     #[serde(skip)]
     pub uncertainty: Option<KnotVariance>,
     /// The same for the polynomials' shape, per half and orthonormal component of
-    /// the fit's basis ([`super::refine::refine_drive`]: the components of order 2 and
-    /// up learn as the knots do; offset and slope at once), V²; the learning's
+    /// the fit's basis (here `forward`/`backward` are components, not knots:
+    /// [`super::refine::refine_drive`]; the components of order 2 and up learn as
+    /// the knots do, offset and slope at once and keep 0), V²; the learning's
     /// state, not written either.
     #[serde(skip)]
     pub shape_uncertainty: Option<KnotVariance>,

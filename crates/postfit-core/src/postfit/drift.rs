@@ -38,8 +38,8 @@ pub const MAX_DRIFT_GAIN: f64 = 0.5;
 /// The same on lines the live correction does not follow (faster than 2 lines/s): a
 /// quarter. There the correction moves the drive by a step between lines, and a step
 /// shakes the hysteresis (Bouc–Wen's minor loops do not close): at 4 lines/s half a
-/// line's offset a line made the image's noise 1.2–1.5 nm, a quarter 0.8–1.0 nm
-/// (BENCHMARKS.md, "drift tracking at half a second").
+/// line's offset a line made the image's noise 1.1–1.5 nm, a quarter at most 1.0 nm
+/// (BENCHMARKS.md, "Drift tracking at half a second").
 pub const MAX_FAST_LINE_DRIFT_GAIN: f64 = 0.25;
 
 /// The time constant of the integral action across lines, s: the gain per line is
@@ -662,7 +662,7 @@ mod tests {
     fn a_linear_scanner_that_drifts_is_followed_by_the_correction() {
         // x = 0.1·(v + drift) with the drift growing 0.2 V a line in offset and the
         // gain falling: the tracker's correction must follow it to within what an
-        // integral action of gain 0.5 lags behind a ramp (drift per line / gain).
+        // integral action of gain 0.25 lags behind a ramp (drift per line / gain).
         let line = ScanLine::new(100_000.0, 1.0, 10.0, 18.0).unwrap(); // 100 000 samples
         let reference = line.reference_line();
         let base: Vec<f64> = reference.iter().map(|r| r / 0.1).collect();
@@ -684,10 +684,11 @@ mod tests {
             tracker.apply(&base, &mut drive);
             last_error = worst;
         }
-        // A ramp of 0.02 µm a line, followed with gain 0.5 (1 s lines: the gain is
-        // capped) and its rate: after it settles the correction keeps up with the
+        // A ramp of 0.02 µm a line, followed with gain 0.25 (a 1 s line is also
+        // corrected live: its period over LIVE_DRIFT_TIME_CONSTANT_S) and its rate
+        // (and the live offset): after it settles the correction keeps up with the
         // ramp, within a tenth of one line's step (a plain integral action lags by
-        // 0.02 µm·(1/0.5 − 1)).
+        // 0.02 µm·(1/0.25 − 1)).
         assert!(last_error < 0.002, "error {last_error} µm");
         assert_eq!(tracker.lines(), 40);
         // No drift, no correction: a tracker of an exact scanner adds nothing.

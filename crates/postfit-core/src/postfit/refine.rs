@@ -10,7 +10,9 @@
 //! keeps what the polynomials cannot take up as a sampled correction
 //! ([`super::correction`]), each knot learning as a Kalman filter does against the
 //! sensor's noise. The polynomials' shape (their orthonormal components from order
-//! 2) learns the same way, component by component; offset and slope are taken whole.
+//! 2) learns the same way, component by component, its uncertainty kept with the
+//! sampled correction; offset and slope are taken whole (without a sampled
+//! correction, `correction_window_s = 0`, the polynomials take each step whole).
 //! The sensor's noise reaches the imaging drive only as the little of it the steps
 //! keep: the last step's offset and slope, σ·√(2 / half) (1.4 nm at 10 lines/s, which
 //! the frame's drift tracking measures again line by line), and what the shape's
@@ -119,7 +121,8 @@ pub fn refine(
 /// ([`learn_step`]): `noise_um` is
 /// the noise of one sample of `error_um` (the sensor's σ over the square root of the
 /// cycles averaged; 0 when none is known). A `window` of 0 samples keeps the
-/// correction as it is.
+/// correction as it is, and the polynomials take the whole step (there is no
+/// correction to keep their shape's uncertainty in).
 ///
 /// # Errors
 /// As [`refine`].
@@ -179,9 +182,11 @@ pub fn refine_drive(
 const SHAPE_FROM: usize = 2;
 
 /// The share of a polynomial step's `components` ([`FitBasis::components`], per
-/// half) that the drive takes, and how uncertain each component is left: offset and
-/// slope whole (drift moves them from pass to pass, and the frame's tracking is
-/// judged against them); the shape's components by [`learn_step`]'s rule, against
+/// half) that the drive takes, and how uncertain each component is left (0 for
+/// offset and slope, which keep none): offset and slope whole (drift moves them
+/// from pass to pass, and the frame's tracking is judged against them; on a
+/// continuous fit the continuity's projection then spreads what the shape's share
+/// leaves at the turnarounds over all the coefficients); the shape's components by [`learn_step`]'s rule, against
 /// the noise variance `v` of one component, the step's power the mean square of the
 /// half's shape components (as a knot's is its neighbours'). So a shape the sensor
 /// measures well above its noise is taken at once, and one at the noise is averaged
@@ -586,9 +591,10 @@ mod tests {
         // Without noise, the bump is learned whole (its noise told as 1 nm).
         let clean = run(window, (0.0, 0.001, 1));
         assert!(clean < 1e-4, "{clean} µm");
-        // Measured: 8.3–10.0 nm with each pass's noise added whole, 7.8–8.5 nm with
-        // the polynomials alone, 3.2–4.4 nm learned knot by knot against the noise
-        // (4.6–5.8 nm when each step was only shrunk by its Wiener gain).
+        // Measured before the polynomials' shape learned as the knots do: 8.3–10.0
+        // nm with each pass's noise added whole, 7.8–8.5 nm with the polynomials
+        // alone, 3.2–4.4 nm learned knot by knot against the noise (4.6–5.8 nm when
+        // each step was only shrunk by its Wiener gain).
         for seed in 1..=4 {
             let noisy = run(window, (sigma, 0.0, seed));
             let polynomials = run(0, (sigma, sigma, seed));
