@@ -332,3 +332,123 @@ async fn a_preview_quotes_the_envelope_maps_nearest_cell_and_says_whose_it_is() 
     );
     assert!(text.contains("missing.json"), "{text}");
 }
+
+/// UpdateScanSettings with `settings`, no lease held.
+async fn update(
+    c: &mut postfit::api::pb::scanner_service_client::ScannerServiceClient<
+        tonic::transport::Channel,
+    >,
+    settings: pb::ScanSettings,
+) {
+    c.update_scan_settings(pb::UpdateScanSettingsRequest {
+        settings: Some(settings),
+        lease_id: String::new(),
+    })
+    .await
+    .expect("update scan settings");
+}
+
+#[tokio::test]
+async fn each_frame_leads_in_as_the_preview_before_it_said() {
+    // The oracle is the preview's promise (proto: rate_lead_in_lines,
+    // drift_rate_carried_for_s) against what each frame then did: the lead-in its
+    // settings record and the rate its drift tracking started from. One line
+    // throughout (10 lines/s, not corrected live), the lead-in and the tracking
+    // changed between frames.
+    let d = TestDaemon::start(small).await;
+    let mut c = d.scanner().await;
+    let in_force = || pb::PreviewScanSettingsRequest::default();
+    let lead_in = |frame: &pb::Frame| frame.settings.as_ref().unwrap().lead_in_cycles.unwrap();
+    let started = |frame: &pb::Frame| {
+        frame
+            .drift_tracking
+            .as_ref()
+            .is_some_and(|t| !t.started_rate_v_per_line.is_empty())
+    };
+    let said =
+        |p: &pb::ScanSettingsPreview| (p.rate_lead_in_lines, p.drift_rate_carried_for_s.is_some());
+
+    // A lead-in of 4 asked: already long enough to learn the rate; nothing added,
+    // no pass given up.
+    update(
+        &mut c,
+        pb::ScanSettings {
+            lead_in_cycles: Some(4),
+            ..Default::default()
+        },
+    )
+    .await;
+    let p = c
+        .preview_scan_settings(in_force())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((said(&p), p.max_refinements), ((0, false), 8));
+    let first = common::frame(&mut c).await;
+    assert_eq!(lead_in(&first), 4);
+    assert!(!started(&first), "no rate to start from");
+    let measured = &first
+        .drift_tracking
+        .as_ref()
+        .unwrap()
+        .measured_rate_v_per_line;
+    assert_eq!(measured.len(), 2, "the frame measured the rate");
+
+    // Back to 2 on the same line: the rate is carried, so nothing is added.
+    update(
+        &mut c,
+        pb::ScanSettings {
+            lead_in_cycles: Some(2),
+            ..Default::default()
+        },
+    )
+    .await;
+    let p = c
+        .preview_scan_settings(in_force())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(said(&p), (0, true));
+    let second = common::frame(&mut c).await;
+    assert_eq!(lead_in(&second), 2);
+    assert!(started(&second), "started from the carried rate");
+
+    // Untracked: no rate is said to be carried (the frame does not use it, and
+    // clears it), and none is learnt.
+    let untracked = pb::ScanSettings {
+        track_drift: Some(false),
+        ..Default::default()
+    };
+    let p = c
+        .preview_scan_settings(pb::PreviewScanSettingsRequest {
+            settings: Some(untracked),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(said(&p), (0, false));
+    update(&mut c, untracked).await;
+    let third = common::frame(&mut c).await;
+    assert_eq!(lead_in(&third), 2);
+    assert!(third.drift_tracking.is_none());
+
+    // Tracked again: the untracked frame cleared the rate, so the next one learns
+    // it in a lead-in of 4, as the preview says.
+    let tracked = pb::ScanSettings {
+        track_drift: Some(true),
+        ..Default::default()
+    };
+    let p = c
+        .preview_scan_settings(pb::PreviewScanSettingsRequest {
+            settings: Some(tracked),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(said(&p), (2, false));
+    update(&mut c, tracked).await;
+    let fourth = common::frame(&mut c).await;
+    assert_eq!(lead_in(&fourth), 2 + p.rate_lead_in_lines);
+    assert!(!started(&fourth));
+    d.stop().await;
+}
