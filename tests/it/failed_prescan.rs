@@ -242,6 +242,14 @@ async fn a_frame_that_falls_back_names_its_failed_prescan() {
     .await;
     let (mut c, mut sim) = (d.scanner().await, d.simulator().await);
     let (good, good_fit) = good_prescan(&mut c).await;
+    // No frame has measured a drift rate: the preview expects the frame to learn
+    // one in its lead-in. It cannot know that the prescan will fail.
+    let ahead = c
+        .preview_scan_settings(pb::PreviewScanSettingsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(ahead.rate_lead_in_lines, 2);
     inject(&mut sim, pb::SimFault::SensorDropout, "prescan 2").await;
     let job = run_job(&mut c, true).await;
     assert_eq!(job.state, pb::JobState::Done as i32, "{}", job.error);
@@ -269,6 +277,10 @@ async fn a_frame_that_falls_back_names_its_failed_prescan() {
         frame.warnings
     );
     assert_eq!(frame.fit.unwrap().prescan_id, good.id);
+    // The sensor failed the prescan, so the frame reads none (proto:
+    // rate_lead_in_lines): no drift tracked, no rate lead-in, the lead-in asked.
+    assert!(frame.drift_tracking.is_none());
+    assert_eq!(frame.settings.unwrap().lead_in_cycles, Some(2));
     assert_eq!(fit(&mut c).await, good_fit);
     d.stop().await;
 }
