@@ -333,19 +333,28 @@ async fn a_preview_quotes_the_envelope_maps_nearest_cell_and_says_whose_it_is() 
     assert!(text.contains("missing.json"), "{text}");
 }
 
-/// UpdateScanSettings with `settings`, no lease held.
-async fn update(
+/// What the preview says of `patch`, which is then applied (UpdateScanSettings, no
+/// lease held).
+async fn preview_then_apply(
     c: &mut postfit::api::pb::scanner_service_client::ScannerServiceClient<
         tonic::transport::Channel,
     >,
-    settings: pb::ScanSettings,
-) {
+    patch: pb::ScanSettings,
+) -> pb::ScanSettingsPreview {
+    let preview = c
+        .preview_scan_settings(pb::PreviewScanSettingsRequest {
+            settings: Some(patch),
+        })
+        .await
+        .expect("preview")
+        .into_inner();
     c.update_scan_settings(pb::UpdateScanSettingsRequest {
-        settings: Some(settings),
+        settings: Some(patch),
         lease_id: String::new(),
     })
     .await
     .expect("update scan settings");
+    preview
 }
 
 #[tokio::test]
@@ -357,7 +366,6 @@ async fn each_frame_leads_in_as_the_preview_before_it_said() {
     // changed between frames.
     let d = TestDaemon::start(small).await;
     let mut c = d.scanner().await;
-    let in_force = || pb::PreviewScanSettingsRequest::default();
     let lead_in = |frame: &pb::Frame| frame.settings.as_ref().unwrap().lead_in_cycles.unwrap();
     let started = |frame: &pb::Frame| {
         frame
@@ -367,22 +375,18 @@ async fn each_frame_leads_in_as_the_preview_before_it_said() {
     };
     let said =
         |p: &pb::ScanSettingsPreview| (p.rate_lead_in_lines, p.drift_rate_carried_for_s.is_some());
+    let lead_in_of = |cycles: u32| pb::ScanSettings {
+        lead_in_cycles: Some(cycles),
+        ..Default::default()
+    };
+    let tracking = |on: bool| pb::ScanSettings {
+        track_drift: Some(on),
+        ..Default::default()
+    };
 
     // A lead-in of 4 asked: already long enough to learn the rate; nothing added,
     // no pass given up.
-    update(
-        &mut c,
-        pb::ScanSettings {
-            lead_in_cycles: Some(4),
-            ..Default::default()
-        },
-    )
-    .await;
-    let p = c
-        .preview_scan_settings(in_force())
-        .await
-        .unwrap()
-        .into_inner();
+    let p = preview_then_apply(&mut c, lead_in_of(4)).await;
     assert_eq!((said(&p), p.max_refinements), ((0, false), 8));
     let first = common::frame(&mut c).await;
     assert_eq!(lead_in(&first), 4);
@@ -395,19 +399,7 @@ async fn each_frame_leads_in_as_the_preview_before_it_said() {
     assert_eq!(measured.len(), 2, "the frame measured the rate");
 
     // Back to 2 on the same line: the rate is carried, so nothing is added.
-    update(
-        &mut c,
-        pb::ScanSettings {
-            lead_in_cycles: Some(2),
-            ..Default::default()
-        },
-    )
-    .await;
-    let p = c
-        .preview_scan_settings(in_force())
-        .await
-        .unwrap()
-        .into_inner();
+    let p = preview_then_apply(&mut c, lead_in_of(2)).await;
     assert_eq!(said(&p), (0, true));
     let second = common::frame(&mut c).await;
     assert_eq!(lead_in(&second), 2);
@@ -415,38 +407,16 @@ async fn each_frame_leads_in_as_the_preview_before_it_said() {
 
     // Untracked: no rate is said to be carried (the frame does not use it, and
     // clears it), and none is learnt.
-    let untracked = pb::ScanSettings {
-        track_drift: Some(false),
-        ..Default::default()
-    };
-    let p = c
-        .preview_scan_settings(pb::PreviewScanSettingsRequest {
-            settings: Some(untracked),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let p = preview_then_apply(&mut c, tracking(false)).await;
     assert_eq!(said(&p), (0, false));
-    update(&mut c, untracked).await;
     let third = common::frame(&mut c).await;
     assert_eq!(lead_in(&third), 2);
     assert!(third.drift_tracking.is_none());
 
     // Tracked again: the untracked frame cleared the rate, so the next one learns
     // it in a lead-in of 4, as the preview says.
-    let tracked = pb::ScanSettings {
-        track_drift: Some(true),
-        ..Default::default()
-    };
-    let p = c
-        .preview_scan_settings(pb::PreviewScanSettingsRequest {
-            settings: Some(tracked),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let p = preview_then_apply(&mut c, tracking(true)).await;
     assert_eq!(said(&p), (2, false));
-    update(&mut c, tracked).await;
     let fourth = common::frame(&mut c).await;
     assert_eq!(lead_in(&fourth), 2 + p.rate_lead_in_lines);
     assert!(!started(&fourth));

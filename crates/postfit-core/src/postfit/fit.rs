@@ -531,6 +531,17 @@ mod tests {
         )
     }
 
+    /// The known polynomials with 0.5 V of noise (seeds 3 and 4), as averaged over
+    /// `cycles_used`.
+    fn known_with_noise(cycles_used: usize) -> AveragedCycle {
+        let (f, b) = known();
+        AveragedCycle {
+            forward: sampled(&f, 0.5, 3),
+            backward: sampled(&b, 0.5, 4),
+            cycles_used,
+        }
+    }
+
     #[test]
     fn recovers_known_coefficients_from_noisy_samples() {
         let (f, b) = known();
@@ -557,12 +568,7 @@ mod tests {
         // From a known polynomial with noise: the components turned back into
         // polynomials are the fit of the same order and continuity, coefficient by
         // coefficient.
-        let (f, b) = known();
-        let avg = AveragedCycle {
-            forward: sampled(&f, 0.5, 3),
-            backward: sampled(&b, 0.5, 4),
-            cycles_used: 1,
-        };
+        let avg = known_with_noise(1);
         let basis = FitBasis::new(M);
         for order in [2, 4, 5] {
             for continuous in [false, true] {
@@ -691,12 +697,7 @@ mod tests {
 
     #[test]
     fn continuity_constraint_matches_an_independent_solution_and_holds() {
-        let (f, b) = known();
-        let avg = AveragedCycle {
-            forward: sampled(&f, 0.5, 3),
-            backward: sampled(&b, 0.5, 4),
-            cycles_used: 4,
-        };
+        let avg = known_with_noise(4);
         let basis = FitBasis::new(M);
         let options = FitOptions {
             continuous: true,
