@@ -193,11 +193,6 @@ pub fn preview(
     let mut warnings = Vec::new();
     if postfit && !refits {
         warnings.push("The fit in force is kept (it is locked, or the refit policy keeps it for this line): a frame here neither prescans nor refines.".to_owned());
-        if rate_lead_in_lines > 0 {
-            warnings.push(format!(
-                "No drift rate is carried for this line: a frame started now leads in {RATE_LEAD_IN_LINES} lines, {rate_lead_in_lines} more than lead_in_cycles, to learn the drift's rate (learning time, counted in the overheads)."
-            ));
-        }
     }
     if refits {
         match (&noise, floors, noise_limited_below_um) {
@@ -230,22 +225,24 @@ pub fn preview(
             }
             _ => {}
         }
-        if rate_lead_in_lines > 0 {
-            let given_up = refine.iterations as u32 - max_refinements;
-            warnings.push(format!(
-                "No drift rate is carried for this line (a first frame on it, after a park, or more than an image's length after its last frame): a frame started now leads in {RATE_LEAD_IN_LINES} lines, {rate_lead_in_lines} more than lead_in_cycles, to learn the drift's rate. They are learning time, counted in the overheads{}.",
-                match given_up {
-                    0 => String::new(),
-                    1 => ", and the refinement gives up a pass for them".to_owned(),
-                    n => format!(", and the refinement gives up {n} passes for them"),
-                }
-            ));
-        }
         if max_refinements == 0 {
             warnings.push(
                 "refine_iterations = 0: the image is driven by the prescan's fit alone, unrefined; at slow lines that is about as far off as open loop.".to_owned(),
             );
         }
+    }
+    if rate_lead_in_lines > 0 {
+        // The passes a refitting frame gives up for the lines (none when it keeps
+        // its fit: `max_refinements` is then `refine_iterations`).
+        let given_up = refine.iterations as u32 - max_refinements;
+        warnings.push(format!(
+            "No drift rate is carried for this line (a first frame on it, after a park, after a frame that did not track the drift, or more than an image's length after its last frame): a frame started now leads in {RATE_LEAD_IN_LINES} lines, {rate_lead_in_lines} more than lead_in_cycles, to learn the drift's rate. They are learning time, counted in the overheads{}.",
+            match given_up {
+                0 => String::new(),
+                1 => ", and the refinement gives up a pass for them".to_owned(),
+                n => format!(", and the refinement gives up {n} passes for them"),
+            }
+        ));
     }
     SettingsPreview {
         settings: settings.clone(),
