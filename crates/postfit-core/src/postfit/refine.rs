@@ -32,7 +32,7 @@ use super::correction::{
 };
 use super::fit::{Fit, FitBasis, FitError};
 use super::prescan::AveragedCycle;
-use crate::control::{Half, ScanLine};
+use crate::control::ScanLine;
 
 /// How the fit is refined.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -84,6 +84,26 @@ pub fn refine(
     range_um: f64,
     learning_gain: f64,
 ) -> Result<Fit, FitError> {
+    let (scaled, _) = scaled_error(fit, error_um, range_um, learning_gain)?;
+    let change = basis.fit_like(&scaled, fit)?;
+    Ok(Fit {
+        forward: sum(&fit.forward, &change.forward),
+        backward: sum(&fit.backward, &change.backward),
+        continuous: fit.continuous,
+    })
+}
+
+/// `error_um` times the learning step's gain, `learning_gain / s` (V per µm; `s`
+/// the fit's average slope, [`sensitivity_um_per_v`]), and that gain.
+///
+/// # Errors
+/// [`FitError::Degenerate`] when the fit's forward drive does not rise.
+fn scaled_error(
+    fit: &Fit,
+    error_um: &AveragedCycle,
+    range_um: f64,
+    learning_gain: f64,
+) -> Result<(AveragedCycle, f64), FitError> {
     let sensitivity = sensitivity_um_per_v(fit, range_um);
     if !(sensitivity.is_finite() && sensitivity > 0.0) {
         // A flat or reversed forward drive: no gain can be derived from it.
@@ -98,19 +118,7 @@ pub fn refine(
         backward: error_um.backward.iter().map(|e| gain * e).collect(),
         cycles_used: error_um.cycles_used,
     };
-    let correction = basis.fit_like(&scaled, fit)?;
-    let add = |half: Half| {
-        let mut c = fit.half(half).coefficients.clone();
-        for (ci, di) in c.iter_mut().zip(&correction.half(half).coefficients) {
-            *ci += di;
-        }
-        super::fit::Polynomial { coefficients: c }
-    };
-    Ok(Fit {
-        forward: add(Half::Forward),
-        backward: add(Half::Backward),
-        continuous: fit.continuous,
-    })
+    Ok((scaled, gain))
 }
 
 /// One learning step of the whole drive: the polynomials corrected as [`refine`]
@@ -135,21 +143,15 @@ pub fn refine_drive(
     window: usize,
     noise_um: f64,
 ) -> Result<(Fit, Option<Correction>), FitError> {
-    let better = refine(basis, fit, error_um, line.range_um(), learning_gain)?;
     if window == 0 {
+        let better = refine(basis, fit, error_um, line.range_um(), learning_gain)?;
         return Ok((better, correction.cloned()));
     }
-    let gain = learning_gain / sensitivity_um_per_v(fit, line.range_um());
-    let scaled = AveragedCycle {
-        forward: error_um.forward.iter().map(|e| gain * e).collect(),
-        backward: error_um.backward.iter().map(|e| gain * e).collect(),
-        cycles_used: error_um.cycles_used,
-    };
-    let change = Fit {
-        forward: difference(&better.forward, &fit.forward),
-        backward: difference(&better.backward, &fit.backward),
-        continuous: fit.continuous,
-    };
+    let (scaled, gain) = scaled_error(fit, error_um, line.range_um(), learning_gain)?;
+    // The step's components along the fit's basis, and the whole polynomial step
+    // they make (as `refine` takes it).
+    let components = basis.components(&scaled, fit.order())?;
+    let change = basis.from_components(&components, fit.continuous);
     let knots = correction.map_or_else(
         || knots_for(line.half_samples(), window),
         |c| c.forward.len(),
@@ -164,7 +166,6 @@ pub fn refine_drive(
     let mut next = learn_step(correction, &step, knot_variance);
     // The polynomials' shape learns as the knots do, component by orthonormal
     // component, each as noisy as one sample.
-    let components = basis.components(&scaled, fit.order())?;
     let prior = correction.and_then(|c| c.shape_uncertainty.as_ref());
     let (taken, shape_uncertainty) = shape_step(components, prior, sample_variance);
     next.shape_uncertainty = shape_uncertainty;
@@ -226,26 +227,12 @@ fn shape_step(
     (components, Some(uncertainty))
 }
 
-/// `a − b`, coefficient by coefficient.
-fn difference(a: &super::fit::Polynomial, b: &super::fit::Polynomial) -> super::fit::Polynomial {
-    combine(a, b, -1.0)
-}
-
-/// `a + b`, coefficient by coefficient.
+/// `a + b`, coefficient by coefficient (the shorter one padded with zeros).
 fn sum(a: &super::fit::Polynomial, b: &super::fit::Polynomial) -> super::fit::Polynomial {
-    combine(a, b, 1.0)
-}
-
-/// `a + sign·b`, coefficient by coefficient (the shorter one padded with zeros).
-fn combine(
-    a: &super::fit::Polynomial,
-    b: &super::fit::Polynomial,
-    sign: f64,
-) -> super::fit::Polynomial {
     let n = a.coefficients.len().max(b.coefficients.len());
     let at = |p: &super::fit::Polynomial, k: usize| p.coefficients.get(k).copied().unwrap_or(0.0);
     super::fit::Polynomial {
-        coefficients: (0..n).map(|k| at(a, k) + sign * at(b, k)).collect(),
+        coefficients: (0..n).map(|k| at(a, k) + at(b, k)).collect(),
     }
 }
 
