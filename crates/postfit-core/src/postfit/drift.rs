@@ -13,7 +13,10 @@
 //! `n`-th), so an offset left since the prescan is taken out before the image begins
 //! (a lead-in that learns the drift's rate as well takes the offset and the rate by a
 //! Kalman filter instead: [`DriftTracker::learning_rate_in_lead_in`]);
-//! in the image ([`DriftTracker::begin_image`]) the weight is the line period over
+//! in the image ([`DriftTracker::begin_image`]) an alpha-beta tracker follows the
+//! drift and its rate. The rate is one for both halves, learned from their common
+//! offset (drift moves the whole loop); each half's own offset takes out what differs
+//! between them. Its weight is the line period over
 //! [`DRIFT_TIME_CONSTANT_S`] (at most [`MAX_FAST_LINE_DRIFT_GAIN`];
 //! [`LIVE_DRIFT_TIME_CONSTANT_S`] on lines also corrected live, at most
 //! [`MAX_DRIFT_GAIN`]), so that the image's lines move by no more than
@@ -444,8 +447,20 @@ impl DriftTracker {
             let k = beta / self.sensitivity_um_per_v;
             let slope_k = if self.imaging { k } else { 0.0 };
             let mut taken_over = 0.0;
+            // Drift (creep, warm-up, wander) moves the whole loop, both halves alike:
+            // the rate learns from their common offset. What differs between the
+            // halves is the loop's shape, which drift does not change line by line
+            // (what the refinement left, a half's settling after a step): each
+            // half's offset takes it out, and no rate is made of it. Rates learned
+            // half by half had each half's noise, and carried a difference between
+            // the halves on into the image, where it grew line by line into a step
+            // at the turnarounds (0.5 µm at 40 lines/s, Prandtl–Ishlinskii: 28 nm
+            // RMS, the trace's shape 18 → 31 nm over 16 lines; with the common
+            // rate 13 nm, the shape steady; BENCHMARKS.md, "The drift's rate in
+            // common").
+            let common = 0.5 * (of + ob);
             for (i, (o, s)) in [(of, sf), (ob, sb)].into_iter().enumerate() {
-                self.rate[i].offset_v = decay * (self.rate[i].offset_v + k * o);
+                self.rate[i].offset_v = decay * (self.rate[i].offset_v + k * common);
                 self.rate[i].slope_v = decay * (self.rate[i].slope_v + slope_k * s);
                 self.correction[i].offset_v += gain * o + self.rate[i].offset_v;
                 self.correction[i].slope_v += slope_gain * s + self.rate[i].slope_v;
@@ -1158,6 +1173,72 @@ mod tests {
         assert!(
             following < 0.5 * overshooting,
             "{following} µm with the decay, {overshooting} µm without"
+        );
+    }
+
+    #[test]
+    fn a_difference_between_the_halves_is_taken_out_as_offsets_and_makes_no_rate() {
+        // The oracle: an exact scanner x = 0.1·(v + offset) at 10 lines/s whose
+        // trace sits 0.1 V (10 nm) above its drive and whose retrace as much below
+        // (a static difference between the halves: the loop's shape), read through
+        // a sensor of white noise σ, under a common drift of `ramp_v` a line (drift
+        // moves the whole loop). Without noise or drift, a lead-in that learns the
+        // rate takes the difference out as the halves' offsets, learns no rate, and
+        // the image stays on the reference. With the sensor's noise (100 nm), each
+        // half's offset is measured with its own noise, but the rate is learned
+        // from their common offset: both halves carry the same rate into the image
+        // (rates learned half by half differ by the noise, and move the halves
+        // apart line by line), near the ramp's.
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let line = ScanLine::new(100_000.0, 10.0, 1.0, 14.1).unwrap();
+        let reference = line.reference_line();
+        let base: Vec<f64> = reference.iter().map(|r| r / 0.1).collect();
+        let half_offset_v = |k: usize| match line.locate(k).0 {
+            Half::Forward => 0.1,
+            Half::Backward => -0.1,
+        };
+        let run = |ramp_v: f64, sigma_um: f64| {
+            let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(5);
+            let mut tracker = DriftTracker::new(&line, 0.1).learning_rate_in_lead_in();
+            tracker.set_time_since_move(10.0);
+            let mut table = base.clone();
+            let mut image_worst: f64 = 0.0;
+            for l in 0..16 {
+                if l == 4 {
+                    tracker.begin_image();
+                }
+                for (k, r) in reference.iter().enumerate() {
+                    let x = 0.1 * (table[k] + half_offset_v(k) + ramp_v * l as f64);
+                    if l >= 8 {
+                        image_worst = image_worst.max((x - r).abs());
+                    }
+                    let z: f64 = StandardNormal.sample(&mut rng);
+                    tracker.push(k, Some(x + sigma_um * z));
+                }
+                tracker.end_line();
+                tracker.apply(&base, &mut table);
+            }
+            (tracker.rate, image_worst)
+        };
+        let ([f, b], worst_um) = run(0.0, 0.0);
+        assert!(
+            f.offset_v.abs() < 1e-9 && b.offset_v.abs() < 1e-9,
+            "rates {f:?} {b:?}"
+        );
+        assert!(worst_um < 1e-6, "{worst_um} µm off the reference");
+        let ([f, b], _) = run(-0.02, 0.1);
+        assert!(
+            (f.offset_v - b.offset_v).abs() < 1e-12,
+            "the halves' rates {f:?} {b:?}"
+        );
+        // Near the ramp: 0.02 V a line, the rate slowing as creep's since the move
+        // (10 s before: by 1.6 % over the 16 lines), against a line's offset
+        // measured to 100 nm/√5000 (1.4 nm, 0.014 V).
+        assert!(
+            (f.offset_v - 0.02).abs() < 0.005,
+            "the rate {} V a line, the ramp 0.02",
+            f.offset_v
         );
     }
 }
