@@ -254,13 +254,6 @@ pub const DIVERGED_FACTOR: f64 = 2.0;
 /// stopped improving.
 pub const MIN_IMPROVEMENT: f64 = 0.15;
 
-/// Within this many noise floors one pass that stopped improving stops the
-/// refinement; above it, two in a row. A refinement far above its floor can stall
-/// for one pass and then fall again: over 18 µm at 10 lines/s (seed 2) one ran 114 →
-/// 42.2 → 36.1 nm (14.5 % better: stopped, 0.114 % RMS against the 0.1 % asked),
-/// where the next pass measured 11.9 nm.
-pub const FAR_FLOORS: f64 = 3.0;
-
 /// What the stopping rule makes of the error measured after an iteration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Verdict {
@@ -286,8 +279,15 @@ pub enum Verdict {
 /// - an error within [`STOP_FLOORS`] noise floors is as good as the sensor can
 ///   tell: stop;
 /// - an error below the last one that fell by less than [`MIN_IMPROVEMENT`] of the
-///   best so far has converged: stop, if it is within [`FAR_FLOORS`] noise floors
-///   or the pass before it did not improve either (a rise included);
+///   best so far has converged, if the pass before it did not improve either (a
+///   rise included): stop. One such pass goes on, near the floor too: a refinement
+///   far above it can stall for a pass and then fall again (over 18 µm at 10
+///   lines/s, seed 2: 114 → 42.2 → 36.1 → 11.9 nm), and near it a pass cannot show
+///   the 15 % that the learning still makes, since the shape's components and the
+///   knots average each pass's noise (their Kalman share). One stall within 3
+///   floors stopped refinements a pass or two short: Bouc–Wen at 2 µm and 10
+///   lines/s measured 10.7 nm through an 8 nm floor and imaged 5.87 nm, two passes
+///   more 4.63 nm (BENCHMARKS.md, "Two stalls to stop");
 /// - an error above the last one goes on once (one rise can be the hysteresis
 ///   settling into the new drive); a second rise in a row stops, and fails (it
 ///   diverges) when it leaves the error more than [`DIVERGED_FACTOR`] times the best
@@ -373,7 +373,7 @@ impl Convergence {
             Some(best)
                 if error_um > (1.0 - MIN_IMPROVEMENT) * best && error_um <= self.acceptable_um =>
             {
-                if error_um <= FAR_FLOORS * noise_floor_um || stalled(n - 2) {
+                if stalled(n - 2) {
                     Verdict::StoppedImproving
                 } else {
                     Verdict::Continue
@@ -402,13 +402,16 @@ mod tests {
         );
         assert_eq!(verdicts[6], Verdict::StoppedImproving);
         assert_eq!(rule.best(), Some(6));
-        // Within FAR_FLOORS floors one stalled pass stops.
+        // Near the floor too (within 3 floors), one stalled pass goes on; a second
+        // stops, and the best is kept.
         let mut rule = Convergence::new();
-        let verdicts: Vec<Verdict> = [1.0, 0.3, 0.1, 0.04, 0.02, 0.019]
+        let verdicts: Vec<Verdict> = [1.0, 0.3, 0.1, 0.04, 0.02, 0.019, 0.0188]
             .iter()
             .map(|&e| rule.push(e, 0.007))
             .collect();
-        assert_eq!(verdicts[5], Verdict::StoppedImproving, "{verdicts:?}");
+        assert_eq!(verdicts[5], Verdict::Continue, "{verdicts:?}");
+        assert_eq!(verdicts[6], Verdict::StoppedImproving, "{verdicts:?}");
+        assert_eq!(rule.best(), Some(6));
         // The stall the seed-2 envelope met: 42.2 → 36.1 nm through an 8 nm floor goes
         // on (the next pass measured 11.9).
         let mut rule = Convergence::new();
