@@ -33,6 +33,7 @@ use postfit_core::postfit::drift::corrects_live;
 use postfit_core::postfit::refine::refine_drive;
 use postfit_core::postfit::tracking::{
     K_FLOOR, allowed_um, smooth_periodic, smoothed_rms_um, smoothing_window, split_affine,
+    with_common_offset_scaled,
 };
 use postfit_core::postfit::{
     AveragedCycle, Convergence, Correction, Fit, FitReport, LearningSequence, PrescanSequence,
@@ -92,6 +93,20 @@ const CARRY_DRIFT_TRACKED_FRACTION: f64 = 0.1;
 /// 0.25–1 lines/s, whose creep moved them by 120–180 nm, in one pass (2.5 → 3.8 nm
 /// RMS at worst, within the 5 nm asked).
 const CARRY_DRIFT_LIVE_UM: f64 = 0.2;
+
+/// The share of a carried pass's common offset (both halves' mean: the whole loop
+/// moved by drift since the last frame) that its one learning step takes; the frame's
+/// lead-in and drift tracking take the rest. The step is scaled by the fit's average
+/// slope, but a scanner answers a shift of its whole loop by more: by its
+/// small-signal `d`, once settled, on both simulated plants (a hysteretic loop
+/// shifted whole), and on the line right after the shift by 1.0–3.1 times the
+/// average slope from 0.3 to 15 µm (`postfit-sim plant`, a triangle's halves
+/// shifted alike, BENCHMARKS.md). Taken whole, a pass 68 nm off at 18 µm and 4
+/// lines/s (Prandtl–Ishlinskii) left the lead-in's first line 40 nm the other way,
+/// and the image's lines curved back over its first eight (1.12 nm of noise); half
+/// lands the first line within about half the step either way (0.95 nm). Its
+/// shape, its slopes and the halves' difference are taken whole.
+const CARRIED_COMMON_OFFSET_SHARE: f64 = 0.5;
 
 /// The largest error of a carried drive's pass, µm, that one learning step corrects
 /// ([`CARRY_AFFINE_MAX_FRACTION`] of the range, or the drift allowance where the
@@ -721,11 +736,13 @@ impl Device {
                     // It holds: one learning step from this pass corrects what drift
                     // moved since the last frame (its offset and slope) and goes on
                     // learning its shape, frame by frame; the frame's drift
-                    // tracking takes out what the step left of a large offset.
+                    // tracking takes out what the step left of a large offset, and
+                    // the part of the common offset the step leaves to it.
+                    let step = with_common_offset_scaled(&error, CARRIED_COMMON_OFFSET_SHARE);
                     (fit, correction) = refine_drive(
                         &basis,
                         (&fit, correction.as_ref()),
-                        &error,
+                        &step,
                         line,
                         refine_settings.learning_gain,
                         window,

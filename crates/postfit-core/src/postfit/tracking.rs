@@ -222,6 +222,21 @@ pub fn split_affine(error: &AveragedCycle) -> (AveragedCycle, AveragedCycle) {
     )
 }
 
+/// `error` with its common offset (the mean of the two halves' means: what moving the
+/// whole loop changes) scaled by `share`; the halves' difference and their shapes are
+/// kept. A learning step given it takes that share of the common offset.
+pub fn with_common_offset_scaled(error: &AveragedCycle, share: f64) -> AveragedCycle {
+    let mean = |e: &[f64]| e.iter().sum::<f64>() / e.len().max(1) as f64;
+    let common = 0.5 * (mean(&error.forward) + mean(&error.backward));
+    let less = (1.0 - share) * common;
+    let scaled = |e: &[f64]| e.iter().map(|x| x - less).collect();
+    AveragedCycle {
+        forward: scaled(&error.forward),
+        backward: scaled(&error.backward),
+        cycles_used: error.cycles_used,
+    }
+}
+
 /// A centred moving average of `window` samples over a periodic signal (a scan line
 /// repeats, so its end wraps to its start): `O(n)` by a running sum.
 pub fn smooth_periodic(x: &[f64], window: usize) -> Vec<f64> {
@@ -328,6 +343,31 @@ mod tests {
             assert!((affine.backward[j] + 0.1).abs() < 1e-4);
             assert!((rest.forward[j] - shape(j)).abs() < 1e-4);
         }
+    }
+
+    #[test]
+    fn the_common_offset_is_scaled_and_the_halves_difference_and_shapes_kept() {
+        // Halves at means 0.3 and 0.1 µm (common 0.2, difference ±0.1) with shapes
+        // of mean zero: half the common offset leaves means 0.2 and 0.0.
+        let n = 1000;
+        let u = |j: usize| 2.0 * j as f64 / n as f64 - 1.0 + 1.0 / n as f64;
+        let e = AveragedCycle {
+            forward: (0..n).map(|j| 0.3 + 0.05 * u(j)).collect(),
+            backward: (0..n)
+                .map(|j| 0.1 + 0.02 * (3.0 * u(j) * u(j) - 1.0))
+                .collect(),
+            cycles_used: 2,
+        };
+        let half = with_common_offset_scaled(&e, 0.5);
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        assert!((mean(&half.forward) - 0.2).abs() < 1e-4);
+        assert!((mean(&half.backward) - 0.0).abs() < 1e-4);
+        for j in [0, 400, 999] {
+            assert!((half.forward[j] - e.forward[j] + 0.1).abs() < 1e-4);
+            assert!((half.backward[j] - e.backward[j] + 0.1).abs() < 1e-4);
+        }
+        assert_eq!(half.cycles_used, 2);
+        assert_eq!(with_common_offset_scaled(&e, 1.0), e);
     }
 
     #[test]
