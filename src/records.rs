@@ -86,8 +86,10 @@ pub struct DriftTracking {
     /// Backward half: slope over `u`, V.
     pub backward_slope_v: f64,
     /// The drift's rate the correction started from, forward and backward offset, V
-    /// a line: what the last frame of the same line measured
-    /// (`measured_rate_v_per_line`), scaled to this frame's time since the move to
+    /// a line (the same: the offset's rate is one for both halves, since the
+    /// thirteenth session of 2026-12-25): what the last frame of the same line
+    /// measured (`measured_rate_v_per_line`, the two halves' mean), scaled to this
+    /// frame's time since the move to
     /// the line (creep slows as one over it) at its first lead-in line (since
     /// 2026-12-25; before, at its image's middle), and carried on from there slowing
     /// so. Absent: it started from no rate (the

@@ -187,7 +187,11 @@ impl Device {
                 // of the frame's start.
                 started_rate = self.drift_rate_of(&line, started, 0.5 * line.period_s());
                 match started_rate {
-                    Some(rate) => tracker.start_rate(rate),
+                    Some(rate) => {
+                        tracker.start_rate(rate);
+                        // What it starts from (the offset's rate one for both halves).
+                        started_rate = Some(tracker.rate());
+                    }
                     // No rate to start from: a lead-in long enough to learn it, its
                     // lines taken from the refinement's.
                     None if learns_rate => {

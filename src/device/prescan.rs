@@ -54,9 +54,11 @@ const PASS_MIN_SPAN_FRACTION: f64 = crate::acquisition::monitor::MIN_SPAN_FRACTI
 /// is mostly an offset and a span, tens to hundreds of nanometres on a scanner just
 /// switched on (creep), which at 1 µm is several per cent of the range. A drive off by
 /// more than this (and than [`CARRY_DRIFT_TRACKED_UM`] where the drift is tracked) is
-/// not drifted but lost, and is learned pass by pass. One step leaves part of a large
-/// offset (the loop's response to an offset is not the fit's average slope), which
-/// the frame's drift tracking takes out, where it runs. A limit of 25 % met the 2 %
+/// not drifted but lost, and is learned pass by pass. The scanner does not answer an
+/// offset by the fit's average slope (more, for a shift of its whole loop), so the
+/// step leaves part of a large offset either way, and where the drift is tracked it
+/// leaves half the common offset on purpose ([`CARRIED_COMMON_OFFSET_SHARE`]): the
+/// frame's drift tracking takes it out. A limit of 25 % met the 2 %
 /// overhead everywhere but could not bring back a scanner drifted for 30 minutes; 1 %
 /// refined most small ranges pass by pass (BENCHMARKS.md, "a faster approach, the
 /// carried drive learning in one pass").
@@ -95,17 +97,19 @@ const CARRY_DRIFT_TRACKED_FRACTION: f64 = 0.1;
 const CARRY_DRIFT_LIVE_UM: f64 = 0.2;
 
 /// The share of a carried pass's common offset (both halves' mean: the whole loop
-/// moved by drift since the last frame) that its one learning step takes; the frame's
-/// lead-in and drift tracking take the rest. The step is scaled by the fit's average
-/// slope, but a scanner answers a shift of its whole loop by more: by its
+/// moved by drift since the last frame) that its one learning step takes, where the
+/// frame's drift is tracked: its lead-in and drift tracking take the rest (an
+/// untracked frame takes it whole, with nothing after it to take the rest). The step
+/// is scaled by the fit's average slope, but a scanner answers a shift of its whole
+/// loop by more: by its
 /// small-signal `d`, once settled, on both simulated plants (a hysteretic loop
 /// shifted whole), and on the line right after the shift by 1.0–3.1 times the
 /// average slope from 0.3 to 15 µm (`postfit-sim plant`, a triangle's halves
 /// shifted alike, BENCHMARKS.md). Taken whole, a pass 68 nm off at 18 µm and 4
 /// lines/s (Prandtl–Ishlinskii) left the lead-in's first line 40 nm the other way,
 /// and the image's lines curved back over its first eight (1.12 nm of noise); half
-/// lands the first line within about half the step either way (0.95 nm). Its
-/// shape, its slopes and the halves' difference are taken whole.
+/// lands the first line within about half the step either way (0.94 nm). The
+/// halves' difference, their slopes and the shape are stepped as before.
 const CARRIED_COMMON_OFFSET_SHARE: f64 = 0.5;
 
 /// The largest error of a carried drive's pass, µm, that one learning step corrects
@@ -738,7 +742,12 @@ impl Device {
                     // learning its shape, frame by frame; the frame's drift
                     // tracking takes out what the step left of a large offset, and
                     // the part of the common offset the step leaves to it.
-                    let step = with_common_offset_scaled(&error, CARRIED_COMMON_OFFSET_SHARE);
+                    let share = if tracked {
+                        CARRIED_COMMON_OFFSET_SHARE
+                    } else {
+                        1.0
+                    };
+                    let step = with_common_offset_scaled(&error, share);
                     (fit, correction) = refine_drive(
                         &basis,
                         (&fit, correction.as_ref()),

@@ -1530,12 +1530,10 @@ async fn the_next_frame_of_the_same_line_starts_its_drift_tracking_from_the_last
     for (from, to) in [(0, 1), (3, 4)] {
         let (m, s) = (measured(from), started(to).expect("started from a rate"));
         assert!(m.iter().all(|v| v.is_finite() && *v != 0.0), "{m:?}");
-        // One scale for both halves, each kept to its own half and sign.
-        let scale = s[0] / m[0];
-        assert!(
-            (s[1] / m[1] - scale).abs() < 1e-9,
-            "frame {to}: {s:?} from {m:?}"
-        );
+        // One rate for both halves (drift moves the whole loop): the two halves'
+        // mean, scaled.
+        assert!((s[0] - s[1]).abs() < 1e-12, "frame {to}: {s:?} from {m:?}");
+        let scale = s[0] / (0.5 * (m[0] + m[1]));
         // The scale from the records' times alone: the move to the line at the first
         // frame's start (its lines' end less its duration), the rate measured a
         // quarter image before that end, wanted over the next frame's first lead-in

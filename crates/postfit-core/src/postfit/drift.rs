@@ -14,9 +14,10 @@
 //! (a lead-in that learns the drift's rate as well takes the offset and the rate by a
 //! Kalman filter instead: [`DriftTracker::learning_rate_in_lead_in`]);
 //! in the image ([`DriftTracker::begin_image`]) an alpha-beta tracker follows the
-//! drift and its rate. The rate is one for both halves, learned from their common
-//! offset (drift moves the whole loop); each half's own offset takes out what differs
-//! between them. Its weight is the line period over
+//! drift and its rate. The offset's rate, in the lead-in's filter and in the image,
+//! is one for both halves, learned from their common offset (drift moves the whole
+//! loop); each half's own offset takes out what differs between them. The tracker's
+//! gain is the line period over
 //! [`DRIFT_TIME_CONSTANT_S`] (at most [`MAX_FAST_LINE_DRIFT_GAIN`];
 //! [`LIVE_DRIFT_TIME_CONSTANT_S`] on lines also corrected live, at most
 //! [`MAX_DRIFT_GAIN`]), so that the image's lines move by no more than
@@ -233,9 +234,10 @@ pub struct DriftTracker {
     sensitivity_um_per_v: f64,
     /// The correction in force, per half.
     correction: [HalfCorrection; 2],
-    /// Its rate of change, per line, per half: creep and warm-up drift at a rate
-    /// that changes slowly, so a tracker of the rate follows them without the lag of
-    /// a plain integral action (an alpha-beta tracker).
+    /// Its rate of change, per line (the offset's the same for both halves, the
+    /// slope's per half): creep and warm-up drift at a rate that changes slowly, so a
+    /// tracker of the rate follows them without the lag of a plain integral action
+    /// (an alpha-beta tracker).
     rate: [HalfCorrection; 2],
     /// Lines whose error was folded in.
     lines: usize,
@@ -448,16 +450,17 @@ impl DriftTracker {
             let slope_k = if self.imaging { k } else { 0.0 };
             let mut taken_over = 0.0;
             // Drift (creep, warm-up, wander) moves the whole loop, both halves alike:
-            // the rate learns from their common offset. What differs between the
-            // halves is the loop's shape, which drift does not change line by line
-            // (what the refinement left, a half's settling after a step): each
-            // half's offset takes it out, and no rate is made of it. Rates learned
-            // half by half had each half's noise, and carried a difference between
-            // the halves on into the image, where it grew line by line into a step
-            // at the turnarounds (0.5 µm at 40 lines/s, Prandtl–Ishlinskii: 28 nm
+            // the offset's rate learns from their common offset. What differs
+            // between the halves is the loop's shape, which drift does not change
+            // line by line (what the refinement left, a half's settling after a
+            // step): each half's offset takes it out, and no rate is made of it.
+            // Rates learned half by half had each half's noise, and carried a
+            // difference between the halves on into the image, where it grew line
+            // by line into a step at the turnarounds (0.5 µm at 40 lines/s,
+            // Prandtl–Ishlinskii, first frame, with the two-stall rule: 28.1 nm
             // RMS, the trace's shape 18 → 31 nm over 16 lines; with the common
-            // rate 13 nm, the shape steady; BENCHMARKS.md, "The drift's rate in
-            // common").
+            // rate 13.2 nm, the shape steady; BENCHMARKS.md, the thirteenth
+            // session).
             let common = 0.5 * (of + ob);
             for (i, (o, s)) in [(of, sf), (ob, sb)].into_iter().enumerate() {
                 self.rate[i].offset_v = decay * (self.rate[i].offset_v + k * common);
@@ -586,18 +589,29 @@ impl DriftTracker {
         })
     }
 
+    /// The rate of change in force, per line (forward and backward halves).
+    pub fn rate(&self) -> [HalfCorrection; 2] {
+        self.rate
+    }
+
     /// Starts the rate of change from `rate` (per line, forward and backward halves)
     /// instead of from zero: the drift a previous frame of the same line measured
     /// ([`Self::image_rate`]). Creep and warm-up change their rate over minutes, so
     /// the frame's first lines follow them at once instead of after the tens of lines
     /// the rate takes to learn from nothing; the rate is then learned on from there.
-    /// Non-finite rates are ignored.
+    /// The offset's rate is one for both halves (their mean: the halves' offsets
+    /// measured over the image differ by what each took of its own offset), the
+    /// slope's stays per half. Non-finite rates are ignored.
     pub fn start_rate(&mut self, rate: [HalfCorrection; 2]) {
         if rate
             .iter()
             .all(|r| r.offset_v.is_finite() && r.slope_v.is_finite())
         {
-            self.rate = rate;
+            let common = 0.5 * (rate[0].offset_v + rate[1].offset_v);
+            self.rate = rate.map(|r| HalfCorrection {
+                offset_v: common,
+                slope_v: r.slope_v,
+            });
         }
     }
 
@@ -1180,11 +1194,13 @@ mod tests {
     fn a_difference_between_the_halves_is_taken_out_as_offsets_and_makes_no_rate() {
         // The oracle: an exact scanner x = 0.1·(v + offset) at 10 lines/s whose
         // trace sits 0.1 V (10 nm) above its drive and whose retrace as much below
-        // (a static difference between the halves: the loop's shape), read through
-        // a sensor of white noise σ, under a common drift of `ramp_v` a line (drift
-        // moves the whole loop). Without noise or drift, a lead-in that learns the
-        // rate takes the difference out as the halves' offsets, learns no rate, and
-        // the image stays on the reference. With the sensor's noise (100 nm), each
+        // from the lead-in's second line on (a difference between the halves: the
+        // loop's shape, settling after a step), read through a sensor of white noise
+        // σ, under a common drift of `ramp_v` a line (drift moves the whole loop).
+        // Without noise or drift, a lead-in that learns the rate takes the difference
+        // out as the halves' offsets, learns no rate, and the image stays on the
+        // reference (rates learned half by half take the change as the halves
+        // drifting apart, and carry that into the image). With the sensor's noise (100 nm), each
         // half's offset is measured with its own noise, but the rate is learned
         // from their common offset: both halves carry the same rate into the image
         // (rates learned half by half differ by the noise, and move the halves
@@ -1194,9 +1210,11 @@ mod tests {
         let line = ScanLine::new(100_000.0, 10.0, 1.0, 14.1).unwrap();
         let reference = line.reference_line();
         let base: Vec<f64> = reference.iter().map(|r| r / 0.1).collect();
-        let half_offset_v = |k: usize| match line.locate(k).0 {
-            Half::Forward => 0.1,
-            Half::Backward => -0.1,
+        // From the lead-in's second line on (its first takes a constant offset whole).
+        let half_offset_v = |l: usize, k: usize| match (l, line.locate(k).0) {
+            (0, _) => 0.0,
+            (_, Half::Forward) => 0.1,
+            (_, Half::Backward) => -0.1,
         };
         let run = |ramp_v: f64, sigma_um: f64| {
             let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(5);
@@ -1209,7 +1227,7 @@ mod tests {
                     tracker.begin_image();
                 }
                 for (k, r) in reference.iter().enumerate() {
-                    let x = 0.1 * (table[k] + half_offset_v(k) + ramp_v * l as f64);
+                    let x = 0.1 * (table[k] + half_offset_v(l, k) + ramp_v * l as f64);
                     if l >= 8 {
                         image_worst = image_worst.max((x - r).abs());
                     }
@@ -1233,12 +1251,18 @@ mod tests {
             "the halves' rates {f:?} {b:?}"
         );
         // Near the ramp: 0.02 V a line, the rate slowing as creep's since the move
-        // (10 s before: by 1.6 % over the 16 lines), against a line's offset
+        // (10 s before: by 14 % over the 16 lines), against a line's offset
         // measured to 100 nm/√5000 (1.4 nm, 0.014 V).
         assert!(
             (f.offset_v - 0.02).abs() < 0.005,
             "the rate {} V a line, the ramp 0.02",
             f.offset_v
         );
+        // A rate started from the last frame's (measured half by half over its
+        // image) is one for both halves too: their mean; the slopes' stay per half.
+        let mut started = DriftTracker::new(&line, 0.1);
+        let half = |offset_v, slope_v| HalfCorrection { offset_v, slope_v };
+        started.start_rate([half(0.01, 0.002), half(0.03, -0.001)]);
+        assert_eq!(started.rate, [half(0.02, 0.002), half(0.02, -0.001)]);
     }
 }

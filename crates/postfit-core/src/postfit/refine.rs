@@ -261,7 +261,8 @@ pub enum Verdict {
     Continue,
     /// Stop: the error reached the noise floor it is measured through.
     AtNoiseFloor,
-    /// Stop: the error fell by less than [`MIN_IMPROVEMENT`] of the best.
+    /// Stop: the error fell by less than [`MIN_IMPROVEMENT`] of the best, twice in a
+    /// row (a rise counting as one).
     StoppedImproving,
     /// Fail: the error grew over two iterations in a row, to more than
     /// [`DIVERGED_FACTOR`] times the best.
@@ -287,7 +288,7 @@ pub enum Verdict {
 ///   knots average each pass's noise (their Kalman share). One stall within 3
 ///   floors stopped refinements a pass or two short: Bouc–Wen at 2 µm and 10
 ///   lines/s measured 10.7 nm through an 8 nm floor and imaged 5.87 nm, two passes
-///   more 4.63 nm (BENCHMARKS.md, "Two stalls to stop");
+///   more 4.68 nm (BENCHMARKS.md, the thirteenth session's "Two stalls to stop");
 /// - an error above the last one goes on once (one rise can be the hysteresis
 ///   settling into the new drive); a second rise in a row stops, and fails (it
 ///   diverges) when it leaves the error more than [`DIVERGED_FACTOR`] times the best
@@ -412,6 +413,17 @@ mod tests {
         assert_eq!(verdicts[5], Verdict::Continue, "{verdicts:?}");
         assert_eq!(verdicts[6], Verdict::StoppedImproving, "{verdicts:?}");
         assert_eq!(rule.best(), Some(6));
+        // A stall, then a pass that improves, then a stall again: the stalls are not
+        // in a row, and it goes on.
+        let mut rule = Convergence::new();
+        let verdicts: Vec<Verdict> = [1.0, 0.3, 0.1, 0.095, 0.05, 0.048]
+            .iter()
+            .map(|&e| rule.push(e, 0.007))
+            .collect();
+        assert!(
+            verdicts.iter().all(|v| *v == Verdict::Continue),
+            "{verdicts:?}"
+        );
         // The stall the seed-2 envelope met: 42.2 → 36.1 nm through an 8 nm floor goes
         // on (the next pass measured 11.9).
         let mut rule = Convergence::new();

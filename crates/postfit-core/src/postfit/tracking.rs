@@ -348,7 +348,8 @@ mod tests {
     #[test]
     fn the_common_offset_is_scaled_and_the_halves_difference_and_shapes_kept() {
         // Halves at means 0.3 and 0.1 µm (common 0.2, difference ±0.1) with shapes
-        // of mean zero: half the common offset leaves means 0.2 and 0.0.
+        // of mean zero: a quarter of the common offset (0.05) leaves means 0.15 and
+        // −0.05.
         let n = 1000;
         let u = |j: usize| 2.0 * j as f64 / n as f64 - 1.0 + 1.0 / n as f64;
         let e = AveragedCycle {
@@ -358,15 +359,15 @@ mod tests {
                 .collect(),
             cycles_used: 2,
         };
-        let half = with_common_offset_scaled(&e, 0.5);
+        let quarter = with_common_offset_scaled(&e, 0.25);
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-        assert!((mean(&half.forward) - 0.2).abs() < 1e-4);
-        assert!((mean(&half.backward) - 0.0).abs() < 1e-4);
+        assert!((mean(&quarter.forward) - 0.15).abs() < 1e-4);
+        assert!((mean(&quarter.backward) + 0.05).abs() < 1e-4);
         for j in [0, 400, 999] {
-            assert!((half.forward[j] - e.forward[j] + 0.1).abs() < 1e-4);
-            assert!((half.backward[j] - e.backward[j] + 0.1).abs() < 1e-4);
+            assert!((quarter.forward[j] - e.forward[j] + 0.15).abs() < 1e-4);
+            assert!((quarter.backward[j] - e.backward[j] + 0.15).abs() < 1e-4);
         }
-        assert_eq!(half.cycles_used, 2);
+        assert_eq!(quarter.cycles_used, 2);
         assert_eq!(with_common_offset_scaled(&e, 1.0), e);
     }
 
