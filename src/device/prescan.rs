@@ -90,10 +90,11 @@ const CARRY_DRIFT_TRACKED_UM: f64 = 0.1;
 const CARRY_DRIFT_TRACKED_FRACTION: f64 = 0.1;
 
 /// [`CARRY_DRIFT_TRACKED_UM`] on lines also corrected live (2 lines/s and slower),
-/// µm: the live loop takes out what the step left of the common offset within an
-/// eighth of a second. It held the Prandtl–Ishlinskii plant's 2–5 µm frames at
-/// 0.25–1 lines/s, whose creep moved them by 120–180 nm, in one pass (2.5 → 3.8 nm
-/// RMS at worst, within the 5 nm asked).
+/// µm: the live loop takes out what the step left of the common offset within a
+/// quarter of a second (an eighth, when this was measured). It held the
+/// Prandtl–Ishlinskii plant's 2–5 µm frames at 0.25–1 lines/s, whose creep moved
+/// them by 120–180 nm, in one pass (2.5 → 3.8 nm RMS at worst, within the 5 nm
+/// asked).
 const CARRY_DRIFT_LIVE_UM: f64 = 0.2;
 
 /// The share of a carried pass's common offset (both halves' mean: the whole loop

@@ -25,12 +25,13 @@
 //!
 //! On a slow line that alone leaves the scanner's offset wander within the line: a
 //! line-to-line step of the wander (σ·√(2T/τ) for an Ornstein–Uhlenbeck offset) blurs
-//! the image as noise would. On lines of at least [`LIVE_MIN_PERIODS`] ×
-//! [`LIVE_TIME_CONSTANT_S`], the common offset of both halves is also corrected live,
-//! sample by sample: an integral action of time constant [`LIVE_TIME_CONSTANT_S`] on
+//! the image as noise would. On lines of at least [`LIVE_MIN_LINE_S`], the common
+//! offset of both halves is also corrected live, sample by sample: an integral action
+//! of time constant [`live_time_constant_s`] (an eighth or a quarter of a second) on
 //! the error read, added to the drive of the samples not yet written. It passes the sensor's
-//! noise only below about a hertz, averaged over `τ·f_s` readings (0.6 nm of a 100 nm
-//! sensor at 100 kHz), and, as a first-order loop, it only ever shrinks what it sees.
+//! noise only below about a hertz, averaged over `τ·f_s` readings (0.6 or 0.45 nm of a
+//! 100 nm sensor at 100 kHz), and, as a first-order loop, it only ever shrinks what it
+//! sees.
 
 use crate::control::{Half, ScanLine};
 use crate::postfit::fit::{Fit, Polynomial};
@@ -69,16 +70,42 @@ pub const DRIFT_TIME_CONSTANT_S: f64 = 0.5;
 /// live lines"). At 0.5 lines/s and slower the gain is [`MAX_DRIFT_GAIN`] either way.
 pub const LIVE_DRIFT_TIME_CONSTANT_S: f64 = 4.0;
 
-/// The time constant of the live correction of the offset within a line, s: the
-/// sensor's noise averaged over this long, against the wander that moves the scanner
-/// meanwhile. An eighth of a second averages 12 500 readings at 100 kHz (0.6 nm of a
-/// 100 nm sensor) while the default wander moves the scanner by about 0.6 nm.
+/// The time constant of the live correction of the offset within a line, s, on
+/// lines of a second and longer: the sensor's noise averaged over this long, against
+/// the wander that moves the scanner meanwhile. An eighth of a second averages 12 500
+/// readings at 100 kHz (0.6 nm of a 100 nm sensor) while the default wander moves the
+/// scanner by about 0.6 nm.
 pub const LIVE_TIME_CONSTANT_S: f64 = 0.125;
 
-/// The live correction runs on lines at least this many [`LIVE_TIME_CONSTANT_S`] long
-/// (0.5 s: 2 lines/s and slower). On faster lines the correction between lines is
-/// already closer to the scanner than the live one's own noise (BENCHMARKS.md).
-pub const LIVE_MIN_PERIODS: f64 = 4.0;
+/// The live correction's time constant on lines shorter than a second, s: a quarter
+/// (0.45 nm of the sensor's noise). There the wander moves the scanner by less within
+/// a line, and what the live loop passes of the sensor's noise was most of the
+/// image's: it wanders the live offset within the line, so it moves each half's
+/// offset and slope from line to line (on a 2 lines/s first frame on
+/// Prandtl–Ishlinskii at 1 µm, the lines' offsets and slopes made 0.87 of its
+/// 0.97 nm of noise). At 2 lines/s a quarter took the first frames over 0.5–2 µm from
+/// 1.005–1.07 nm of noise (1 nm asked) to 0.94–0.97, and the steady states' 0.62–0.83
+/// to 0.52–0.69, on both plants; the first frames' RMS × 1.03 and × 1.11 (within
+/// their targets). On lines of a second and longer it was worse both ways: at 0.25
+/// and 0.5 lines/s RMS × 1.07–1.18 and noise × 1.03–1.08, at 1 line/s RMS × 1.04–1.10
+/// (BENCHMARKS.md, the thirteenth session).
+pub const SHORT_LIVE_TIME_CONSTANT_S: f64 = 0.25;
+
+/// The live time constant of `line`: [`SHORT_LIVE_TIME_CONSTANT_S`] on lines shorter
+/// than a second, else [`LIVE_TIME_CONSTANT_S`].
+pub fn live_time_constant_s(line: &ScanLine) -> f64 {
+    if line.period_s() < 1.0 {
+        SHORT_LIVE_TIME_CONSTANT_S
+    } else {
+        LIVE_TIME_CONSTANT_S
+    }
+}
+
+/// The live correction runs on lines at least this long, s (2 lines/s and slower).
+/// On faster lines the correction between lines is already closer to the scanner
+/// than the live one's own noise (BENCHMARKS.md); at 2 lines/s without it the steady
+/// state's RMS went up to × 2 (Bouc–Wen 0.5 µm 2.24 → 4.43 nm).
+pub const LIVE_MIN_LINE_S: f64 = 0.5;
 
 /// The lead-in, in lines, of a frame whose tracker starts without a drift rate (the
 /// first frame on a line, or the first after a park or a long pause), on lines not
@@ -195,9 +222,9 @@ impl LeadInFilter {
 pub const MIN_DRIFT_LINES: usize = 4;
 
 /// Whether a tracker of `line` also corrects the common offset live, within the line:
-/// lines of at least [`LIVE_MIN_PERIODS`] × [`LIVE_TIME_CONSTANT_S`].
+/// lines of at least [`LIVE_MIN_LINE_S`].
 pub fn corrects_live(line: &ScanLine) -> bool {
-    line.period_s() >= LIVE_MIN_PERIODS * LIVE_TIME_CONSTANT_S
+    line.period_s() >= LIVE_MIN_LINE_S
 }
 
 /// The per-half offset and slope of a drive correction, V: `a + b·u`.
@@ -282,7 +309,7 @@ impl DriftTracker {
             lines: 0,
             imaging: false,
             live_gain: Some(
-                1.0 / (line.sample_rate_hz() * LIVE_TIME_CONSTANT_S * sensitivity_um_per_v),
+                1.0 / (line.sample_rate_hz() * live_time_constant_s(line) * sensitivity_um_per_v),
             )
             .filter(|g| g.is_finite() && corrects_live(line))
             .unwrap_or(0.0),
@@ -988,24 +1015,42 @@ mod tests {
     #[test]
     fn a_slow_line_follows_an_offset_step_at_the_live_time_constant() {
         // A 1 s line (live) on an exact scanner whose offset steps by 0.1 V (10 nm)
-        // 0.3 s into the line: a first-order loop of time constant τ leaves the step
+        // 0.2 s into the line: a first-order loop of time constant τ leaves the step
         // times e^(−t/τ) after t.
         let line = ScanLine::new(100_000.0, 1.0, 10.0, 18.0).unwrap();
         let mut tracker = DriftTracker::new(&line, 0.1);
         assert!(tracker.is_live());
         tracker.begin_image();
-        let step_at = 0.3;
+        let step_at = 0.2;
         let errors = drive(&mut tracker, &line, 1, 0.1, |t| {
             if t >= step_at { 0.1 } else { 0.0 }
         });
         let at = |t: f64| errors[((step_at + t) * 100_000.0).round() as usize];
-        assert!(errors[..30_000].iter().all(|e| e.abs() < 1e-12));
+        assert!(errors[..20_000].iter().all(|e| e.abs() < 1e-12));
         for n in [0.5_f64, 1.0, 2.0, 3.0] {
             let expected = 0.01 * (-n).exp();
             let got = at(n * LIVE_TIME_CONSTANT_S);
             assert!(
                 (got - expected).abs() < 0.01 * 0.01,
                 "after {n} τ: {got} µm, expected {expected}"
+            );
+        }
+        // A line shorter than a second (0.5 s) follows at the short time constant.
+        let short = ScanLine::new(100_000.0, 2.0, 10.0, 18.0).unwrap();
+        assert_eq!(live_time_constant_s(&short), SHORT_LIVE_TIME_CONSTANT_S);
+        let mut tracker = DriftTracker::new(&short, 0.1);
+        assert!(tracker.is_live());
+        tracker.begin_image();
+        let errors = drive(&mut tracker, &short, 1, 0.1, |t| {
+            if t >= 0.05 { 0.1 } else { 0.0 }
+        });
+        for n in [0.5_f64, 1.0, 1.5] {
+            let expected = 0.01 * (-n).exp();
+            let got =
+                errors[((0.05 + n * SHORT_LIVE_TIME_CONSTANT_S) * 100_000.0).round() as usize];
+            assert!(
+                (got - expected).abs() < 0.01 * 0.01,
+                "after {n} τ on a short line: {got} µm, expected {expected}"
             );
         }
         // A fast line (0.1 s) has no live correction: the step stays until the line
