@@ -85,17 +85,16 @@ pub struct DriftTracking {
     pub backward_offset_v: f64,
     /// Backward half: slope over `u`, V.
     pub backward_slope_v: f64,
-    /// The drift's rate the correction started from, forward and backward offset, V
-    /// a line (the same: the offset's rate is one for both halves, since the
-    /// thirteenth session of 2026-12-25): what the last frame of the same line
-    /// measured (`measured_rate_v_per_line`, the two halves' mean), scaled to this
-    /// frame's time since the move to
-    /// the line (creep slows as one over it) at its first lead-in line (since
-    /// 2026-12-25; before, at its image's middle), and carried on from there slowing
-    /// so. Absent: it started from no rate (the
-    /// first frame since the scanner moved to this line or was parked, a last frame
-    /// that measured none (an untracked one included), or one whose image ended
-    /// longer ago than it lasted).
+    /// The drift's rate the correction started from, forward and backward offset, V a
+    /// line (the two the same, the offset's rate being one for both halves; each half's
+    /// own in frames written before the tracker learned it in common, 2026-12-25): what
+    /// the last frame of the same line measured (`measured_rate_v_per_line`, the two
+    /// halves' mean), scaled to this frame's time since the move to the line (creep
+    /// slows as one over it) at its first lead-in line (since 2026-12-25; before, at
+    /// its image's middle), and carried on from there slowing so. Absent: it started
+    /// from no rate (the first frame since the scanner moved to this line or was
+    /// parked, a last frame that measured none (an untracked one included), or one
+    /// whose image ended longer ago than it lasted).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub started_rate_v_per_line: Option<[f64; 2]>,
     /// The drift's rate this frame measured over its image (the correction's change

@@ -75,8 +75,9 @@ const CARRY_AFFINE_MAX_FRACTION: f64 = 0.03;
 /// and all 13 on Prandtl–Ishlinskii (0.5–5 µm) in one pass (1.97 % of a frame), each
 /// within 2 nm RMS of before; 50 nm on every line left 2 and 8 refined on; 200 nm on
 /// every line made 0.5 µm at 40 lines/s 44 → 64 nm, where the tracker's gain is 0.05
-/// a line (0.025 then) (BENCHMARKS.md, "the sensor's noise kept out of the learned drive"). At
-/// most [`CARRY_DRIFT_TRACKED_FRACTION`] of the range, on lines not corrected live.
+/// a line (0.025 then; BENCHMARKS.md, "the sensor's noise kept out of the learned
+/// drive"). At most [`CARRY_DRIFT_TRACKED_FRACTION`] of the range, on lines not
+/// corrected live.
 const CARRY_DRIFT_TRACKED_UM: f64 = 0.1;
 
 /// At most this fraction of the range is corrected in one step from a carried pass
@@ -102,11 +103,10 @@ const CARRY_DRIFT_LIVE_UM: f64 = 0.2;
 /// frame's drift is tracked: its lead-in and drift tracking take the rest (an
 /// untracked frame takes it whole, with nothing after it to take the rest). The step
 /// is scaled by the fit's average slope, but a scanner answers a shift of its whole
-/// loop by more: by its
-/// small-signal `d`, once settled, on both simulated plants (a hysteretic loop
-/// shifted whole), and on the line right after the shift by 1.0–3.1 times the
-/// average slope from 0.3 to 15 µm (`postfit-sim plant`, a triangle's halves
-/// shifted alike, BENCHMARKS.md). Taken whole, a pass 68 nm off at 18 µm and 4
+/// loop by more: by its small-signal `d`, once settled, on both simulated plants (a
+/// hysteretic loop shifted whole), and on the line right after the shift by 1.0–3.1
+/// times the average slope from 0.3 to 15 µm (`postfit-sim plant`, a triangle's
+/// halves shifted alike, BENCHMARKS.md). Taken whole, a pass 68 nm off at 18 µm and 4
 /// lines/s (Prandtl–Ishlinskii) left the lead-in's first line 40 nm the other way,
 /// and the image's lines curved back over its first eight (1.12 nm of noise); half
 /// lands the first line within about half the step either way (0.94 nm). The

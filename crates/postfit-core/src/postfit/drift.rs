@@ -1015,18 +1015,18 @@ mod tests {
     #[test]
     fn a_slow_line_follows_an_offset_step_at_the_live_time_constant() {
         // A 1 s line (live) on an exact scanner whose offset steps by 0.1 V (10 nm)
-        // 0.2 s into the line: a first-order loop of time constant τ leaves the step
+        // 0.3 s into the line: a first-order loop of time constant τ leaves the step
         // times e^(−t/τ) after t.
         let line = ScanLine::new(100_000.0, 1.0, 10.0, 18.0).unwrap();
         let mut tracker = DriftTracker::new(&line, 0.1);
         assert!(tracker.is_live());
         tracker.begin_image();
-        let step_at = 0.2;
+        let step_at = 0.3;
         let errors = drive(&mut tracker, &line, 1, 0.1, |t| {
             if t >= step_at { 0.1 } else { 0.0 }
         });
         let at = |t: f64| errors[((step_at + t) * 100_000.0).round() as usize];
-        assert!(errors[..20_000].iter().all(|e| e.abs() < 1e-12));
+        assert!(errors[..30_000].iter().all(|e| e.abs() < 1e-12));
         for n in [0.5_f64, 1.0, 2.0, 3.0] {
             let expected = 0.01 * (-n).exp();
             let got = at(n * LIVE_TIME_CONSTANT_S);

@@ -187,8 +187,8 @@ const SHAPE_FROM: usize = 2;
 /// offset and slope, which keep none): offset and slope whole (drift moves them
 /// from pass to pass, and the frame's tracking is judged against them; on a
 /// continuous fit the continuity's projection then spreads what the shape's share
-/// leaves at the turnarounds over all the coefficients); the shape's components by [`learn_step`]'s rule, against
-/// the noise variance `v` of one component, the step's power the mean square of the
+/// leaves at the turnarounds over all the coefficients); the shape's components by
+/// [`learn_step`]'s rule, against the noise variance `v` of one component, the step's power the mean square of the
 /// half's shape components (as a knot's is its neighbours'). So a shape the sensor
 /// measures well above its noise is taken at once, and one at the noise is averaged
 /// over the passes (and carried frames) that follow, where each step taken whole
