@@ -30,7 +30,8 @@ use crate::records::{Refinement, RefinementStop};
 use postfit_core::control::{Pid, PidGains, ScanLine};
 use postfit_core::postfit::correction::correction_window;
 use postfit_core::postfit::drift::corrects_live;
-use postfit_core::postfit::refine::refine_drive;
+use postfit_core::postfit::refine::{refine_drive, sensitivity_um_per_v};
+use postfit_core::postfit::sequence::entry_ramp_samples;
 use postfit_core::postfit::tracking::{
     K_FLOOR, allowed_um, smooth_periodic, smoothed_rms_um, smoothing_window, split_affine,
     with_common_offset_scaled,
@@ -706,6 +707,8 @@ impl Device {
         let mut final_shape_um = f64::NAN;
         let of = refine_settings.iterations as u32;
         let basis = self.basis(half).clone();
+        // The drive table the last pass played.
+        let mut played: Option<Vec<f64>> = None;
         for i in 0..refine_settings.iterations {
             self.set_phase(Phase::Refine {
                 iteration: i as u32 + 1,
@@ -713,9 +716,15 @@ impl Device {
             });
             // A pass right after the prescan (or after a carried drive was dropped)
             // settles into its drive first; a refined drive differs from the one just
-            // run by a small correction, so the next pass measures at once.
+            // run by a correction, so the next pass measures at once, its drive
+            // ramped in from the last one's (no step at the line's start to ring the
+            // resonance).
             let settle = i == 0 || record.carried_rejected.is_some() && measured.is_empty();
-            let error = self.learning_pass(line, &fit, correction.as_ref(), settle)?;
+            // A pass without a settling line enters its drive from the last pass's.
+            let entered_from = played.take().filter(|_| !settle);
+            let (error, table) =
+                self.learning_pass(line, &fit, correction.as_ref(), entered_from.as_deref())?;
+            played = Some(table);
             let error_um = smoothed_rms_um(&error);
             let (_, shape) = split_affine(&error);
             let shape_um = smoothed_rms_um(&shape);
@@ -871,19 +880,22 @@ impl Device {
     }
 
     /// One learning pass: the drive open-loop with the sensor on for the refinement's
-    /// cycles (without its settling ones unless `settle`); the scanner must follow it
-    /// (span at least [`PASS_MIN_SPAN_FRACTION`] of the line). Returns the averaged
-    /// error `reference − reading` (the reference as the sensor sees it, a sample
-    /// and its lag later: [`LearningSequence::measured_as_sensed`]), µm.
+    /// cycles, with their settling ones, or without them when it is `entered_from`
+    /// the one-line drive table the last pass played (then its drive ramps from that
+    /// one: [`LearningSequence::entered_from`]); the scanner must follow it (span at
+    /// least [`PASS_MIN_SPAN_FRACTION`] of the line). Returns the averaged error
+    /// `reference − reading` (the reference as the sensor sees it, a sample and its
+    /// lag later: [`LearningSequence::measured_as_sensed`]), µm, and the drive table
+    /// played.
     fn learning_pass(
         &mut self,
         line: &ScanLine,
         fit: &Fit,
         correction: Option<&Correction>,
-        settle: bool,
-    ) -> Result<AveragedCycle, Stop> {
+        entered_from: Option<&[f64]>,
+    ) -> Result<(AveragedCycle, Vec<f64>), Stop> {
         let mut refine_settings = self.settings().refine();
-        if !settle {
+        if entered_from.is_some() {
             refine_settings.cycles -= refine_settings
                 .settle_cycles
                 .min(refine_settings.cycles - 1);
@@ -903,6 +915,13 @@ impl Device {
         )
         .map_err(|e| Stop::Failed(e.to_string()))?
         .measured_as_sensed(line, lag_s);
+        if let Some(previous) = entered_from {
+            seq = seq.entered_from(
+                previous,
+                entry_ramp_samples(line, self.info().resonance_hz),
+                sensitivity_um_per_v(fit, line.range_um()),
+            );
+        }
         // Cuts count in the measured lines: a settling line may start with a step
         // from the last drive.
         let measure_from = refine_settings.settle_cycles * line.samples();
@@ -911,7 +930,6 @@ impl Device {
         self.count_cuts_from(from);
         let mut pass = LearningPass {
             seq: &mut seq,
-            table: &table,
             reference: &sensed,
             y_um: self.io().y_um,
             measured_um: self.io().reading_um,
@@ -946,7 +964,7 @@ impl Device {
                 100.0 * smoothed_rms_um(&error) / line.range_um()
             )));
         }
-        Ok(error)
+        Ok((error, table))
     }
 
     /// A refined drive must stay within the amplifier's range at every sample.
@@ -1030,10 +1048,8 @@ impl Pass for TrackedPrescan<'_> {
 /// A refinement's learning pass: the table open-loop, the sensor's error averaged
 /// against the reading at each sample's start, as the host's loop averaged it.
 struct LearningPass<'a> {
-    /// Where the error is averaged.
+    /// The drive, and where the error is averaged.
     seq: &'a mut LearningSequence,
-    /// One line of drive, V.
-    table: &'a [f64],
     /// One line's reference as the sensor sees it (the setpoint its telemetry shows), µm.
     reference: &'a [f64],
     /// The line's y, µm.
@@ -1045,8 +1061,11 @@ struct LearningPass<'a> {
 impl Pass for LearningPass<'_> {
     #[inline]
     fn sample(&mut self, k: usize) -> (f64, f64, f64) {
-        let i = k % self.table.len();
-        (self.table[i], self.reference[i], self.y_um)
+        (
+            self.seq.drive_at(k),
+            self.reference[k % self.reference.len()],
+            self.y_um,
+        )
     }
 
     #[inline]

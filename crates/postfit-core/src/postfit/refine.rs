@@ -289,6 +289,12 @@ pub enum Verdict {
 ///   floors stopped refinements a pass or two short: Bouc–Wen at 2 µm and 10
 ///   lines/s measured 10.7 nm through an 8 nm floor and imaged 5.87 nm, two passes
 ///   more 4.68 nm (BENCHMARKS.md, the thirteenth session's "Two stalls to stop");
+/// - a pass back below the best after a rise goes on, however little below: the
+///   learning is recovering from a step it overshot with (a scanner answers a
+///   shift of its whole loop by more than the fit's average slope), not stalling a
+///   second time. Counted as a stall, it stopped a refinement at 62.5 nm through an
+///   11 nm floor (Bouc–Wen, 2 µm at 40 lines/s, seed 2: 70.9 → 105.3 → 62.5 nm; two
+///   passes more, 25.0);
 /// - an error above the last one goes on once (one rise can be the hysteresis
 ///   settling into the new drive); a second rise in a row stops, and fails (it
 ///   diverges) when it leaves the error more than [`DIVERGED_FACTOR`] times the best
@@ -370,11 +376,14 @@ impl Convergence {
                 .reduce(f64::min)
                 .is_some_and(|best| e[i] > (1.0 - MIN_IMPROVEMENT) * best)
         };
+        // A pass back below the best after a rise is the learning recovering from
+        // the step it overshot with, not a second stall.
+        let recovered = n >= 3 && e[n - 2] > e[n - 3] && best_before.is_some_and(|b| error_um < b);
         match best_before {
             Some(best)
                 if error_um > (1.0 - MIN_IMPROVEMENT) * best && error_um <= self.acceptable_um =>
             {
-                if stalled(n - 2) {
+                if stalled(n - 2) && !recovered {
                     Verdict::StoppedImproving
                 } else {
                     Verdict::Continue
@@ -431,6 +440,15 @@ mod tests {
         rule.push(0.0422, 0.008);
         assert_eq!(rule.push(0.0361, 0.008), Verdict::Continue);
         assert_eq!(rule.push(0.0119, 0.008), Verdict::Continue);
+        // A rise, then a pass back below the best, if by less than 15 %, is the
+        // learning recovering from a step it overshot with: it goes on (seed 2, 2 µm
+        // at 40 lines/s: 533.6 → 70.9 → 105.3 → 62.5, then 26.2 and 25.0 nm).
+        let mut rule = Convergence::with_acceptable(0.1);
+        for e in [0.5336, 0.0709, 0.1053] {
+            assert_eq!(rule.push(e, 0.011), Verdict::Continue);
+        }
+        assert_eq!(rule.push(0.0625, 0.011), Verdict::Continue);
+        assert_eq!(rule.push(0.0262, 0.011), Verdict::Continue);
         // An error within STOP_FLOORS noise floors stops at once.
         let mut rule = Convergence::new();
         assert_eq!(rule.push(0.5, 0.01), Verdict::Continue);

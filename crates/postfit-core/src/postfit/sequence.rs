@@ -207,6 +207,30 @@ impl OpenLoopSequence {
     }
 }
 
+/// The shortest ramp over which a learning pass enters its drive from the last
+/// pass's ([`LearningSequence::entered_from`]), s: three periods of the simulated
+/// tube's 2 kHz resonance.
+pub const ENTRY_RAMP_S: f64 = 1.5e-3;
+
+/// Periods of the scanner's resonance, where it is known, that the entry ramp lasts
+/// at least. A raised-cosine ramp of length `T` leaves a resonance `f` ringing by
+/// `|cos(πfT)| / |4f²T² − 1|` of what a step of the same size does: at most 1/35
+/// from three periods on.
+pub const ENTRY_RAMP_PERIODS: f64 = 3.0;
+
+/// The samples of `line` over which a learning pass enters its drive from the last
+/// one: [`ENTRY_RAMP_S`], or [`ENTRY_RAMP_PERIODS`] of a resonance of `resonance_hz`
+/// when that is longer (0 or not a number: unknown), at most a quarter of a half line.
+pub fn entry_ramp_samples(line: &ScanLine, resonance_hz: f64) -> usize {
+    let periods_s = if resonance_hz.is_finite() && resonance_hz > 0.0 {
+        ENTRY_RAMP_PERIODS / resonance_hz
+    } else {
+        0.0
+    };
+    ((ENTRY_RAMP_S.max(periods_s) * line.sample_rate_hz()).round() as usize)
+        .min(line.half_samples() / 4)
+}
+
 /// One refinement iteration: the drive played open-loop, the sensor's error averaged.
 #[derive(Debug, Clone)]
 pub struct LearningSequence {
@@ -216,6 +240,12 @@ pub struct LearningSequence {
     drive: OpenLoopSequence,
     /// Where `reference − measured` is averaged.
     recorder: PrescanRecorder,
+    /// What the first samples' drive still holds of the last pass's, against the
+    /// drive being tried (applied − tried), V ([`Self::entered_from`]); empty when
+    /// the pass starts on its own drive.
+    entry: Vec<f64>,
+    /// The slope by which a held-back drive moves the reading, µm/V.
+    entry_um_per_v: f64,
 }
 
 impl LearningSequence {
@@ -251,7 +281,59 @@ impl LearningSequence {
             reference: line.reference_line(),
             drive: OpenLoopSequence::from_table(table, cycles),
             recorder: PrescanRecorder::new(line, settings)?,
+            entry: Vec::new(),
+            entry_um_per_v: 0.0,
         })
+    }
+
+    /// The pass enters its drive from `previous` (the one-line table the last pass
+    /// played, which left the scanner at the line's start) over `ramp_samples`, by a
+    /// raised cosine, instead of stepping to it: a pass measured with no settling line
+    /// started where the last one ended, and the step between two drives (after the
+    /// first learning step at 1 µm, 6 V: the unrefined fit is hundreds of nanometres
+    /// off) rang the scanner's resonance at the start of the trace, by up to the
+    /// step's size. The pass's error then held the ringing, smoothed into the learned
+    /// correction where no later pass could see it (the error is judged smoothed too),
+    /// and the image rang with it: 11 nm RMS of a 1 µm trace at 20 lines/s, most of it
+    /// in the first 3 ms (BENCHMARKS.md). Within the ramp the reading is taken as
+    /// what the drive being tried would have read: the part of the last drive still
+    /// held, times `sensitivity_um_per_v` (the fit's average slope), is added back to
+    /// the error. That is exact on a scanner that answers its drive at once by that
+    /// slope, and on a real one leaves part of the ramp's held-back drive in the
+    /// first samples' error, as a step left all of it. A `previous` table of another
+    /// length than the line's enters nothing.
+    #[must_use]
+    pub fn entered_from(
+        mut self,
+        previous: &[f64],
+        ramp_samples: usize,
+        sensitivity_um_per_v: f64,
+    ) -> Self {
+        let table = &self.drive.table;
+        if previous.len() != table.len() || ramp_samples == 0 {
+            return self;
+        }
+        let n = ramp_samples.min(table.len());
+        self.entry = (0..n)
+            .map(|k| {
+                let taken = 0.5 - 0.5 * (std::f64::consts::PI * k as f64 / n as f64).cos();
+                (1.0 - taken) * (previous[k] - table[k])
+            })
+            .collect();
+        self.entry_um_per_v = if sensitivity_um_per_v.is_finite() {
+            sensitivity_um_per_v
+        } else {
+            0.0
+        };
+        self
+    }
+
+    /// The drive of the pass's `k`-th sample, V: the table's, or within the entry
+    /// ramp what it still holds of the last pass's drive.
+    #[inline]
+    pub fn drive_at(&self, k: usize) -> f64 {
+        let table = &self.drive.table;
+        table[k % table.len()] + self.entry.get(k).copied().unwrap_or(0.0)
     }
 
     /// The error measured against where the scanner was when the reading was taken:
@@ -278,9 +360,17 @@ impl LearningSequence {
     /// The drive for the next sample given the reading at its start, or `None` when done.
     #[inline]
     pub fn step(&mut self, measured_um: f64) -> Option<f64> {
-        let phase = self.drive.phase;
-        let v = self.drive.next_drive()?;
-        self.recorder.push(self.reference[phase] - measured_um);
+        let (k, phase) = (self.drive.k, self.drive.phase);
+        let v = self.drive.next_drive()? + self.entry.get(k).copied().unwrap_or(0.0);
+        // The reading at this sample's start is where the sample before put the
+        // scanner: within the entry ramp, off by what its drive still held back.
+        let held_v = k
+            .checked_sub(1)
+            .and_then(|j| self.entry.get(j))
+            .copied()
+            .unwrap_or(0.0);
+        self.recorder
+            .push(self.reference[phase] - measured_um + self.entry_um_per_v * held_v);
         Some(v)
     }
 
@@ -477,6 +567,136 @@ mod tests {
             k += 1;
         }
         assert_eq!(seq.finish(), Err(PrescanError::NotFinite { index: 1234 }));
+    }
+
+    /// The entry ramp's length: 1.5 ms, or three periods of a slower resonance, at
+    /// most a quarter of a half line.
+    #[test]
+    fn the_entry_ramp_lasts_three_resonance_periods_and_at_least_1_5_ms() {
+        let line = ScanLine::new(100_000.0, 4.0, 14.1, 1.0).unwrap(); // half 12 500
+        assert_eq!(entry_ramp_samples(&line, 2000.0), 150);
+        assert_eq!(entry_ramp_samples(&line, 0.0), 150);
+        assert_eq!(entry_ramp_samples(&line, f64::NAN), 150);
+        assert_eq!(entry_ramp_samples(&line, 500.0), 600);
+        let fast = ScanLine::new(100_000.0, 200.0, 14.1, 1.0).unwrap(); // half 250
+        assert_eq!(entry_ramp_samples(&fast, 2000.0), 62);
+    }
+
+    /// The oracle: a scanner that answers its drive at once, `x = s·v + c`, the
+    /// reading at a sample's start being the position the sample before left. A pass
+    /// entered from another drive plays the raised-cosine blend over the ramp and
+    /// the new drive after it, and records, at every phase but the first (the last
+    /// pass's position), exactly the error the new drive itself makes there.
+    #[test]
+    fn a_pass_entered_from_another_drive_records_the_new_drives_error() {
+        let line = ScanLine::new(100_000.0, 20.0, 14.1, 1.0).unwrap(); // 5000 samples
+        let (s, c) = (0.1, -1.0);
+        let n = line.samples();
+        let reference = line.reference_line();
+        let old: Vec<f64> = reference.iter().map(|r| (r - c) / s).collect();
+        // The new drive: 5 V up (0.5 µm), and a bump after the turnaround.
+        let new: Vec<f64> = old
+            .iter()
+            .enumerate()
+            .map(|(k, v)| v + 5.0 + 0.3 * (-(k as f64) / 200.0).exp())
+            .collect();
+        let ramp = 150;
+        let mut seq = LearningSequence::from_table(new.clone(), &line, 1, 0)
+            .unwrap()
+            .entered_from(&old, ramp, s);
+        let mut x = s * old[n - 1] + c;
+        let mut k = 0usize;
+        while let Some(v) = seq.step(x) {
+            assert_eq!(v, seq.drive_at(k));
+            let taken = 0.5 - 0.5 * (std::f64::consts::PI * k as f64 / ramp as f64).cos();
+            let want = if k < ramp {
+                old[k] + taken * (new[k] - old[k])
+            } else {
+                new[k]
+            };
+            assert!((v - want).abs() < 1e-12, "sample {k}: {v} against {want}");
+            x = s * v + c;
+            k += 1;
+        }
+        assert_eq!(k, n);
+        let e = seq.finish().unwrap();
+        let e: Vec<f64> = e.forward.iter().chain(&e.backward).copied().collect();
+        assert!((e[0] - (reference[0] - s * old[n - 1] - c)).abs() < 1e-12);
+        for j in 1..n {
+            let own = reference[j] - s * new[j - 1] - c;
+            assert!(
+                (e[j] - own).abs() < 1e-9,
+                "phase {j}: {} against {own}",
+                e[j]
+            );
+        }
+        // A table of another length enters nothing: the pass steps to its drive.
+        let seq = LearningSequence::from_table(new.clone(), &line, 1, 0)
+            .unwrap()
+            .entered_from(&old[1..], ramp, s);
+        assert_eq!(seq.drive_at(0), new[0]);
+    }
+
+    /// The oracle: a linear scanner with the simulator's 2 kHz resonance (Q = 10),
+    /// integrated exactly ([`SecondOrder`]). A drive that moves the line by 0.5 µm,
+    /// stepped to at the line's start, rings the resonance by about that much; entered
+    /// over the 1.5 ms raised cosine, it rings by at most the ramp's analytic share
+    /// of it, `|cos(πfT)| / |4f²T² − 1|` = 1/35 at fT = 3 (with the damping's
+    /// `e^{ζωT/2}`, the ramp's centre being half a ramp later than the step).
+    #[test]
+    fn entering_a_drive_over_the_ramp_leaves_the_resonance_all_but_still() {
+        use crate::physics::linear::{SecondOrder, SecondOrderState};
+        let fs = 100_000.0;
+        let (f, zeta) = (2000.0, 0.05);
+        let line = ScanLine::new(fs, 20.0, 14.1, 1.0).unwrap(); // 5000 samples
+        let s = 0.1;
+        let n = line.samples();
+        let old: Vec<f64> = line.reference_line().iter().map(|r| r / s).collect();
+        let new: Vec<f64> = old.iter().map(|v| v + 5.0).collect();
+        let plant = SecondOrder::new(f, zeta, 1.0 / fs);
+        // The old drive, played into its periodic state.
+        let mut state = SecondOrderState {
+            x: s * old[0],
+            v: 0.0,
+        };
+        let mut periodic = vec![0.0; n];
+        for line_index in 0..10 {
+            for (k, v) in old.iter().enumerate() {
+                plant.step(&mut state, s * v, s * v);
+                if line_index == 9 {
+                    periodic[k] = state.x;
+                }
+            }
+        }
+        let ramp = entry_ramp_samples(&line, f);
+        // The largest departure from the new drive's periodic response (the old one
+        // 0.5 µm up) over the rest of the half line after the ramp, µm.
+        let ringing = |entered: bool| -> f64 {
+            let mut seq = LearningSequence::from_table(new.clone(), &line, 1, 0).unwrap();
+            if entered {
+                seq = seq.entered_from(&old, ramp, s);
+            }
+            let mut st = state;
+            let mut worst = 0.0f64;
+            let mut k = 0usize;
+            while let Some(v) = seq.step(st.x) {
+                plant.step(&mut st, s * v, s * v);
+                if (ramp..line.half_samples()).contains(&k) {
+                    worst = worst.max((st.x - periodic[k] - 0.5).abs());
+                }
+                k += 1;
+            }
+            worst
+        };
+        let (stepped, entered) = (ringing(false), ringing(true));
+        let ft = f * ramp as f64 / fs;
+        let share = (std::f64::consts::PI * ft).cos().abs() / (4.0 * ft * ft - 1.0).abs();
+        let damping_gain = (zeta * 2.0 * std::f64::consts::PI * f * ramp as f64 / fs / 2.0).exp();
+        assert!(stepped > 0.1, "the step rings: {stepped} µm");
+        assert!(
+            entered <= 1.2 * share * damping_gain * stepped,
+            "entered {entered} µm against {stepped} µm stepped (share {share:.4})"
+        );
     }
 
     #[test]
