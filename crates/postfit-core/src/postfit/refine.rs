@@ -41,10 +41,13 @@ pub struct RefineSettings {
     /// Most learning iterations after the fit (0 = none); the refinement stops
     /// earlier once it has converged ([`Convergence`]).
     pub iterations: usize,
-    /// Line periods run per iteration, the settling ones included.
+    /// Line periods run by an iteration that settles, the settling ones included.
+    /// The daemon settles the first pass after a prescan, or after a carried drive
+    /// was dropped; each pass after that runs the rest only, its drive ramped in
+    /// from the last pass's ([`super::sequence::LearningSequence::entered_from`]).
     pub cycles: usize,
-    /// Leading periods of each iteration left out of the average (the hysteresis
-    /// settles into the new drive's periodic state).
+    /// Leading periods of an iteration that settles left out of the average (the
+    /// hysteresis settles into the new drive's periodic state).
     pub settle_cycles: usize,
     /// Fraction of the measured error corrected per iteration.
     pub learning_gain: f64,

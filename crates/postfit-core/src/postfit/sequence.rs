@@ -244,6 +244,9 @@ pub struct LearningSequence {
     /// drive being tried (applied − tried), V ([`Self::entered_from`]); empty when
     /// the pass starts on its own drive.
     entry: Vec<f64>,
+    /// What the last pass's last sample held against the drive being tried there,
+    /// V: where the first reading comes from (0 when not entered).
+    entry_before_v: f64,
     /// The slope by which a held-back drive moves the reading, µm/V.
     entry_um_per_v: f64,
 }
@@ -282,6 +285,7 @@ impl LearningSequence {
             drive: OpenLoopSequence::from_table(table, cycles),
             recorder: PrescanRecorder::new(line, settings)?,
             entry: Vec::new(),
+            entry_before_v: 0.0,
             entry_um_per_v: 0.0,
         })
     }
@@ -298,7 +302,8 @@ impl LearningSequence {
     /// in the first 3 ms (BENCHMARKS.md). Within the ramp the reading is taken as
     /// what the drive being tried would have read: the part of the last drive still
     /// held, times `sensitivity_um_per_v` (the fit's average slope), is added back to
-    /// the error. That is exact on a scanner that answers its drive at once by that
+    /// the error, and so for the first reading, which the last pass's last sample
+    /// left. That is exact on a scanner that answers its drive at once by that
     /// slope, and on a real one leaves part of the ramp's held-back drive in the
     /// first samples' error, as a step left all of it. A `previous` table of another
     /// length than the line's enters nothing.
@@ -314,6 +319,7 @@ impl LearningSequence {
             return self;
         }
         let n = ramp_samples.min(table.len());
+        self.entry_before_v = previous[table.len() - 1] - table[table.len() - 1];
         self.entry = (0..n)
             .map(|k| {
                 let taken = 0.5 - 0.5 * (std::f64::consts::PI * k as f64 / n as f64).cos();
@@ -363,12 +369,12 @@ impl LearningSequence {
         let (k, phase) = (self.drive.k, self.drive.phase);
         let v = self.drive.next_drive()? + self.entry.get(k).copied().unwrap_or(0.0);
         // The reading at this sample's start is where the sample before put the
-        // scanner: within the entry ramp, off by what its drive still held back.
-        let held_v = k
-            .checked_sub(1)
-            .and_then(|j| self.entry.get(j))
-            .copied()
-            .unwrap_or(0.0);
+        // scanner: within the entry ramp (and at the first, which the last pass
+        // drove), off by what its drive still held back.
+        let held_v = match k.checked_sub(1) {
+            None => self.entry_before_v,
+            Some(j) => self.entry.get(j).copied().unwrap_or(0.0),
+        };
         self.recorder
             .push(self.reference[phase] - measured_um + self.entry_um_per_v * held_v);
         Some(v)
@@ -585,8 +591,9 @@ mod tests {
     /// The oracle: a scanner that answers its drive at once, `x = s·v + c`, the
     /// reading at a sample's start being the position the sample before left. A pass
     /// entered from another drive plays the raised-cosine blend over the ramp and
-    /// the new drive after it, and records, at every phase but the first (the last
-    /// pass's position), exactly the error the new drive itself makes there.
+    /// the new drive after it, and records at every phase, the first included (read
+    /// where the last pass's drive left the scanner), exactly the error the new
+    /// drive itself makes there; over two lines too, the second not entered.
     #[test]
     fn a_pass_entered_from_another_drive_records_the_new_drives_error() {
         let line = ScanLine::new(100_000.0, 20.0, 14.1, 1.0).unwrap(); // 5000 samples
@@ -600,35 +607,36 @@ mod tests {
             .enumerate()
             .map(|(k, v)| v + 5.0 + 0.3 * (-(k as f64) / 200.0).exp())
             .collect();
+        let own = |j: usize| reference[j] - s * new[(j + n - 1) % n] - c;
         let ramp = 150;
-        let mut seq = LearningSequence::from_table(new.clone(), &line, 1, 0)
-            .unwrap()
-            .entered_from(&old, ramp, s);
-        let mut x = s * old[n - 1] + c;
-        let mut k = 0usize;
-        while let Some(v) = seq.step(x) {
-            assert_eq!(v, seq.drive_at(k));
-            let taken = 0.5 - 0.5 * (std::f64::consts::PI * k as f64 / ramp as f64).cos();
-            let want = if k < ramp {
-                old[k] + taken * (new[k] - old[k])
-            } else {
-                new[k]
-            };
-            assert!((v - want).abs() < 1e-12, "sample {k}: {v} against {want}");
-            x = s * v + c;
-            k += 1;
-        }
-        assert_eq!(k, n);
-        let e = seq.finish().unwrap();
-        let e: Vec<f64> = e.forward.iter().chain(&e.backward).copied().collect();
-        assert!((e[0] - (reference[0] - s * old[n - 1] - c)).abs() < 1e-12);
-        for j in 1..n {
-            let own = reference[j] - s * new[j - 1] - c;
-            assert!(
-                (e[j] - own).abs() < 1e-9,
-                "phase {j}: {} against {own}",
-                e[j]
-            );
+        for cycles in [1, 2] {
+            let mut seq = LearningSequence::from_table(new.clone(), &line, cycles, 0)
+                .unwrap()
+                .entered_from(&old, ramp, s);
+            let mut x = s * old[n - 1] + c;
+            let mut k = 0usize;
+            while let Some(v) = seq.step(x) {
+                assert_eq!(v, seq.drive_at(k));
+                let taken = 0.5 - 0.5 * (std::f64::consts::PI * k as f64 / ramp as f64).cos();
+                let want = if k < ramp {
+                    old[k] + taken * (new[k] - old[k])
+                } else {
+                    new[k % n]
+                };
+                assert!((v - want).abs() < 1e-12, "sample {k}: {v} against {want}");
+                x = s * v + c;
+                k += 1;
+            }
+            assert_eq!(k, cycles * n);
+            let e = seq.finish().unwrap();
+            let e: Vec<f64> = e.forward.iter().chain(&e.backward).copied().collect();
+            for (j, e) in e.iter().enumerate() {
+                assert!(
+                    (e - own(j)).abs() < 1e-9,
+                    "{cycles} lines, phase {j}: {e} against {}",
+                    own(j)
+                );
+            }
         }
         // A table of another length enters nothing: the pass steps to its drive.
         let seq = LearningSequence::from_table(new.clone(), &line, 1, 0)
