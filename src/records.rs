@@ -146,7 +146,7 @@ pub struct Refinement {
     pub carried: bool,
     /// A carried correction that no longer held, and was dropped for a fresh
     /// refinement: what it measured against what it had to (twice what the previous
-    /// frame ended at, or 0.1 % of the range).
+    /// frame ended at, or 0.15 % of the range).
     pub carried_rejected: Option<String>,
     /// Device time the refinement took, s.
     pub duration_s: f64,

@@ -135,13 +135,16 @@ fn carried_step_below_um(range_um: f64, tracked: bool, live: bool) -> f64 {
 const CARRY_TOLERANCE: f64 = 2.0;
 
 /// A carried correction whose shape error is within this fraction of the range
-/// holds however well the last frame ended: half the 0.2 % the scheme is to reach at
-/// most ranges (at 18 µm the 0.1 % asked there), before its one learning step. Over
-/// 10–18 µm at 0.25 lines/s the last frame ends a few nanometres off (0.02 %), and
-/// the warm-up changes the loop's shape over a minute's frame by more than as much
-/// again: twice that alone dropped a drive 14 nm off at 18 µm for a fresh refinement
-/// starting 340 nm off (BENCHMARKS.md, "the image's drift carried").
-const CARRY_SHAPE_GOOD_FRACTION: f64 = 0.001;
+/// holds however well the last frame ended, before its one learning step (which
+/// takes a shape measured well above the noise at once). Over 10–18 µm at 0.25
+/// lines/s the last frame ends a few nanometres off (0.02 %), and the warm-up changes
+/// the loop's shape over a minute's frame by up to 0.1 % of the range: twice the last
+/// frame's alone dropped a drive 14 nm off at 18 µm for a fresh refinement starting
+/// 340 nm off (BENCHMARKS.md, "the image's drift carried"), and 0.1 % dropped one
+/// 10.2 nm off at 10 µm (the last frame had ended at 2.1 nm) for 7 passes, 5.1 % of a
+/// frame, to image 3.2 nm, where held it images 6.7 nm (both plants, both seeds,
+/// BENCHMARKS.md, the fourteenth session).
+const CARRY_SHAPE_GOOD_FRACTION: f64 = 0.0015;
 
 /// The largest shape error (offset and slope per half left out), µm, at which a
 /// drive carried from the last frame holds: twice what that frame ended at plus the
@@ -1105,12 +1108,12 @@ mod tests {
     }
 
     #[test]
-    fn a_carried_drive_holds_within_twice_its_last_shape_or_a_tenth_of_a_per_cent() {
+    fn a_carried_drive_holds_within_twice_its_last_shape_or_0_15_per_cent() {
         // 18 µm, a last frame ended 3.7 nm off with a 1.2 nm noise floor: twice that
-        // plus four floors is 12.2 nm, below 0.1 % of the range (18 nm), which holds.
+        // plus four floors is 12.2 nm, below 0.15 % of the range (27 nm), which holds.
         let below = carried_holds_below_um(0.0037, 0.0012, 18.0);
-        assert!((below - 0.018).abs() < 1e-12, "{below}");
-        // 1 µm, the same: 0.1 % is 1 nm, and twice the last shape rules.
+        assert!((below - 0.027).abs() < 1e-12, "{below}");
+        // 1 µm, the same: 0.15 % is 1.5 nm, and twice the last shape rules.
         let below = carried_holds_below_um(0.0037, 0.0012, 1.0);
         assert!(
             (below - (2.0 * 0.0037 + 4.0 * 0.0012)).abs() < 1e-12,
@@ -1118,7 +1121,7 @@ mod tests {
         );
         // No last shape known: only the range's allowance.
         let below = carried_holds_below_um(f64::NAN, 0.0012, 18.0);
-        assert!((below - 0.018).abs() < 1e-12, "{below}");
+        assert!((below - 0.027).abs() < 1e-12, "{below}");
     }
 
     #[test]
