@@ -135,15 +135,18 @@ fn carried_step_below_um(range_um: f64, tracked: bool, live: bool) -> f64 {
 const CARRY_TOLERANCE: f64 = 2.0;
 
 /// A carried correction whose shape error is within this fraction of the range
-/// holds however well the last frame ended, before its one learning step (which
-/// takes a shape measured well above the noise at once). Over 10–18 µm at 0.25
-/// lines/s the last frame ends a few nanometres off (0.02 %), and the warm-up changes
-/// the loop's shape over a minute's frame by up to 0.1 % of the range: twice the last
-/// frame's alone dropped a drive 14 nm off at 18 µm for a fresh refinement starting
-/// 340 nm off (BENCHMARKS.md, "the image's drift carried"), and 0.1 % dropped one
-/// 10.2 nm off at 10 µm (the last frame had ended at 2.1 nm) for 7 passes, 5.1 % of a
-/// frame, to image 3.2 nm, where held it images 6.7 nm (both plants, both seeds,
-/// BENCHMARKS.md, the fourteenth session).
+/// holds however well the last frame ended. Its one learning step then takes out
+/// most of that shape: the shape's components learn at once what a pass measures
+/// well above the noise, so a held drive images below what it measured (and within
+/// the 0.1 % asked at 18 µm, where this allows 27 nm). Over 10–18 µm at 0.25 lines/s
+/// the last frame ends a few nanometres off (0.02 %), and the warm-up changes the
+/// loop's shape over a minute-long frame by up to 0.1 % of the range; this is a
+/// margin over that. Twice the last frame's shape alone dropped a drive 14 nm off at
+/// 18 µm for a fresh refinement starting 340 nm off (BENCHMARKS.md, "the image's
+/// drift carried"). At 0.1 % of the range, Bouc–Wen at 10 µm (both seeds) dropped a
+/// drive 10.2 nm off, whose last frame had ended at 2.1 nm: refined afresh, it took 7
+/// passes, 5.1 % of a frame, to image 3.2 nm; held, it images 6.7 nm in one pass
+/// (BENCHMARKS.md, the fourteenth session).
 const CARRY_SHAPE_GOOD_FRACTION: f64 = 0.0015;
 
 /// The largest shape error (offset and slope per half left out), µm, at which a
