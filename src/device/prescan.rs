@@ -914,7 +914,7 @@ impl Device {
         let sensed = line.lagged_reference_line(lag_s);
         let table = postfit_core::postfit::correction::drive_line(fit, correction, line);
         let mut seq = LearningSequence::from_table(
-            table.clone(),
+            table,
             line,
             refine_settings.cycles,
             refine_settings.settle_cycles,
@@ -970,7 +970,7 @@ impl Device {
                 100.0 * smoothed_rms_um(&error) / line.range_um()
             )));
         }
-        Ok((error, table))
+        Ok((error, seq.into_table()))
     }
 
     /// A refined drive must stay within the amplifier's range at every sample.

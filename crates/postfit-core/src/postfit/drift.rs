@@ -261,11 +261,13 @@ pub struct DriftTracker {
     sensitivity_um_per_v: f64,
     /// The correction in force, per half.
     correction: [HalfCorrection; 2],
-    /// Its rate of change, per line (the offset's the same for both halves, the
-    /// slope's per half): creep and warm-up drift at a rate that changes slowly, so a
-    /// tracker of the rate follows them without the lag of a plain integral action
-    /// (an alpha-beta tracker).
-    rate: [HalfCorrection; 2],
+    /// Its rate of change, per line: creep and warm-up drift at a rate that changes
+    /// slowly, so a tracker of the rate follows them without the lag of a plain
+    /// integral action (an alpha-beta tracker). The offset's rate is one for both
+    /// halves (drift moves the whole loop), V a line.
+    offset_rate_v: f64,
+    /// The slope's rate, per half, V a line.
+    slope_rate_v: [f64; 2],
     /// Lines whose error was folded in.
     lines: usize,
     /// Whether the image has begun: from then on only the steady gain, so that the
@@ -305,7 +307,8 @@ impl DriftTracker {
             uu,
             sensitivity_um_per_v,
             correction: [HalfCorrection::default(); 2],
-            rate: [HalfCorrection::default(); 2],
+            offset_rate_v: 0.0,
+            slope_rate_v: [0.0; 2],
             lines: 0,
             imaging: false,
             live_gain: Some(
@@ -488,12 +491,11 @@ impl DriftTracker {
             // RMS, the trace's shape 18 → 31 nm over 16 lines; with the common
             // rate 13.2 nm, the shape steady; BENCHMARKS.md, the thirteenth
             // session).
-            let common = 0.5 * (of + ob);
+            self.offset_rate_v = decay * (self.offset_rate_v + k * 0.5 * (of + ob));
             for (i, (o, s)) in [(of, sf), (ob, sb)].into_iter().enumerate() {
-                self.rate[i].offset_v = decay * (self.rate[i].offset_v + k * common);
-                self.rate[i].slope_v = decay * (self.rate[i].slope_v + slope_k * s);
-                self.correction[i].offset_v += gain * o + self.rate[i].offset_v;
-                self.correction[i].slope_v += slope_gain * s + self.rate[i].slope_v;
+                self.slope_rate_v[i] = decay * (self.slope_rate_v[i] + slope_k * s);
+                self.correction[i].offset_v += gain * o + self.offset_rate_v;
+                self.correction[i].slope_v += slope_gain * s + self.slope_rate_v[i];
                 taken_over += 0.5 * gain * o;
             }
             // The live offset is an estimate of what the correction between lines
@@ -512,9 +514,9 @@ impl DriftTracker {
         } else {
             // A dropout: the rate still slows as creep's over the line it missed (the
             // correction itself stays where it was, as it always has).
-            for r in &mut self.rate {
-                r.offset_v *= decay;
-                r.slope_v *= decay;
+            self.offset_rate_v *= decay;
+            for r in &mut self.slope_rate_v {
+                *r *= decay;
             }
         }
         if self.imaging {
@@ -618,7 +620,10 @@ impl DriftTracker {
 
     /// The rate of change in force, per line (forward and backward halves).
     pub fn rate(&self) -> [HalfCorrection; 2] {
-        self.rate
+        self.slope_rate_v.map(|slope_v| HalfCorrection {
+            offset_v: self.offset_rate_v,
+            slope_v,
+        })
     }
 
     /// Starts the rate of change from `rate` (per line, forward and backward halves)
@@ -634,11 +639,8 @@ impl DriftTracker {
             .iter()
             .all(|r| r.offset_v.is_finite() && r.slope_v.is_finite())
         {
-            let common = 0.5 * (rate[0].offset_v + rate[1].offset_v);
-            self.rate = rate.map(|r| HalfCorrection {
-                offset_v: common,
-                slope_v: r.slope_v,
-            });
+            self.offset_rate_v = 0.5 * (rate[0].offset_v + rate[1].offset_v);
+            self.slope_rate_v = rate.map(|r| r.slope_v);
         }
     }
 
@@ -834,7 +836,7 @@ mod tests {
             },
             HalfCorrection::default(),
         ]);
-        assert_eq!(guarded.rate, [HalfCorrection::default(); 2]);
+        assert_eq!(guarded.rate(), [HalfCorrection::default(); 2]);
     }
 
     #[test]
@@ -1282,7 +1284,7 @@ mod tests {
                 tracker.end_line();
                 tracker.apply(&base, &mut table);
             }
-            (tracker.rate, image_worst)
+            (tracker.rate(), image_worst)
         };
         let ([f, b], worst_um) = run(0.0, 0.0);
         assert!(
@@ -1308,6 +1310,6 @@ mod tests {
         let mut started = DriftTracker::new(&line, 0.1);
         let half = |offset_v, slope_v| HalfCorrection { offset_v, slope_v };
         started.start_rate([half(0.01, 0.002), half(0.03, -0.001)]);
-        assert_eq!(started.rate, [half(0.02, 0.002), half(0.02, -0.001)]);
+        assert_eq!(started.rate(), [half(0.02, 0.002), half(0.02, -0.001)]);
     }
 }

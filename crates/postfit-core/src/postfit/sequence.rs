@@ -334,6 +334,12 @@ impl LearningSequence {
         self
     }
 
+    /// The one-line drive table being tried (forward then backward), V: what the
+    /// next pass enters from.
+    pub fn into_table(self) -> Vec<f64> {
+        self.drive.table
+    }
+
     /// The drive of the pass's `k`-th sample, V: the table's, or within the entry
     /// ramp what it still holds of the last pass's drive.
     #[inline]
